@@ -1,0 +1,51 @@
+"""The in-process run: every role's step function called in one process, in the round
+order of docs/design.md.  This is the reference the distributed run must equal bit for bit;
+the transport is the only difference between the two.
+"""
+from __future__ import annotations
+
+from typing import Callable, Iterator
+
+from agent.law import agent_init, agent_params_from_scenario, agent_step
+from leader.trajectories import leader_params_from_scenario, leader_state
+from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
+from zflock.record import make_final_record, make_record
+from zflock.scenario import Scenario
+
+import numpy as np
+
+
+def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
+    """Yield the log record of every round, then the final record."""
+    rounds = sc.rounds if rounds is None else rounds
+    plant_params = plant_params_from_scenario(sc)
+    leader_params = leader_params_from_scenario(sc)
+    agent_params = [agent_params_from_scenario(sc, i) for i in range(1, sc.n_followers + 1)]
+    agents = [agent_init(p) for p in agent_params]
+    plant = plant_init(sc)
+    leader = leader_state(leader_params, 0)
+    R = sc.sensing_radius_m
+    for k in range(rounds):
+        meas = measure(plant, leader, R)
+        outs = []
+        for i0, (state, params) in enumerate(zip(agents, agent_params)):
+            agents[i0], out = agent_step(state, meas[i0], params)
+            outs.append(out)
+        leader_next = leader_state(leader_params, k + 1)
+        yield make_record(plant, leader, meas, outs)
+        plant = plant_step(plant, np.vstack([o.u for o in outs]), plant_params)
+        leader = leader_next
+    yield make_final_record(plant, leader, R)
+
+
+def run_inproc(sc: Scenario, sink: Callable[[dict], None], rounds: int | None = None,
+               on_round: Callable[[int], None] | None = None) -> int:
+    """Run the scenario in-process, handing every record to ``sink``; returns rounds run."""
+    done = 0
+    for rec in iter_rounds(sc, rounds):
+        sink(rec)
+        if not rec["final"]:
+            done += 1
+            if on_round is not None:
+                on_round(done)
+    return done

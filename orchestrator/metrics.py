@@ -1,0 +1,126 @@
+"""Figures of merit computed from a run's logged arrays (orchestrator/runlog.py layout).
+
+* velocity error          e_i(t_k) = ||q̇_i − q̇_0||                         [m/s]
+* minimum pair distance   min over all agent pairs (leader included)          [m]
+* edges                   Ḡ(0), and edges added / lost relative to Ḡ(0), as [j, i]
+                          pairs ("i hears j"; 0 = leader; follower pairs j < i)
+* λmin(H(t_k))            H = L_F + Λ (zflock/graph.py)
+* Lyapunov function       V = V1 + ½ Σ ṽ_iᵀ ṽ_i + V2       (lyp-fnc-cons-vel)
+      V1 = ½ Σ s_iᵀ M_i s_i + ½ Σ θ̃_iᵀ Γ_i⁻¹ θ̃_i            (V-1-fnc)
+      V2 = ½ Σ_{i,j≥1, j≠i} V_ij + Σ_i V_i0                   (V2-fnc)
+  from true values: s_i = q̇_i − v_i, ṽ_i = v_i − q̇_0, θ̃_i = θ_i − θ̂_i, each pair's
+  potential family fixed by its distance at t = 0.  For law C the proof adds V3 (gain
+  errors against unknown bounds ᾱ, β̄); it is not included here.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from zflock.graph import edge_set, lambda_min_H, leader_reaches_all, pair_distances
+from zflock.scenario import Scenario
+
+
+def velocity_error(arrays: dict) -> np.ndarray:
+    """(K+1, n) ||q̇_i − q̇_0||."""
+    return np.linalg.norm(arrays["qd"] - arrays["qd0"][:, None, :], axis=-1)
+
+
+def pair_distance_series(arrays: dict) -> np.ndarray:
+    """(K+1, n+1, n+1) distances, node index = agent id (0 = leader)."""
+    pts = np.concatenate([arrays["q0"][:, None, :], arrays["q"]], axis=1)
+    diff = pts[:, :, None, :] - pts[:, None, :, :]
+    return np.sqrt(np.einsum("kijc,kijc->kij", diff, diff))
+
+
+def min_distance_series(arrays: dict) -> np.ndarray:
+    d = pair_distance_series(arrays)
+    n1 = d.shape[1]
+    iu = np.triu_indices(n1, 1)
+    return d[:, iu[0], iu[1]].min(axis=1)
+
+
+def edge_changes(adjacency: np.ndarray) -> tuple[list, list, list, list]:
+    """(initial, added, lost, events) from adjacency (K+1, n, n+1).  ``events`` lists
+    (round, "added"|"lost", [j, i]) in order."""
+    e0 = edge_set(adjacency[0])
+    added: set = set()
+    lost: set = set()
+    events = []
+    prev = e0
+    for k in range(1, adjacency.shape[0]):
+        cur = edge_set(adjacency[k])
+        if cur != prev:
+            for e in sorted(cur - prev):
+                events.append((k, "added", list(e)))
+            for e in sorted(prev - cur):
+                events.append((k, "lost", list(e)))
+            added |= cur - e0
+            lost |= e0 - cur
+            prev = cur
+    as_list = lambda es: [list(e) for e in sorted(es)]  # noqa: E731
+    return as_list(e0), as_list(added), as_list(lost), events
+
+
+def lambda_min_series(adjacency: np.ndarray) -> np.ndarray:
+    # H changes only when the graph does: compute once per distinct graph
+    out = np.empty(adjacency.shape[0])
+    last_key, last_val = None, 0.0
+    for k in range(adjacency.shape[0]):
+        key = adjacency[k].tobytes()
+        if key != last_key:
+            last_key, last_val = key, lambda_min_H(adjacency[k])
+        out[k] = last_val
+    return out
+
+
+def lyapunov_series(arrays: dict, sc: Scenario) -> np.ndarray:
+    """V(t_k) for k = 0..K−1 (rounds with controller states), from true values."""
+    K = arrays["u"].shape[0]
+    q, qd = arrays["q"][:K], arrays["qd"][:K]
+    qd0 = arrays["qd0"][:K]
+    v, theta_hat = arrays["v"][:K], arrays["theta_hat"][:K]
+    theta = np.vstack([f.theta for f in sc.followers])  # (n, pθ)
+    Gamma_inv = np.stack([np.linalg.inv(f.Gamma) for f in sc.followers])  # (n, pθ, pθ)
+    s = qd - v
+    M = sc.model.inertia(q, np.broadcast_to(theta, (K,) + theta.shape))  # (K, n, p, p)
+    V1 = 0.5 * np.einsum("kni,knij,knj->k", s, M, s)
+    tt = theta[None] - theta_hat
+    V1 += 0.5 * np.einsum("kni,nij,knj->k", tt, Gamma_inv, tt)
+    vt = v - qd0[:, None, :]
+    Vv = 0.5 * np.einsum("kni,kni->k", vt, vt)
+    d = pair_distance_series({"q": q, "q0": arrays["q0"][:K]})
+    initial = d[0] < sc.sensing_radius_m
+    pot = sc.potential
+    n = q.shape[1]
+    V2 = np.zeros(K)
+    for i in range(1, n + 1):
+        V2 += pot.value(d[:, i, 0], initial[i, 0])  # leader pair, counted once
+        for j in range(i + 1, n + 1):
+            V2 += pot.value(d[:, i, j], initial[i, j])  # ½ Σ_i Σ_j: each follower pair once
+    return V1 + Vv + V2
+
+
+def graph_check(sc: Scenario) -> dict:
+    """Ḡ(0), λmin(H(0)), leader reachability and Theorem 2's gain bound, at t = 0."""
+    from leader.trajectories import leader_params_from_scenario, max_accel_norm
+    from zflock.graph import adjacency
+
+    q = np.vstack([f.q0_m for f in sc.followers])
+    A = adjacency(q, sc.leader.q0_m, sc.sensing_radius_m)
+    lam = lambda_min_H(A)
+    acc = max_accel_norm(leader_params_from_scenario(sc), sc.duration_s)
+    sigma_l = float(np.sqrt(sc.n_followers) * acc)
+    bound = max(sigma_l, sigma_l / np.sqrt(lam)) if lam > 1e-12 else float("inf")
+    d = pair_distances(q, sc.leader.q0_m)
+    iu = np.triu_indices(d.shape[0], 1)
+    return {
+        "edges_initial": [list(e) for e in sorted(edge_set(A))],
+        "lambda_min_H0": lam,
+        "leader_reaches_all": leader_reaches_all(A),
+        "min_distance_m": float(d[iu].min()),
+        "leader_max_accel_m_s2": acc,
+        "sigma_l": sigma_l,
+        "theorem2_alpha_bound": float(bound),
+        "alpha": sc.law.alpha,
+        "alpha_satisfies_theorem2": bool(sc.law.alpha > bound),
+    }

@@ -1,0 +1,120 @@
+"""What every run does around its rounds, whatever the mode: a run id and directory, the
+meta file, and at the end ``summary.json`` and the figures (also after a failure, from
+whatever rounds were logged)."""
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import time
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator import figures, metrics
+from orchestrator.runlog import read_arrays, rebuild_arrays
+from zflock.scenario import Scenario, write_scenario
+
+
+def new_run_id(sc: Scenario) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"{sc.name}-{stamp}-{secrets.token_hex(3)}"
+
+
+def default_run_dir(run_id: str) -> Path:
+    return Path("runs") / run_id
+
+
+def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = ()) -> dict:
+    return {
+        "run_id": run_id,
+        "mode": mode,
+        "scenario": sc.name,
+        "scenario_digest": sc.digest,
+        "overrides": list(overrides),
+        "n_followers": sc.n_followers,
+        "dof": sc.dof,
+        "n_params": sc.model.n_params,
+        "param_names": list(sc.model.param_names),
+        "theta_true": [f.theta.tolist() for f in sc.followers],
+        "dt_s": sc.dt_s,
+        "duration_s": sc.duration_s,
+        "rounds_planned": sc.rounds,
+        "law": sc.law.kind,
+        "sensing_radius_m": sc.sensing_radius_m,
+        "d_bar_m": sc.potential.d_bar_m,
+        "collision_bound_m": 0.0,
+        "started_unix": time.time(),
+        "pid": os.getpid(),
+    }
+
+
+def prepare_run_dir(run_dir: Path, sc: Scenario) -> Path:
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_scenario(sc, run_dir / "scenario.toml")
+    return run_dir
+
+
+def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str | None) -> dict:
+    K = int(arrays["u"].shape[0]) if arrays["u"].ndim > 1 else 0
+    have_state = arrays["q"].ndim == 3 and arrays["q"].shape[0] > 0
+    summary = {
+        "scenario": sc.name,
+        "mode": mode,
+        "status": "ok" if error is None else "failed",
+        "error": error,
+        "law": sc.law.kind,
+        "followers": sc.n_followers,
+        "rounds": K,
+        "rounds_planned": sc.rounds,
+        "dt": sc.dt_s,
+        "duration_s": K * sc.dt_s,
+        "wall_s": wall_s,
+        "rounds_per_s": K / wall_s if wall_s > 0 else None,
+    }
+    if have_state:
+        ve = metrics.velocity_error(arrays)
+        dmin = metrics.min_distance_series(arrays)
+        e0, added, lost, events = metrics.edge_changes(arrays["adjacency"])
+        lam = metrics.lambda_min_series(arrays["adjacency"])
+        summary.update(
+            {
+                "final_velocity_error": float(ve[-1].max()),
+                "final_velocity_error_per_follower": ve[-1].tolist(),
+                "min_distance": float(dmin.min()),
+                "min_distance_round": int(np.argmin(dmin)),
+                "edges_initial": e0,
+                "edges_added": added,
+                "edges_lost": lost,
+                "edge_events": [[k, kind, e] for k, kind, e in events][:200],
+                "lambda_min_H0": float(lam[0]),
+                "lambda_min_H_min": float(lam.min()),
+            }
+        )
+    if K > 0:
+        V = metrics.lyapunov_series(arrays, sc)
+        summary["lyapunov_initial"] = float(V[0])
+        summary["lyapunov_final"] = float(V[-1])
+        summary["lyapunov_max_increase"] = float(np.max(V - np.minimum.accumulate(V)))
+        summary["theta_hat_final"] = arrays["theta_hat"][-1].tolist()
+        if sc.law.kind == "C":
+            summary["beta_final"] = arrays["beta"][-1].tolist()
+            summary["alpha_max_final"] = float(arrays["alpha"][-1].max())
+    return summary
+
+
+def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str | None = None,
+             make_figures: bool = True) -> dict:
+    """Write ``arrays.npz``, ``summary.json`` and the figures from what was logged."""
+    run_dir = Path(run_dir)
+    arrays = rebuild_arrays(run_dir) if (run_dir / "log.msgpack").exists() else read_arrays(run_dir)
+    summary = summarise(arrays, sc, mode, wall_s, error)
+    if make_figures:
+        lyap = metrics.lyapunov_series(arrays, sc) if summary["rounds"] > 0 else None
+        try:
+            summary["figures"] = figures.write_all(arrays, sc, run_dir, lyap)
+        except Exception as exc:  # a figure must never cost the run its summary
+            summary["figures_error"] = f"{type(exc).__name__}: {exc}"
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,84 @@
+"""The proximity graph Ḡ(t) of the paper (§II-B) and the quantities built on it.
+
+Nodes: 0 = leader, 1..n = followers.  Followers i, j are neighbours iff ||q_i − q_j|| < R
+(undirected); the leader is a neighbour of follower i iff ||q_i − q_0|| < R (directed:
+the leader never listens).  a_ij ∈ {0, 1}.
+
+    adjacency A     (n, n+1) boolean: A[i−1, j] = a_ij, column 0 = leader
+    L_F             Laplacian of the follower graph G_F
+    Λ               diag(a_10 … a_n0)
+    H = L_F + Λ     the leader-follower topology matrix; H > 0 iff the leader has a
+                    directed path to every follower (Lemma 1)
+
+Neighbour search uses scipy's cKDTree (``query_pairs``, which is ≤ r; pairs at exactly
+d = R are then dropped to keep the strict inequality of the paper).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse.csgraph import breadth_first_order
+from scipy.spatial import cKDTree
+
+
+def adjacency(q_followers: np.ndarray, q_leader: np.ndarray, R: float) -> np.ndarray:
+    """A (n, n+1) bool with A[i−1, j] = a_ij (j = 0 is the leader)."""
+    n = q_followers.shape[0]
+    pts = np.vstack([q_leader[None, :], q_followers])  # node index = agent id
+    A = np.zeros((n + 1, n + 1), dtype=bool)
+    if n + 1 <= 32:
+        diff = pts[:, None, :] - pts[None, :, :]
+        d = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+        A = d < R
+        np.fill_diagonal(A, False)
+    else:
+        pairs = cKDTree(pts).query_pairs(R, output_type="ndarray")
+        if pairs.size:
+            d = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
+            pairs = pairs[d < R]
+            A[pairs[:, 0], pairs[:, 1]] = True
+            A[pairs[:, 1], pairs[:, 0]] = True
+    return A[1:, :]  # drop the leader's row: it has no neighbours
+
+
+def neighbour_lists(A: np.ndarray) -> list[np.ndarray]:
+    """Sorted neighbour ids (0 = leader) of each follower, from A (n, n+1)."""
+    return [np.flatnonzero(row) for row in A]
+
+
+def edge_set(A: np.ndarray) -> set[tuple[int, int]]:
+    """Edges as (j, i) pairs meaning "i hears j": leader edges (0, i), follower edges with
+    j < i listed once."""
+    edges = set()
+    for i0, row in enumerate(A):
+        i = i0 + 1
+        for j in np.flatnonzero(row):
+            if j == 0 or j < i:
+                edges.add((int(j), i))
+    return edges
+
+
+def topology_matrix(A: np.ndarray) -> np.ndarray:
+    """H = L_F + Λ (n × n)."""
+    AF = A[:, 1:].astype(float)
+    L = np.diag(AF.sum(axis=1)) - AF
+    return L + np.diag(A[:, 0].astype(float))
+
+
+def lambda_min_H(A: np.ndarray) -> float:
+    return float(np.linalg.eigvalsh(topology_matrix(A)).min())
+
+
+def leader_reaches_all(A: np.ndarray) -> bool:
+    """Whether the leader has a directed path to every follower in Ḡ."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1), dtype=bool)
+    M[1:, :] = A  # M[i, j]: i hears j
+    order = breadth_first_order(M.T.astype(np.int8), 0, directed=True, return_predecessors=False)
+    return len(order) == n + 1
+
+
+def pair_distances(q_followers: np.ndarray, q_leader: np.ndarray) -> np.ndarray:
+    """(n+1, n+1) distances between all agents, node index = agent id."""
+    pts = np.vstack([q_leader[None, :], q_followers])
+    diff = pts[:, None, :] - pts[None, :, :]
+    return np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))

@@ -1,0 +1,86 @@
+"""Values that cross between roles: what the plant tells a follower, what a follower
+answers, what the leader supplies, and the plant's own state.
+
+These are plain frozen dataclasses of numpy float64 arrays.  They carry no transport:
+``zflock.wire`` turns them into versioned msgpack and back, and the in-process run
+passes them around directly, so both runs hand the step functions identical values.
+
+Symbols (paper, SPEC.md):
+    q_i, q̇_i        follower i's generalised coordinates and velocity   [m], [m/s]
+    q_0, q̇_0, q̈_0   leader position, velocity, acceleration            [m], [m/s], [m/s²]
+    u_i             follower i's control input (EL-dyn)                 [N] for LVLH
+    a_ij            proximity adjacency: 1 iff ||q_i − q_j|| < R
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+LEADER_ID = 0
+"""The leader is agent 0; followers are 1..n."""
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Everything follower ``follower_id`` may know at round ``round`` (SPEC.md,
+    "A follower may use only"): its own absolute state and, for each current
+    neighbour j (0 = leader), the relative state.
+
+    ``neighbour_ids`` is sorted ascending; row r of ``rel_q``/``rel_qd`` belongs to
+    ``neighbour_ids[r]``.  rel_q = q_i − q_j [m], rel_qd = q̇_i − q̇_j [m/s].
+    """
+
+    round: int
+    follower_id: int
+    q: np.ndarray  # (p,)
+    qd: np.ndarray  # (p,)
+    neighbour_ids: np.ndarray  # (k,) int64, sorted, values in 0..n, never follower_id
+    rel_q: np.ndarray  # (k, p)
+    rel_qd: np.ndarray  # (k, p)
+
+
+@dataclass(frozen=True)
+class AgentOutput:
+    """Follower i's answer for round ``round``: the control u_i(t_k) the plant holds
+    over [t_k, t_k + dt], and telemetry of its internal states (for the log and the
+    monitor; never read by another follower).
+
+    The internal states are the values *used* at t_k (before the controller's own
+    update to t_{k+1}): v_i(t_k), θ̂_i(t_k), α_i·(t_k), β_i(t_k).
+    """
+
+    round: int
+    follower_id: int
+    u: np.ndarray  # (p,)            control input u_i
+    v: np.ndarray  # (p,)            leader-velocity estimate v_i
+    v_dot: np.ndarray  # (p,)        v̇_i
+    s: np.ndarray  # (p,)            s_i = q̇_i − v_i
+    theta_hat: np.ndarray  # (pθ,)   θ̂_i
+    alpha: np.ndarray  # (n+1,)      α_ij, j = 0..n (law C; zeros otherwise)
+    beta: float  # β_i (law C; 0 otherwise)
+
+
+@dataclass(frozen=True)
+class LeaderState:
+    """The leader's state at t = round · dt (the leader process owns it)."""
+
+    round: int
+    t: float  # [s]
+    q: np.ndarray  # (p,) [m]
+    qd: np.ndarray  # (p,) [m/s]
+    qdd: np.ndarray  # (p,) [m/s²]
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """True state of all followers at t_k = round · dt.  Row i−1 is follower i."""
+
+    round: int
+    t: float  # [s]
+    q: np.ndarray  # (n, p) [m]
+    qd: np.ndarray  # (n, p) [m/s]
+
+    @property
+    def n_followers(self) -> int:
+        return int(self.q.shape[0])
