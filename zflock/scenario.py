@@ -449,7 +449,7 @@ def scenario_names() -> list[str]:
     return sorted(p.name[: -len(".toml")] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
-def _read_raw(path_or_name: str | Path) -> dict:
+def read_raw(path_or_name: str | Path) -> dict:
     path = Path(path_or_name)
     if path.suffix == ".toml" or path.exists():
         if not path.exists():
@@ -509,7 +509,7 @@ def apply_overrides(raw: dict, overrides: Iterable[str]) -> dict:
 def load_scenario(path_or_name: str | Path, overrides: Iterable[str] = ()) -> Scenario:
     """Load a shipped scenario by name, or a TOML file by path, apply ``--set`` style
     overrides, and validate."""
-    return scenario_from_dict(apply_overrides(_read_raw(path_or_name), overrides))
+    return scenario_from_dict(apply_overrides(read_raw(path_or_name), overrides))
 
 
 def write_scenario(sc: Scenario, path: Path) -> None:

@@ -1,0 +1,51 @@
+"""Leader trajectories: q̇_0 and q̈_0 are the derivatives of q_0 (finite differences)."""
+import numpy as np
+import pytest
+
+from leader.trajectories import kinematics, leader_params_from_scenario, leader_state, max_accel_norm
+from zflock.scenario import load_scenario, read_raw, scenario_from_dict
+
+def _waypoint_scenario():
+    raw = read_raw("paper-case-2")
+    raw["leader"] = {
+        "kind": "waypoints",
+        "q0_m": [-80.0, 200.0, 0.0],
+        "times_s": [0.0, 100.0, 250.0],
+        "positions_m": [[-80.0, 200.0, 0.0], [0.0, 260.0, 20.0], [60.0, 200.0, 50.0]],
+    }
+    return scenario_from_dict(raw)
+
+
+@pytest.mark.parametrize("make", [lambda: load_scenario("paper-case-1"), lambda: load_scenario("paper-case-2"),
+                                  _waypoint_scenario], ids=["constant", "sinusoid", "waypoints"])
+def test_derivatives_consistent(make):
+    sc = make()
+    lp = leader_params_from_scenario(sc)
+    h = 1e-4
+    for t in [0.3, 17.0, 61.2, 140.0, 240.0]:
+        q, qd, qdd = kinematics(lp, t)
+        qp, qdp, _ = kinematics(lp, t + h)
+        qm, qdm, _ = kinematics(lp, t - h)
+        np.testing.assert_allclose(qd, (qp - qm) / (2 * h), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(qdd, (qdp - qdm) / (2 * h), rtol=1e-5, atol=1e-8)
+    np.testing.assert_array_equal(leader_state(lp, 0).q, sc.leader.q0_m)
+
+
+def test_waypoints_pass_through_points_and_stop():
+    sc = _waypoint_scenario()
+    lp = leader_params_from_scenario(sc)
+    for t, pt in zip(sc.leader.times_s, sc.leader.positions_m):
+        np.testing.assert_allclose(kinematics(lp, t)[0], pt, atol=1e-9)
+    q, qd, qdd = kinematics(lp, 400.0)
+    np.testing.assert_array_equal(qd, 0.0)
+    np.testing.assert_allclose(q, sc.leader.positions_m[-1])
+
+
+def test_paper_sinusoid_velocity_and_bound():
+    sc = load_scenario("paper-case-2")
+    lp = leader_params_from_scenario(sc)
+    for t in [0.0, 7.5, 30.0, 44.0]:
+        _, qd, _ = kinematics(lp, t)
+        w = 2 * np.pi / 60
+        np.testing.assert_allclose(qd, [0.1 * np.sin(w * t), 0.1 * np.cos(w * t), 0.2], atol=1e-15)
+    assert max_accel_norm(lp, 600) == pytest.approx(0.1 * 2 * np.pi / 60, rel=1e-6)
