@@ -43,7 +43,7 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
         "law": sc.law.kind,
         "sensing_radius_m": sc.sensing_radius_m,
         "d_bar_m": sc.potential.d_bar_m,
-        "collision_bound_m": 0.0,
+        "collision_bound_m": sc.collision_distance_m,
         "started_unix": time.time(),
         "pid": os.getpid(),
     }
@@ -84,6 +84,7 @@ def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str |
                 "final_velocity_error_per_follower": ve[-1].tolist(),
                 "min_distance": float(dmin.min()),
                 "min_distance_round": int(np.argmin(dmin)),
+                "collision": bool(dmin.min() <= sc.collision_distance_m),
                 "edges_initial": e0,
                 "edges_added": added,
                 "edges_lost": lost,

@@ -8,7 +8,7 @@ File layout (see the shipped ``zflock/scenarios/*.toml`` for complete examples):
 
     [scenario]  name, description, duration_s, dt_s, plant_substeps
     [model]     kind = "lvlh" | "double_integrator" | "damped_point_mass", + its parameters
-    [graph]     sensing_radius_m                               (R)
+    [graph]     sensing_radius_m (R), collision_distance_m (closer than this is a collision)
     [potential] kind = "paper" | "smooth", d_bar_m, k_far, k_barrier, wavenumber_rad_per_m
     [law]       kind = "A" | "B" | "C"; gamma (A), alpha (B), gamma1, gamma2 (C), Gamma (Γ_i),
                 sign = "sgn" | "tanh", tanh_gain (k in tanh(k·)), deadzone
@@ -115,6 +115,7 @@ class Scenario:
     plant_substeps: int
     model: LagrangeModel
     sensing_radius_m: float
+    collision_distance_m: float  # two agents closer than this have collided (0: only d = 0)
     potential: Any  # PaperPotential | SmoothPotential
     law: LawSpec
     leader: LeaderSpec
@@ -153,7 +154,7 @@ class Scenario:
 _SCHEMA: dict[str, set[str]] = {
     "scenario": {"name", "description", "duration_s", "dt_s", "plant_substeps"},
     "model": {"kind", "mu_m3_s2", "r0_m", "dof"},
-    "graph": {"sensing_radius_m"},
+    "graph": {"sensing_radius_m", "collision_distance_m"},
     "potential": {"kind", "d_bar_m", "k_far", "k_barrier", "wavenumber_rad_per_m"},
     "law": {"kind", "gamma", "alpha", "gamma1", "gamma2", "Gamma", "sign", "tanh_gain", "deadzone"},
     "init": {"v0_m_s", "theta_hat0", "alpha0", "beta0"},
@@ -276,6 +277,9 @@ def scenario_from_dict(raw: dict) -> Scenario:
 
     gtab = _table(raw, "graph")
     R = _num("graph.sensing_radius_m", _require(gtab, "graph", "sensing_radius_m"), positive=True)
+    collision_m = _num("graph.collision_distance_m", gtab.get("collision_distance_m", 0.0), nonneg=True)
+    if collision_m >= R:
+        raise ScenarioError("graph.collision_distance_m", collision_m, f"must be below graph.sensing_radius_m = {R}")
 
     ptab = _table(raw, "potential")
     pkind = ptab.get("kind", "paper")
@@ -373,6 +377,7 @@ def scenario_from_dict(raw: dict) -> Scenario:
         plant_substeps=substeps,
         model=model,
         sensing_radius_m=R,
+        collision_distance_m=collision_m,
         potential=potential,
         law=law,
         leader=leader,

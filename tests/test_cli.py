@@ -1,0 +1,67 @@
+"""The command line, in subprocesses, as a user runs it."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def zflock(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "orchestrator", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_scenarios_lists_shipped():
+    r = zflock("scenarios")
+    assert r.returncode == 0
+    for name in ("paper-case-1", "paper-case-2", "paper-case-3", "swarm-16"):
+        assert name in r.stdout
+
+
+def test_check_reports_graph_and_theorem2_bound():
+    r = zflock("check", "paper-case-2", "--json")
+    assert r.returncode == 0, r.stderr
+    chk = json.loads(r.stdout)
+    assert chk["leader_reaches_all"] is True
+    assert chk["edges_initial"] == [[0, 1], [1, 2], [1, 4], [2, 3], [3, 4]]
+    # H(0) for the paper's layout: a 4-cycle plus the leader edge to follower 1
+    H = np.array([[3, -1, 0, -1], [-1, 2, -1, 0], [0, -1, 2, -1], [-1, 0, -1, 2]], float)
+    assert chk["lambda_min_H0"] == pytest.approx(np.linalg.eigvalsh(H).min(), rel=1e-12)
+    sigma = 2 * 0.1 * 2 * np.pi / 60
+    assert chk["theorem2_alpha_bound"] == pytest.approx(max(sigma, sigma / np.sqrt(chk["lambda_min_H0"])), rel=1e-6)
+    assert chk["alpha_satisfies_theorem2"] is False  # the paper's α = 0.04 is below its own bound
+    r = zflock("check", "paper-case-2")
+    assert "does NOT satisfy" in r.stdout
+
+
+def test_run_inproc_writes_run_directory_and_records_overrides(tmp_path):
+    out = tmp_path / "run"
+    r = zflock("run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off", "--duration", "3", "--dt", "0.02",
+               "--set", "law.gamma1=0.01", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("scenario", "mode", "followers", "rounds", "dt", "duration_s", "final_velocity_error", "min_distance",
+                "edges_initial", "edges_added", "edges_lost", "wall_s", "rounds_per_s"):
+        assert key in summary, key
+    assert summary["mode"] == "inproc" and summary["rounds"] == 150 and summary["dt"] == 0.02
+    meta = json.loads((out / "meta.json").read_text())
+    assert "law.gamma1=0.01" in meta["overrides"] and "scenario.duration_s=3.0" in meta["overrides"]
+    assert "gamma1 = 0.01" in (out / "scenario.toml").read_text()
+    a = np.load(out / "arrays.npz")
+    assert a["q"].shape == (151, 4, 3) and a["u"].shape == (150, 4, 3) and a["adjacency"].shape == (151, 4, 5)
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (("run", "paper-case-1", "--inproc", "--set", "law.gamma=-2"), "law.gamma"),
+        (("run", "nope", "--inproc"), "nope"),
+        (("check", "paper-case-1", "--set", "followers.9.theta=[1.0]"), "followers"),
+        (("run", "paper-case-1", "--inproc", "--rerun", "sideways"), "--rerun"),
+    ],
+)
+def test_bad_input_is_one_line_without_traceback(args, needle, tmp_path):
+    r = zflock(*args, "--out", str(tmp_path / "x")) if args[0] == "run" else zflock(*args)
+    assert r.returncode == 2
+    assert needle in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1

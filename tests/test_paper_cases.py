@@ -1,0 +1,67 @@
+"""The paper's three simulations, run in full through the CLI (in-process, in parallel):
+no collision and no edge of Ḡ(0) lost (Theorems 1–3), the run directory complete."""
+import json
+import subprocess
+import sys
+
+import msgpack
+import numpy as np
+import pytest
+
+from zflock.scenario import load_scenario
+
+CASES = ["paper-case-1", "paper-case-2", "paper-case-3"]
+
+
+@pytest.fixture(scope="module")
+def paper_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("paper")
+    procs = {}
+    for case in CASES:
+        out = root / case
+        procs[case] = (out, subprocess.Popen(
+            [sys.executable, "-m", "orchestrator", "run", case, "--inproc", "--quiet", "--rerun", "off", "--out", str(out)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    try:
+        for case, (out, p) in procs.items():
+            text, _ = p.communicate(timeout=600)
+            assert p.returncode == 0, text
+    finally:
+        for _, p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    return {case: out for case, (out, _) in procs.items()}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", CASES)
+def test_no_collision_and_no_initial_edge_lost(paper_runs, case):
+    sc = load_scenario(case)
+    summary = json.loads((paper_runs[case] / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["mode"] == "inproc"
+    assert summary["rounds"] == sc.rounds
+    assert summary["min_distance"] > sc.collision_distance_m
+    assert summary["collision"] is False
+    assert summary["edges_lost"] == []
+    assert summary["edges_initial"] == [[0, 1], [1, 2], [1, 4], [2, 3], [3, 4]]
+    # the summary agrees with the logs: recompute min distance from log.msgpack alone
+    with open(paper_runs[case] / "log.msgpack", "rb") as f:
+        dmin = np.inf
+        for rec in msgpack.Unpacker(f, raw=False):
+            q = np.frombuffer(rec["q"]["data"], "<f8").reshape(rec["q"]["shape"])
+            q0 = np.frombuffer(rec["q0"]["data"], "<f8")
+            pts = np.vstack([q0, q])
+            d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+            dmin = min(dmin, d[np.triu_indices(len(pts), 1)].min())
+    assert dmin == pytest.approx(summary["min_distance"], rel=1e-12)
+    for fig in ("trajectories.png", "velocity_errors.png", "distances.png", "adaptation.png"):
+        assert (paper_runs[case] / fig).stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_law_C_matches_velocities_and_law_A_lyapunov_decreases(paper_runs):
+    s3 = json.loads((paper_runs["paper-case-3"] / "summary.json").read_text())
+    assert s3["final_velocity_error"] < 0.01  # from 0.22 m/s at t = 0
+    s1 = json.loads((paper_runs["paper-case-1"] / "summary.json").read_text())
+    assert s1["lyapunov_max_increase"] <= 1e-6 * s1["lyapunov_initial"]
+    assert s1["lyapunov_final"] < s1["lyapunov_initial"]
