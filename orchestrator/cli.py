@@ -103,7 +103,32 @@ def _rerun_mode(values: list[str]) -> tuple[str, str | None]:
     return mode, None
 
 
-def make_monitor(values: list[str], run_dir: Path, meta: dict):
+class LiveMonitor:
+    """The Rerun monitor fed with telemetry batches, each record annotated with the
+    Lyapunov function V (metrics.LyapunovTracker) so that V is watched live too."""
+
+    def __init__(self, monitor, sc):
+        from orchestrator.metrics import LyapunovTracker
+
+        self._monitor = monitor
+        self._tracker = LyapunovTracker(sc)
+        self.address = getattr(monitor, "address", None)
+
+    def log_records(self, records: list[dict]) -> None:
+        self._monitor.log_records(self._tracker.annotate(records))
+
+    def event(self, text: str, level: str = "info") -> None:
+        self._monitor.event(text, level)
+
+    def serve_until_interrupted(self) -> None:
+        self._monitor.flush()
+        self._monitor.serve_until_interrupted()
+
+    def close(self) -> None:
+        self._monitor.close()
+
+
+def make_monitor(values: list[str], run_dir: Path, meta: dict, sc):
     mode, url = _rerun_mode(values)
     if mode == "off":
         return None
@@ -115,7 +140,7 @@ def make_monitor(values: list[str], run_dir: Path, meta: dict):
         raise CliError(f"--rerun {mode}: {exc}") from None
     if getattr(mon, "address", None):
         print(f"rerun viewer: {mon.address}")
-    return mon
+    return LiveMonitor(mon, sc)
 
 
 class Progress:
@@ -198,7 +223,7 @@ def cmd_run(args) -> int:
     run_dir = prepare_run_dir(args.out or default_run_dir(run_id), sc)
     mode = "inproc" if args.inproc else "distributed"
     meta = make_meta(sc, mode, run_id, overrides)
-    monitor = make_monitor(args.rerun, run_dir, meta)
+    monitor = make_monitor(args.rerun, run_dir, meta, sc)
     error = None
     try:
         if args.inproc:
@@ -211,6 +236,9 @@ def cmd_run(args) -> int:
         if monitor is not None:
             try:
                 monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
+                if _rerun_mode(args.rerun)[0] == "serve" and error is None:
+                    print(f"the run is over; the web viewer stays up at {monitor.address} — Ctrl-C to stop it")
+                    monitor.serve_until_interrupted()
             finally:
                 monitor.close()
     summary = finalize(run_dir, sc, mode, wall, error, make_figures=not args.no_figures)

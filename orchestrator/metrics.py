@@ -73,12 +73,14 @@ def lambda_min_series(adjacency: np.ndarray) -> np.ndarray:
     return out
 
 
-def lyapunov_series(arrays: dict, sc: Scenario) -> np.ndarray:
-    """V(t_k) for k = 0..K−1 (rounds with controller states), from true values."""
-    K = arrays["u"].shape[0]
-    q, qd = arrays["q"][:K], arrays["qd"][:K]
-    qd0 = arrays["qd0"][:K]
-    v, theta_hat = arrays["v"][:K], arrays["theta_hat"][:K]
+def initial_pairs(q0_followers: np.ndarray, q0_leader: np.ndarray, R: float) -> np.ndarray:
+    """(n+1, n+1) bool: which pairs were within R at t = 0 (fixes each pair's potential family)."""
+    return pair_distances(q0_followers, q0_leader) < R
+
+
+def lyapunov(q, qd, qd0, q0, v, theta_hat, sc: Scenario, initial: np.ndarray) -> np.ndarray:
+    """V at K instants from arrays with a leading K axis (q (K,n,p), qd0 (K,p), ...)."""
+    K = q.shape[0]
     theta = np.vstack([f.theta for f in sc.followers])  # (n, pθ)
     Gamma_inv = np.stack([np.linalg.inv(f.Gamma) for f in sc.followers])  # (n, pθ, pθ)
     s = qd - v
@@ -88,8 +90,7 @@ def lyapunov_series(arrays: dict, sc: Scenario) -> np.ndarray:
     V1 += 0.5 * np.einsum("kni,nij,knj->k", tt, Gamma_inv, tt)
     vt = v - qd0[:, None, :]
     Vv = 0.5 * np.einsum("kni,kni->k", vt, vt)
-    d = pair_distance_series({"q": q, "q0": arrays["q0"][:K]})
-    initial = d[0] < sc.sensing_radius_m
+    d = pair_distance_series({"q": q, "q0": q0})
     pot = sc.potential
     n = q.shape[1]
     V2 = np.zeros(K)
@@ -98,6 +99,33 @@ def lyapunov_series(arrays: dict, sc: Scenario) -> np.ndarray:
         for j in range(i + 1, n + 1):
             V2 += pot.value(d[:, i, j], initial[i, j])  # ½ Σ_i Σ_j: each follower pair once
     return V1 + Vv + V2
+
+
+def lyapunov_series(arrays: dict, sc: Scenario) -> np.ndarray:
+    """V(t_k) for k = 0..K−1 (rounds with controller states), from true values."""
+    K = arrays["u"].shape[0]
+    initial = initial_pairs(arrays["q"][0], arrays["q0"][0], sc.sensing_radius_m)
+    return lyapunov(arrays["q"][:K], arrays["qd"][:K], arrays["qd0"][:K], arrays["q0"][:K], arrays["v"][:K],
+                    arrays["theta_hat"][:K], sc, initial)
+
+
+class LyapunovTracker:
+    """V for records as they stream in (the live monitor): the pair families come from
+    the scenario's initial positions, so any batch can be evaluated on its own."""
+
+    def __init__(self, sc: Scenario):
+        self.sc = sc
+        self.initial = initial_pairs(np.vstack([f.q0_m for f in sc.followers]), sc.leader.q0_m, sc.sensing_radius_m)
+
+    def annotate(self, records: list[dict]) -> list[dict]:
+        """Add ``lyapunov`` to every record that carries controller states."""
+        rows = [r for r in records if not r.get("final")]
+        if rows:
+            st = lambda key: np.stack([np.asarray(r[key]) for r in rows])  # noqa: E731
+            V = lyapunov(st("q"), st("qd"), st("qd0"), st("q0"), st("v"), st("theta_hat"), self.sc, self.initial)
+            for r, value in zip(rows, V):
+                r["lyapunov"] = float(value)
+        return records
 
 
 def graph_check(sc: Scenario) -> dict:

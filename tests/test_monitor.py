@@ -1,0 +1,434 @@
+"""orchestrator/monitor.py and orchestrator/replay.py without a viewer.
+
+The derived series are checked against plain loops; a short synthetic run's .rrd is
+read back with Rerun's own reader (rerun.chunk.RrdReader) for its entity paths, its row
+counts (one per round per follower where that is what was logged) and a few values; the
+modes' errors must be one clear line and quick.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import types
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestrator import monitor as mon_mod
+from orchestrator.monitor import Monitor, MonitorError
+from orchestrator.replay import replay_records, replay_run
+
+try:
+    from tests.conftest_viewer import (N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows,
+                                       synthetic_meta, synthetic_records)
+except ImportError:  # tests/ is not a package: pytest put tests/ itself on sys.path
+    from conftest_viewer import (N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows,
+                                 synthetic_meta, synthetic_records)
+
+pytest.importorskip("pyarrow")
+
+N = N_FOLLOWERS
+
+PER_ROUND = (  # entities with one row per record carrying the true state (rounds + final)
+    ["/world/leader", "/world/velocities", "/world/sensing", "/world/edges/leader",
+     "/world/edges/follower", "/world/edges/added", "/series/min_distance",
+     "/series/collision_bound", "/series/lambda_min_H"]
+    + [f"/world/followers/{i}" for i in range(1, N + 1)]
+    + [f"/series/velocity_error/{i}" for i in range(1, N + 1)])
+PER_AGENT_ROUND = (  # one row per record carrying the followers' telemetry (rounds only)
+    ["/series/lyapunov"]
+    + [f"/series/{s}/{i}" for s in ("alpha", "beta") for i in range(1, N + 1)]
+    + [f"/series/theta_{w}/{i}/m" for w in ("hat", "true") for i in range(1, N + 1)])
+
+
+def _save(tmp_path: Path, records, batch: int = 7, **kw) -> Path:
+    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0, **kw) as mon:
+        for i in range(0, len(records), batch):
+            mon.log_records(records[i:i + batch])
+    return mon.rrd_path
+
+
+def _column(path: Path, entity: str, component: str) -> tuple[list[int], list]:
+    """(round, value) pairs of one component of one entity, sorted by round."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    (store,) = reader.recordings()
+    out = []
+    for ch in reader.stream(store=store).to_chunks():
+        if ch.entity_path != entity or ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        name = [c for c in rb.schema.names if c.endswith(component)][0]
+        out.extend(zip(rb.column("round").to_pylist(), rb.column(name).to_pylist()))
+    out.sort(key=lambda x: x[0])
+    return [k for k, _ in out], [v for _, v in out]
+
+
+# --------------------------------------------------------------------------- derived series
+
+
+def _loops(rec: dict) -> dict:
+    """The derived quantities of one record by plain loops."""
+    P = [np.asarray(rec["q0"])] + list(np.asarray(rec["q"]))
+    m = len(P)
+    d = min(np.linalg.norm(P[a] - P[b]) for a in range(m) for b in range(a + 1, m))
+    A = np.zeros((N, N + 1), dtype=bool)
+    for i in range(1, N + 1):
+        for j in range(N + 1):
+            A[i - 1, j] = j != i and np.linalg.norm(P[i] - P[j]) < R_M
+    H = np.zeros((N, N))
+    for i in range(1, N + 1):
+        for j in range(1, N + 1):
+            if i != j and A[i - 1, j]:
+                H[i - 1, j - 1] -= 1
+                H[i - 1, i - 1] += 1
+        H[i - 1, i - 1] += A[i - 1, 0]
+    verr = [np.linalg.norm(np.asarray(rec["qd"])[i] - np.asarray(rec["qd0"])) for i in range(N)]
+    return {"min_distance": d, "A": A, "lambda_min": min(np.linalg.eigvalsh(H)), "verr": verr}
+
+
+def test_derived_series_match_plain_loops():
+    recs = synthetic_records(final=False)
+    q = np.stack([r["q"] for r in recs])
+    q0 = np.stack([r["q0"] for r in recs])
+    qd = np.stack([r["qd"] for r in recs])
+    qd0 = np.stack([r["qd0"] for r in recs])
+    D = mon_mod.pair_distances(mon_mod.agent_positions(q0, q))
+    A = mon_mod.adjacency_from_positions(D, R_M)
+    A_nb = mon_mod.adjacency_from_neighbours([r["neighbours"] for r in recs], N)
+    dmin = mon_mod.min_pair_distance(D)
+    lam = mon_mod.lambda_min_h(A)
+    verr = mon_mod.velocity_error(qd, qd0)
+    for k, rec in enumerate(recs):
+        ref = _loops(rec)
+        np.testing.assert_array_equal(A[k], ref["A"])
+        np.testing.assert_array_equal(A_nb[k], ref["A"])
+        assert dmin[k] == pytest.approx(ref["min_distance"], rel=1e-12)
+        assert lam[k] == pytest.approx(ref["lambda_min"], abs=1e-12)
+        np.testing.assert_allclose(verr[k], ref["verr"], rtol=1e-12)
+
+
+def test_lambda_min_of_a_chain():
+    # leader -> F1 -> F2: H = [[2, -1], [-1, 1]], λmin = (3 − √5) / 2
+    A = np.zeros((1, 2, 3), dtype=bool)
+    A[0, 0, 0] = A[0, 0, 2] = A[0, 1, 1] = True
+    assert mon_mod.lambda_min_h(A)[0] == pytest.approx((3 - 5 ** 0.5) / 2)
+    A[0, 0, 0] = False  # no path from the leader: H singular
+    assert mon_mod.lambda_min_h(A)[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_edge_mask_is_undirected_and_enumerates_every_pair():
+    n = 3
+    pairs = mon_mod.edge_pairs(n)
+    assert pairs.tolist() == [[1, 0], [2, 0], [3, 0], [1, 2], [1, 3], [2, 3]]
+    A = np.zeros((1, n, n + 1), dtype=bool)
+    A[0, 0, 3] = True  # only F1 lists F3
+    A[0, 1, 0] = True  # F2 hears the leader
+    assert mon_mod.edge_mask(A)[0].tolist() == [False, True, False, False, True, False]
+
+
+def test_track_ticks_thin_out_geometrically():
+    k = np.arange(20000)
+    tick = mon_mod.is_track_tick(k)
+    assert tick[:128].all()
+    per_doubling = [int(tick[2 ** e:2 ** (e + 1)].sum()) for e in range(7, 14)]
+    assert per_doubling == [64] * 7
+    assert tick.sum() < 128 + 64 * 8
+
+
+def test_planar_coordinates_draw_in_z0():
+    x = np.ones((2, 3, 2))
+    y = mon_mod.to_3d(x)
+    assert y.shape == (2, 3, 3) and (y[..., 2] == 0).all()
+
+
+# --------------------------------------------------------------------------- the recording
+
+
+def test_saved_recording_has_the_expected_entities_and_rows(tmp_path):
+    t0 = time.perf_counter()
+    path = _save(tmp_path, synthetic_records())
+    elapsed = time.perf_counter() - t0
+    assert path == tmp_path / "monitor.rrd"
+    rows = rrd_rows(path)
+    expected = set(PER_ROUND) | set(PER_AGENT_ROUND) | {"/world/tracks", "/events"}
+    assert set(rows) == expected
+    assert expected <= rrd_entities(path)
+    for e in PER_ROUND:
+        assert rows[e] == ROUNDS + 1, e  # the final record carries the state too
+    for e in PER_AGENT_ROUND:
+        assert rows[e] == ROUNDS, e
+    assert rows["/world/tracks"] == ROUNDS + 1  # every round is a track tick below 128
+    assert elapsed < 5.0
+
+
+def test_rows_do_not_depend_on_batching(tmp_path):
+    recs = synthetic_records()
+    one = rrd_rows(_save(tmp_path / "a", recs, batch=1))
+    many = rrd_rows(_save(tmp_path / "b", recs, batch=len(recs)))
+    assert one == many
+
+
+def test_file_is_complete_for_rerun_rrd_verify(tmp_path):
+    path = _save(tmp_path, synthetic_records())
+    exe = mon_mod.rerun_executable()
+    if exe is None:
+        pytest.skip("no rerun executable")
+    res = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True,
+                         timeout=60, env={**os.environ, "HOME": str(tmp_path)})
+    assert res.returncode == 0, res.stderr[-500:]
+
+
+def test_values_read_back(tmp_path):
+    recs = synthetic_records()
+    recs[5]["min_distance"] = 12.5  # a value carried by the record wins
+    path = _save(tmp_path, recs)
+    ks, dmin = _column(path, "/series/min_distance", "Scalars:scalars")
+    assert ks == list(range(ROUNDS + 1))
+    ref = [_loops(r)["min_distance"] for r in recs]
+    ref[5] = 12.5
+    np.testing.assert_allclose([v[0] for v in dmin], ref, rtol=1e-12)
+
+    ks, th = _column(path, "/series/theta_hat/3/m", "Scalars:scalars")
+    np.testing.assert_allclose([v[0] for v in th], [r["theta_hat"][2, 0] for r in recs[:ROUNDS]])
+    ks, al = _column(path, "/series/alpha/2", "Scalars:scalars")
+    assert all(len(v) == N for v in al)  # α_2j for j = 0, 1, 3, 4
+    np.testing.assert_allclose(al[-1], recs[ROUNDS - 1]["alpha"][1, [0, 1, 3, 4]])
+
+    ks, pos = _column(path, "/world/followers/2", "Points3D:positions")
+    np.testing.assert_allclose(pos[17][0], recs[17]["q"][1], rtol=1e-6)  # stored as f32
+
+
+def test_edges_are_split_by_class_and_changes_become_events(tmp_path):
+    recs = synthetic_records()
+    path = _save(tmp_path, recs)
+    nb = [[set(ids) for ids in r["neighbours"]] for r in recs]
+
+    def edges(k):
+        out = set()
+        for i in range(1, N + 1):
+            for j in nb[k][i - 1]:
+                out.add((min(i, j), max(i, j)))
+        return out
+
+    e0 = edges(0)
+    _, added = _column(path, "/world/edges/added", "LineStrips3D:strips")
+    _, leader = _column(path, "/world/edges/leader", "LineStrips3D:strips")
+    _, follower = _column(path, "/world/edges/follower", "LineStrips3D:strips")
+    for k in range(len(recs)):
+        now = edges(k)
+        assert len(added[k]) == len(now - e0)
+        assert len(leader[k]) == len({e for e in now & e0 if e[0] == 0})
+        assert len(follower[k]) == len({e for e in now & e0 if e[0] > 0})
+    assert len(added[-1]) > 0, "the synthetic run should add edges"
+
+    ks, texts = _column(path, "/events", "TextLog:text")
+    texts = [t[0] for t in texts]
+    changes = [(k, a, b) for k in range(1, len(recs)) for (a, b) in edges(k) ^ edges(k - 1)]
+    edge_events = [(k, t) for k, t in zip(ks, texts) if t.startswith("edge ")]
+    assert len(edge_events) == len(changes)
+    assert any(" lost " in t for _, t in edge_events) and any(" added " in t for _, t in edge_events)
+    assert texts[0].startswith("graph at t = 0")
+    assert any(t.startswith("run ended at round 50") for t in texts)
+
+
+def test_event_lands_at_the_last_round_with_its_level(tmp_path):
+    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0) as mon:
+        mon.log_records(synthetic_records(20, final=False))
+        mon.event("follower 3 timed out", "warn")
+        mon.event("at a chosen round", k=3)
+    ks, texts = _column(mon.rrd_path, "/events", "TextLog:text")
+    _, levels = _column(mon.rrd_path, "/events", "TextLog:level")
+    got = {t[0]: (k, lv[0]) for k, t, lv in zip(ks, texts, levels)}
+    assert got["follower 3 timed out"] == (19, "WARN")
+    assert got["at a chosen round"] == (3, "INFO")
+
+
+def test_buffered_records_are_all_sent_by_close(tmp_path):
+    recs = synthetic_records()
+    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=3600) as mon:
+        threads = [threading.Thread(target=lambda part=part: [mon.log_records([r]) for r in part])
+                   for part in (recs[0::2], recs[1::2])]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+    rows = rrd_rows(mon.rrd_path)
+    assert rows["/world/leader"] == ROUNDS + 1 and rows["/series/beta/1"] == ROUNDS
+
+
+def test_worker_sends_in_the_background_and_survives_a_bad_batch(tmp_path, caplog):
+    recs = synthetic_records()
+    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0.05) as mon:
+        t0 = time.perf_counter()
+        for r in recs[:30]:
+            mon.log_records([r])
+        queued = time.perf_counter() - t0
+        bad = dict(recs[30])
+        del bad["qd"]
+        mon.log_records([bad])
+        end = time.monotonic() + 5
+        while mon._pending or not mon.errors:
+            assert time.monotonic() < end, "the worker did not send"
+            time.sleep(0.01)
+        mon.log_records(recs[31:])
+    assert queued < 0.05, f"queueing 30 records took {queued * 1e3:.1f} ms"
+    assert len(mon.errors) == 1 and "lacks qd" in str(mon.errors[0])
+    assert "monitor dropped a record" in caplog.text
+    rows = rrd_rows(mon.rrd_path)
+    assert rows["/world/leader"] == ROUNDS  # all but the bad one
+
+
+def test_planar_model_with_two_parameters(tmp_path):
+    meta = synthetic_meta() | {"dof": 2, "theta_true": [[1.0, 2.0]] * N, "param_names": ["m1", "l1"]}
+    recs = []
+    for r in synthetic_records(10, final=False):
+        r = dict(r, q=r["q"][:, :2], qd=r["qd"][:, :2], q0=r["q0"][:2], qd0=r["qd0"][:2],
+                 theta_hat=np.ones((N, 2)))
+        del r["neighbours"]  # the monitor derives them from positions
+        recs.append(r)
+    with Monitor("save", tmp_path, meta, flush_interval_s=0) as mon:
+        mon.log_records(recs)
+    rows = rrd_rows(mon.rrd_path)
+    assert rows["/series/theta_hat/4/l1"] == 10 and rows["/series/theta_true/1/m1"] == 10
+    _, pos = _column(mon.rrd_path, "/world/leader", "Points3D:positions")
+    assert pos[0][0][2] == 0.0
+
+
+def test_off_is_a_no_op(tmp_path):
+    with Monitor("off", tmp_path / "run", {}) as mon:
+        mon.log_records(synthetic_records())
+        mon.event("ignored")
+        assert mon.address is None and mon.rrd_path is None
+    assert not (tmp_path / "run").exists()
+
+
+# --------------------------------------------------------------------------- mode errors
+
+
+def test_unknown_mode_and_bad_meta(tmp_path):
+    with pytest.raises(MonitorError, match="unknown --rerun mode 'web'"):
+        Monitor("web", tmp_path, synthetic_meta())
+    with pytest.raises(MonitorError, match="sensing_radius_m"):
+        Monitor("save", tmp_path, {"run_id": "x", "n_followers": 4})
+    with pytest.raises(MonitorError, match="theta_true"):
+        Monitor("save", tmp_path, synthetic_meta() | {"theta_true": [[1.0]] * 3})
+    with pytest.raises(MonitorError, match="lacks q0"):
+        with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0) as mon:
+            rec = dict(synthetic_records(1, final=False)[0])
+            del rec["q0"]
+            mon.log_records([rec])
+
+
+def test_spawn_without_a_display_fails_fast(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    t0 = time.perf_counter()
+    with pytest.raises(MonitorError, match="no display") as err:
+        Monitor("spawn", tmp_path, synthetic_meta())
+    assert time.perf_counter() - t0 < 2.0
+    assert "\n" not in str(err.value)
+    monkeypatch.setenv("DISPLAY", ":97")
+    if not Path("/tmp/.X11-unix/X97").exists():
+        with pytest.raises(MonitorError, match="no X server socket"):
+            Monitor("spawn", tmp_path, synthetic_meta())
+
+
+def test_connect_needs_a_listening_viewer(tmp_path):
+    with pytest.raises(MonitorError, match="needs the viewer's URL"):
+        Monitor("connect", tmp_path, synthetic_meta())
+    with pytest.raises(MonitorError, match="path /proxy"):
+        Monitor("connect", tmp_path, synthetic_meta(), url="http://127.0.0.1:9876/")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # bound, not listening
+        t0 = time.perf_counter()
+        with pytest.raises(MonitorError, match="no Rerun viewer is listening"):
+            Monitor("connect", tmp_path, synthetic_meta(), url=str(port))
+        assert time.perf_counter() - t0 < 3.0
+    assert mon_mod.normalise_url("9876") == "rerun+http://127.0.0.1:9876/proxy"
+    assert mon_mod.normalise_url("host:1") == "rerun+http://host:1/proxy"
+
+
+def test_serve_on_loopback_prints_an_address_and_stops(tmp_path):
+    if mon_mod.rerun_executable() is None:
+        pytest.skip("no rerun executable")
+    with Monitor("serve", tmp_path, synthetic_meta(), flush_interval_s=0) as mon:
+        addr = mon.address
+        assert addr.startswith("http://127.0.0.1:") and "url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in addr
+        with urllib.request.urlopen(addr.split("?")[0], timeout=5) as resp:
+            assert resp.status == 200
+        mon.log_records(synthetic_records())
+        server = mon._server
+        assert server is not None and server.poll() is None
+        assert "--bind" in server.args and "127.0.0.1" in server.args
+    assert server.poll() is not None  # close() stopped it
+    assert rrd_rows(mon.rrd_path)["/world/leader"] == ROUNDS + 1
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def test_replay_matches_the_live_recording(tmp_path):
+    recs = synthetic_records()
+    live = rrd_rows(_save(tmp_path / "live", recs))
+    out = replay_records(iter(recs), synthetic_meta(), tmp_path / "live", batch_rounds=16)
+    assert out == tmp_path / "live" / "replay.rrd"
+    assert rrd_rows(out) == live
+    from rerun.chunk import RrdReader
+
+    (store,) = RrdReader(out).recordings()
+    assert store.recording_id == "test-run-replay"
+
+
+def test_replay_run_reads_through_runlog(tmp_path, monkeypatch):
+    recs = synthetic_records()
+    fake = types.ModuleType("orchestrator.runlog")
+    fake.read_meta = lambda run_dir: synthetic_meta("from-runlog")
+    fake.read_records = lambda run_dir: iter(recs)
+    monkeypatch.setitem(sys.modules, "orchestrator.runlog", fake)
+    out = replay_run(tmp_path)
+    assert out == tmp_path / "replay.rrd"
+    assert rrd_rows(out)["/world/followers/4"] == ROUNDS + 1
+    assert replay_run(tmp_path, mode="off") is None
+    with pytest.raises(MonitorError, match="no run directory"):
+        replay_run(tmp_path / "missing")
+
+
+def test_replay_of_a_long_run_is_batched(tmp_path):
+    """2000 rounds go in a couple of seconds: one send_columns per entity per batch."""
+    base = synthetic_records(50, final=False)
+    recs = [dict(base[k % 50], k=k, t=2.0 * k) for k in range(2000)]
+    t0 = time.perf_counter()
+    out = replay_records(recs, synthetic_meta(), tmp_path)
+    elapsed = time.perf_counter() - t0
+    rows = rrd_rows(out)
+    assert rows["/world/followers/1"] == 2000
+    assert rows["/world/tracks"] == int(mon_mod.is_track_tick(np.arange(2000)).sum())
+    assert elapsed < 10.0, elapsed
+
+
+def test_a_real_short_run_records_and_replays(tmp_path):
+    """The real core end to end: ``zflock run --rerun save`` writes monitor.rrd with one row
+    per round, and ``replay_run`` of its directory gives the same rows plus V."""
+    pytest.importorskip("orchestrator.runlog")
+    run_dir = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--inproc", "--quiet", "--no-figures",
+         "--rerun", "save", "--duration", "2", "--dt", "0.02", "--out", str(run_dir)],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "HOME": str(tmp_path)})
+    assert res.returncode == 0, res.stderr[-1000:]
+    live = rrd_rows(run_dir / "monitor.rrd")
+    rounds = 100
+    assert live["/world/leader"] == rounds + 1 and live["/series/beta/4"] == rounds
+    assert live["/series/lyapunov"] == rounds  # V is attached live (cli.LiveMonitor), one row per round
+    replayed = rrd_rows(replay_run(run_dir))
+    assert replayed["/series/lyapunov"] == rounds
+    assert {k: v for k, v in replayed.items() if k != "/events"} == {k: v for k, v in live.items() if k != "/events"}
