@@ -297,6 +297,14 @@ class LVLHSpacecraft(LagrangeModel):
 
 # ---------------------------------------------------------------------------------
 # Double integrator
+def _point_mass_inertia(model: LagrangeModel, q, theta) -> np.ndarray:
+    """M = m I (p × p), θ[0] = m: shared by the point-mass models."""
+    q = model._vec(q, "q")
+    m = model._theta(theta)[..., 0]
+    lead = np.broadcast_shapes(q.shape[:-1], m.shape)
+    return np.broadcast_to(m, lead)[..., None, None] * np.eye(model.dof)
+
+
 # ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DoubleIntegrator(LagrangeModel):
@@ -316,10 +324,7 @@ class DoubleIntegrator(LagrangeModel):
         object.__setattr__(self, "dof", _non_negative_int("DoubleIntegrator", "dof", self.dof, 1))
 
     def inertia(self, q, theta) -> np.ndarray:
-        q = self._vec(q, "q")
-        m = self._theta(theta)[..., 0]
-        lead = np.broadcast_shapes(q.shape[:-1], m.shape)
-        return np.broadcast_to(m, lead)[..., None, None] * np.eye(self.dof)
+        return _point_mass_inertia(self, q, theta)
 
     def coriolis(self, q, qd, theta) -> np.ndarray:
         q = self._vec(q, "q")
@@ -374,10 +379,7 @@ class DampedPointMass(LagrangeModel):
         object.__setattr__(self, "dof", _non_negative_int("DampedPointMass", "dof", self.dof, 1))
 
     def inertia(self, q, theta) -> np.ndarray:
-        q = self._vec(q, "q")
-        m = self._theta(theta)[..., 0]
-        lead = np.broadcast_shapes(q.shape[:-1], m.shape)
-        return np.broadcast_to(m, lead)[..., None, None] * np.eye(self.dof)
+        return _point_mass_inertia(self, q, theta)
 
     def coriolis(self, q, qd, theta) -> np.ndarray:
         q = self._vec(q, "q")
