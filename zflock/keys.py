@@ -27,7 +27,7 @@ ROLES = ("plant", "leader", "agent", "orchestrator")
 _RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
 
 
-class KeyError_(ValueError):
+class KeyExprError(ValueError):
     """A run id, process name or key expression that zflock cannot use."""
 
 
@@ -35,7 +35,7 @@ def check_run_id(run_id: str) -> str:
     """A run id is 1-128 characters of letters, digits, ``_ . -`` (starting with a letter
     or digit): one key chunk with no Zenoh wildcard or separator in it."""
     if not isinstance(run_id, str) or not _RUN_ID.match(run_id) or ".." in run_id:
-        raise KeyError_(
+        raise KeyExprError(
             f"run id {run_id!r} is not usable: use 1-128 letters, digits, '_', '.', '-' "
             "(starting with a letter or digit)"
         )
@@ -45,7 +45,7 @@ def check_run_id(run_id: str) -> str:
 def process_name(role: str, ident: int = 0) -> str:
     """``plant`` / ``leader`` / ``orchestrator`` / ``agent-<i>``."""
     if role not in ROLES:
-        raise KeyError_(f"unknown role {role!r} (roles: {', '.join(ROLES)})")
+        raise KeyExprError(f"unknown role {role!r} (roles: {', '.join(ROLES)})")
     return f"agent-{int(ident)}" if role == "agent" else role
 
 
@@ -55,7 +55,7 @@ def parse_process_name(name: str) -> tuple[str, int]:
         return "agent", int(name[6:])
     if name in ROLES and name != "agent":
         return name, 0
-    raise KeyError_(f"unknown process name {name!r}")
+    raise KeyExprError(f"unknown process name {name!r}")
 
 
 @dataclass(frozen=True)

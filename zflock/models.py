@@ -295,8 +295,6 @@ class LVLHSpacecraft(LagrangeModel):
         return u / t[..., 0:1] - self._c0y(qd) - self._g0(q)
 
 
-# ---------------------------------------------------------------------------------
-# Double integrator
 def _point_mass_inertia(model: LagrangeModel, q, theta) -> np.ndarray:
     """M = m I (p × p), θ[0] = m: shared by the point-mass models."""
     q = model._vec(q, "q")
@@ -305,6 +303,8 @@ def _point_mass_inertia(model: LagrangeModel, q, theta) -> np.ndarray:
     return np.broadcast_to(m, lead)[..., None, None] * np.eye(model.dof)
 
 
+# ---------------------------------------------------------------------------------
+# Double integrator
 # ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DoubleIntegrator(LagrangeModel):
