@@ -1,0 +1,11 @@
+"""``python -m leader``: see leader/process.py."""
+import sys
+
+try:
+    from leader.process import main
+except ModuleNotFoundError as exc:  # one line, not a traceback
+    print(f"python -m leader: missing dependency '{exc.name}': install the package with `pip install -e .`",
+          file=sys.stderr)
+    sys.exit(2)
+
+sys.exit(main())

@@ -1,0 +1,219 @@
+"""``zflock bench``: rounds per second for N followers — distributed, in-process, and the
+bare Zenoh floor (orchestrator/floor.py: the same fan-out/fan-in between the same number
+of processes, no math) — measured in one invocation, on one machine state.
+
+    zflock bench [--followers 4 16 64] [--rounds R] [--json FILE]
+
+The scenario for N followers is ``scaled_scenario(N)``: swarm-16's settings (law C, the
+paper's sinusoidal leader and gains) with the followers on a square grid 110 m apart
+(the diagonal is inside R = 200 m, two steps are not: up to 8 neighbours each) and the
+leader above the top row.  Rates:
+
+* distributed: rounds / the plant's own timing of its round loop (from round 0 to the
+  last round; process start-up and readiness excluded), all processes as in ``zflock run``
+  (telemetry collected and validated, log written);
+* inproc: ``orchestrator.inproc.iter_rounds`` in a fresh process, every record packed
+  as for the log (no disk);
+* zenoh-floor: the floor's hub timing of its loop, with payloads of the size of this
+  scenario's real measurement and control messages.
+
+Peak memory is the largest ``VmHWM`` among the processes of that measurement.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DEFAULT_FOLLOWERS = (4, 16, 64)
+SPACING_M = 110.0
+
+
+def default_rounds(n: int) -> int:
+    return max(200, 4000 // n)
+
+
+def scaled_scenario(n: int, rounds: int, base: str = "swarm-16"):
+    """``base``'s settings with ``n`` followers on a 110 m grid and ``rounds`` rounds."""
+    from zflock.scenario import load_scenario, scenario_from_dict
+
+    raw = load_scenario(base).raw
+    side = math.ceil(math.sqrt(n))
+    half = (side - 1) / 2.0
+    followers = []
+    for i in range(1, n + 1):
+        r, c = divmod(i - 1, side)
+        followers.append({
+            "id": i,
+            "q0_m": [(c - half) * SPACING_M, (half - r) * SPACING_M, 0.0],
+            "theta": [30.0 + 5.0 * i],
+        })
+    raw["followers"] = followers
+    raw["leader"]["q0_m"] = [SPACING_M / 2, half * SPACING_M + 90.0, 40.0]
+    raw["scenario"]["name"] = f"bench-{n}"
+    raw["scenario"]["description"] = f"zflock bench: {n} followers on a {side}x{side} grid, {base}'s law"
+    raw["scenario"]["duration_s"] = rounds * raw["scenario"]["dt_s"]
+    return scenario_from_dict(raw)
+
+
+def message_sizes(sc) -> tuple[int, int]:
+    """Mean encoded size [bytes] of round 0's measurements and of a control message."""
+    from agent.law import agent_init, agent_params_from_scenario, agent_step
+    from leader.trajectories import leader_params_from_scenario, leader_state
+    from plant.dynamics import measure, plant_init
+    from zflock import wire
+
+    meas = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m)
+    m_bytes = [len(wire.encode_measurement(m, "bench-run")) for m in meas]
+    p1 = agent_params_from_scenario(sc, 1)
+    _, out = agent_step(agent_init(p1), meas[0], p1)
+    return int(sum(m_bytes) / len(m_bytes)), len(wire.encode_output(out, "bench-run"))
+
+
+def _inproc_child(n: int, rounds: int) -> None:
+    """Run in a fresh process: print {"rounds_per_s", "peak_rss_mb"}."""
+    from orchestrator.inproc import iter_rounds
+    from zflock.roleproc import peak_rss_mb
+    from zflock.wire import pack_record
+
+    sc = scaled_scenario(n, rounds)
+    it = iter_rounds(sc)
+    pack_record(next(it))  # round 0 outside the timing, as the distributed plant's warm-up
+    t0 = time.perf_counter()
+    done = 1
+    for rec in it:
+        pack_record(rec)
+        done += 0 if rec["final"] else 1
+    wall = time.perf_counter() - t0
+    print(json.dumps({"rounds_per_s": (done - 1) / wall, "peak_rss_mb": peak_rss_mb()}))
+
+
+def bench_inproc(n: int, rounds: int) -> dict:
+    from zflock.transport import child_env, ZenohOptions
+
+    out = subprocess.run([sys.executable, "-m", "orchestrator.bench", "--inproc-child", str(n), str(rounds)],
+                         capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)), timeout=1800)
+    if out.returncode != 0:
+        raise RuntimeError(f"in-process bench failed: {out.stderr.strip()[-300:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_distributed(n: int, rounds: int, opts=None) -> dict:
+    """``zflock run`` of the scaled scenario in a fresh orchestrator process (so its memory
+    is the orchestrator's own), timed by the plant's round loop."""
+    from zflock.scenario import write_scenario
+    from zflock.transport import ZenohOptions, child_env
+
+    opts = opts or ZenohOptions()
+    sc = scaled_scenario(n, rounds)
+    run_id = f"bench-{n}-{int(time.time() * 1000) % 10**9}"
+    with tempfile.TemporaryDirectory(prefix="zflock-bench-") as tmp:
+        path = Path(tmp) / f"bench-{n}.toml"
+        write_scenario(sc, path)
+        run_dir = Path(tmp) / "run"
+        cmd = [sys.executable, "-m", "orchestrator", "run", str(path), "--rerun", "off", "--quiet", "--no-figures",
+               "--out", str(run_dir), "--run-id", run_id]
+        if not opts.tuned:
+            cmd.append("--zenoh-plain")
+        if opts.config_file is not None:
+            cmd += ["--zenoh-config", str(opts.config_file)]
+        out = subprocess.run(cmd, capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)),
+                             timeout=1800)
+        if out.returncode != 0:
+            raise RuntimeError(f"distributed bench with {n} followers failed: {out.stderr.strip()[-400:]}")
+        report = json.loads((run_dir / "logs" / "distributed.json").read_text())
+    loop = report["loop_s"] or report["wall_s"]
+    return {"rounds_per_s": rounds / loop, "peak_rss_mb": max(report["peak_rss_mb"].values()),
+            "startup_s": report["startup_s"]}
+
+
+def bench_floor(n: int, rounds: int, opts=None) -> dict:
+    from orchestrator.floor import run_floor
+
+    sc = scaled_scenario(n, 10)
+    m_bytes, c_bytes = message_sizes(sc)
+    res = run_floor(n, rounds, meas_bytes=m_bytes, ctrl_bytes=c_bytes, opts=opts)
+    return {"rounds_per_s": res["rounds_per_s"], "peak_rss_mb": res["peak_rss_mb"],
+            "meas_bytes": m_bytes, "ctrl_bytes": c_bytes}
+
+
+def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),
+              opts=None, log=print) -> list[dict]:
+    rows = []
+    for n in followers:
+        r = rounds or default_rounds(n)
+        for mode in modes:
+            log(f"bench: {n} followers, {mode}, {r} rounds ...")
+            if mode == "zenoh-floor":
+                res = bench_floor(n, max(r, 200), opts)
+            elif mode == "distributed":
+                res = bench_distributed(n, r, opts)
+            elif mode == "inproc":
+                res = bench_inproc(n, r)
+            else:
+                raise ValueError(f"unknown bench mode {mode!r}")
+            rows.append({"followers": n, "mode": mode, "rounds_per_s": float(res["rounds_per_s"]),
+                         "peak_rss_mb": float(res["peak_rss_mb"])})
+    return rows
+
+
+def print_table(rows: list[dict]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    floor = {r["followers"]: r["rounds_per_s"] for r in rows if r["mode"] == "zenoh-floor"}
+    t = Table(title="zflock bench (rounds per second)")
+    for col, just in (("followers", "right"), ("mode", "left"), ("rounds/s", "right"), ("round [ms]", "right"),
+                      ("× floor round time", "right"), ("peak RSS [MB]", "right")):
+        t.add_column(col, justify=just)
+    for r in rows:
+        ratio = ""
+        if r["mode"] != "zenoh-floor" and r["followers"] in floor:
+            x = floor[r["followers"]] / r["rounds_per_s"]
+            ratio = f"{x:.2f}" + (" [red](> 1.5)" if r["mode"] == "distributed" and x > 1.5 else "")
+        t.add_row(str(r["followers"]), r["mode"], f"{r['rounds_per_s']:.0f}", f"{1000 / r['rounds_per_s']:.2f}",
+                  ratio, f"{r['peak_rss_mb']:.0f}")
+    Console().print(t)
+
+
+def add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--followers", type=int, nargs="+", default=list(DEFAULT_FOLLOWERS), metavar="N")
+    p.add_argument("--rounds", type=int, default=None, help="rounds per measurement (default: max(200, 4000/N))")
+    p.add_argument("--modes", nargs="+", default=["zenoh-floor", "distributed", "inproc"],
+                   choices=["zenoh-floor", "distributed", "inproc"])
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the rows as JSON")
+    p.add_argument("--zenoh-plain", action="store_true", help="measure without zflock's Zenoh tuning")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE")
+
+
+def main_from_args(args) -> int:
+    from zflock.transport import ZenohOptions
+
+    opts = ZenohOptions(tuned=not args.zenoh_plain,
+                        config_file=Path(args.zenoh_config).resolve() if args.zenoh_config else None)
+    rows = run_bench(args.followers, args.rounds, args.modes, opts,
+                     log=lambda s: print(s, file=sys.stderr, flush=True))
+    print_table(rows)
+    if args.json is not None:
+        args.json.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+    return 0
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv[:1] == ["--inproc-child"]:
+        _inproc_child(int(argv[1]), int(argv[2]))
+        return 0
+    ap = argparse.ArgumentParser(prog="python -m orchestrator.bench", description=__doc__.splitlines()[0])
+    add_bench_arguments(ap)
+    return main_from_args(ap.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""The distributed runtime's part of the ``zflock`` command line.
+
+``register(subparsers)`` adds
+
+    zflock plant  --run ID --scenario FILE [--listen EP] [--connect EP] [--zenoh-config FILE]
+    zflock leader --run ID --scenario FILE --connect EP ...
+    zflock agent  --run ID --scenario FILE --id I --connect EP ...
+    zflock compare RUN_A RUN_B [--tol X]
+    zflock bench [--followers 4 16 64] [--rounds N] [--json FILE]
+
+and the distributed flags of ``zflock run`` (``--listen``, ``--plant-listen``, ``--connect``,
+``--external``, ``--zenoh-plain``); ``run_distributed_from_cli`` is what ``zflock run``
+calls when it is not ``--inproc``.
+
+One run over several machines (every process needs the same scenario file and run id):
+
+    host A$ zflock run SC --run-id r1 --listen tcp/0.0.0.0:7450 --plant-listen tcp/0.0.0.0:7451 \\
+                --external agent-3,agent-4
+    host B$ zflock agent --run r1 --scenario scenario.toml --id 3 \\
+                --connect tcp/HOST_A:7451 --connect tcp/HOST_A:7450
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
+    have = {a for act in run_parser._actions for a in act.option_strings}
+    g = run_parser.add_argument_group("distributed run")
+
+    def add(flag, **kw):
+        if flag not in have:
+            g.add_argument(flag, **kw)
+
+    add("--listen", action="append", default=[], metavar="ENDPOINT",
+        help="the orchestrator's endpoint (default: a free port on 127.0.0.1)")
+    add("--plant-listen", action="append", default=[], metavar="ENDPOINT",
+        help="the plant's endpoint (default: a free port on 127.0.0.1)")
+    add("--connect", action="append", default=[], metavar="ENDPOINT",
+        help="connect the orchestrator to this endpoint too (e.g. an external plant's)")
+    add("--external", default="", metavar="NAMES",
+        help="processes started by hand elsewhere, e.g. agent-3,agent-4 (the run waits for them)")
+    add("--zenoh-plain", action="store_true",
+        help="do not apply zflock's Zenoh latency tuning (lowlatency, QoS off, handover runtime)")
+    add("--zenoh-config", type=Path, metavar="FILE", help="a JSON5 Zenoh config for every process")
+
+
+def zenoh_options_from_run_args(args):
+    from zflock.transport import ZenohOptions
+
+    cfg = getattr(args, "zenoh_config", None)
+    if cfg is not None and not Path(cfg).is_file():
+        from orchestrator.cli import CliError
+
+        raise CliError(f"--zenoh-config {cfg}: no such file")
+    return ZenohOptions(
+        listen=tuple(getattr(args, "listen", None) or ()),
+        connect=tuple(getattr(args, "connect", None) or ()),
+        config_file=Path(cfg).resolve() if cfg is not None else None,
+        tuned=not getattr(args, "zenoh_plain", False),
+    )
+
+
+def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, monitor=None):
+    """``zflock run`` (distributed): returns (wall seconds, error text or None)."""
+    from orchestrator.cli import CliError
+    from orchestrator.distributed import DistributedError, run_distributed
+    from zflock.keys import KeyExprError
+
+    external = [x.strip() for x in (getattr(args, "external", "") or "").split(",") if x.strip()]
+    try:
+        res = run_distributed(
+            sc, run_dir, run_id, meta, monitor=monitor, progress=not getattr(args, "quiet", False),
+            opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
+            external=external,
+        )
+    except (DistributedError, KeyExprError) as exc:
+        raise CliError(str(exc)) from None
+    return res.wall_s, res.error
+
+
+# ----------------------------------------------------------------------------- roles
+
+
+def _role(module: str):
+    def run(args) -> int:
+        import importlib
+
+        from zflock.roleproc import role_run
+
+        mod = importlib.import_module(f"{module}.process")
+        return role_run(mod._run, args, f"zflock {module}")
+
+    return run
+
+
+def cmd_compare(args) -> int:
+    from orchestrator.cli import CliError
+    from orchestrator.compare import compare_runs, print_comparison
+
+    try:
+        cmp = compare_runs(args.run_a, args.run_b)
+    except FileNotFoundError as exc:
+        raise CliError(str(exc)) from None
+    print_comparison(cmp, args.tol, str(args.run_a), str(args.run_b))
+    return 1 if cmp.differs(args.tol) else 0
+
+
+def add_bench_arguments(p) -> None:
+    from orchestrator.bench import add_bench_arguments as add
+
+    add(p)
+
+
+def cmd_bench(args) -> int:
+    from orchestrator.bench import main_from_args
+
+    return main_from_args(args)
+
+
+def register(sub) -> None:
+    """Add the distributed runtime's subcommands to ``zflock``'s subparsers.  Nothing
+    here imports Zenoh or the step functions: those load when a command runs."""
+    from zflock.cliargs import add_role_arguments
+
+    if "run" in sub.choices:
+        _add_run_flags(sub.choices["run"])
+    for role, text in (("plant", "start the plant of a run by hand (the hub: it listens)"),
+                       ("leader", "start the leader of a run by hand"),
+                       ("agent", "start follower --id I of a run by hand")):
+        p = sub.add_parser(role, help=text)
+        add_role_arguments(p, role)
+        p.set_defaults(func=_role(role))
+
+    p = sub.add_parser("compare", help="largest difference per quantity between two runs' logs")
+    p.add_argument("run_a", type=Path)
+    p.add_argument("run_b", type=Path)
+    p.add_argument("--tol", type=float, default=0.0, help="allowed absolute difference (default 0: bit for bit)")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("bench", help="rounds per second: distributed, in-process and the bare Zenoh floor")
+    add_bench_arguments(p)
+    p.set_defaults(func=cmd_bench)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from orchestrator.cli import main
+
+    sys.exit(main())

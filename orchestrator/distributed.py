@@ -1,0 +1,604 @@
+"""The distributed run: launch the plant, the leader and one OS process per follower,
+collect their telemetry and logs over Zenoh, and stop every process it started.
+
+Topology (peers in Zenoh's default peer_to_peer routing do not forward between other
+peers, so whoever must talk is linked directly):
+
+            ┌──────────── orchestrator (listens O) ────────────┐
+            │ telemetry, events, liveliness        events, liveliness
+          plant (listens P, connects O) ── meas/ctrl, leader/req/state ── agent-i, leader
+                                                          (connect P and O)
+
+Sequence:
+1. the orchestrator opens its session (listening on O), subscribes to ``telemetry`` and
+   ``event``, watches liveliness, and declares ``alive/orchestrator/0``;
+2. it starts the plant (``--listen P --connect O``), the leader and the followers
+   (``--connect P --connect O``), each in its own session/process group, stdout and
+   stderr to ``logs/<name>.out|err``, the resolved scenario file from the run directory;
+3. every child declares its liveliness token once its publishers are matched; the plant
+   starts round 0 once it sees every token (and announces ``ready``);
+4. telemetry batches are validated and appended to ``log.msgpack`` as they arrive (and
+   handed to the monitor); every event goes to ``logs/events.log`` (and the monitor);
+5. the plant's ``finished`` or ``abort`` event ends the run; the orchestrator waits for
+   the batches the event counts, lets the children exit, then terminates whatever is left.
+
+SIGINT / SIGTERM on the orchestrator sends the plant a ``stop`` and ends the same way.
+A child that exits early, or a plant that vanishes, ends the run with a message naming it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import zenoh
+
+from zflock import wire
+from zflock.keys import RunKeys, check_run_id
+from zflock.roleproc import peak_rss_mb
+from zflock.transport import (
+    Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session,
+)
+
+BLOCK = zenoh.CongestionControl.BLOCK
+GRACE_S = 5.0  # children's time to exit on their own after the run ends
+GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by itself)
+DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces
+
+
+class DistributedError(RuntimeError):
+    """The distributed run could not be set up (one line, for the CLI)."""
+
+
+@dataclass
+class Child:
+    name: str
+    cmd: list[str]
+    popen: subprocess.Popen
+    out_path: Path
+    err_path: Path
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def last_error_line(self) -> str:
+        """The last line of the child's stderr, if it reports an error."""
+        try:
+            lines = [ln.strip() for ln in self.err_path.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        if not lines:
+            return ""
+        last = lines[-1]
+        return last[:300] if ("error" in last.lower() or "exception" in last.lower() or ": " in last
+                              and not last[:2].isdigit()) else ""
+
+
+@dataclass
+class DistributedResult:
+    wall_s: float  # from the plant's "ready" to the end of the run
+    error: str | None
+    rounds: int = 0  # rounds logged (records with controls)
+    loop_s: float | None = None  # the plant's own timing of the round loop
+    startup_s: float | None = None
+    failed_process: str | None = None
+    exit_codes: dict = field(default_factory=dict)
+    peak_rss_mb: dict = field(default_factory=dict)  # per process, as reported or sampled
+    rejected: dict = field(default_factory=dict)  # per process
+    cpu_s: dict = field(default_factory=dict)  # per process, CPU seconds as reported at exit
+
+
+def _endpoint_for_children(endpoint: str) -> str:
+    """Children on this host reach a wildcard listener through loopback."""
+    for wild, local in (("0.0.0.0", "127.0.0.1"), ("[::]", "[::1]")):
+        if f"/{wild}:" in endpoint:
+            return endpoint.replace(f"/{wild}:", f"/{local}:")
+    return endpoint
+
+
+class DistributedRun:
+    """One distributed run.  ``external`` names processes started by hand elsewhere (the
+    run waits for their liveliness tokens); ``plant_listen`` / ``opts.listen`` fix the
+    plant's and the orchestrator's endpoints (default: free loopback ports);
+    ``on_round(run, rounds_logged)`` is called after every telemetry batch."""
+
+    def __init__(self, sc, run_dir: Path, run_id: str, meta: dict, *, monitor=None, progress: bool = True,
+                 opts: ZenohOptions | None = None, plant_listen: Iterable[str] = (),
+                 external: Iterable[str] = (), on_round: Callable[["DistributedRun", int], None] | None = None,
+                 write_log: bool = True, python: str | None = None, also_connect: Iterable[str] = ()):
+        self.sc = sc
+        self.run_dir = Path(run_dir)
+        self.run_id = check_run_id(run_id)
+        self.keys = RunKeys(run_id)
+        self.meta = meta
+        self.monitor = monitor
+        self.progress = progress
+        self.opts = opts or ZenohOptions()
+        self.plant_listen = tuple(plant_listen)
+        self.external = set(external)
+        self.on_round = on_round
+        self.write_log = write_log
+        self.python = python or sys.executable
+        self.also_connect = tuple(also_connect)  # more endpoints every launched child connects to (taps, tests)
+        self.dims = wire.Dims.of(sc)
+        self.children: dict[str, Child] = {}
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.assembler = wire.TelemetryAssembler()
+        self.rounds_logged = 0
+        self.last_k = -1
+        self.final_logged = False
+        self.signal_received: int | None = None
+        self._events_file = None
+        self.result = DistributedResult(wall_s=0.0, error=None)
+        names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
+        unknown = self.external - set(names)
+        if unknown:
+            raise DistributedError(f"--external {', '.join(sorted(unknown))}: not a process of this run "
+                                   f"(plant, leader, agent-1..agent-{sc.n_followers})")
+        self.names = names
+
+    # ------------------------------------------------------------------ callbacks (Zenoh threads)
+
+    def _on_telemetry(self, sample: zenoh.Sample) -> None:
+        self.q.put(("tel", sample.payload.to_bytes()))
+
+    def _on_event(self, sample: zenoh.Sample) -> None:
+        self.q.put(("ev", sample.payload.to_bytes()))
+
+    def _on_leave(self, name: str) -> None:
+        self.q.put(("left", name))
+
+    def _on_signal(self, signum, _frame) -> None:
+        self.signal_received = signum
+        self.q.put(("sig", signum))
+
+    # ------------------------------------------------------------------ launching
+
+    def _launch(self, name: str, module: str, extra: list[str], endpoints: ZenohOptions) -> None:
+        logs = self.run_dir / "logs"
+        out_path, err_path = logs / f"{name}.out", logs / f"{name}.err"
+        cmd = [self.python, "-m", module, "--run", self.run_id, "--scenario", str(self.scenario_path)] + extra
+        cmd += endpoints.cli_args()
+        with open(out_path, "wb") as out, open(err_path, "wb") as err:
+            p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self.env,
+                                 start_new_session=True, close_fds=True)
+        self.children[name] = Child(name, cmd, p, out_path, err_path)
+
+    def _open_session(self) -> zenoh.Session:
+        if self.opts.listen:
+            self.my_listen = list(self.opts.listen)
+            return open_session(self.opts)
+        for attempt in range(3):  # a free port can be taken between the probe and the bind
+            self.my_listen = [loopback(free_port())]
+            try:
+                return open_session(self.opts.with_endpoints(listen=self.my_listen))
+            except TransportError as exc:
+                if "address already in use" not in str(exc) or attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
+
+    # ------------------------------------------------------------------ telemetry and events
+
+    def _handle_telemetry(self, payload: bytes, writer) -> None:
+        try:
+            part = wire.decode_telemetry_part(payload, run=self.run_id)
+            packed = self.assembler.feed(part)
+        except wire.WireError as exc:
+            self._log_line("orchestrator", "warning", f"rejected a telemetry message: {exc}")
+            return
+        if packed is None:
+            return
+        records = []
+        for data in packed:
+            try:
+                rec = wire.unpack_record(data, self.dims)
+            except wire.WireError as exc:
+                self._log_line("orchestrator", "warning", f"rejected a telemetry record: {exc}")
+                continue
+            if writer is not None:
+                writer.write_packed(data, rec)
+            records.append(rec)
+            if rec["final"]:
+                self.final_logged = True
+            else:
+                self.rounds_logged += 1
+            self.last_k = rec["k"]
+        if self.monitor is not None and records:
+            try:
+                self.monitor.log_records(records)
+            except Exception as exc:  # noqa: BLE001 - a viewer problem must not cost the run
+                self._log_line("orchestrator", "warning", f"monitor failed, disabled: {type(exc).__name__}: {exc}")
+                self.monitor = None
+        if self.on_round is not None:
+            self.on_round(self, self.rounds_logged)
+
+    def _log_line(self, sender: str, level: str, text: str) -> None:
+        line = f"{time.strftime('%H:%M:%S')} [{sender}] {level}: {text}\n"
+        if self._events_file is not None:
+            self._events_file.write(line)
+            self._events_file.flush()
+        if self.monitor is not None and level in ("warning", "error"):
+            try:
+                self.monitor.event(f"[{sender}] {text}", level)
+            except Exception:  # noqa: BLE001
+                pass
+
+    def _handle_event(self, payload: bytes):
+        try:
+            ev = wire.decode_event(payload, run=self.run_id)
+        except wire.WireError as exc:
+            self._log_line("orchestrator", "warning", f"rejected an event: {exc}")
+            return None
+        self._log_line(ev.sender, ev.level, ev.text)
+        st = ev.stats or {}
+        if isinstance(st.get("peak_rss_mb"), (int, float)):
+            self.result.peak_rss_mb[ev.sender] = float(st["peak_rss_mb"])
+        if isinstance(st.get("cpu_s"), (int, float)):
+            self.result.cpu_s[ev.sender] = float(st["cpu_s"])
+        if isinstance(st.get("rejected"), int):
+            self.result.rejected[ev.sender] = st["rejected"]
+        return ev
+
+    # ------------------------------------------------------------------ the run
+
+    def run(self) -> DistributedResult:
+        sc = self.sc
+        logs = self.run_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        self.scenario_path = (self.run_dir / "scenario.toml").resolve()
+        if not self.scenario_path.exists():
+            from zflock.scenario import write_scenario
+
+            write_scenario(sc, self.scenario_path)
+        self.env = child_env(self.opts)
+        self._events_file = open(logs / "events.log", "a", encoding="utf-8")
+        writer = None
+        if self.write_log:
+            from orchestrator.runlog import RunLogWriter
+
+            writer = RunLogWriter(self.run_dir, self.meta)
+        old_handlers = self._install_signals()
+        t_start = time.perf_counter()
+        t_ready = None
+        session = None
+        ready = None
+        token = None
+        subs: list = []
+        display = _Display(sc, self.progress)
+        try:
+            session = self._open_session()
+            subs = [session.declare_subscriber(self.keys.telemetry, self._on_telemetry),
+                    session.declare_subscriber(self.keys.event, self._on_event)]
+            ready = Readiness(session, self.keys, on_leave=self._on_leave)
+            stop_pub = session.declare_publisher(self.keys.event, congestion_control=BLOCK)
+            token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
+            self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
+
+            # endpoints of the children
+            my_eps = [_endpoint_for_children(e) for e in self.my_listen]
+            if "plant" not in self.external:
+                plant_listen = list(self.plant_listen) or [loopback(free_port())]
+                plant_eps = [_endpoint_for_children(e) for e in plant_listen]
+            else:
+                plant_listen, plant_eps = [], list(self.opts.connect)
+            base = ZenohOptions(config_file=self.opts.config_file, tuned=self.opts.tuned,
+                                connect_timeout_ms=self.opts.connect_timeout_ms)
+            display.start(f"starting {len(self.names) - len(self.external)} processes")
+            taps = list(self.also_connect)
+            if "plant" not in self.external:
+                self._launch("plant", "plant", [], base.with_endpoints(listen=plant_listen, connect=my_eps + taps))
+            child_opts = base.with_endpoints(connect=plant_eps + my_eps + taps)
+            if "leader" not in self.external:
+                self._launch("leader", "leader", [], child_opts)
+            for i in range(1, sc.n_followers + 1):
+                if f"agent-{i}" not in self.external:
+                    self._launch(f"agent-{i}", "agent", ["--id", str(i)], child_opts)
+            if self.external:
+                self._log_line("orchestrator", "info",
+                               f"waiting for external processes: {', '.join(sorted(self.external))} "
+                               f"(plant at {', '.join(plant_eps) or '?'}, orchestrator at {', '.join(my_eps)})")
+
+            # startup: until the plant says ready
+            deadline = time.monotonic() + sc.runtime.startup_timeout_s + 15.0
+            error = None
+            ended = None
+            while t_ready is None and error is None:
+                try:
+                    kind, item = self.q.get(timeout=0.1)
+                except queue.Empty:
+                    kind, item = None, None
+                if kind == "ev":
+                    ev = self._handle_event(item)
+                    if ev is not None and ev.sender == "plant":
+                        if ev.kind == "ready":
+                            t_ready = time.perf_counter()
+                        elif ev.kind == "abort":
+                            error, ended = ev.text, ev
+                elif kind == "tel":
+                    self._handle_telemetry(item, writer)
+                elif kind == "sig":
+                    error = f"interrupted by {signal.Signals(item).name} during startup"
+                error = error or self._check_children(during="startup")
+                if error is None and time.monotonic() > deadline:
+                    missing = sorted(set(self.names) - ready.present)
+                    error = f"not ready after {sc.runtime.startup_timeout_s:g} s: missing {', '.join(missing[:8])}"
+                with ready.cond:
+                    n_ready = len(ready.present & set(self.names))
+                display.update_startup(n_ready, len(self.names))
+            self.result.startup_s = time.perf_counter() - t_start
+
+            # the rounds
+            stop_sent = False
+            stop_deadline = 0.0
+            while ended is None and t_ready is not None:  # a failed startup ends with SIGTERM
+                if error is not None and not stop_sent:
+                    # ask the plant to end the run: its abort event comes after the telemetry it has
+                    try:
+                        stop_pub.put(wire.encode_event("stop", error, run=self.run_id, sender="orchestrator",
+                                                       k=max(self.rounds_logged, 0), level="error"))
+                    except zenoh.ZError:
+                        pass
+                    stop_sent = True
+                    stop_deadline = time.monotonic() + 3.0
+                if stop_sent and (time.monotonic() > stop_deadline or self._plant_gone(ready)):
+                    ended = self._await_end_event(writer, 0.5)
+                    break
+                try:
+                    kind, item = self.q.get(timeout=0.1)
+                except queue.Empty:
+                    kind, item = None, None
+                if kind == "tel":
+                    self._handle_telemetry(item, writer)
+                    display.update_rounds(self.rounds_logged, t_ready)
+                elif kind == "ev":
+                    ev = self._handle_event(item)
+                    if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
+                        ended = ev
+                        if ev.kind == "abort" and error is None:
+                            error = ev.text
+                            self.result.failed_process = ev.who
+                        if ev.kind == "finished":
+                            self.result.loop_s = ev.stats.get("loop_s")
+                elif kind == "sig" and error is None:
+                    error = f"interrupted by {signal.Signals(item).name} after {self.rounds_logged} logged rounds"
+                if error is None and ((kind == "left" and item == "plant") or self._plant_gone(ready)):
+                    # a plant that ends on its own sends its end event before its token leaves;
+                    # give that event a moment to come through the other callback thread
+                    ended = self._await_end_event(writer)
+                    if ended is None:
+                        error = self._lost_message("plant")
+                        self.result.failed_process = "plant"
+                    elif ended.kind == "abort":
+                        error = ended.text
+                        self.result.failed_process = ended.who
+                    else:
+                        self.result.loop_s = ended.stats.get("loop_s")
+            if ended is not None:
+                if self.signal_received is not None and ended.kind == "abort":
+                    error = f"interrupted by {signal.Signals(self.signal_received).name} during round {ended.k}"
+                self._drain(ended, writer)
+            display.update_rounds(self.rounds_logged, t_ready, final=True)
+            self.result.error = error
+        except TransportError as exc:
+            raise DistributedError(str(exc)) from None
+        finally:
+            t_end = time.perf_counter()
+            display.stop()
+            self._ignore_signals()
+            self._stop_children()
+            self._drain_events()
+            self.result.exit_codes = {n: c.popen.returncode for n, c in self.children.items()}
+            self.result.peak_rss_mb.setdefault("orchestrator", peak_rss_mb())
+            for sub in subs:
+                try:
+                    sub.undeclare()
+                except (zenoh.ZError, RuntimeError):
+                    pass
+            if token is not None:
+                token.undeclare()
+            if ready is not None:
+                ready.close()
+            if session is not None:
+                session.close()
+            if writer is not None:
+                writer.close()
+            self.result.rounds = self.rounds_logged
+            self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
+            self._write_report()
+            if self._events_file is not None:
+                self._events_file.close()
+            self._restore_signals(old_handlers)
+        return self.result
+
+    def _drain(self, ended: wire.Event, writer) -> None:
+        """Take in the telemetry batches the plant's end event says it sent."""
+        want = ended.stats.get("batches")
+        if not isinstance(want, int):
+            return
+        deadline = time.monotonic() + DRAIN_S
+        while self.assembler.next_seq < want and time.monotonic() < deadline:
+            try:
+                kind, item = self.q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if kind == "tel":
+                self._handle_telemetry(item, writer)
+            elif kind == "ev":
+                self._handle_event(item)
+        if self.assembler.next_seq < want:
+            self._log_line("orchestrator", "warning",
+                           f"only {self.assembler.next_seq} of {want} telemetry batches arrived")
+
+    def _drain_events(self, quiet_s: float = 0.1) -> None:
+        """Log the events still in flight from children that have just exited."""
+        while True:
+            try:
+                kind, item = self.q.get(timeout=quiet_s)
+            except queue.Empty:
+                return
+            if kind == "ev":
+                self._handle_event(item)
+
+    def _plant_gone(self, ready: Readiness) -> bool:
+        child = self.children.get("plant")
+        if child is not None:
+            return child.popen.poll() is not None
+        with ready.cond:
+            return "plant" not in ready.present
+
+    def _await_end_event(self, writer, wait_s: float = 1.0) -> wire.Event | None:
+        """The plant's finished/abort event, if it arrives within ``wait_s``."""
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            try:
+                kind, item = self.q.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            if kind == "tel":
+                self._handle_telemetry(item, writer)
+            elif kind == "ev":
+                ev = self._handle_event(item)
+                if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
+                    return ev
+        return None
+
+    def _lost_message(self, name: str) -> str:
+        child = self.children.get(name)
+        code = child.popen.poll() if child is not None else None
+        how = f" (exit status {code})" if code is not None else ""
+        last = child.last_error_line() if child is not None else ""
+        return f"{name} exited unexpectedly{how} after {self.rounds_logged} logged rounds" + (f": {last}" if last else "")
+
+    def _first_dead(self) -> str | None:
+        for name, c in self.children.items():
+            if c.popen.poll() not in (None, 0):
+                return name
+        return None
+
+    def _check_children(self, during: str) -> str | None:
+        for name, c in self.children.items():
+            code = c.popen.poll()
+            if code is None:
+                continue
+            last = c.last_error_line()
+            return f"{name} exited during {during} with status {code}" + (f": {last}" if last else "")
+        return None
+
+    def _stop_children(self) -> None:
+        """Let the children exit on their own, then SIGTERM, then SIGKILL their groups."""
+        deadline = time.monotonic() + (GRACE_S if self.result.error is None else GRACE_FAILED_S)
+        for c in self.children.values():
+            try:
+                c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        for sig, wait_s in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):
+            alive = [c for c in self.children.values() if c.popen.poll() is None]
+            if not alive:
+                break
+            for c in alive:
+                try:
+                    os.killpg(c.pid, sig)
+                except (ProcessLookupError, PermissionError):
+                    pass
+            deadline = time.monotonic() + wait_s
+            for c in alive:
+                try:
+                    c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    pass
+        # a process group may hold grandchildren: make sure none survive
+        for c in self.children.values():
+            try:
+                os.killpg(c.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+    def _write_report(self) -> None:
+        r = self.result
+        report = {
+            "run_id": self.run_id, "error": r.error, "failed_process": r.failed_process,
+            "rounds_logged": r.rounds, "final_logged": self.final_logged,
+            "wall_s": r.wall_s, "loop_s": r.loop_s, "startup_s": r.startup_s,
+            "exit_codes": r.exit_codes, "peak_rss_mb": r.peak_rss_mb, "rejected": r.rejected, "cpu_s": r.cpu_s,
+            "processes": {n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
+            "external": sorted(self.external),
+        }
+        try:
+            (self.run_dir / "logs" / "distributed.json").write_text(json.dumps(report, indent=2))
+        except OSError:
+            pass
+
+    # ------------------------------------------------------------------ signals
+
+    def _install_signals(self):
+        if threading.current_thread() is not threading.main_thread():
+            return None
+        return {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _ignore_signals(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(s, lambda *_: None)
+
+    def _restore_signals(self, old) -> None:
+        if old:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+
+class _Display:
+    """Live progress (rich): startup count, then round, simulated time, rounds per second."""
+
+    def __init__(self, sc, enabled: bool):
+        self.sc = sc
+        self.enabled = enabled
+        self._p = None
+        self._last = 0.0
+
+    def start(self, text: str) -> None:
+        if not self.enabled:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self._p = Progress(
+            TextColumn("[bold]{task.description}"), MofNCompleteColumn(), BarColumn(),
+            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), transient=False,
+        )
+        self._p.start()
+        self._task = self._p.add_task(text, total=len(self.sc.followers) + 2, info="")
+
+    def update_startup(self, n_ready: int, total: int) -> None:
+        if self._p is None:
+            return
+        self._p.update(self._task, description="ready", completed=n_ready, total=total, info="processes")
+
+    def update_rounds(self, done: int, t_ready: float | None, final: bool = False) -> None:
+        if self._p is None:
+            return
+        now = time.perf_counter()
+        if not final and now - self._last < 0.1:
+            return
+        self._last = now
+        rate = done / (now - t_ready) if t_ready is not None and now > t_ready else 0.0
+        self._p.update(self._task, description="round", completed=done, total=self.sc.rounds,
+                       info=f"t = {done * self.sc.dt_s:.2f} s   {rate:.0f} rounds/s")
+
+    def stop(self) -> None:
+        if self._p is not None:
+            self._p.stop()
+            self._p = None
+
+
+def run_distributed(sc, run_dir: Path, run_id: str, meta: dict, **kw) -> DistributedResult:
+    """Run ``sc`` as separate processes into ``run_dir`` (see ``DistributedRun``)."""
+    return DistributedRun(sc, run_dir, run_id, meta, **kw).run()

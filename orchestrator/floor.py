@@ -1,0 +1,226 @@
+"""The bare Zenoh floor: the distributed run's message pattern with no math.
+
+Same processes and topology as ``orchestrator/distributed.py`` — a hub in the plant's
+place (listening), a leader echo and N follower echoes, each connected to the hub and to
+the calling (orchestrator) process — the same keys, the same Zenoh configuration and
+publisher settings, the same readiness (liveliness + matching, no sleeps) and the same
+receive style (one FIFO subscriber on the run's prefix at the hub, one per echo).  Every
+round the hub puts a fixed payload of the size of a real measurement on ``meas/<i>``
+and a leader request, and waits for N fixed answers of the size of a real ``ctrl``
+message plus the leader's.  Nothing is encoded, decoded, validated or computed, so
+its round rate bounds what the runtime can reach on this machine.
+
+    python -m orchestrator.floor --followers 16 --rounds 2000
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from zflock.keys import RunKeys
+from zflock.roleproc import cpu_s, peak_rss_mb
+from zflock.transport import (
+    Readiness, TransportError, ZenohOptions, add_zenoh_arguments, child_env, free_port, loopback,
+    open_session, options_from_args,
+)
+
+BLOCK = zenoh.CongestionControl.BLOCK
+REMOTE = zenoh.Locality.REMOTE
+STOP = b"stop"
+
+
+def _peak_rss_mb() -> float:
+    return peak_rss_mb()
+
+
+def _hub(ns, opts: ZenohOptions) -> int:
+    keys = RunKeys(ns.run)
+    n = ns.followers
+    meas_payload = b"m" * ns.meas_bytes
+    req_payload = b"r" * 60
+    with open_session(opts) as s:
+        sub = s.declare_subscriber(keys.everything)
+        ready = Readiness(s, keys)
+        pubs = [ready.watch(s.declare_publisher(keys.meas(i), congestion_control=BLOCK, express=ns.express,
+                                                allowed_destination=REMOTE)) for i in range(1, n + 1)]
+        req = ready.watch(s.declare_publisher(keys.leader_req, congestion_control=BLOCK, express=ns.express,
+                                              allowed_destination=REMOTE))
+        names = ["leader"] + [f"agent-{i}" for i in range(1, n + 1)]
+        missing = ready.wait_for_names(names, 60.0, pubs + [req])
+        if missing:
+            print(json.dumps({"error": f"not ready: {', '.join(missing[:5])}"}), flush=True)
+            return 2
+        token = s.liveliness().declare_token(keys.alive("plant"))
+        ctrl_head = keys.prefix + "/ctrl/"
+        leader_key = keys.leader_state
+        total = ns.rounds + ns.warmup
+        t0 = time.perf_counter()
+        for k in range(total):
+            if k == ns.warmup:
+                t0 = time.perf_counter()
+                cpu0 = cpu_s()
+            for p in pubs:
+                p.put(meas_payload)
+            req.put(req_payload)
+            got = 0
+            have_leader = False
+            while got < n or not have_leader:
+                sample = sub.recv()
+                key = str(sample.key_expr)
+                payload = sample.payload.to_bytes()
+                if key.startswith(ctrl_head):
+                    got += 1
+                elif key == leader_key:
+                    have_leader = True
+                del payload
+        wall = time.perf_counter() - t0
+        hub_cpu = cpu_s() - cpu0
+        for p in pubs:
+            p.put(STOP)
+        req.put(STOP)
+        print(json.dumps({"rounds": ns.rounds, "wall_s": wall, "rounds_per_s": ns.rounds / wall, "hub_loop_cpu_s": hub_cpu,
+                          "peak_rss_mb": _peak_rss_mb()}), flush=True)
+        token.undeclare()
+        ready.close()
+    return 0
+
+
+def _echo(ns, opts: ZenohOptions) -> int:
+    keys = RunKeys(ns.run)
+    if ns.id == 0:
+        in_key, out_key, role, ident = keys.leader_req, keys.leader_state, "leader", 0
+        answer = b"l" * 160
+    else:
+        in_key, out_key, role, ident = keys.meas(ns.id), keys.ctrl(ns.id), "agent", ns.id
+        answer = b"c" * ns.ctrl_bytes
+    with open_session(opts) as s:
+        sub = s.declare_subscriber(in_key)
+        ready = Readiness(s, keys)
+        pub = ready.watch(s.declare_publisher(out_key, congestion_control=BLOCK, express=ns.express))
+        if ready.wait_for_names((), 60.0, [pub]):
+            return 2
+        token = s.liveliness().declare_token(keys.alive(role, ident))
+        while True:
+            payload = sub.recv().payload.to_bytes()
+            if payload == STOP:
+                break
+            pub.put(answer)
+        sys.stdout.write(json.dumps({"peak_rss_mb": _peak_rss_mb(), "cpu_s": cpu_s(), "id": ns.id}) + "\n")
+        token.undeclare()
+        ready.close()
+    return 0
+
+
+def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_bytes: int = 700,
+              ctrl_bytes: int = 900, opts: ZenohOptions | None = None, express: bool = True,
+              log_dir: Path | None = None, timeout_s: float = 300.0) -> dict:
+    """Launch hub + leader echo + ``followers`` echoes, return the hub's measurement:
+    ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process)."""
+    opts = opts or ZenohOptions()
+    run_id = f"floor-{followers}-{int(time.time() * 1000) % 10**9}"
+    keys = RunKeys(run_id)
+    o_port = free_port()
+    my_opts = opts.with_endpoints(listen=[loopback(o_port)])
+    with open_session(my_opts) as s:
+        ready = Readiness(s, keys)
+        p_port = free_port()
+        base = [sys.executable, "-m", "orchestrator.floor", "--run", run_id, "--followers", str(followers),
+                "--meas-bytes", str(meas_bytes), "--ctrl-bytes", str(ctrl_bytes)]
+        if not express:
+            base.append("--no-express")
+        env = child_env(opts)
+        plain = ["--zenoh-plain"] if not opts.tuned else []
+        cfg = ["--zenoh-config", str(opts.config_file)] if opts.config_file else []
+        procs: list[subprocess.Popen] = []
+        try:
+            hub = subprocess.Popen(
+                base + ["hub", "--rounds", str(rounds), "--warmup", str(warmup), "--listen", loopback(p_port),
+                        "--connect", loopback(o_port)] + plain + cfg,
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, start_new_session=True, text=True)
+            procs.append(hub)
+            for i in range(0, followers + 1):
+                procs.append(subprocess.Popen(
+                    base + ["echo", "--id", str(i), "--connect", loopback(p_port), "--connect", loopback(o_port)]
+                    + plain + cfg,
+                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, start_new_session=True, text=True))
+            out, err = hub.communicate(timeout=timeout_s)
+            rss = []  # the floor's own processes (this one only listens)
+            cpus = {}
+            for p in procs[1:]:
+                o, _ = p.communicate(timeout=30)
+                for line in o.splitlines():
+                    try:
+                        d = json.loads(line)
+                        rss.append(float(d["peak_rss_mb"]))
+                        cpus[d["id"]] = d["cpu_s"]
+                    except (ValueError, KeyError):
+                        pass
+        finally:
+            _kill_all(procs)
+            ready.close()
+    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+    if hub.returncode != 0 or not lines:
+        raise RuntimeError(f"floor hub failed (exit {hub.returncode}): {(err or out).strip()[-400:]}")
+    res = json.loads(lines[-1])
+    if "error" in res:
+        raise RuntimeError(f"floor: {res['error']}")
+    res["peak_rss_mb"] = max(rss + [res["peak_rss_mb"]])
+    res["echo_cpu_s"] = cpus
+    return res
+
+
+def _kill_all(procs) -> None:
+    import os
+    import signal
+
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+    for p in procs:
+        try:
+            p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m orchestrator.floor", description=__doc__.splitlines()[0])
+    ap.add_argument("--run", default=None)
+    ap.add_argument("--followers", type=int, default=4)
+    ap.add_argument("--rounds", type=int, default=1000)
+    ap.add_argument("--warmup", type=int, default=50)
+    ap.add_argument("--meas-bytes", type=int, default=700)
+    ap.add_argument("--ctrl-bytes", type=int, default=900)
+    ap.add_argument("--no-express", dest="express", action="store_false")
+    ap.add_argument("role", nargs="?", choices=("hub", "echo", "bench"), default="bench")
+    ap.add_argument("--id", type=int, default=0)
+    add_zenoh_arguments(ap)
+    ns = ap.parse_args(argv)
+    try:
+        opts = options_from_args(ns)
+        if ns.role == "hub":
+            return _hub(ns, opts)
+        if ns.role == "echo":
+            return _echo(ns, opts)
+        res = run_floor(ns.followers, ns.rounds, warmup=ns.warmup, meas_bytes=ns.meas_bytes,
+                        ctrl_bytes=ns.ctrl_bytes, opts=opts, express=ns.express)
+        print(json.dumps(res))
+        return 0
+    except TransportError as exc:
+        print(f"zflock floor: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

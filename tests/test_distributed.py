@@ -1,0 +1,215 @@
+"""The distributed runtime: separate OS processes over Zenoh give the in-process numbers
+bit for bit; each follower is its own process; roles can be started by hand; user Zenoh
+configuration and one-line errors.  Every test starts its own Zenoh peers on loopback
+(free ports, no scouting, its own run id) and leaves no process behind."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import psutil
+import pytest
+
+from distributed_helpers import assert_no_leftovers, distributed_run, inproc_run, unique_run_id
+from orchestrator.compare import compare_runs
+from conftest import make_scenario
+from zflock.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def run_ids():
+    ids: list[str] = []
+
+    def new(tag: str) -> str:
+        ids.append(unique_run_id(tag))
+        return ids[-1]
+
+    yield new
+    assert_no_leftovers(ids)
+
+
+def zflock(*args, timeout=120, **kw):
+    return subprocess.run([sys.executable, "-m", "orchestrator", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=kw.pop("cwd", ROOT), **kw)
+
+
+def short(name: str, rounds: int = 40, *extra: str):
+    return make_scenario(name, [f"scenario.duration_s={rounds * 0.02}", "scenario.dt_s=0.02", *extra])
+
+
+@pytest.mark.parametrize("name, law", [("paper-case-1", "A"), ("paper-case-2", "B"), ("paper-case-3", "C")])
+def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_path, run_ids, name, law):
+    sc = short(name, 40)
+    assert sc.law.kind == law
+    seen = {}
+
+    def look_at_process_tree(run, rounds_logged):
+        if seen:
+            return
+        me = psutil.Process(os.getpid())
+        kids = {p.pid: p for p in me.children(recursive=False)}
+        for nm, child in run.children.items():
+            p = kids.get(child.pid)
+            assert p is not None and p.is_running() and p.status() != psutil.STATUS_ZOMBIE, nm
+            seen[nm] = (p.pid, p.cmdline())
+
+    rid = run_ids("eq")
+    res = distributed_run(sc, tmp_path / "dist", rid, on_round=look_at_process_tree)
+    assert res.error is None, res.error
+    assert res.rounds == sc.rounds and set(res.exit_codes.values()) == {0}, (res.rounds, res.exit_codes)
+
+    # while the run went, every follower was its own OS process, children of the orchestrator
+    agents = {nm: v for nm, v in seen.items() if nm.startswith("agent-")}
+    assert sorted(agents) == [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
+    pids = [pid for pid, _ in seen.values()]
+    assert len(set(pids)) == len(pids) == sc.n_followers + 2 and os.getpid() not in pids
+    for nm, (pid, cmd) in agents.items():
+        assert cmd[cmd.index("--id") + 1] == nm.split("-")[1] and rid in cmd
+
+    cmp = compare_runs(tmp_path / "dist", inproc_run(sc, tmp_path / "ref"))
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+    assert cmp.rounds_a == cmp.rounds_b == sc.rounds
+    assert (tmp_path / "dist" / "log.msgpack").read_bytes() == (tmp_path / "ref" / "log.msgpack").read_bytes()
+
+
+def test_zflock_run_is_distributed_and_compare_reports_differences(tmp_path, run_ids):
+    rid = run_ids("cli")
+    d, i, j = tmp_path / "d", tmp_path / "i", tmp_path / "j"
+    common = ["--duration", "0.6", "--dt", "0.02", "--rerun", "off", "--quiet", "--no-figures"]
+    r = zflock("run", "paper-case-3", *common, "--out", str(d), "--run-id", rid)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["mode"] == "distributed" and summary["status"] == "ok" and summary["rounds"] == 30
+    logs = d / "logs"
+    for nm in ["plant", "leader"] + [f"agent-{k}" for k in range(1, 5)]:
+        assert (logs / f"{nm}.out").exists() and (logs / f"{nm}.err").exists()
+    events = (logs / "events.log").read_text()
+    assert "[plant] info: 30 rounds in" in events and "[agent-3] info: stopping after 30 rounds" in events
+    assert json.loads((logs / "distributed.json").read_text())["exit_codes"]["agent-1"] == 0
+
+    assert zflock("run", "paper-case-3", *common, "--inproc", "--out", str(i)).returncode == 0
+    r = zflock("compare", str(d), str(i))
+    assert r.returncode == 0 and "bit for bit" in r.stdout, r.stdout
+    assert zflock("run", "paper-case-3", *common, "--inproc", "--out", str(j), "--set", "law.gamma1=0.01").returncode == 0
+    r = zflock("compare", str(d), str(j))
+    assert r.returncode != 0 and "differs" in r.stdout
+    assert zflock("compare", str(d), str(j), "--tol", "1e6").returncode == 0
+
+
+def test_follower_started_by_hand_with_a_user_zenoh_config(tmp_path, run_ids):
+    """One run spanning "machines": agent-2 is started by hand with endpoints, like on
+    another host, and every process reads the user's JSON5 Zenoh file."""
+    sc = short("paper-case-1", 30)
+    rid = run_ids("hand")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    from zflock.scenario import write_scenario
+
+    write_scenario(sc, run_dir / "scenario.toml")
+    user_cfg = tmp_path / "zenoh.json5"
+    user_cfg.write_text("{\n  // the user's own settings, kept by every process\n"
+                        "  transport: { link: { tx: { lease: 4000 } } },\n}\n")
+    p_port, o_port = free_port(), free_port()
+    cmd = [sys.executable, "-m", "orchestrator", "agent", "--run", rid, "--scenario", str(run_dir / "scenario.toml"),
+           "--id", "2", "--connect", loopback(p_port), "--connect", loopback(o_port), "--zenoh-config", str(user_cfg)]
+    with open(tmp_path / "agent-2.err", "wb") as err:
+        agent = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+    try:
+        res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port)],
+                              opts=ZenohOptions(listen=(loopback(o_port),), config_file=user_cfg))
+        assert res.error is None, res.error
+        assert agent.wait(timeout=10) == 0
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+    assert "agent-2" not in res.exit_codes  # not ours to start
+    assert not compare_runs(run_dir, inproc_run(sc, tmp_path / "ref")).differs(0.0)
+    assert "stopping after 30 rounds" in (tmp_path / "agent-2.err").read_text()
+
+
+def test_session_config_keeps_user_settings_and_adds_ours(tmp_path):
+    cfg_file = tmp_path / "z.json5"
+    cfg_file.write_text('{ connect: { endpoints: ["tcp/10.1.2.3:7447"] }, '
+                        'transport: { unicast: { qos: { enabled: true }, lowlatency: false }, link: { tx: { lease: 4000 } } } }')
+    c = session_config(ZenohOptions(connect=("tcp/127.0.0.1:9",), config_file=cfg_file))
+    get = lambda k: json.loads(c.get_json(k))  # noqa: E731
+    assert get("mode") == "peer" and get("scouting/multicast/enabled") is False
+    assert get("connect/endpoints") == ["tcp/10.1.2.3:7447", "tcp/127.0.0.1:9"]
+    assert get("transport/link/tx/lease") == 4000 and get("listen/endpoints") == []
+    c = session_config(ZenohOptions(listen=("tcp/127.0.0.1:0",)))
+    assert json.loads(c.get_json("transport/unicast/lowlatency")) is True
+    assert json.loads(c.get_json("transport/unicast/qos/enabled")) is False
+    plain = session_config(ZenohOptions(tuned=False))
+    assert json.loads(plain.get_json("transport/unicast/lowlatency")) is False
+
+
+def test_transport_errors_are_one_line(tmp_path):
+    import socket
+
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'peer', no_such_key: 1 }")
+    with pytest.raises(TransportError) as e:
+        session_config(ZenohOptions(config_file=bad))
+    assert "no_such_key" in str(e.value) and "\n" not in str(e.value) and ".rs:" not in str(e.value)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        with pytest.raises(TransportError, match="address already in use"):
+            open_session(ZenohOptions(listen=(loopback(busy),)))
+    with pytest.raises(TransportError, match="cannot connect"):
+        open_session(ZenohOptions(connect=(loopback(free_port()),), connect_timeout_ms=300))
+
+
+def test_cli_errors_are_one_line_without_traceback(tmp_path):
+    import socket
+
+    cases = [
+        ("run", "no-such-scenario", "--rerun", "off", "--quiet"),
+        ("run", "paper-case-1", "--rerun", "off", "--quiet", "--zenoh-config", str(tmp_path / "missing.json5")),
+        ("agent", "--run", "bad/run", "--scenario", "paper-case-1", "--id", "1"),
+        ("agent", "--run", "ok-run", "--scenario", "paper-case-1", "--id", "9"),
+    ]
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        busy = s.getsockname()[1]
+        cases.append(("run", "paper-case-1", "--rerun", "off", "--quiet", "--duration", "0.1",
+                      "--out", str(tmp_path / "busy"), "--listen", loopback(busy)))
+        cases.append(("plant", "--run", "ok-run", "--scenario", "paper-case-1", "--listen", loopback(busy)))
+        for args in cases:
+            r = zflock(*args, timeout=60)
+            assert r.returncode == 2, (args, r.returncode, r.stderr)
+            lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+            assert len(lines) == 1 and "Traceback" not in r.stderr, (args, r.stderr)
+    assert "address already in use" in r.stderr
+
+
+def test_missing_dependency_is_one_line(tmp_path):
+    fake = tmp_path / "fake"
+    fake.mkdir()
+    (fake / "zenoh.py").write_text("raise ModuleNotFoundError(\"No module named 'zenoh'\", name='zenoh')\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(fake), str(ROOT)]))
+    for cmd in ([sys.executable, "-m", "orchestrator", "agent", "--run", "r1", "--scenario", "paper-case-1", "--id", "1"],
+                [sys.executable, "-m", "agent", "--run", "r1", "--scenario", "paper-case-1", "--id", "1"],
+                [sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--rerun", "off", "--quiet",
+                 "--duration", "0.1", "--out", str(tmp_path / "run")]):
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=60)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and "zenoh" in lines[0], (cmd, r.stderr)
+
+
+def test_bench_writes_the_rows_it_prints(tmp_path):
+    out = tmp_path / "bench.json"
+    r = zflock("bench", "--followers", "2", "--rounds", "60", "--json", str(out), timeout=240)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert {row["mode"] for row in rows} == {"distributed", "inproc", "zenoh-floor"}
+    for row in rows:
+        assert set(row) == {"followers", "mode", "rounds_per_s", "peak_rss_mb"} and row["followers"] == 2
+        assert row["rounds_per_s"] > 0 and 5 < row["peak_rss_mb"] < 2000
+    assert "zenoh-floor" in r.stdout and "rounds/s" in r.stdout

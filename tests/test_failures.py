@@ -1,0 +1,228 @@
+"""Failures of the distributed runtime: a follower killed or frozen mid-run, SIGINT/SIGTERM
+on the orchestrator, and malformed, stale, duplicated and mis-addressed messages injected
+into a live run.  Each ends cleanly: a message naming the process and the round, the logs
+up to that round in the run directory, a non-zero status, and no process left."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from conftest import make_scenario
+from distributed_helpers import assert_no_leftovers, distributed_run, inproc_run, processes_of, unique_run_id
+from orchestrator.compare import compare_runs
+from orchestrator.runlog import read_records
+from zflock import wire
+from zflock.keys import RunKeys
+from zflock.transport import ZenohOptions, free_port, loopback, open_session
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def run_ids():
+    ids: list[str] = []
+
+    def new(tag: str) -> str:
+        ids.append(unique_run_id(tag))
+        return ids[-1]
+
+    yield new
+    assert_no_leftovers(ids)
+
+
+def start_cli_run(run_dir: Path, run_id: str, *extra: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--duration", "200", "--rerun", "off",
+           "--quiet", "--no-figures", "--out", str(run_dir), "--run-id", run_id, *extra]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+
+
+def wait_for_rounds(run_dir: Path, proc: subprocess.Popen, rounds: int, timeout_s: float = 60.0) -> None:
+    """Poll the run's log until it holds ``rounds`` records (the test's own clock)."""
+    deadline = time.monotonic() + timeout_s
+    log = run_dir / "log.msgpack"
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        if log.exists() and log.stat().st_size > 0 and len(read_records(run_dir)) >= rounds:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the run did not log {rounds} rounds in {timeout_s} s")
+
+
+def pid_of(run_id: str, name: str) -> int:
+    for p in processes_of(run_id):
+        cmd = p.cmdline()
+        if name == "plant" and "plant" in cmd:
+            return p.pid
+        if name.startswith("agent-") and "agent" in cmd and cmd[cmd.index("--id") + 1] == name[6:]:
+            return p.pid
+    raise AssertionError(f"no process {name} of run {run_id}")
+
+
+def test_killed_follower_fails_the_run_naming_it_and_the_round(tmp_path, run_ids):
+    rid, run_dir = run_ids("kill"), tmp_path / "run"
+    proc = start_cli_run(run_dir, rid)
+    try:
+        wait_for_rounds(run_dir, proc, 20)
+        os.kill(pid_of(rid, "agent-2"), signal.SIGKILL)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 1, err
+    line = [ln for ln in err.splitlines() if "run failed" in ln][0]
+    assert "agent-2 exited" in line and "during round" in line
+    k = int(line.split("during round ")[1].split()[0])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "failed" and "agent-2" in summary["error"]
+    recs = read_records(run_dir)
+    assert len(recs) == summary["rounds"] == k and [r["k"] for r in recs] == list(range(k))  # every round before k
+    report = json.loads((run_dir / "logs" / "distributed.json").read_text())
+    assert report["failed_process"] == "agent-2" and report["exit_codes"]["agent-2"] == -signal.SIGKILL
+    assert "[plant] error: agent-2 exited" in (run_dir / "logs" / "events.log").read_text()
+
+
+def test_frozen_follower_times_out_after_the_round_bound(tmp_path, run_ids):
+    sc = make_scenario("paper-case-1", ["scenario.duration_s=200", "scenario.dt_s=0.02", "runtime.round_timeout_s=0.5"])
+    frozen = {}
+
+    def freeze_agent_3(run, rounds_logged):
+        if rounds_logged >= 10 and not frozen:
+            frozen["pid"] = run.children["agent-3"].pid
+            frozen["t"] = time.monotonic()
+            os.kill(frozen["pid"], signal.SIGSTOP)
+
+    res = distributed_run(sc, tmp_path / "run", run_ids("freeze"), on_round=freeze_agent_3)
+    assert frozen and res.failed_process == "agent-3"
+    assert "agent-3 did not answer round" in res.error and "within 0.5 s" in res.error, res.error
+    k = int(res.error.split("round ")[1].split()[0])
+    assert res.rounds == k and len(read_records(tmp_path / "run")) == k
+    assert res.exit_codes["agent-3"] == -signal.SIGKILL  # a frozen process is killed, not waited for
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_on_the_orchestrator_stops_everything_cleanly(tmp_path, run_ids, sig):
+    rid, run_dir = run_ids("sig"), tmp_path / "run"
+    proc = start_cli_run(run_dir, rid)
+    try:
+        wait_for_rounds(run_dir, proc, 10)
+        children = processes_of(rid)
+        assert len(children) >= 7  # orchestrator, plant, leader, 4 followers
+        os.kill(proc.pid, sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode != 0
+    assert f"interrupted by {sig.name} during round" in err, err
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["rounds"] >= 10
+    assert len(read_records(run_dir)) == summary["rounds"]
+    report = json.loads((run_dir / "logs" / "distributed.json").read_text())
+    assert all(code == 1 for code in report["exit_codes"].values()), report["exit_codes"]
+
+
+class Injector:
+    """A Zenoh peer every process of the run is linked to, sending bad messages."""
+
+    def __init__(self, run_id: str, port: int, dims: wire.Dims):
+        self.keys = RunKeys(run_id)
+        self.run_id = run_id
+        self.dims = dims
+        self.session = open_session(ZenohOptions(listen=(loopback(port),)))
+        self.captured: dict[str, list[bytes]] = {}
+        self.sent = 0
+        self._lock = threading.Lock()
+        self.subs = [self.session.declare_subscriber(k, self._capture, allowed_origin=zenoh.Locality.REMOTE) for k in
+                     (f"{self.keys.prefix}/meas/1", f"{self.keys.prefix}/ctrl/2", self.keys.leader_req)]
+
+    def _capture(self, sample):
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        msg = msgpack.unpackb(data, raw=False)  # only the run's own processes' messages arrive here
+        if msg.get("type") == "event" or msg.get("k", 0) < 2 or msg.get("k", 0) > 30:
+            return
+        with self._lock:
+            hist = self.captured.setdefault(key, [])
+            hist.append(data)
+            self._attack(key, data, hist)
+
+    def put(self, key, payload):
+        self.session.put(key, payload)
+        self.sent += 1
+
+    def _attack(self, key: str, data: bytes, hist: list[bytes]) -> None:
+        msg = msgpack.unpackb(data, raw=False)
+        tampered = lambda **ch: msgpack.packb({**msg, **ch}, use_bin_type=True)  # noqa: E731
+        self.put(key, data)  # duplicated (or, if it overtakes the original, the original is)
+        if len(hist) > 1:
+            self.put(key, hist[-2])  # stale: last round's message again
+        self.put(key, os.urandom(40))  # malformed
+        self.put(key, b"")  # empty
+        self.put(key, tampered(v=99))  # another schema version
+        self.put(key, tampered(run="someone-else"))  # another run
+        self.put(key, tampered(k=msg["k"] + 1000))  # early (a near future round would be valid later)
+        if key.endswith("/ctrl/2"):
+            nan_u = bytearray(msg["f"])
+            nan_u[8:16] = np.float64(np.nan).tobytes()  # u[1] = NaN
+            self.put(key, tampered(f=bytes(nan_u)))  # non-finite
+            self.put(key, tampered(dims=[3, 1, 2], f=msg["f"][:-16]))  # wrong shape (alpha of 3)
+            self.put(self.keys.ctrl(3), data)  # mis-addressed: agent-2's answer on agent-3's key
+            self.put(self.keys.ctrl(9), data)  # a follower that does not exist
+            self.put(key, tampered(**{"from": "plant"}))  # wrong sender
+        elif key.endswith("/meas/1"):
+            self.put(self.keys.meas(2), data)  # mis-addressed: follower 1's measurement to follower 2
+            self.put(key, tampered(ids=[0, 1]))  # follower 1 listed as its own neighbour
+            self.put(key, tampered(**{"from": "agent-1"}))  # wrong sender
+        else:  # leader/req
+            self.put(self.keys.leader_state, tampered(type="leader_state", **{"from": "plant"}))
+        if msg["k"] == 5:
+            self.put(self.keys.event, wire.encode_event("stop", "not yours to stop", run=self.run_id,
+                                                        sender="agent-2", level="error"))
+
+    def close(self):
+        for s in self.subs:
+            s.undeclare()
+        self.session.close()
+
+
+def test_bad_messages_are_rejected_without_disturbing_the_run(tmp_path, run_ids):
+    sc = make_scenario("paper-case-3", ["scenario.duration_s=1.2", "scenario.dt_s=0.02"])
+    rid = run_ids("inject")
+    port = free_port()
+    inj = Injector(rid, port, wire.Dims.of(sc))
+    try:
+        res = distributed_run(sc, tmp_path / "run", rid, also_connect=[loopback(port)])
+    finally:
+        inj.close()
+    assert res.error is None, res.error
+    assert inj.sent > 100
+    assert not compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref")).differs(0.0)
+    events = (tmp_path / "run" / "logs" / "events.log").read_text()
+    assert res.rejected["plant"] > 50 and res.rejected["agent-1"] > 20 and res.rejected["agent-2"] > 0
+    assert res.rejected["leader"] > 20
+    logged = events + _stderr_of(tmp_path / "run")
+    for reason in ("stale message", "not msgpack", "schema version 99", "run 'someone-else'", "early message",
+                   "sender 'agent-2' may not send on this key (only 'agent-3')", "no follower '9'",
+                   "measurement for follower 1 on follower 2's key", "sender 'agent-1' may not send",
+                   "a stop request from 'agent-2'", "nothing is addressed to the plant"):
+        assert reason in logged, reason
+    # a copy that arrives in the same round is a duplicate, one that arrives later is stale;
+    # field checks come after the round check, so which ones show depends on timing
+    assert "duplicate answer from agent-2" in logged or logged.count("stale message") > 30
+    assert any(r in logged for r in ("'u' holds a non-finite", "'dims' = [3, 1, 2]", "names an agent outside"))
+
+
+def _stderr_of(run_dir: Path) -> str:
+    return "".join(p.read_text() for p in (run_dir / "logs").glob("*.err"))

@@ -1,0 +1,249 @@
+"""The wire schema (zflock/wire.py) and key expressions (zflock/keys.py): exact round trips,
+and every kind of bad message rejected with a reason before it can reach the math."""
+import math
+
+import msgpack
+import numpy as np
+import pytest
+
+from orchestrator import runlog
+from zflock import wire
+from zflock.keys import KeyExprError, RunKeys, check_run_id, parse_process_name, process_name
+from zflock.types import AgentOutput, LeaderState, Measurement
+from zflock.wire import Dims, WireError
+
+RUN = "test-run-1"
+DIMS = Dims(n=4, p=3, n_params=1)
+DIGEST = "0123456789abcdef"
+rng = np.random.default_rng(7)
+
+
+def rand(*shape):
+    """Awkward float64 values: subnormals, huge, negative zero, many mantissa bits."""
+    x = rng.standard_normal(shape) * 10.0 ** rng.integers(-300, 300, size=shape)
+    if x.size:
+        x.flat[0] = -0.0
+    if x.size > 1:
+        x.flat[1] = 5e-324
+    return x
+
+
+def meas(k=3, i=2, ids=(0, 1, 3)):
+    ids = np.array(ids, dtype=np.int64)
+    return Measurement(round=k, follower_id=i, q=rand(3), qd=rand(3), neighbour_ids=ids,
+                       rel_q=rand(len(ids), 3), rel_qd=rand(len(ids), 3))
+
+
+def output(k=3, i=2):
+    return AgentOutput(round=k, follower_id=i, u=rand(3), v=rand(3), v_dot=rand(3), s=rand(3),
+                       theta_hat=rand(1), alpha=rand(5), beta=float(rand(1)[0]))
+
+
+def leader(k=4):
+    return LeaderState(round=k, t=0.01 * k, q=rand(3), qd=rand(3), qdd=rand(3))
+
+
+def same_bits(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+
+
+def tamper(data: bytes, **changes) -> bytes:
+    msg = msgpack.unpackb(data, raw=False)
+    for k, v in changes.items():
+        if v is KeyError:
+            del msg[k]
+        else:
+            msg[k] = v
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+# ----------------------------------------------------------------------------- round trips
+
+
+def test_measurement_round_trip_is_bit_exact():
+    m = meas()
+    back = wire.decode_measurement(wire.encode_measurement(m, RUN), run=RUN, follower_id=2, dims=DIMS, round=3)
+    assert back.round == 3 and back.follower_id == 2
+    for f in ("q", "qd", "rel_q", "rel_qd", "neighbour_ids"):
+        assert same_bits(getattr(back, f), getattr(m, f)), f
+    assert back.q.flags.writeable and back.q.flags.aligned and back.rel_q.flags.c_contiguous
+
+
+def test_measurement_without_neighbours():
+    m = meas(ids=())
+    back = wire.decode_measurement(wire.encode_measurement(m, RUN), run=RUN, follower_id=2, dims=DIMS)
+    assert back.rel_q.shape == (0, 3) and back.neighbour_ids.dtype == np.int64
+
+
+def test_output_and_leader_round_trips_are_bit_exact():
+    o = output()
+    back = wire.decode_output(wire.encode_output(o, RUN), run=RUN, follower_id=2, dims=DIMS, round=3)
+    for f in ("u", "v", "v_dot", "s", "theta_hat", "alpha"):
+        assert same_bits(getattr(back, f), getattr(o, f)), f
+    assert back.beta == o.beta and math.copysign(1, back.beta) == math.copysign(1, o.beta)
+    s = leader()
+    back = wire.decode_leader_state(wire.encode_leader_state(s, RUN), run=RUN, dims=DIMS, round=4)
+    assert back.t == s.t and all(same_bits(getattr(back, f), getattr(s, f)) for f in ("q", "qd", "qdd"))
+    assert wire.decode_leader_request(wire.encode_leader_request(7, RUN), run=RUN, round=7) == 7
+
+
+def test_events_round_trip():
+    data = wire.encode_event("abort", "agent-3 vanished", run=RUN, sender="plant", k=12, level="error",
+                             who="agent-3", stats={"batches": 2})
+    ev = wire.decode_event(data, run=RUN)
+    assert (ev.kind, ev.level, ev.text, ev.sender, ev.k, ev.who, ev.stats) == (
+        "abort", "error", "agent-3 vanished", "plant", 12, "agent-3", {"batches": 2})
+    with pytest.raises(WireError, match="sender"):
+        wire.decode_event(data, run=RUN, sender="orchestrator")
+
+
+def test_nan_anywhere_in_a_large_block_is_found():
+    o = output()
+    alpha = rand(41)  # a block of > 32 floats takes numpy's finiteness check
+    alpha[3] = -np.inf
+    data = wire.encode_output(AgentOutput(**{**o.__dict__, "alpha": alpha}), RUN)
+    with pytest.raises(WireError, match=r"'alpha' holds a non-finite number \(-inf at element 3\)"):
+        wire.decode_output(data, run=RUN, follower_id=2, dims=Dims(n=40, p=3, n_params=1), round=3)
+    o40 = AgentOutput(**{**o.__dict__, "alpha": rand(41)})
+    back = wire.decode_output(wire.encode_output(o40, RUN), run=RUN, follower_id=2, dims=Dims(40, 3, 1))
+    assert same_bits(back.alpha, o40.alpha)
+
+
+def test_unknown_extra_fields_are_ignored():
+    data = tamper(wire.encode_output(output(), RUN), link_delay_s=0.01, signature=b"\x00" * 32)
+    assert wire.decode_output(data, run=RUN, follower_id=2, dims=DIMS, round=3).round == 3
+
+
+def test_record_bytes_match_the_run_log_format():
+    rec = {"k": 3, "t": 0.03, "final": False, "q": rand(4, 3), "qd": rand(4, 3), "q0": rand(3), "qd0": rand(3),
+           "qdd0": rand(3), "neighbours": [[0, 2], [1], [], [3]], "u": rand(4, 3), "v": rand(4, 3),
+           "v_dot": rand(4, 3), "s": rand(4, 3), "theta_hat": rand(4, 1), "alpha": rand(4, 5), "beta": rand(4)}
+    rec["neighbours"][3] = [2]
+    packed = wire.pack_record(rec)
+    assert packed == runlog.pack_record(rec)  # the orchestrator logs the bytes as they came
+    back = wire.unpack_record(packed, DIMS)
+    for key in ("q", "u", "alpha", "beta", "theta_hat"):
+        assert same_bits(back[key], rec[key])
+    final = {k: rec[k] for k in ("k", "t", "q", "qd", "q0", "qd0", "qdd0", "neighbours")} | {"final": True}
+    assert wire.unpack_record(wire.pack_record(final), DIMS)["final"] is True
+    with pytest.raises(WireError, match="shape"):
+        wire.unpack_record(wire.pack_record(rec | {"alpha": rand(4, 4)}), DIMS)
+    with pytest.raises(WireError, match="non-finite"):
+        wire.unpack_record(wire.pack_record(rec | {"u": np.full((4, 3), np.inf)}), DIMS)
+    with pytest.raises(WireError, match="neighbours"):
+        wire.unpack_record(wire.pack_record(rec | {"neighbours": [[9]] * 4}), DIMS)
+
+
+def test_telemetry_is_split_below_the_lowlatency_frame_and_reassembled():
+    records = [bytes(rng.integers(0, 256, 20_000, dtype=np.uint8)) for _ in range(7)]  # 140 kB
+    parts = wire.encode_telemetry(records, first_k=10, last_k=16, seq=0, run=RUN)
+    assert len(parts) > 1 and all(len(p) < wire.MAX_MESSAGE_BYTES for p in parts)
+    asm = wire.TelemetryAssembler()
+    got = [asm.feed(wire.decode_telemetry_part(p, run=RUN)) for p in parts]
+    assert got[:-1] == [None] * (len(parts) - 1) and got[-1] == records and asm.last_k == 16
+    second = wire.encode_telemetry(records[:1], 17, 17, seq=1, run=RUN)
+    assert asm.feed(wire.decode_telemetry_part(second[0], run=RUN)) == records[:1]
+    gap = wire.encode_telemetry(records[:1], 19, 19, seq=3, run=RUN)
+    with pytest.raises(WireError, match="out of order"):
+        asm.feed(wire.decode_telemetry_part(gap[0], run=RUN))
+
+
+def test_oversized_message_refused_at_encoding():
+    m = meas(ids=range(0, 1))
+    big = Measurement(round=0, follower_id=1, q=m.q, qd=m.qd, neighbour_ids=np.arange(2, 2002, dtype=np.int64),
+                      rel_q=rand(2000, 3), rel_qd=rand(2000, 3))
+    with pytest.raises(WireError, match="frame limit"):
+        wire.encode_measurement(big, RUN)
+
+
+# ----------------------------------------------------------------------------- rejections
+
+GOOD_CTRL = wire.encode_output(output(), RUN)
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"", "not msgpack"),
+        (b"\xc1garbage", "not msgpack"),
+        (msgpack.packb([1, 2, 3]), "expected a map"),
+        (tamper(GOOD_CTRL, v=KeyError), "schema version"),
+        (tamper(GOOD_CTRL, v=2), "schema version 2"),
+        (tamper(GOOD_CTRL, type="meas"), "'meas' message"),
+        (tamper(GOOD_CTRL, run="other-run"), "run 'other-run'"),
+        (tamper(GOOD_CTRL, **{"from": "agent-3"}), "sender 'agent-3'"),
+        (tamper(GOOD_CTRL, id=3), "follower 3 on follower 2"),
+        (tamper(GOOD_CTRL, k=2), "stale message: round 2"),
+        (tamper(GOOD_CTRL, k=4), "early message: round 4"),
+        (tamper(GOOD_CTRL, k=-1), "not a round number"),
+        (tamper(GOOD_CTRL, k=1.5), "not a round number"),
+        (tamper(GOOD_CTRL, f=KeyError), "float block"),
+        (tamper(GOOD_CTRL, f=[1.0, 2.0]), "float block"),
+        (tamper(GOOD_CTRL, f=b"\0" * 16), "16 bytes"),
+        (tamper(GOOD_CTRL, dims=[3, 1, 5]), r"'dims' = \[3, 1, 5\], expected \[3, 1, 4\]"),
+        (tamper(GOOD_CTRL, dims=KeyError), "'dims' = None"),
+        (wire.encode_output(AgentOutput(**{**output().__dict__, "u": np.array([1.0, np.nan, 2.0])}), RUN),
+         "'u' holds a non-finite number"),
+        (wire.encode_output(AgentOutput(**{**output().__dict__, "beta": float("inf")}), RUN),
+         "'beta' holds a non-finite number"),
+        (wire.encode_output(AgentOutput(**{**output().__dict__, "alpha": np.zeros(4)}), RUN), "'dims'"),
+        (wire.encode_output(AgentOutput(**{**output().__dict__, "u": np.zeros(2)}), RUN), "'dims'"),
+    ],
+)
+def test_bad_control_messages_are_rejected_with_a_reason(payload, reason):
+    with pytest.raises(WireError, match=reason):
+        wire.decode_output(payload, run=RUN, follower_id=2, dims=DIMS, round=3)
+
+
+@pytest.mark.parametrize(
+    "changes, reason",
+    [
+        ({"ids": [0, 2]}, "itself"),
+        ({"ids": [3, 1, 0]}, "sorted"),
+        ({"ids": [0, 7, 8]}, "outside"),
+        ({"ids": [0, 1]}, r"'dims' = \[3, 3\], expected \[3, 2\]"),
+        ({"ids": "0,1,3"}, "list of integers"),
+        ({"from": "agent-1"}, "sender"),
+    ],
+)
+def test_bad_measurements_are_rejected(changes, reason):
+    data = tamper(wire.encode_measurement(meas(), RUN), **changes)
+    with pytest.raises(WireError, match=reason):
+        wire.decode_measurement(data, run=RUN, follower_id=2, dims=DIMS, round=3)
+
+
+def test_scenario_digest_checked_on_round_zero():
+    m0 = meas(k=0)
+    ok = wire.encode_measurement(m0, RUN, DIGEST)
+    assert wire.decode_measurement(ok, run=RUN, follower_id=2, dims=DIMS, round=0, digest=DIGEST).round == 0
+    with pytest.raises(WireError, match="digest"):
+        wire.decode_measurement(ok, run=RUN, follower_id=2, dims=DIMS, round=0, digest="ffffffffffffffff")
+    with pytest.raises(WireError, match="without the scenario digest"):
+        wire.decode_measurement(wire.encode_measurement(m0, RUN), run=RUN, follower_id=2, dims=DIMS, digest=DIGEST)
+    # later rounds do not repeat it
+    assert "sc" not in msgpack.unpackb(wire.encode_measurement(meas(k=1), RUN, DIGEST))
+
+
+# ----------------------------------------------------------------------------- keys
+
+
+def test_keys_live_under_the_run_prefix():
+    k = RunKeys("run-7")
+    assert k.meas(3) == "zflock/run-7/meas/3" and k.ctrl(3) == "zflock/run-7/ctrl/3"
+    assert k.leader_req == "zflock/run-7/leader/req" and k.leader_state == "zflock/run-7/leader/state"
+    assert k.telemetry == "zflock/run-7/telemetry" and k.event == "zflock/run-7/event"
+    assert k.alive("agent", 3) == "zflock/run-7/alive/agent/3" and k.everything == "zflock/run-7/**"
+    assert k.name_of_alive("zflock/run-7/alive/agent/3") == "agent-3"
+    assert k.name_of_alive("zflock/run-7/alive/plant/0") == "plant"
+    assert k.name_of_alive("zflock/run-8/alive/plant/0") is None
+    assert k.name_of_alive("zflock/run-7/alive/agent/0") is None
+    assert k.alive_of("agent-12") == "zflock/run-7/alive/agent/12"
+    assert parse_process_name("leader") == ("leader", 0) and process_name("agent", 5) == "agent-5"
+
+
+@pytest.mark.parametrize("bad", ["", "a/b", "a*", "a$b", "**", "x" * 200, "-lead", "a b", "a..b", 5])
+def test_bad_run_ids_fail_clearly(bad):
+    with pytest.raises(KeyExprError, match="run id"):
+        check_run_id(bad)
+    assert check_run_id("paper-case-1-20250101-120000-abc123") .startswith("paper")

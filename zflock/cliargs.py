@@ -1,0 +1,46 @@
+"""Command-line flags of the role processes (plant, leader, agent) and of Zenoh, in one
+place, importing nothing heavy: ``zflock --help`` works, and a missing dependency is
+reported as one line when a command runs, not as a traceback while the parser is built."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+ROLE_HELP = {
+    "plant": "The plant of a zflock run (the hub: it listens, the others connect).",
+    "leader": "The leader of a zflock run, as its own process.",
+    "agent": "Follower i of a zflock run, as its own process.",
+}
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, listen_help: str | None = None) -> None:
+    """The transport flags every zflock role takes (see zflock/transport.py)."""
+    g = parser.add_argument_group("Zenoh")
+    g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help=listen_help or "endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="your own Zenoh configuration (JSON5): endpoints, TLS, access control; its settings win")
+    g.add_argument("--zenoh-plain", action="store_true",
+                   help="do not apply zflock's latency tuning (lowlatency transport, QoS off, handover runtime)")
+
+
+def add_role_arguments(parser: argparse.ArgumentParser, role: str) -> None:
+    """Flags of ``zflock plant|leader|agent`` and ``python -m plant|leader|agent``."""
+    parser.description = ROLE_HELP[role]
+    parser.add_argument("--run", "--run-id", dest="run_id", required=True,
+                        help="the run id shared by every process of the run")
+    parser.add_argument("--scenario", required=True,
+                        help="scenario file (the run directory's scenario.toml) or shipped name")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                        help="scenario override (must match the other processes': the digest is checked)")
+    if role == "agent":
+        parser.add_argument("--id", type=int, required=True, help="follower id, 1..n")
+    if role == "plant":
+        parser.add_argument("--no-collector", dest="collector", action="store_false",
+                            help="start without an orchestrator collecting telemetry (records are then not kept)")
+    parser.add_argument("--startup-timeout", type=float, default=None, metavar="S",
+                        help="give up when the others are not ready after S seconds "
+                             "(default: scenario runtime.startup_timeout_s)")
+    add_zenoh_arguments(parser)

@@ -1,0 +1,189 @@
+"""Scaffolding shared by the role processes (plant, leader, agent): command-line flags,
+stop signals, and a log that goes both to stderr and, as ``event`` messages, to the
+orchestrator — so a run spread over several machines still gathers every process's log
+lines into its run directory.
+
+Exit statuses of a role process:
+    0   the run finished (or the process was told to stop after it did)
+    1   the run was aborted (a peer failed, a timeout, a stop request)
+    2   usage error: bad scenario, bad flags, Zenoh could not be configured or opened
+    3   a process it depends on vanished (the plant, for a follower or the leader)
+    130 / 143  interrupted by SIGINT / SIGTERM
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from zflock import wire
+from zflock.keys import KeyExprError, RunKeys, check_run_id
+from zflock.transport import TransportError, options_from_args
+
+EXIT_OK = 0
+EXIT_ABORTED = 1
+EXIT_USAGE = 2
+EXIT_PEER_LOST = 3
+EXIT_SIGINT = 130
+EXIT_SIGTERM = 143
+
+_REJECT_EVENTS_FULL = 20  # first rejections published one by one, then every 100th
+
+
+class Stopped(Exception):
+    """Raised in the main thread by SIGINT / SIGTERM (interrupts a blocking ``recv``)."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        super().__init__(signal.Signals(signum).name)
+
+    @property
+    def exit_status(self) -> int:
+        return EXIT_SIGINT if self.signum == signal.SIGINT else EXIT_SIGTERM
+
+
+def install_stop_signals() -> None:
+    """SIGINT and SIGTERM raise ``Stopped`` in the main thread (only there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def handler(signum, _frame):
+        raise Stopped(signum)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def ignore_stop_signals() -> None:
+    """While cleaning up, a second signal must not cut the cleanup short."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory [MiB]: ``VmHWM`` of /proc/self/status (the
+    high-water mark of this program's own address space; ``ru_maxrss`` would also count a
+    large parent's memory from before ``exec``), or ``ru_maxrss`` where /proc is absent."""
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def cpu_s() -> float:
+    """CPU seconds used by this process so far (all threads, user + system)."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+class RoleSetupError(Exception):
+    """Printed as one line; the process exits with status 2."""
+
+
+def load_role_inputs(ns: argparse.Namespace):
+    """(scenario, run keys, Zenoh options) from a role's parsed flags, or RoleSetupError."""
+    from zflock.scenario import ScenarioError, load_scenario
+
+    try:
+        check_run_id(ns.run_id)
+        sc = load_scenario(ns.scenario, ns.overrides)
+        opts = options_from_args(ns)
+    except (ScenarioError, KeyExprError, TransportError) as exc:
+        raise RoleSetupError(str(exc)) from None
+    return sc, RunKeys(ns.run_id), opts
+
+
+class ProcessLog:
+    """Log lines of one process: to stderr (its logs/<name>.err in a launched run) and
+    as ``event`` messages to the orchestrator."""
+
+    def __init__(self, name: str, run_id: str, session: zenoh.Session | None = None, keys: RunKeys | None = None):
+        self.name = name
+        self.run_id = run_id
+        self._pub = None
+        self.rejected = 0
+        self.k = 0
+        if session is not None and keys is not None:
+            self._pub = session.declare_publisher(keys.event, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _emit(self, kind: str, level: str, text: str, who: str | None = None, stats: dict | None = None,
+              publish: bool = True) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        print(f"{stamp} [{self.name}] {level}: {text}", file=sys.stderr, flush=True)
+        if publish and self._pub is not None:
+            try:
+                self._pub.put(wire.encode_event(kind, text, run=self.run_id, sender=self.name, k=self.k,
+                                                level=level, who=who, stats=stats))
+            except (zenoh.ZError, wire.WireError):
+                pass
+
+    def info(self, text: str, **kw) -> None:
+        self._emit("log", "info", text, **kw)
+
+    def warning(self, text: str, **kw) -> None:
+        self._emit("log", "warning", text, **kw)
+
+    def error(self, text: str, **kw) -> None:
+        self._emit("log", "error", text, **kw)
+
+    def event(self, kind: str, text: str, level: str = "info", **kw) -> None:
+        self._emit(kind, level, text, **kw)
+
+    def reject(self, key: str, reason: str, payload: bytes | None = None) -> None:
+        """A message that failed validation: logged with the reason, never acted on."""
+        self.rejected += 1
+        n = self.rejected
+        sender = wire.sender_of(payload) if payload is not None else None
+        text = f"rejected a message on {key}" + (f" (claims to be from {sender!r})" if sender else "") + f": {reason}"
+        publish = n <= _REJECT_EVENTS_FULL or n % 100 == 0
+        if n == _REJECT_EVENTS_FULL + 1:
+            text += " (further rejections are counted; every 100th is reported)"
+        self._emit("rejected", "warning", text, publish=publish, stats={"rejected": n})
+
+    def close(self) -> None:
+        if self._pub is not None:
+            try:
+                self._pub.undeclare()
+            except zenoh.ZError:
+                pass
+            self._pub = None
+
+
+def role_main(build: callable, run: callable, argv: list[str] | None, prog: str) -> int:
+    """Parse flags with ``build(parser)``, then ``run(ns)``; one-line errors, no traceback."""
+    ap = argparse.ArgumentParser(prog=prog)
+    build(ap)
+    return role_run(run, ap.parse_args(argv), prog)
+
+
+def role_run(run: callable, ns: argparse.Namespace, prog: str) -> int:
+    """``run(ns)`` with stop signals installed; one-line errors, no traceback."""
+    install_stop_signals()
+    try:
+        return int(run(ns))
+    except RoleSetupError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except TransportError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except Stopped as exc:
+        return exc.exit_status
+    except ModuleNotFoundError as exc:
+        print(f"{prog}: missing dependency '{exc.name}'", file=sys.stderr)
+        return EXIT_USAGE
+
+
+def scenario_path_arg(path: Path) -> str:
+    return str(Path(path).resolve())

@@ -1,0 +1,388 @@
+"""Zenoh sessions for zflock processes: configuration, clear errors, readiness, wake-ups.
+
+Configuration (``session_config``): a peer session on the given endpoints with multicast
+and gossip scouting off (no router, no discovery beyond the endpoints named), connecting
+with ``exit_on_failure`` so a dead endpoint is an error rather than a silently
+unconnected session, and — unless ``tuned=False`` — the fastest settings measured on
+this machine (shared/notes/zenoh.md): ``transport.unicast.lowlatency = true``,
+``transport.unicast.qos.enabled = false`` and the ``ZENOH_RUNTIME`` handover
+environment (``RUNTIME_ENV``).  Zenoh's lowlatency transport does not fragment: a message
+larger than a batch is lost silently, so zflock's wire keeps every message under
+``zflock.wire.MAX_MESSAGE_BYTES`` and splits telemetry into parts.
+
+A user's own Zenoh file (``--zenoh-config FILE``, JSON5) is the base: its settings win
+(TLS, access control, authentication, its own endpoints); zflock fills in only what the
+file leaves unset (mode, scouting, connect behaviour), adds the endpoints given on the
+command line, and applies the tuning only where the file keeps Zenoh's defaults.
+
+Readiness (``Readiness``): liveliness tokens of other processes and the matching status
+of this process's publishers, both delivered by Zenoh callbacks into one condition
+variable, waited on with a deadline — never by sleeping.
+
+Wake-ups (``Waker``): ``Handler.recv()`` has no timeout, so a process that must react to
+something other than a message (a watchdog deadline, a vanished liveliness token) puts a
+private nonce on a key its own subscriber matches, with ``allowed_destination =
+SESSION_LOCAL``: it never leaves the process, and the receive loop re-checks its flags.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import zenoh
+
+from zflock.cliargs import add_zenoh_arguments  # noqa: F401  (re-exported)
+from zflock.keys import RunKeys
+
+RUNTIME_ENV = {
+    "ZENOH_RUNTIME": "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
+}
+"""Environment for every zflock process (set before its first session opens)."""
+
+CONNECT_TIMEOUT_MS = 10_000
+
+
+class TransportError(RuntimeError):
+    """A Zenoh session could not be configured or opened; the text is one clear line."""
+
+
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How one process reaches the others."""
+
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+    tuned: bool = True
+    connect_timeout_ms: int = CONNECT_TIMEOUT_MS
+
+    def with_endpoints(self, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> "ZenohOptions":
+        return ZenohOptions(
+            listen=tuple(self.listen) + tuple(listen),
+            connect=tuple(self.connect) + tuple(c for c in connect if c not in self.connect),
+            config_file=self.config_file,
+            tuned=self.tuned,
+            connect_timeout_ms=self.connect_timeout_ms,
+        )
+
+    def cli_args(self) -> list[str]:
+        """The command-line flags that give a child process these options."""
+        out: list[str] = []
+        for e in self.listen:
+            out += ["--listen", e]
+        for e in self.connect:
+            out += ["--connect", e]
+        if self.config_file is not None:
+            out += ["--zenoh-config", str(self.config_file)]
+        if not self.tuned:
+            out += ["--zenoh-plain"]
+        return out
+
+
+def options_from_args(ns: argparse.Namespace) -> ZenohOptions:
+    cfg = getattr(ns, "zenoh_config", None)
+    if cfg is not None and not Path(cfg).is_file():
+        raise TransportError(f"--zenoh-config {cfg}: no such file")
+    return ZenohOptions(
+        listen=tuple(getattr(ns, "listen", None) or ()),
+        connect=tuple(getattr(ns, "connect", None) or ()),
+        config_file=Path(cfg).resolve() if cfg is not None else None,
+        tuned=not getattr(ns, "zenoh_plain", False),
+    )
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    # Zenoh appends " at /path/to/file.rs:LINE." to its errors: keep only the message
+    cut = text.find(" at /")
+    return text[:cut].rstrip(". ") if cut > 0 else text
+
+
+def _get(cfg: zenoh.Config, key: str):
+    return json.loads(cfg.get_json(key))
+
+
+def _set(cfg: zenoh.Config, key: str, value) -> None:
+    cfg.insert_json5(key, json.dumps(value))
+
+
+def session_config(opts: ZenohOptions) -> zenoh.Config:
+    """The ``zenoh.Config`` for ``opts`` (see the module docstring for the rules)."""
+    if opts.config_file is not None:
+        try:
+            cfg = zenoh.Config.from_file(str(opts.config_file))
+        except zenoh.ZError as exc:
+            raise TransportError(f"Zenoh config {opts.config_file}: {_first_line(exc)}") from None
+    else:
+        cfg = zenoh.Config()
+    default = zenoh.Config()
+    try:
+        if _get(cfg, "mode") is None:
+            _set(cfg, "mode", "peer")
+        for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+            if _get(cfg, key) is None:
+                _set(cfg, key, False)
+        user_listen = _get(cfg, "listen/endpoints")
+        if opts.listen:
+            _set(cfg, "listen/endpoints", list(opts.listen))
+        elif user_listen == _get(default, "listen/endpoints"):
+            _set(cfg, "listen/endpoints", [])  # a process listens only where it is told to
+        connect = list(_get(cfg, "connect/endpoints") or [])
+        if isinstance(connect, dict):  # per-mode map in the user's file: leave it alone
+            if opts.connect:
+                raise TransportError("--connect cannot be combined with a per-mode connect map in --zenoh-config")
+        else:
+            connect += [e for e in opts.connect if e not in connect]
+            _set(cfg, "connect/endpoints", connect)
+        if connect:
+            if _get(cfg, "connect/exit_on_failure") is None:
+                _set(cfg, "connect/exit_on_failure", True)
+            if _get(cfg, "connect/timeout_ms") is None:
+                _set(cfg, "connect/timeout_ms", int(opts.connect_timeout_ms))
+        if opts.tuned:
+            for key, value in (("transport/unicast/lowlatency", True), ("transport/unicast/qos/enabled", False)):
+                if _get(cfg, key) == _get(default, key):
+                    _set(cfg, key, value)
+    except zenoh.ZError as exc:
+        raise TransportError(f"Zenoh configuration: {_first_line(exc)}") from None
+    return cfg
+
+
+def apply_runtime_env(opts: ZenohOptions) -> None:
+    """Set the handover runtime for this process (before its first session), unless the
+    user has set ``ZENOH_RUNTIME`` or asked for plain Zenoh."""
+    if opts.tuned:
+        for k, v in RUNTIME_ENV.items():
+            os.environ.setdefault(k, v)
+
+
+def child_env(opts: ZenohOptions, base: dict | None = None) -> dict:
+    """Environment for a child zflock process: the runtime tuning, and this source tree
+    on PYTHONPATH so ``python -m agent`` works without installing the package."""
+    env = dict(os.environ if base is None else base)
+    root = str(Path(__file__).resolve().parents[1])
+    parts = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if root not in parts:
+        env["PYTHONPATH"] = os.pathsep.join([root] + parts)
+    if opts.tuned:
+        for k, v in RUNTIME_ENV.items():
+            env.setdefault(k, v)
+    return env
+
+
+def open_session(opts: ZenohOptions) -> zenoh.Session:
+    """Open the session, turning Zenoh's errors into one-line ``TransportError``s."""
+    apply_runtime_env(opts)
+    cfg = session_config(opts)
+    try:
+        return zenoh.open(cfg)
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001 - ZError, or a Rust panic (e.g. a bad ZENOH_RUNTIME)
+        msg = _first_line(exc)
+        if "Address already in use" in str(exc):
+            msg = f"cannot listen on {', '.join(opts.listen) or 'the configured endpoint'}: address already in use"
+        elif "Unable to connect" in str(exc):
+            msg = (f"cannot connect to {', '.join(opts.connect) or 'the configured endpoints'} "
+                   f"within {opts.connect_timeout_ms / 1000:g} s (is the listening process up?)")
+        elif "RuntimeParam" in str(exc) or "ZENOH_RUNTIME" in str(exc):
+            msg = f"the ZENOH_RUNTIME environment variable is not valid: {os.environ.get('ZENOH_RUNTIME')!r}"
+        elif not isinstance(exc, zenoh.ZError):
+            msg = f"Zenoh failed to open a session: {msg}"
+        raise TransportError(msg) from None
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port the OS reports free right now (the caller retries if it is taken)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def loopback(port: int) -> str:
+    return f"tcp/127.0.0.1:{int(port)}"
+
+
+# ----------------------------------------------------------------------------- readiness
+
+
+class Readiness:
+    """Which processes of the run are alive (liveliness tokens) and whether this
+    process's publishers are matched, behind one condition variable.
+
+    ``on_leave(name)`` / ``on_join(name)`` run on Zenoh's callback thread."""
+
+    def __init__(self, session: zenoh.Session, keys: RunKeys,
+                 on_join: Callable[[str], None] | None = None,
+                 on_leave: Callable[[str], None] | None = None):
+        self.keys = keys
+        self.cond = threading.Condition()
+        self.present: set[str] = set()
+        self.left: list[str] = []
+        self._on_join = on_join
+        self._on_leave = on_leave
+        self._listeners: list = []
+        self._sub = session.liveliness().declare_subscriber(keys.alive_all, self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = self.keys.name_of_alive(str(sample.key_expr))
+        if name is None:
+            return
+        put = sample.kind == zenoh.SampleKind.PUT
+        with self.cond:
+            if put:
+                self.present.add(name)
+            else:
+                self.present.discard(name)
+                self.left.append(name)
+            self.cond.notify_all()
+        cb = self._on_join if put else self._on_leave
+        if cb is not None:
+            cb(name)
+
+    def watch(self, publisher: zenoh.Publisher) -> zenoh.Publisher:
+        """Wake ``wait`` whenever ``publisher``'s matching status changes."""
+        self._listeners.append(publisher.declare_matching_listener(self._on_matching))
+        return publisher
+
+    def _on_matching(self, _status) -> None:
+        with self.cond:
+            self.cond.notify_all()
+
+    def wait(self, ready: Callable[[], bool], timeout_s: float) -> bool:
+        """Block until ``ready()`` (evaluated under the lock at every change) or timeout."""
+        with self.cond:
+            return self.cond.wait_for(ready, timeout=timeout_s)
+
+    def wait_for_names(self, names: Iterable[str], timeout_s: float,
+                       publishers: Iterable[zenoh.Publisher] = ()) -> list[str]:
+        """Wait until every process in ``names`` is alive and every publisher matched;
+        returns what is still missing (empty when ready)."""
+        names = set(names)
+        pubs = list(publishers)
+
+        def missing() -> list[str]:
+            out = sorted(names - self.present, key=_name_order)
+            out += [f"a subscriber for {p.key_expr}" for p in pubs if not p.matching_status.matching]
+            return out
+
+        self.wait(lambda: not missing(), timeout_s)
+        with self.cond:
+            return missing()
+
+    def close(self) -> None:
+        self._on_join = self._on_leave = None
+        for lst in self._listeners:
+            try:
+                lst.undeclare()
+            except (zenoh.ZError, RuntimeError):
+                pass
+        try:
+            self._sub.undeclare()
+        except (zenoh.ZError, RuntimeError):
+            pass
+
+
+def _name_order(name: str) -> tuple:
+    if name.startswith("agent-") and name[6:].isdigit():
+        return (1, int(name[6:]))
+    return (0, name)
+
+
+def wait_matched(readiness: Readiness, publishers: Iterable[zenoh.Publisher], timeout_s: float) -> list[str]:
+    return readiness.wait_for_names((), timeout_s, publishers)
+
+
+# ----------------------------------------------------------------------------- wake-ups
+
+
+class Waker:
+    """Wakes this process's own blocking ``recv()`` on ``key`` (see module docstring).
+
+    ``wake`` may run on any thread (Zenoh callbacks, the watchdog); it goes through its own
+    publisher, never the Session object, so it cannot collide with the main thread closing
+    the session; ``close`` (before the session closes) turns later wake-ups into no-ops."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self.key = key
+        self.nonce = b"zflock-wake:" + secrets.token_bytes(16)
+        self._lock = threading.Lock()
+        self._pub = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def wake(self) -> None:
+        with self._lock:
+            if self._pub is None:
+                return
+            try:
+                self._pub.put(self.nonce)
+            except (zenoh.ZError, RuntimeError):  # closing: nothing left to wake
+                pass
+
+    def is_wake(self, payload: bytes) -> bool:
+        return payload == self.nonce
+
+    def close(self) -> None:
+        with self._lock:
+            pub, self._pub = self._pub, None
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except (zenoh.ZError, RuntimeError):
+                pass
+
+
+class Watchdog:
+    """Fires ``waker`` once when the current deadline passes without being moved.
+
+    The receive loop calls ``arm(seconds)`` at the start of each wait (an attribute write
+    and a set Event) and ``disarm()`` when done; a daemon thread sleeps until the deadline
+    and wakes the loop if the deadline is still the same when it expires.  The loop then
+    asks ``expired()``.
+    """
+
+    def __init__(self, waker: Waker):
+        self._waker = waker
+        self._deadline: float | None = None
+        self._stop = threading.Event()
+        self._kick = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="zflock-watchdog", daemon=True)
+        self._thread.start()
+
+    def arm(self, seconds: float) -> None:
+        self._deadline = time.monotonic() + seconds
+        self._kick.set()
+
+    def disarm(self) -> None:
+        self._deadline = None
+
+    def expired(self) -> bool:
+        d = self._deadline
+        return d is not None and time.monotonic() >= d
+
+    def _run(self) -> None:
+        fired = None
+        while not self._stop.is_set():
+            d = self._deadline
+            if d is None or d == fired:
+                self._kick.wait()
+                self._kick.clear()
+                continue
+            now = time.monotonic()
+            if now < d:
+                self._stop.wait(d - now)
+                continue
+            if self._deadline == d:  # not moved while we slept: the wait is overdue
+                fired = d
+                self._waker.wake()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._kick.set()

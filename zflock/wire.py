@@ -1,0 +1,570 @@
+"""The wire schema: every message zflock sends over Zenoh, versioned msgpack, one module.
+
+Every message is a msgpack map with the header
+
+    v     int   schema version (``SCHEMA_VERSION``; another version is rejected)
+    type  str   "meas" | "ctrl" | "leader_req" | "leader_state" | "telemetry" | "event"
+    run   str   run id (zflock/keys.py); must be the receiver's
+    k     int   round number (≥ 0)
+    from  str   sender: "plant", "leader", "agent-<i>", "orchestrator"
+    sc    str   optional: the scenario digest; round-0 meas/ctrl/leader_state carry it and a
+                receiver that knows its own digest rejects a mismatch
+
+and the type's fields below.  Unknown extra fields are ignored (room for later fields: link
+noise/delay/loss, restarts, signatures), so a newer sender that only adds fields still
+talks to this build; a change of meaning bumps ``v``.
+
+The floats of a message travel as one block ``f``: little-endian float64 bytes (so every
+value crosses the wire bit for bit), the arrays one after another in C order, with their
+sizes given by ``dims`` (checked against the receiver's scenario).  Neighbour ids are a
+plain list of ints.  (Log records inside telemetry use the run log's array maps instead,
+``{"nd": 1, "dtype": "<f8", "shape": [...], "data": <bin>}``, orchestrator/runlog.py.)
+
+    meas          id, ids [k ints], dims [p, k], f = q ‖ qd ‖ rel_q (k,p) ‖ rel_qd (k,p)
+                  plant → agent
+    ctrl          id, dims [p, pθ, n], f = u ‖ v ‖ v_dot ‖ s (p each) ‖ theta_hat (pθ)
+                  ‖ alpha (n+1) ‖ beta (1)                                      agent → plant
+    leader_req    (k is the round wanted)                                        plant → leader
+    leader_state  t, dims [p], f = q ‖ qd ‖ qdd                                  leader → plant
+    telemetry     seq, part, parts, n_records, last_k, data <bin>                plant → orch.
+                  (one batch of packed log records, split in parts of ≤ PART_BYTES: Zenoh's
+                  lowlatency transport does not fragment; see ``TelemetryAssembler``)
+    event         kind, level, text, optional who, stats                         any → orch.
+
+Decoding checks, in order: a msgpack map; the version; the type; the run id; the sender
+against the key the message came on; the round (int ≥ 0, and the one expected when the
+caller says which); ``dims`` and the block's length against ``Dims``; every float finite.
+Anything wrong raises ``WireError`` (a ``ValueError``) whose text is the reason, and the
+message never reaches the step functions.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import msgpack
+import numpy as np
+
+from zflock.types import AgentOutput, LeaderState, Measurement
+
+SCHEMA_VERSION = 1
+SUPPORTED_VERSIONS = frozenset({SCHEMA_VERSION})
+PART_BYTES = 32 * 1024
+"""Largest telemetry chunk: well under the ~49 KB a lowlatency Zenoh link carries."""
+MAX_MESSAGE_BYTES = 48_000
+"""Largest non-telemetry message encoded (Zenoh's lowlatency transport has no
+fragmentation, and a larger message is lost silently).  At p = 3 this allows ~990
+neighbours per measurement."""
+MAX_TEXT = 8000
+EVENT_KINDS = ("log", "ready", "finished", "abort", "stop", "rejected")
+LEVELS = ("debug", "info", "warning", "error")
+
+_F8 = np.dtype("<f8")
+_I8 = np.dtype("<i8")
+_B1 = np.dtype("|b1")
+_RECORD_DTYPES = {"<f8": _F8, "<i8": _I8, "|b1": _B1}
+_F8_ONLY = {"<f8": _F8}
+_LITTLE = sys.byteorder == "little"
+
+
+class WireError(ValueError):
+    """A message that must not be acted on; ``str(err)`` is the reason."""
+
+
+@dataclass(frozen=True)
+class Dims:
+    """Sizes every message of one scenario must have: n followers, p = dof, pθ."""
+
+    n: int
+    p: int
+    n_params: int
+
+    @classmethod
+    def of(cls, sc) -> "Dims":
+        return cls(n=int(sc.n_followers), p=int(sc.dof), n_params=int(sc.model.n_params))
+
+
+# ----------------------------------------------------------------------------- arrays
+
+
+def pack_array(a: np.ndarray) -> dict:
+    """``{"nd": 1, "dtype": "<f8", "shape": [...], "data": bytes}`` of a float64 array."""
+    arr = np.ascontiguousarray(a, dtype=_F8)
+    return {"nd": 1, "dtype": "<f8", "shape": list(arr.shape), "data": arr.tobytes()}
+
+
+def _shape_str(shape) -> str:
+    return "(" + ", ".join(str(s) for s in shape) + ")"
+
+
+def unpack_array(obj: Any, name: str, shape: tuple[int, ...] | None, *, finite: bool = True,
+                 dtypes: dict | None = None) -> np.ndarray:
+    """Validate and decode an array map; ``shape`` None accepts any shape.  The result is a
+    fresh, aligned, writable array (a copy), exactly like the in-process run's values."""
+    # fast path: a float64 array of the expected shape (every message of a healthy run)
+    if shape is not None and type(obj) is dict and obj.get("dtype") == "<f8":
+        data = obj.get("data")
+        if (type(data) is bytes and obj.get("shape") == list(shape)
+                and len(data) == 8 * math.prod(shape)):
+            arr = np.frombuffer(data, dtype=_F8)
+            if finite and not (all(map(math.isfinite, memoryview(data).cast("d"))) if _LITTLE and len(data) <= 128
+                               else bool(np.isfinite(arr).all())):
+                raise WireError(f"field '{name}' holds a non-finite number")
+            return (arr.reshape(shape) if len(shape) != 1 else arr).copy()
+    return _unpack_array_checked(obj, name, shape, finite, dtypes)
+
+
+def _unpack_array_checked(obj: Any, name: str, shape: tuple[int, ...] | None, finite: bool,
+                          dtypes: dict | None) -> np.ndarray:
+    if type(obj) is not dict:
+        raise WireError(f"field '{name}' is {type(obj).__name__}, expected an array map")
+    dtype_name = obj.get("dtype")
+    dt = (dtypes or _F8_ONLY).get(dtype_name) if type(dtype_name) is str else None
+    if dt is None:
+        raise WireError(f"field '{name}' has dtype {dtype_name!r}, expected '<f8'")
+    shp = obj.get("shape")
+    if type(shp) is not list or not all(type(s) is int and 0 <= s < 1 << 31 for s in shp):
+        raise WireError(f"field '{name}' has a malformed shape {shp!r}")
+    if shape is not None and tuple(shp) != shape:
+        raise WireError(f"field '{name}' has shape {_shape_str(shp)}, expected {_shape_str(shape)}")
+    data = obj.get("data")
+    if type(data) is not bytes:
+        raise WireError(f"field '{name}' has no binary data")
+    if len(data) != math.prod(shp) * dt.itemsize:
+        raise WireError(f"field '{name}' has {len(data)} bytes for shape {_shape_str(shp)}")
+    arr = np.frombuffer(data, dtype=dt)
+    if finite and dt is _F8 and not np.isfinite(arr).all():
+        raise WireError(f"field '{name}' holds a non-finite number")
+    if len(shp) != 1:
+        arr = arr.reshape(shp)
+    return arr.copy()
+
+
+def _float(obj: Any, name: str) -> float:
+    if type(obj) is not float and type(obj) is not int:
+        raise WireError(f"field '{name}' is {type(obj).__name__}, expected a number")
+    x = float(obj)
+    if not math.isfinite(x):
+        raise WireError(f"field '{name}' = {x!r} is not finite")
+    return x
+
+
+def _int(obj: Any, name: str, lo: int = 0, hi: int = 1 << 62) -> int:
+    if type(obj) is not int:
+        raise WireError(f"field '{name}' is {type(obj).__name__}, expected an integer")
+    if not lo <= obj <= hi:
+        raise WireError(f"field '{name}' = {obj} is outside {lo}..{hi}")
+    return obj
+
+
+def _str(obj: Any, name: str, limit: int = 256) -> str:
+    if type(obj) is not str:
+        raise WireError(f"field '{name}' is {type(obj).__name__}, expected a string")
+    if len(obj) > limit:
+        raise WireError(f"field '{name}' is longer than {limit} characters")
+    return obj
+
+
+# ----------------------------------------------------------------------------- header
+
+
+def _pack(msg: dict, limit: int | None = MAX_MESSAGE_BYTES) -> bytes:
+    data = msgpack.packb(msg, use_bin_type=True)
+    if limit is not None and len(data) > limit:
+        raise WireError(f"a '{msg['type']}' message of {len(data)} bytes exceeds the {limit}-byte frame limit")
+    return data
+
+
+def _header(type_: str, run: str, k: int, sender: str, extra: dict | None) -> dict:
+    msg = {"v": SCHEMA_VERSION, "type": type_, "run": run, "k": int(k), "from": sender}
+    if extra:
+        for key, value in extra.items():
+            msg.setdefault(key, value)
+    return msg
+
+
+def unpack(data: bytes) -> dict:
+    """The raw map of a message after the checks common to every type (msgpack map,
+    version, type name, run id string, round, sender string)."""
+    if type(data) is not bytes:
+        try:
+            data = bytes(data)
+        except Exception:  # noqa: BLE001 - anything that is not bytes is malformed
+            raise WireError("payload is not bytes") from None
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise WireError(f"not msgpack ({type(exc).__name__})") from None
+    if type(msg) is not dict:
+        raise WireError(f"message is a msgpack {type(msg).__name__}, expected a map")
+    v = msg.get("v")
+    if type(v) is not int:
+        raise WireError("message has no schema version 'v'")
+    if v not in SUPPORTED_VERSIONS:
+        raise WireError(f"schema version {v}, this build speaks {sorted(SUPPORTED_VERSIONS)}")
+    for name in ("type", "run", "from"):
+        if type(msg.get(name)) is not str:
+            raise WireError(f"header field '{name}' missing or not a string")
+    k = msg.get("k")
+    if type(k) is not int or k < 0:
+        raise WireError(f"header field 'k' = {k!r} is not a round number")
+    return msg
+
+
+def _as_msg(data: "bytes | dict") -> dict:
+    """``data`` as a header-checked map: bytes are unpacked; a map is taken to come from
+    ``unpack`` already (a receiver that dispatches on ``type`` unpacks once)."""
+    return data if type(data) is dict else unpack(data)
+
+
+def _check(msg: dict, type_: str, run: str, sender: str | None, round_: int | None,
+           digest: str | None = None) -> None:
+    if msg["type"] != type_:
+        raise WireError(f"a '{msg['type']}' message where a '{type_}' message belongs")
+    if msg["run"] != run:
+        raise WireError(f"message of run {msg['run']!r}, this is run {run!r}")
+    if sender is not None and msg["from"] != sender:
+        raise WireError(f"sender {msg['from']!r} may not send on this key (only {sender!r})")
+    _check_round(msg, round_)
+    if digest is not None:
+        sc = msg.get("sc")
+        if sc is not None and sc != digest:
+            raise WireError(f"scenario digest {sc!r} differs from this process's {digest!r}")
+        if sc is None and msg["k"] == 0:
+            raise WireError("round-0 message without the scenario digest 'sc'")
+
+
+def _check_round(msg: dict, round_: int | None) -> None:
+    if round_ is not None and msg["k"] != round_:
+        k = msg["k"]
+        what = "stale" if k < round_ else "early"
+        raise WireError(f"{what} message: round {k}, expected round {round_}")
+
+
+def sender_of(data: bytes) -> str | None:
+    """Best-effort sender of a payload, for a rejection log line (never trusted)."""
+    try:
+        msg = msgpack.unpackb(data, raw=False)
+        s = msg.get("from") if isinstance(msg, dict) else None
+        return s if isinstance(s, str) and len(s) < 64 else None
+    except Exception:  # noqa: BLE001
+        return None
+
+
+# ----------------------------------------------------------------------------- float blocks
+
+
+def _block(arrays) -> bytes:
+    """Arrays as one block of little-endian float64, each in C order, one after another."""
+    return b"".join(np.ascontiguousarray(x, dtype=_F8).tobytes() for x in arrays)
+
+
+def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> list[np.ndarray]:
+    """Validate the message's ``dims`` and float block ``f`` and cut it into fresh arrays:
+    ``parts`` lists (name, shape) in block order."""
+    got = msg.get("dims")
+    if got != dims_expected:
+        raise WireError(f"field 'dims' = {got!r}, expected {dims_expected}")
+    f = msg.get("f")
+    if type(f) is not bytes:
+        raise WireError("field 'f' (the float block) is missing or not binary")
+    sizes = [math.prod(sh) for _, sh in parts]
+    total = sum(sizes)
+    if len(f) != 8 * total:
+        raise WireError(f"field 'f' has {len(f)} bytes, expected {8 * total} for dims {dims_expected}")
+    a = np.frombuffer(f, dtype=_F8)
+    if not (all(map(math.isfinite, memoryview(f).cast("d"))) if _LITTLE and total <= 32 else bool(np.isfinite(a).all())):
+        bad = int(np.flatnonzero(~np.isfinite(a))[0])
+        lo = 0
+        for (name, _), n in zip(parts, sizes):
+            if bad < lo + n:
+                break
+            lo += n
+        raise WireError(f"'{name}' holds a non-finite number ({float(a[bad])!r} at element {bad - lo})")
+    out = []
+    lo = 0
+    for (_, sh), n in zip(parts, sizes):
+        part = a[lo:lo + n]
+        out.append((part.reshape(sh) if len(sh) != 1 else part).copy())  # fresh, aligned, writable
+        lo += n
+    return out
+
+
+# ----------------------------------------------------------------------------- measurement
+
+
+def encode_measurement(m: Measurement, run: str, digest: str | None = None) -> bytes:
+    msg = _header("meas", run, m.round, "plant", {"sc": digest} if digest and m.round == 0 else None)
+    msg["id"] = int(m.follower_id)
+    msg["ids"] = [int(j) for j in m.neighbour_ids]
+    msg["dims"] = [int(m.q.shape[0]), len(msg["ids"])]
+    msg["f"] = _block((m.q, m.qd, m.rel_q, m.rel_qd))
+    return _pack(msg)
+
+
+def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
+                       round: int | None = None, digest: str | None = None) -> Measurement:
+    """Follower ``follower_id``'s measurement (it arrived on ``meas/<follower_id>``)."""
+    msg = _as_msg(data)
+    _check(msg, "meas", run, "plant", None, digest)
+    fid = _int(msg.get("id"), "id", 1, dims.n)
+    if fid != follower_id:
+        raise WireError(f"measurement for follower {fid} on follower {follower_id}'s key")
+    _check_round(msg, round)
+    ids_raw = msg.get("ids")
+    if type(ids_raw) is not list or not all(type(j) is int for j in ids_raw):
+        raise WireError("field 'ids' is not a list of integers")
+    if ids_raw != sorted(set(ids_raw)):
+        raise WireError("field 'ids' is not sorted and unique")
+    if ids_raw and (ids_raw[0] < 0 or ids_raw[-1] > dims.n or follower_id in ids_raw):
+        raise WireError(f"field 'ids' = {ids_raw} names an agent outside 0..{dims.n} or itself")
+    nk, p = len(ids_raw), dims.p
+    q, qd, rel_q, rel_qd = _unblock(msg, [p, nk], [("q", (p,)), ("qd", (p,)), ("rel_q", (nk, p)), ("rel_qd", (nk, p))])
+    return Measurement(round=msg["k"], follower_id=fid, q=q, qd=qd,
+                       neighbour_ids=np.array(ids_raw, dtype=np.int64), rel_q=rel_q, rel_qd=rel_qd)
+
+
+# ----------------------------------------------------------------------------- agent output
+
+
+def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
+    msg = _header("ctrl", run, o.round, f"agent-{int(o.follower_id)}",
+                  {"sc": digest} if digest and o.round == 0 else None)
+    msg["id"] = int(o.follower_id)
+    msg["dims"] = [int(o.u.shape[0]), int(o.theta_hat.shape[0]), int(o.alpha.shape[0]) - 1]
+    msg["f"] = _block((o.u, o.v, o.v_dot, o.s, o.theta_hat, o.alpha, (float(o.beta),)))
+    return _pack(msg)
+
+
+def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
+                  round: int | None = None, digest: str | None = None) -> AgentOutput:
+    """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``)."""
+    msg = _as_msg(data)
+    _check(msg, "ctrl", run, f"agent-{follower_id}", None, digest)
+    fid = _int(msg.get("id"), "id", 1, dims.n)
+    if fid != follower_id:
+        raise WireError(f"output of follower {fid} on follower {follower_id}'s key")
+    _check_round(msg, round)
+    p, pt, n = dims.p, dims.n_params, dims.n
+    u, v, v_dot, s, theta_hat, alpha, beta = _unblock(msg, [p, pt, n], [
+        ("u", (p,)), ("v", (p,)), ("v_dot", (p,)), ("s", (p,)), ("theta_hat", (pt,)), ("alpha", (n + 1,)),
+        ("beta", (1,))])
+    return AgentOutput(round=msg["k"], follower_id=fid, u=u, v=v, v_dot=v_dot, s=s, theta_hat=theta_hat,
+                       alpha=alpha, beta=float(beta[0]))
+
+
+# ----------------------------------------------------------------------------- leader
+
+
+def encode_leader_request(k: int, run: str) -> bytes:
+    return _pack(_header("leader_req", run, k, "plant", None))
+
+
+def decode_leader_request(data: bytes, *, run: str, round: int | None = None) -> int:
+    msg = _as_msg(data)
+    _check(msg, "leader_req", run, "plant", round)
+    return msg["k"]
+
+
+def encode_leader_state(s: LeaderState, run: str, digest: str | None = None) -> bytes:
+    msg = _header("leader_state", run, s.round, "leader", {"sc": digest} if digest and s.round == 0 else None)
+    msg["t"] = float(s.t)
+    msg["dims"] = [int(s.q.shape[0])]
+    msg["f"] = _block((s.q, s.qd, s.qdd))
+    return _pack(msg)
+
+
+def decode_leader_state(data: bytes, *, run: str, dims: Dims, round: int | None = None,
+                        digest: str | None = None) -> LeaderState:
+    msg = _as_msg(data)
+    _check(msg, "leader_state", run, "leader", round, digest)
+    p = dims.p
+    q, qd, qdd = _unblock(msg, [p], [("q", (p,)), ("qd", (p,)), ("qdd", (p,))])
+    return LeaderState(round=msg["k"], t=_float(msg.get("t"), "t"), q=q, qd=qd, qdd=qdd)
+
+
+# ----------------------------------------------------------------------------- records
+
+
+def _record_default(obj):
+    if isinstance(obj, np.ndarray):
+        arr = np.ascontiguousarray(obj)
+        if arr.dtype.str not in _RECORD_DTYPES:
+            arr = arr.astype(_F8)
+        return {"nd": 1, "dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    raise TypeError(f"cannot send a value of type {type(obj).__name__} in a record")
+
+
+def pack_record(record: dict) -> bytes:
+    """One log record (zflock/record.py) as msgpack, arrays as array maps — byte-compatible
+    with orchestrator/runlog.py's ``pack_record``, so the bytes can be logged as they are."""
+    return msgpack.packb(record, default=_record_default, use_bin_type=True)
+
+
+_RECORD_SHAPES = {  # key -> shape given Dims
+    "q": lambda d: (d.n, d.p), "qd": lambda d: (d.n, d.p),
+    "q0": lambda d: (d.p,), "qd0": lambda d: (d.p,), "qdd0": lambda d: (d.p,),
+    "u": lambda d: (d.n, d.p), "v": lambda d: (d.n, d.p), "v_dot": lambda d: (d.n, d.p),
+    "s": lambda d: (d.n, d.p), "theta_hat": lambda d: (d.n, d.n_params),
+    "alpha": lambda d: (d.n, d.n + 1), "beta": lambda d: (d.n,),
+}
+_STATE_FIELDS = ("q", "qd", "q0", "qd0", "qdd0")
+_CONTROL_FIELDS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
+
+
+def unpack_record(data: bytes, dims: Dims) -> dict:
+    """Decode and validate one packed log record (keys, types, shapes, finite floats)."""
+    try:
+        raw = msgpack.unpackb(data, raw=False)
+    except Exception as exc:  # noqa: BLE001
+        raise WireError(f"record is not msgpack ({type(exc).__name__})") from None
+    if type(raw) is not dict:
+        raise WireError("record is not a map")
+    rec: dict = {}
+    rec["k"] = _int(raw.get("k"), "k")
+    rec["t"] = _float(raw.get("t"), "t")
+    final = raw.get("final")
+    if type(final) is not bool:
+        raise WireError("record field 'final' is not a bool")
+    rec["final"] = final
+    for key in _STATE_FIELDS + (() if final else _CONTROL_FIELDS):
+        rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), dtypes=_RECORD_DTYPES)
+    nb = raw.get("neighbours")
+    if type(nb) is not list or len(nb) != dims.n or not all(
+        type(row) is list and all(type(j) is int and 0 <= j <= dims.n for j in row) for row in nb
+    ):
+        raise WireError("record field 'neighbours' is not n lists of agent ids")
+    rec["neighbours"] = nb
+    for key, value in raw.items():  # keep extra fields a newer plant adds
+        if key not in rec:
+            rec[key] = value
+    return rec
+
+
+# ----------------------------------------------------------------------------- telemetry
+
+
+@dataclass(frozen=True)
+class TelemetryPart:
+    k: int  # first round in the batch
+    seq: int  # batch number, 0, 1, 2, ... per run
+    part: int
+    parts: int
+    n_records: int
+    last_k: int
+    data: bytes
+
+
+def encode_telemetry(packed_records: Sequence[bytes], first_k: int, last_k: int, seq: int,
+                     run: str) -> list[bytes]:
+    """A batch of packed records as one or more telemetry messages of ≤ PART_BYTES data."""
+    blob = msgpack.packb(list(packed_records), use_bin_type=True)
+    chunks = [blob[i:i + PART_BYTES] for i in range(0, len(blob), PART_BYTES)] or [b""]
+    out = []
+    for j, chunk in enumerate(chunks):
+        msg = _header("telemetry", run, first_k, "plant", None)
+        msg.update(seq=int(seq), part=j, parts=len(chunks), n_records=len(packed_records),
+                   last_k=int(last_k), data=chunk)
+        out.append(_pack(msg, limit=None))
+    return out
+
+
+def decode_telemetry_part(data: bytes, *, run: str) -> TelemetryPart:
+    msg = _as_msg(data)
+    _check(msg, "telemetry", run, "plant", None)
+    parts = _int(msg.get("parts"), "parts", 1, 1 << 20)
+    chunk = msg.get("data")
+    if type(chunk) is not bytes or len(chunk) > PART_BYTES:
+        raise WireError("telemetry part without valid 'data'")
+    return TelemetryPart(
+        k=msg["k"], seq=_int(msg.get("seq"), "seq"), part=_int(msg.get("part"), "part", 0, parts - 1),
+        parts=parts, n_records=_int(msg.get("n_records"), "n_records"),
+        last_k=_int(msg.get("last_k"), "last_k"), data=chunk,
+    )
+
+
+class TelemetryAssembler:
+    """Rebuilds batches from parts (one publisher, reliable and ordered: parts of a batch
+    arrive in order, batches in sequence).  ``feed`` returns the batch's packed records
+    once its last part is in, else None; a gap raises ``WireError``."""
+
+    def __init__(self) -> None:
+        self.next_seq = 0
+        self._parts: list[bytes] = []
+        self.last_k = -1
+
+    def feed(self, part: TelemetryPart) -> list[bytes] | None:
+        if part.seq != self.next_seq or part.part != len(self._parts):
+            expected = (self.next_seq, len(self._parts))
+            self._parts = []
+            raise WireError(f"telemetry part {(part.seq, part.part)} out of order, expected {expected}")
+        self._parts.append(part.data)
+        if len(self._parts) < part.parts:
+            return None
+        blob = b"".join(self._parts)
+        self._parts = []
+        self.next_seq += 1
+        try:
+            items = msgpack.unpackb(blob, raw=False)
+        except Exception as exc:  # noqa: BLE001
+            raise WireError(f"telemetry batch {part.seq} is not msgpack ({type(exc).__name__})") from None
+        if type(items) is not list or len(items) != part.n_records or not all(type(b) is bytes for b in items):
+            raise WireError(f"telemetry batch {part.seq} is not {part.n_records} packed records")
+        self.last_k = part.last_k
+        return items
+
+
+# ----------------------------------------------------------------------------- events
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str  # one of EVENT_KINDS
+    level: str  # one of LEVELS
+    text: str
+    sender: str
+    k: int
+    who: str | None = None  # the process an abort names
+    stats: dict = field(default_factory=dict)
+
+
+def encode_event(kind: str, text: str, *, run: str, sender: str, k: int = 0, level: str = "info",
+                 who: str | None = None, stats: dict | None = None) -> bytes:
+    if kind not in EVENT_KINDS:
+        raise WireError(f"unknown event kind {kind!r}")
+    if level not in LEVELS:
+        raise WireError(f"unknown event level {level!r}")
+    msg = _header("event", run, max(int(k), 0), sender, None)
+    msg.update(kind=kind, level=level, text=str(text)[:MAX_TEXT])
+    if who is not None:
+        msg["who"] = who
+    if stats:
+        msg["stats"] = stats
+    return _pack(msg)
+
+
+def decode_event(data: bytes, *, run: str, sender: str | None = None) -> Event:
+    msg = _as_msg(data)
+    _check(msg, "event", run, sender, None)
+    kind = _str(msg.get("kind"), "kind")
+    if kind not in EVENT_KINDS:
+        raise WireError(f"unknown event kind {kind!r}")
+    level = _str(msg.get("level"), "level")
+    if level not in LEVELS:
+        raise WireError(f"unknown event level {level!r}")
+    who = msg.get("who")
+    if who is not None:
+        who = _str(who, "who")
+    stats = msg.get("stats", {})
+    if type(stats) is not dict:
+        raise WireError("field 'stats' is not a map")
+    return Event(kind=kind, level=level, text=_str(msg.get("text"), "text", MAX_TEXT),
+                 sender=_str(msg["from"], "from", 64), k=msg["k"], who=who, stats=stats)
