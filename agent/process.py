@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import traceback
 
 import zenoh
 
@@ -44,7 +45,7 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
     startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
     meas_key = keys.meas(follower_id)
 
-    with open_session(opts) as session:
+    with open_session(opts.connecting_only()) as session:
         log = ProcessLog(name, run_id, session, keys)
         sub = session.declare_subscriber(meas_key)
         waker = Waker(session, meas_key)
@@ -96,6 +97,10 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
             ignore_stop_signals()
             log.warning(f"stopped by {exc} at round {k}")
             return exc.exit_status
+        except Exception as exc:  # noqa: BLE001 - a bug must still leave a line in the run's log
+            traceback.print_exc()
+            log.error(f"failed at round {k}: {type(exc).__name__}: {exc}")
+            return EXIT_ABORTED
         finally:
             waker.close()  # before anything else: callbacks must not touch a closing session
             ready.close()

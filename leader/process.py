@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import sys
 import threading
+import traceback
 
 import zenoh
 
@@ -35,7 +36,7 @@ def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:
     startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
     req_key = keys.leader_req
 
-    with open_session(opts) as session:
+    with open_session(opts.connecting_only()) as session:
         log = ProcessLog(name, run_id, session, keys)
         sub = session.declare_subscriber(req_key)
         waker = Waker(session, req_key)
@@ -83,6 +84,10 @@ def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:
             ignore_stop_signals()
             log.warning(f"stopped by {exc} at request {k}")
             return exc.exit_status
+        except Exception as exc:  # noqa: BLE001 - a bug must still leave a line in the run's log
+            traceback.print_exc()
+            log.error(f"failed at round {k}: {type(exc).__name__}: {exc}")
+            return EXIT_ABORTED
         finally:
             waker.close()  # before anything else: callbacks must not touch a closing session
             ready.close()

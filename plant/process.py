@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import sys
 import time
+import traceback
 
 import numpy as np
 import zenoh
@@ -80,7 +81,6 @@ class Plant:
             self.watched.add("orchestrator")
         self.running = False
         self.lost: list[str] = []
-        self.stop_request: str | None = None
         self.k = 0
         # telemetry
         self._pending: list[bytes] = []
@@ -271,11 +271,14 @@ class Plant:
                          "loop_cpu_s": cpu_s() - cpu0}
                 log.event("finished", f"{sc.rounds} rounds in {loop_s:.3f} s", stats=stats)
                 self._stop_all(meas_pubs, req_pub, "run finished", "info")
-            except (Abort, Stopped) as exc:
+            except Exception as exc:  # noqa: BLE001 - every failure ends the run the same clean way
                 ignore_stop_signals()
                 self.running = False
                 if isinstance(exc, Stopped):
                     exc = Abort(f"plant stopped by {exc} during round {k}", None, k)
+                elif not isinstance(exc, Abort):
+                    traceback.print_exc()
+                    exc = Abort(f"plant failed during round {k}: {type(exc).__name__}: {exc}", "plant", k)
                 self.watchdog.disarm()
                 try:
                     self._log_done()

@@ -145,6 +145,11 @@ def test_session_config_keeps_user_settings_and_adds_ours(tmp_path):
     assert json.loads(c.get_json("transport/unicast/qos/enabled")) is False
     plain = session_config(ZenohOptions(tuned=False))
     assert json.loads(plain.get_json("transport/unicast/lowlatency")) is False
+    # one file for every process: its listen endpoint serves the plant; followers only connect
+    cfg_file.write_text('{ listen: { endpoints: ["tcp/0.0.0.0:7450"] } }')
+    hub = ZenohOptions(config_file=cfg_file)
+    assert json.loads(session_config(hub).get_json("listen/endpoints")) == ["tcp/0.0.0.0:7450"]
+    assert json.loads(session_config(hub.connecting_only()).get_json("listen/endpoints")) == []
 
 
 def test_transport_errors_are_one_line(tmp_path):
@@ -170,7 +175,8 @@ def test_cli_errors_are_one_line_without_traceback(tmp_path):
 
     cases = [
         ("run", "no-such-scenario", "--rerun", "off", "--quiet"),
-        ("run", "paper-case-1", "--rerun", "off", "--quiet", "--zenoh-config", str(tmp_path / "missing.json5")),
+        ("run", "paper-case-1", "--rerun", "off", "--quiet", "--out", str(tmp_path / "nocfg"),
+         "--zenoh-config", str(tmp_path / "missing.json5")),
         ("agent", "--run", "bad/run", "--scenario", "paper-case-1", "--id", "1"),
         ("agent", "--run", "ok-run", "--scenario", "paper-case-1", "--id", "9"),
     ]

@@ -13,7 +13,9 @@ larger than a batch is lost silently, so zflock's wire keeps every message under
 A user's own Zenoh file (``--zenoh-config FILE``, JSON5) is the base: its settings win
 (TLS, access control, authentication, its own endpoints); zflock fills in only what the
 file leaves unset (mode, scouting, connect behaviour), adds the endpoints given on the
-command line, and applies the tuning only where the file keeps Zenoh's defaults.
+command line, and applies the tuning only where the file keeps Zenoh's defaults.  The
+file's listen endpoints serve the plant and the orchestrator; the leader and the followers
+only connect (plus any --listen of their own), so one file can be given to every process.
 
 Readiness (``Readiness``): liveliness tokens of other processes and the matching status
 of this process's publishers, both delivered by Zenoh callbacks into one condition
@@ -27,6 +29,7 @@ SESSION_LOCAL``: it never leaves the process, and the receive loop re-checks its
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import secrets
@@ -63,6 +66,7 @@ class ZenohOptions:
     config_file: Path | None = None
     tuned: bool = True
     connect_timeout_ms: int = CONNECT_TIMEOUT_MS
+    file_listen: bool = True  # use the config file's listen endpoints when --listen is absent
 
     def with_endpoints(self, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> "ZenohOptions":
         return ZenohOptions(
@@ -71,7 +75,13 @@ class ZenohOptions:
             config_file=self.config_file,
             tuned=self.tuned,
             connect_timeout_ms=self.connect_timeout_ms,
+            file_listen=self.file_listen,
         )
+
+    def connecting_only(self) -> "ZenohOptions":
+        """The same, but listening only on ``listen`` (never on the file's endpoints): the
+        leader and the followers connect, so one file can serve every process."""
+        return dataclasses.replace(self, file_listen=False)
 
     def cli_args(self) -> list[str]:
         """The command-line flags that give a child process these options."""
@@ -133,14 +143,14 @@ def session_config(opts: ZenohOptions) -> zenoh.Config:
         user_listen = _get(cfg, "listen/endpoints")
         if opts.listen:
             _set(cfg, "listen/endpoints", list(opts.listen))
-        elif user_listen == _get(default, "listen/endpoints"):
+        elif user_listen == _get(default, "listen/endpoints") or not opts.file_listen:
             _set(cfg, "listen/endpoints", [])  # a process listens only where it is told to
-        connect = list(_get(cfg, "connect/endpoints") or [])
+        connect = _get(cfg, "connect/endpoints") or []
         if isinstance(connect, dict):  # per-mode map in the user's file: leave it alone
             if opts.connect:
                 raise TransportError("--connect cannot be combined with a per-mode connect map in --zenoh-config")
         else:
-            connect += [e for e in opts.connect if e not in connect]
+            connect = list(connect) + [e for e in opts.connect if e not in connect]
             _set(cfg, "connect/endpoints", connect)
         if connect:
             if _get(cfg, "connect/exit_on_failure") is None:

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import math
 import sys
+from itertools import chain
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
@@ -100,9 +101,10 @@ def _shape_str(shape) -> str:
 
 
 def unpack_array(obj: Any, name: str, shape: tuple[int, ...] | None, *, finite: bool = True,
-                 dtypes: dict | None = None) -> np.ndarray:
+                 dtypes: dict | None = None, copy: bool = True) -> np.ndarray:
     """Validate and decode an array map; ``shape`` None accepts any shape.  The result is a
-    fresh, aligned, writable array (a copy), exactly like the in-process run's values."""
+    fresh, aligned, writable array (a copy), exactly like the in-process run's values, or
+    with ``copy=False`` a read-only view of the message's bytes."""
     # fast path: a float64 array of the expected shape (every message of a healthy run)
     if shape is not None and type(obj) is dict and obj.get("dtype") == "<f8":
         data = obj.get("data")
@@ -112,12 +114,13 @@ def unpack_array(obj: Any, name: str, shape: tuple[int, ...] | None, *, finite: 
             if finite and not (all(map(math.isfinite, memoryview(data).cast("d"))) if _LITTLE and len(data) <= 128
                                else bool(np.isfinite(arr).all())):
                 raise WireError(f"field '{name}' holds a non-finite number")
-            return (arr.reshape(shape) if len(shape) != 1 else arr).copy()
-    return _unpack_array_checked(obj, name, shape, finite, dtypes)
+            arr = arr.reshape(shape) if len(shape) != 1 else arr
+            return arr.copy() if copy else arr
+    return _unpack_array_checked(obj, name, shape, finite, dtypes, copy)
 
 
 def _unpack_array_checked(obj: Any, name: str, shape: tuple[int, ...] | None, finite: bool,
-                          dtypes: dict | None) -> np.ndarray:
+                          dtypes: dict | None, copy: bool = True) -> np.ndarray:
     if type(obj) is not dict:
         raise WireError(f"field '{name}' is {type(obj).__name__}, expected an array map")
     dtype_name = obj.get("dtype")
@@ -139,7 +142,7 @@ def _unpack_array_checked(obj: Any, name: str, shape: tuple[int, ...] | None, fi
         raise WireError(f"field '{name}' holds a non-finite number")
     if len(shp) != 1:
         arr = arr.reshape(shp)
-    return arr.copy()
+    return arr.copy() if copy else arr
 
 
 def _float(obj: Any, name: str) -> float:
@@ -421,7 +424,8 @@ _CONTROL_FIELDS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
 
 
 def unpack_record(data: bytes, dims: Dims) -> dict:
-    """Decode and validate one packed log record (keys, types, shapes, finite floats)."""
+    """Decode and validate one packed log record (keys, types, shapes, finite floats).
+    Its arrays are read-only views of ``data`` (records are only read: logged, monitored)."""
     try:
         raw = msgpack.unpackb(data, raw=False)
     except Exception as exc:  # noqa: BLE001
@@ -436,11 +440,14 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
         raise WireError("record field 'final' is not a bool")
     rec["final"] = final
     for key in _STATE_FIELDS + (() if final else _CONTROL_FIELDS):
-        rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), dtypes=_RECORD_DTYPES)
+        rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), dtypes=_RECORD_DTYPES,
+                                copy=False)
     nb = raw.get("neighbours")
-    if type(nb) is not list or len(nb) != dims.n or not all(
-        type(row) is list and all(type(j) is int and 0 <= j <= dims.n for j in row) for row in nb
-    ):
+    ok = type(nb) is list and len(nb) == dims.n and all(type(row) is list for row in nb)
+    if ok:
+        flat = list(chain.from_iterable(nb))
+        ok = not flat or (set(map(type, flat)) == {int} and min(flat) >= 0 and max(flat) <= dims.n)
+    if not ok:
         raise WireError("record field 'neighbours' is not n lists of agent ids")
     rec["neighbours"] = nb
     for key, value in raw.items():  # keep extra fields a newer plant adds
