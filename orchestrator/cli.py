@@ -219,6 +219,10 @@ def cmd_run(args) -> int:
 
     sc, overrides = _load(args)
     _rerun_mode(args.rerun)  # validate before starting anything
+    if not args.inproc:
+        from orchestrator.cli_roles import zenoh_options_from_run_args
+
+        zenoh_options_from_run_args(args)  # a bad --zenoh-config fails before the run directory exists
     run_id = args.run_id or new_run_id(sc)
     run_dir = prepare_run_dir(args.out or default_run_dir(run_id), sc)
     mode = "inproc" if args.inproc else "distributed"

@@ -16,8 +16,9 @@ d = R are then dropped to keep the strict inequality of the paper).
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse.csgraph import breadth_first_order
-from scipy.spatial import cKDTree
+
+# scipy is imported where it is used: the plant process needs only the dense path for
+# small flocks, and importing scipy costs it ~35 MB and start-up time.
 
 
 def adjacency(q_followers: np.ndarray, q_leader: np.ndarray, R: float) -> np.ndarray:
@@ -31,6 +32,8 @@ def adjacency(q_followers: np.ndarray, q_leader: np.ndarray, R: float) -> np.nda
         A = d < R
         np.fill_diagonal(A, False)
     else:
+        from scipy.spatial import cKDTree
+
         pairs = cKDTree(pts).query_pairs(R, output_type="ndarray")
         if pairs.size:
             d = np.linalg.norm(pts[pairs[:, 0]] - pts[pairs[:, 1]], axis=1)
@@ -70,6 +73,8 @@ def lambda_min_H(A: np.ndarray) -> float:
 
 def leader_reaches_all(A: np.ndarray) -> bool:
     """Whether the leader has a directed path to every follower in Ḡ."""
+    from scipy.sparse.csgraph import breadth_first_order
+
     n = A.shape[0]
     M = np.zeros((n + 1, n + 1), dtype=bool)
     M[1:, :] = A  # M[i, j]: i hears j
