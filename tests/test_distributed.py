@@ -11,24 +11,12 @@ from pathlib import Path
 import psutil
 import pytest
 
-from distributed_helpers import assert_no_leftovers, distributed_run, inproc_run, unique_run_id
+from distributed_helpers import distributed_run, inproc_run
 from orchestrator.compare import compare_runs
 from conftest import make_scenario
 from zflock.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def run_ids():
-    ids: list[str] = []
-
-    def new(tag: str) -> str:
-        ids.append(unique_run_id(tag))
-        return ids[-1]
-
-    yield new
-    assert_no_leftovers(ids)
 
 
 def zflock(*args, timeout=120, **kw):

@@ -17,7 +17,7 @@ import pytest
 import zenoh
 
 from conftest import make_scenario
-from distributed_helpers import assert_no_leftovers, distributed_run, inproc_run, processes_of, unique_run_id
+from distributed_helpers import distributed_run, inproc_run, processes_of
 from orchestrator.compare import compare_runs
 from orchestrator.runlog import read_records
 from zflock import wire
@@ -25,18 +25,6 @@ from zflock.keys import RunKeys
 from zflock.transport import ZenohOptions, free_port, loopback, open_session
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def run_ids():
-    ids: list[str] = []
-
-    def new(tag: str) -> str:
-        ids.append(unique_run_id(tag))
-        return ids[-1]
-
-    yield new
-    assert_no_leftovers(ids)
 
 
 def start_cli_run(run_dir: Path, run_id: str, *extra: str) -> subprocess.Popen:

@@ -18,13 +18,14 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from pathlib import Path
 
 import zenoh
 
 from zflock import wire
 from zflock.keys import KeyExprError, RunKeys, check_run_id
-from zflock.transport import TransportError, options_from_args
+from zflock.transport import Readiness, TransportError, Waker, open_session, options_from_args
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -187,3 +188,79 @@ def role_run(run: callable, ns: argparse.Namespace, prog: str) -> int:
 
 def scenario_path_arg(path: Path) -> str:
     return str(Path(path).resolve())
+
+
+def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer,
+                 startup_timeout_s: float | None = None, unit: str = "rounds") -> int:
+    """The loop of a process that answers the plant, one message per round (the followers
+    and the leader): ``answer(msg, k) -> bytes`` decodes the k-th request (raising
+    ``wire.WireError`` for one to reject), calls the role's step function and encodes the
+    reply, which is published on ``out_key``.
+
+    Readiness: the liveliness token ``alive_key`` is declared only once the subscriber on
+    ``in_key`` exists and the ``out_key`` publisher is matched by the plant.  A ``stop``
+    event from the plant ends the loop (status 0, or 1 for an abort); a vanished plant ends
+    it with status 3; SIGINT / SIGTERM with 130 / 143.  A rejected message is logged with its
+    reason and dropped, and the loop waits for the real one.
+    """
+    run_id = keys.run_id
+    startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
+    with open_session(opts.connecting_only()) as session:
+        log = ProcessLog(name, run_id, session, keys)
+        sub = session.declare_subscriber(in_key)
+        waker = Waker(session, in_key)
+        plant_gone = threading.Event()
+
+        def on_leave(who: str) -> None:
+            if who == "plant":
+                plant_gone.set()
+                waker.wake()
+
+        ready = Readiness(session, keys, on_leave=on_leave)
+        pub = ready.watch(session.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True))
+        token = None
+        k = 0
+        try:
+            if ready.wait_for_names((), startup, [pub]):
+                log.error(f"not ready after {startup:g} s: no plant subscribed to {out_key}")
+                return EXIT_ABORTED
+            token = session.liveliness().declare_token(alive_key)
+            while True:
+                payload = sub.recv().payload.to_bytes()
+                if waker.is_wake(payload):
+                    if plant_gone.is_set():
+                        log.error(f"the plant vanished (liveliness lost) while waiting for {unit[:-1]} {k}")
+                        return EXIT_PEER_LOST
+                    continue
+                try:
+                    msg = wire.unpack(payload)
+                    if msg["type"] == "event":
+                        ev = wire.decode_event(msg, run=run_id, sender="plant")
+                        if ev.kind == "stop":
+                            (log.info if ev.level == "info" else log.warning)(
+                                f"stopping after {k} {unit}: {ev.text}",
+                                stats={"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "rounds": k, "rejected": log.rejected})
+                            return EXIT_OK if ev.level == "info" else EXIT_ABORTED
+                        raise wire.WireError(f"unexpected '{ev.kind}' event")
+                    reply = answer(msg, k)
+                except wire.WireError as exc:
+                    log.reject(in_key, str(exc), payload)
+                    continue
+                pub.put(reply)
+                k += 1
+                log.k = k
+        except Stopped as exc:
+            ignore_stop_signals()
+            log.warning(f"stopped by {exc} at {unit[:-1]} {k}")
+            return exc.exit_status
+        except Exception as exc:  # noqa: BLE001 - a bug must still leave a line in the run's log
+            traceback.print_exc()
+            log.error(f"failed at round {k}: {type(exc).__name__}: {exc}")
+            return EXIT_ABORTED
+        finally:
+            waker.close()  # before anything else: callbacks must not touch a closing session
+            ready.close()
+            if token is not None:
+                token.undeclare()
+            log.close()
+
