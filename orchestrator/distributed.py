@@ -157,6 +157,9 @@ class DistributedRun:
     def _on_leave(self, name: str) -> None:
         self.q.put(("left", name))
 
+    def _on_join(self, name: str) -> None:
+        self.q.put(("joined", name))
+
     def _on_signal(self, signum, _frame) -> None:
         self.signal_received = signum
         self.q.put(("sig", signum))
@@ -226,7 +229,7 @@ class DistributedRun:
         if self._events_file is not None:
             self._events_file.write(line)
             self._events_file.flush()
-        if self.monitor is not None and level in ("warning", "error"):
+        if self.monitor is not None:  # events are few (joins, leaves, rejections, the end)
             try:
                 self.monitor.event(f"[{sender}] {text}", level)
             except Exception:  # noqa: BLE001
@@ -278,7 +281,7 @@ class DistributedRun:
             session = self._open_session()
             subs = [session.declare_subscriber(self.keys.telemetry, self._on_telemetry),
                     session.declare_subscriber(self.keys.event, self._on_event)]
-            ready = Readiness(session, self.keys, on_leave=self._on_leave)
+            ready = Readiness(session, self.keys, on_leave=self._on_leave, on_join=self._on_join)
             stop_pub = session.declare_publisher(self.keys.event, congestion_control=BLOCK)
             token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
             self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
@@ -325,6 +328,8 @@ class DistributedRun:
                             error, ended = ev.text, ev
                 elif kind == "tel":
                     self._handle_telemetry(item, writer)
+                elif kind == "joined":
+                    self._log_line(item, "info", "joined the run (liveliness token declared)")
                 elif kind == "sig":
                     error = f"interrupted by {signal.Signals(item).name} during startup"
                 error = error or self._check_children(during="startup")
@@ -368,6 +373,10 @@ class DistributedRun:
                             self.result.failed_process = ev.who
                         if ev.kind == "finished":
                             self.result.loop_s = ev.stats.get("loop_s")
+                elif kind == "joined":
+                    self._log_line(item, "info", "joined the run (liveliness token declared)")
+                elif kind == "left":
+                    self._log_line(item, "warning", "left the run (liveliness token gone)")
                 elif kind == "sig" and error is None:
                     error = f"interrupted by {signal.Signals(item).name} after {self.rounds_logged} logged rounds"
                 if error is None and ((kind == "left" and item == "plant") or self._plant_gone(ready)):
