@@ -1,11 +1,4 @@
 """``python -m leader``: see leader/process.py."""
-import sys
+from zflock.entry import run_role_module
 
-try:
-    from leader.process import main
-except ModuleNotFoundError as exc:  # one line, not a traceback
-    print(f"python -m leader: missing dependency '{exc.name}': install the package with `pip install -e .`",
-          file=sys.stderr)
-    sys.exit(2)
-
-sys.exit(main())
+run_role_module("leader")
