@@ -24,12 +24,7 @@ from orchestrator import monitor as mon_mod
 from orchestrator.monitor import Monitor, MonitorError
 from orchestrator.replay import replay_records, replay_run
 
-try:
-    from tests.conftest_viewer import (N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows,
-                                       synthetic_meta, synthetic_records)
-except ImportError:  # tests/ is not a package: pytest put tests/ itself on sys.path
-    from conftest_viewer import (N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows,
-                                 synthetic_meta, synthetic_records)
+from conftest_viewer import N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows, synthetic_meta, synthetic_records
 
 pytest.importorskip("pyarrow")
 

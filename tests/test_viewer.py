@@ -26,10 +26,7 @@ import time
 import numpy as np
 import pytest
 
-try:
-    from tests.conftest_viewer import ROUNDS, synthetic_meta, synthetic_records
-except ImportError:  # tests/ is not a package: pytest put tests/ itself on sys.path
-    from conftest_viewer import ROUNDS, synthetic_meta, synthetic_records
+from conftest_viewer import ROUNDS, synthetic_meta, synthetic_records
 
 pytestmark = pytest.mark.viewer
 
