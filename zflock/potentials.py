@@ -78,14 +78,14 @@ class PaperPotential:
     # --- dV/dd -------------------------------------------------------------
     def dvdd(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
         d = np.asarray(d, dtype=float)
-        ic = np.broadcast_to(np.asarray(initially_connected, dtype=bool), d.shape)
         db, R, kf, kb, w = self.d_bar_m, self.sensing_radius_m, self.k_far, self.k_barrier, self.wavenumber_rad_per_m
+        e = d - db
+        y = d - R
         with np.errstate(divide="ignore", invalid="ignore"):
-            near = kf * (d - db) / d
-            far = np.where(d <= R, kf * np.cos(w * (d - db)), 0.0)
-            barrier = np.where(d < R, kb * (d - db) / (d - R) ** 2, np.inf)
-        out = np.where(d <= db, near, np.where(ic, barrier, far))
-        return out
+            near = kf * e / d
+            far = (kf * np.cos(w * e)) * (y <= 0.0)
+            barrier = np.where(y < 0.0, kb * e / (y * y), np.inf)
+        return np.where(e <= 0.0, near, np.where(initially_connected, barrier, far))
 
     # --- V -----------------------------------------------------------------
     def value(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
@@ -159,7 +159,7 @@ class SmoothPotential:
 
 def _gradient(pot, rel_q: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
     rel_q = np.asarray(rel_q, dtype=float)
-    d = np.sqrt(np.einsum("...i,...i->...", rel_q, rel_q))
+    d = np.sqrt((rel_q * rel_q).sum(axis=-1))
     return rel_q * (pot.dvdd(d, initially_connected) / d)[..., None]
 
 
