@@ -295,47 +295,47 @@ class LVLHSpacecraft(LagrangeModel):
         return u / t[..., 0:1] - self._c0y(qd) - self._g0(q)
 
 
-def _point_mass_inertia(model: LagrangeModel, q, theta) -> np.ndarray:
-    """M = m I (p × p), θ[0] = m: shared by the point-mass models."""
-    q = model._vec(q, "q")
-    m = model._theta(theta)[..., 0]
-    lead = np.broadcast_shapes(q.shape[:-1], m.shape)
-    return np.broadcast_to(m, lead)[..., None, None] * np.eye(model.dof)
+@dataclass(frozen=True)
+class _PointMass(LagrangeModel):
+    """What the point-mass models share: p = ``dof``, M = m I with θ[0] = m, g = 0."""
+
+    dof: int = 3
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "dof", _non_negative_int(type(self).__name__, "dof", self.dof, 1))
+
+    def inertia(self, q, theta) -> np.ndarray:
+        q = self._vec(q, "q")
+        m = self._theta(theta)[..., 0]
+        lead = np.broadcast_shapes(q.shape[:-1], m.shape)
+        return np.broadcast_to(m, lead)[..., None, None] * np.eye(self.dof)
+
+    def gravity(self, q, theta) -> np.ndarray:
+        q = self._vec(q, "q")
+        t = self._theta(theta)
+        return np.zeros(_lead(q, t) + (self.dof,))
 
 
 # ---------------------------------------------------------------------------------
 # Double integrator
 # ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class DoubleIntegrator(LagrangeModel):
+class DoubleIntegrator(_PointMass):
     """Point mass in R^p: M = m I, C = 0, g = 0; θ = [m]; Y(q, q̇, x, y) = x (p × 1).
 
     P1, P2 (Ṁ − 2C = 0), P3 hold globally.
     """
-
-    dof: int = 3
 
     name: ClassVar[str] = "double_integrator"
     n_params: ClassVar[int] = 1
     param_names: ClassVar[tuple[str, ...]] = ("mass_kg",)
     satisfies_p2: ClassVar[bool] = True
 
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "dof", _non_negative_int("DoubleIntegrator", "dof", self.dof, 1))
-
-    def inertia(self, q, theta) -> np.ndarray:
-        return _point_mass_inertia(self, q, theta)
-
     def coriolis(self, q, qd, theta) -> np.ndarray:
         q = self._vec(q, "q")
         qd = self._vec(qd, "qd")
         t = self._theta(theta)
         return np.zeros(_lead(q, qd, t) + (self.dof, self.dof))
-
-    def gravity(self, q, theta) -> np.ndarray:
-        q = self._vec(q, "q")
-        t = self._theta(theta)
-        return np.zeros(_lead(q, t) + (self.dof,))
 
     def inertia_dot(self, q, qd, theta) -> np.ndarray:
         return self.coriolis(q, qd, theta)
@@ -359,7 +359,7 @@ class DoubleIntegrator(LagrangeModel):
 # Damped point mass
 # ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class DampedPointMass(LagrangeModel):
+class DampedPointMass(_PointMass):
     """Point mass with viscous damping in R^p: M = m I, C = c I, g = 0; θ = [m, c].
 
     The damping force c q̇ enters through the C y slot, so Y(q, q̇, x, y) = [x, y]
@@ -368,18 +368,10 @@ class DampedPointMass(LagrangeModel):
     is for testing what happens outside the theorems' assumptions.
     """
 
-    dof: int = 3
-
     name: ClassVar[str] = "damped_point_mass"
     n_params: ClassVar[int] = 2
     param_names: ClassVar[tuple[str, ...]] = ("mass_kg", "damping_N_s_per_m")
     satisfies_p2: ClassVar[bool] = False
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "dof", _non_negative_int("DampedPointMass", "dof", self.dof, 1))
-
-    def inertia(self, q, theta) -> np.ndarray:
-        return _point_mass_inertia(self, q, theta)
 
     def coriolis(self, q, qd, theta) -> np.ndarray:
         q = self._vec(q, "q")
@@ -387,11 +379,6 @@ class DampedPointMass(LagrangeModel):
         c = self._theta(theta)[..., 1]
         lead = np.broadcast_shapes(q.shape[:-1], qd.shape[:-1], c.shape)
         return np.broadcast_to(c, lead)[..., None, None] * np.eye(self.dof)
-
-    def gravity(self, q, theta) -> np.ndarray:
-        q = self._vec(q, "q")
-        t = self._theta(theta)
-        return np.zeros(_lead(q, t) + (self.dof,))
 
     def inertia_dot(self, q, qd, theta) -> np.ndarray:
         q = self._vec(q, "q")
