@@ -204,8 +204,6 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
             run_inproc(sc, sink, on_round=prog.update)
     except KeyboardInterrupt:
         error = "interrupted"
-    except FloatingPointError as exc:  # pragma: no cover
-        error = f"numerical failure: {exc}"
     finally:
         wall = time.perf_counter() - t0
         writer.close()

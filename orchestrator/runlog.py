@@ -74,6 +74,7 @@ class RunLogWriter:
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / META_NAME).write_text(json.dumps(meta, indent=2, default=_json_default))
+        (self.run_dir / ARRAYS_NAME).unlink(missing_ok=True)  # never leave another run's arrays beside this log
         self._file = open(self.run_dir / LOG_NAME, "wb")
         self.rounds_logged = 0  # records with controls
         self.final_logged = False

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator import figures, metrics
-from orchestrator.runlog import read_arrays, rebuild_arrays
+from orchestrator.runlog import read_arrays
 from zflock.scenario import Scenario, write_scenario
 
 
@@ -109,7 +109,7 @@ def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str |
              make_figures: bool = True) -> dict:
     """Write ``arrays.npz``, ``summary.json`` and the figures from what was logged."""
     run_dir = Path(run_dir)
-    arrays = rebuild_arrays(run_dir) if (run_dir / "log.msgpack").exists() else read_arrays(run_dir)
+    arrays = read_arrays(run_dir)  # the writer's arrays.npz, or rebuilt from log.msgpack
     summary = summarise(arrays, sc, mode, wall_s, error)
     if make_figures:
         lyap = metrics.lyapunov_series(arrays, sc) if summary["rounds"] > 0 else None
