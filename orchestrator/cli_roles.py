@@ -48,19 +48,13 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
 
 
 def zenoh_options_from_run_args(args):
-    from zflock.transport import ZenohOptions
+    from orchestrator.cli import CliError
+    from zflock.transport import TransportError, options_from_args
 
-    cfg = getattr(args, "zenoh_config", None)
-    if cfg is not None and not Path(cfg).is_file():
-        from orchestrator.cli import CliError
-
-        raise CliError(f"--zenoh-config {cfg}: no such file")
-    return ZenohOptions(
-        listen=tuple(getattr(args, "listen", None) or ()),
-        connect=tuple(getattr(args, "connect", None) or ()),
-        config_file=Path(cfg).resolve() if cfg is not None else None,
-        tuned=not getattr(args, "zenoh_plain", False),
-    )
+    try:
+        return options_from_args(args)
+    except TransportError as exc:
+        raise CliError(str(exc)) from None
 
 
 def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, monitor=None):
