@@ -435,14 +435,7 @@ class DistributedRun:
             return
         deadline = time.monotonic() + DRAIN_S
         while self.assembler.next_seq < want and time.monotonic() < deadline:
-            try:
-                kind, item = self.q.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            if kind == "tel":
-                self._handle_telemetry(item, writer)
-            elif kind == "ev":
-                self._handle_event(item)
+            self._pump(writer, 0.1)
         if self.assembler.next_seq < want:
             self._log_line("orchestrator", "warning",
                            f"only {self.assembler.next_seq} of {want} telemetry batches arrived")
@@ -468,16 +461,22 @@ class DistributedRun:
         """The plant's finished/abort event, if it arrives within ``wait_s``."""
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
-            try:
-                kind, item = self.q.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            if kind == "tel":
-                self._handle_telemetry(item, writer)
-            elif kind == "ev":
-                ev = self._handle_event(item)
-                if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
-                    return ev
+            ev = self._pump(writer, 0.05)
+            if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
+                return ev
+        return None
+
+    def _pump(self, writer, timeout_s: float) -> wire.Event | None:
+        """Take one queued telemetry message or event (waiting up to ``timeout_s``) and
+        handle it; returns the event, if that is what it was."""
+        try:
+            kind, item = self.q.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+        if kind == "tel":
+            self._handle_telemetry(item, writer)
+        elif kind == "ev":
+            return self._handle_event(item)
         return None
 
     def _lost_message(self, name: str) -> str:
