@@ -56,8 +56,15 @@ def prepare_run_dir(run_dir: Path, sc: Scenario) -> Path:
     return run_dir
 
 
-def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str | None) -> dict:
-    K = int(arrays["u"].shape[0]) if arrays["u"].ndim > 1 else 0
+def _rounds_with_controls(arrays: dict) -> int:
+    return int(arrays["u"].shape[0]) if arrays["u"].ndim > 1 else 0
+
+
+def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str | None,
+              lyapunov: np.ndarray | None = None) -> dict:
+    """The summary of a run from its arrays; ``lyapunov`` is V per round when the caller
+    has it already (computed here otherwise)."""
+    K = _rounds_with_controls(arrays)
     have_state = arrays["q"].ndim == 3 and arrays["q"].shape[0] > 0
     summary = {
         "scenario": sc.name,
@@ -94,7 +101,7 @@ def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str |
             }
         )
     if K > 0:
-        V = metrics.lyapunov_series(arrays, sc)
+        V = metrics.lyapunov_series(arrays, sc) if lyapunov is None else lyapunov
         summary["lyapunov_initial"] = float(V[0])
         summary["lyapunov_final"] = float(V[-1])
         summary["lyapunov_max_increase"] = float(np.max(V - np.minimum.accumulate(V)))
@@ -110,9 +117,9 @@ def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str |
     """Write ``arrays.npz``, ``summary.json`` and the figures from what was logged."""
     run_dir = Path(run_dir)
     arrays = read_arrays(run_dir)  # the writer's arrays.npz, or rebuilt from log.msgpack
-    summary = summarise(arrays, sc, mode, wall_s, error)
+    lyap = metrics.lyapunov_series(arrays, sc) if _rounds_with_controls(arrays) > 0 else None
+    summary = summarise(arrays, sc, mode, wall_s, error, lyap)
     if make_figures:
-        lyap = metrics.lyapunov_series(arrays, sc) if summary["rounds"] > 0 else None
         try:
             summary["figures"] = figures.write_all(arrays, sc, run_dir, lyap)
         except Exception as exc:  # a figure must never cost the run its summary
