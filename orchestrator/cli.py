@@ -216,7 +216,7 @@ def cmd_run(args) -> int:
     from orchestrator.runner import default_run_dir, finalize, make_meta, new_run_id, prepare_run_dir
 
     sc, overrides = _load(args)
-    _rerun_mode(args.rerun)  # validate before starting anything
+    rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
     if not args.inproc:
         from orchestrator.cli_roles import zenoh_options_from_run_args
 
@@ -238,7 +238,7 @@ def cmd_run(args) -> int:
         if monitor is not None:
             try:
                 monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
-                if _rerun_mode(args.rerun)[0] == "serve" and error is None:
+                if rerun_mode == "serve" and error is None:
                     print(f"the run is over; the web viewer stays up at {monitor.address} — Ctrl-C to stop it")
                     monitor.serve_until_interrupted()
             finally:

@@ -32,12 +32,8 @@ class ClosedLoop:
         self.leader = leader_params_from_scenario(sc)
         self.agents = [agent_params_from_scenario(sc, i) for i in range(1, self.n + 1)]
         p0 = plant_init(sc)
-        A0 = adjacency(p0.q, sc.leader.q0_m, sc.sensing_radius_m)
-        self.initial = []
-        for i0 in range(self.n):
-            mask = np.zeros(self.n + 1, dtype=bool)
-            mask[np.flatnonzero(A0[i0])] = True
-            self.initial.append(mask)
+        # follower i's round-0 neighbour mask over agents 0..n, as agent/law.py records it
+        self.initial = list(adjacency(p0.q, sc.leader.q0_m, sc.sensing_radius_m))
         n, p, pt = self.n, self.p, self.pt
         self._sizes = [n * p, n * p, n * p, n * pt, n * (n + 1), n]
 
