@@ -53,26 +53,31 @@ def plant_init(sc: Scenario) -> PlantState:
 
 
 def measure(state: PlantState, leader: LeaderState, R: float) -> list[Measurement]:
-    """The range-gated measurement of every follower at t_k; element i−1 is follower i's."""
+    """The range-gated measurement of every follower at t_k; element i−1 is follower i's.
+
+    All relative states are gathered at once over the edges of A (one subtraction for
+    every (i, j) pair in range); follower i's rows are then a contiguous slice of them.
+    The arrays of the measurements are read-only views of these gathers (nothing
+    downstream writes to a measurement)."""
     if leader.round != state.round:
         raise ValueError(f"leader state is for round {leader.round}, plant is at round {state.round}")
     A = adjacency(state.q, leader.q, R)
     q_all = np.vstack([leader.q[None, :], state.q])  # index = agent id
     qd_all = np.vstack([leader.qd[None, :], state.qd])
+    rows, cols = np.nonzero(A)  # row-major: each follower's neighbours in ascending id
+    rel_q = state.q[rows] - q_all[cols]
+    rel_qd = state.qd[rows] - qd_all[cols]
+    q, qd = state.q.copy(), state.qd.copy()
+    for a in (q, qd, cols, rel_q, rel_qd):
+        a.flags.writeable = False
+    ends = np.cumsum(A.sum(axis=1)).tolist()
     out = []
-    for i0 in range(state.q.shape[0]):
-        ids = np.flatnonzero(A[i0])
-        out.append(
-            Measurement(
-                round=state.round,
-                follower_id=i0 + 1,
-                q=state.q[i0].copy(),
-                qd=state.qd[i0].copy(),
-                neighbour_ids=ids.astype(np.int64),
-                rel_q=state.q[i0] - q_all[ids],
-                rel_qd=state.qd[i0] - qd_all[ids],
-            )
-        )
+    lo = 0
+    k = state.round
+    for i0, hi in enumerate(ends):
+        out.append(Measurement(round=k, follower_id=i0 + 1, q=q[i0], qd=qd[i0], neighbour_ids=cols[lo:hi],
+                               rel_q=rel_q[lo:hi], rel_qd=rel_qd[lo:hi]))
+        lo = hi
     return out
 
 

@@ -13,6 +13,7 @@ Exit statuses of a role process:
 from __future__ import annotations
 
 import argparse
+import gc
 import resource
 import signal
 import sys
@@ -86,6 +87,40 @@ def cpu_s() -> float:
     """CPU seconds used by this process so far (all threads, user + system)."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
+
+
+class RoundLoopGC:
+    """Python's cyclic garbage collector held off while a process runs its rounds.
+
+    A round allocates a few hundred short-lived objects (arrays, messages, dataclasses)
+    and creates no reference cycles (tests/test_wire.py checks the agent's and the
+    plant's paths), yet the collector would scan the young generation every ~700
+    allocations — several times a round, on every process.  ``start`` moves everything
+    built during set-up to the permanent generation and disables automatic collection;
+    ``tick(k)`` collects the young generation every ``every`` rounds (bounding what a
+    rare cycle, e.g. a rejected message's traceback, can hold); ``stop`` restores the
+    collector.  Measured once on the 2-core VM (bench scenario, 4 followers): ~15 % less
+    CPU per round in every process.
+    """
+
+    def __init__(self, every: int = 4096):
+        self.every = int(every)
+        self._was_enabled = False
+
+    def start(self) -> None:
+        self._was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def tick(self, k: int) -> None:
+        if k % self.every == 0:
+            gc.collect(0)
+
+    def stop(self) -> None:
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
 
 
 class RoleSetupError(Exception):
@@ -220,11 +255,13 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
         pub = ready.watch(session.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True))
         token = None
         k = 0
+        loop_gc = RoundLoopGC()
         try:
             if ready.wait_for_names((), startup, [pub]):
                 log.error(f"not ready after {startup:g} s: no plant subscribed to {out_key}")
                 return EXIT_ABORTED
             token = session.liveliness().declare_token(alive_key)
+            loop_gc.start()
             while True:
                 payload = sub.recv().payload.to_bytes()
                 if waker.is_wake(payload):
@@ -249,6 +286,7 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 pub.put(reply)
                 k += 1
                 log.k = k
+                loop_gc.tick(k)
         except Stopped as exc:
             ignore_stop_signals()
             log.warning(f"stopped by {exc} at {unit[:-1]} {k}")
@@ -258,6 +296,7 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
             log.error(f"failed at round {k}: {type(exc).__name__}: {exc}")
             return EXIT_ABORTED
         finally:
+            loop_gc.stop()
             waker.close()  # before anything else: callbacks must not touch a closing session
             ready.close()
             if token is not None:

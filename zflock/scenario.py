@@ -31,6 +31,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -140,7 +141,7 @@ class Scenario:
     def raw(self) -> dict:
         return json.loads(self.raw_json)
 
-    @property
+    @cached_property
     def digest(self) -> str:
         """sha256 of the resolved scenario: processes of one run must agree on it."""
         return hashlib.sha256(self.raw_json.encode()).hexdigest()[:16]
