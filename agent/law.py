@@ -37,7 +37,8 @@ as dt → 0 (tests/test_convergence.py measures the order).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -67,6 +68,10 @@ class AgentParams:
     theta_hat0: np.ndarray  # (pθ,)
     alpha0: float
     beta0: float
+    gamma_rows: tuple = field(init=False, repr=False, compare=False)  # Γ_i as tuples of floats
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gamma_rows", tuple(tuple(float(x) for x in row) for row in np.asarray(self.Gamma)))
 
 
 @dataclass(frozen=True)
@@ -74,22 +79,23 @@ class AgentState:
     """Follower i's controller state before round ``round``."""
 
     round: int
-    v: np.ndarray  # (p,)        v_i
-    theta_hat: np.ndarray  # (pθ,)  θ̂_i
-    alpha: np.ndarray  # (n+1,)   α_ij, j = 0..n
+    v: tuple  # p floats          v_i
+    theta_hat: tuple  # pθ floats θ̂_i
+    alpha: tuple  # n+1 floats    α_ij, j = 0..n
     beta: float  # β_i
-    initial_neighbours: np.ndarray | None  # (n+1,) bool, set from the round-0 measurement
+    initial_neighbours: tuple | None  # n+1 bools, set from the round-0 measurement
 
 
 @dataclass(frozen=True)
 class AgentRates:
-    """Continuous-time right-hand sides at one instant, and the resulting control."""
+    """Continuous-time right-hand sides at one instant, and the resulting control
+    (lists of floats)."""
 
-    u: np.ndarray
-    v_dot: np.ndarray
-    s: np.ndarray
-    theta_hat_dot: np.ndarray
-    alpha_dot: np.ndarray
+    u: list
+    v_dot: list
+    s: list
+    theta_hat_dot: list
+    alpha_dot: list
     beta_dot: float
 
 
@@ -117,59 +123,127 @@ def agent_params_from_scenario(sc: Scenario, follower_id: int) -> AgentParams:
 def agent_init(params: AgentParams) -> AgentState:
     return AgentState(
         round=0,
-        v=np.array(params.v0, dtype=float),
-        theta_hat=np.array(params.theta_hat0, dtype=float),
-        alpha=np.full(params.n_followers + 1, params.alpha0, dtype=float),
+        v=tuple(np.asarray(params.v0, dtype=float).tolist()),
+        theta_hat=tuple(np.asarray(params.theta_hat0, dtype=float).tolist()),
+        alpha=(float(params.alpha0),) * (params.n_followers + 1),
         beta=float(params.beta0),
         initial_neighbours=None,
     )
 
 
-def _sign(x: np.ndarray, law: LawSpec) -> np.ndarray:
-    if law.sign == "tanh":
-        return np.tanh(law.tanh_gain * x)
-    return np.sign(x)
+def _sgn(x: float) -> float:
+    """Componentwise sign, 0 at 0 (as numpy's)."""
+    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
 
 
-def initial_neighbour_mask(state: AgentState, meas: Measurement, n_followers: int) -> np.ndarray:
+def initial_neighbour_mask(state: AgentState, meas: Measurement, n_followers: int) -> tuple[bool, ...]:
+    """Which agents were follower i's neighbours at t = 0 (index = agent id): recorded
+    from the round-0 measurement, then carried in the state."""
     if state.initial_neighbours is not None:
         return state.initial_neighbours
-    mask = np.zeros(n_followers + 1, dtype=bool)
-    mask[meas.neighbour_ids] = True
-    return mask
+    mask = [False] * (n_followers + 1)
+    for j in meas.neighbour_ids.tolist():
+        mask[j] = True
+    return tuple(mask)
+
+
+def _rates(law: LawSpec, params: AgentParams, v: list, theta_hat: list, alpha: list, beta: float,
+           q: list, qd: list, ids: list, rel_q: list, rel_qd: list, initial) -> tuple:
+    """The law on plain floats (one follower, one instant; see the module docstring):
+    (u, v̇, s, θ̂̇, α̇, β̇) as lists of floats (β̇ a float).
+
+    Written with Python floats rather than numpy: at these sizes (p = 3, a handful of
+    neighbours) every numpy call costs more than the arithmetic it does, and a follower
+    process pays that once per round with cold caches (benchmarks/README.md)."""
+    p = len(q)
+    cs = range(p)
+    slope = params.potential.slope
+    # P_i = Σ_j ∂V_ij/∂q_i = Σ_j (q_i − q_j) V'_ij(d_ij) / d_ij
+    P = [0.0] * p
+    for j, rq in zip(ids, rel_q):
+        d = math.hypot(*rq)
+        w = slope(d, initial[j]) / d
+        for c in cs:
+            P[c] += rq[c] * w
+    s = [qd[c] - v[c] for c in cs]
+    alpha_dot = [0.0] * len(alpha)
+    beta_dot = 0.0
+    kind = law.kind
+    if kind == "A":
+        R = [0.0] * p  # Σ_j (q̇_i − q̇_j)
+        for r in rel_qd:
+            for c in cs:
+                R[c] += r[c]
+        g = law.gamma
+        v_dot = [-P[c] - g * R[c] for c in cs]
+        u_hat = v_dot
+    else:
+        if law.sign == "tanh":
+            k = law.tanh_gain
+            tanh = math.tanh
+            sg = lambda x: tanh(k * x)  # noqa: E731
+        else:
+            sg = _sgn
+        S = [0.0] * p  # Σ_j a_j sgn(q̇_i − q̇_j), a_j = α (law B) or α_ij (law C)
+        if kind == "B":
+            a = law.alpha
+            for r in rel_qd:
+                for c in cs:
+                    S[c] += sg(r[c])
+            v_dot = [-P[c] - a * S[c] for c in cs]
+            u_hat = [v_dot[c] - a * sg(s[c]) for c in cs]
+        else:  # "C"
+            dz = law.deadzone
+            g1 = params.gamma1
+            for j, r in zip(ids, rel_qd):
+                a = alpha[j]
+                l1 = 0.0
+                for c in cs:
+                    x = r[c]
+                    S[c] += a * sg(x)
+                    l1 += abs(x)
+                alpha_dot[j] = g1 * (0.0 if (dz > 0.0 and l1 < dz) else l1)
+            v_dot = [-P[c] - S[c] for c in cs]
+            u_hat = [v_dot[c] - beta * sg(s[c]) for c in cs]
+            s_l1 = 0.0
+            for x in s:
+                s_l1 += abs(x)
+            beta_dot = 0.0 if s_l1 < dz else params.gamma2 * s_l1
+    Y = params.model.regressor_point(q, qd, v_dot, v)  # p rows of pθ
+    ms = range(len(theta_hat))
+    u = []
+    for c in cs:
+        acc = u_hat[c]
+        row = Y[c]
+        for m in ms:
+            acc += row[m] * theta_hat[m]
+        u.append(acc)
+    Yts = [0.0] * len(theta_hat)  # Yᵀ s
+    for c in cs:
+        row, sc = Y[c], s[c]
+        for m in ms:
+            Yts[m] += row[m] * sc
+    G = params.gamma_rows
+    theta_hat_dot = []
+    for m in ms:
+        acc = 0.0
+        row = G[m]
+        for l in ms:
+            acc += row[l] * Yts[l]
+        theta_hat_dot.append(-acc)
+    return u, v_dot, s, theta_hat_dot, alpha_dot, beta_dot
+
+
+def _floats(x) -> list:
+    return x.tolist() if isinstance(x, np.ndarray) else [float(e) for e in x]
 
 
 def agent_rates(state: AgentState, meas: Measurement, params: AgentParams, initial: np.ndarray) -> AgentRates:
     """The law's continuous-time right-hand sides at the measurement's instant."""
-    law = params.law
-    ids = meas.neighbour_ids
-    p = meas.q.shape[0]
-    if ids.size:
-        P = params.potential.gradient(meas.rel_q, initial[ids]).sum(axis=0)
-    else:
-        P = np.zeros(p)
-    s = meas.qd - state.v
-    alpha_dot = np.zeros_like(state.alpha)
-    beta_dot = 0.0
-    if law.kind == "A":
-        v_dot = -P - law.gamma * meas.rel_qd.sum(axis=0)
-        u_hat = v_dot
-    elif law.kind == "B":
-        v_dot = -P - law.alpha * _sign(meas.rel_qd, law).sum(axis=0)
-        u_hat = v_dot - law.alpha * _sign(s, law)
-    else:  # "C"
-        a = state.alpha[ids]
-        v_dot = -P - (a[:, None] * _sign(meas.rel_qd, law)).sum(axis=0)
-        u_hat = v_dot - state.beta * _sign(s, law)
-        rel_l1 = np.abs(meas.rel_qd).sum(axis=1)
-        if law.deadzone > 0:
-            rel_l1 = np.where(rel_l1 < law.deadzone, 0.0, rel_l1)
-        alpha_dot[ids] = params.gamma1 * rel_l1
-        s_l1 = float(np.abs(s).sum())
-        beta_dot = 0.0 if s_l1 < law.deadzone else params.gamma2 * s_l1
-    Y = params.model.regressor(meas.q, meas.qd, v_dot, state.v)  # (p, pθ)
-    u = u_hat + Y @ state.theta_hat
-    theta_hat_dot = -params.Gamma @ (Y.T @ s)
+    u, v_dot, s, theta_hat_dot, alpha_dot, beta_dot = _rates(
+        params.law, params, _floats(state.v), _floats(state.theta_hat), _floats(state.alpha), float(state.beta),
+        _floats(meas.q), _floats(meas.qd), [int(j) for j in meas.neighbour_ids], [_floats(r) for r in meas.rel_q],
+        [_floats(r) for r in meas.rel_qd], [bool(b) for b in np.asarray(initial).tolist()])
     return AgentRates(u=u, v_dot=v_dot, s=s, theta_hat_dot=theta_hat_dot, alpha_dot=alpha_dot, beta_dot=beta_dot)
 
 
@@ -180,26 +254,17 @@ def agent_step(state: AgentState, meas: Measurement, params: AgentParams) -> tup
     if meas.round != state.round:
         raise AgentError(f"follower {params.follower_id} expects round {state.round}, got {meas.round}")
     initial = initial_neighbour_mask(state, meas, params.n_followers)
-    r = agent_rates(state, meas, params, initial)
+    v, th, al, beta = list(state.v), list(state.theta_hat), list(state.alpha), float(state.beta)
+    u, v_dot, s, th_dot, al_dot, beta_dot = _rates(
+        params.law, params, v, th, al, beta, meas.q.tolist(), meas.qd.tolist(), meas.neighbour_ids.tolist(),
+        meas.rel_q.tolist(), meas.rel_qd.tolist(), initial)
     dt = params.dt_s
-    out = AgentOutput(
-        round=meas.round,
-        follower_id=params.follower_id,
-        u=r.u,
-        v=state.v,
-        v_dot=r.v_dot,
-        s=r.s,
-        theta_hat=state.theta_hat,
-        alpha=state.alpha,
-        beta=state.beta,
-    )
-    new = replace(
-        state,
-        round=state.round + 1,
-        v=state.v + dt * r.v_dot,
-        theta_hat=state.theta_hat + dt * r.theta_hat_dot,
-        alpha=state.alpha + dt * r.alpha_dot,
-        beta=state.beta + dt * r.beta_dot,
-        initial_neighbours=initial,
-    )
+    out = AgentOutput(round=meas.round, follower_id=params.follower_id, u=tuple(u), v=state.v, v_dot=tuple(v_dot),
+                      s=tuple(s), theta_hat=state.theta_hat, alpha=state.alpha, beta=beta)
+    new = AgentState(round=state.round + 1,
+                     v=tuple([x + dt * xd for x, xd in zip(v, v_dot)]),
+                     theta_hat=tuple([x + dt * xd for x, xd in zip(th, th_dot)]),
+                     alpha=tuple([x + dt * xd for x, xd in zip(al, al_dot)]),
+                     beta=beta + dt * beta_dot,
+                     initial_neighbours=initial)
     return new, out

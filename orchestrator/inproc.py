@@ -33,7 +33,7 @@ def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
             outs.append(out)
         leader_next = leader_state(leader_params, k + 1)
         yield make_record(plant, leader, meas, outs)
-        plant = plant_step(plant, np.vstack([o.u for o in outs]), plant_params)
+        plant = plant_step(plant, np.array([o.u for o in outs], dtype=float), plant_params)
         leader = leader_next
     yield make_final_record(plant, leader, R)
 

@@ -44,7 +44,7 @@ from plant.dynamics import measure, plant_init, plant_params_from_scenario, plan
 from zflock import wire
 from zflock.record import make_final_record, make_record
 from zflock.roleproc import (
-    EXIT_ABORTED, EXIT_OK, ProcessLog, Stopped, cpu_s, ignore_stop_signals, load_role_inputs, peak_rss_mb,
+    EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals, load_role_inputs, peak_rss_mb,
     role_main,
 )
 from zflock.cliargs import add_role_arguments
@@ -229,6 +229,7 @@ class Plant:
             token = None
             k = 0
             status = EXIT_OK
+            loop_gc = RoundLoopGC()
             loop_s = 0.0
             try:
                 required = [*meas_pubs, req_pub] + ([self.tel_pub] if self.collector else [])
@@ -244,10 +245,12 @@ class Plant:
                 req_pub.put(wire.encode_leader_request(0, run_id))
                 _, leader = self._wait(0, False, 0)
                 plant = plant_init(sc)
+                loop_gc.start()
                 t0 = time.perf_counter()
                 cpu0 = cpu_s()
                 for k in range(sc.rounds):
                     self.k = log.k = k
+                    loop_gc.tick(k)
                     meas = measure(plant, leader, R)
                     for p, m in zip(meas_pubs, meas):
                         p.put(wire.encode_measurement(m, run_id, digest))
@@ -257,7 +260,7 @@ class Plant:
                         self._done = None
                     outs, leader_next = self._wait(k, True, k + 1)
                     self._done = (plant, leader, meas, outs)
-                    plant = plant_step(plant, np.vstack([o.u for o in outs]), params)
+                    plant = plant_step(plant, np.array([o.u for o in outs], dtype=float), params)
                     leader = leader_next
                 loop_s = time.perf_counter() - t0
                 k = sc.rounds
@@ -291,6 +294,7 @@ class Plant:
                 self._stop_all(meas_pubs, req_pub, exc.text, "error")
                 status = EXIT_ABORTED
             finally:
+                loop_gc.stop()
                 self.running = False
                 self.watchdog.close()
                 self.waker.close()  # callbacks must not touch a closing session

@@ -71,7 +71,7 @@ def test_deadzone_stops_gain_growth():
     st = agent_init(params)
     meas = _meas(0, 1, [0, 0, 0], [0.01, 0, 0], [2], [[-90, 0, 0]], [[0.02, 0.01, 0]])
     new, _ = agent_step(st, meas, params)
-    assert np.all(new.alpha == 0.0) and new.beta == 0.0
+    assert np.all(np.asarray(new.alpha) == 0.0) and new.beta == 0.0
     sc2 = load_scenario("paper-case-3")
     new2, _ = agent_step(agent_init(agent_params_from_scenario(sc2, 1)), meas, agent_params_from_scenario(sc2, 1))
     assert new2.alpha[2] > 0 and new2.beta > 0

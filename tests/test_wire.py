@@ -247,3 +247,37 @@ def test_bad_run_ids_fail_clearly(bad):
     with pytest.raises(KeyExprError, match="run id"):
         check_run_id(bad)
     assert check_run_id("paper-case-1-20250101-120000-abc123") .startswith("paper")
+
+
+def test_a_round_creates_no_reference_cycles():
+    """RoundLoopGC (zflock/roleproc.py) holds the cyclic collector off during the rounds:
+    that is only safe while a round leaves no cyclic garbage, on the in-process path and
+    on the messages' encode/decode path."""
+    import gc
+
+    from agent.law import agent_init, agent_params_from_scenario, agent_step
+    from orchestrator.inproc import iter_rounds
+    from plant.dynamics import measure, plant_init
+    from leader.trajectories import leader_params_from_scenario, leader_state
+    from zflock.scenario import load_scenario
+
+    sc = load_scenario("paper-case-3")
+    dims = Dims.of(sc)
+    params = agent_params_from_scenario(sc, 1)
+    m0 = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m)[0]
+    gc.collect()
+    gc.disable()
+    try:
+        for rec in iter_rounds(sc, 30):
+            wire.pack_record(rec)
+        state = agent_init(params)
+        for k in range(30):
+            m = Measurement(**{**m0.__dict__, "round": k})
+            msg = wire.unpack(wire.encode_measurement(m, RUN, DIGEST))
+            state, out = agent_step(state, wire.decode_measurement(msg, run=RUN, follower_id=1, dims=dims, round=k,
+                                                                   digest=DIGEST), params)
+            wire.decode_output(wire.encode_output(out, RUN, DIGEST), run=RUN, follower_id=1, dims=dims, round=k,
+                               digest=DIGEST)
+        assert gc.collect() == 0
+    finally:
+        gc.enable()

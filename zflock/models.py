@@ -150,8 +150,29 @@ class LagrangeModel(abc.ABC):
         """Ṁ_i = dM_i(q(t))/dt along q̇ = qd (P2), shape (..., p, p)."""
 
     @abc.abstractmethod
+    def regressor_point(self, q, qd, x, y) -> list[list[float]]:
+        """Y_i(q, q̇, x, y) at one point, from plain floats: p rows of p_θ floats (P3).
+
+        This is the model's one implementation of its regressor.  It is written with
+        Python floats and ``math`` because a follower evaluates it once per round on
+        one point, where a numpy expression costs ~10× more (each numpy call is
+        ~1 µs, and several times that with the caches a process finds after blocking on
+        its next measurement: benchmarks/README.md).  ``q, qd, x, y`` are sequences of p
+        floats; nothing is checked here (``regressor`` checks shapes)."""
+
     def regressor(self, q, qd, x, y) -> np.ndarray:
-        """Y_i(q, q̇, x, y) with M x + C y + g = Y θ (P3), shape (..., p, p_θ)."""
+        """Y_i(q, q̇, x, y) with M x + C y + g = Y θ (P3), shape (..., p, p_θ): the
+        batched form of ``regressor_point`` (evaluated point by point)."""
+        q = self._vec(q, "q")
+        qd = self._vec(qd, "qd")
+        x = self._vec(x, "x")
+        y = self._vec(y, "y")
+        lead = _lead(q, qd, x, y)
+        args = [np.broadcast_to(a, lead + (self.dof,)) for a in (q, qd, x, y)]
+        Y = np.empty(lead + (self.dof, self.n_params))
+        for idx in np.ndindex(*lead):
+            Y[idx] = self.regressor_point(*(a[idx].tolist() for a in args))
+        return Y
 
     @abc.abstractmethod
     def acceleration(self, q, qd, u, theta) -> np.ndarray:
@@ -279,13 +300,23 @@ class LVLHSpacecraft(LagrangeModel):
         t = self._theta(theta)
         return np.zeros(_lead(q, qd, t) + (3, 3))
 
-    def regressor(self, q, qd, x, y) -> np.ndarray:
-        q = self._vec(q, "q")
-        qd = self._vec(qd, "qd")
-        x = self._vec(x, "x")
-        y = self._vec(y, "y")
-        Y = (x + self._c0y(y) + self._g0(q))[..., None]
-        return _fit(Y, _lead(q, qd, x, y), 2)
+    def _g0_point(self, q) -> tuple[float, float, float]:
+        """g0 at one point, plain floats: the same expression as ``_g0``, term by term
+        (tests/test_models.py holds the two to within 2 ulp)."""
+        r0 = self.r0_m
+        x, y, z = q
+        xr = x / r0
+        rho2 = (x * x + y * y + z * z) / (r0 * r0)
+        L = math.log1p(2.0 * xr + rho2)
+        em = math.expm1(-1.5 * L)
+        n0sq = self._n0sq
+        return ((r0 * math.expm1(math.log1p(xr) - 1.5 * L) - x) * n0sq, y * em * n0sq, (z * em + z) * n0sq)
+
+    def regressor_point(self, q, qd, x, y) -> list[list[float]]:
+        # Y = x + C0 y + g0(q),  C0 y = [-2 n0 y_y, 2 n0 y_x, 0]
+        g0 = self._g0_point(q)
+        n2 = 2.0 * self._n0
+        return [[x[0] + -n2 * y[1] + g0[0]], [x[1] + n2 * y[0] + g0[1]], [x[2] + 0.0 * y[2] + g0[2]]]
 
     def acceleration(self, q, qd, u, theta) -> np.ndarray:
         q = self._vec(q, "q")
@@ -340,12 +371,8 @@ class DoubleIntegrator(_PointMass):
     def inertia_dot(self, q, qd, theta) -> np.ndarray:
         return self.coriolis(q, qd, theta)
 
-    def regressor(self, q, qd, x, y) -> np.ndarray:
-        q = self._vec(q, "q")
-        qd = self._vec(qd, "qd")
-        x = self._vec(x, "x")
-        y = self._vec(y, "y")
-        return _fit(x[..., None], _lead(q, qd, x, y), 2)
+    def regressor_point(self, q, qd, x, y) -> list[list[float]]:
+        return [[float(xc)] for xc in x]
 
     def acceleration(self, q, qd, u, theta) -> np.ndarray:
         q = self._vec(q, "q")
@@ -386,16 +413,8 @@ class DampedPointMass(_PointMass):
         t = self._theta(theta)
         return np.zeros(_lead(q, qd, t) + (self.dof, self.dof))
 
-    def regressor(self, q, qd, x, y) -> np.ndarray:
-        q = self._vec(q, "q")
-        qd = self._vec(qd, "qd")
-        x = self._vec(x, "x")
-        y = self._vec(y, "y")
-        lead = _lead(q, qd, x, y)
-        Y = np.empty(lead + (self.dof, 2))
-        Y[..., 0] = x
-        Y[..., 1] = y
-        return Y
+    def regressor_point(self, q, qd, x, y) -> list[list[float]]:
+        return [[float(xc), float(yc)] for xc, yc in zip(x, y)]
 
     def acceleration(self, q, qd, u, theta) -> np.ndarray:
         q = self._vec(q, "q")
@@ -494,25 +513,17 @@ class TwoLinkArm(LagrangeModel):
         Md[..., 0, 1] = Md[..., 1, 0] = d
         return Md
 
-    def regressor(self, q, qd, x, y) -> np.ndarray:
-        q = self._vec(q, "q")
-        qd = self._vec(qd, "qd")
-        x = self._vec(x, "x")
-        y = self._vec(y, "y")
-        c2, s2 = np.cos(q[..., 1]), np.sin(q[..., 1])
-        c12 = np.cos(q[..., 0] + q[..., 1])
-        x1, x2, y1, y2 = x[..., 0], x[..., 1], y[..., 0], y[..., 1]
-        qd1, qd2 = qd[..., 0], qd[..., 1]
-        Y = np.zeros(_lead(q, qd, x, y) + (2, 5))
-        Y[..., 0, 0] = x1
-        Y[..., 0, 1] = x2
-        Y[..., 0, 2] = c2 * (2.0 * x1 + x2) - s2 * (qd2 * y1 + (qd1 + qd2) * y2)
-        Y[..., 0, 3] = np.cos(q[..., 0])
-        Y[..., 0, 4] = c12
-        Y[..., 1, 1] = x1 + x2
-        Y[..., 1, 2] = c2 * x1 + s2 * qd1 * y1
-        Y[..., 1, 4] = c12
-        return Y
+    def regressor_point(self, q, qd, x, y) -> list[list[float]]:
+        q1, q2 = q
+        qd1, qd2 = qd
+        x1, x2 = x
+        y1, y2 = y
+        c2, s2 = math.cos(q2), math.sin(q2)
+        c12 = math.cos(q1 + q2)
+        return [
+            [x1, x2, c2 * (2.0 * x1 + x2) - s2 * (qd2 * y1 + (qd1 + qd2) * y2), math.cos(q1), c12],
+            [0.0, x1 + x2, c2 * x1 + s2 * qd1 * y1, 0.0, c12],
+        ]
 
     def acceleration(self, q, qd, u, theta) -> np.ndarray:
         q = self._vec(q, "q")

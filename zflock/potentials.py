@@ -76,16 +76,20 @@ class PaperPotential:
             )
 
     # --- dV/dd -------------------------------------------------------------
-    def dvdd(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
-        d = np.asarray(d, dtype=float)
-        db, R, kf, kb, w = self.d_bar_m, self.sensing_radius_m, self.k_far, self.k_barrier, self.wavenumber_rad_per_m
+    def slope(self, d: float, initially_connected: bool) -> float:
+        """dV/dd at one distance d [m] (plain floats: the follower's per-round path)."""
+        db = self.d_bar_m
         e = d - db
-        y = d - R
-        with np.errstate(divide="ignore", invalid="ignore"):
-            near = kf * e / d
-            far = (kf * np.cos(w * e)) * (y <= 0.0)
-            barrier = np.where(y < 0.0, kb * e / (y * y), np.inf)
-        return np.where(e <= 0.0, near, np.where(initially_connected, barrier, far))
+        if e <= 0.0:
+            return self.k_far * e / d if d != 0.0 else -math.inf
+        y = d - self.sensing_radius_m
+        if initially_connected:
+            return self.k_barrier * e / (y * y) if y < 0.0 else math.inf
+        return self.k_far * math.cos(self.wavenumber_rad_per_m * e) if y <= 0.0 else 0.0
+
+    def dvdd(self, d, initially_connected):
+        """``slope`` over an array of distances (and flags, broadcast)."""
+        return _map_slope(self, d, initially_connected)
 
     # --- V -----------------------------------------------------------------
     def value(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
@@ -136,13 +140,19 @@ class SmoothPotential:
         # (d − d̄)(R − d)²/d = d² − (2R + d̄) d + (R² + 2R d̄) − d̄ R²/d
         return d**3 / 3 - (2 * R + db) * d**2 / 2 + (R**2 + 2 * R * db) * d - db * R**2 * np.log(d)
 
-    def dvdd(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
-        d = np.asarray(d, dtype=float)
-        ic = np.broadcast_to(np.asarray(initially_connected, dtype=bool), d.shape)
-        db, R, k = self.d_bar_m, self.sensing_radius_m, self.k_far
-        with np.errstate(divide="ignore", invalid="ignore"):
-            far = np.where(d < R, k * (d - db) * (R - d) ** 2 / (d * (R - db) ** 2), 0.0)
-        return np.where(ic, self._barrier().dvdd(d, True), far)
+    def slope(self, d: float, initially_connected: bool) -> float:
+        """dV/dd at one distance d [m] (plain floats: the follower's per-round path)."""
+        if initially_connected:
+            return PaperPotential.slope(self, d, True)  # the paper's barrier (same fields)
+        R = self.sensing_radius_m
+        if d >= R:
+            return 0.0
+        db = self.d_bar_m
+        return self.k_far * (d - db) * (R - d) ** 2 / (d * (R - db) ** 2) if d != 0.0 else -math.inf
+
+    def dvdd(self, d, initially_connected):
+        """``slope`` over an array of distances (and flags, broadcast)."""
+        return _map_slope(self, d, initially_connected)
 
     def value(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
         d = np.asarray(d, dtype=float)
@@ -157,7 +167,17 @@ class SmoothPotential:
         return _gradient(self, rel_q, initially_connected)
 
 
+def _map_slope(pot, d, initially_connected):
+    d = np.asarray(d, dtype=float)
+    ic = np.broadcast_to(np.asarray(initially_connected, dtype=bool), d.shape)
+    out = np.empty(d.shape)
+    for idx in np.ndindex(*d.shape):
+        out[idx] = pot.slope(float(d[idx]), bool(ic[idx]))
+    return out if out.ndim else float(out)
+
+
 def _gradient(pot, rel_q: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
+    """∂V_ij/∂q_i = rel_q · slope(d) / d, d = ||rel_q|| (batched over leading dims)."""
     rel_q = np.asarray(rel_q, dtype=float)
     d = np.sqrt((rel_q * rel_q).sum(axis=-1))
     return rel_q * (pot.dvdd(d, initially_connected) / d)[..., None]

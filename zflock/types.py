@@ -1,7 +1,9 @@
 """Values that cross between roles: what the plant tells a follower, what a follower
 answers, what the leader supplies, and the plant's own state.
 
-These are plain frozen dataclasses of numpy float64 arrays.  They carry no transport:
+These are plain frozen dataclasses: what the plant builds holds numpy float64 arrays;
+what a follower builds (``AgentOutput``) holds tuples of Python floats, because a
+follower's step runs on plain floats (agent/law.py says why).  They carry no transport:
 ``zflock.wire`` turns them into versioned msgpack and back, and the in-process run
 passes them around directly, so both runs hand the step functions identical values.
 
@@ -52,13 +54,14 @@ class AgentOutput:
 
     round: int
     follower_id: int
-    u: np.ndarray  # (p,)            control input u_i
-    v: np.ndarray  # (p,)            leader-velocity estimate v_i
-    v_dot: np.ndarray  # (p,)        v̇_i
-    s: np.ndarray  # (p,)            s_i = q̇_i − v_i
-    theta_hat: np.ndarray  # (pθ,)   θ̂_i
-    alpha: np.ndarray  # (n+1,)      α_ij, j = 0..n (law C; zeros otherwise)
+    u: tuple  # p floats             control input u_i
+    v: tuple  # p floats             leader-velocity estimate v_i
+    v_dot: tuple  # p floats         v̇_i
+    s: tuple  # p floats             s_i = q̇_i − v_i
+    theta_hat: tuple  # pθ floats    θ̂_i
+    alpha: tuple  # n+1 floats       α_ij, j = 0..n (law C; zeros otherwise)
     beta: float  # β_i (law C; 0 otherwise)
+    # (any sequence of floats is accepted, e.g. numpy arrays in tests)
 
 
 @dataclass(frozen=True)

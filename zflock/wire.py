@@ -40,6 +40,7 @@ message never reaches the step functions.
 from __future__ import annotations
 
 import math
+import struct
 import sys
 from itertools import chain
 from dataclasses import dataclass, field
@@ -295,6 +296,30 @@ def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> 
     return out
 
 
+def _unblock_floats(msg: dict, dims_expected: list, names: Sequence[str], sizes: Sequence[int]) -> list[float]:
+    """Validate ``dims`` and the float block ``f`` (as ``_unblock``) and return its values
+    as one list of Python floats; ``names``/``sizes`` say which part is which."""
+    got = msg.get("dims")
+    if got != dims_expected:
+        raise WireError(f"field 'dims' = {got!r}, expected {dims_expected}")
+    f = msg.get("f")
+    if type(f) is not bytes:
+        raise WireError("field 'f' (the float block) is missing or not binary")
+    total = sum(sizes)
+    if len(f) != 8 * total:
+        raise WireError(f"field 'f' has {len(f)} bytes, expected {8 * total} for dims {dims_expected}")
+    vals = list(struct.unpack(f"<{total}d", f))
+    if not all(map(math.isfinite, vals)):
+        bad = next(i for i, x in enumerate(vals) if not math.isfinite(x))
+        lo = 0
+        for name, n in zip(names, sizes):
+            if bad < lo + n:
+                break
+            lo += n
+        raise WireError(f"'{name}' holds a non-finite number ({vals[bad]!r} at element {bad - lo})")
+    return vals
+
+
 # ----------------------------------------------------------------------------- measurement
 
 
@@ -336,14 +361,16 @@ def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
     msg = _header("ctrl", run, o.round, f"agent-{int(o.follower_id)}",
                   {"sc": digest} if digest and o.round == 0 else None)
     msg["id"] = int(o.follower_id)
-    msg["dims"] = [int(o.u.shape[0]), int(o.theta_hat.shape[0]), int(o.alpha.shape[0]) - 1]
-    msg["f"] = _block((o.u, o.v, o.v_dot, o.s, o.theta_hat, o.alpha, (float(o.beta),)))
+    msg["dims"] = [len(o.u), len(o.theta_hat), len(o.alpha) - 1]
+    floats = [*o.u, *o.v, *o.v_dot, *o.s, *o.theta_hat, *o.alpha, o.beta]
+    msg["f"] = struct.pack(f"<{len(floats)}d", *floats)
     return _pack(msg)
 
 
 def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
                   round: int | None = None, digest: str | None = None) -> AgentOutput:
-    """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``)."""
+    """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``), its
+    vectors as tuples of floats, as the follower's step built them."""
     msg = _as_msg(data)
     _check(msg, "ctrl", run, f"agent-{follower_id}", None, digest)
     fid = _int(msg.get("id"), "id", 1, dims.n)
@@ -351,11 +378,17 @@ def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
         raise WireError(f"output of follower {fid} on follower {follower_id}'s key")
     _check_round(msg, round)
     p, pt, n = dims.p, dims.n_params, dims.n
-    u, v, v_dot, s, theta_hat, alpha, beta = _unblock(msg, [p, pt, n], [
-        ("u", (p,)), ("v", (p,)), ("v_dot", (p,)), ("s", (p,)), ("theta_hat", (pt,)), ("alpha", (n + 1,)),
-        ("beta", (1,))])
+    names = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
+    sizes = (p, p, p, p, pt, n + 1, 1)
+    vals = _unblock_floats(msg, [p, pt, n], names, sizes)
+    cut = []
+    lo = 0
+    for size in sizes:
+        cut.append(tuple(vals[lo:lo + size]))
+        lo += size
+    u, v, v_dot, s, theta_hat, alpha, beta = cut
     return AgentOutput(round=msg["k"], follower_id=fid, u=u, v=v, v_dot=v_dot, s=s, theta_hat=theta_hat,
-                       alpha=alpha, beta=float(beta[0]))
+                       alpha=alpha, beta=beta[0])
 
 
 # ----------------------------------------------------------------------------- leader
