@@ -319,6 +319,19 @@ def test_lvlh_gravity_is_papers_formula(r0):
     np.testing.assert_allclose(m.g0(qf), paper_g0(qf, m.mu_m3_s2, r0), rtol=1e-13)
 
 
+def test_lvlh_follower_g0_is_the_plants_within_a_few_ulp():
+    """The follower evaluates g0 on plain floats (``_g0_point``, the regressor's), the
+    plant with numpy (``_g0``, in ``acceleration``): the same expression term by term,
+    so they may differ only by the last bits of log1p/expm1."""
+    m = LVLHSpacecraft()
+    rng = np.random.default_rng(11)
+    q = rng.standard_normal((3000, 3)) * rng.choice([1.0, 100.0, 1e4, 1e5], size=(3000, 1))
+    plant = m._g0(q)
+    follower = np.array([m._g0_point(row) for row in q.tolist()])
+    ulps = np.abs(plant - follower) / np.spacing(np.abs(plant))
+    assert ulps.max() <= 4
+
+
 def test_lvlh_gravity_is_accurate_near_the_chief():
     """At |q| ~ 1 mm the exact g0 equals its CW linearisation n0²[−3x, 0, z] to relative
     O(|q|/r0) ~ 1e-10; the literal formula's cancellation would leave ~1e-6 relative

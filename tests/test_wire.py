@@ -67,7 +67,8 @@ def test_measurement_round_trip_is_bit_exact():
     assert back.round == 3 and back.follower_id == 2
     for f in ("q", "qd", "rel_q", "rel_qd", "neighbour_ids"):
         assert same_bits(getattr(back, f), getattr(m, f)), f
-    assert back.q.flags.writeable and back.q.flags.aligned and back.rel_q.flags.c_contiguous
+    # read-only views of the message, like the plant's own measurements (plant/dynamics.py)
+    assert not back.q.flags.writeable and back.q.flags.aligned and back.rel_q.flags.c_contiguous
 
 
 def test_measurement_without_neighbours():

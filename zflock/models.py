@@ -302,7 +302,7 @@ class LVLHSpacecraft(LagrangeModel):
 
     def _g0_point(self, q) -> tuple[float, float, float]:
         """g0 at one point, plain floats: the same expression as ``_g0``, term by term
-        (tests/test_models.py holds the two to within 2 ulp)."""
+        (tests/test_models.py holds the two to within a few ulp)."""
         r0 = self.r0_m
         x, y, z = q
         xr = x / r0

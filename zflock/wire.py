@@ -266,8 +266,9 @@ def _block(arrays) -> bytes:
 
 
 def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> list[np.ndarray]:
-    """Validate the message's ``dims`` and float block ``f`` and cut it into fresh arrays:
-    ``parts`` lists (name, shape) in block order."""
+    """Validate the message's ``dims`` and float block ``f`` and cut it into arrays:
+    ``parts`` lists (name, shape) in block order.  The arrays are read-only views of the
+    message's bytes (no copy), as the plant's own measurements are read-only."""
     got = msg.get("dims")
     if got != dims_expected:
         raise WireError(f"field 'dims' = {got!r}, expected {dims_expected}")
@@ -291,7 +292,7 @@ def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> 
     lo = 0
     for (_, sh), n in zip(parts, sizes):
         part = a[lo:lo + n]
-        out.append((part.reshape(sh) if len(sh) != 1 else part).copy())  # fresh, aligned, writable
+        out.append(part.reshape(sh) if len(sh) != 1 else part)
         lo += n
     return out
 
