@@ -1,0 +1,80 @@
+"""CPU time per round of every process of a distributed run, beside the bare floor's.
+
+    python benchmarks/cpu_per_round.py [--followers 4 16] [--rounds 2000]
+
+For each N it runs ``zflock bench``'s scenario for N followers (orchestrator/bench.py)
+twice, for R and for 3R rounds, and prints (CPU seconds at 3R − CPU seconds at R) / 2R
+for the plant, the leader and the mean follower: the start-up (imports, Zenoh session,
+readiness) cancels out.  The floor (orchestrator/floor.py) is measured the same way for
+its hub and its echoes.  CPU time is what 2 cores have to share, so on this machine it,
+not the message latency, sets the round rate: total CPU per round / 2 is a lower bound
+on the round time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+
+def distributed_cpu(n: int, rounds: int) -> dict:
+    from orchestrator.bench import scaled_scenario
+    from zflock.scenario import write_scenario
+
+    cpu = {}
+    loop = {}
+    with tempfile.TemporaryDirectory(prefix="zflock-cpu-") as tmp:
+        for r in (rounds, 3 * rounds):
+            path = Path(tmp) / f"bench-{n}-{r}.toml"
+            write_scenario(scaled_scenario(n, r), path)
+            out = Path(tmp) / f"run-{r}"
+            subprocess.run([sys.executable, "-m", "orchestrator", "run", str(path), "--rerun", "off", "--quiet",
+                            "--no-figures", "--out", str(out)], check=True, capture_output=True)
+            report = json.loads((out / "logs" / "distributed.json").read_text())
+            cpu[r], loop[r] = report["cpu_s"], report["loop_s"]
+    per = {k: (cpu[3 * rounds][k] - cpu[rounds][k]) / (2 * rounds) * 1e6 for k in cpu[rounds]}
+    agents = [v for k, v in per.items() if k.startswith("agent-")]
+    return {"plant": per["plant"], "leader": per["leader"], "follower": sum(agents) / len(agents),
+            "total": sum(per.values()), "round_ms": loop[3 * rounds] / (3 * rounds) * 1e3}
+
+
+def floor_cpu(n: int, rounds: int) -> dict:
+    from orchestrator.bench import message_sizes, scaled_scenario
+    from orchestrator.floor import run_floor
+
+    m_bytes, c_bytes = message_sizes(scaled_scenario(n, 10))
+    a = run_floor(n, rounds, meas_bytes=m_bytes, ctrl_bytes=c_bytes)
+    b = run_floor(n, 3 * rounds, meas_bytes=m_bytes, ctrl_bytes=c_bytes)
+    echo = {k: (b["echo_cpu_s"][k] - a["echo_cpu_s"][k]) / (2 * rounds) * 1e6 for k in b["echo_cpu_s"]}
+    followers = [v for k, v in echo.items() if int(k) != 0]
+    hub = b["hub_loop_cpu_s"] / (3 * rounds) * 1e6
+    return {"plant": hub, "leader": echo.get(0, echo.get("0", 0.0)), "follower": sum(followers) / len(followers),
+            "total": hub + sum(echo.values()), "round_ms": 1e3 / b["rounds_per_s"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--followers", type=int, nargs="+", default=[4, 16])
+    ap.add_argument("--rounds", type=int, default=1000)
+    ns = ap.parse_args(argv)
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="CPU per round [µs] (2 cores share the total)")
+    for col in ("followers", "mode", "plant / hub", "leader", "mean follower", "total", "round [ms]"):
+        t.add_column(col, justify="left" if col == "mode" else "right")
+    for n in ns.followers:
+        for mode, fn in (("zenoh-floor", floor_cpu), ("distributed", distributed_cpu)):
+            print(f"cpu: {n} followers, {mode} ...", file=sys.stderr, flush=True)
+            r = fn(n, ns.rounds)
+            t.add_row(str(n), mode, f"{r['plant']:.0f}", f"{r['leader']:.0f}", f"{r['follower']:.0f}",
+                      f"{r['total']:.0f}", f"{r['round_ms']:.2f}")
+    Console().print(t)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
