@@ -265,29 +265,40 @@ def _block(arrays) -> bytes:
     return b"".join(np.ascontiguousarray(x, dtype=_F8).tobytes() for x in arrays)
 
 
-def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> list[np.ndarray]:
-    """Validate the message's ``dims`` and float block ``f`` and cut it into arrays:
-    ``parts`` lists (name, shape) in block order.  The arrays are read-only views of the
-    message's bytes (no copy), as the plant's own measurements are read-only."""
+def _checked_block(msg: dict, dims_expected: list, total: int) -> bytes:
+    """The message's float block ``f`` once ``dims`` and its length are as expected."""
     got = msg.get("dims")
     if got != dims_expected:
         raise WireError(f"field 'dims' = {got!r}, expected {dims_expected}")
     f = msg.get("f")
     if type(f) is not bytes:
         raise WireError("field 'f' (the float block) is missing or not binary")
-    sizes = [math.prod(sh) for _, sh in parts]
-    total = sum(sizes)
     if len(f) != 8 * total:
         raise WireError(f"field 'f' has {len(f)} bytes, expected {8 * total} for dims {dims_expected}")
+    return f
+
+
+def _nonfinite(names: Sequence[str], sizes: Sequence[int], bad: int, value: float) -> WireError:
+    """The error for element ``bad`` of a block (``value`` is not finite), naming its part."""
+    lo = 0
+    for name, n in zip(names, sizes):
+        if bad < lo + n:
+            break
+        lo += n
+    return WireError(f"'{name}' holds a non-finite number ({value!r} at element {bad - lo})")
+
+
+def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> list[np.ndarray]:
+    """Validate the message's ``dims`` and float block ``f`` and cut it into arrays:
+    ``parts`` lists (name, shape) in block order.  The arrays are read-only views of the
+    message's bytes (no copy), as the plant's own measurements are read-only."""
+    sizes = [math.prod(sh) for _, sh in parts]
+    total = sum(sizes)
+    f = _checked_block(msg, dims_expected, total)
     a = np.frombuffer(f, dtype=_F8)
     if not (all(map(math.isfinite, memoryview(f).cast("d"))) if _LITTLE and total <= 32 else bool(np.isfinite(a).all())):
         bad = int(np.flatnonzero(~np.isfinite(a))[0])
-        lo = 0
-        for (name, _), n in zip(parts, sizes):
-            if bad < lo + n:
-                break
-            lo += n
-        raise WireError(f"'{name}' holds a non-finite number ({float(a[bad])!r} at element {bad - lo})")
+        raise _nonfinite([name for name, _ in parts], sizes, bad, float(a[bad]))
     out = []
     lo = 0
     for (_, sh), n in zip(parts, sizes):
@@ -300,24 +311,11 @@ def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> 
 def _unblock_floats(msg: dict, dims_expected: list, names: Sequence[str], sizes: Sequence[int]) -> list[float]:
     """Validate ``dims`` and the float block ``f`` (as ``_unblock``) and return its values
     as one list of Python floats; ``names``/``sizes`` say which part is which."""
-    got = msg.get("dims")
-    if got != dims_expected:
-        raise WireError(f"field 'dims' = {got!r}, expected {dims_expected}")
-    f = msg.get("f")
-    if type(f) is not bytes:
-        raise WireError("field 'f' (the float block) is missing or not binary")
     total = sum(sizes)
-    if len(f) != 8 * total:
-        raise WireError(f"field 'f' has {len(f)} bytes, expected {8 * total} for dims {dims_expected}")
-    vals = list(struct.unpack(f"<{total}d", f))
+    vals = list(struct.unpack(f"<{total}d", _checked_block(msg, dims_expected, total)))
     if not all(map(math.isfinite, vals)):
         bad = next(i for i, x in enumerate(vals) if not math.isfinite(x))
-        lo = 0
-        for name, n in zip(names, sizes):
-            if bad < lo + n:
-                break
-            lo += n
-        raise WireError(f"'{name}' holds a non-finite number ({vals[bad]!r} at element {bad - lo})")
+        raise _nonfinite(names, sizes, bad, vals[bad])
     return vals
 
 
