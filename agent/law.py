@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -74,9 +75,9 @@ class AgentParams:
         object.__setattr__(self, "gamma_rows", tuple(tuple(float(x) for x in row) for row in np.asarray(self.Gamma)))
 
 
-@dataclass(frozen=True)
-class AgentState:
-    """Follower i's controller state before round ``round``."""
+class AgentState(NamedTuple):
+    """Follower i's controller state before round ``round`` (immutable; a named tuple
+    because a follower builds one every round)."""
 
     round: int
     v: tuple  # p floats          v_i

@@ -11,8 +11,8 @@ from leader.trajectories import leader_params_from_scenario, leader_state
 from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
 from zflock.record import make_final_record, make_record
 from zflock.scenario import Scenario
+from zflock.types import Controls
 
-import numpy as np
 
 
 def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
@@ -32,8 +32,9 @@ def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
             agents[i0], out = agent_step(state, meas[i0], params)
             outs.append(out)
         leader_next = leader_state(leader_params, k + 1)
-        yield make_record(plant, leader, meas, outs)
-        plant = plant_step(plant, np.array([o.u for o in outs], dtype=float), plant_params)
+        controls = Controls.from_outputs(outs)
+        yield make_record(plant, leader, meas, controls)
+        plant = plant_step(plant, controls.u, plant_params)
         leader = leader_next
     yield make_final_record(plant, leader, R)
 

@@ -10,7 +10,7 @@ the true state and true parameters and runs the lock-step rounds (design.md "Rou
     round k          measure(plant_k, leader_k, R)  →  meas/<i> for every follower i
                      leader/req k+1
                      wait for ctrl/<i> of round k from every follower and leader/state k+1
-                     record = make_record(plant_k, leader_k, meas, outs)  → telemetry batch
+                     record = make_record(plant_k, leader_k, meas, controls)  → telemetry batch
                      plant_{k+1} = plant_step(plant_k, stack(u_i), params)
     after the last   make_final_record → telemetry; "finished" event; "stop" to everyone
 
@@ -37,12 +37,12 @@ import sys
 import time
 import traceback
 
-import numpy as np
 import zenoh
 
 from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
 from zflock import wire
 from zflock.record import make_final_record, make_record
+from zflock.types import Controls
 from zflock.roleproc import (
     EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals, load_role_inputs, peak_rss_mb,
     role_main,
@@ -88,7 +88,7 @@ class Plant:
         self._pending_last_k = 0
         self._last_flush = time.monotonic()
         self._seq = 0
-        self._done = None  # (plant_k, leader_k, meas, outs) of the last completed round, not yet logged
+        self._done = None  # (plant_k, leader_k, meas, controls) of the last completed round, not yet logged
 
     # ------------------------------------------------------------------ telemetry
 
@@ -147,7 +147,8 @@ class Plant:
                     log.reject(key, f"no follower {tail!r} in this run (followers 1..{n})", payload)
                     continue
                 try:
-                    out = wire.decode_output(payload, run=run_id, follower_id=i, dims=dims, round=k, digest=digest)
+                    out = wire.decode_output_block(payload, run=run_id, follower_id=i, dims=dims, round=k,
+                                                   digest=digest)
                 except wire.WireError as exc:
                     log.reject(key, str(exc), payload)
                     continue
@@ -258,9 +259,10 @@ class Plant:
                     if self._done is not None:  # log round k−1 while the followers compute round k
                         self._log_record(make_record(*self._done))
                         self._done = None
-                    outs, leader_next = self._wait(k, True, k + 1)
-                    self._done = (plant, leader, meas, outs)
-                    plant = plant_step(plant, np.array([o.u for o in outs], dtype=float), params)
+                    blocks, leader_next = self._wait(k, True, k + 1)
+                    controls = Controls.from_blocks(blocks, self.dims.p, self.dims.n_params)
+                    self._done = (plant, leader, meas, controls)
+                    plant = plant_step(plant, controls.u, params)
                     leader = leader_next
                 loop_s = time.perf_counter() - t0
                 k = sc.rounds

@@ -103,10 +103,10 @@ def test_nan_anywhere_in_a_large_block_is_found():
     o = output()
     alpha = rand(41)  # a block of > 32 floats takes numpy's finiteness check
     alpha[3] = -np.inf
-    data = wire.encode_output(AgentOutput(**{**o.__dict__, "alpha": alpha}), RUN)
+    data = wire.encode_output(AgentOutput(**{**o._asdict(), "alpha": alpha}), RUN)
     with pytest.raises(WireError, match=r"'alpha' holds a non-finite number \(-inf at element 3\)"):
         wire.decode_output(data, run=RUN, follower_id=2, dims=Dims(n=40, p=3, n_params=1), round=3)
-    o40 = AgentOutput(**{**o.__dict__, "alpha": rand(41)})
+    o40 = AgentOutput(**{**o._asdict(), "alpha": rand(41)})
     back = wire.decode_output(wire.encode_output(o40, RUN), run=RUN, follower_id=2, dims=Dims(40, 3, 1))
     assert same_bits(back.alpha, o40.alpha)
 
@@ -184,12 +184,12 @@ GOOD_CTRL = wire.encode_output(output(), RUN)
         (tamper(GOOD_CTRL, f=b"\0" * 16), "16 bytes"),
         (tamper(GOOD_CTRL, dims=[3, 1, 5]), r"'dims' = \[3, 1, 5\], expected \[3, 1, 4\]"),
         (tamper(GOOD_CTRL, dims=KeyError), "'dims' = None"),
-        (wire.encode_output(AgentOutput(**{**output().__dict__, "u": np.array([1.0, np.nan, 2.0])}), RUN),
+        (wire.encode_output(AgentOutput(**{**output()._asdict(), "u": np.array([1.0, np.nan, 2.0])}), RUN),
          "'u' holds a non-finite number"),
-        (wire.encode_output(AgentOutput(**{**output().__dict__, "beta": float("inf")}), RUN),
+        (wire.encode_output(AgentOutput(**{**output()._asdict(), "beta": float("inf")}), RUN),
          "'beta' holds a non-finite number"),
-        (wire.encode_output(AgentOutput(**{**output().__dict__, "alpha": np.zeros(4)}), RUN), "'dims'"),
-        (wire.encode_output(AgentOutput(**{**output().__dict__, "u": np.zeros(2)}), RUN), "'dims'"),
+        (wire.encode_output(AgentOutput(**{**output()._asdict(), "alpha": np.zeros(4)}), RUN), "'dims'"),
+        (wire.encode_output(AgentOutput(**{**output()._asdict(), "u": np.zeros(2)}), RUN), "'dims'"),
     ],
 )
 def test_bad_control_messages_are_rejected_with_a_reason(payload, reason):
@@ -273,7 +273,7 @@ def test_a_round_creates_no_reference_cycles():
             wire.pack_record(rec)
         state = agent_init(params)
         for k in range(30):
-            m = Measurement(**{**m0.__dict__, "round": k})
+            m = Measurement(**{**m0._asdict(), "round": k})
             msg = wire.unpack(wire.encode_measurement(m, RUN, DIGEST))
             state, out = agent_step(state, wire.decode_measurement(msg, run=RUN, follower_id=1, dims=dims, round=k,
                                                                    digest=DIGEST), params)
@@ -282,3 +282,23 @@ def test_a_round_creates_no_reference_cycles():
         assert gc.collect() == 0
     finally:
         gc.enable()
+
+
+def test_stacked_controls_from_messages_equal_those_from_outputs():
+    """The plant stacks the followers' float blocks (Controls.from_blocks); the in-process
+    run stacks the AgentOutputs (Controls.from_outputs): the same bits, the same columns."""
+    from zflock.types import Controls
+
+    outs = [output(k=3, i=i) for i in range(1, 5)]
+    blocks = [wire.decode_output_block(wire.encode_output(o, RUN), run=RUN, follower_id=o.follower_id, dims=DIMS,
+                                       round=3) for o in outs]
+    a = Controls.from_blocks(blocks, DIMS.p, DIMS.n_params)
+    b = Controls.from_outputs(outs)
+    assert a.flat.tobytes() == b.flat.tobytes()
+    for name in ("u", "v", "v_dot", "s", "theta_hat", "alpha"):
+        want = np.array([getattr(o, name) for o in outs])
+        assert getattr(a, name).tobytes() == np.ascontiguousarray(want).tobytes(), name
+    assert a.beta.tolist() == [o.beta for o in outs]
+    bad = AgentOutput(**{**outs[0]._asdict(), "s": np.array([0.0, np.inf, 1.0])})
+    with pytest.raises(WireError, match="'s' holds a non-finite"):
+        wire.decode_output_block(wire.encode_output(bad, RUN), run=RUN, follower_id=1, dims=DIMS, round=3)

@@ -2,7 +2,7 @@
 
 Round k's record (k = 0 .. rounds−1) holds the true state at t_k, the leader's state,
 every follower's neighbour ids in that round's measurement, and every follower's
-``AgentOutput`` (u_i(t_k) and the controller states used at t_k).  A last record
+answer (``Controls``: u_i(t_k) and the controller states used at t_k).  A last record
 (``final: True``, k = rounds) holds only the state reached at the end of the horizon.
 
 Keys and shapes (n followers, p = dof, pθ = parameters):
@@ -21,14 +21,14 @@ from typing import Sequence
 import numpy as np
 
 from zflock.graph import adjacency, neighbour_lists
-from zflock.types import AgentOutput, LeaderState, Measurement, PlantState
+from zflock.types import Controls, LeaderState, Measurement, PlantState
 
 STATE_KEYS = ("q", "qd", "q0", "qd0", "qdd0")
 CONTROL_KEYS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
 
 
 def make_record(
-    plant: PlantState, leader: LeaderState, measurements: Sequence[Measurement], outputs: Sequence[AgentOutput]
+    plant: PlantState, leader: LeaderState, measurements: Sequence[Measurement], controls: Controls
 ) -> dict:
     return {
         "k": int(plant.round),
@@ -40,13 +40,13 @@ def make_record(
         "qd0": leader.qd,
         "qdd0": leader.qdd,
         "neighbours": [m.neighbour_ids.tolist() for m in measurements],
-        "u": np.array([o.u for o in outputs], dtype=float),
-        "v": np.array([o.v for o in outputs], dtype=float),
-        "v_dot": np.array([o.v_dot for o in outputs], dtype=float),
-        "s": np.array([o.s for o in outputs], dtype=float),
-        "theta_hat": np.array([o.theta_hat for o in outputs], dtype=float),
-        "alpha": np.array([o.alpha for o in outputs], dtype=float),
-        "beta": np.array([o.beta for o in outputs], dtype=float),
+        "u": controls.u,
+        "v": controls.v,
+        "v_dot": controls.v_dot,
+        "s": controls.s,
+        "theta_hat": controls.theta_hat,
+        "alpha": controls.alpha,
+        "beta": controls.beta,
     }
 
 

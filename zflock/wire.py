@@ -49,7 +49,7 @@ from typing import Any, Sequence
 import msgpack
 import numpy as np
 
-from zflock.types import AgentOutput, LeaderState, Measurement
+from zflock.types import AgentOutput, LeaderState, Measurement, output_floats
 
 SCHEMA_VERSION = 1
 SUPPORTED_VERSIONS = frozenset({SCHEMA_VERSION})
@@ -361,32 +361,60 @@ def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
                   {"sc": digest} if digest and o.round == 0 else None)
     msg["id"] = int(o.follower_id)
     msg["dims"] = [len(o.u), len(o.theta_hat), len(o.alpha) - 1]
-    floats = [*o.u, *o.v, *o.v_dot, *o.s, *o.theta_hat, *o.alpha, o.beta]
+    floats = output_floats(o)
     msg["f"] = struct.pack(f"<{len(floats)}d", *floats)
     return _pack(msg)
 
 
-def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
-                  round: int | None = None, digest: str | None = None) -> AgentOutput:
-    """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``), its
-    vectors as tuples of floats, as the follower's step built them."""
+_OUTPUT_NAMES = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
+
+
+def _output_sizes(dims: Dims) -> tuple[int, ...]:
+    p = dims.p
+    return (p, p, p, p, dims.n_params, dims.n + 1, 1)
+
+
+def _output_msg(data: "bytes | dict", run: str, follower_id: int, dims: Dims, round: int | None,
+                digest: str | None) -> dict:
     msg = _as_msg(data)
     _check(msg, "ctrl", run, f"agent-{follower_id}", None, digest)
     fid = _int(msg.get("id"), "id", 1, dims.n)
     if fid != follower_id:
         raise WireError(f"output of follower {fid} on follower {follower_id}'s key")
     _check_round(msg, round)
-    p, pt, n = dims.p, dims.n_params, dims.n
-    names = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
-    sizes = (p, p, p, p, pt, n + 1, 1)
-    vals = _unblock_floats(msg, [p, pt, n], names, sizes)
+    return msg
+
+
+def decode_output_block(data: bytes, *, run: str, follower_id: int, dims: Dims,
+                        round: int | None = None, digest: str | None = None) -> bytes:
+    """Follower ``follower_id``'s answer, validated exactly as ``decode_output`` does, as
+    its float block (``types.output_floats`` order) for ``types.Controls.from_blocks``:
+    the plant stacks the blocks of all followers instead of building N objects."""
+    msg = _output_msg(data, run, follower_id, dims, round, digest)
+    sizes = _output_sizes(dims)
+    total = sum(sizes)
+    f = _checked_block(msg, [dims.p, dims.n_params, dims.n], total)
+    if not all(map(math.isfinite, memoryview(f).cast("d"))):
+        vals = struct.unpack(f"<{total}d", f)
+        bad = next(i for i, x in enumerate(vals) if not math.isfinite(x))
+        raise _nonfinite(_OUTPUT_NAMES, sizes, bad, vals[bad])
+    return f
+
+
+def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
+                  round: int | None = None, digest: str | None = None) -> AgentOutput:
+    """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``), its
+    vectors as tuples of floats, as the follower's step built them."""
+    msg = _output_msg(data, run, follower_id, dims, round, digest)
+    sizes = _output_sizes(dims)
+    vals = _unblock_floats(msg, [dims.p, dims.n_params, dims.n], _OUTPUT_NAMES, sizes)
     cut = []
     lo = 0
     for size in sizes:
         cut.append(tuple(vals[lo:lo + size]))
         lo += size
     u, v, v_dot, s, theta_hat, alpha, beta = cut
-    return AgentOutput(round=msg["k"], follower_id=fid, u=u, v=v, v_dot=v_dot, s=s, theta_hat=theta_hat,
+    return AgentOutput(round=msg["k"], follower_id=follower_id, u=u, v=v, v_dot=v_dot, s=s, theta_hat=theta_hat,
                        alpha=alpha, beta=beta[0])
 
 
