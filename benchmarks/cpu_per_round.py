@@ -45,9 +45,9 @@ def floor_cpu(n: int, rounds: int) -> dict:
     from orchestrator.bench import message_sizes, scaled_scenario
     from orchestrator.floor import run_floor
 
-    m_bytes, c_bytes = message_sizes(scaled_scenario(n, 10))
-    a = run_floor(n, rounds, meas_bytes=m_bytes, ctrl_bytes=c_bytes)
-    b = run_floor(n, 3 * rounds, meas_bytes=m_bytes, ctrl_bytes=c_bytes)
+    sizes = message_sizes(scaled_scenario(n, 10))
+    a = run_floor(n, rounds, **sizes)
+    b = run_floor(n, 3 * rounds, **sizes)
     echo = {k: (b["echo_cpu_s"][k] - a["echo_cpu_s"][k]) / (2 * rounds) * 1e6 for k in b["echo_cpu_s"]}
     followers = [v for k, v in echo.items() if int(k) != 0]
     hub = b["hub_loop_cpu_s"] / (3 * rounds) * 1e6

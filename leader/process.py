@@ -3,9 +3,10 @@
     python -m leader --run RUN_ID --scenario runs/RUN_ID/scenario.toml \\
                      --connect tcp/PLANT_HOST:PORT [--connect tcp/ORCH_HOST:PORT]
 
-Loop (design.md "Round k", steps 1 and 4): ``leader/req`` for round k → decode (run,
-sender "plant", round k: the plant asks for 0, 1, 2, ... in order) →
-``leader_state(params, k)`` → ``leader/state``.  Rejected messages are logged and
+Loop (design.md "Round k", steps 1 and 4): ``leader/req`` for rounds k .. k+n−1 →
+decode (run, sender "plant", and k the first round not sent yet: the plant asks for
+consecutive batches in order, ``runtime.leader_batch_rounds`` at a time, one batch ahead)
+→ ``leader_state(params, j)`` for each j → one ``leader/state`` message.  Rejected messages are logged and
 dropped; a ``stop`` event on ``leader/req`` ends the process; a vanished plant ends it with
 status 3.  The liveliness token ``alive/leader/0`` is declared once the ``leader/state``
 publisher is matched by the plant.
@@ -22,10 +23,17 @@ from zflock.roleproc import answer_plant, load_role_inputs, role_main
 
 def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:
     params = leader_params_from_scenario(sc)
+    next_round = 0
 
-    def answer(msg: dict, k: int) -> bytes:
-        want = wire.decode_leader_request(msg, run=keys.run_id, round=k)
-        return wire.encode_leader_state(leader_state(params, want), keys.run_id, sc.digest)
+    def answer(msg: dict, _requests: int) -> bytes:
+        nonlocal next_round
+        first, count = wire.decode_leader_request(msg, run=keys.run_id, round=next_round)
+        if first + count > sc.rounds + 1:
+            raise wire.WireError(f"rounds {first}..{first + count - 1} asked for; the run has rounds 0..{sc.rounds}")
+        reply = wire.encode_leader_states([leader_state(params, j) for j in range(first, first + count)],
+                                          keys.run_id, sc.digest)
+        next_round = first + count
+        return reply
 
     return answer_plant(sc, keys, opts, name="leader", alive_key=keys.alive("leader"), in_key=keys.leader_req,
                         out_key=keys.leader_state, answer=answer, startup_timeout_s=startup_timeout_s, unit="requests")

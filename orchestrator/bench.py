@@ -15,7 +15,7 @@ leader above the top row.  Rates:
 * inproc: ``orchestrator.inproc.iter_rounds`` in a fresh process, every record packed
   as for the log (no disk);
 * zenoh-floor: the floor's hub timing of its loop, with payloads of the size of this
-  scenario's real measurement and control messages.
+  scenario's real measurement, control and leader-batch messages, and its leader batch.
 
 Peak memory is the largest ``VmHWM`` among the processes of that measurement.
 """
@@ -61,18 +61,23 @@ def scaled_scenario(n: int, rounds: int, base: str = "swarm-16"):
     return scenario_from_dict(raw)
 
 
-def message_sizes(sc) -> tuple[int, int]:
-    """Mean encoded size [bytes] of round 0's measurements and of a control message."""
+def message_sizes(sc) -> dict:
+    """Encoded sizes [bytes] of this scenario's messages: the mean round-0 measurement, a
+    control message, and a leader batch of ``runtime.leader_batch_rounds`` states."""
     from agent.law import agent_init, agent_params_from_scenario, agent_step
     from leader.trajectories import leader_params_from_scenario, leader_state
     from plant.dynamics import measure, plant_init
     from zflock import wire
 
-    meas = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m)
+    lp = leader_params_from_scenario(sc)
+    meas = measure(plant_init(sc), leader_state(lp, 0), sc.sensing_radius_m)
     m_bytes = [len(wire.encode_measurement(m, "bench-run")) for m in meas]
     p1 = agent_params_from_scenario(sc, 1)
     _, out = agent_step(agent_init(p1), meas[0], p1)
-    return int(sum(m_bytes) / len(m_bytes)), len(wire.encode_output(out, "bench-run"))
+    batch = sc.runtime.leader_batch_rounds
+    leader_bytes = len(wire.encode_leader_states([leader_state(lp, k) for k in range(1, batch + 1)], "bench-run"))
+    return {"meas_bytes": int(sum(m_bytes) / len(m_bytes)), "ctrl_bytes": len(wire.encode_output(out, "bench-run")),
+            "leader_bytes": leader_bytes, "leader_batch": batch}
 
 
 def _inproc_child(n: int, rounds: int) -> None:
@@ -135,11 +140,9 @@ def bench_distributed(n: int, rounds: int, opts=None) -> dict:
 def bench_floor(n: int, rounds: int, opts=None) -> dict:
     from orchestrator.floor import run_floor
 
-    sc = scaled_scenario(n, 10)
-    m_bytes, c_bytes = message_sizes(sc)
-    res = run_floor(n, rounds, meas_bytes=m_bytes, ctrl_bytes=c_bytes, opts=opts)
-    return {"rounds_per_s": res["rounds_per_s"], "peak_rss_mb": res["peak_rss_mb"],
-            "meas_bytes": m_bytes, "ctrl_bytes": c_bytes}
+    sizes = message_sizes(scaled_scenario(n, 10))
+    res = run_floor(n, rounds, opts=opts, **sizes)
+    return {"rounds_per_s": res["rounds_per_s"], "peak_rss_mb": res["peak_rss_mb"], **sizes}
 
 
 def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),

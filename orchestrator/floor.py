@@ -5,10 +5,12 @@ place (listening), a leader echo and N follower echoes, each connected to the hu
 the calling (orchestrator) process — the same keys, the same Zenoh configuration and
 publisher settings, the same readiness (liveliness + matching, no sleeps) and the same
 receive style (one FIFO subscriber on the run's prefix at the hub, one per echo).  Every
-round the hub puts a fixed payload of the size of a real measurement on ``meas/<i>``
-and a leader request, and waits for N fixed answers of the size of a real ``ctrl``
-message plus the leader's.  Nothing is encoded, decoded, validated or computed, so
-its round rate bounds what the runtime can reach on this machine.
+round the hub puts a fixed payload of the size of a real measurement on ``meas/<i>`` and
+waits for N fixed answers of the size of a real ``ctrl`` message; like the plant it asks
+the leader echo for batches of ``--leader-batch`` rounds a batch ahead (answers of the
+size of a real batch) and needs round k+1's batch in before it closes round k.  Nothing
+is encoded, decoded, validated or computed, so its round rate bounds what the runtime
+can reach on this machine.
 
     python -m orchestrator.floor --followers 16 --rounds 2000
 """
@@ -19,6 +21,7 @@ import json
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import zenoh
@@ -60,6 +63,34 @@ def _hub(ns, opts: ZenohOptions) -> int:
         ctrl_head = keys.prefix + "/ctrl/"
         leader_key = keys.leader_state
         total = ns.rounds + ns.warmup
+        batch = ns.leader_batch
+        asked = 0  # leader rounds asked for (the plant's _ask_leader)
+        pending: deque[int] = deque()
+        covered = 0  # leader rounds answered
+
+        def ask(up_to: int) -> None:
+            nonlocal asked
+            while asked <= min(up_to, total):
+                count = min(batch, total + 1 - asked)
+                req.put(req_payload)
+                pending.append(count)
+                asked += count
+
+        def wait(k: int, want: int, leader_round: int) -> None:
+            nonlocal covered
+            got = 0
+            while got < want or covered <= leader_round:
+                sample = sub.recv()
+                key = str(sample.key_expr)
+                payload = sample.payload.to_bytes()
+                if key.startswith(ctrl_head):
+                    got += 1
+                elif key == leader_key:
+                    covered += pending.popleft()
+                del payload
+
+        ask(0)
+        wait(0, 0, 0)
         t0 = time.perf_counter()
         for k in range(total):
             if k == ns.warmup:
@@ -67,18 +98,8 @@ def _hub(ns, opts: ZenohOptions) -> int:
                 cpu0 = cpu_s()
             for p in pubs:
                 p.put(meas_payload)
-            req.put(req_payload)
-            got = 0
-            have_leader = False
-            while got < n or not have_leader:
-                sample = sub.recv()
-                key = str(sample.key_expr)
-                payload = sample.payload.to_bytes()
-                if key.startswith(ctrl_head):
-                    got += 1
-                elif key == leader_key:
-                    have_leader = True
-                del payload
+            ask(k + batch)
+            wait(k, n, k + 1)
         wall = time.perf_counter() - t0
         hub_cpu = cpu_s() - cpu0
         for p in pubs:
@@ -95,7 +116,7 @@ def _echo(ns, opts: ZenohOptions) -> int:
     keys = RunKeys(ns.run)
     if ns.id == 0:
         in_key, out_key, role, ident = keys.leader_req, keys.leader_state, "leader", 0
-        answer = b"l" * 160
+        answer = b"l" * ns.leader_bytes
     else:
         in_key, out_key, role, ident = keys.meas(ns.id), keys.ctrl(ns.id), "agent", ns.id
         answer = b"c" * ns.ctrl_bytes
@@ -118,7 +139,8 @@ def _echo(ns, opts: ZenohOptions) -> int:
 
 
 def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_bytes: int = 700,
-              ctrl_bytes: int = 900, opts: ZenohOptions | None = None, express: bool = True,
+              ctrl_bytes: int = 900, leader_batch: int = 16, leader_bytes: int = 2000,
+              opts: ZenohOptions | None = None, express: bool = True,
               log_dir: Path | None = None, timeout_s: float = 300.0) -> dict:
     """Launch hub + leader echo + ``followers`` echoes, return the hub's measurement:
     ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process)."""
@@ -131,7 +153,8 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
         ready = Readiness(s, keys)
         p_port = free_port()
         base = [sys.executable, "-m", "orchestrator.floor", "--run", run_id, "--followers", str(followers),
-                "--meas-bytes", str(meas_bytes), "--ctrl-bytes", str(ctrl_bytes)]
+                "--meas-bytes", str(meas_bytes), "--ctrl-bytes", str(ctrl_bytes),
+                "--leader-batch", str(leader_batch), "--leader-bytes", str(leader_bytes)]
         if not express:
             base.append("--no-express")
         env = child_env(opts)
@@ -200,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=50)
     ap.add_argument("--meas-bytes", type=int, default=700)
     ap.add_argument("--ctrl-bytes", type=int, default=900)
+    ap.add_argument("--leader-batch", type=int, default=16, help="leader rounds per request (runtime.leader_batch_rounds)")
+    ap.add_argument("--leader-bytes", type=int, default=2000, help="size of one leader answer")
     ap.add_argument("--no-express", dest="express", action="store_false")
     ap.add_argument("role", nargs="?", choices=("hub", "echo", "bench"), default="bench")
     ap.add_argument("--id", type=int, default=0)
@@ -212,7 +237,8 @@ def main(argv: list[str] | None = None) -> int:
         if ns.role == "echo":
             return _echo(ns, opts)
         res = run_floor(ns.followers, ns.rounds, warmup=ns.warmup, meas_bytes=ns.meas_bytes,
-                        ctrl_bytes=ns.ctrl_bytes, opts=opts, express=ns.express)
+                        ctrl_bytes=ns.ctrl_bytes, leader_batch=ns.leader_batch, leader_bytes=ns.leader_bytes,
+                        opts=opts, express=ns.express)
         print(json.dumps(res))
         return 0
     except TransportError as exc:

@@ -6,10 +6,11 @@
 The plant listens; the leader, the followers and the orchestrator connect to it.  It holds
 the true state and true parameters and runs the lock-step rounds (design.md "Round k"):
 
-    before round 0   leader/req 0 → leader/state 0
+    before round 0   leader/req [0, B) → leader/state of rounds 0 .. B−1
     round k          measure(plant_k, leader_k, R)  →  meas/<i> for every follower i
-                     leader/req k+1
-                     wait for ctrl/<i> of round k from every follower and leader/state k+1
+                     leader/req for the next B rounds once fewer than B are asked for
+                     (B = runtime.leader_batch_rounds: the leader answers a batch ahead)
+                     wait for ctrl/<i> of round k from every follower and leader state k+1
                      record = make_record(plant_k, leader_k, meas, controls)  → telemetry batch
                      plant_{k+1} = plant_step(plant_k, stack(u_i), params)
     after the last   make_final_record → telemetry; "finished" event; "stop" to everyone
@@ -36,6 +37,7 @@ from __future__ import annotations
 import sys
 import time
 import traceback
+from collections import deque
 
 import zenoh
 
@@ -89,6 +91,11 @@ class Plant:
         self._last_flush = time.monotonic()
         self._seq = 0
         self._done = None  # (plant_k, leader_k, meas, controls) of the last completed round, not yet logged
+        # leader states, asked for in batches of B rounds, a batch ahead
+        self.leader_batch = int(sc.runtime.leader_batch_rounds)
+        self._leader: dict[int, object] = {}  # round -> LeaderState, received, not yet used
+        self._leader_asked = 0  # rounds 0 .. _leader_asked−1 have been asked for
+        self._leader_pending: deque[tuple[int, int]] = deque()  # (first, count) asked, not yet received
 
     # ------------------------------------------------------------------ telemetry
 
@@ -124,19 +131,48 @@ class Plant:
 
     # ------------------------------------------------------------------ receiving
 
+    def _ask_leader(self, up_to_round: int) -> None:
+        """Ask for batches of leader states until every round ≤ ``up_to_round`` (and ≤ the
+        run's last, ``rounds``) has been asked for."""
+        last = self.sc.rounds
+        while self._leader_asked <= min(up_to_round, last):
+            first = self._leader_asked
+            count = min(self.leader_batch, last + 1 - first)
+            self.req_pub.put(wire.encode_leader_request(first, self.run_id, count))
+            self._leader_pending.append((first, count))
+            self._leader_asked = first + count
+
+    def _take_leader(self, payload: bytes) -> None:
+        """A leader/state message: the batch asked for first, or rejected."""
+        key = self.keys.leader_state
+        if not self._leader_pending:
+            self.log.reject(key, "leader states that were not asked for", payload)
+            return
+        first, count = self._leader_pending[0]
+        try:
+            states = wire.decode_leader_states(payload, run=self.run_id, dims=self.dims, round=first, count=count,
+                                               digest=self.digest)
+        except wire.WireError as exc:
+            self.log.reject(key, str(exc), payload)
+            return
+        self._leader_pending.popleft()
+        for st in states:
+            self._leader[st.round] = st
+
     def _wait(self, k: int, want_ctrl: bool, leader_round: int):
-        """Collect round k's answers (if ``want_ctrl``) and the leader state of
-        ``leader_round``; raises Abort on timeout, a lost process or a stop request."""
+        """Collect round k's answers (if ``want_ctrl``: each follower's validated float
+        block) until the leader state of ``leader_round`` is in too; returns (blocks, that
+        state).  Raises Abort on timeout, a lost process or a stop request."""
         n = self.n
         outs: list = [None] * n
         missing = n if want_ctrl else 0
-        leader = None
+        have = self._leader
         sub, log = self.sub, self.log
         ctrl_head, n_head = self.ctrl_head, len(self.ctrl_head)
         leader_key, wake_key, event_key = self.keys.leader_state, self.waker.key, self.keys.event
         run_id, dims, digest = self.run_id, self.dims, self.digest
         self.watchdog.arm(self.timeout_s)
-        while missing or leader is None:
+        while missing or leader_round not in have:
             sample = sub.recv()
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
@@ -161,18 +197,10 @@ class Plant:
                 outs[i - 1] = out
                 missing -= 1
             elif key == leader_key:
-                try:
-                    st = wire.decode_leader_state(payload, run=run_id, dims=dims, round=leader_round, digest=digest)
-                except wire.WireError as exc:
-                    log.reject(key, str(exc), payload)
-                    continue
-                if leader is not None:
-                    log.reject(key, f"duplicate leader state for round {leader_round}", payload)
-                    continue
-                leader = st
+                self._take_leader(payload)
             elif key == wake_key:
                 if self.waker.is_wake(payload):
-                    self._check(k, outs if want_ctrl else None, leader)
+                    self._check(k, outs if want_ctrl else None, have.get(leader_round))
                 else:
                     log.reject(key, "a wake-up that this process did not send", payload)
             elif key == event_key:
@@ -180,7 +208,9 @@ class Plant:
             else:
                 log.reject(key, "nothing is addressed to the plant on this key", payload)
         self.watchdog.disarm()
-        return outs, leader
+        for old in [r for r in have if r < leader_round - 1]:
+            del have[old]
+        return outs, have[leader_round]
 
     def _on_event(self, payload: bytes, k: int) -> None:
         try:
@@ -225,7 +255,7 @@ class Plant:
             pub = lambda key: ready.watch(session.declare_publisher(  # noqa: E731
                 key, congestion_control=BLOCK, express=True, allowed_destination=REMOTE))
             meas_pubs = [pub(keys.meas(i)) for i in range(1, n + 1)]
-            req_pub = pub(keys.leader_req)
+            self.req_pub = req_pub = pub(keys.leader_req)
             self.tel_pub = pub(keys.telemetry)
             token = None
             k = 0
@@ -243,7 +273,7 @@ class Plant:
                 token = session.liveliness().declare_token(keys.alive("plant"))
                 log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds")
                 run_id, digest = self.run_id, self.digest
-                req_pub.put(wire.encode_leader_request(0, run_id))
+                self._ask_leader(0)
                 _, leader = self._wait(0, False, 0)
                 plant = plant_init(sc)
                 loop_gc.start()
@@ -255,7 +285,7 @@ class Plant:
                     meas = measure(plant, leader, R)
                     for p, m in zip(meas_pubs, meas):
                         p.put(wire.encode_measurement(m, run_id, digest))
-                    req_pub.put(wire.encode_leader_request(k + 1, run_id))
+                    self._ask_leader(k + self.leader_batch)
                     if self._done is not None:  # log round k−1 while the followers compute round k
                         self._log_record(make_record(*self._done))
                         self._done = None

@@ -186,7 +186,9 @@ class Injector:
 
 
 def test_bad_messages_are_rejected_without_disturbing_the_run(tmp_path, run_ids):
-    sc = make_scenario("paper-case-3", ["scenario.duration_s=1.2", "scenario.dt_s=0.02"])
+    # leader batches of 4 rounds: enough leader requests inside the attacked rounds 2..30
+    sc = make_scenario("paper-case-3", ["scenario.duration_s=1.2", "scenario.dt_s=0.02",
+                                        "runtime.leader_batch_rounds=4"])
     rid = run_ids("inject")
     port = free_port()
     inj = Injector(rid, port, wire.Dims.of(sc))

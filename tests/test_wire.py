@@ -83,10 +83,28 @@ def test_output_and_leader_round_trips_are_bit_exact():
     for f in ("u", "v", "v_dot", "s", "theta_hat", "alpha"):
         assert same_bits(getattr(back, f), getattr(o, f)), f
     assert back.beta == o.beta and math.copysign(1, back.beta) == math.copysign(1, o.beta)
-    s = leader()
-    back = wire.decode_leader_state(wire.encode_leader_state(s, RUN), run=RUN, dims=DIMS, round=4)
-    assert back.t == s.t and all(same_bits(getattr(back, f), getattr(s, f)) for f in ("q", "qd", "qdd"))
-    assert wire.decode_leader_request(wire.encode_leader_request(7, RUN), run=RUN, round=7) == 7
+    batch = [leader(k) for k in range(4, 9)]
+    back = wire.decode_leader_states(wire.encode_leader_states(batch, RUN), run=RUN, dims=DIMS, round=4, count=5)
+    assert [b.round for b in back] == [4, 5, 6, 7, 8]
+    for b, s in zip(back, batch):
+        assert b.t == s.t and all(same_bits(getattr(b, f), getattr(s, f)) for f in ("q", "qd", "qdd"))
+    assert wire.decode_leader_request(wire.encode_leader_request(7, RUN, 16), run=RUN, round=7) == (7, 16)
+
+
+def test_leader_batches_are_checked_against_the_request():
+    data = wire.encode_leader_states([leader(k) for k in range(16, 32)], RUN)
+    with pytest.raises(WireError, match="16 leader states where 8 were asked for"):
+        wire.decode_leader_states(data, run=RUN, dims=DIMS, round=16, count=8)
+    with pytest.raises(WireError, match="stale message: round 16, expected round 32"):
+        wire.decode_leader_states(data, run=RUN, dims=DIMS, round=32, count=16)
+    msg = msgpack.unpackb(data, raw=False)
+    for change, reason in (({"t": msg["t"][:-1]}, "field 't' is not a list of 16 times"),
+                           ({"dims": [3, 15]}, "'dims'"), ({"n": 0}, "field 'n' = 0")):
+        with pytest.raises(WireError, match=reason):
+            wire.decode_leader_states(msgpack.packb({**msg, **change}, use_bin_type=True), run=RUN, dims=DIMS,
+                                      round=16)
+    with pytest.raises(WireError, match="field 'n'"):
+        wire.decode_leader_request(wire.unpack(wire.encode_leader_request(0, RUN, 0)), run=RUN, round=0)
 
 
 def test_events_round_trip():
@@ -170,7 +188,7 @@ GOOD_CTRL = wire.encode_output(output(), RUN)
         (b"\xc1garbage", "not msgpack"),
         (msgpack.packb([1, 2, 3]), "expected a map"),
         (tamper(GOOD_CTRL, v=KeyError), "schema version"),
-        (tamper(GOOD_CTRL, v=2), "schema version 2"),
+        (tamper(GOOD_CTRL, v=1), "schema version 1, this build speaks \\[2\\]"),  # v1 leader messages were per round
         (tamper(GOOD_CTRL, type="meas"), "'meas' message"),
         (tamper(GOOD_CTRL, run="other-run"), "run 'other-run'"),
         (tamper(GOOD_CTRL, **{"from": "agent-3"}), "sender 'agent-3'"),

@@ -14,7 +14,7 @@ File layout (see the shipped ``zflock/scenarios/*.toml`` for complete examples):
                 sign = "sgn" | "tanh", tanh_gain (k in tanh(k·)), deadzone
     [init]      defaults for every follower's controller state: v0_m_s, theta_hat0, alpha0, beta0
     [leader]    kind = "constant" | "sinusoid" | "waypoints", q0_m, + its parameters
-    [runtime]   round_timeout_s, startup_timeout_s, telemetry_batch_rounds
+    [runtime]   round_timeout_s, startup_timeout_s, telemetry_batch_rounds, leader_batch_rounds
     [[followers]]  id, q0_m, qd0_m_s, theta (true, plant only); optional per-follower
                    Gamma, gamma1, gamma2, theta_hat0, v0_m_s, alpha0, beta0
 
@@ -105,6 +105,7 @@ class RuntimeSpec:
     round_timeout_s: float  # the plant gives up on a silent process after this long
     startup_timeout_s: float  # every process must be ready within this long
     telemetry_batch_rounds: int  # rounds per telemetry message to the orchestrator
+    leader_batch_rounds: int  # leader states per leader/state message (the plant asks a batch ahead)
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,7 @@ _SCHEMA: dict[str, set[str]] = {
         "kind", "q0_m", "velocity_m_s", "amplitude_m_s", "phase_rad", "offset_m_s", "period_s",
         "times_s", "positions_m",
     },
-    "runtime": {"round_timeout_s", "startup_timeout_s", "telemetry_batch_rounds"},
+    "runtime": {"round_timeout_s", "startup_timeout_s", "telemetry_batch_rounds", "leader_batch_rounds"},
 }
 _FOLLOWER_KEYS = {"id", "q0_m", "qd0_m_s", "theta", "Gamma", "gamma1", "gamma2", "theta_hat0", "v0_m_s", "alpha0", "beta0"}
 
@@ -179,6 +180,11 @@ def _num(path: str, value: Any, *, positive: bool = False, nonneg: bool = False)
     if nonneg and not x >= 0:
         raise ScenarioError(path, value, "must be >= 0")
     return x
+
+
+MAX_LEADER_BATCH = 256
+"""Largest ``runtime.leader_batch_rounds``: 256 states of p = 3 are ~19 KB on the wire
+(zflock.wire.MAX_MESSAGE_BYTES is 48 KB)."""
 
 
 def _int(path: str, value: Any, *, minimum: int = 0) -> int:
@@ -335,7 +341,11 @@ def scenario_from_dict(raw: dict) -> Scenario:
         round_timeout_s=_num("runtime.round_timeout_s", rtab.get("round_timeout_s", 10.0), positive=True),
         startup_timeout_s=_num("runtime.startup_timeout_s", rtab.get("startup_timeout_s", 60.0), positive=True),
         telemetry_batch_rounds=_int("runtime.telemetry_batch_rounds", rtab.get("telemetry_batch_rounds", 50), minimum=1),
+        leader_batch_rounds=_int("runtime.leader_batch_rounds", rtab.get("leader_batch_rounds", 16), minimum=1),
     )
+    if runtime.leader_batch_rounds > MAX_LEADER_BATCH:
+        raise ScenarioError("runtime.leader_batch_rounds", runtime.leader_batch_rounds,
+                            f"must be <= {MAX_LEADER_BATCH} (one leader/state message must stay below Zenoh's frame)")
 
     flist = raw.get("followers")
     if not isinstance(flist, list) or not flist:

@@ -24,8 +24,11 @@ plain list of ints.  (Log records inside telemetry use the run log's array maps 
                   plant → agent
     ctrl          id, dims [p, pθ, n], f = u ‖ v ‖ v_dot ‖ s (p each) ‖ theta_hat (pθ)
                   ‖ alpha (n+1) ‖ beta (1)                                      agent → plant
-    leader_req    (k is the round wanted)                                        plant → leader
-    leader_state  t, dims [p], f = q ‖ qd ‖ qdd                                  leader → plant
+    leader_req    n: the plant wants rounds k .. k+n−1                           plant → leader
+    leader_state  n, t [n floats], dims [p, n], f = q (n,p) ‖ qd (n,p) ‖ qdd (n,p)
+                  the leader's states of rounds k .. k+n−1                       leader → plant
+                  (v2: batches of rounds — the leader listens to no one, so the plant
+                  asks a batch ahead and the leader process wakes once per batch)
     telemetry     seq, part, parts, n_records, last_k, data <bin>                plant → orch.
                   (one batch of packed log records, split in parts of ≤ PART_BYTES: Zenoh's
                   lowlatency transport does not fragment; see ``TelemetryAssembler``)
@@ -51,7 +54,7 @@ import numpy as np
 
 from zflock.types import AgentOutput, LeaderState, Measurement, output_floats
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 SUPPORTED_VERSIONS = frozenset({SCHEMA_VERSION})
 PART_BYTES = 32 * 1024
 """Largest telemetry chunk: well under the ~49 KB a lowlatency Zenoh link carries."""
@@ -421,31 +424,50 @@ def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
 # ----------------------------------------------------------------------------- leader
 
 
-def encode_leader_request(k: int, run: str) -> bytes:
-    return _pack(_header("leader_req", run, k, "plant", None))
+MAX_LEADER_BATCH = 4096
+"""Most rounds one leader request may ask for (the scenario allows far fewer)."""
 
 
-def decode_leader_request(data: bytes, *, run: str, round: int | None = None) -> int:
-    msg = _as_msg(data)
-    _check(msg, "leader_req", run, "plant", round)
-    return msg["k"]
-
-
-def encode_leader_state(s: LeaderState, run: str, digest: str | None = None) -> bytes:
-    msg = _header("leader_state", run, s.round, "leader", {"sc": digest} if digest and s.round == 0 else None)
-    msg["t"] = float(s.t)
-    msg["dims"] = [int(s.q.shape[0])]
-    msg["f"] = _block((s.q, s.qd, s.qdd))
+def encode_leader_request(k: int, run: str, count: int = 1) -> bytes:
+    msg = _header("leader_req", run, k, "plant", None)
+    msg["n"] = int(count)
     return _pack(msg)
 
 
-def decode_leader_state(data: bytes, *, run: str, dims: Dims, round: int | None = None,
-                        digest: str | None = None) -> LeaderState:
+def decode_leader_request(data: bytes, *, run: str, round: int | None = None) -> tuple[int, int]:
+    """(first round, number of rounds) the plant asks for."""
+    msg = _as_msg(data)
+    _check(msg, "leader_req", run, "plant", round)
+    return msg["k"], _int(msg.get("n"), "n", 1, MAX_LEADER_BATCH)
+
+
+def encode_leader_states(states: Sequence[LeaderState], run: str, digest: str | None = None) -> bytes:
+    """Consecutive leader states (rounds k .. k+n−1) in one message."""
+    first = states[0].round
+    msg = _header("leader_state", run, first, "leader", {"sc": digest} if digest and first == 0 else None)
+    msg["n"] = len(states)
+    msg["t"] = [float(s.t) for s in states]
+    msg["dims"] = [int(states[0].q.shape[0]), len(states)]
+    msg["f"] = _block([s.q for s in states] + [s.qd for s in states] + [s.qdd for s in states])
+    return _pack(msg)
+
+
+def decode_leader_states(data: bytes, *, run: str, dims: Dims, round: int | None = None,
+                         count: int | None = None, digest: str | None = None) -> list[LeaderState]:
+    """The leader states of rounds k .. k+n−1 (``count``, when given, must be n)."""
     msg = _as_msg(data)
     _check(msg, "leader_state", run, "leader", round, digest)
+    n = _int(msg.get("n"), "n", 1, MAX_LEADER_BATCH)
+    if count is not None and n != count:
+        raise WireError(f"{n} leader states where {count} were asked for")
+    t = msg.get("t")
+    if type(t) is not list or len(t) != n:
+        raise WireError(f"field 't' is not a list of {n} times")
+    times = [_float(x, "t") for x in t]
     p = dims.p
-    q, qd, qdd = _unblock(msg, [p], [("q", (p,)), ("qd", (p,)), ("qdd", (p,))])
-    return LeaderState(round=msg["k"], t=_float(msg.get("t"), "t"), q=q, qd=qd, qdd=qdd)
+    q, qd, qdd = _unblock(msg, [p, n], [("q", (n, p)), ("qd", (n, p)), ("qdd", (n, p))])
+    k = msg["k"]
+    return [LeaderState(round=k + j, t=times[j], q=q[j], qd=qd[j], qdd=qdd[j]) for j in range(n)]
 
 
 # ----------------------------------------------------------------------------- records
