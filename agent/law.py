@@ -143,7 +143,7 @@ def initial_neighbour_mask(state: AgentState, meas: Measurement, n_followers: in
     if state.initial_neighbours is not None:
         return state.initial_neighbours
     mask = [False] * (n_followers + 1)
-    for j in meas.neighbour_ids.tolist():
+    for j in _plain(meas.neighbour_ids):
         mask[j] = True
     return tuple(mask)
 
@@ -235,6 +235,12 @@ def _rates(law: LawSpec, params: AgentParams, v: list, theta_hat: list, alpha: l
     return u, v_dot, s, theta_hat_dot, alpha_dot, beta_dot
 
 
+def _plain(x):
+    """A measurement field as plain Python values: the plant's arrays via ``tolist``, the
+    wire's tuples as they are (both hold the same floats)."""
+    return x.tolist() if isinstance(x, np.ndarray) else x
+
+
 def _floats(x) -> list:
     return x.tolist() if isinstance(x, np.ndarray) else [float(e) for e in x]
 
@@ -257,8 +263,8 @@ def agent_step(state: AgentState, meas: Measurement, params: AgentParams) -> tup
     initial = initial_neighbour_mask(state, meas, params.n_followers)
     v, th, al, beta = list(state.v), list(state.theta_hat), list(state.alpha), float(state.beta)
     u, v_dot, s, th_dot, al_dot, beta_dot = _rates(
-        params.law, params, v, th, al, beta, meas.q.tolist(), meas.qd.tolist(), meas.neighbour_ids.tolist(),
-        meas.rel_q.tolist(), meas.rel_qd.tolist(), initial)
+        params.law, params, v, th, al, beta, _plain(meas.q), _plain(meas.qd), _plain(meas.neighbour_ids),
+        _plain(meas.rel_q), _plain(meas.rel_qd), initial)
     dt = params.dt_s
     out = AgentOutput(round=meas.round, follower_id=params.follower_id, u=tuple(u), v=state.v, v_dot=tuple(v_dot),
                       s=tuple(s), theta_hat=state.theta_hat, alpha=state.alpha, beta=beta)

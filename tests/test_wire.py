@@ -67,14 +67,14 @@ def test_measurement_round_trip_is_bit_exact():
     assert back.round == 3 and back.follower_id == 2
     for f in ("q", "qd", "rel_q", "rel_qd", "neighbour_ids"):
         assert same_bits(getattr(back, f), getattr(m, f)), f
-    # read-only views of the message, like the plant's own measurements (plant/dynamics.py)
-    assert not back.q.flags.writeable and back.q.flags.aligned and back.rel_q.flags.c_contiguous
+    # plain floats in a follower's process: tuples, rows of tuples (no numpy on its path)
+    assert type(back.q) is tuple and type(back.rel_q[0]) is tuple and type(back.neighbour_ids[0]) is int
 
 
 def test_measurement_without_neighbours():
     m = meas(ids=())
     back = wire.decode_measurement(wire.encode_measurement(m, RUN), run=RUN, follower_id=2, dims=DIMS)
-    assert back.rel_q.shape == (0, 3) and back.neighbour_ids.dtype == np.int64
+    assert back.rel_q == () and back.rel_qd == () and back.neighbour_ids == () and same_bits(back.q, m.q)
 
 
 def test_output_and_leader_round_trips_are_bit_exact():

@@ -328,15 +328,18 @@ def _unblock_floats(msg: dict, dims_expected: list, names: Sequence[str], sizes:
 def encode_measurement(m: Measurement, run: str, digest: str | None = None) -> bytes:
     msg = _header("meas", run, m.round, "plant", {"sc": digest} if digest and m.round == 0 else None)
     msg["id"] = int(m.follower_id)
-    msg["ids"] = [int(j) for j in m.neighbour_ids]
-    msg["dims"] = [int(m.q.shape[0]), len(msg["ids"])]
+    ids = m.neighbour_ids
+    msg["ids"] = ids.tolist() if isinstance(ids, np.ndarray) else [int(j) for j in ids]
+    msg["dims"] = [len(m.q), len(msg["ids"])]
     msg["f"] = _block((m.q, m.qd, m.rel_q, m.rel_qd))
     return _pack(msg)
 
 
 def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
                        round: int | None = None, digest: str | None = None) -> Measurement:
-    """Follower ``follower_id``'s measurement (it arrived on ``meas/<follower_id>``)."""
+    """Follower ``follower_id``'s measurement (it arrived on ``meas/<follower_id>``), as
+    tuples of floats (rows of tuples for rel_q, rel_qd) and a tuple of ids: a follower's
+    step runs on plain floats, so its process never builds a numpy array (agent/law.py)."""
     msg = _as_msg(data)
     _check(msg, "meas", run, "plant", None, digest)
     fid = _int(msg.get("id"), "id", 1, dims.n)
@@ -351,9 +354,14 @@ def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
     if ids_raw and (ids_raw[0] < 0 or ids_raw[-1] > dims.n or follower_id in ids_raw):
         raise WireError(f"field 'ids' = {ids_raw} names an agent outside 0..{dims.n} or itself")
     nk, p = len(ids_raw), dims.p
-    q, qd, rel_q, rel_qd = _unblock(msg, [p, nk], [("q", (p,)), ("qd", (p,)), ("rel_q", (nk, p)), ("rel_qd", (nk, p))])
-    return Measurement(round=msg["k"], follower_id=fid, q=q, qd=qd,
-                       neighbour_ids=np.array(ids_raw, dtype=np.int64), rel_q=rel_q, rel_qd=rel_qd)
+    v = _unblock_floats(msg, [p, nk], _MEAS_NAMES, (p, p, nk * p, nk * p))
+    rel_q = tuple(tuple(v[lo:lo + p]) for lo in range(2 * p, 2 * p + nk * p, p))
+    rel_qd = tuple(tuple(v[lo:lo + p]) for lo in range(2 * p + nk * p, 2 * p + 2 * nk * p, p))
+    return Measurement(round=msg["k"], follower_id=fid, q=tuple(v[:p]), qd=tuple(v[p:2 * p]),
+                       neighbour_ids=tuple(ids_raw), rel_q=rel_q, rel_qd=rel_qd)
+
+
+_MEAS_NAMES = ("q", "qd", "rel_q", "rel_qd")
 
 
 # ----------------------------------------------------------------------------- agent output
