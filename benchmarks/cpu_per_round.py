@@ -1,6 +1,6 @@
 """CPU time per round of every process of a distributed run, beside the bare floor's.
 
-    python benchmarks/cpu_per_round.py [--followers 4 16] [--rounds 2000]
+    python benchmarks/cpu_per_round.py [--followers 4 16] [--rounds 1000] [--repeat 3]
 
 For each N it runs ``zflock bench``'s scenario for N followers (orchestrator/bench.py)
 twice, for R and for 3R rounds, and prints (CPU seconds at 3R − CPU seconds at R) / 2R
@@ -8,7 +8,8 @@ for the plant, the leader and the mean follower: the start-up (imports, Zenoh se
 readiness) cancels out.  The floor (orchestrator/floor.py) is measured the same way for
 its hub and its echoes.  CPU time is what 2 cores have to share, so on this machine it,
 not the message latency, sets the round rate: total CPU per round / 2 is a lower bound
-on the round time.
+on the round time.  With ``--repeat K`` every figure is the smallest of K measurements
+(the machine is shared: noise only ever adds time).
 """
 from __future__ import annotations
 
@@ -59,6 +60,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--followers", type=int, nargs="+", default=[4, 16])
     ap.add_argument("--rounds", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=3, help="measurements per figure; the smallest is shown")
     ns = ap.parse_args(argv)
     from rich.console import Console
     from rich.table import Table
@@ -69,7 +71,8 @@ def main(argv=None) -> int:
     for n in ns.followers:
         for mode, fn in (("zenoh-floor", floor_cpu), ("distributed", distributed_cpu)):
             print(f"cpu: {n} followers, {mode} ...", file=sys.stderr, flush=True)
-            r = fn(n, ns.rounds)
+            runs = [fn(n, ns.rounds) for _ in range(max(1, ns.repeat))]
+            r = {key: min(x[key] for x in runs) for key in runs[0]}
             t.add_row(str(n), mode, f"{r['plant']:.0f}", f"{r['leader']:.0f}", f"{r['follower']:.0f}",
                       f"{r['total']:.0f}", f"{r['round_ms']:.2f}")
     Console().print(t)

@@ -265,7 +265,8 @@ def sender_of(data: bytes) -> str | None:
 
 def _block(arrays) -> bytes:
     """Arrays as one block of little-endian float64, each in C order, one after another."""
-    return b"".join(np.ascontiguousarray(x, dtype=_F8).tobytes() for x in arrays)
+    return b"".join(x.tobytes() if type(x) is np.ndarray and x.dtype == _F8
+                    else np.ascontiguousarray(x, dtype=_F8).tobytes() for x in arrays)
 
 
 def _checked_block(msg: dict, dims_expected: list, total: int) -> bytes:
