@@ -134,6 +134,7 @@ class DistributedRun:
         self.q: queue.SimpleQueue = queue.SimpleQueue()
         self.assembler = wire.TelemetryAssembler()
         self.rounds_logged = 0
+        self.last_error: dict[str, str] = {}  # process name -> its last error event
         self.last_k = -1
         self.final_logged = False
         self.signal_received: int | None = None
@@ -242,6 +243,8 @@ class DistributedRun:
             self._log_line("orchestrator", "warning", f"rejected an event: {exc}")
             return None
         self._log_line(ev.sender, ev.level, ev.text)
+        if ev.level == "error" and ev.sender != "plant":
+            self.last_error[ev.sender] = ev.text
         st = ev.stats or {}
         if isinstance(st.get("peak_rss_mb"), (int, float)):
             self.result.peak_rss_mb[ev.sender] = float(st["peak_rss_mb"])
@@ -396,7 +399,7 @@ class DistributedRun:
                     error = f"interrupted by {signal.Signals(self.signal_received).name} during round {ended.k}"
                 self._drain(ended, writer)
             display.update_rounds(self.rounds_logged, t_ready, final=True)
-            self.result.error = error
+            self.result.error = self._with_cause(error)
         except TransportError as exc:
             raise DistributedError(str(exc)) from None
         finally:
@@ -478,6 +481,15 @@ class DistributedRun:
         elif kind == "ev":
             return self._handle_event(item)
         return None
+
+    def _with_cause(self, error: str | None) -> str | None:
+        """The run's error, with the failed process's own last error line when it sent one
+        (e.g. "agent-3 exited ... — agent-3: cannot take part in this run: ...")."""
+        who = self.result.failed_process
+        cause = self.last_error.get(who) if who else None
+        if error is None or not cause or cause in error:
+            return error
+        return f"{error} — {who}: {cause}"
 
     def _lost_message(self, name: str) -> str:
         child = self.children.get(name)

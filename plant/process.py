@@ -152,6 +152,8 @@ class Plant:
         try:
             states = wire.decode_leader_states(payload, run=self.run_id, dims=self.dims, round=first, count=count,
                                                digest=self.digest)
+        except wire.DigestMismatch as exc:
+            raise Abort(f"the leader cannot take part in this run: {exc}", "leader", first) from None
         except wire.WireError as exc:
             self.log.reject(key, str(exc), payload)
             return
@@ -185,6 +187,8 @@ class Plant:
                 try:
                     out = wire.decode_output_block(payload, run=run_id, follower_id=i, dims=dims, round=k,
                                                    digest=digest)
+                except wire.DigestMismatch as exc:
+                    raise Abort(f"agent-{i} cannot take part in this run: {exc}", f"agent-{i}", k) from None
                 except wire.WireError as exc:
                     log.reject(key, str(exc), payload)
                     continue

@@ -216,3 +216,33 @@ def test_bad_messages_are_rejected_without_disturbing_the_run(tmp_path, run_ids)
 
 def _stderr_of(run_dir: Path) -> str:
     return "".join(p.read_text() for p in (run_dir / "logs").glob("*.err"))
+
+
+def test_a_follower_with_another_scenario_is_named_with_the_reason(tmp_path, run_ids):
+    """agent-2 started by hand with another scenario file (one override apart): its
+    round-0 measurement fails the digest check, which no later message can repair, so it
+    exits with status 2 and the run stops at round 0 naming it and the reason."""
+    from zflock.scenario import write_scenario
+
+    sc = make_scenario("paper-case-3", ["scenario.duration_s=0.5"])
+    other = make_scenario("paper-case-3", ["scenario.duration_s=0.5", "law.gamma1=1.5"])
+    rid = run_ids("digest")
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    write_scenario(other, tmp_path / "other.toml")
+    p_port, o_port = free_port(), free_port()
+    cmd = [sys.executable, "-m", "agent", "--run", rid, "--scenario", str(tmp_path / "other.toml"), "--id", "2",
+           "--connect", loopback(p_port), "--connect", loopback(o_port)]
+    agent = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             start_new_session=True)
+    try:
+        res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port)],
+                              opts=ZenohOptions(listen=(loopback(o_port),)))
+        assert agent.wait(timeout=20) == 2
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+        agent.wait()
+    assert res.error is not None and res.failed_process == "agent-2", (res.error, res.failed_process)
+    assert "round 0" in res.error and "scenario digest" in res.error, res.error
+    assert "scenario digest" in agent.stderr.read()

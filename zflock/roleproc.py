@@ -236,7 +236,9 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
     ``in_key`` exists and the ``out_key`` publisher is matched by the plant.  A ``stop``
     event from the plant ends the loop (status 0, or 1 for an abort); a vanished plant ends
     it with status 3; SIGINT / SIGTERM with 130 / 143.  A rejected message is logged with its
-    reason and dropped, and the loop waits for the real one.
+    reason and dropped, and the loop waits for the real one — except a scenario-digest
+    mismatch, which no later message can repair: it is logged as an error and the process
+    exits with status 2 (the plant then names it).
     """
     run_id = keys.run_id
     startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
@@ -280,6 +282,9 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                             return EXIT_OK if ev.level == "info" else EXIT_ABORTED
                         raise wire.WireError(f"unexpected '{ev.kind}' event")
                     reply = answer(msg, k)
+                except wire.DigestMismatch as exc:
+                    log.error(f"cannot take part in this run: {exc}")
+                    return EXIT_USAGE
                 except wire.WireError as exc:
                     log.reject(in_key, str(exc), payload)
                     continue

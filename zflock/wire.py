@@ -78,6 +78,11 @@ class WireError(ValueError):
     """A message that must not be acted on; ``str(err)`` is the reason."""
 
 
+class DigestMismatch(WireError):
+    """A round-0 message from a process that loaded another scenario: unlike other bad
+    messages, no later message can repair this, so the receiver ends the run."""
+
+
 @dataclass(frozen=True)
 class Dims:
     """Sizes every message of one scenario must have: n followers, p = dof, pθ."""
@@ -238,7 +243,8 @@ def _check(msg: dict, type_: str, run: str, sender: str | None, round_: int | No
     if digest is not None:
         sc = msg.get("sc")
         if sc is not None and sc != digest:
-            raise WireError(f"scenario digest {sc!r} differs from this process's {digest!r}")
+            raise DigestMismatch(f"{msg['from']!r} runs scenario digest {sc!r}, this process {digest!r} "
+                                 "(started with another scenario file or other --set overrides?)")
         if sc is None and msg["k"] == 0:
             raise WireError("round-0 message without the scenario digest 'sc'")
 
