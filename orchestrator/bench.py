@@ -2,7 +2,7 @@
 bare Zenoh floor (orchestrator/floor.py: the same fan-out/fan-in between the same number
 of processes, no math) — measured in one invocation, on one machine state.
 
-    zflock bench [--followers 4 16 64] [--rounds R] [--json FILE]
+    zflock bench [--followers 4 16 64] [--rounds R] [--repeat K] [--json FILE]
 
 The scenario for N followers is ``scaled_scenario(N)``: swarm-16's settings (law C, the
 paper's sinusoidal leader and gains) with the followers on a square grid 110 m apart
@@ -146,22 +146,30 @@ def bench_floor(n: int, rounds: int, opts=None) -> dict:
 
 
 def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),
-              opts=None, log=print) -> list[dict]:
+              opts=None, log=print, repeat: int = 1) -> list[dict]:
+    """One row per (N, mode).  With ``repeat`` > 1 the modes are measured in turn that many
+    times (floor, distributed, in-process, floor, ...) and each row keeps the fastest:
+    on a shared machine noise only ever slows a run down."""
     rows = []
     for n in followers:
         r = rounds or default_rounds(n)
-        for mode in modes:
-            log(f"bench: {n} followers, {mode}, {r} rounds ...")
-            if mode == "zenoh-floor":
-                res = bench_floor(n, max(r, 200), opts)
-            elif mode == "distributed":
-                res = bench_distributed(n, r, opts)
-            elif mode == "inproc":
-                res = bench_inproc(n, r)
-            else:
-                raise ValueError(f"unknown bench mode {mode!r}")
-            rows.append({"followers": n, "mode": mode, "rounds_per_s": float(res["rounds_per_s"]),
-                         "peak_rss_mb": float(res["peak_rss_mb"])})
+        best: dict[str, dict] = {}
+        for rep in range(max(1, int(repeat))):
+            for mode in modes:
+                log(f"bench: {n} followers, {mode}, {r} rounds" + (f" ({rep + 1}/{repeat})" if repeat > 1 else "") + " ...")
+                if mode == "zenoh-floor":
+                    res = bench_floor(n, max(r, 200), opts)
+                elif mode == "distributed":
+                    res = bench_distributed(n, r, opts)
+                elif mode == "inproc":
+                    res = bench_inproc(n, r)
+                else:
+                    raise ValueError(f"unknown bench mode {mode!r}")
+                row = {"followers": n, "mode": mode, "rounds_per_s": float(res["rounds_per_s"]),
+                       "peak_rss_mb": float(res["peak_rss_mb"])}
+                if mode not in best or row["rounds_per_s"] > best[mode]["rounds_per_s"]:
+                    best[mode] = row
+        rows.extend(best[mode] for mode in modes)
     return rows
 
 
@@ -190,6 +198,8 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--modes", nargs="+", default=["zenoh-floor", "distributed", "inproc"],
                    choices=["zenoh-floor", "distributed", "inproc"])
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the rows as JSON")
+    p.add_argument("--repeat", type=int, default=1, metavar="K",
+                   help="measure every mode K times, in turn, and keep the fastest of each (default 1)")
     p.add_argument("--zenoh-plain", action="store_true", help="measure without zflock's Zenoh tuning")
     p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE")
 
@@ -199,8 +209,11 @@ def main_from_args(args) -> int:
 
     opts = ZenohOptions(tuned=not args.zenoh_plain,
                         config_file=Path(args.zenoh_config).resolve() if args.zenoh_config else None)
+    if args.repeat < 1:
+        print(f"zflock bench: --repeat must be at least 1, got {args.repeat}", file=sys.stderr)
+        return 2
     rows = run_bench(args.followers, args.rounds, args.modes, opts,
-                     log=lambda s: print(s, file=sys.stderr, flush=True))
+                     log=lambda s: print(s, file=sys.stderr, flush=True), repeat=args.repeat)
     print_table(rows)
     if args.json is not None:
         args.json.write_text(json.dumps({"rows": rows}, indent=2) + "\n")

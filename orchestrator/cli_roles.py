@@ -6,7 +6,7 @@
     zflock leader --run ID --scenario FILE --connect EP ...
     zflock agent  --run ID --scenario FILE --id I --connect EP ...
     zflock compare RUN_A RUN_B [--tol X]
-    zflock bench [--followers 4 16 64] [--rounds N] [--json FILE]
+    zflock bench [--followers 4 16 64] [--rounds N] [--repeat K] [--json FILE]
 
 and the distributed flags of ``zflock run`` (``--listen``, ``--plant-listen``, ``--connect``,
 ``--external``, ``--zenoh-plain``); ``run_distributed_from_cli`` is what ``zflock run``

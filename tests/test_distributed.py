@@ -207,3 +207,15 @@ def test_bench_writes_the_rows_it_prints(tmp_path):
         assert set(row) == {"followers", "mode", "rounds_per_s", "peak_rss_mb"} and row["followers"] == 2
         assert row["rounds_per_s"] > 0 and 5 < row["peak_rss_mb"] < 2000
     assert "zenoh-floor" in r.stdout and "rounds/s" in r.stdout
+
+
+def test_bench_repeat_keeps_one_row_per_mode(tmp_path):
+    out = tmp_path / "bench.json"
+    r = zflock("bench", "--followers", "2", "--rounds", "40", "--modes", "inproc", "--repeat", "2",
+               "--json", str(out), timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "(1/2)" in r.stderr and "(2/2)" in r.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 1 and rows[0]["mode"] == "inproc"
+    bad = zflock("bench", "--repeat", "0", timeout=60)
+    assert bad.returncode == 2 and "--repeat must be at least 1, got 0" in bad.stderr
