@@ -17,7 +17,9 @@ leader above the top row.  Rates:
 * zenoh-floor: the floor's hub timing of its loop, with payloads of the size of this
   scenario's real measurement, control and leader-batch messages, and its leader batch.
 
-Peak memory is the largest ``VmHWM`` among the processes of that measurement.
+Peak memory is the largest ``VmHWM`` among the processes of that measurement.  The floor's
+processes and the run's are started the same way: forked from a fork server
+(orchestrator/forkserver.py), or with ``--no-forkserver`` as fresh interpreters.
 """
 from __future__ import annotations
 
@@ -108,7 +110,7 @@ def bench_inproc(n: int, rounds: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_distributed(n: int, rounds: int, opts=None) -> dict:
+def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True) -> dict:
     """``zflock run`` of the scaled scenario in a fresh orchestrator process (so its memory
     is the orchestrator's own), timed by the plant's round loop."""
     from zflock.scenario import write_scenario
@@ -125,6 +127,8 @@ def bench_distributed(n: int, rounds: int, opts=None) -> dict:
                "--out", str(run_dir), "--run-id", run_id]
         if not opts.tuned:
             cmd.append("--zenoh-plain")
+        if not forkserver:
+            cmd.append("--no-forkserver")
         if opts.config_file is not None:
             cmd += ["--zenoh-config", str(opts.config_file)]
         out = subprocess.run(cmd, capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)),
@@ -137,16 +141,16 @@ def bench_distributed(n: int, rounds: int, opts=None) -> dict:
             "startup_s": report["startup_s"]}
 
 
-def bench_floor(n: int, rounds: int, opts=None) -> dict:
+def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True) -> dict:
     from orchestrator.floor import run_floor
 
     sizes = message_sizes(scaled_scenario(n, 10))
-    res = run_floor(n, rounds, opts=opts, **sizes)
+    res = run_floor(n, rounds, opts=opts, forkserver=forkserver, **sizes)
     return {"rounds_per_s": res["rounds_per_s"], "peak_rss_mb": res["peak_rss_mb"], **sizes}
 
 
 def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),
-              opts=None, log=print, repeat: int = 1) -> list[dict]:
+              opts=None, log=print, repeat: int = 1, forkserver: bool = True) -> list[dict]:
     """One row per (N, mode).  With ``repeat`` > 1 the modes are measured in turn that many
     times (floor, distributed, in-process, floor, ...) and each row keeps the fastest:
     on a shared machine noise only ever slows a run down."""
@@ -158,9 +162,9 @@ def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("ze
             for mode in modes:
                 log(f"bench: {n} followers, {mode}, {r} rounds" + (f" ({rep + 1}/{repeat})" if repeat > 1 else "") + " ...")
                 if mode == "zenoh-floor":
-                    res = bench_floor(n, max(r, 200), opts)
+                    res = bench_floor(n, max(r, 200), opts, forkserver)
                 elif mode == "distributed":
-                    res = bench_distributed(n, r, opts)
+                    res = bench_distributed(n, r, opts, forkserver)
                 elif mode == "inproc":
                     res = bench_inproc(n, r)
                 else:
@@ -198,6 +202,8 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--modes", nargs="+", default=["zenoh-floor", "distributed", "inproc"],
                    choices=["zenoh-floor", "distributed", "inproc"])
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the rows as JSON")
+    p.add_argument("--no-forkserver", dest="forkserver", action="store_false",
+                   help="start the floor's and the run's processes as fresh interpreters (both alike)")
     p.add_argument("--repeat", type=int, default=1, metavar="K",
                    help="measure every mode K times, in turn, and keep the fastest of each (default 1)")
     p.add_argument("--zenoh-plain", action="store_true", help="measure without zflock's Zenoh tuning")
@@ -213,7 +219,8 @@ def main_from_args(args) -> int:
         print(f"zflock bench: --repeat must be at least 1, got {args.repeat}", file=sys.stderr)
         return 2
     rows = run_bench(args.followers, args.rounds, args.modes, opts,
-                     log=lambda s: print(s, file=sys.stderr, flush=True), repeat=args.repeat)
+                     log=lambda s: print(s, file=sys.stderr, flush=True), repeat=args.repeat,
+                     forkserver=args.forkserver)
     print_table(rows)
     if args.json is not None:
         args.json.write_text(json.dumps({"rows": rows}, indent=2) + "\n")

@@ -45,6 +45,9 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
     add("--zenoh-plain", action="store_true",
         help="do not apply zflock's Zenoh latency tuning (lowlatency, QoS off, handover runtime)")
     add("--zenoh-config", type=Path, metavar="FILE", help="a JSON5 Zenoh config for every process")
+    add("--no-forkserver", dest="forkserver", action="store_false",
+        help="start every process with a fresh interpreter instead of forking a preloaded one "
+             "(orchestrator/forkserver.py; slower start-up, the same run)")
 
 
 def zenoh_options_from_run_args(args):
@@ -68,7 +71,7 @@ def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, m
         res = run_distributed(
             sc, run_dir, run_id, meta, monitor=monitor, progress=not getattr(args, "quiet", False),
             opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
-            external=external,
+            external=external, forkserver=getattr(args, "forkserver", True),
         )
     except (DistributedError, KeyExprError) as exc:
         raise CliError(str(exc)) from None

@@ -62,7 +62,7 @@ class DistributedError(RuntimeError):
 class Child:
     name: str
     cmd: list[str]
-    popen: subprocess.Popen
+    popen: "subprocess.Popen | ForkedProcess"  # ForkedProcess: a child of orchestrator/forkserver.py
     out_path: Path
     err_path: Path
 
@@ -114,7 +114,8 @@ class DistributedRun:
     def __init__(self, sc, run_dir: Path, run_id: str, meta: dict, *, monitor=None, progress: bool = True,
                  opts: ZenohOptions | None = None, plant_listen: Iterable[str] = (),
                  external: Iterable[str] = (), on_round: Callable[["DistributedRun", int], None] | None = None,
-                 write_log: bool = True, python: str | None = None, also_connect: Iterable[str] = ()):
+                 write_log: bool = True, python: str | None = None, also_connect: Iterable[str] = (),
+                 forkserver: bool = True):
         self.sc = sc
         self.run_dir = Path(run_dir)
         self.run_id = check_run_id(run_id)
@@ -129,6 +130,8 @@ class DistributedRun:
         self.write_log = write_log
         self.python = python or sys.executable
         self.also_connect = tuple(also_connect)  # more endpoints every launched child connects to (taps, tests)
+        self.use_forkserver = bool(forkserver) and hasattr(os, "fork")  # orchestrator/forkserver.py
+        self.forkserver = None
         self.dims = wire.Dims.of(sc)
         self.children: dict[str, Child] = {}
         self.q: queue.SimpleQueue = queue.SimpleQueue()
@@ -172,9 +175,21 @@ class DistributedRun:
         out_path, err_path = logs / f"{name}.out", logs / f"{name}.err"
         cmd = [self.python, "-m", module, "--run", self.run_id, "--scenario", str(self.scenario_path)] + extra
         cmd += endpoints.cli_args()
-        with open(out_path, "wb") as out, open(err_path, "wb") as err:
-            p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self.env,
-                                 start_new_session=True, close_fds=True)
+        p = None
+        if self.use_forkserver:
+            from orchestrator.forkserver import ForkServer, ForkServerError
+
+            try:
+                if self.forkserver is None:
+                    self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
+                p = self.forkserver.spawn(name, f"{module}.process", cmd[3:], out_path, err_path)
+            except ForkServerError as exc:
+                self._log_line("orchestrator", "warning", f"{exc}; starting processes without it")
+                self.use_forkserver = False
+        if p is None:
+            with open(out_path, "wb") as out, open(err_path, "wb") as err:
+                p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self.env,
+                                     start_new_session=True, close_fds=True)
         self.children[name] = Child(name, cmd, p, out_path, err_path)
 
     def _open_session(self) -> zenoh.Session:
@@ -308,6 +323,8 @@ class DistributedRun:
             for i in range(1, sc.n_followers + 1):
                 if f"agent-{i}" not in self.external:
                     self._launch(f"agent-{i}", "agent", ["--id", str(i)], child_opts)
+            (self.run_dir / "logs" / "processes.json").write_text(json.dumps(
+                {name: {"pid": c.pid, "cmd": c.cmd} for name, c in self.children.items()}, indent=1) + "\n")
             if self.external:
                 self._log_line("orchestrator", "info",
                                f"waiting for external processes: {', '.join(sorted(self.external))} "
@@ -407,6 +424,8 @@ class DistributedRun:
             display.stop()
             self._ignore_signals()
             self._stop_children()
+            if self.forkserver is not None:
+                self.forkserver.close()
             self._drain_events()
             self.result.exit_codes = {n: c.popen.returncode for n, c in self.children.items()}
             self.result.peak_rss_mb.setdefault("orchestrator", peak_rss_mb())

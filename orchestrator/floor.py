@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -140,56 +142,72 @@ def _echo(ns, opts: ZenohOptions) -> int:
 
 def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_bytes: int = 700,
               ctrl_bytes: int = 900, leader_batch: int = 16, leader_bytes: int = 2000,
-              opts: ZenohOptions | None = None, express: bool = True,
+              opts: ZenohOptions | None = None, express: bool = True, forkserver: bool = True,
               log_dir: Path | None = None, timeout_s: float = 300.0) -> dict:
     """Launch hub + leader echo + ``followers`` echoes, return the hub's measurement:
-    ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process)."""
+    ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process).
+    The processes are started as the runtime's are: forked from a fork server
+    (orchestrator/forkserver.py) unless ``forkserver`` is False."""
+    import tempfile
+
     opts = opts or ZenohOptions()
     run_id = f"floor-{followers}-{int(time.time() * 1000) % 10**9}"
     keys = RunKeys(run_id)
     o_port = free_port()
     my_opts = opts.with_endpoints(listen=[loopback(o_port)])
-    with open_session(my_opts) as s:
+    env = child_env(opts)
+    server = None
+    with open_session(my_opts) as s, tempfile.TemporaryDirectory(prefix="zflock-floor-") as tmp:
         ready = Readiness(s, keys)
         p_port = free_port()
-        base = [sys.executable, "-m", "orchestrator.floor", "--run", run_id, "--followers", str(followers),
-                "--meas-bytes", str(meas_bytes), "--ctrl-bytes", str(ctrl_bytes),
-                "--leader-batch", str(leader_batch), "--leader-bytes", str(leader_bytes)]
+        args = ["--run", run_id, "--followers", str(followers), "--meas-bytes", str(meas_bytes),
+                "--ctrl-bytes", str(ctrl_bytes), "--leader-batch", str(leader_batch), "--leader-bytes", str(leader_bytes)]
         if not express:
-            base.append("--no-express")
-        env = child_env(opts)
+            args.append("--no-express")
         plain = ["--zenoh-plain"] if not opts.tuned else []
         cfg = ["--zenoh-config", str(opts.config_file)] if opts.config_file else []
-        procs: list[subprocess.Popen] = []
+        argvs = [("hub", args + ["hub", "--rounds", str(rounds), "--warmup", str(warmup), "--listen", loopback(p_port),
+                                 "--connect", loopback(o_port)] + plain + cfg)]
+        for i in range(0, followers + 1):
+            argvs.append((f"echo-{i}", args + ["echo", "--id", str(i), "--connect", loopback(p_port),
+                                               "--connect", loopback(o_port)] + plain + cfg))
+        outs = {name: Path(tmp) / f"{name}.out" for name, _ in argvs}
+        procs = []
         try:
-            hub = subprocess.Popen(
-                base + ["hub", "--rounds", str(rounds), "--warmup", str(warmup), "--listen", loopback(p_port),
-                        "--connect", loopback(o_port)] + plain + cfg,
-                stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, start_new_session=True, text=True)
-            procs.append(hub)
-            for i in range(0, followers + 1):
-                procs.append(subprocess.Popen(
-                    base + ["echo", "--id", str(i), "--connect", loopback(p_port), "--connect", loopback(o_port)]
-                    + plain + cfg,
-                    stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, start_new_session=True, text=True))
-            out, err = hub.communicate(timeout=timeout_s)
-            rss = []  # the floor's own processes (this one only listens)
-            cpus = {}
+            if forkserver and hasattr(os, "fork"):
+                from orchestrator.forkserver import ForkServer
+
+                server = ForkServer(run_id, env, sys.executable, Path(tmp) / "forkserver.err")
+                for name, argv in argvs:
+                    procs.append(server.spawn(name, "orchestrator.floor", argv, outs[name],
+                                              outs[name] if name == "hub" else None))
+            else:
+                for name, argv in argvs:
+                    with open(outs[name], "wb") as f:
+                        procs.append(subprocess.Popen([sys.executable, "-m", "orchestrator.floor"] + argv,
+                                                      stdout=f, stderr=f if name == "hub" else subprocess.DEVNULL,
+                                                      env=env, start_new_session=True))
+            procs[0].wait(timeout=timeout_s)
             for p in procs[1:]:
-                o, _ = p.communicate(timeout=30)
-                for line in o.splitlines():
-                    try:
-                        d = json.loads(line)
-                        rss.append(float(d["peak_rss_mb"]))
-                        cpus[d["id"]] = d["cpu_s"]
-                    except (ValueError, KeyError):
-                        pass
+                p.wait(timeout=30)
         finally:
             _kill_all(procs)
+            if server is not None:
+                server.close()
             ready.close()
-    lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-    if hub.returncode != 0 or not lines:
-        raise RuntimeError(f"floor hub failed (exit {hub.returncode}): {(err or out).strip()[-400:]}")
+        hub_out = outs["hub"].read_text(errors="replace")
+        rss, cpus = [], {}
+        for name, _ in argvs[1:]:
+            for line in outs[name].read_text(errors="replace").splitlines():
+                try:
+                    d = json.loads(line)
+                    rss.append(float(d["peak_rss_mb"]))
+                    cpus[d["id"]] = d["cpu_s"]
+                except (ValueError, KeyError):
+                    pass
+    lines = [ln for ln in hub_out.splitlines() if ln.startswith("{")]
+    if procs[0].returncode != 0 or not lines:
+        raise RuntimeError(f"floor hub failed (exit {procs[0].returncode}): {hub_out.strip()[-400:]}")
     res = json.loads(lines[-1])
     if "error" in res:
         raise RuntimeError(f"floor: {res['error']}")
@@ -199,9 +217,6 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
 
 
 def _kill_all(procs) -> None:
-    import os
-    import signal
-
     for p in procs:
         if p.poll() is None:
             try:

@@ -28,34 +28,46 @@ def short(name: str, rounds: int = 40, *extra: str):
     return make_scenario(name, [f"scenario.duration_s={rounds * 0.02}", "scenario.dt_s=0.02", *extra])
 
 
-@pytest.mark.parametrize("name, law", [("paper-case-1", "A"), ("paper-case-2", "B"), ("paper-case-3", "C")])
-def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_path, run_ids, name, law):
-    sc = short(name, 40)
+@pytest.mark.parametrize("name, law, forkserver", [("paper-case-1", "A", True), ("paper-case-2", "B", False),
+                                                   ("paper-case-3", "C", True)])
+def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_path, run_ids, name, law, forkserver):
+    """Law B runs with every process started by ``subprocess`` (no fork server), A and C
+    with the fork server (orchestrator/forkserver.py): the numbers must not care."""
+    # the first telemetry batch (10 rounds) reaches the callback while ~190 rounds remain
+    sc = short(name, 200, "runtime.telemetry_batch_rounds=10")
     assert sc.law.kind == law
     seen = {}
 
     def look_at_process_tree(run, rounds_logged):
         if seen:
             return
-        me = psutil.Process(os.getpid())
-        kids = {p.pid: p for p in me.children(recursive=False)}
         for nm, child in run.children.items():
-            p = kids.get(child.pid)
-            assert p is not None and p.is_running() and p.status() != psutil.STATUS_ZOMBIE, nm
-            seen[nm] = (p.pid, p.cmdline())
+            p = psutil.Process(child.pid)
+            assert p.is_running() and p.status() != psutil.STATUS_ZOMBIE, nm
+            parent = p.parent()
+            if forkserver:  # a child of the run's fork server, itself a child of this process
+                assert parent.pid == run.forkserver.proc.pid and parent.ppid() == os.getpid(), nm
+            else:
+                assert parent.pid == os.getpid(), nm
+            # what it writes to is its own log: the process is the role it claims to be
+            seen[nm] = (p.pid, p.cmdline(), os.readlink(f"/proc/{p.pid}/fd/2"))
 
     rid = run_ids("eq")
-    res = distributed_run(sc, tmp_path / "dist", rid, on_round=look_at_process_tree)
+    res = distributed_run(sc, tmp_path / "dist", rid, on_round=look_at_process_tree, forkserver=forkserver)
     assert res.error is None, res.error
     assert res.rounds == sc.rounds and set(res.exit_codes.values()) == {0}, (res.rounds, res.exit_codes)
 
-    # while the run went, every follower was its own OS process, children of the orchestrator
+    # while the run went, every follower was its own OS process, below the orchestrator
     agents = {nm: v for nm, v in seen.items() if nm.startswith("agent-")}
     assert sorted(agents) == [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
-    pids = [pid for pid, _ in seen.values()]
+    pids = [v[0] for v in seen.values()]
     assert len(set(pids)) == len(pids) == sc.n_followers + 2 and os.getpid() not in pids
-    for nm, (pid, cmd) in agents.items():
-        assert cmd[cmd.index("--id") + 1] == nm.split("-")[1] and rid in cmd
+    for nm, (pid, cmd, stderr_path) in agents.items():
+        assert stderr_path == str((tmp_path / "dist" / "logs" / f"{nm}.err").resolve()) and rid in " ".join(cmd)
+        if not forkserver:
+            assert cmd[cmd.index("--id") + 1] == nm.split("-")[1]
+    listed = json.loads((tmp_path / "dist" / "logs" / "processes.json").read_text())
+    assert {nm: v["pid"] for nm, v in listed.items()} == {nm: v[0] for nm, v in seen.items()}
 
     cmp = compare_runs(tmp_path / "dist", inproc_run(sc, tmp_path / "ref"))
     assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)

@@ -46,14 +46,9 @@ def wait_for_rounds(run_dir: Path, proc: subprocess.Popen, rounds: int, timeout_
     raise AssertionError(f"the run did not log {rounds} rounds in {timeout_s} s")
 
 
-def pid_of(run_id: str, name: str) -> int:
-    for p in processes_of(run_id):
-        cmd = p.cmdline()
-        if name == "plant" and "plant" in cmd:
-            return p.pid
-        if name.startswith("agent-") and "agent" in cmd and cmd[cmd.index("--id") + 1] == name[6:]:
-            return p.pid
-    raise AssertionError(f"no process {name} of run {run_id}")
+def pid_of(run_dir: Path, name: str) -> int:
+    """The pid of process ``name`` of the run, from the run's logs/processes.json."""
+    return int(json.loads((run_dir / "logs" / "processes.json").read_text())[name]["pid"])
 
 
 def test_killed_follower_fails_the_run_naming_it_and_the_round(tmp_path, run_ids):
@@ -61,7 +56,7 @@ def test_killed_follower_fails_the_run_naming_it_and_the_round(tmp_path, run_ids
     proc = start_cli_run(run_dir, rid)
     try:
         wait_for_rounds(run_dir, proc, 20)
-        os.kill(pid_of(rid, "agent-2"), signal.SIGKILL)
+        os.kill(pid_of(run_dir, "agent-2"), signal.SIGKILL)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:

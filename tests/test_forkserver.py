@@ -1,0 +1,60 @@
+"""The fork server (orchestrator/forkserver.py): children are real processes in their own
+sessions, their exit statuses come back as subprocess.Popen's would, and nothing outlives
+the server."""
+import os
+import signal
+import sys
+import time
+
+import psutil
+import pytest
+
+from orchestrator.forkserver import ForkServer, ForkServerError
+from zflock.transport import ZenohOptions, child_env
+
+
+@pytest.fixture
+def server(tmp_path):
+    s = ForkServer("fs-test-run", child_env(ZenohOptions()), sys.executable, tmp_path / "forkserver.err")
+    yield s
+    s.close()
+
+
+def test_children_are_own_sessions_and_report_exit_statuses(server, tmp_path):
+    # a usage error: the agent's own one-line message in its err file, status 2
+    bad = server.spawn("agent-1", "agent.process", ["--run", "fs-test-run", "--scenario", str(tmp_path / "none.toml"),
+                                                    "--id", "1"], tmp_path / "a.out", tmp_path / "a.err")
+    assert bad.wait(timeout=20) == 2
+    assert "python -m agent" in (tmp_path / "a.err").read_text()
+    # a child that waits (a floor echo with nobody to talk to), then is killed
+    echo = server.spawn("echo", "orchestrator.floor", ["--run", "fs-test-run", "echo", "--id", "1",
+                                                       "--connect", "tcp/127.0.0.1:9"], None, None)
+    p = psutil.Process(echo.pid)
+    assert p.ppid() == server.proc.pid and os.getpgid(echo.pid) == echo.pid  # its own session
+    assert echo.poll() is None or echo.poll() == 2  # (a dead endpoint may already have ended it)
+    if echo.poll() is None:
+        os.killpg(echo.pid, signal.SIGKILL)
+        assert echo.wait(timeout=10) == -signal.SIGKILL
+
+
+def test_unknown_module_is_refused(server, tmp_path):
+    with pytest.raises(ForkServerError, match="unknown module 'os'"):
+        server.spawn("x", "os", [], None, None)
+
+
+def test_closing_the_server_kills_what_is_left(tmp_path):
+    s = ForkServer("fs-test-run-2", child_env(ZenohOptions()), sys.executable, tmp_path / "forkserver.err")
+    # a plant waiting for processes that never come (startup timeout far away)
+    sc = tmp_path / "sc.toml"
+    from zflock.scenario import load_scenario, write_scenario
+
+    write_scenario(load_scenario("paper-case-3", ["runtime.startup_timeout_s=600"]), sc)
+    plant = s.spawn("plant", "plant.process", ["--run", "fs-test-run-2", "--scenario", str(sc), "--listen",
+                                                "tcp/127.0.0.1:0", "--no-collector"], tmp_path / "p.out", tmp_path / "p.err")
+    time.sleep(0.5)
+    assert psutil.pid_exists(plant.pid) and plant.poll() is None
+    s.close()
+    deadline = time.monotonic() + 5
+    while psutil.pid_exists(plant.pid) and psutil.Process(plant.pid).status() != psutil.STATUS_ZOMBIE:
+        assert time.monotonic() < deadline, "the plant outlived its fork server"
+        time.sleep(0.05)
