@@ -166,7 +166,7 @@ class Plant:
         block) until the leader state of ``leader_round`` is in too; returns (blocks, that
         state).  Raises Abort on timeout, a lost process or a stop request."""
         n = self.n
-        outs: list = [None] * n
+        blocks: list = [None] * n
         missing = n if want_ctrl else 0
         have = self._leader
         sub, log = self.sub, self.log
@@ -185,7 +185,7 @@ class Plant:
                     log.reject(key, f"no follower {tail!r} in this run (followers 1..{n})", payload)
                     continue
                 try:
-                    out = wire.decode_output_block(payload, run=run_id, follower_id=i, dims=dims, round=k,
+                    block = wire.decode_output_block(payload, run=run_id, follower_id=i, dims=dims, round=k,
                                                    digest=digest)
                 except wire.DigestMismatch as exc:
                     raise Abort(f"agent-{i} cannot take part in this run: {exc}", f"agent-{i}", k) from None
@@ -195,16 +195,16 @@ class Plant:
                 if not want_ctrl:
                     log.reject(key, f"an answer while no round is open (waiting for the leader's round {leader_round})")
                     continue
-                if outs[i - 1] is not None:
+                if blocks[i - 1] is not None:
                     log.reject(key, f"duplicate answer from agent-{i} for round {k}", payload)
                     continue
-                outs[i - 1] = out
+                blocks[i - 1] = block
                 missing -= 1
             elif key == leader_key:
                 self._take_leader(payload)
             elif key == wake_key:
                 if self.waker.is_wake(payload):
-                    self._check(k, outs if want_ctrl else None, have.get(leader_round))
+                    self._check(k, blocks if want_ctrl else None, have.get(leader_round))
                 else:
                     log.reject(key, "a wake-up that this process did not send", payload)
             elif key == event_key:
@@ -214,7 +214,7 @@ class Plant:
         self.watchdog.disarm()
         for old in [r for r in have if r < leader_round - 1]:
             del have[old]
-        return outs, have[leader_round]
+        return blocks, have[leader_round]
 
     def _on_event(self, payload: bytes, k: int) -> None:
         try:
@@ -229,12 +229,12 @@ class Plant:
             raise Abort(f"stopped by the orchestrator during round {k}: {ev.text}", None, k)
         # other processes' log events are for the orchestrator
 
-    def _check(self, k: int, outs, leader) -> None:
+    def _check(self, k: int, answers, leader) -> None:
         if self.lost:
             who = self.lost[0]
             raise Abort(f"{who} exited (its liveliness token vanished) during round {k}", who, k)
         if self.watchdog.expired():
-            late = [f"agent-{i + 1}" for i, o in enumerate(outs) if o is None] if outs is not None else []
+            late = [f"agent-{i + 1}" for i, a in enumerate(answers) if a is None] if answers is not None else []
             if leader is None:
                 late.append("leader")
             names = ", ".join(late[:8]) + (f" and {len(late) - 8} more" if len(late) > 8 else "")
