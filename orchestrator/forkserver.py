@@ -17,7 +17,8 @@ inherit, so a process of the run is still found by its run id.
 
 Protocol (JSON lines).  Request: ``{"name", "module", "argv", "out", "err"}`` (``module``
 one of ``MODULES``; ``out``/``err`` paths, or null for /dev/null).  Replies:
-``{"name", "pid"}`` once forked (or ``{"name", "error"}``), ``{"exit": pid, "code": c}``
+``{"name", "pid"}`` once forked and the child leads its own session, so its process group
+can be signalled from then on (or ``{"name", "error"}``), ``{"exit": pid, "code": c}``
 when a child ends (``c`` as ``subprocess.Popen.returncode``: −N for signal N).  When its
 stdin closes (the orchestrator is done, or gone), the server kills what is left of its
 children and exits, so nothing outlives the run.
@@ -45,11 +46,14 @@ ENV = {"OPENBLAS_NUM_THREADS": "1"}
 # ----------------------------------------------------------------------------- the server
 
 
-def _child(req: dict) -> None:
-    """In the forked child: become the role; never returns."""
+def _child(req: dict, started_w: int) -> None:
+    """In the forked child: become the role; never returns.  ``started_w`` is written to
+    once the child leads its own session, so its pid is reported only when its process
+    group can be signalled."""
     code = 1
     try:
         os.setsid()
+        os.write(started_w, b"s")
         signal.set_wakeup_fd(-1)
         for sig in (signal.SIGCHLD, signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)
@@ -133,9 +137,13 @@ def serve() -> int:
                 if req.get("module") not in MODULES:
                     reply({"name": req.get("name"), "error": f"unknown module {req.get('module')!r}"})
                     continue
+                started_r, started_w = os.pipe()
                 pid = os.fork()
                 if pid == 0:
-                    _child(req)
+                    _child(req, started_w)
+                os.close(started_w)
+                os.read(started_r, 1)  # the child has called setsid (or died: then b"")
+                os.close(started_r)
                 children.add(pid)
                 reply({"name": req["name"], "pid": pid})
         reap()
