@@ -54,6 +54,10 @@ GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by 
 DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces
 
 
+_NOTHING = object()
+"""``DistributedRun._pump``'s answer when the queue stayed empty."""
+
+
 class DistributedError(RuntimeError):
     """The distributed run could not be set up (one line, for the CLI)."""
 
@@ -457,7 +461,8 @@ class DistributedRun:
             return
         deadline = time.monotonic() + DRAIN_S
         while self.assembler.next_seq < want and time.monotonic() < deadline:
-            self._pump(writer, 0.1)
+            if self._pump(writer, 0.1) is not _NOTHING:
+                deadline = time.monotonic() + DRAIN_S  # still working through a backlog
         if self.assembler.next_seq < want:
             self._log_line("orchestrator", "warning",
                            f"only {self.assembler.next_seq} of {want} telemetry batches arrived")
@@ -480,21 +485,27 @@ class DistributedRun:
             return "plant" not in ready.present
 
     def _await_end_event(self, writer, wait_s: float = 1.0) -> wire.Event | None:
-        """The plant's finished/abort event, if it arrives within ``wait_s``."""
+        """The plant's finished/abort event, if it arrives within ``wait_s`` of the last
+        message taken in: a backlog of telemetry queued ahead of it (a monitor slower than
+        the run) is worked through first, however long that takes."""
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
             ev = self._pump(writer, 0.05)
+            if ev is _NOTHING:
+                continue
+            deadline = time.monotonic() + wait_s
             if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
                 return ev
         return None
 
-    def _pump(self, writer, timeout_s: float) -> wire.Event | None:
+    def _pump(self, writer, timeout_s: float):
         """Take one queued telemetry message or event (waiting up to ``timeout_s``) and
-        handle it; returns the event, if that is what it was."""
+        handle it; returns the event if that is what it was, None for anything else,
+        ``_NOTHING`` if nothing came."""
         try:
             kind, item = self.q.get(timeout=timeout_s)
         except queue.Empty:
-            return None
+            return _NOTHING
         if kind == "tel":
             self._handle_telemetry(item, writer)
         elif kind == "ev":

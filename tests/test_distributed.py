@@ -231,3 +231,25 @@ def test_bench_repeat_keeps_one_row_per_mode(tmp_path):
     assert len(rows) == 1 and rows[0]["mode"] == "inproc"
     bad = zflock("bench", "--repeat", "0", timeout=60)
     assert bad.returncode == 2 and "--repeat must be at least 1, got 0" in bad.stderr
+
+
+def test_a_monitor_slower_than_the_run_loses_nothing(tmp_path, run_ids):
+    """The plant may finish (and exit) long before the orchestrator has taken in its
+    telemetry: the end of the run is the plant's end event, behind the backlog, not the
+    plant process being gone."""
+    import time
+
+    sc = short("paper-case-3", 400, "runtime.telemetry_batch_rounds=10")
+
+    class SlowMonitor:
+        batches = 0
+
+        def log_records(self, records):
+            self.batches += 1
+            time.sleep(0.05)  # 40 batches: ~2 s behind a run that takes well under 1 s
+
+    mon = SlowMonitor()
+    res = distributed_run(sc, tmp_path / "run", run_ids("slow"), monitor=mon)
+    assert res.error is None, res.error
+    assert res.rounds == sc.rounds and mon.batches >= 40
+    assert not compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref")).differs(0.0)
