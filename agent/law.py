@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -148,8 +148,9 @@ def initial_neighbour_mask(state: AgentState, meas: Measurement, n_followers: in
     return tuple(mask)
 
 
-def _rates(law: LawSpec, params: AgentParams, v: list, theta_hat: list, alpha: list, beta: float,
-           q: list, qd: list, ids: list, rel_q: list, rel_qd: list, initial) -> tuple:
+def _rates(law: LawSpec, params: AgentParams, v: Sequence[float], theta_hat: Sequence[float],
+           alpha: Sequence[float], beta: float, q: Sequence[float], qd: Sequence[float], ids: Sequence[int],
+           rel_q: Sequence[Sequence[float]], rel_qd: Sequence[Sequence[float]], initial: Sequence[bool]) -> tuple:
     """The law on plain floats (one follower, one instant; see the module docstring):
     (u, v̇, s, θ̂̇, α̇, β̇) as lists of floats (β̇ a float).
 
