@@ -237,21 +237,18 @@ def _rates(law: LawSpec, params: AgentParams, v: Sequence[float], theta_hat: Seq
 
 
 def _plain(x):
-    """A measurement field as plain Python values: the plant's arrays via ``tolist``, the
-    wire's tuples as they are (both hold the same floats)."""
+    """A field as plain Python values: numpy arrays via ``tolist``, sequences (the wire's
+    tuples, the state's) as they are (both hold the same floats)."""
     return x.tolist() if isinstance(x, np.ndarray) else x
 
 
-def _floats(x) -> list:
-    return x.tolist() if isinstance(x, np.ndarray) else [float(e) for e in x]
-
-
-def agent_rates(state: AgentState, meas: Measurement, params: AgentParams, initial: np.ndarray) -> AgentRates:
-    """The law's continuous-time right-hand sides at the measurement's instant."""
+def agent_rates(state: AgentState, meas: Measurement, params: AgentParams, initial) -> AgentRates:
+    """The law's continuous-time right-hand sides at the measurement's instant (state,
+    measurement and ``initial`` as numpy arrays or sequences)."""
     u, v_dot, s, theta_hat_dot, alpha_dot, beta_dot = _rates(
-        params.law, params, _floats(state.v), _floats(state.theta_hat), _floats(state.alpha), float(state.beta),
-        _floats(meas.q), _floats(meas.qd), [int(j) for j in meas.neighbour_ids], [_floats(r) for r in meas.rel_q],
-        [_floats(r) for r in meas.rel_qd], [bool(b) for b in np.asarray(initial).tolist()])
+        params.law, params, _plain(state.v), _plain(state.theta_hat), _plain(state.alpha), float(state.beta),
+        _plain(meas.q), _plain(meas.qd), _plain(meas.neighbour_ids), _plain(meas.rel_q), _plain(meas.rel_qd),
+        _plain(initial))
     return AgentRates(u=u, v_dot=v_dot, s=s, theta_hat_dot=theta_hat_dot, alpha_dot=alpha_dot, beta_dot=beta_dot)
 
 

@@ -290,9 +290,7 @@ class Plant:
                     for p, m in zip(meas_pubs, meas):
                         p.put(wire.encode_measurement(m, run_id, digest))
                     self._ask_leader(k + self.leader_batch)
-                    if self._done is not None:  # log round k−1 while the followers compute round k
-                        self._log_record(make_record(*self._done))
-                        self._done = None
+                    self._log_done()  # log round k−1 while the followers compute round k
                     blocks, leader_next = self._wait(k, True, k + 1)
                     controls = Controls.from_blocks(blocks, self.dims.p, self.dims.n_params)
                     self._done = (plant, leader, meas, controls)
