@@ -44,6 +44,15 @@ def _peak_rss_mb() -> float:
     return peak_rss_mb()
 
 
+def _spin(us: float) -> None:
+    """Busy work: ``us`` µs of this thread's CPU time (benchmarks/budget.py: how much work
+    the speed target leaves per round)."""
+    if us > 0:
+        end = time.thread_time() + us * 1e-6
+        while time.thread_time() < end:
+            pass
+
+
 def _hub(ns, opts: ZenohOptions) -> int:
     keys = RunKeys(ns.run)
     n = ns.followers
@@ -98,6 +107,7 @@ def _hub(ns, opts: ZenohOptions) -> int:
             if k == ns.warmup:
                 t0 = time.perf_counter()
                 cpu0 = cpu_s()
+            _spin(ns.hub_work_us)
             for p in pubs:
                 p.put(meas_payload)
             ask(k + batch)
@@ -119,7 +129,9 @@ def _echo(ns, opts: ZenohOptions) -> int:
     if ns.id == 0:
         in_key, out_key, role, ident = keys.leader_req, keys.leader_state, "leader", 0
         answer = b"l" * ns.leader_bytes
+        work_us = 0.0
     else:
+        work_us = ns.echo_work_us
         in_key, out_key, role, ident = keys.meas(ns.id), keys.ctrl(ns.id), "agent", ns.id
         answer = b"c" * ns.ctrl_bytes
     with open_session(opts) as s:
@@ -133,6 +145,7 @@ def _echo(ns, opts: ZenohOptions) -> int:
             payload = sub.recv().payload.to_bytes()
             if payload == STOP:
                 break
+            _spin(work_us)
             pub.put(answer)
         sys.stdout.write(json.dumps({"peak_rss_mb": _peak_rss_mb(), "cpu_s": cpu_s(), "id": ns.id}) + "\n")
         token.undeclare()
@@ -143,7 +156,8 @@ def _echo(ns, opts: ZenohOptions) -> int:
 def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_bytes: int = 700,
               ctrl_bytes: int = 900, leader_batch: int = 16, leader_bytes: int = 2000,
               opts: ZenohOptions | None = None, express: bool = True, forkserver: bool = True,
-              log_dir: Path | None = None, timeout_s: float = 300.0) -> dict:
+              log_dir: Path | None = None, timeout_s: float = 300.0, echo_work_us: float = 0.0,
+              hub_work_us: float = 0.0) -> dict:
     """Launch hub + leader echo + ``followers`` echoes, return the hub's measurement:
     ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process).
     The processes are started as the runtime's are: forked from a fork server
@@ -161,7 +175,8 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
         ready = Readiness(s, keys)
         p_port = free_port()
         args = ["--run", run_id, "--followers", str(followers), "--meas-bytes", str(meas_bytes),
-                "--ctrl-bytes", str(ctrl_bytes), "--leader-batch", str(leader_batch), "--leader-bytes", str(leader_bytes)]
+                "--ctrl-bytes", str(ctrl_bytes), "--leader-batch", str(leader_batch), "--leader-bytes", str(leader_bytes),
+                "--echo-work-us", repr(float(echo_work_us)), "--hub-work-us", repr(float(hub_work_us))]
         if not express:
             args.append("--no-express")
         plain = ["--zenoh-plain"] if not opts.tuned else []
@@ -240,6 +255,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ctrl-bytes", type=int, default=900)
     ap.add_argument("--leader-batch", type=int, default=16, help="leader rounds per request (runtime.leader_batch_rounds)")
     ap.add_argument("--leader-bytes", type=int, default=2000, help="size of one leader answer")
+    ap.add_argument("--echo-work-us", type=float, default=0.0,
+                    help="busy work per round in each follower echo [µs] (benchmarks/budget.py)")
+    ap.add_argument("--hub-work-us", type=float, default=0.0,
+                    help="busy work per round in the hub, before it publishes [µs] (benchmarks/budget.py)")
     ap.add_argument("--no-express", dest="express", action="store_false")
     ap.add_argument("role", nargs="?", choices=("hub", "echo", "bench"), default="bench")
     ap.add_argument("--id", type=int, default=0)
@@ -253,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
             return _echo(ns, opts)
         res = run_floor(ns.followers, ns.rounds, warmup=ns.warmup, meas_bytes=ns.meas_bytes,
                         ctrl_bytes=ns.ctrl_bytes, leader_batch=ns.leader_batch, leader_bytes=ns.leader_bytes,
+                        echo_work_us=ns.echo_work_us, hub_work_us=ns.hub_work_us,
                         opts=opts, express=ns.express)
         print(json.dumps(res))
         return 0
