@@ -37,11 +37,14 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import TYPE_CHECKING, Callable, Iterable
 
 import zenoh
 
 from zflock import wire
+
+if TYPE_CHECKING:
+    from orchestrator.forkserver import ForkedProcess
 from zflock.keys import RunKeys, check_run_id
 from zflock.roleproc import peak_rss_mb
 from zflock.transport import (
@@ -118,7 +121,7 @@ class DistributedRun:
     def __init__(self, sc, run_dir: Path, run_id: str, meta: dict, *, monitor=None, progress: bool = True,
                  opts: ZenohOptions | None = None, plant_listen: Iterable[str] = (),
                  external: Iterable[str] = (), on_round: Callable[["DistributedRun", int], None] | None = None,
-                 write_log: bool = True, python: str | None = None, also_connect: Iterable[str] = (),
+                 also_connect: Iterable[str] = (),
                  forkserver: bool = True):
         self.sc = sc
         self.run_dir = Path(run_dir)
@@ -131,8 +134,7 @@ class DistributedRun:
         self.plant_listen = tuple(plant_listen)
         self.external = set(external)
         self.on_round = on_round
-        self.write_log = write_log
-        self.python = python or sys.executable
+        self.python = sys.executable
         self.also_connect = tuple(also_connect)  # more endpoints every launched child connects to (taps, tests)
         self.use_forkserver = bool(forkserver) and hasattr(os, "fork")  # orchestrator/forkserver.py
         self.forkserver = None
@@ -142,7 +144,6 @@ class DistributedRun:
         self.assembler = wire.TelemetryAssembler()
         self.rounds_logged = 0
         self.last_error: dict[str, str] = {}  # process name -> its last error event
-        self.last_k = -1
         self.final_logged = False
         self.signal_received: int | None = None
         self._events_file = None
@@ -227,14 +228,12 @@ class DistributedRun:
             except wire.WireError as exc:
                 self._log_line("orchestrator", "warning", f"rejected a telemetry record: {exc}")
                 continue
-            if writer is not None:
-                writer.write_packed(data, rec)
+            writer.write_packed(data, rec)
             records.append(rec)
             if rec["final"]:
                 self.final_logged = True
             else:
                 self.rounds_logged += 1
-            self.last_k = rec["k"]
         if self.monitor is not None and records:
             try:
                 self.monitor.log_records(records)
@@ -286,11 +285,9 @@ class DistributedRun:
             write_scenario(sc, self.scenario_path)
         self.env = child_env(self.opts)
         self._events_file = open(logs / "events.log", "a", encoding="utf-8")
-        writer = None
-        if self.write_log:
-            from orchestrator.runlog import RunLogWriter
+        from orchestrator.runlog import RunLogWriter
 
-            writer = RunLogWriter(self.run_dir, self.meta)
+        writer = RunLogWriter(self.run_dir, self.meta)
         old_handlers = self._install_signals()
         t_start = time.perf_counter()
         t_ready = None
@@ -444,8 +441,7 @@ class DistributedRun:
                 ready.close()
             if session is not None:
                 session.close()
-            if writer is not None:
-                writer.close()
+            writer.close()
             self.result.rounds = self.rounds_logged
             self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
             self._write_report()
@@ -527,12 +523,6 @@ class DistributedRun:
         how = f" (exit status {code})" if code is not None else ""
         last = child.last_error_line() if child is not None else ""
         return f"{name} exited unexpectedly{how} after {self.rounds_logged} logged rounds" + (f": {last}" if last else "")
-
-    def _first_dead(self) -> str | None:
-        for name, c in self.children.items():
-            if c.popen.poll() not in (None, 0):
-                return name
-        return None
 
     def _check_children(self, during: str) -> str | None:
         for name, c in self.children.items():

@@ -79,10 +79,6 @@ class RunKeys:
         return f"{self.prefix}/ctrl/{int(i)}"
 
     @property
-    def ctrl_all(self) -> str:
-        return f"{self.prefix}/ctrl/*"
-
-    @property
     def leader_req(self) -> str:
         return f"{self.prefix}/leader/req"
 
@@ -136,11 +132,6 @@ class RunKeys:
         return f"{self.prefix}/wake/{role}/{int(ident)}"
 
     # --- parsing what arrived
-    def relative(self, key: str) -> str | None:
-        """The part of ``key`` after the run prefix, or None for a key of another run."""
-        head = self.prefix + "/"
-        return key[len(head):] if key.startswith(head) else None
-
     @staticmethod
     def index_of(rel: str, kind: str) -> int | None:
         """For ``rel = "ctrl/3"`` and ``kind = "ctrl"`` → 3; None if it does not parse."""

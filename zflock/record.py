@@ -18,8 +18,6 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import numpy as np
-
 from zflock.graph import adjacency, neighbour_lists
 from zflock.types import Controls, LeaderState, Measurement, PlantState
 

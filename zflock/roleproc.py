@@ -20,7 +20,6 @@ import sys
 import threading
 import time
 import traceback
-from pathlib import Path
 
 import zenoh
 
@@ -219,10 +218,6 @@ def role_run(run: callable, ns: argparse.Namespace, prog: str) -> int:
     except ModuleNotFoundError as exc:
         print(f"{prog}: missing dependency '{exc.name}'", file=sys.stderr)
         return EXIT_USAGE
-
-
-def scenario_path_arg(path: Path) -> str:
-    return str(Path(path).resolve())
 
 
 def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer,

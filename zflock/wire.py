@@ -99,12 +99,6 @@ class Dims:
 # ----------------------------------------------------------------------------- arrays
 
 
-def pack_array(a: np.ndarray) -> dict:
-    """``{"nd": 1, "dtype": "<f8", "shape": [...], "data": bytes}`` of a float64 array."""
-    arr = np.ascontiguousarray(a, dtype=_F8)
-    return {"nd": 1, "dtype": "<f8", "shape": list(arr.shape), "data": arr.tobytes()}
-
-
 def _shape_str(shape) -> str:
     return "(" + ", ".join(str(s) for s in shape) + ")"
 
