@@ -57,6 +57,11 @@ REMOTE = zenoh.Locality.REMOTE
 TELEMETRY_MAX_AGE_S = 0.2
 
 
+def _some(names: list[str], shown: int = 8) -> str:
+    """"a, b, c" — or the first ``shown`` names and "and K more"."""
+    return ", ".join(names[:shown]) + (f" and {len(names) - shown} more" if len(names) > shown else "")
+
+
 class Abort(Exception):
     """The run cannot go on; ``who`` is the process to blame (or None), ``k`` the round."""
 
@@ -170,7 +175,7 @@ class Plant:
         missing = n if want_ctrl else 0
         have = self._leader
         sub, log = self.sub, self.log
-        ctrl_head, n_head = self.ctrl_head, len(self.ctrl_head)
+        ctrl_head, n_prefix, index_of = self.ctrl_head, len(self.keys.prefix) + 1, self.keys.index_of
         leader_key, wake_key, event_key = self.keys.leader_state, self.waker.key, self.keys.event
         run_id, dims, digest = self.run_id, self.dims, self.digest
         self.watchdog.arm(self.timeout_s)
@@ -179,10 +184,9 @@ class Plant:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
             if key.startswith(ctrl_head):
-                tail = key[n_head:]
-                i = int(tail) if tail.isdigit() and len(tail) < 10 else 0
+                i = index_of(key[n_prefix:], "ctrl") or 0
                 if not 1 <= i <= n:
-                    log.reject(key, f"no follower {tail!r} in this run (followers 1..{n})", payload)
+                    log.reject(key, f"no follower {key[len(ctrl_head):]!r} in this run (followers 1..{n})", payload)
                     continue
                 try:
                     block = wire.decode_output_block(payload, run=run_id, follower_id=i, dims=dims, round=k,
@@ -212,8 +216,7 @@ class Plant:
             else:
                 log.reject(key, "nothing is addressed to the plant on this key", payload)
         self.watchdog.disarm()
-        for old in [r for r in have if r < leader_round - 1]:
-            del have[old]
+        have.pop(leader_round - 2, None)  # rounds arrive in order and each round drops the one before
         return blocks, have[leader_round]
 
     def _on_event(self, payload: bytes, k: int) -> None:
@@ -237,7 +240,7 @@ class Plant:
             late = [f"agent-{i + 1}" for i, a in enumerate(answers) if a is None] if answers is not None else []
             if leader is None:
                 late.append("leader")
-            names = ", ".join(late[:8]) + (f" and {len(late) - 8} more" if len(late) > 8 else "")
+            names = _some(late)
             raise Abort(f"{names} did not answer round {k} within {self.timeout_s:g} s "
                         f"(runtime.round_timeout_s)", late[0] if late else None, k)
 
@@ -249,7 +252,6 @@ class Plant:
         R = sc.sensing_radius_m
         n = self.n
         with open_session(self.opts) as session:
-            self.session = session
             self.log = log = ProcessLog("plant", self.run_id, session, keys)
             self.sub = session.declare_subscriber(keys.everything)
             self.ctrl_head = keys.prefix + "/ctrl/"
@@ -270,7 +272,7 @@ class Plant:
                 required = [*meas_pubs, req_pub] + ([self.tel_pub] if self.collector else [])
                 missing = ready.wait_for_names(self.watched, self.startup_s, required)
                 if missing:
-                    shown = ", ".join(missing[:8]) + (f" and {len(missing) - 8} more" if len(missing) > 8 else "")
+                    shown = _some(missing)
                     raise Abort(f"not ready after {self.startup_s:g} s (runtime.startup_timeout_s): "
                                 f"missing {shown}", None, 0)
                 self.running = True
