@@ -32,10 +32,10 @@ HUB_WORK_US = (50.0, 100.0, 200.0, 400.0, 800.0)
 TARGET = 1.5
 
 
-def floor_rate(n: int, rounds: int, repeat: int, sizes: dict, echo_us: float = 0.0, hub_us: float = 0.0) -> float:
-    from orchestrator.floor import run_floor
+def floor_rate(n: int, rounds: int, repeat: int, echo_us: float = 0.0, hub_us: float = 0.0) -> float:
+    from orchestrator.bench import bench_floor
 
-    return max(run_floor(n, rounds, **sizes, echo_work_us=echo_us, hub_work_us=hub_us)["rounds_per_s"]
+    return max(bench_floor(n, rounds, echo_work_us=echo_us, hub_work_us=hub_us)["rounds_per_s"]
                for _ in range(max(1, repeat)))
 
 
@@ -100,8 +100,6 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from orchestrator.bench import message_sizes, scaled_scenario
-
     console = Console()
     summary = Table(title=f"What the {TARGET}× target leaves per round, and what the work costs hot [µs]")
     for col in ("followers", "floor round [ms]", "follower budget", "follower cost (hot)",
@@ -109,11 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         summary.add_column(col, justify="right")
     for n in ns.followers:
         rounds = ns.rounds if n < 64 else max(100, ns.rounds // 4)
-        sizes = message_sizes(scaled_scenario(n, 10))
         print(f"budget: {n} followers ...", file=sys.stderr, flush=True)
-        base = floor_rate(n, rounds, ns.repeat, sizes)
-        echo_pts = [(0.0, 1.0)] + [(w, base / floor_rate(n, rounds, ns.repeat, sizes, echo_us=w)) for w in ECHO_WORK_US]
-        hub_pts = [(0.0, 1.0)] + [(h, base / floor_rate(n, rounds, ns.repeat, sizes, hub_us=h)) for h in HUB_WORK_US]
+        base = floor_rate(n, rounds, ns.repeat)
+        echo_pts = [(0.0, 1.0)] + [(w, base / floor_rate(n, rounds, ns.repeat, echo_us=w)) for w in ECHO_WORK_US]
+        hub_pts = [(0.0, 1.0)] + [(h, base / floor_rate(n, rounds, ns.repeat, hub_us=h)) for h in HUB_WORK_US]
         cost = hot_costs(n)
         detail = Table(title=f"N = {n}: floor round-time ratio with synthetic work (floor {1e3 / base:.3f} ms)")
         detail.add_column("work spent in")

@@ -14,45 +14,27 @@ on the round time.  With ``--repeat K`` every figure is the smallest of K measur
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
-import tempfile
-from pathlib import Path
 
 
 def distributed_cpu(n: int, rounds: int) -> dict:
-    from orchestrator.bench import scaled_scenario
-    from zflock.scenario import write_scenario
+    from orchestrator.bench import bench_distributed
 
-    cpu = {}
-    loop = {}
-    with tempfile.TemporaryDirectory(prefix="zflock-cpu-") as tmp:
-        for r in (rounds, 3 * rounds):
-            path = Path(tmp) / f"bench-{n}-{r}.toml"
-            write_scenario(scaled_scenario(n, r), path)
-            out = Path(tmp) / f"run-{r}"
-            subprocess.run([sys.executable, "-m", "orchestrator", "run", str(path), "--rerun", "off", "--quiet",
-                            "--no-figures", "--out", str(out)], check=True, capture_output=True)
-            report = json.loads((out / "logs" / "distributed.json").read_text())
-            cpu[r], loop[r] = report["cpu_s"], report["loop_s"]
-    per = {k: (cpu[3 * rounds][k] - cpu[rounds][k]) / (2 * rounds) * 1e6 for k in cpu[rounds]}
+    a, b = bench_distributed(n, rounds), bench_distributed(n, 3 * rounds)
+    per = {k: (b["cpu_s"][k] - a["cpu_s"][k]) / (2 * rounds) * 1e6 for k in a["cpu_s"]}
     agents = [v for k, v in per.items() if k.startswith("agent-")]
     return {"plant": per["plant"], "leader": per["leader"], "follower": sum(agents) / len(agents),
-            "total": sum(per.values()), "round_ms": loop[3 * rounds] / (3 * rounds) * 1e3}
+            "total": sum(per.values()), "round_ms": b["loop_s"] / (3 * rounds) * 1e3}
 
 
 def floor_cpu(n: int, rounds: int) -> dict:
-    from orchestrator.bench import message_sizes, scaled_scenario
-    from orchestrator.floor import run_floor
+    from orchestrator.bench import bench_floor
 
-    sizes = message_sizes(scaled_scenario(n, 10))
-    a = run_floor(n, rounds, **sizes)
-    b = run_floor(n, 3 * rounds, **sizes)
+    a, b = bench_floor(n, rounds), bench_floor(n, 3 * rounds)
     echo = {k: (b["echo_cpu_s"][k] - a["echo_cpu_s"][k]) / (2 * rounds) * 1e6 for k in b["echo_cpu_s"]}
-    followers = [v for k, v in echo.items() if int(k) != 0]
+    followers = [v for k, v in echo.items() if k != 0]
     hub = b["hub_loop_cpu_s"] / (3 * rounds) * 1e6
-    return {"plant": hub, "leader": echo.get(0, echo.get("0", 0.0)), "follower": sum(followers) / len(followers),
+    return {"plant": hub, "leader": echo[0], "follower": sum(followers) / len(followers),
             "total": hub + sum(echo.values()), "round_ms": 1e3 / b["rounds_per_s"]}
 
 

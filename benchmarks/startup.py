@@ -9,25 +9,13 @@ Each figure is the orchestrator's ``startup_s`` (logs/distributed.json) of a run
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
-import tempfile
-from pathlib import Path
 
 
 def startup_s(n: int, forkserver: bool) -> float:
-    from orchestrator.bench import scaled_scenario
-    from zflock.scenario import write_scenario
+    from orchestrator.bench import bench_distributed
 
-    with tempfile.TemporaryDirectory(prefix="zflock-startup-") as tmp:
-        path = Path(tmp) / f"bench-{n}.toml"
-        write_scenario(scaled_scenario(n, 20), path)
-        out = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "orchestrator", "run", str(path), "--rerun", "off", "--quiet", "--no-figures",
-               "--out", str(out)] + ([] if forkserver else ["--no-forkserver"])
-        subprocess.run(cmd, check=True, capture_output=True)
-        return float(json.loads((out / "logs" / "distributed.json").read_text())["startup_s"])
+    return float(bench_distributed(n, 20, forkserver=forkserver)["startup_s"])
 
 
 def main(argv=None) -> int:

@@ -124,13 +124,9 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True) -
         write_scenario(sc, path)
         run_dir = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "orchestrator", "run", str(path), "--rerun", "off", "--quiet", "--no-figures",
-               "--out", str(run_dir), "--run-id", run_id]
-        if not opts.tuned:
-            cmd.append("--zenoh-plain")
+               "--out", str(run_dir), "--run-id", run_id] + opts.cli_args(endpoints=False)
         if not forkserver:
             cmd.append("--no-forkserver")
-        if opts.config_file is not None:
-            cmd += ["--zenoh-config", str(opts.config_file)]
         out = subprocess.run(cmd, capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)),
                              timeout=1800)
         if out.returncode != 0:
@@ -138,15 +134,16 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True) -
         report = json.loads((run_dir / "logs" / "distributed.json").read_text())
     loop = report["loop_s"] or report["wall_s"]
     return {"rounds_per_s": rounds / loop, "peak_rss_mb": max(report["peak_rss_mb"].values()),
-            "startup_s": report["startup_s"]}
+            "startup_s": report["startup_s"], "loop_s": loop, "cpu_s": report["cpu_s"]}
 
 
-def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True) -> dict:
+def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True, **floor_kw) -> dict:
+    """``run_floor`` with the real message sizes of the scaled scenario for ``n``
+    followers; ``floor_kw`` goes to ``run_floor`` (e.g. synthetic work)."""
     from orchestrator.floor import run_floor
 
     sizes = message_sizes(scaled_scenario(n, 10))
-    res = run_floor(n, rounds, opts=opts, forkserver=forkserver, **sizes)
-    return {"rounds_per_s": res["rounds_per_s"], "peak_rss_mb": res["peak_rss_mb"], **sizes}
+    return {**run_floor(n, rounds, opts=opts, forkserver=forkserver, **sizes, **floor_kw), **sizes}
 
 
 def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),

@@ -28,20 +28,16 @@ from pathlib import Path
 
 import zenoh
 
+from zflock.cliargs import add_zenoh_arguments
 from zflock.keys import RunKeys
 from zflock.roleproc import cpu_s, peak_rss_mb
 from zflock.transport import (
-    Readiness, TransportError, ZenohOptions, add_zenoh_arguments, child_env, free_port, loopback,
-    open_session, options_from_args,
+    Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session, options_from_args,
 )
 
 BLOCK = zenoh.CongestionControl.BLOCK
 REMOTE = zenoh.Locality.REMOTE
 STOP = b"stop"
-
-
-def _peak_rss_mb() -> float:
-    return peak_rss_mb()
 
 
 def _spin(us: float) -> None:
@@ -87,7 +83,7 @@ def _hub(ns, opts: ZenohOptions) -> int:
                 pending.append(count)
                 asked += count
 
-        def wait(k: int, want: int, leader_round: int) -> None:
+        def wait(want: int, leader_round: int) -> None:
             nonlocal covered
             got = 0
             while got < want or covered <= leader_round:
@@ -101,7 +97,7 @@ def _hub(ns, opts: ZenohOptions) -> int:
                 del payload
 
         ask(0)
-        wait(0, 0, 0)
+        wait(0, 0)
         t0 = time.perf_counter()
         for k in range(total):
             if k == ns.warmup:
@@ -111,14 +107,14 @@ def _hub(ns, opts: ZenohOptions) -> int:
             for p in pubs:
                 p.put(meas_payload)
             ask(k + batch)
-            wait(k, n, k + 1)
+            wait(n, k + 1)
         wall = time.perf_counter() - t0
         hub_cpu = cpu_s() - cpu0
         for p in pubs:
             p.put(STOP)
         req.put(STOP)
         print(json.dumps({"rounds": ns.rounds, "wall_s": wall, "rounds_per_s": ns.rounds / wall, "hub_loop_cpu_s": hub_cpu,
-                          "peak_rss_mb": _peak_rss_mb()}), flush=True)
+                          "peak_rss_mb": peak_rss_mb()}), flush=True)
         token.undeclare()
         ready.close()
     return 0
@@ -147,7 +143,7 @@ def _echo(ns, opts: ZenohOptions) -> int:
                 break
             _spin(work_us)
             pub.put(answer)
-        sys.stdout.write(json.dumps({"peak_rss_mb": _peak_rss_mb(), "cpu_s": cpu_s(), "id": ns.id}) + "\n")
+        sys.stdout.write(json.dumps({"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "id": ns.id}) + "\n")
         token.undeclare()
         ready.close()
     return 0
@@ -156,7 +152,7 @@ def _echo(ns, opts: ZenohOptions) -> int:
 def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_bytes: int = 700,
               ctrl_bytes: int = 900, leader_batch: int = 16, leader_bytes: int = 2000,
               opts: ZenohOptions | None = None, express: bool = True, forkserver: bool = True,
-              log_dir: Path | None = None, timeout_s: float = 300.0, echo_work_us: float = 0.0,
+              timeout_s: float = 300.0, echo_work_us: float = 0.0,
               hub_work_us: float = 0.0) -> dict:
     """Launch hub + leader echo + ``followers`` echoes, return the hub's measurement:
     ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process).
@@ -179,13 +175,12 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
                 "--echo-work-us", repr(float(echo_work_us)), "--hub-work-us", repr(float(hub_work_us))]
         if not express:
             args.append("--no-express")
-        plain = ["--zenoh-plain"] if not opts.tuned else []
-        cfg = ["--zenoh-config", str(opts.config_file)] if opts.config_file else []
+        settings = opts.cli_args(endpoints=False)
         argvs = [("hub", args + ["hub", "--rounds", str(rounds), "--warmup", str(warmup), "--listen", loopback(p_port),
-                                 "--connect", loopback(o_port)] + plain + cfg)]
+                                 "--connect", loopback(o_port)] + settings)]
         for i in range(0, followers + 1):
             argvs.append((f"echo-{i}", args + ["echo", "--id", str(i), "--connect", loopback(p_port),
-                                               "--connect", loopback(o_port)] + plain + cfg))
+                                               "--connect", loopback(o_port)] + settings))
         outs = {name: Path(tmp) / f"{name}.out" for name, _ in argvs}
         procs = []
         try:

@@ -42,7 +42,6 @@ from typing import Callable, Iterable
 
 import zenoh
 
-from zflock.cliargs import add_zenoh_arguments  # noqa: F401  (re-exported)
 from zflock.keys import RunKeys
 
 RUNTIME_ENV = {
@@ -69,26 +68,21 @@ class ZenohOptions:
     file_listen: bool = True  # use the config file's listen endpoints when --listen is absent
 
     def with_endpoints(self, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> "ZenohOptions":
-        return ZenohOptions(
-            listen=tuple(self.listen) + tuple(listen),
-            connect=tuple(self.connect) + tuple(c for c in connect if c not in self.connect),
-            config_file=self.config_file,
-            tuned=self.tuned,
-            connect_timeout_ms=self.connect_timeout_ms,
-            file_listen=self.file_listen,
-        )
+        return dataclasses.replace(self, listen=tuple(self.listen) + tuple(listen),
+                                   connect=tuple(self.connect) + tuple(c for c in connect if c not in self.connect))
 
     def connecting_only(self) -> "ZenohOptions":
         """The same, but listening only on ``listen`` (never on the file's endpoints): the
         leader and the followers connect, so one file can serve every process."""
         return dataclasses.replace(self, file_listen=False)
 
-    def cli_args(self) -> list[str]:
-        """The command-line flags that give a child process these options."""
+    def cli_args(self, endpoints: bool = True) -> list[str]:
+        """The command-line flags that give a child process these options (without
+        ``--listen`` / ``--connect`` if not ``endpoints``)."""
         out: list[str] = []
-        for e in self.listen:
+        for e in self.listen if endpoints else ():
             out += ["--listen", e]
-        for e in self.connect:
+        for e in self.connect if endpoints else ():
             out += ["--connect", e]
         if self.config_file is not None:
             out += ["--zenoh-config", str(self.config_file)]
@@ -236,7 +230,6 @@ class Readiness:
         self.keys = keys
         self.cond = threading.Condition()
         self.present: set[str] = set()
-        self.left: list[str] = []
         self._on_join = on_join
         self._on_leave = on_leave
         self._listeners: list = []
@@ -252,7 +245,6 @@ class Readiness:
                 self.present.add(name)
             else:
                 self.present.discard(name)
-                self.left.append(name)
             self.cond.notify_all()
         cb = self._on_join if put else self._on_leave
         if cb is not None:
@@ -305,10 +297,6 @@ def _name_order(name: str) -> tuple:
     if name.startswith("agent-") and name[6:].isdigit():
         return (1, int(name[6:]))
     return (0, name)
-
-
-def wait_matched(readiness: Readiness, publishers: Iterable[zenoh.Publisher], timeout_s: float) -> list[str]:
-    return readiness.wait_for_names((), timeout_s, publishers)
 
 
 # ----------------------------------------------------------------------------- wake-ups
