@@ -34,33 +34,17 @@ import msgpack
 import numpy as np
 
 from zflock.record import CONTROL_KEYS, STATE_KEYS
+from zflock.wire import pack_record  # the one record packer: telemetry's bytes are logged as they come
 
 LOG_NAME = "log.msgpack"
 ARRAYS_NAME = "arrays.npz"
 META_NAME = "meta.json"
 
 
-def _default(obj):
-    if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
-        return {"nd": 1, "dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
-    if isinstance(obj, (np.floating,)):
-        return float(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    raise TypeError(f"cannot log a value of type {type(obj).__name__}")
-
-
 def _hook(obj):
     if obj.get("nd") == 1 and "data" in obj:
         return np.frombuffer(obj["data"], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"])
     return obj
-
-
-def pack_record(record: dict) -> bytes:
-    return msgpack.packb(record, default=_default, use_bin_type=True)
 
 
 def unpack_record(data: bytes) -> dict:

@@ -52,6 +52,7 @@ from typing import Any, Sequence
 import msgpack
 import numpy as np
 
+from zflock.record import CONTROL_KEYS, STATE_KEYS
 from zflock.types import AgentOutput, LeaderState, Measurement, output_floats
 
 SCHEMA_VERSION = 2
@@ -378,7 +379,7 @@ def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
     return _pack(msg)
 
 
-_OUTPUT_NAMES = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
+_OUTPUT_NAMES = CONTROL_KEYS  # an AgentOutput's fields, in its block order
 
 
 def _output_sizes(dims: Dims) -> tuple[int, ...]:
@@ -510,8 +511,6 @@ _RECORD_SHAPES = {  # key -> shape given Dims
     "s": lambda d: (d.n, d.p), "theta_hat": lambda d: (d.n, d.n_params),
     "alpha": lambda d: (d.n, d.n + 1), "beta": lambda d: (d.n,),
 }
-_STATE_FIELDS = ("q", "qd", "q0", "qd0", "qdd0")
-_CONTROL_FIELDS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
 
 
 def unpack_record(data: bytes, dims: Dims) -> dict:
@@ -530,7 +529,7 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
     if type(final) is not bool:
         raise WireError("record field 'final' is not a bool")
     rec["final"] = final
-    for key in _STATE_FIELDS + (() if final else _CONTROL_FIELDS):
+    for key in STATE_KEYS + (() if final else CONTROL_KEYS):
         rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), dtypes=_RECORD_DTYPES,
                                 copy=False)
     nb = raw.get("neighbours")
