@@ -46,7 +46,7 @@ from zflock import wire
 if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
 from zflock.keys import RunKeys, check_run_id
-from zflock.roleproc import peak_rss_mb
+from zflock.roleproc import ignore_stop_signals, peak_rss_mb
 from zflock.transport import (
     Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session,
 )
@@ -59,6 +59,25 @@ DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces
 
 _NOTHING = object()
 """``DistributedRun._pump``'s answer when the queue stayed empty."""
+
+
+def signal_groups(procs, sig: int, wait_s: float) -> list:
+    """Send ``sig`` to the process group of each of ``procs`` (Popen-like, each leading its
+    own session) that is still running, then wait up to ``wait_s`` in all for them to
+    exit; returns the processes signalled."""
+    alive = [p for p in procs if p.poll() is None]
+    for p in alive:
+        try:
+            os.killpg(p.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+    deadline = time.monotonic() + wait_s
+    for p in alive:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    return alive
 
 
 class DistributedError(RuntimeError):
@@ -423,7 +442,7 @@ class DistributedRun:
         finally:
             t_end = time.perf_counter()
             display.stop()
-            self._ignore_signals()
+            ignore_stop_signals()
             self._stop_children()
             if self.forkserver is not None:
                 self.forkserver.close()
@@ -542,20 +561,8 @@ class DistributedRun:
             except subprocess.TimeoutExpired:
                 pass
         for sig, wait_s in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):
-            alive = [c for c in self.children.values() if c.popen.poll() is None]
-            if not alive:
+            if not signal_groups([c.popen for c in self.children.values()], sig, wait_s):
                 break
-            for c in alive:
-                try:
-                    os.killpg(c.pid, sig)
-                except (ProcessLookupError, PermissionError):
-                    pass
-            deadline = time.monotonic() + wait_s
-            for c in alive:
-                try:
-                    c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    pass
         # a process group may hold grandchildren: make sure none survive
         for c in self.children.values():
             try:
@@ -584,11 +591,6 @@ class DistributedRun:
         if threading.current_thread() is not threading.main_thread():
             return None
         return {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-
-    def _ignore_signals(self) -> None:
-        if threading.current_thread() is threading.main_thread():
-            for s in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(s, lambda *_: None)
 
     def _restore_signals(self, old) -> None:
         if old:

@@ -160,6 +160,8 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
     (orchestrator/forkserver.py) unless ``forkserver`` is False."""
     import tempfile
 
+    from orchestrator.distributed import signal_groups
+
     opts = opts or ZenohOptions()
     run_id = f"floor-{followers}-{int(time.time() * 1000) % 10**9}"
     keys = RunKeys(run_id)
@@ -201,7 +203,7 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
             for p in procs[1:]:
                 p.wait(timeout=30)
         finally:
-            _kill_all(procs)
+            signal_groups(procs, signal.SIGKILL, 5.0)
             if server is not None:
                 server.close()
             ready.close()
@@ -224,20 +226,6 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
     res["peak_rss_mb"] = max(rss + [res["peak_rss_mb"]])
     res["echo_cpu_s"] = cpus
     return res
-
-
-def _kill_all(procs) -> None:
-    for p in procs:
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-    for p in procs:
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pass
 
 
 def main(argv: list[str] | None = None) -> int:

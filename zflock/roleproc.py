@@ -207,10 +207,7 @@ def role_run(run: callable, ns: argparse.Namespace, prog: str) -> int:
     install_stop_signals()
     try:
         return int(run(ns))
-    except RoleSetupError as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except TransportError as exc:
+    except (RoleSetupError, TransportError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except Stopped as exc:
