@@ -148,7 +148,7 @@ def initial_neighbour_mask(state: AgentState, meas: Measurement, n_followers: in
     return tuple(mask)
 
 
-def _rates(law: LawSpec, params: AgentParams, v: Sequence[float], theta_hat: Sequence[float],
+def _rates(params: AgentParams, v: Sequence[float], theta_hat: Sequence[float],
            alpha: Sequence[float], beta: float, q: Sequence[float], qd: Sequence[float], ids: Sequence[int],
            rel_q: Sequence[Sequence[float]], rel_qd: Sequence[Sequence[float]], initial: Sequence[bool]) -> tuple:
     """The law on plain floats (one follower, one instant; see the module docstring):
@@ -170,6 +170,7 @@ def _rates(law: LawSpec, params: AgentParams, v: Sequence[float], theta_hat: Seq
     s = [qd[c] - v[c] for c in cs]
     alpha_dot = [0.0] * len(alpha)
     beta_dot = 0.0
+    law = params.law
     kind = law.kind
     if kind == "A":
         R = [0.0] * p  # Σ_j (q̇_i − q̇_j)
@@ -242,13 +243,17 @@ def _plain(x):
     return x.tolist() if isinstance(x, np.ndarray) else x
 
 
+def _rates_at(state: AgentState, meas: Measurement, params: AgentParams, initial) -> tuple:
+    """``_rates`` of a state and a measurement whose fields are numpy arrays or sequences."""
+    return _rates(params, _plain(state.v), _plain(state.theta_hat), _plain(state.alpha), float(state.beta),
+                  _plain(meas.q), _plain(meas.qd), _plain(meas.neighbour_ids), _plain(meas.rel_q),
+                  _plain(meas.rel_qd), _plain(initial))
+
+
 def agent_rates(state: AgentState, meas: Measurement, params: AgentParams, initial) -> AgentRates:
     """The law's continuous-time right-hand sides at the measurement's instant (state,
     measurement and ``initial`` as numpy arrays or sequences)."""
-    u, v_dot, s, theta_hat_dot, alpha_dot, beta_dot = _rates(
-        params.law, params, _plain(state.v), _plain(state.theta_hat), _plain(state.alpha), float(state.beta),
-        _plain(meas.q), _plain(meas.qd), _plain(meas.neighbour_ids), _plain(meas.rel_q), _plain(meas.rel_qd),
-        _plain(initial))
+    u, v_dot, s, theta_hat_dot, alpha_dot, beta_dot = _rates_at(state, meas, params, initial)
     return AgentRates(u=u, v_dot=v_dot, s=s, theta_hat_dot=theta_hat_dot, alpha_dot=alpha_dot, beta_dot=beta_dot)
 
 
@@ -259,10 +264,8 @@ def agent_step(state: AgentState, meas: Measurement, params: AgentParams) -> tup
     if meas.round != state.round:
         raise AgentError(f"follower {params.follower_id} expects round {state.round}, got {meas.round}")
     initial = initial_neighbour_mask(state, meas, params.n_followers)
-    v, th, al, beta = list(state.v), list(state.theta_hat), list(state.alpha), float(state.beta)
-    u, v_dot, s, th_dot, al_dot, beta_dot = _rates(
-        params.law, params, v, th, al, beta, _plain(meas.q), _plain(meas.qd), _plain(meas.neighbour_ids),
-        _plain(meas.rel_q), _plain(meas.rel_qd), initial)
+    u, v_dot, s, th_dot, al_dot, beta_dot = _rates_at(state, meas, params, initial)
+    v, th, al, beta = _plain(state.v), _plain(state.theta_hat), _plain(state.alpha), float(state.beta)
     dt = params.dt_s
     out = AgentOutput(round=meas.round, follower_id=params.follower_id, u=tuple(u), v=state.v, v_dot=tuple(v_dot),
                       s=tuple(s), theta_hat=state.theta_hat, alpha=state.alpha, beta=beta)
