@@ -346,6 +346,13 @@ class _PointMass(LagrangeModel):
         t = self._theta(theta)
         return np.zeros(_lead(q, t) + (self.dof,))
 
+    def inertia_dot(self, q, qd, theta) -> np.ndarray:
+        """Ṁ = 0 (M = m I is constant)."""
+        q = self._vec(q, "q")
+        qd = self._vec(qd, "qd")
+        t = self._theta(theta)
+        return np.zeros(_lead(q, qd, t) + (self.dof, self.dof))
+
 
 # ---------------------------------------------------------------------------------
 # Double integrator
@@ -367,9 +374,6 @@ class DoubleIntegrator(_PointMass):
         qd = self._vec(qd, "qd")
         t = self._theta(theta)
         return np.zeros(_lead(q, qd, t) + (self.dof, self.dof))
-
-    def inertia_dot(self, q, qd, theta) -> np.ndarray:
-        return self.coriolis(q, qd, theta)
 
     def regressor_point(self, q, qd, x, y) -> list[list[float]]:
         return [[float(xc)] for xc in x]
@@ -406,12 +410,6 @@ class DampedPointMass(_PointMass):
         c = self._theta(theta)[..., 1]
         lead = np.broadcast_shapes(q.shape[:-1], qd.shape[:-1], c.shape)
         return np.broadcast_to(c, lead)[..., None, None] * np.eye(self.dof)
-
-    def inertia_dot(self, q, qd, theta) -> np.ndarray:
-        q = self._vec(q, "q")
-        qd = self._vec(qd, "qd")
-        t = self._theta(theta)
-        return np.zeros(_lead(q, qd, t) + (self.dof, self.dof))
 
     def regressor_point(self, q, qd, x, y) -> list[list[float]]:
         return [[float(xc), float(yc)] for xc, yc in zip(x, y)]
