@@ -27,12 +27,9 @@ from pathlib import Path
 
 
 def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
-    have = {a for act in run_parser._actions for a in act.option_strings}
-    g = run_parser.add_argument_group("distributed run")
-
-    def add(flag, **kw):
-        if flag not in have:
-            g.add_argument(flag, **kw)
+    """The ``run`` subcommand's flags for the distributed mode (``--zenoh-config`` is
+    defined with ``run`` itself, orchestrator/cli.py, as the in-process run reads it too)."""
+    add = run_parser.add_argument_group("distributed run").add_argument
 
     add("--listen", action="append", default=[], metavar="ENDPOINT",
         help="the orchestrator's endpoint (default: a free port on 127.0.0.1)")
@@ -44,7 +41,6 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
         help="processes started by hand elsewhere, e.g. agent-3,agent-4 (the run waits for them)")
     add("--zenoh-plain", action="store_true",
         help="do not apply zflock's Zenoh latency tuning (lowlatency, QoS off, handover runtime)")
-    add("--zenoh-config", type=Path, metavar="FILE", help="a JSON5 Zenoh config for every process")
     add("--no-forkserver", dest="forkserver", action="store_false",
         help="start every process with a fresh interpreter instead of forking a preloaded one "
              "(orchestrator/forkserver.py; slower start-up, the same run)")
@@ -105,21 +101,10 @@ def cmd_compare(args) -> int:
     return 1 if cmp.differs(args.tol) else 0
 
 
-def add_bench_arguments(p) -> None:
-    from orchestrator.bench import add_bench_arguments as add
-
-    add(p)
-
-
-def cmd_bench(args) -> int:
-    from orchestrator.bench import main_from_args
-
-    return main_from_args(args)
-
-
 def register(sub) -> None:
     """Add the distributed runtime's subcommands to ``zflock``'s subparsers.  Nothing
     here imports Zenoh or the step functions: those load when a command runs."""
+    from orchestrator.bench import add_bench_arguments, main_from_args
     from zflock.cliargs import add_role_arguments
 
     if "run" in sub.choices:
@@ -139,7 +124,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("bench", help="rounds per second: distributed, in-process and the bare Zenoh floor")
     add_bench_arguments(p)
-    p.set_defaults(func=cmd_bench)
+    p.set_defaults(func=main_from_args)
 
 
 if __name__ == "__main__":  # pragma: no cover
