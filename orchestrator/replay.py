@@ -11,9 +11,7 @@ from __future__ import annotations
 import importlib
 import itertools
 from pathlib import Path
-from typing import Iterable
-
-import numpy as np
+from typing import Callable, Iterable
 
 from orchestrator.monitor import Monitor, MonitorError
 
@@ -31,10 +29,12 @@ def replay_records(
     batch_rounds: int = BATCH_ROUNDS,
     rrd_name: str = REPLAY_RRD,
     notes: Iterable[str] = (),
+    annotate: Callable[[list[dict]], list[dict]] | None = None,
 ) -> Path | None:
-    """Feed ``records`` (any iterable, consumed ``batch_rounds`` at a time) to a Monitor;
-    ``notes`` become warning events at the end.  Returns the .rrd written (every mode but
-    ``off`` writes one), or None for ``off``."""
+    """Feed ``records`` (any iterable, consumed ``batch_rounds`` at a time) to a Monitor,
+    each batch first through ``annotate`` if given (a failing ``annotate`` is noted and
+    dropped); ``notes`` become warning events at the end.  Returns the .rrd written
+    (every mode but ``off`` writes one), or None for ``off``."""
     if batch_rounds < 1:
         raise ValueError(f"batch_rounds = {batch_rounds}, need >= 1")
     run_dir = Path(run_dir)
@@ -43,7 +43,14 @@ def replay_records(
                  flush_interval_s=0.0) as mon:
         it = iter(records)
         count = 0
+        notes = list(notes)
         while batch := list(itertools.islice(it, batch_rounds)):
+            if annotate is not None:
+                try:
+                    batch = annotate(batch)
+                except Exception as err:  # V is an extra; the replay goes on without it
+                    notes.append(f"V not shown after round {count}: {type(err).__name__}: {err}")
+                    annotate = None
             mon.log_records(batch)
             count += len(batch)
         if count == 0:
@@ -55,38 +62,30 @@ def replay_records(
 
 def replay_run(run_dir: Path, mode: str = "save", url: str | None = None) -> Path | None:
     """Replay ``run_dir``: its records and meta (``orchestrator.runlog``), and, when the
-    resolved ``scenario.toml`` is there, the Lyapunov function V of the whole run
-    (``orchestrator.metrics.lyapunov_series``: it needs the scenario and t = 0, which a
-    live batch does not have) attached to each record as ``lyapunov``."""
+    resolved ``scenario.toml`` is there, the Lyapunov function V attached to each record
+    as ``lyapunov`` by the same ``metrics.LyapunovTracker`` the live view uses."""
+    runlog = importlib.import_module("orchestrator.runlog")  # looked up at call time (tests substitute it)
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise MonitorError(f"no run directory {run_dir}")
-    runlog = importlib.import_module("orchestrator.runlog")  # the lead's run-directory reader
     meta = runlog.read_meta(run_dir)
-    reader = getattr(runlog, "iter_records", None) or runlog.read_records
-    records: Iterable[dict] = reader(run_dir)
     notes: list[str] = []
-    V = _lyapunov_by_round(run_dir, runlog, notes)
-    if V:
-        records = (dict(r, lyapunov=V[r["k"]]) if r.get("k") in V and not r.get("final") else r
-                   for r in records)
-    return replay_records(records, meta, run_dir, mode, url, notes=notes)
+    tracker = _lyapunov_tracker(run_dir, notes)
+    return replay_records(runlog.iter_records(run_dir), meta, run_dir, mode, url, notes=notes,
+                          annotate=tracker.annotate if tracker is not None else None)
 
 
-def _lyapunov_by_round(run_dir: Path, runlog, notes: list[str]) -> dict[int, float]:
-    """{k: V(t_k)} for the run, or {} (with the reason in ``notes``) if it cannot be had."""
+def _lyapunov_tracker(run_dir: Path, notes: list[str]):
+    """The run's ``LyapunovTracker``, or None (with the reason in ``notes``)."""
     toml = run_dir / "scenario.toml"
     if not toml.exists():
         notes.append("V not shown: no scenario.toml in the run directory")
-        return {}
+        return None
     try:
-        from orchestrator import metrics
+        from orchestrator.metrics import LyapunovTracker
         from zflock.scenario import load_scenario
 
-        sc = load_scenario(toml)
-        arrays = runlog.read_arrays(run_dir)
-        V = np.asarray(metrics.lyapunov_series(arrays, sc), dtype=float)
-        return {int(k): float(v) for k, v in zip(arrays["k"][: V.size], V)}
+        return LyapunovTracker(load_scenario(toml))
     except Exception as err:  # V is an extra; the replay goes on without it
         notes.append(f"V not shown: {type(err).__name__}: {err}")
-        return {}
+        return None

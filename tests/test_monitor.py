@@ -387,7 +387,7 @@ def test_replay_run_reads_through_runlog(tmp_path, monkeypatch):
     recs = synthetic_records()
     fake = types.ModuleType("orchestrator.runlog")
     fake.read_meta = lambda run_dir: synthetic_meta("from-runlog")
-    fake.read_records = lambda run_dir: iter(recs)
+    fake.iter_records = lambda run_dir: iter(recs)
     monkeypatch.setitem(sys.modules, "orchestrator.runlog", fake)
     out = replay_run(tmp_path)
     assert out == tmp_path / "replay.rrd"
