@@ -20,23 +20,42 @@ from zflock.graph import edge_set, lambda_min_H, leader_reaches_all, pair_distan
 from zflock.scenario import Scenario
 
 
+# Per-round series on stacked arrays (K rounds), shared with the live monitor.
+
+def agent_positions(q0: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Stack leader and followers: (K, p), (K, n, p) -> (K, n+1, p), index = agent id."""
+    return np.concatenate([q0[:, None, :], q], axis=1)
+
+
+def pair_distances_of(P: np.ndarray) -> np.ndarray:
+    """(K, m, p) -> (K, m, m) Euclidean distances between all agents."""
+    d = P[:, :, None, :] - P[:, None, :, :]
+    return np.sqrt(np.einsum("kijp,kijp->kij", d, d))
+
+
+def min_pair_distance(D: np.ndarray) -> np.ndarray:
+    """min over 0 <= a < b <= n of D[:, a, b]: (K, m, m) -> (K,)."""
+    iu = np.triu_indices(D.shape[1], k=1)
+    return D[:, iu[0], iu[1]].min(axis=1)
+
+
+def velocity_errors(qd: np.ndarray, qd0: np.ndarray) -> np.ndarray:
+    """||q̇_i − q̇_0||: (K, n, p), (K, p) -> (K, n)."""
+    return np.linalg.norm(qd - qd0[:, None, :], axis=-1)
+
+
 def velocity_error(arrays: dict) -> np.ndarray:
     """(K+1, n) ||q̇_i − q̇_0||."""
-    return np.linalg.norm(arrays["qd"] - arrays["qd0"][:, None, :], axis=-1)
+    return velocity_errors(arrays["qd"], arrays["qd0"])
 
 
 def pair_distance_series(arrays: dict) -> np.ndarray:
     """(K+1, n+1, n+1) distances, node index = agent id (0 = leader)."""
-    pts = np.concatenate([arrays["q0"][:, None, :], arrays["q"]], axis=1)
-    diff = pts[:, :, None, :] - pts[:, None, :, :]
-    return np.sqrt(np.einsum("kijc,kijc->kij", diff, diff))
+    return pair_distances_of(agent_positions(arrays["q0"], arrays["q"]))
 
 
 def min_distance_series(arrays: dict) -> np.ndarray:
-    d = pair_distance_series(arrays)
-    n1 = d.shape[1]
-    iu = np.triu_indices(n1, 1)
-    return d[:, iu[0], iu[1]].min(axis=1)
+    return min_pair_distance(pair_distance_series(arrays))
 
 
 def edge_changes(adjacency: np.ndarray) -> tuple[list, list, list, list]:

@@ -48,7 +48,9 @@ on "track ticks" (every round up to 128, then every 2nd, 4th, ... round: about 6
 doubling of the run), each holding at most ``TRACK_MAX_POINTS`` points of the path so far.
 The ticks depend on k alone, so a recording's rows do not depend on how it was batched.
 
-Derived series are computed here with numpy, vectorised per batch.  A record may carry
+Derived series are vectorised per batch: distances and velocity errors with the
+functions the run's summary and figures use (``orchestrator.metrics``), adjacency and
+λmin(H) here.  A record may carry
 its own ``velocity_error`` (n,), ``min_distance``, ``lambda_min_H`` or ``lyapunov``
 (e.g. from ``orchestrator.metrics``); a carried value wins over the one computed here.
 """
@@ -70,6 +72,8 @@ from typing import Any, Iterable, Sequence
 from urllib.parse import quote, urlsplit
 
 import numpy as np
+
+from orchestrator.metrics import agent_positions, min_pair_distance, pair_distances_of, velocity_errors
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +119,6 @@ class MonitorMeta:
     run_id: str
     scenario: str
     n_followers: int
-    dof: int | None
     sensing_radius_m: float
     collision_bound_m: float | None
     theta_true: np.ndarray | None  # (n, pθ)
@@ -152,14 +155,12 @@ class MonitorMeta:
             raise MonitorError(
                 f"monitor meta: {len(names)} param_names for pθ = {p_theta}: {names}")
         cb = meta.get("collision_bound_m")
-        dof = meta.get("dof")
         dt = meta.get("dt_s")
         at = meta.get("arrow_time_s")
         return cls(
             run_id=str(meta["run_id"]),
             scenario=str(meta.get("scenario", "?")),
             n_followers=n,
-            dof=None if dof is None else int(dof),
             sensing_radius_m=R,
             collision_bound_m=None if cb is None else float(cb),
             theta_true=theta_arr,
@@ -174,11 +175,6 @@ class MonitorMeta:
 # a = i is follower i, so P[:, a] is agent a's position.
 
 
-def agent_positions(q0: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Stack leader and followers: (K, p), (K, n, p) -> (K, n+1, p)."""
-    return np.concatenate([q0[:, None, :], q], axis=1)
-
-
 def to_3d(x: np.ndarray) -> np.ndarray:
     """Coordinates for the 3D view: the first three generalised coordinates, zero-padded
     when p < 3 (a planar double integrator draws in the z = 0 plane)."""
@@ -189,19 +185,6 @@ def to_3d(x: np.ndarray) -> np.ndarray:
         return x[..., :3]
     pad = np.zeros(x.shape[:-1] + (3 - p,), dtype=x.dtype)
     return np.concatenate([x, pad], axis=-1)
-
-
-def pair_distances(P: np.ndarray) -> np.ndarray:
-    """(K, m, p) -> (K, m, m) Euclidean distances between all agents."""
-    d = P[:, :, None, :] - P[:, None, :, :]
-    return np.sqrt(np.einsum("kijp,kijp->kij", d, d))
-
-
-def min_pair_distance(D: np.ndarray) -> np.ndarray:
-    """min over 0 <= a < b <= n of D[:, a, b]: (K, m, m) -> (K,)."""
-    m = D.shape[1]
-    iu = np.triu_indices(m, k=1)
-    return D[:, iu[0], iu[1]].min(axis=1)
 
 
 def adjacency_from_positions(D: np.ndarray, R: float) -> np.ndarray:
@@ -269,11 +252,6 @@ def edge_mask(A: np.ndarray) -> np.ndarray:
     fol = j > 0
     m[:, fol] |= A[:, j[fol] - 1, i[fol]]
     return m
-
-
-def velocity_error(qd: np.ndarray, qd0: np.ndarray) -> np.ndarray:
-    """||q̇_i − q̇_0||: (K, n, p), (K, p) -> (K, n)."""
-    return np.linalg.norm(qd - qd0[:, None, :], axis=2)
 
 
 def is_track_tick(k: np.ndarray) -> np.ndarray:
@@ -346,10 +324,7 @@ def record_problem(r: dict, n: int) -> str | None:
 
 
 def _stack(records: list[dict], n: int) -> _Batch:
-    for r in records:
-        why = record_problem(r, n)
-        if why:
-            raise MonitorError(why)
+    """The batch's arrays, from records that passed ``record_problem``."""
     recs = sorted(records, key=lambda r: int(r["k"]))
     K = len(recs)
     k = np.fromiter((int(r["k"]) for r in recs), dtype=np.int64, count=K)
@@ -358,8 +333,6 @@ def _stack(records: list[dict], n: int) -> _Batch:
     qd = np.stack([np.asarray(r["qd"], dtype=float) for r in recs])
     q0 = np.stack([np.asarray(r["q0"], dtype=float).reshape(-1) for r in recs])
     qd0 = np.stack([np.asarray(r["qd0"], dtype=float).reshape(-1) for r in recs])
-    if q.ndim != 3 or q.shape[1] != n or q0.shape[1] != q.shape[2]:
-        raise MonitorError(f"record q has shape {q.shape[1:]}, q0 {q0.shape[1:]}; need ({n}, p), (p,)")
     final = np.fromiter((bool(r.get("final", False)) for r in recs), dtype=bool, count=K)
 
     nb_rows = np.asarray([i for i, r in enumerate(recs) if r.get("neighbours") is not None], dtype=np.int64)
@@ -757,9 +730,13 @@ class Monitor:
         with self._send_lock:
             with self._lock:
                 pending, self._pending = self._pending, []
-            if self._worker is not None:  # drop what cannot be logged, keep the rest
-                n = self.meta.n_followers
-                whys = [record_problem(r, n) for r in pending]
+            n = self.meta.n_followers
+            whys = [record_problem(r, n) for r in pending]
+            if self._worker is None:  # called by the caller: a bad record is its error
+                why = next(filter(None, whys), None)
+                if why:
+                    raise MonitorError(why)
+            else:  # drop what cannot be logged, keep the rest
                 for why in filter(None, whys):
                     self.errors.append(MonitorError(why))
                     log.error("monitor dropped a record: %s", why)
@@ -837,11 +814,13 @@ class Monitor:
         b = _stack(records, n)
         K = b.k.size
         idx = self._index(b.k, b.t)
-        P = to_3d(agent_positions(b.q0, b.q))  # (K, n+1, 3)
+        Q = agent_positions(b.q0, b.q)  # (K, n+1, p)
+        P = to_3d(Q)  # (K, n+1, 3)
         V = to_3d(agent_positions(b.qd0, b.qd))
-        D = pair_distances(agent_positions(b.q0, b.q))
+        D = pair_distances_of(Q)
         A = adjacency_from_positions(D, R)  # a record's own neighbour lists win
         A[b.nb_rows] = b.A_nb
+        lam = lambda_min_h(A)  # (K,)
 
         # --- 3D: agents, velocity arrows, sensing spheres
         rec.send_columns("/world/leader", indexes=idx, columns=rr.Points3D.columns(positions=P[:, 0]))
@@ -866,7 +845,7 @@ class Monitor:
         ev_lv: list[str] = []
         if self._edge0 is None:
             self._edge0 = E[0].copy()
-            lam0 = float(lambda_min_h(A[:1])[0])
+            lam0 = float(lam[0])
             names = [edge_label(a, c) for a, c in self._pairs[E[0]]]
             ref = "t = 0" if b.k[0] == 0 else f"round {b.k[0]} (monitor joined late)"
             texts.append(f"graph at {ref}: {len(names)} edges {', '.join(names) or '(none)'}; "
@@ -912,9 +891,8 @@ class Monitor:
                              columns=rr.LineStrips3D.columns(strips=strips).partition(lens))
 
         # --- derived series
-        verr = velocity_error(b.qd, b.qd0)
+        verr = velocity_errors(b.qd, b.qd0)
         dmin = min_pair_distance(D)
-        lam = lambda_min_h(A)
         for key, arr in (("velocity_error", verr), ("min_distance", dmin), ("lambda_min_H", lam)):
             if key in b.carried:
                 rows_c, vals = b.carried[key]

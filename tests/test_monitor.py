@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from orchestrator import metrics
 from orchestrator import monitor as mon_mod
 from orchestrator.monitor import Monitor, MonitorError
 from orchestrator.replay import replay_records, replay_run
@@ -95,12 +96,12 @@ def test_derived_series_match_plain_loops():
     q0 = np.stack([r["q0"] for r in recs])
     qd = np.stack([r["qd"] for r in recs])
     qd0 = np.stack([r["qd0"] for r in recs])
-    D = mon_mod.pair_distances(mon_mod.agent_positions(q0, q))
+    D = metrics.pair_distances_of(metrics.agent_positions(q0, q))
     A = mon_mod.adjacency_from_positions(D, R_M)
     A_nb = mon_mod.adjacency_from_neighbours([r["neighbours"] for r in recs], N)
-    dmin = mon_mod.min_pair_distance(D)
+    dmin = metrics.min_pair_distance(D)
     lam = mon_mod.lambda_min_h(A)
-    verr = mon_mod.velocity_error(qd, qd0)
+    verr = metrics.velocity_errors(qd, qd0)
     for k, rec in enumerate(recs):
         ref = _loops(rec)
         np.testing.assert_array_equal(A[k], ref["A"])
