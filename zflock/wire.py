@@ -71,7 +71,6 @@ _F8 = np.dtype("<f8")
 _I8 = np.dtype("<i8")
 _B1 = np.dtype("|b1")
 _RECORD_DTYPES = {"<f8": _F8, "<i8": _I8, "|b1": _B1}
-_F8_ONLY = {"<f8": _F8}
 _LITTLE = sys.byteorder == "little"
 
 
@@ -100,41 +99,51 @@ class Dims:
 # ----------------------------------------------------------------------------- arrays
 
 
+_SCAN_BYTES = 512
+"""Up to this size a float block is checked for finiteness value by value in Python,
+above it with numpy (the two cost the same at ~64 floats, measured)."""
+
+
+def _first_nonfinite(f: bytes) -> int | None:
+    """Index of the first non-finite number in ``f`` (little-endian float64s), or None."""
+    if _LITTLE and len(f) <= _SCAN_BYTES:
+        if all(map(math.isfinite, memoryview(f).cast("d"))):
+            return None
+    elif bool(np.isfinite(np.frombuffer(f, dtype=_F8)).all()):
+        return None
+    return int(np.flatnonzero(~np.isfinite(np.frombuffer(f, dtype=_F8)))[0])
+
+
 def _shape_str(shape) -> str:
     return "(" + ", ".join(str(s) for s in shape) + ")"
 
 
-def unpack_array(obj: Any, name: str, shape: tuple[int, ...] | None, *, finite: bool = True,
-                 dtypes: dict | None = None, copy: bool = True) -> np.ndarray:
-    """Validate and decode an array map; ``shape`` None accepts any shape.  The result is a
-    fresh, aligned, writable array (a copy), exactly like the in-process run's values, or
-    with ``copy=False`` a read-only view of the message's bytes."""
-    # fast path: a float64 array of the expected shape (every message of a healthy run)
-    if shape is not None and type(obj) is dict and obj.get("dtype") == "<f8":
+def unpack_array(obj: Any, name: str, shape: tuple[int, ...], dtypes: dict) -> np.ndarray:
+    """Validate and decode an array map of ``shape`` and one of ``dtypes`` (float64 ones
+    finite): a read-only view of the message's bytes."""
+    # fast path: a float64 array of the expected shape (every record of a healthy run)
+    if type(obj) is dict and obj.get("dtype") == "<f8":
         data = obj.get("data")
         if (type(data) is bytes and obj.get("shape") == list(shape)
                 and len(data) == 8 * math.prod(shape)):
-            arr = np.frombuffer(data, dtype=_F8)
-            if finite and not (all(map(math.isfinite, memoryview(data).cast("d"))) if _LITTLE and len(data) <= 128
-                               else bool(np.isfinite(arr).all())):
+            if _first_nonfinite(data) is not None:
                 raise WireError(f"field '{name}' holds a non-finite number")
-            arr = arr.reshape(shape) if len(shape) != 1 else arr
-            return arr.copy() if copy else arr
-    return _unpack_array_checked(obj, name, shape, finite, dtypes, copy)
+            arr = np.frombuffer(data, dtype=_F8)
+            return arr.reshape(shape) if len(shape) != 1 else arr
+    return _unpack_array_checked(obj, name, shape, dtypes)
 
 
-def _unpack_array_checked(obj: Any, name: str, shape: tuple[int, ...] | None, finite: bool,
-                          dtypes: dict | None, copy: bool = True) -> np.ndarray:
+def _unpack_array_checked(obj: Any, name: str, shape: tuple[int, ...], dtypes: dict) -> np.ndarray:
     if type(obj) is not dict:
         raise WireError(f"field '{name}' is {type(obj).__name__}, expected an array map")
     dtype_name = obj.get("dtype")
-    dt = (dtypes or _F8_ONLY).get(dtype_name) if type(dtype_name) is str else None
+    dt = dtypes.get(dtype_name) if type(dtype_name) is str else None
     if dt is None:
         raise WireError(f"field '{name}' has dtype {dtype_name!r}, expected '<f8'")
     shp = obj.get("shape")
     if type(shp) is not list or not all(type(s) is int and 0 <= s < 1 << 31 for s in shp):
         raise WireError(f"field '{name}' has a malformed shape {shp!r}")
-    if shape is not None and tuple(shp) != shape:
+    if tuple(shp) != shape:
         raise WireError(f"field '{name}' has shape {_shape_str(shp)}, expected {_shape_str(shape)}")
     data = obj.get("data")
     if type(data) is not bytes:
@@ -142,11 +151,9 @@ def _unpack_array_checked(obj: Any, name: str, shape: tuple[int, ...] | None, fi
     if len(data) != math.prod(shp) * dt.itemsize:
         raise WireError(f"field '{name}' has {len(data)} bytes for shape {_shape_str(shp)}")
     arr = np.frombuffer(data, dtype=dt)
-    if finite and dt is _F8 and not np.isfinite(arr).all():
+    if dt is _F8 and not np.isfinite(arr).all():
         raise WireError(f"field '{name}' holds a non-finite number")
-    if len(shp) != 1:
-        arr = arr.reshape(shp)
-    return arr.copy() if copy else arr
+    return arr.reshape(shp) if len(shp) != 1 else arr
 
 
 def _float(obj: Any, name: str) -> float:
@@ -301,8 +308,8 @@ def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> 
     total = sum(sizes)
     f = _checked_block(msg, dims_expected, total)
     a = np.frombuffer(f, dtype=_F8)
-    if not (all(map(math.isfinite, memoryview(f).cast("d"))) if _LITTLE and total <= 32 else bool(np.isfinite(a).all())):
-        bad = int(np.flatnonzero(~np.isfinite(a))[0])
+    bad = _first_nonfinite(f)
+    if bad is not None:
         raise _nonfinite([name for name, _ in parts], sizes, bad, float(a[bad]))
     out = []
     lo = 0
@@ -407,10 +414,9 @@ def decode_output_block(data: bytes, *, run: str, follower_id: int, dims: Dims,
     sizes = _output_sizes(dims)
     total = sum(sizes)
     f = _checked_block(msg, [dims.p, dims.n_params, dims.n], total)
-    if not all(map(math.isfinite, memoryview(f).cast("d"))):
-        vals = struct.unpack(f"<{total}d", f)
-        bad = next(i for i, x in enumerate(vals) if not math.isfinite(x))
-        raise _nonfinite(_OUTPUT_NAMES, sizes, bad, vals[bad])
+    bad = _first_nonfinite(f)
+    if bad is not None:
+        raise _nonfinite(_OUTPUT_NAMES, sizes, bad, struct.unpack_from("<d", f, 8 * bad)[0])
     return f
 
 
@@ -530,8 +536,7 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
         raise WireError("record field 'final' is not a bool")
     rec["final"] = final
     for key in STATE_KEYS + (() if final else CONTROL_KEYS):
-        rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), dtypes=_RECORD_DTYPES,
-                                copy=False)
+        rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), _RECORD_DTYPES)
     nb = raw.get("neighbours")
     ok = type(nb) is list and len(nb) == dims.n and all(type(row) is list for row in nb)
     if ok:
