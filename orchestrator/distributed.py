@@ -57,10 +57,6 @@ GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by 
 DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces
 
 
-_NOTHING = object()
-"""``DistributedRun._pump``'s answer when the queue stayed empty."""
-
-
 def signal_groups(procs, sig: int, wait_s: float) -> list:
     """Send ``sig`` to the process group of each of ``procs`` (Popen-like, each leading its
     own session) that is still running, then wait up to ``wait_s`` in all for them to
@@ -355,21 +351,12 @@ class DistributedRun:
             error = None
             ended = None
             while t_ready is None and error is None:
-                try:
-                    kind, item = self.q.get(timeout=0.1)
-                except queue.Empty:
-                    kind, item = None, None
-                if kind == "ev":
-                    ev = self._handle_event(item)
-                    if ev is not None and ev.sender == "plant":
-                        if ev.kind == "ready":
-                            t_ready = time.perf_counter()
-                        elif ev.kind == "abort":
-                            error, ended = ev.text, ev
-                elif kind == "tel":
-                    self._handle_telemetry(item, writer)
-                elif kind == "joined":
-                    self._log_line(item, "info", "joined the run (liveliness token declared)")
+                kind, item, ev = self._pump(writer, 0.1)
+                if ev is not None and ev.sender == "plant":
+                    if ev.kind == "ready":
+                        t_ready = time.perf_counter()
+                    elif ev.kind == "abort":
+                        error, ended = ev.text, ev
                 elif kind == "sig":
                     error = f"interrupted by {signal.Signals(item).name} during startup"
                 error = error or self._check_children(during="startup")
@@ -397,26 +384,16 @@ class DistributedRun:
                 if stop_sent and (time.monotonic() > stop_deadline or self._plant_gone(ready)):
                     ended = self._await_end_event(writer, 0.5)
                     break
-                try:
-                    kind, item = self.q.get(timeout=0.1)
-                except queue.Empty:
-                    kind, item = None, None
+                kind, item, ev = self._pump(writer, 0.1)
                 if kind == "tel":
-                    self._handle_telemetry(item, writer)
                     display.update_rounds(self.rounds_logged, t_ready)
-                elif kind == "ev":
-                    ev = self._handle_event(item)
-                    if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
-                        ended = ev
-                        if ev.kind == "abort" and error is None:
-                            error = ev.text
-                            self.result.failed_process = ev.who
-                        if ev.kind == "finished":
-                            self.result.loop_s = ev.stats.get("loop_s")
-                elif kind == "joined":
-                    self._log_line(item, "info", "joined the run (liveliness token declared)")
-                elif kind == "left":
-                    self._log_line(item, "warning", "left the run (liveliness token gone)")
+                elif ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
+                    ended = ev
+                    if ev.kind == "abort" and error is None:
+                        error = ev.text
+                        self.result.failed_process = ev.who
+                    if ev.kind == "finished":
+                        self.result.loop_s = ev.stats.get("loop_s")
                 elif kind == "sig" and error is None:
                     error = f"interrupted by {signal.Signals(item).name} after {self.rounds_logged} logged rounds"
                 if error is None and ((kind == "left" and item == "plant") or self._plant_gone(ready)):
@@ -476,7 +453,7 @@ class DistributedRun:
             return
         deadline = time.monotonic() + DRAIN_S
         while self.assembler.next_seq < want and time.monotonic() < deadline:
-            if self._pump(writer, 0.1) is not _NOTHING:
+            if self._pump(writer, 0.1)[0] is not None:
                 deadline = time.monotonic() + DRAIN_S  # still working through a backlog
         if self.assembler.next_seq < want:
             self._log_line("orchestrator", "warning",
@@ -505,8 +482,8 @@ class DistributedRun:
         the run) is worked through first, however long that takes."""
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
-            ev = self._pump(writer, 0.05)
-            if ev is _NOTHING:
+            kind, _, ev = self._pump(writer, 0.05)
+            if kind is None:
                 continue
             deadline = time.monotonic() + wait_s
             if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
@@ -514,18 +491,24 @@ class DistributedRun:
         return None
 
     def _pump(self, writer, timeout_s: float):
-        """Take one queued telemetry message or event (waiting up to ``timeout_s``) and
-        handle it; returns the event if that is what it was, None for anything else,
-        ``_NOTHING`` if nothing came."""
+        """Take one queued message (waiting up to ``timeout_s``) and do what every phase
+        does with it: telemetry is logged, an event decoded and logged, a join or a leave
+        written to events.log.  Returns ``(kind, item, event)``: ``event`` the decoded
+        event or None, ``kind`` None if nothing came."""
         try:
             kind, item = self.q.get(timeout=timeout_s)
         except queue.Empty:
-            return _NOTHING
+            return None, None, None
+        ev = None
         if kind == "tel":
             self._handle_telemetry(item, writer)
         elif kind == "ev":
-            return self._handle_event(item)
-        return None
+            ev = self._handle_event(item)
+        elif kind == "joined":
+            self._log_line(item, "info", "joined the run (liveliness token declared)")
+        elif kind == "left":
+            self._log_line(item, "warning", "left the run (liveliness token gone)")
+        return kind, item, ev
 
     def _with_cause(self, error: str | None) -> str | None:
         """The run's error, with the failed process's own last error line when it sent one
