@@ -1,7 +1,19 @@
 """Shared test helpers and fixtures."""
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
 from zflock.scenario import apply_overrides, read_raw, scenario_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def zflock(*args, timeout=120, **kw):
+    """``zflock ARGS`` as a user runs it (``python -m orchestrator``), from the repository."""
+    return subprocess.run([sys.executable, "-m", "orchestrator", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=kw.pop("cwd", ROOT), **kw)
 
 
 def make_scenario(name: str, overrides=(), tables: dict | None = None):

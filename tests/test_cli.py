@@ -1,14 +1,10 @@
 """The command line, in subprocesses, as a user runs it."""
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
-
-def zflock(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "orchestrator", *args], capture_output=True, text=True, timeout=timeout)
+from conftest import zflock
 
 
 def test_scenarios_lists_shipped():

@@ -6,22 +6,14 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import psutil
 import pytest
 
 from distributed_helpers import distributed_run, inproc_run
 from orchestrator.compare import compare_runs
-from conftest import make_scenario
+from conftest import ROOT, make_scenario, zflock
 from zflock.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def zflock(*args, timeout=120, **kw):
-    return subprocess.run([sys.executable, "-m", "orchestrator", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=kw.pop("cwd", ROOT), **kw)
 
 
 def short(name: str, rounds: int = 40, *extra: str):

@@ -24,7 +24,7 @@ from zflock import wire
 from zflock.keys import RunKeys
 from zflock.transport import ZenohOptions, free_port, loopback, open_session
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import ROOT
 
 
 def start_cli_run(run_dir: Path, run_id: str, *extra: str) -> subprocess.Popen:

@@ -3,17 +3,17 @@ import numpy as np
 import pytest
 
 from leader.trajectories import kinematics, leader_params_from_scenario, leader_state, max_accel_norm
-from zflock.scenario import load_scenario, read_raw, scenario_from_dict
+from conftest import make_scenario
+from zflock.scenario import load_scenario
+
 
 def _waypoint_scenario():
-    raw = read_raw("paper-case-2")
-    raw["leader"] = {
+    return make_scenario("paper-case-2", tables={"leader": {
         "kind": "waypoints",
         "q0_m": [-80.0, 200.0, 0.0],
         "times_s": [0.0, 100.0, 250.0],
         "positions_m": [[-80.0, 200.0, 0.0], [0.0, 260.0, 20.0], [60.0, 200.0, 50.0]],
-    }
-    return scenario_from_dict(raw)
+    }})
 
 
 @pytest.mark.parametrize("make", [lambda: load_scenario("paper-case-1"), lambda: load_scenario("paper-case-2"),
