@@ -41,6 +41,7 @@ from typing import TYPE_CHECKING, Callable, Iterable
 
 import zenoh
 
+from orchestrator.procgroup import stop_groups
 from zflock import wire
 
 if TYPE_CHECKING:
@@ -55,25 +56,6 @@ BLOCK = zenoh.CongestionControl.BLOCK
 GRACE_S = 5.0  # children's time to exit on their own after the run ends
 GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by itself)
 DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces
-
-
-def signal_groups(procs, sig: int, wait_s: float) -> list:
-    """Send ``sig`` to the process group of each of ``procs`` (Popen-like, each leading its
-    own session) that is still running, then wait up to ``wait_s`` in all for them to
-    exit; returns the processes signalled."""
-    alive = [p for p in procs if p.poll() is None]
-    for p in alive:
-        try:
-            os.killpg(p.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-    deadline = time.monotonic() + wait_s
-    for p in alive:
-        try:
-            p.wait(timeout=max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            pass
-    return alive
 
 
 class DistributedError(RuntimeError):
@@ -543,9 +525,7 @@ class DistributedRun:
                 c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
-        for sig, wait_s in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):
-            if not signal_groups([c.popen for c in self.children.values()], sig, wait_s):
-                break
+        stop_groups([c.popen for c in self.children.values()])
         # a process group may hold grandchildren: make sure none survive
         for c in self.children.values():
             try:

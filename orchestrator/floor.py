@@ -160,7 +160,7 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
     (orchestrator/forkserver.py) unless ``forkserver`` is False."""
     import tempfile
 
-    from orchestrator.distributed import signal_groups
+    from orchestrator.procgroup import signal_groups
 
     opts = opts or ZenohOptions()
     run_id = f"floor-{followers}-{int(time.time() * 1000) % 10**9}"

@@ -74,6 +74,7 @@ from urllib.parse import quote, urlsplit
 import numpy as np
 
 from orchestrator.metrics import agent_positions, min_pair_distance, pair_distances_of, velocity_errors
+from orchestrator.procgroup import stop_groups
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +103,11 @@ _LEVELS = {"debug": "DEBUG", "info": "INFO", "warn": "WARN", "warning": "WARN",
 
 _STATE_KEYS = ("q", "qd", "q0", "qd0")
 _AGENT_KEYS = ("theta_hat", "alpha", "beta")
+
+
+VIEWER_STOP = ((signal.SIGINT, 5.0), (signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0))
+"""How a Rerun server is stopped: SIGINT is its clean shutdown (it removes its temporary
+files), then harder."""
 
 
 class MonitorError(RuntimeError):
@@ -578,18 +584,8 @@ class Monitor:
 
     def _stop_server(self) -> None:
         srv, self._server = self._server, None
-        # SIGINT is rerun's clean shutdown (it removes its temporary files); then harder
-        for sig, wait_s in ((signal.SIGINT, 5), (signal.SIGTERM, 5), (signal.SIGKILL, 10)):
-            if srv is None or srv.poll() is not None:
-                return
-            try:
-                os.killpg(srv.pid, sig)
-            except ProcessLookupError:
-                return
-            try:
-                srv.wait(timeout=wait_s)
-            except subprocess.TimeoutExpired:
-                pass
+        if srv is not None:
+            stop_groups([srv], VIEWER_STOP)
 
     def serve_until_interrupted(self) -> None:
         """``serve`` mode: block until Ctrl-C or the server exits (for a CLI that keeps the

@@ -18,8 +18,6 @@ import ctypes.util
 import glob
 import io
 import os
-import signal
-import socket
 import subprocess
 import time
 
@@ -27,6 +25,8 @@ import numpy as np
 import pytest
 
 from conftest_viewer import ROUNDS, synthetic_meta, synthetic_records
+from orchestrator.monitor import VIEWER_STOP, _free_port, _port_open
+from orchestrator.procgroup import stop_groups
 
 pytestmark = pytest.mark.viewer
 
@@ -56,18 +56,6 @@ def _machine_problem() -> str | None:
     return None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _listening(port: int) -> bool:
-    try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-            return True
-    except OSError:
-        return False
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +105,7 @@ def viewer(tmp_path_factory):
                 pytest.fail(f"headless viewer exited ({proc.returncode}): {text[-800:]}")
             if time.monotonic() > deadline:
                 pytest.fail(f"headless viewer not answering after {STARTUP_TIMEOUT_S} s")
-            if _listening(port):
+            if _port_open("127.0.0.1", port, timeout=0.2):
                 try:
                     candidate = ViewerClient.connect(url)
                     candidate.get_state()
@@ -132,14 +120,7 @@ def viewer(tmp_path_factory):
         yield client, url, log_path
     finally:
         # SIGINT first: on it the viewer removes its /tmp/rerun-data-<pid> (not on SIGTERM)
-        for sig, wait_s in ((signal.SIGINT, 5), (signal.SIGTERM, 5), (signal.SIGKILL, 10)):
-            if proc.poll() is not None:
-                break
-            os.killpg(proc.pid, sig)
-            try:
-                proc.wait(timeout=wait_s)
-            except subprocess.TimeoutExpired:
-                pass
+        stop_groups([proc], VIEWER_STOP)
 
 
 def flock_pixels(png: bytes) -> tuple[float, int]:
@@ -245,7 +226,7 @@ def test_connect_mode_streams_into_the_viewer(viewer, tmp_path):
             break
         assert time.monotonic() < end, "the live recording never reached the viewer"
         time.sleep(0.2)
-    state = _show(client, ids[0])
+    _show(client, ids[0])
     schema = client.get_recording_schema(ids[0], paths_only=True)
     paths = {e.entity_path for e in schema.entities}
     assert {"/world/leader", "/world/followers/1", "/world/edges/added", "/events"} <= paths, paths
