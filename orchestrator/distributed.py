@@ -378,9 +378,11 @@ class DistributedRun:
                         self.result.loop_s = ev.stats.get("loop_s")
                 elif kind == "sig" and error is None:
                     error = f"interrupted by {signal.Signals(item).name} after {self.rounds_logged} logged rounds"
-                if error is None and ((kind == "left" and item == "plant") or self._plant_gone(ready)):
+                if ended is None and error is None and ((kind == "left" and item == "plant")
+                                                        or self._plant_gone(ready)):
                     # a plant that ends on its own sends its end event before its token leaves;
-                    # give that event a moment to come through the other callback thread
+                    # give that event a moment to come through the other callback thread (an
+                    # end event already read, the plant gone since, is the end: not a loss)
                     ended = self._await_end_event(writer)
                     if ended is None:
                         error = self._lost_message("plant")

@@ -245,3 +245,29 @@ def test_a_monitor_slower_than_the_run_loses_nothing(tmp_path, run_ids):
     assert res.error is None, res.error
     assert res.rounds == sc.rounds and mon.batches >= 40
     assert not compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref")).differs(0.0)
+
+
+def test_a_plant_gone_by_the_time_its_end_event_is_read_is_not_a_failure(tmp_path, run_ids, monkeypatch):
+    """The orchestrator may read the plant's "finished" event only after the plant process
+    has exited (a busy orchestrator, e.g. recording the monitor); the run is still a
+    success, not "plant exited unexpectedly".  Here every read of that event waits until
+    the plant's exit status is in."""
+    import time
+
+    from orchestrator.distributed import DistributedRun
+
+    handle = DistributedRun._handle_event
+
+    def late(self, payload):
+        ev = handle(self, payload)
+        if ev is not None and ev.sender == "plant" and ev.kind == "finished":
+            deadline = time.monotonic() + 10.0
+            while self.children["plant"].popen.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+        return ev
+
+    monkeypatch.setattr(DistributedRun, "_handle_event", late)
+    sc = short("paper-case-1", 60)
+    res = distributed_run(sc, tmp_path / "run", run_ids("late-end"))
+    assert res.error is None, res.error
+    assert res.rounds == sc.rounds
