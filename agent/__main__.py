@@ -1,4 +1,4 @@
 """``python -m agent``: see agent/process.py."""
-from zflock.entry import run_role_module
+from zflock.net.entry import run_role_module
 
 run_role_module("agent")

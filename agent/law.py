@@ -43,9 +43,9 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from zflock.models import LagrangeModel
-from zflock.scenario import LawSpec, Scenario
-from zflock.types import AgentOutput, Measurement
+from zflock.core.models import LagrangeModel
+from zflock.core.scenario import LawSpec, Scenario
+from zflock.core.types import AgentOutput, Measurement
 
 
 class AgentError(ValueError):

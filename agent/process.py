@@ -20,9 +20,9 @@ from __future__ import annotations
 import sys
 
 from agent.law import agent_init, agent_params_from_scenario, agent_step
-from zflock import wire
-from zflock.cliargs import add_role_arguments
-from zflock.roleproc import RoleSetupError, answer_plant, load_role_inputs, role_main
+from zflock.net import wire
+from zflock.net.cliargs import add_role_arguments
+from zflock.net.roleproc import RoleSetupError, answer_plant, load_role_inputs, role_main
 
 
 def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None = None) -> int:

@@ -56,9 +56,9 @@ def hot_costs(n: int) -> dict:
     from leader.trajectories import leader_params_from_scenario, leader_state
     from orchestrator.bench import scaled_scenario
     from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
-    from zflock import wire
-    from zflock.record import make_record
-    from zflock.types import Controls
+    from zflock.net import wire
+    from zflock.core.record import make_record
+    from zflock.core.types import Controls
 
     sc = scaled_scenario(n, 100)
     pp = plant_params_from_scenario(sc)

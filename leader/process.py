@@ -16,9 +16,9 @@ from __future__ import annotations
 import sys
 
 from leader.trajectories import leader_params_from_scenario, leader_state
-from zflock import wire
-from zflock.cliargs import add_role_arguments
-from zflock.roleproc import answer_plant, load_role_inputs, role_main
+from zflock.net import wire
+from zflock.net.cliargs import add_role_arguments
+from zflock.net.roleproc import answer_plant, load_role_inputs, role_main
 
 
 def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:

@@ -21,8 +21,8 @@ from functools import cached_property
 
 import numpy as np
 
-from zflock.scenario import LeaderSpec, Scenario
-from zflock.types import LeaderState
+from zflock.core.scenario import LeaderSpec, Scenario
+from zflock.core.types import LeaderState
 
 
 @dataclass(frozen=True)

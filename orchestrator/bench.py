@@ -42,7 +42,7 @@ def default_rounds(n: int) -> int:
 
 def scaled_scenario(n: int, rounds: int, base: str = "swarm-16"):
     """``base``'s settings with ``n`` followers on a 110 m grid and ``rounds`` rounds."""
-    from zflock.scenario import load_scenario, scenario_from_dict
+    from zflock.core.scenario import load_scenario, scenario_from_dict
 
     raw = load_scenario(base).raw
     side = math.ceil(math.sqrt(n))
@@ -69,7 +69,7 @@ def message_sizes(sc) -> dict:
     from agent.law import agent_init, agent_params_from_scenario, agent_step
     from leader.trajectories import leader_params_from_scenario, leader_state
     from plant.dynamics import measure, plant_init
-    from zflock import wire
+    from zflock.net import wire
 
     lp = leader_params_from_scenario(sc)
     meas = measure(plant_init(sc), leader_state(lp, 0), sc.sensing_radius_m)
@@ -85,8 +85,8 @@ def message_sizes(sc) -> dict:
 def _inproc_child(n: int, rounds: int) -> None:
     """Run in a fresh process: print {"rounds_per_s", "peak_rss_mb"}."""
     from orchestrator.inproc import iter_rounds
-    from zflock.roleproc import peak_rss_mb
-    from zflock.wire import pack_record
+    from zflock.net.roleproc import peak_rss_mb
+    from zflock.net.wire import pack_record
 
     sc = scaled_scenario(n, rounds)
     it = iter_rounds(sc)
@@ -101,7 +101,7 @@ def _inproc_child(n: int, rounds: int) -> None:
 
 
 def bench_inproc(n: int, rounds: int) -> dict:
-    from zflock.transport import child_env, ZenohOptions
+    from zflock.net.transport import child_env, ZenohOptions
 
     out = subprocess.run([sys.executable, "-m", "orchestrator.bench", "--inproc-child", str(n), str(rounds)],
                          capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)), timeout=1800)
@@ -113,8 +113,8 @@ def bench_inproc(n: int, rounds: int) -> dict:
 def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True) -> dict:
     """``zflock run`` of the scaled scenario in a fresh orchestrator process (so its memory
     is the orchestrator's own), timed by the plant's round loop."""
-    from zflock.scenario import write_scenario
-    from zflock.transport import ZenohOptions, child_env
+    from zflock.core.scenario import write_scenario
+    from zflock.net.transport import ZenohOptions, child_env
 
     opts = opts or ZenohOptions()
     sc = scaled_scenario(n, rounds)
@@ -208,7 +208,7 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main_from_args(args) -> int:
-    from zflock.transport import ZenohOptions
+    from zflock.net.transport import ZenohOptions
 
     opts = ZenohOptions(tuned=not args.zenoh_plain,
                         config_file=Path(args.zenoh_config).resolve() if args.zenoh_config else None)

@@ -46,7 +46,7 @@ def _overrides(args) -> list[str]:
 
 
 def _load(args):
-    from zflock.scenario import load_scenario
+    from zflock.core.scenario import load_scenario
 
     overrides = _overrides(args)
     return load_scenario(args.scenario, overrides), overrides
@@ -279,7 +279,7 @@ def cmd_scenarios(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from zflock.scenario import load_scenario, scenario_names
+    from zflock.core.scenario import load_scenario, scenario_names
 
     t = Table("name", "law", "followers", "leader", "duration [s]", "dt [s]", "description")
     for name in scenario_names():
@@ -329,7 +329,7 @@ def cmd_view(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from zflock.scenario import ScenarioError
+    from zflock.core.scenario import ScenarioError
 
     ap = build_parser()
     args = ap.parse_args(argv)

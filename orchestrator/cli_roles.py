@@ -48,7 +48,7 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
 
 def zenoh_options_from_run_args(args):
     from orchestrator.cli import CliError
-    from zflock.transport import TransportError, options_from_args
+    from zflock.net.transport import TransportError, options_from_args
 
     try:
         return options_from_args(args)
@@ -60,7 +60,7 @@ def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, m
     """``zflock run`` (distributed): returns (wall seconds, error text or None)."""
     from orchestrator.cli import CliError
     from orchestrator.distributed import DistributedError, run_distributed
-    from zflock.keys import KeyExprError
+    from zflock.net.keys import KeyExprError
 
     external = [x.strip() for x in (getattr(args, "external", "") or "").split(",") if x.strip()]
     try:
@@ -81,7 +81,7 @@ def _role(module: str):
     def run(args) -> int:
         import importlib
 
-        from zflock.roleproc import role_run
+        from zflock.net.roleproc import role_run
 
         mod = importlib.import_module(f"{module}.process")
         return role_run(mod._run, args, f"zflock {module}")
@@ -105,7 +105,7 @@ def register(sub) -> None:
     """Add the distributed runtime's subcommands to ``zflock``'s subparsers.  Nothing
     here imports Zenoh or the step functions: those load when a command runs."""
     from orchestrator.bench import add_bench_arguments, main_from_args
-    from zflock.cliargs import add_role_arguments
+    from zflock.net.cliargs import add_role_arguments
 
     if "run" in sub.choices:
         _add_run_flags(sub.choices["run"])

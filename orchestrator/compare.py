@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.runlog import read_records
-from zflock.record import CONTROL_KEYS, STATE_KEYS
+from zflock.core.record import CONTROL_KEYS, STATE_KEYS
 
 QUANTITIES = ("t",) + STATE_KEYS + CONTROL_KEYS
 

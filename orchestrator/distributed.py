@@ -42,13 +42,13 @@ from typing import TYPE_CHECKING, Callable, Iterable
 import zenoh
 
 from orchestrator.procgroup import stop_groups
-from zflock import wire
+from zflock.net import wire
 
 if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
-from zflock.keys import RunKeys, check_run_id
-from zflock.roleproc import ignore_stop_signals, peak_rss_mb
-from zflock.transport import (
+from zflock.net.keys import RunKeys, check_run_id
+from zflock.net.roleproc import ignore_stop_signals, peak_rss_mb
+from zflock.net.transport import (
     Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session,
 )
 
@@ -277,7 +277,7 @@ class DistributedRun:
         logs.mkdir(parents=True, exist_ok=True)
         self.scenario_path = (self.run_dir / "scenario.toml").resolve()
         if not self.scenario_path.exists():
-            from zflock.scenario import write_scenario
+            from zflock.core.scenario import write_scenario
 
             write_scenario(sc, self.scenario_path)
         self.env = child_env(self.opts)

@@ -19,8 +19,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from orchestrator import metrics  # noqa: E402
-from zflock.graph import edge_set  # noqa: E402
-from zflock.scenario import Scenario  # noqa: E402
+from zflock.core.graph import edge_set  # noqa: E402
+from zflock.core.scenario import Scenario  # noqa: E402
 
 COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 

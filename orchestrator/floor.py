@@ -28,10 +28,10 @@ from pathlib import Path
 
 import zenoh
 
-from zflock.cliargs import add_zenoh_arguments
-from zflock.keys import RunKeys
-from zflock.roleproc import cpu_s, peak_rss_mb
-from zflock.transport import (
+from zflock.net.cliargs import add_zenoh_arguments
+from zflock.net.keys import RunKeys
+from zflock.net.roleproc import cpu_s, peak_rss_mb
+from zflock.net.transport import (
     Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session, options_from_args,
 )
 

@@ -9,9 +9,9 @@ from typing import Callable, Iterator
 from agent.law import agent_init, agent_params_from_scenario, agent_step
 from leader.trajectories import leader_params_from_scenario, leader_state
 from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
-from zflock.record import make_final_record, make_record
-from zflock.scenario import Scenario
-from zflock.types import Controls
+from zflock.core.record import make_final_record, make_record
+from zflock.core.scenario import Scenario
+from zflock.core.types import Controls
 
 
 

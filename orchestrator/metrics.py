@@ -4,7 +4,7 @@
 * minimum pair distance   min over all agent pairs (leader included)          [m]
 * edges                   Ḡ(0), and edges added / lost relative to Ḡ(0), as [j, i]
                           pairs ("i hears j"; 0 = leader; follower pairs j < i)
-* λmin(H(t_k))            H = L_F + Λ (zflock/graph.py)
+* λmin(H(t_k))            H = L_F + Λ (zflock/core/graph.py)
 * Lyapunov function       V = V1 + ½ Σ ṽ_iᵀ ṽ_i + V2       (lyp-fnc-cons-vel)
       V1 = ½ Σ s_iᵀ M_i s_i + ½ Σ θ̃_iᵀ Γ_i⁻¹ θ̃_i            (V-1-fnc)
       V2 = ½ Σ_{i,j≥1, j≠i} V_ij + Σ_i V_i0                   (V2-fnc)
@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from zflock.graph import edge_set, lambda_min_H, leader_reaches_all, pair_distances
-from zflock.scenario import Scenario
+from zflock.core.graph import edge_set, lambda_min_H, leader_reaches_all, pair_distances
+from zflock.core.scenario import Scenario
 
 
 # Per-round series on stacked arrays (K rounds), shared with the live monitor.
@@ -150,7 +150,7 @@ class LyapunovTracker:
 def graph_check(sc: Scenario) -> dict:
     """Ḡ(0), λmin(H(0)), leader reachability and Theorem 2's gain bound, at t = 0."""
     from leader.trajectories import leader_params_from_scenario, max_accel_norm
-    from zflock.graph import adjacency
+    from zflock.core.graph import adjacency
 
     q = np.vstack([f.q0_m for f in sc.followers])
     A = adjacency(q, sc.leader.q0_m, sc.sensing_radius_m)

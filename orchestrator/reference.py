@@ -19,9 +19,9 @@ from scipy.integrate import solve_ivp
 from agent.law import AgentState, agent_params_from_scenario, agent_rates
 from leader.trajectories import kinematics, leader_params_from_scenario
 from plant.dynamics import measure, plant_init, plant_params_from_scenario
-from zflock.graph import adjacency
-from zflock.scenario import Scenario
-from zflock.types import LeaderState, PlantState
+from zflock.core.graph import adjacency
+from zflock.core.scenario import Scenario
+from zflock.core.types import LeaderState, PlantState
 
 
 class ClosedLoop:

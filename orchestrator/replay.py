@@ -83,7 +83,7 @@ def _lyapunov_tracker(run_dir: Path, notes: list[str]):
         return None
     try:
         from orchestrator.metrics import LyapunovTracker
-        from zflock.scenario import load_scenario
+        from zflock.core.scenario import load_scenario
 
         return LyapunovTracker(load_scenario(toml))
     except Exception as err:  # V is an extra; the replay goes on without it

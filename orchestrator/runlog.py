@@ -3,7 +3,7 @@
     RUN_DIR/
       scenario.toml   the resolved scenario (file + overrides) every process ran
       meta.json       run id, mode, scenario name and digest, overrides, sizes, true θ
-      log.msgpack     a stream of msgpack maps, one per round (zflock/record.py), appended
+      log.msgpack     a stream of msgpack maps, one per round (zflock/core/record.py), appended
                       and flushed as the run goes: a failed run keeps every round it logged
       arrays.npz      the same, stacked (written at the end, or rebuilt from log.msgpack
                       by ``rebuild_arrays``):
@@ -33,8 +33,8 @@ from typing import Iterator
 import msgpack
 import numpy as np
 
-from zflock.record import CONTROL_KEYS, STATE_KEYS
-from zflock.wire import pack_record  # the one record packer: telemetry's bytes are logged as they come
+from zflock.core.record import CONTROL_KEYS, STATE_KEYS
+from zflock.net.wire import pack_record  # the one record packer: telemetry's bytes are logged as they come
 
 LOG_NAME = "log.msgpack"
 ARRAYS_NAME = "arrays.npz"

@@ -13,7 +13,7 @@ import numpy as np
 
 from orchestrator import figures, metrics
 from orchestrator.runlog import read_arrays
-from zflock.scenario import Scenario, write_scenario
+from zflock.core.scenario import Scenario, write_scenario
 
 
 def new_run_id(sc: Scenario) -> str:

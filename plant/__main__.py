@@ -1,4 +1,4 @@
 """``python -m plant``: see plant/process.py."""
-from zflock.entry import run_role_module
+from zflock.net.entry import run_role_module
 
 run_role_module("plant")

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zflock.graph import adjacency
-from zflock.models import LagrangeModel
-from zflock.scenario import Scenario
-from zflock.types import LeaderState, Measurement, PlantState
+from zflock.core.graph import adjacency
+from zflock.core.models import LagrangeModel
+from zflock.core.scenario import Scenario
+from zflock.core.types import LeaderState, Measurement, PlantState
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ the true state and true parameters and runs the lock-step rounds (design.md "Rou
 
 Receiving: one FIFO subscriber on the run's whole prefix (its own publishers are
 ``allowed_destination = REMOTE``, so it never hears itself), dispatching on the key.  Every
-message is validated (zflock/wire.py) against the key it came on, the round and the
+message is validated (zflock/net/wire.py) against the key it came on, the round and the
 scenario's shapes; a failure is logged with its reason and dropped, as is a second answer
 from the same follower in one round.
 
@@ -42,15 +42,15 @@ from collections import deque
 import zenoh
 
 from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
-from zflock import wire
-from zflock.record import make_final_record, make_record
-from zflock.types import Controls
-from zflock.roleproc import (
+from zflock.net import wire
+from zflock.core.record import make_final_record, make_record
+from zflock.core.types import Controls
+from zflock.net.roleproc import (
     EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals, load_role_inputs, peak_rss_mb,
     role_main,
 )
-from zflock.cliargs import add_role_arguments
-from zflock.transport import Readiness, Waker, Watchdog, open_session
+from zflock.net.cliargs import add_role_arguments
+from zflock.net.transport import Readiness, Waker, Watchdog, open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
 REMOTE = zenoh.Locality.REMOTE

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from zflock.scenario import apply_overrides, read_raw, scenario_from_dict
+from zflock.core.scenario import apply_overrides, read_raw, scenario_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 

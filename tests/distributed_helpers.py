@@ -16,7 +16,7 @@ from orchestrator.distributed import run_distributed
 from orchestrator.inproc import run_inproc
 from orchestrator.runlog import RunLogWriter
 from orchestrator.runner import make_meta
-from zflock.scenario import write_scenario
+from zflock.core.scenario import write_scenario
 
 _counter = itertools.count()
 

@@ -13,7 +13,7 @@ import pytest
 from distributed_helpers import distributed_run, inproc_run
 from orchestrator.compare import compare_runs
 from conftest import ROOT, make_scenario, zflock
-from zflock.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
+from zflock.net.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
 
 
 def short(name: str, rounds: int = 40, *extra: str):
@@ -98,7 +98,7 @@ def test_follower_started_by_hand_with_a_user_zenoh_config(tmp_path, run_ids):
     rid = run_ids("hand")
     run_dir = tmp_path / "run"
     run_dir.mkdir()
-    from zflock.scenario import write_scenario
+    from zflock.core.scenario import write_scenario
 
     write_scenario(sc, run_dir / "scenario.toml")
     user_cfg = tmp_path / "zenoh.json5"

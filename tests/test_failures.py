@@ -20,9 +20,9 @@ from conftest import make_scenario
 from distributed_helpers import distributed_run, inproc_run, processes_of
 from orchestrator.compare import compare_runs
 from orchestrator.runlog import read_records
-from zflock import wire
-from zflock.keys import RunKeys
-from zflock.transport import ZenohOptions, free_port, loopback, open_session
+from zflock.net import wire
+from zflock.net.keys import RunKeys
+from zflock.net.transport import ZenohOptions, free_port, loopback, open_session
 
 from conftest import ROOT
 
@@ -217,7 +217,7 @@ def test_a_follower_with_another_scenario_is_named_with_the_reason(tmp_path, run
     """agent-2 started by hand with another scenario file (one override apart): its
     round-0 measurement fails the digest check, which no later message can repair, so it
     exits with status 2 and the run stops at round 0 naming it and the reason."""
-    from zflock.scenario import write_scenario
+    from zflock.core.scenario import write_scenario
 
     sc = make_scenario("paper-case-3", ["scenario.duration_s=0.5"])
     other = make_scenario("paper-case-3", ["scenario.duration_s=0.5", "law.gamma1=1.5"])

@@ -10,7 +10,7 @@ import psutil
 import pytest
 
 from orchestrator.forkserver import ForkServer, ForkServerError
-from zflock.transport import ZenohOptions, child_env
+from zflock.net.transport import ZenohOptions, child_env
 
 
 @pytest.fixture
@@ -46,7 +46,7 @@ def test_closing_the_server_kills_what_is_left(tmp_path):
     s = ForkServer("fs-test-run-2", child_env(ZenohOptions()), sys.executable, tmp_path / "forkserver.err")
     # a plant waiting for processes that never come (startup timeout far away)
     sc = tmp_path / "sc.toml"
-    from zflock.scenario import load_scenario, write_scenario
+    from zflock.core.scenario import load_scenario, write_scenario
 
     write_scenario(load_scenario("paper-case-3", ["runtime.startup_timeout_s=600"]), sc)
     plant = s.spawn("plant", "plant.process", ["--run", "fs-test-run-2", "--scenario", str(sc), "--listen",

@@ -6,9 +6,9 @@ import pytest
 from agent.law import AgentError, agent_init, agent_params_from_scenario, agent_step
 from leader.trajectories import leader_params_from_scenario, leader_state
 from plant.dynamics import measure, plant_init
-from zflock.potentials import PaperPotential
-from zflock.scenario import load_scenario
-from zflock.types import Measurement
+from zflock.core.potentials import PaperPotential
+from zflock.core.scenario import load_scenario
+from zflock.core.types import Measurement
 
 RNG = np.random.default_rng(11)
 

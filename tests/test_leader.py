@@ -4,7 +4,7 @@ import pytest
 
 from leader.trajectories import kinematics, leader_params_from_scenario, leader_state, max_accel_norm
 from conftest import make_scenario
-from zflock.scenario import load_scenario
+from zflock.core.scenario import load_scenario
 
 
 def _waypoint_scenario():

@@ -6,7 +6,7 @@ import pytest
 from orchestrator.inproc import iter_rounds
 from orchestrator.metrics import lyapunov_series
 from orchestrator.runlog import stack_records
-from zflock.graph import topology_matrix
+from zflock.core.graph import topology_matrix
 from conftest import make_scenario
 
 

@@ -1,4 +1,4 @@
-"""Tests of zflock.models: the Lagrange models (EL-dyn) and their properties P1-P3.
+"""Tests of zflock.core.models: the Lagrange models (EL-dyn) and their properties P1-P3.
 
 The LVLH model is checked against an independent truth (two inertial two-body problems
 rotated into the chief's LVLH frame) and against the Clohessy–Wiltshire closed form.
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from zflock.models import (
+from zflock.core.models import (
     MODEL_KINDS,
     DampedPointMass,
     DoubleIntegrator,

@@ -8,7 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from zflock.scenario import load_scenario
+from zflock.core.scenario import load_scenario
 
 CASES = ["paper-case-1", "paper-case-2", "paper-case-3"]
 

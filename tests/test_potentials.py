@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from zflock.potentials import PaperPotential, PotentialError, SmoothPotential
+from zflock.core.potentials import PaperPotential, PotentialError, SmoothPotential
 
 POTS = [PaperPotential(), SmoothPotential()]
 

@@ -1,4 +1,4 @@
-"""The wire schema (zflock/wire.py) and key expressions (zflock/keys.py): exact round trips,
+"""The wire schema (zflock/net/wire.py) and key expressions (zflock/net/keys.py): exact round trips,
 and every kind of bad message rejected with a reason before it can reach the math."""
 import math
 
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from orchestrator import runlog
-from zflock import wire
-from zflock.keys import KeyExprError, RunKeys, check_run_id, parse_process_name, process_name
-from zflock.types import AgentOutput, LeaderState, Measurement
-from zflock.wire import Dims, WireError
+from zflock.net import wire
+from zflock.net.keys import KeyExprError, RunKeys, check_run_id, parse_process_name, process_name
+from zflock.core.types import AgentOutput, LeaderState, Measurement
+from zflock.net.wire import Dims, WireError
 
 RUN = "test-run-1"
 DIMS = Dims(n=4, p=3, n_params=1)
@@ -270,7 +270,7 @@ def test_bad_run_ids_fail_clearly(bad):
 
 
 def test_a_round_creates_no_reference_cycles():
-    """RoundLoopGC (zflock/roleproc.py) holds the cyclic collector off during the rounds:
+    """RoundLoopGC (zflock/net/roleproc.py) holds the cyclic collector off during the rounds:
     that is only safe while a round leaves no cyclic garbage, on the in-process path and
     on the messages' encode/decode path."""
     import gc
@@ -279,7 +279,7 @@ def test_a_round_creates_no_reference_cycles():
     from orchestrator.inproc import iter_rounds
     from plant.dynamics import measure, plant_init
     from leader.trajectories import leader_params_from_scenario, leader_state
-    from zflock.scenario import load_scenario
+    from zflock.core.scenario import load_scenario
 
     sc = load_scenario("paper-case-3")
     dims = Dims.of(sc)
@@ -306,7 +306,7 @@ def test_a_round_creates_no_reference_cycles():
 def test_stacked_controls_from_messages_equal_those_from_outputs():
     """The plant stacks the followers' float blocks (Controls.from_blocks); the in-process
     run stacks the AgentOutputs (Controls.from_outputs): the same bits, the same columns."""
-    from zflock.types import Controls
+    from zflock.core.types import Controls
 
     outs = [output(k=3, i=i) for i in range(1, 5)]
     blocks = [wire.decode_output_block(wire.encode_output(o, RUN), run=RUN, follower_id=o.follower_id, dims=DIMS,

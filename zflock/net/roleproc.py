@@ -23,9 +23,9 @@ import traceback
 
 import zenoh
 
-from zflock import wire
-from zflock.keys import KeyExprError, RunKeys, check_run_id
-from zflock.transport import Readiness, TransportError, Waker, open_session, options_from_args
+from zflock.net import wire
+from zflock.net.keys import KeyExprError, RunKeys, check_run_id
+from zflock.net.transport import Readiness, TransportError, Waker, open_session, options_from_args
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -128,7 +128,7 @@ class RoleSetupError(Exception):
 
 def load_role_inputs(ns: argparse.Namespace):
     """(scenario, run keys, Zenoh options) from a role's parsed flags, or RoleSetupError."""
-    from zflock.scenario import ScenarioError, load_scenario
+    from zflock.core.scenario import ScenarioError, load_scenario
 
     try:
         check_run_id(ns.run_id)

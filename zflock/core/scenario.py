@@ -37,8 +37,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from zflock.models import MODEL_KINDS, LagrangeModel, make_model
-from zflock.potentials import POTENTIAL_KINDS, PotentialError
+from zflock.core.models import MODEL_KINDS, LagrangeModel, make_model
+from zflock.core.potentials import POTENTIAL_KINDS, PotentialError
 
 
 class ScenarioError(ValueError):
@@ -184,7 +184,7 @@ def _num(path: str, value: Any, *, positive: bool = False, nonneg: bool = False)
 
 MAX_LEADER_BATCH = 256
 """Largest ``runtime.leader_batch_rounds``: 256 states of p = 3 are ~19 KB on the wire
-(zflock.wire.MAX_MESSAGE_BYTES is 48 KB)."""
+(zflock.net.wire.MAX_MESSAGE_BYTES is 48 KB)."""
 
 
 def _int(path: str, value: Any, *, minimum: int = 0) -> int:

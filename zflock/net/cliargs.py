@@ -14,7 +14,7 @@ ROLE_HELP = {
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, listen_help: str | None = None) -> None:
-    """The transport flags every zflock role takes (see zflock/transport.py)."""
+    """The transport flags every zflock role takes (see zflock/net/transport.py)."""
     g = parser.add_argument_group("Zenoh")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help=listen_help or "endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")

@@ -7,7 +7,7 @@ never see each other's traffic:
     ctrl/<i>            follower i → plant        AgentOutput of round k
     leader/req          plant → leader            the round whose leader state is wanted
     leader/state        leader → plant            LeaderState
-    telemetry           plant → orchestrator      batches of log records (zflock/record.py)
+    telemetry           plant → orchestrator      batches of log records (zflock/core/record.py)
     event               any → orchestrator        text events: log lines, ready, abort, ...
                         orchestrator → plant      "stop"
     alive/<role>/<id>   liveliness tokens          readiness (declared once ready) and death

@@ -6,7 +6,7 @@ process, and a named tuple is built in half the time of a frozen dataclass; fiel
 read by name): what the plant builds holds numpy float64 arrays;
 what a follower builds (``AgentOutput``) holds tuples of Python floats, because a
 follower's step runs on plain floats (agent/law.py says why).  They carry no transport:
-``zflock.wire`` turns them into versioned msgpack and back, and the in-process run
+``zflock.net.wire`` turns them into versioned msgpack and back, and the in-process run
 passes them around directly, so both runs hand the step functions identical values.
 
 Symbols (paper, SPEC.md):
@@ -34,7 +34,7 @@ class Measurement(NamedTuple):
     ``neighbour_ids`` is sorted ascending; row r of ``rel_q``/``rel_qd`` belongs to
     ``neighbour_ids[r]``.  rel_q = q_i − q_j [m], rel_qd = q̇_i − q̇_j [m/s].
     The plant builds it with (read-only) numpy arrays; decoded from the wire in a
-    follower's process it holds tuples of the same floats (zflock/wire.py).
+    follower's process it holds tuples of the same floats (zflock/net/wire.py).
     """
 
     round: int

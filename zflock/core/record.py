@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from zflock.graph import adjacency, neighbour_lists
-from zflock.types import Controls, LeaderState, Measurement, PlantState
+from zflock.core.graph import adjacency, neighbour_lists
+from zflock.core.types import Controls, LeaderState, Measurement, PlantState
 
 STATE_KEYS = ("q", "qd", "q0", "qd0", "qdd0")
 CONTROL_KEYS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")

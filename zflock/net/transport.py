@@ -8,7 +8,7 @@ this machine (shared/notes/zenoh.md): ``transport.unicast.lowlatency = true``,
 ``transport.unicast.qos.enabled = false`` and the ``ZENOH_RUNTIME`` handover
 environment (``RUNTIME_ENV``).  Zenoh's lowlatency transport does not fragment: a message
 larger than a batch is lost silently, so zflock's wire keeps every message under
-``zflock.wire.MAX_MESSAGE_BYTES`` and splits telemetry into parts.
+``zflock.net.wire.MAX_MESSAGE_BYTES`` and splits telemetry into parts.
 
 A user's own Zenoh file (``--zenoh-config FILE``, JSON5) is the base: its settings win
 (TLS, access control, authentication, its own endpoints); zflock fills in only what the
@@ -42,7 +42,7 @@ from typing import Callable, Iterable
 
 import zenoh
 
-from zflock.keys import RunKeys
+from zflock.net.keys import RunKeys
 
 RUNTIME_ENV = {
     "ZENOH_RUNTIME": "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
@@ -172,7 +172,7 @@ def child_env(opts: ZenohOptions, base: dict | None = None) -> dict:
     """Environment for a child zflock process: the runtime tuning, and this source tree
     on PYTHONPATH so ``python -m agent`` works without installing the package."""
     env = dict(os.environ if base is None else base)
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])
     parts = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     if root not in parts:
         env["PYTHONPATH"] = os.pathsep.join([root] + parts)

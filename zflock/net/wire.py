@@ -4,7 +4,7 @@ Every message is a msgpack map with the header
 
     v     int   schema version (``SCHEMA_VERSION``; another version is rejected)
     type  str   "meas" | "ctrl" | "leader_req" | "leader_state" | "telemetry" | "event"
-    run   str   run id (zflock/keys.py); must be the receiver's
+    run   str   run id (zflock/net/keys.py); must be the receiver's
     k     int   round number (≥ 0)
     from  str   sender: "plant", "leader", "agent-<i>", "orchestrator"
     sc    str   optional: the scenario digest; round-0 meas/ctrl/leader_state carry it and a
@@ -52,8 +52,8 @@ from typing import Any, Sequence
 import msgpack
 import numpy as np
 
-from zflock.record import CONTROL_KEYS, STATE_KEYS
-from zflock.types import AgentOutput, LeaderState, Measurement, output_floats
+from zflock.core.record import CONTROL_KEYS, STATE_KEYS
+from zflock.core.types import AgentOutput, LeaderState, Measurement, output_floats
 
 SCHEMA_VERSION = 2
 SUPPORTED_VERSIONS = frozenset({SCHEMA_VERSION})
@@ -505,7 +505,7 @@ def _record_default(obj):
 
 
 def pack_record(record: dict) -> bytes:
-    """One log record (zflock/record.py) as msgpack, arrays as array maps — byte-compatible
+    """One log record (zflock/core/record.py) as msgpack, arrays as array maps — byte-compatible
     with orchestrator/runlog.py's ``pack_record``, so the bytes can be logged as they are."""
     return msgpack.packb(record, default=_record_default, use_bin_type=True)
 

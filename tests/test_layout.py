@@ -1,0 +1,19 @@
+"""The tree's split: the pure core and the role step functions import nothing of the
+network shell (no zenoh, msgpack or rerun), so the math is testable in one process."""
+import subprocess
+import sys
+
+from conftest import ROOT
+
+PURE = ["zflock.core.types", "zflock.core.models", "zflock.core.potentials", "zflock.core.graph",
+        "zflock.core.scenario", "zflock.core.record", "agent.law", "plant.dynamics", "leader.trajectories",
+        "orchestrator.inproc"]
+
+
+def test_pure_core_imports_no_network_shell():
+    code = ("import sys\n" + "".join(f"import {m}\n" for m in PURE)
+            + "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'rerun')"
+              " or m.startswith('zflock.net'))\nprint(','.join(bad))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "", f"the pure core pulled in: {out.stdout.strip()}"
