@@ -158,7 +158,7 @@ class DistributedRun:
         self.q.put(("tel", sample.payload.to_bytes()))
 
     def _on_event(self, sample: zenoh.Sample) -> None:
-        self.q.put(("ev", sample.payload.to_bytes()))
+        self.q.put(("ev", (str(sample.key_expr), sample.payload.to_bytes())))
 
     def _on_leave(self, name: str) -> None:
         self.q.put(("left", name))
@@ -251,9 +251,15 @@ class DistributedRun:
             except Exception:  # noqa: BLE001
                 pass
 
-    def _handle_event(self, payload: bytes):
+    def _handle_event(self, item: tuple[str, bytes]):
+        """An event, its sender taken from the key it came on (``event/<name>``: only
+        ``<name>`` may publish there) and checked against the message's own field."""
+        key, payload = item
+        sender = self.keys.name_of_event(key)
         try:
-            ev = wire.decode_event(payload, run=self.run_id)
+            if sender is None:
+                raise wire.WireError(f"{key!r} is not a process's event key")
+            ev = wire.decode_event(payload, run=self.run_id, sender=sender)
         except wire.WireError as exc:
             self._log_line("orchestrator", "warning", f"rejected an event: {exc}")
             return None
@@ -296,9 +302,9 @@ class DistributedRun:
         try:
             session = self._open_session()
             subs = [session.declare_subscriber(self.keys.telemetry, self._on_telemetry),
-                    session.declare_subscriber(self.keys.event, self._on_event)]
+                    session.declare_subscriber(self.keys.event_all, self._on_event)]
             ready = Readiness(session, self.keys, on_leave=self._on_leave, on_join=self._on_join)
-            stop_pub = session.declare_publisher(self.keys.event, congestion_control=BLOCK)
+            stop_pub = session.declare_publisher(self.keys.event("orchestrator"), congestion_control=BLOCK)
             token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
             self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
 

@@ -176,7 +176,8 @@ class Plant:
         have = self._leader
         sub, log = self.sub, self.log
         ctrl_head, n_prefix, index_of = self.ctrl_head, len(self.keys.prefix) + 1, self.keys.index_of
-        leader_key, wake_key, event_key = self.keys.leader_state, self.waker.key, self.keys.event
+        leader_key, wake_key, stop_key = self.keys.leader_state, self.waker.key, self.keys.event("orchestrator")
+        event_head = self.keys.prefix + "/event/"
         run_id, dims, digest = self.run_id, self.dims, self.digest
         self.watchdog.arm(self.timeout_s)
         while missing or leader_round not in have:
@@ -211,8 +212,10 @@ class Plant:
                     self._check(k, blocks if want_ctrl else None, have.get(leader_round))
                 else:
                     log.reject(key, "a wake-up that this process did not send", payload)
-            elif key == event_key:
+            elif key == stop_key:
                 self._on_event(payload, k)
+            elif key.startswith(event_head):
+                continue  # the other processes' events are for the orchestrator
             else:
                 log.reject(key, "nothing is addressed to the plant on this key", payload)
         self.watchdog.disarm()
@@ -220,17 +223,17 @@ class Plant:
         return blocks, have[leader_round]
 
     def _on_event(self, payload: bytes, k: int) -> None:
+        """An event on the orchestrator's key: a ``stop`` ends the run."""
+        key = self.keys.event("orchestrator")
         try:
-            ev = wire.decode_event(payload, run=self.run_id)
+            ev = wire.decode_event(payload, run=self.run_id, sender="orchestrator")
         except wire.WireError as exc:
-            self.log.reject(self.keys.event, str(exc), payload)
+            self.log.reject(key, str(exc), payload)
             return
-        if ev.kind == "stop":
-            if ev.sender != "orchestrator":
-                self.log.reject(self.keys.event, f"a stop request from {ev.sender!r} (only the orchestrator may)", payload)
-                return
-            raise Abort(f"stopped by the orchestrator during round {k}: {ev.text}", None, k)
-        # other processes' log events are for the orchestrator
+        if ev.kind != "stop":
+            self.log.reject(key, f"a '{ev.kind}' event where only 'stop' is acted on", payload)
+            return
+        raise Abort(f"stopped by the orchestrator during round {k}: {ev.text}", None, k)
 
     def _check(self, k: int, answers, leader) -> None:
         if self.lost:

@@ -171,8 +171,11 @@ class Injector:
         else:  # leader/req
             self.put(self.keys.leader_state, tampered(type="leader_state", **{"from": "plant"}))
         if msg["k"] == 5:
-            self.put(self.keys.event, wire.encode_event("stop", "not yours to stop", run=self.run_id,
-                                                        sender="agent-2", level="error"))
+            # a stop on the orchestrator's key from someone else, and a forged end on another's key
+            self.put(self.keys.event("orchestrator"), wire.encode_event("stop", "not yours to stop", run=self.run_id,
+                                                                        sender="agent-2", level="error"))
+            self.put(self.keys.event("agent-2"), wire.encode_event("finished", "forged end", run=self.run_id,
+                                                                   sender="plant"))
 
     def close(self):
         for s in self.subs:
@@ -201,7 +204,8 @@ def test_bad_messages_are_rejected_without_disturbing_the_run(tmp_path, run_ids)
     for reason in ("stale message", "not msgpack", "schema version 99", "run 'someone-else'", "early message",
                    "sender 'agent-2' may not send on this key (only 'agent-3')", "no follower '9'",
                    "measurement for follower 1 on follower 2's key", "sender 'agent-1' may not send",
-                   "a stop request from 'agent-2'", "nothing is addressed to the plant"):
+                   "sender 'agent-2' may not send on this key (only 'orchestrator')",
+                   "sender 'plant' may not send on this key (only 'agent-2')", "nothing is addressed to the plant"):
         assert reason in logged, reason
     # a copy that arrives in the same round is a duplicate, one that arrives later is stale;
     # field checks come after the round check, so which ones show depends on timing

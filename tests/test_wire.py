@@ -252,7 +252,13 @@ def test_keys_live_under_the_run_prefix():
     k = RunKeys("run-7")
     assert k.meas(3) == "zflock/run-7/meas/3" and k.ctrl(3) == "zflock/run-7/ctrl/3"
     assert k.leader_req == "zflock/run-7/leader/req" and k.leader_state == "zflock/run-7/leader/state"
-    assert k.telemetry == "zflock/run-7/telemetry" and k.event == "zflock/run-7/event"
+    assert k.telemetry == "zflock/run-7/telemetry" and k.event("plant") == "zflock/run-7/event/plant"
+    assert k.event_all == "zflock/run-7/event/*" and k.name_of_event("zflock/run-7/event/agent-3") == "agent-3"
+    for bad in ("zflock/run-7/event/agent-03", "zflock/run-7/event/agent", "zflock/run-8/event/plant",
+                "zflock/run-7/event/plant/x", "zflock/run-7/event/someone"):
+        assert k.name_of_event(bad) is None, bad
+    with pytest.raises(KeyExprError):
+        k.event("agent-03")
     assert k.alive("agent", 3) == "zflock/run-7/alive/agent/3" and k.everything == "zflock/run-7/**"
     assert k.name_of_alive("zflock/run-7/alive/agent/3") == "agent-3"
     assert k.name_of_alive("zflock/run-7/alive/plant/0") == "plant"

@@ -8,8 +8,11 @@ never see each other's traffic:
     leader/req          plant → leader            the round whose leader state is wanted
     leader/state        leader → plant            LeaderState
     telemetry           plant → orchestrator      batches of log records (zflock/core/record.py)
-    event               any → orchestrator        text events: log lines, ready, abort, ...
-                        orchestrator → plant      "stop"
+    event/<name>        process <name> → orch.    text events: log lines, ready, abort, ...
+                                                  (the key names the sender: access control
+                                                  lets <name> alone publish there, so the
+                                                  receiver takes the sender from the key)
+    event/orchestrator  orchestrator → plant      "stop"
     alive/<role>/<id>   liveliness tokens          readiness (declared once ready) and death
     wake/<role>/<id>    never crosses the wire    a process waking its own receive loop
 
@@ -90,9 +93,28 @@ class RunKeys:
     def telemetry(self) -> str:
         return f"{self.prefix}/telemetry"
 
+    def event(self, name: str) -> str:
+        """Where process ``name`` (``plant``, ``agent-3``, ...) publishes its events."""
+        if process_name(*parse_process_name(name)) != name:
+            raise KeyExprError(f"process name {name!r} is not in its canonical spelling")
+        return f"{self.prefix}/event/{name}"
+
     @property
-    def event(self) -> str:
-        return f"{self.prefix}/event"
+    def event_all(self) -> str:
+        """Every process's events (the orchestrator's subscription)."""
+        return f"{self.prefix}/event/*"
+
+    def name_of_event(self, key: str) -> str | None:
+        """The sender named by an event key of this run (in its one canonical spelling),
+        or None if it is not one."""
+        head = f"{self.prefix}/event/"
+        if not key.startswith(head):
+            return None
+        name = key[len(head):]
+        try:
+            return name if process_name(*parse_process_name(name)) == name else None
+        except KeyExprError:
+            return None
 
     @property
     def everything(self) -> str:

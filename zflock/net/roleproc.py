@@ -150,7 +150,7 @@ class ProcessLog:
         self.rejected = 0
         self.k = 0
         if session is not None and keys is not None:
-            self._pub = session.declare_publisher(keys.event, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pub = session.declare_publisher(keys.event(name), congestion_control=zenoh.CongestionControl.BLOCK)
 
     def _emit(self, kind: str, level: str, text: str, who: str | None = None, stats: dict | None = None,
               publish: bool = True) -> None:
