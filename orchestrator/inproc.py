@@ -1,6 +1,8 @@
 """The in-process run: every role's step function called in one process, in the round
 order of docs/design.md.  This is the reference the distributed run must equal bit for bit;
-the transport is the only difference between the two.
+the transport is the only difference between the two.  Modelled impairments (the
+scenario's ``[network]``, ``plant.u_max_N``) are inside the step functions (``sense``,
+``plant_step``), so they are the same here as there.
 """
 from __future__ import annotations
 
@@ -8,11 +10,10 @@ from typing import Callable, Iterator
 
 from agent.law import agent_init, agent_params_from_scenario, agent_step
 from leader.trajectories import leader_params_from_scenario, leader_state
-from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
+from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
 from zflock.core.record import make_final_record, make_record
 from zflock.core.scenario import Scenario
 from zflock.core.types import Controls
-
 
 
 def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
@@ -23,17 +24,18 @@ def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
     agent_params = [agent_params_from_scenario(sc, i) for i in range(1, sc.n_followers + 1)]
     agents = [agent_init(p) for p in agent_params]
     plant = plant_init(sc)
+    sensing = sensing_init(plant_params)
     leader = leader_state(leader_params, 0)
     R = sc.sensing_radius_m
     for k in range(rounds):
-        meas = measure(plant, leader, R)
+        meas, sensing, faults = sense(plant, leader, sensing, plant_params)
         outs = []
         for i0, (state, params) in enumerate(zip(agents, agent_params)):
             agents[i0], out = agent_step(state, meas[i0], params)
             outs.append(out)
         leader_next = leader_state(leader_params, k + 1)
         controls = Controls.from_outputs(outs)
-        yield make_record(plant, leader, meas, controls)
+        yield make_record(plant, leader, meas, controls, faults)
         plant = plant_step(plant, controls.u, plant_params)
         leader = leader_next
     yield make_final_record(plant, leader, R)

@@ -13,6 +13,15 @@ controller's first-order sampling error (agent/law.py).
 Measurements (SPEC.md "A follower may use only"): follower i receives its own absolute
 q_i, q̇_i and, for each current neighbour j in Ḡ(t_k) (||q_i − q_j|| < R, leader j = 0
 included when in range), q_i − q_j and q̇_i − q̇_j.  Nothing else.
+
+Modelled impairments (the scenario's ``[network]`` and ``[plant]`` tables; the models are
+in zflock/core/faults.py): ``sense`` is the round's sensing step — ``measure`` itself on
+perfect links, else the measurements after loss, delay and noise, with the link states
+(delay history, Gilbert–Elliott chains) carried in an explicit ``SensingState`` value;
+``plant_step`` integrates the input after saturation.  A follower that no longer answers
+(a later fault policy) needs nothing more from these functions: its row of ``u`` is
+zero, which never saturates, and every link's draws are keyed by the link, not by who
+reads the measurement.
 """
 from __future__ import annotations
 
@@ -20,9 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from zflock.core import faults
+from zflock.core.faults import LinkModel, RoundFaults, SensingState, Snapshot
 from zflock.core.graph import adjacency
 from zflock.core.models import LagrangeModel
-from zflock.core.scenario import Scenario
+from zflock.core.scenario import PlantSpec, Scenario
 from zflock.core.types import LeaderState, Measurement, PlantState
 
 
@@ -33,13 +44,17 @@ class PlantParams:
     dt_s: float
     substeps: int
     sensing_radius_m: float
+    links: LinkModel | None = None  # [network] impairments, None for perfect links
+    actuator: PlantSpec | None = None  # [plant] with u_max_N set, None for no limit
 
 
 def plant_params_from_scenario(sc: Scenario) -> PlantParams:
     theta = np.vstack([f.theta for f in sc.followers])
     theta.setflags(write=False)
     return PlantParams(
-        model=sc.model, theta=theta, dt_s=sc.dt_s, substeps=sc.plant_substeps, sensing_radius_m=sc.sensing_radius_m
+        model=sc.model, theta=theta, dt_s=sc.dt_s, substeps=sc.plant_substeps, sensing_radius_m=sc.sensing_radius_m,
+        links=LinkModel.of(sc.network, sc.n_followers),
+        actuator=sc.plant if sc.plant.u_max_N is not None else None,
     )
 
 
@@ -81,6 +96,112 @@ def measure(state: PlantState, leader: LeaderState, R: float) -> list[Measuremen
     return out
 
 
+def sensing_init(params: PlantParams) -> SensingState | None:
+    """The link state before round 0 (None on perfect links)."""
+    return faults.sensing_state_init(params.links)
+
+
+def sense(state: PlantState, leader: LeaderState, sensing: SensingState | None,
+          params: PlantParams) -> tuple[list[Measurement], SensingState | None, RoundFaults | None]:
+    """The round's sensing step: (measurements, the link state for the next round, what
+    the round's log record adds — None when nothing is impaired).
+
+    On perfect links this is ``measure`` (the same arrays, bit for bit, at the cost of
+    one call).  Otherwise follower i's measurement holds its own q_i, q̇_i (plus noise) and
+    the relative states of the links delivered this round: candidates of their
+    measurement's round (delayed), not lost, plus noise (zflock/core/faults.py)."""
+    links = params.links
+    if links is None:
+        meas = measure(state, leader, params.sensing_radius_m)
+        return meas, None, (None if params.actuator is None else RoundFaults(None, None, params.actuator))
+    if leader.round != state.round:
+        raise ValueError(f"leader state is for round {leader.round}, plant is at round {state.round}")
+    if sensing is None or sensing.round != state.round:
+        got = None if sensing is None else sensing.round
+        raise ValueError(f"sensing state is for round {got}, plant is at round {state.round}")
+    spec = links.spec
+    k = state.round
+    n = state.q.shape[0]
+    p = state.q.shape[1]
+    A = adjacency(state.q, leader.q, params.sensing_radius_m)
+    q_all = np.vstack([leader.q[None, :], state.q])
+    qd_all = np.vstack([leader.qd[None, :], state.qd])
+    now = Snapshot(q_all, qd_all, A)
+    max_age = links.max_age
+    history = sensing.history[-max_age:] + (now,) if max_age else ()  # rounds k − max_age .. k
+
+    def past(a: int) -> Snapshot:  # the snapshot of round k − a (round 0 before there is one)
+        return history[max(len(history) - 1 - a, 0)]
+
+    age = None  # per delivered link, when delayed
+    if k == 0 or max_age == 0:  # round 0 is delivered whole; without delay the measurement is of now
+        rows, cols = np.nonzero(A)
+        rel_q, rel_qd = state.q[rows] - q_all[cols], state.qd[rows] - qd_all[cols]
+    elif spec.delay_jitter_rounds == 0:
+        a = min(spec.delay_rounds, k)
+        then = past(a)
+        rows, cols = np.nonzero(then.A)
+        rel_q = then.q_all[rows + 1] - then.q_all[cols]
+        rel_qd = then.qd_all[rows + 1] - then.qd_all[cols]
+        age = np.full(rows.size, a, dtype=np.int64)
+    else:
+        ages = np.minimum(np.arange(spec.delay_rounds, max_age + 1), k)
+        snaps = [past(int(a)) for a in ages]
+        rows, cols = np.nonzero(np.logical_or.reduce([s.A for s in snaps]))
+        pick = (faults.uniforms(links.keys_age[rows, cols], k) * ages.size).astype(np.int64)
+        keep = np.stack([s.A for s in snaps])[pick, rows, cols]
+        rows, cols, pick = rows[keep], cols[keep], pick[keep]
+        Q = np.stack([s.q_all for s in snaps])
+        QD = np.stack([s.qd_all for s in snaps])
+        rel_q = Q[pick, rows + 1] - Q[pick, cols]
+        rel_qd = QD[pick, rows + 1] - QD[pick, cols]
+        age = ages[pick]
+
+    dropped = np.zeros((n, n + 1), dtype=bool)
+    if links.keys_loss is not None and k > 0:
+        u = faults.uniforms(links.keys_loss[rows, cols], k)
+        if links.burst is None:
+            lost = u < spec.drop_probability
+        else:
+            lost, sensing = faults.gilbert_elliott_lost(links, sensing, rows, cols, u, k)
+        if lost.any():
+            dropped[rows[lost], cols[lost]] = True
+            keep = ~lost
+            rows, cols, rel_q, rel_qd = rows[keep], cols[keep], rel_q[keep], rel_qd[keep]
+            if age is not None:
+                age = age[keep]
+
+    q, qd = state.q.copy(), state.qd.copy()
+    sq, sv = spec.noise_position_m, spec.noise_velocity_m_s
+    if links.keys_noise is not None:
+        ids = np.arange(n)
+        z_own = faults.normals(links.keys_noise[ids, ids + 1], k, 2 * p)
+        z_rel = faults.normals(links.keys_noise[rows, cols], k, 2 * p)
+        if sq > 0:
+            q += sq * z_own[:, :p]
+            rel_q = rel_q + sq * z_rel[:, :p]
+        if sv > 0:
+            qd += sv * z_own[:, p:]
+            rel_qd = rel_qd + sv * z_rel[:, p:]
+
+    delivered = np.zeros((n, n + 1), dtype=bool)
+    delivered[rows, cols] = True
+    counts = np.bincount(rows, minlength=n)
+    for a in (q, qd, cols, rel_q, rel_qd):
+        a.flags.writeable = False
+    out = []
+    lo = 0
+    for i0, hi in enumerate(np.cumsum(counts).tolist()):
+        out.append(Measurement(round=k, follower_id=i0 + 1, q=q[i0], qd=qd[i0], neighbour_ids=cols[lo:hi],
+                               rel_q=rel_q[lo:hi], rel_qd=rel_qd[lo:hi]))
+        lo = hi
+    delayed = (np.bincount(rows[age > 0], minlength=n) if age is not None else np.zeros(n, dtype=np.int64))
+    fields = {"delivered": delivered, "dropped": dropped, "delayed": delayed.astype(np.int64),
+              "noisy": np.full(n, links.keys_noise is not None)}
+    next_state = SensingState(round=k + 1, history=history, bad=sensing.bad, since=sensing.since)
+    return out, next_state, RoundFaults(A, fields, params.actuator)
+
+
 def _rk4(model: LagrangeModel, q, qd, u, theta, h: float):
     def f(q_, qd_):
         return qd_, model.acceleration(q_, qd_, u, theta)
@@ -96,10 +217,13 @@ def _rk4(model: LagrangeModel, q, qd, u, theta, h: float):
 
 
 def plant_step(state: PlantState, u: np.ndarray, params: PlantParams) -> PlantState:
-    """Integrate every follower over [t_k, t_k + dt] under the held inputs u (n, p)."""
+    """Integrate every follower over [t_k, t_k + dt] under the held inputs u (n, p): the
+    commanded ones, limited first when the scenario sets ``plant.u_max_N``."""
     u = np.asarray(u, dtype=float)
     if u.shape != state.q.shape:
         raise ValueError(f"controls have shape {u.shape}, expected {state.q.shape}")
+    if params.actuator is not None:
+        u = faults.saturate(u, params.actuator)[0]
     h = params.dt_s / params.substeps
     q, qd = state.q, state.qd
     for _ in range(params.substeps):

@@ -41,7 +41,7 @@ from collections import deque
 
 import zenoh
 
-from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
+from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
 from zflock.net import wire
 from zflock.core.record import make_final_record, make_record
 from zflock.core.types import Controls
@@ -285,20 +285,21 @@ class Plant:
                 self._ask_leader(0)
                 _, leader = self._wait(0, False, 0)
                 plant = plant_init(sc)
+                sensing = sensing_init(params)
                 loop_gc.start()
                 t0 = time.perf_counter()
                 cpu0 = cpu_s()
                 for k in range(sc.rounds):
                     self.k = log.k = k
                     loop_gc.tick(k)
-                    meas = measure(plant, leader, R)
+                    meas, sensing, faults = sense(plant, leader, sensing, params)
                     for p, m in zip(meas_pubs, meas):
                         p.put(wire.encode_measurement(m, run_id, digest))
                     self._ask_leader(k + self.leader_batch)
                     self._log_done()  # log round k−1 while the followers compute round k
                     blocks, leader_next = self._wait(k, True, k + 1)
                     controls = Controls.from_blocks(blocks, self.dims.p, self.dims.n_params)
-                    self._done = (plant, leader, meas, controls)
+                    self._done = (plant, leader, meas, controls, faults)
                     plant = plant_step(plant, controls.u, params)
                     leader = leader_next
                 loop_s = time.perf_counter() - t0

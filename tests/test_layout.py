@@ -6,7 +6,7 @@ import sys
 from conftest import ROOT
 
 PURE = ["zflock.core.types", "zflock.core.models", "zflock.core.potentials", "zflock.core.graph",
-        "zflock.core.scenario", "zflock.core.record", "agent.law", "plant.dynamics", "leader.trajectories",
+        "zflock.core.scenario", "zflock.core.record", "zflock.core.faults", "agent.law", "plant.dynamics", "leader.trajectories",
         "orchestrator.inproc"]
 
 

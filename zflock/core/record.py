@@ -10,25 +10,42 @@ Keys and shapes (n followers, p = dof, pθ = parameters):
     k int, t float [s], final bool
     q, qd (n, p)            true follower states [m], [m/s]
     q0, qd0, qdd0 (p,)      leader state
-    neighbours              list of n lists of ints (sorted; 0 = leader)
+    neighbours              list of n lists of ints (sorted; 0 = leader): the proximity
+                            graph Ḡ(t_k) (||q_i − q_j|| < R), also when links are impaired
     u, v, v_dot, s (n, p)   (not in the final record)
     theta_hat (n, pθ), alpha (n, n+1), beta (n,)
+
+Optional keys, only in rounds of a scenario with impairments (zflock/core/faults.py,
+``FAULT_KEYS``; never in the final record), so a run without them logs today's bytes:
+
+    delivered (n, n+1) bool, dropped (n, n+1) bool, delayed (n,) int64, noisy (n,) bool
+                            when ``[network]`` impairs anything: the graph follower i used
+                            (its measurement's neighbours; ``neighbours`` stays Ḡ(t_k)),
+                            the measurements lost, how many it got late, whether noisy
+    saturated (n,) bool, u_applied (n, p)
+                            when ``plant.u_max_N`` is set: u beyond the limit, and the u the
+                            plant integrated (``u`` stays the commanded one)
 """
 from __future__ import annotations
 
 from typing import Sequence
 
+from zflock.core.faults import FAULT_KEYS, RoundFaults
 from zflock.core.graph import adjacency, neighbour_lists
 from zflock.core.types import Controls, LeaderState, Measurement, PlantState
 
 STATE_KEYS = ("q", "qd", "q0", "qd0", "qdd0")
 CONTROL_KEYS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
+OPTIONAL_KEYS = FAULT_KEYS  # fixed-shape arrays some rounds carry (the shapes: faults.fault_key_shapes)
 
 
 def make_record(
-    plant: PlantState, leader: LeaderState, measurements: Sequence[Measurement], controls: Controls
+    plant: PlantState, leader: LeaderState, measurements: Sequence[Measurement], controls: Controls,
+    faults: RoundFaults | None = None,
 ) -> dict:
-    return {
+    """Round k's record; ``faults`` (from the sensing step, ``plant.dynamics.sense``) adds
+    the optional fault keys and, when the measurements are not Ḡ(t_k), its neighbours."""
+    rec = {
         "k": int(plant.round),
         "t": float(plant.t),
         "final": False,
@@ -46,6 +63,12 @@ def make_record(
         "alpha": controls.alpha,
         "beta": controls.beta,
     }
+    if faults is not None:
+        nb = faults.neighbours()
+        if nb is not None:
+            rec["neighbours"] = nb
+        rec.update(faults.record_fields(controls.u))
+    return rec
 
 
 def make_final_record(plant: PlantState, leader: LeaderState, R: float) -> dict:

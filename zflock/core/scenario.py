@@ -109,6 +109,34 @@ class RuntimeSpec:
 
 
 @dataclass(frozen=True)
+class NetworkSpec:
+    """Modelled link impairments of the plant's sensing step (zflock/core/faults.py).
+    All zero (the default, and a scenario without ``[network]``): perfect links."""
+
+    seed: int | None = None  # keys every random stream (one per link and purpose)
+    drop_probability: float = 0.0  # long-run fraction of relative measurements lost
+    burst_mean_rounds: float | None = None  # Gilbert–Elliott: mean length of a loss burst [rounds]
+    delay_rounds: int = 0  # a relative measurement is this many rounds old ...
+    delay_jitter_rounds: int = 0  # ... plus a uniform 0..jitter more
+    noise_position_m: float = 0.0  # σ of the Gaussian noise on q_i and q_i − q_j [m]
+    noise_velocity_m_s: float = 0.0  # σ on q̇_i and q̇_i − q̇_j [m/s]
+
+    @property
+    def impaired(self) -> bool:
+        """Whether any impairment is in effect (else the sensing step is today's, bit for bit)."""
+        return (self.drop_probability > 0 or self.delay_rounds > 0 or self.delay_jitter_rounds > 0
+                or self.noise_position_m > 0 or self.noise_velocity_m_s > 0)
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """What the plant does to a commanded input before it acts: actuator saturation."""
+
+    u_max_N: float | None = None  # |u| limit in the model's input units (None: no limit)
+    u_saturation: str = "axis"  # "axis": clip each component; "norm": scale u to ||u||₂ ≤ u_max
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -123,6 +151,8 @@ class Scenario:
     leader: LeaderSpec
     followers: tuple[FollowerSpec, ...]
     runtime: RuntimeSpec
+    network: NetworkSpec
+    plant: PlantSpec
     raw_json: str = field(repr=False)  # the validated raw table, canonical JSON
 
     @property
@@ -165,6 +195,9 @@ _SCHEMA: dict[str, set[str]] = {
         "times_s", "positions_m",
     },
     "runtime": {"round_timeout_s", "startup_timeout_s", "telemetry_batch_rounds", "leader_batch_rounds"},
+    "network": {"seed", "drop_probability", "burst_mean_rounds", "delay_rounds", "delay_jitter_rounds",
+                "noise_position_m", "noise_velocity_m_s"},
+    "plant": {"u_max_N", "u_saturation"},
 }
 _FOLLOWER_KEYS = {"id", "q0_m", "qd0_m_s", "theta", "Gamma", "gamma1", "gamma2", "theta_hat0", "v0_m_s", "alpha0", "beta0"}
 
@@ -379,6 +412,8 @@ def scenario_from_dict(raw: dict) -> Scenario:
             )
         )
     _check_geometry(followers, leader)
+    network = _network_spec(_table(raw, "network", required=False))
+    plant = _plant_spec(_table(raw, "plant", required=False))
 
     return Scenario(
         name=name,
@@ -394,8 +429,71 @@ def scenario_from_dict(raw: dict) -> Scenario:
         leader=leader,
         followers=tuple(followers),
         runtime=runtime,
+        network=network,
+        plant=plant,
         raw_json=json.dumps(raw, sort_keys=True, separators=(",", ":")),
     )
+
+
+MAX_DELAY_ROUNDS = 10_000
+"""Largest ``network.delay_rounds + network.delay_jitter_rounds``: the plant keeps that
+many rounds of true states (at N = 256, p = 3, about 12 KB a round)."""
+
+_RANDOM_NETWORK_KEYS = ("drop_probability", "delay_jitter_rounds", "noise_position_m", "noise_velocity_m_s")
+
+
+def _network_spec(tab: dict) -> NetworkSpec:
+    """``[network]``: every key optional; one that cannot act under the others is an error."""
+    random_keys = [f"network.{key}" for key in _RANDOM_NETWORK_KEYS if key in tab]
+    seed = None
+    if "seed" in tab:
+        if not random_keys:
+            raise ScenarioError("network.seed", tab["seed"], "applies only with network.drop_probability, "
+                                "network.delay_jitter_rounds or a network.noise_* field (nothing here is random)")
+        seed = _int("network.seed", tab["seed"], minimum=0)
+    elif random_keys:
+        raise ScenarioError("network.seed", None, f"is required with {random_keys[0]} (it keys the random streams)")
+    p = _num("network.drop_probability", tab.get("drop_probability", 0.0), nonneg=True)
+    if p > 1:
+        raise ScenarioError("network.drop_probability", tab["drop_probability"], "must be a probability in 0..1")
+    burst = None
+    if "burst_mean_rounds" in tab:
+        value = tab["burst_mean_rounds"]
+        if "drop_probability" not in tab:
+            raise ScenarioError("network.burst_mean_rounds", value, "applies only with network.drop_probability")
+        burst = _num("network.burst_mean_rounds", value, positive=True)
+        if burst < 1:
+            raise ScenarioError("network.burst_mean_rounds", value, "must be >= 1 (a burst lasts at least one round)")
+        if p >= 1:
+            raise ScenarioError("network.burst_mean_rounds", value,
+                                "does not apply with network.drop_probability = 1 (every measurement is lost)")
+        if burst < p / (1 - p):
+            raise ScenarioError("network.burst_mean_rounds", value,
+                                f"must be >= p/(1-p) = {p / (1 - p):.6g} for network.drop_probability = {p:g} "
+                                "(shorter bursts cannot add up to that loss rate)")
+    delay = _int("network.delay_rounds", tab.get("delay_rounds", 0), minimum=0)
+    jitter = _int("network.delay_jitter_rounds", tab.get("delay_jitter_rounds", 0), minimum=0)
+    if delay + jitter > MAX_DELAY_ROUNDS:
+        field_path = "network.delay_jitter_rounds" if "delay_jitter_rounds" in tab else "network.delay_rounds"
+        raise ScenarioError(field_path, tab[field_path.split(".")[1]],
+                            f"delay_rounds + delay_jitter_rounds must be <= {MAX_DELAY_ROUNDS}")
+    return NetworkSpec(
+        seed=seed, drop_probability=p, burst_mean_rounds=burst, delay_rounds=delay, delay_jitter_rounds=jitter,
+        noise_position_m=_num("network.noise_position_m", tab.get("noise_position_m", 0.0), nonneg=True),
+        noise_velocity_m_s=_num("network.noise_velocity_m_s", tab.get("noise_velocity_m_s", 0.0), nonneg=True),
+    )
+
+
+def _plant_spec(tab: dict) -> PlantSpec:
+    """``[plant]``: actuator saturation (``u_saturation`` only with ``u_max_N``)."""
+    if "u_max_N" not in tab:
+        if "u_saturation" in tab:
+            raise ScenarioError("plant.u_saturation", tab["u_saturation"], "applies only with plant.u_max_N")
+        return PlantSpec()
+    mode = tab.get("u_saturation", "axis")
+    if mode not in ("axis", "norm"):
+        raise ScenarioError("plant.u_saturation", mode, "must be 'axis' (clip each component) or 'norm' (scale u)")
+    return PlantSpec(u_max_N=_num("plant.u_max_N", tab["u_max_N"], positive=True), u_saturation=mode)
 
 
 def _positive_params(path: str, value: Any, n: int) -> np.ndarray:
