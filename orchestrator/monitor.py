@@ -35,11 +35,21 @@ timeline in seconds; every temporal row carries both):
     /series/collision_bound      Scalars, the scenario's collision bound [m]
     /series/lambda_min_H         Scalars λmin(H(t_k))
     /series/lyapunov             Scalars V, only for records carrying "lyapunov"
+    /series/faults/dropped       Scalars, n per row: relative measurements follower i lost
+                                 that round (runs with ``[network]`` impairments)
+    /series/lambda_min_H_delivered  Scalars λmin(H) of the graph the followers used (same)
+    /series/faults/saturated     Scalars, n per row: 1 when follower i's u was beyond
+                                 ``plant.u_max_N`` (runs with a limit)
     /events                      TextLog: graph at t = 0, edges added / lost, the run's
-                                 end, and whatever ``Monitor.event`` is told
+                                 end, a link's measurement lost or a follower's input
+                                 saturated (the start of each run of such rounds, at most
+                                 ``FAULT_EVENTS_PER_BATCH`` of each a batch, then one line
+                                 with the rest's count), and whatever ``Monitor.event`` is told
 
 α_ij is one entity per follower carrying n series (not one entity per pair): it keeps the
-number of ``send_columns`` calls per batch linear in n.
+number of ``send_columns`` calls per batch linear in n.  The fault series are one entity
+each, n series per row, from the records' optional fault keys (zflock/core/record.py):
+three more calls per batch, and nothing at all for a run without impairments.
 
 Tracks: rerun 0.41's Python blueprint has no per-entity visible time range (which would
 draw trails from per-round segments), and re-sending the whole path every round costs
@@ -86,6 +96,7 @@ APP_ID = "zflock"
 TIMELINE_ROUND = "round"
 TIMELINE_TIME = "sim_time"
 TRACK_MAX_POINTS = 200
+FAULT_EVENTS_PER_BATCH = 8
 DEFAULT_SPAWN_PORT = 9876
 
 LEADER_COLOR = (255, 196, 0)
@@ -131,6 +142,8 @@ class MonitorMeta:
     param_names: tuple[str, ...]
     dt_s: float | None
     arrow_time_s: float | None  # velocity arrow length = q̇ · arrow_time_s [m]
+    links_impaired: bool = False  # the scenario's [network] impairs the links
+    saturation: bool = False  # the scenario sets plant.u_max_N
 
     @classmethod
     def from_dict(cls, meta: dict) -> MonitorMeta:
@@ -173,6 +186,8 @@ class MonitorMeta:
             param_names=names,
             dt_s=None if dt is None else float(dt),
             arrow_time_s=None if at is None else float(at),
+            links_impaired=bool((meta.get("impairments") or {}).get("network", False)),
+            saturation=(meta.get("impairments") or {}).get("u_max_N") is not None,
         )
 
 
@@ -272,6 +287,10 @@ def agent_label(a: int) -> str:
     return "leader" if a == 0 else f"F{a}"
 
 
+def _of(a: int) -> str:
+    return "the leader" if a == 0 else f"F{a}"
+
+
 def edge_label(a: int, b: int) -> str:
     """'leader–F2', 'F1–F3': lower index first."""
     return f"{agent_label(min(a, b))}–{agent_label(max(a, b))}"
@@ -315,6 +334,15 @@ class _Batch:
     alpha: np.ndarray  # (Ka, n, n+1)
     beta: np.ndarray  # (Ka, n)
     carried: dict[str, tuple[np.ndarray, np.ndarray]]  # key -> (row index into k, values)
+    # fault part (records' optional keys): rows carrying dropped/delivered, rows carrying saturated
+    f_rows: np.ndarray
+    dropped: np.ndarray  # (Kf, n, n+1) bool
+    delivered: np.ndarray  # (Kf, n, n+1) bool
+    s_rows: np.ndarray
+    saturated: np.ndarray  # (Ks, n) bool
+
+
+_FAULT_SHAPES = {"dropped": lambda n: (n, n + 1), "delivered": lambda n: (n, n + 1), "saturated": lambda n: (n,)}
 
 
 def record_problem(r: dict, n: int) -> str | None:
@@ -326,6 +354,11 @@ def record_problem(r: dict, n: int) -> str | None:
     if len(q) != 2 or q[0] != n or np.shape(r["qd"]) != q or q0 != (q[1],) or np.shape(r["qd0"]) != q0:
         return (f"record k={r['k']}: q {q}, qd {np.shape(r['qd'])}, q0 {q0}, qd0 {np.shape(r['qd0'])}; "
                 f"need ({n}, p), ({n}, p), (p,), (p,)")
+    for key, shape in _FAULT_SHAPES.items():
+        if r.get(key) is not None and np.shape(r[key]) != shape(n):
+            return f"record k={r['k']}: {key} {np.shape(r[key])}, need {shape(n)}"
+    if (r.get("dropped") is None) != (r.get("delivered") is None):
+        return f"record k={r['k']}: dropped and delivered come together"
     return None
 
 
@@ -359,9 +392,16 @@ def _stack(records: list[dict], n: int) -> _Batch:
         if idx:
             vals = np.stack([np.asarray(recs[i][key], dtype=float) for i in idx])
             carried[key] = (np.asarray(idx, dtype=np.int64), vals)
+    f_rows = np.asarray([i for i, r in enumerate(recs) if r.get("dropped") is not None], dtype=np.int64)
+    s_rows = np.asarray([i for i, r in enumerate(recs) if r.get("saturated") is not None], dtype=np.int64)
+    bools = lambda key, rows, shape: (np.stack([np.asarray(recs[i][key], dtype=bool) for i in rows])  # noqa: E731
+                                      if rows.size else np.zeros((0,) + shape, dtype=bool))
     return _Batch(k=k, t=t, q=q, qd=qd, q0=q0, qd0=qd0, nb_rows=nb_rows, A_nb=A_nb, final=final,
                   ka=k[has_agent], ta=t[has_agent], theta_hat=theta_hat, alpha=alpha,
-                  beta=beta, carried=carried)
+                  beta=beta, carried=carried,
+                  f_rows=f_rows, dropped=bools("dropped", f_rows, (n, n + 1)),
+                  delivered=bools("delivered", f_rows, (n, n + 1)),
+                  s_rows=s_rows, saturated=bools("saturated", s_rows, (n,)))
 
 
 # --------------------------------------------------------------------------- sinks helpers
@@ -616,9 +656,15 @@ class Monitor:
             TimeSeries(origin="/series/beta", name="β_i"),
             TimeSeries(origin="/series", name="min pair distance [m]",
                        contents=["/series/min_distance", "/series/collision_bound"]),
-            TimeSeries(origin="/series/lambda_min_H", name="λmin(H)"),
+            TimeSeries(origin="/series/lambda_min_H", name="λmin(H)") if not self.meta.links_impaired else
+            TimeSeries(origin="/series", name="λmin(H): Ḡ(t) and the graph used",
+                       contents=["/series/lambda_min_H", "/series/lambda_min_H_delivered"]),
             TimeSeries(origin="/series/lyapunov", name="V"),
         ]
+        if self.meta.links_impaired:
+            series.append(TimeSeries(origin="/series/faults/dropped", name="measurements lost per round"))
+        if self.meta.saturation:
+            series.append(TimeSeries(origin="/series/faults/saturated", name="u saturated (1 = yes)"))
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(
@@ -645,6 +691,8 @@ class Monitor:
         self._arrow_time: float | None = self.meta.arrow_time_s
         self._ended = False
         self._t_of_last = 0.0
+        self._last_dropped: np.ndarray | None = None  # (n, n+1) of the last round logged
+        self._last_saturated: np.ndarray | None = None  # (n,)
 
     def _log_static(self) -> None:
         rr = _rr()
@@ -690,6 +738,13 @@ class Monitor:
                 static=True)
         rec.log("/series/lambda_min_H", rr.SeriesLines(colors=[[120, 220, 120]], names=["λmin(H)"]), static=True)
         rec.log("/series/lyapunov", rr.SeriesLines(colors=[[230, 180, 90]], names=["V"]), static=True)
+        names = [f"F{i}" for i in range(1, n + 1)]
+        if m.links_impaired:
+            rec.log("/series/faults/dropped", rr.SeriesLines(colors=self._colors, names=names), static=True)
+            rec.log("/series/lambda_min_H_delivered", rr.SeriesLines(
+                colors=[[220, 120, 220]], names=["λmin(H) of the graph used"]), static=True)
+        if m.saturation:
+            rec.log("/series/faults/saturated", rr.SeriesLines(colors=self._colors, names=names), static=True)
 
     # ----------------------------------------------------------------- public API
 
@@ -917,6 +972,9 @@ class Monitor:
                 self._scalars(f"/series/alpha/{i}", b.ka, b.ta, b.alpha[:, i - 1, js])
                 self._scalars(f"/series/beta/{i}", b.ka, b.ta, b.beta[:, i - 1])
 
+        # --- modelled impairments
+        self._log_faults(b, texts, ev_k, ev_t, ev_lv)
+
         # --- the run's end
         for r in np.nonzero(b.final)[0]:
             if not self._ended:
@@ -931,6 +989,44 @@ class Monitor:
                               [texts[o] for o in order], [ev_lv[o] for o in order])
         self._last_k = int(b.k[-1])
         self._t_of_last = float(b.t[-1])
+
+    def _log_faults(self, b: _Batch, texts: list, ev_k: list, ev_t: list, ev_lv: list) -> None:
+        """The fault series and events of a batch (records carrying the fault keys)."""
+        n = self.meta.n_followers
+
+        def starts(now, last):  # [row, index...] where a run of faulty rounds begins
+            prev = np.concatenate([(last if last is not None else np.zeros_like(now[0]))[None], now[:-1]])
+            return np.argwhere(now & ~prev)
+
+        def events(hits, label):
+            for hit in hits[:FAULT_EVENTS_PER_BATCH]:
+                r = int(hit[0])
+                texts.append(label(hit))
+                ev_k.append(int(b.k[r]))
+                ev_t.append(float(b.t[r]))
+                ev_lv.append("WARN")
+            if len(hits) > FAULT_EVENTS_PER_BATCH:
+                r0, r1 = int(hits[FAULT_EVENTS_PER_BATCH][0]), int(hits[-1][0])
+                texts.append(f"… and {len(hits) - FAULT_EVENTS_PER_BATCH} more in rounds {b.k[r0]}–{b.k[r1]}")
+                ev_k.append(int(b.k[r1]))
+                ev_t.append(float(b.t[r1]))
+                ev_lv.append("WARN")
+
+        if b.f_rows.size:
+            fk, ft = b.k[b.f_rows], b.t[b.f_rows]
+            self._scalars("/series/faults/dropped", fk, ft, b.dropped.sum(axis=2).astype(float))
+            self._scalars("/series/lambda_min_H_delivered", fk, ft, lambda_min_h(b.delivered))
+            hits = starts(b.dropped, self._last_dropped)
+            hits[:, 0] = b.f_rows[hits[:, 0]]
+            events(hits, lambda h: f"F{h[1] + 1} lost its measurement of {_of(int(h[2]))}")
+            self._last_dropped = b.dropped[-1].copy()
+        if b.s_rows.size:
+            sk, st = b.k[b.s_rows], b.t[b.s_rows]
+            self._scalars("/series/faults/saturated", sk, st, b.saturated.astype(float).reshape(-1, n))
+            hits = starts(b.saturated, self._last_saturated)
+            hits[:, 0] = b.s_rows[hits[:, 0]]
+            events(hits, lambda h: f"F{h[1] + 1}'s input saturated (plant.u_max_N)")
+            self._last_saturated = b.saturated[-1].copy()
 
     def _remember(self, k: np.ndarray, P: np.ndarray) -> None:
         need = int(k.max()) + 1

@@ -10,6 +10,9 @@
                         t, q, qd, q0, qd0, qdd0, adjacency   K+1 entries (k = 0..K, the
                                                              last is the final state)
                         u, v, v_dot, s, theta_hat, alpha, beta   K entries (k = 0..K−1)
+                        delivered, dropped, delayed, noisy, saturated, u_applied
+                                   K entries, only from a run with impairments
+                                   (zflock/core/record.py)
       summary.json    the run's figures of merit (orchestrator/runner.py)
       *.png           figures
       logs/           each child process's stdout and stderr (distributed runs)
@@ -33,7 +36,7 @@ from typing import Iterator
 import msgpack
 import numpy as np
 
-from zflock.core.record import CONTROL_KEYS, STATE_KEYS
+from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS
 from zflock.net.wire import pack_record  # the one record packer: telemetry's bytes are logged as they come
 
 LOG_NAME = "log.msgpack"
@@ -129,6 +132,9 @@ def stack_records(records: list[dict], n_agents: int) -> dict[str, np.ndarray]:
     out["adjacency"] = adj
     for key in CONTROL_KEYS:
         out[key] = np.stack([np.asarray(r[key]) for r in controls]) if controls else np.empty((0,))
+    for key in OPTIONAL_KEYS:  # fault keys: in every round of a run with impairments, or in none
+        if controls and all(key in r for r in controls):
+            out[key] = np.stack([np.asarray(r[key]) for r in controls])
     return out
 
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from orchestrator import figures, metrics
 from orchestrator.runlog import read_arrays
+from zflock.core.faults import FaultTally
 from zflock.core.scenario import Scenario, write_scenario
 
 
@@ -44,6 +45,7 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
         "sensing_radius_m": sc.sensing_radius_m,
         "d_bar_m": sc.potential.d_bar_m,
         "collision_bound_m": sc.collision_distance_m,
+        "impairments": {"network": sc.network.impaired, "u_max_N": sc.plant.u_max_N},
         "started_unix": time.time(),
         "pid": os.getpid(),
     }
@@ -100,6 +102,10 @@ def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str |
                 "lambda_min_H_min": float(lam.min()),
             }
         )
+    tally = FaultTally(sc.n_followers)  # the modelled impairments' counts (zflock/core/faults.py)
+    tally.add(arrays)
+    if tally.any:
+        summary["faults"] = tally.summary()
     if K > 0:
         V = metrics.lyapunov_series(arrays, sc) if lyapunov is None else lyapunov
         summary["lyapunov_initial"] = float(V[0])

@@ -52,7 +52,8 @@ from typing import Any, Sequence
 import msgpack
 import numpy as np
 
-from zflock.core.record import CONTROL_KEYS, STATE_KEYS
+from zflock.core.faults import fault_key_shapes
+from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS
 from zflock.core.types import AgentOutput, LeaderState, Measurement, output_floats
 
 SCHEMA_VERSION = 2
@@ -545,6 +546,10 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
     if not ok:
         raise WireError("record field 'neighbours' is not n lists of agent ids")
     rec["neighbours"] = nb
+    if not final and any(key in raw for key in OPTIONAL_KEYS):  # the optional fault keys, validated
+        for key, (shape, dtype) in fault_key_shapes(dims.n, dims.p).items():
+            if key in raw:
+                rec[key] = unpack_array(raw[key], key, shape, {dtype: _RECORD_DTYPES[dtype]})
     for key, value in raw.items():  # keep extra fields a newer plant adds
         if key not in rec:
             rec[key] = value
