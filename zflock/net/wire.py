@@ -549,7 +549,7 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
     if not final and any(key in raw for key in OPTIONAL_KEYS):  # the optional fault keys, validated
         for key, (shape, dtype) in fault_key_shapes(dims.n, dims.p).items():
             if key in raw:
-                rec[key] = unpack_array(raw[key], key, shape, {dtype: _RECORD_DTYPES[dtype]})
+                rec[key] = _unpack_array_checked(raw[key], key, shape, {dtype: _RECORD_DTYPES[dtype]})
     for key, value in raw.items():  # keep extra fields a newer plant adds
         if key not in rec:
             rec[key] = value
