@@ -124,9 +124,9 @@ def sense(state: PlantState, leader: LeaderState, sensing: SensingState | None,
     n = state.q.shape[0]
     p = state.q.shape[1]
     A = adjacency(state.q, leader.q, params.sensing_radius_m)
-    q_all = np.vstack([leader.q[None, :], state.q])
-    qd_all = np.vstack([leader.qd[None, :], state.qd])
-    now = Snapshot(q_all, qd_all, A)
+    x_all = np.concatenate([np.concatenate([leader.q, leader.qd])[None, :],
+                            np.concatenate([state.q, state.qd], axis=1)])  # [q | q̇], row = agent id
+    now = Snapshot(x_all, A)
     max_age = links.max_age
     history = sensing.history[-max_age:] + (now,) if max_age else ()  # rounds k − max_age .. k
 
@@ -136,25 +136,23 @@ def sense(state: PlantState, leader: LeaderState, sensing: SensingState | None,
     age = None  # per delivered link, when delayed
     if k == 0 or max_age == 0:  # round 0 is delivered whole; without delay the measurement is of now
         rows, cols = np.nonzero(A)
-        rel_q, rel_qd = state.q[rows] - q_all[cols], state.qd[rows] - qd_all[cols]
+        rel = x_all[rows + 1] - x_all[cols]
     elif spec.delay_jitter_rounds == 0:
         a = min(spec.delay_rounds, k)
         then = past(a)
         rows, cols = np.nonzero(then.A)
-        rel_q = then.q_all[rows + 1] - then.q_all[cols]
-        rel_qd = then.qd_all[rows + 1] - then.qd_all[cols]
+        rel = then.x_all[rows + 1] - then.x_all[cols]
         age = np.full(rows.size, a, dtype=np.int64)
     else:
         ages = np.minimum(np.arange(spec.delay_rounds, max_age + 1), k)
         snaps = [past(int(a)) for a in ages]
-        rows, cols = np.nonzero(np.logical_or.reduce([s.A for s in snaps]))
+        As = np.stack([s.A for s in snaps])
+        rows, cols = np.nonzero(As.any(axis=0))
         pick = (faults.uniforms(links.keys_age[rows, cols], k) * ages.size).astype(np.int64)
-        keep = np.stack([s.A for s in snaps])[pick, rows, cols]
+        keep = As[pick, rows, cols]
         rows, cols, pick = rows[keep], cols[keep], pick[keep]
-        Q = np.stack([s.q_all for s in snaps])
-        QD = np.stack([s.qd_all for s in snaps])
-        rel_q = Q[pick, rows + 1] - Q[pick, cols]
-        rel_qd = QD[pick, rows + 1] - QD[pick, cols]
+        X = np.stack([s.x_all for s in snaps])
+        rel = X[pick, rows + 1] - X[pick, cols]
         age = ages[pick]
 
     dropped = np.zeros((n, n + 1), dtype=bool)
@@ -167,22 +165,21 @@ def sense(state: PlantState, leader: LeaderState, sensing: SensingState | None,
         if lost.any():
             dropped[rows[lost], cols[lost]] = True
             keep = ~lost
-            rows, cols, rel_q, rel_qd = rows[keep], cols[keep], rel_q[keep], rel_qd[keep]
+            rows, cols, rel = rows[keep], cols[keep], rel[keep]
             if age is not None:
                 age = age[keep]
 
     q, qd = state.q.copy(), state.qd.copy()
+    rel_q, rel_qd = rel[:, :p], rel[:, p:]
     sq, sv = spec.noise_position_m, spec.noise_velocity_m_s
-    if links.keys_noise is not None:
-        ids = np.arange(n)
-        z_own = faults.normals(links.keys_noise[ids, ids + 1], k, 2 * p)
-        z_rel = faults.normals(links.keys_noise[rows, cols], k, 2 * p)
+    if links.keys_noise is not None:  # own state (the diagonal keys) and relative states in one draw
+        z_q, z_v = faults.normal_pairs(np.concatenate([links.own_noise_keys, links.keys_noise[rows, cols]]), k, p)
         if sq > 0:
-            q += sq * z_own[:, :p]
-            rel_q = rel_q + sq * z_rel[:, :p]
+            q += sq * z_q[:n]
+            rel_q = rel_q + sq * z_q[n:]
         if sv > 0:
-            qd += sv * z_own[:, p:]
-            rel_qd = rel_qd + sv * z_rel[:, p:]
+            qd += sv * z_v[:n]
+            rel_qd = rel_qd + sv * z_v[n:]
 
     delivered = np.zeros((n, n + 1), dtype=bool)
     delivered[rows, cols] = True

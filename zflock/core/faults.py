@@ -20,11 +20,16 @@ Random streams (counter-based, no generator state).  Every draw is a pure functi
 uniform in [0, 1).  So adding a follower adds new keys and changes no other link's
 draws, a draw for link (i, j) at round k costs a few numpy operations over only the
 links that need one, and nothing depends on the order in which draws are made.
-(Measured against numpy's Philox drawing a whole block per round: the hash is 2× faster
-for a full n×(n+1) block and needs no block at all when only the candidate links are
-drawn, benchmarks/sensing.py.)  Purposes: ``LOSS`` (one uniform per candidate and
-round), ``AGE`` (the jitter of a delay), ``NOISE`` (2p uniforms → 2p normals by
-Box–Muller; a follower's own-state noise uses the diagonal key (i, i), never a link).
+(Measured against numpy's Philox drawing a whole block per round,
+``python benchmarks/sensing.py --rng``: the hash is as fast for a full n×(n+1) block —
+21 against 27 µs at N = 64, 257 against 296 at N = 256 — and needs no block: 2p normals
+for 640 candidate links cost 80 µs at N = 64 where a Philox block of 2p(n+1)² normals
+costs 316.)
+
+Purposes: ``LOSS`` (one uniform per candidate and round), ``AGE`` (the jitter of a
+delay), ``NOISE`` (2p uniforms → p Box–Muller pairs (ρ cos φ, ρ sin φ): the cosines are
+the position noise, the sines the velocity noise; a follower's own-state noise uses the
+diagonal key (i, i), which is never a link).
 
 Loss, independent (``network.drop_probability`` = p): a candidate is lost iff its uniform
 is below p.  Bursty (``network.burst_mean_rounds`` = b): every link has a two-state
@@ -126,16 +131,14 @@ def uniforms(keys: np.ndarray, k: int, count: int = 1) -> np.ndarray:
     return (z >> _S11) * _TO_UNIT
 
 
-def normals(keys: np.ndarray, k: int, count: int) -> np.ndarray:
-    """(m, count) standard normals (``count`` even) of the given links at round k, by
-    Box–Muller on ``count`` uniforms: columns 2m, 2m+1 are one pair."""
-    u = uniforms(keys, k, count)
-    radius = np.sqrt(-2.0 * np.log1p(-u[:, 0::2]))  # 1 − u ∈ (0, 1]
-    angle = (2.0 * np.pi) * u[:, 1::2]
-    z = np.empty_like(u)
-    z[:, 0::2] = radius * np.cos(angle)
-    z[:, 1::2] = radius * np.sin(angle)
-    return z
+def normal_pairs(keys: np.ndarray, k: int, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Two (m, count) arrays of independent standard normals for the given links at round
+    k, by Box–Muller on 2·count uniforms (sub-draws 0..count−1 the radii, count..2count−1
+    the angles): ρ cos φ and ρ sin φ."""
+    u = uniforms(keys, k, 2 * count)
+    radius = np.sqrt(-2.0 * np.log1p(-u[:, :count]))  # 1 − u ∈ (0, 1]
+    angle = (2.0 * np.pi) * u[:, count:]
+    return radius * np.cos(angle), radius * np.sin(angle)
 
 
 @dataclass(frozen=True)
@@ -167,6 +170,12 @@ class LinkModel:
                    keys_noise=link_keys(seed, NOISE, n) if noisy else None, burst=burst)
 
     @property
+    def own_noise_keys(self) -> np.ndarray:
+        """(n,) the keys of the followers' own-state noise: the diagonal (i, i)."""
+        ids = np.arange(self.n)
+        return self.keys_noise[ids, ids + 1]
+
+    @property
     def max_age(self) -> int:
         """Oldest round a measurement can be of, in rounds before the current one."""
         return self.spec.delay_rounds + self.spec.delay_jitter_rounds
@@ -175,8 +184,7 @@ class LinkModel:
 class Snapshot(NamedTuple):
     """The true state of one round as the delayed measurements need it."""
 
-    q_all: np.ndarray  # (n+1, p), index = agent id (0 = leader)
-    qd_all: np.ndarray  # (n+1, p)
+    x_all: np.ndarray  # (n+1, 2p): [q | q̇] of every agent, row = agent id (0 = leader)
     A: np.ndarray  # (n, n+1) bool proximity adjacency
 
 
