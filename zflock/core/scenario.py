@@ -15,6 +15,25 @@ File layout (see the shipped ``zflock/scenarios/*.toml`` for complete examples):
     [init]      defaults for every follower's controller state: v0_m_s, theta_hat0, alpha0, beta0
     [leader]    kind = "constant" | "sinusoid" | "waypoints", q0_m, + its parameters
     [runtime]   round_timeout_s, startup_timeout_s, telemetry_batch_rounds, leader_batch_rounds
+    [network]   optional, modelled link impairments (zflock/core/faults.py); absent or all
+                zero = perfect links, today's run bit for bit:
+                  seed                 int ≥ 0, keys every random stream (one per link and
+                                       purpose); required with any random field below, an
+                                       error without one
+                  drop_probability     0..1, long-run fraction of relative measurements lost
+                  burst_mean_rounds    ≥ 1 and ≥ p/(1−p): losses in Gilbert–Elliott bursts of
+                                       this mean length (needs drop_probability)
+                  delay_rounds         int ≥ 0: a relative measurement is of round k − d
+                  delay_jitter_rounds  int ≥ 0: plus a uniform 0..J more, per link and round
+                                       (d + J ≤ MAX_DELAY_ROUNDS)
+                  noise_position_m     σ of Gaussian noise on q_i and q_i − q_j [m]
+                  noise_velocity_m_s   σ on q̇_i and q̇_i − q̇_j [m/s]
+    [plant]     optional, what the plant does to a commanded input:
+                  u_max_N              > 0, the actuator limit (model input units: N for
+                                       lvlh and the point masses, N·m for the arm)
+                  u_saturation         "axis" (default: clip each component to ±u_max) or
+                                       "norm" (scale u to ‖u‖₂ ≤ u_max); needs u_max_N
+                The follower is told nothing about either table.
     [[followers]]  id, q0_m, qd0_m_s, theta (true, plant only); optional per-follower
                    Gamma, gamma1, gamma2, theta_hat0, v0_m_s, alpha0, beta0
 
