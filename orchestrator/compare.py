@@ -4,7 +4,8 @@
 
 Both runs' ``log.msgpack`` records are read (orchestrator/runlog.py) and matched by round
 k.  For every quantity of the record (t, q, qd, q0, qd0, qdd0, u, v, v_dot, s, theta_hat,
-alpha, beta) the largest |a − b| over all rounds is reported; ``neighbours`` are compared
+alpha, beta, and the optional fault keys delivered, dropped, delayed, noisy, saturated,
+u_applied where either run has them) the largest |a − b| over all rounds is reported; ``neighbours`` are compared
 as sets (the count of rounds where any follower's neighbour set differs).  The runs
 differ when any difference exceeds ``tol``, when a quantity is missing or has another
 shape, or when the rounds logged are not the same (a non-finite value counts as infinite
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from orchestrator.runlog import read_records
-from zflock.core.record import CONTROL_KEYS, STATE_KEYS
+from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS
 
 QUANTITIES = ("t",) + STATE_KEYS + CONTROL_KEYS
 
@@ -67,11 +68,14 @@ def compare_records(recs_a: list[dict], recs_b: list[dict]) -> Comparison:
         cmp.problems.append(f"{len(only_a)} record(s) only in A (first k = {only_a[0][0]})")
     if only_b:
         cmp.problems.append(f"{len(only_b)} record(s) only in B (first k = {only_b[0][0]})")
-    for q in QUANTITIES:
+    # the optional fault keys (zflock/core/record.py) count where either run has them
+    quantities = QUANTITIES + tuple(q for q in OPTIONAL_KEYS
+                                    if any(q in r for r in recs_a) or any(q in r for r in recs_b))
+    for q in quantities:
         cmp.max_abs[q] = 0.0
     for key in sorted(set(by_a) & set(by_b)):
         ra, rb = by_a[key], by_b[key]
-        for q in QUANTITIES:
+        for q in quantities:
             in_a, in_b = q in ra, q in rb
             if not in_a and not in_b:
                 continue

@@ -447,6 +447,19 @@ def test_record_keeps_the_true_graph_and_the_summary_counts_the_records(tmp_path
                                      short("swarm-16", 5), "inproc", 1.0, None)
 
 
+def test_compare_reports_the_fault_keys(tmp_path):
+    from orchestrator.compare import compare_runs
+
+    a = inproc_run(short(rounds=40, extra=ALL_ON), tmp_path / "a")
+    b = inproc_run(short(rounds=40, extra=[*ALL_ON[1:], "network.seed=8"]), tmp_path / "b")
+    same = compare_runs(a, inproc_run(short(rounds=40, extra=ALL_ON), tmp_path / "a2"))
+    assert not same.differs(0.0) and set(faults.FAULT_KEYS) <= set(same.max_abs)
+    other = compare_runs(a, b)
+    assert other.max_abs["dropped"] == 1.0 and other.max_abs["u_applied"] > 0
+    plain = compare_runs(inproc_run(short(rounds=5), tmp_path / "p"), inproc_run(short(rounds=5), tmp_path / "q"))
+    assert not set(faults.FAULT_KEYS) & set(plain.max_abs)
+
+
 def test_the_wire_validates_and_keeps_the_fault_keys():
     sc = short(extra=ALL_ON)
     dims = wire.Dims.of(sc)
