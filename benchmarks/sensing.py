@@ -162,8 +162,10 @@ def main(argv: list[str] | None = None) -> int:
             rows.setdefault(name, []).append(f"{best[name]:.0f}  ({loop.links} links)")
         rows.setdefault("plant_step", []).append(f"{step_cost(n, None, rounds, ns.repeat):.0f}")
         rows.setdefault("plant_step, u_max (half saturate)", []).append(f"{step_cost(n, 0.05, rounds, ns.repeat):.0f}")
+    from rich.markup import escape
+
     for name, cells in rows.items():
-        table.add_row(name, *cells)
+        table.add_row(escape(name), *cells)
     Console().print(table)
     if ns.rng:
         rt = Table(title="Random numbers for one round [µs]")
