@@ -25,6 +25,7 @@ validated exactly like the file.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -168,6 +169,31 @@ _SCHEMA: dict[str, set[str]] = {
 }
 _FOLLOWER_KEYS = {"id", "q0_m", "qd0_m_s", "theta", "Gamma", "gamma1", "gamma2", "theta_hat0", "v0_m_s", "alpha0", "beta0"}
 
+_LAW_ONLY: dict[str, tuple[str, str]] = {
+    # field -> (the laws that read it, what it is); a field set for another law is an error,
+    # so an override the chosen law never reads cannot pass for one that changed the run
+    # (agent/law.py).  Every other law and init field (Gamma, v0_m_s, theta_hat0) serves all three.
+    "gamma": ("A", "law A's velocity-matching gain γ"),
+    "alpha": ("B", "law B's gain α"),
+    "gamma1": ("C", "law C's adaptation gain γ_1i of α_ij"),
+    "gamma2": ("C", "law C's adaptation gain γ_2i of β_i"),
+    "deadzone": ("C", "law C's dead-zone on the growth of α_ij and β_i"),
+    "alpha0": ("C", "law C's initial gain α_ij(0)"),
+    "beta0": ("C", "law C's initial gain β_i(0)"),
+    "sign": ("BC", "the sign function sgn of laws B and C"),
+    "tanh_gain": ("BC", "k in tanh(k ·), the smooth sgn of laws B and C"),
+}
+
+
+def _check_law_fields(path: str, tab: dict, kind: str, sign: str | None = None) -> None:
+    """Each field of ``tab`` that law ``kind`` never reads fails, naming the law."""
+    for key in sorted(tab):
+        if key in _LAW_ONLY and kind not in _LAW_ONLY[key][0]:
+            raise ScenarioError(f"{path}.{key}", tab[key], f"does not apply to law {kind} (it is {_LAW_ONLY[key][1]})")
+    if sign is not None and sign != "tanh" and "tanh_gain" in tab:
+        raise ScenarioError(f"{path}.tanh_gain", tab["tanh_gain"],
+                            f"applies only with law.sign = 'tanh' (law.sign is {sign!r})")
+
 
 def _num(path: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
@@ -276,6 +302,10 @@ def scenario_from_dict(raw: dict) -> Scenario:
     mkind = _require(mtab, "model", "kind")
     if mkind not in MODEL_KINDS:
         raise ScenarioError("model.kind", mkind, f"unknown model (known: {', '.join(sorted(MODEL_KINDS))})")
+    accepted = [f.name for f in dataclasses.fields(MODEL_KINDS[mkind]) if f.init]
+    for key in sorted(set(mtab) - {"kind"} - set(accepted)):
+        raise ScenarioError(f"model.{key}", mtab[key], f"does not apply to model '{mkind}' "
+                            f"(its fields: {', '.join(accepted) if accepted else 'none'})")
     try:
         model = make_model(mkind, **{k: v for k, v in mtab.items() if k != "kind"})
     except (TypeError, ValueError) as exc:
@@ -312,6 +342,7 @@ def scenario_from_dict(raw: dict) -> Scenario:
         _require(ltab, "law", "gamma1")
         _require(ltab, "law", "gamma2")
     sign = ltab.get("sign", "sgn")
+    _check_law_fields("law", ltab, lkind, sign)
     if sign not in ("sgn", "tanh"):
         raise ScenarioError("law.sign", sign, "must be 'sgn' or 'tanh'")
     law = LawSpec(
@@ -327,6 +358,7 @@ def scenario_from_dict(raw: dict) -> Scenario:
     law_Gamma = _require(ltab, "law", "Gamma")
 
     itab = _table(raw, "init", required=False)
+    _check_law_fields("init", itab, lkind)
     init_defaults = {
         "v0_m_s": itab.get("v0_m_s", [0.0] * p),
         "theta_hat0": itab.get("theta_hat0", [0.0] * ptheta),
@@ -363,6 +395,7 @@ def scenario_from_dict(raw: dict) -> Scenario:
         if fid != idx + 1:
             raise ScenarioError(f"{path}.id", fid, f"followers must be numbered 1..n in order; expected {idx + 1}")
         path = f"followers.{fid}"
+        _check_law_fields(path, ftab, lkind)
         followers.append(
             FollowerSpec(
                 id=fid,
