@@ -143,6 +143,7 @@ class DistributedRun:
         self.last_error: dict[str, str] = {}  # process name -> its last error event
         self.final_logged = False
         self.signal_received: int | None = None
+        self._joined: set[str] = set()  # processes whose join is in events.log
         self._events_file = None
         self.result = DistributedResult(wall_s=0.0, error=None)
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
@@ -263,6 +264,10 @@ class DistributedRun:
         except wire.WireError as exc:
             self._log_line("orchestrator", "warning", f"rejected an event: {exc}")
             return None
+        if ev.sender == "plant" and ev.kind == "ready":
+            # the plant declares its token before it sends "ready", but the token's news
+            # travels another way and can come second: the join goes first in events.log
+            self._log_presence("joined", "plant")
         self._log_line(ev.sender, ev.level, ev.text)
         if ev.level == "error" and ev.sender != "plant":
             self.last_error[ev.sender] = ev.text
@@ -458,6 +463,8 @@ class DistributedRun:
                 return
             if kind == "ev":
                 self._handle_event(item)
+            else:
+                self._log_presence(kind, item)  # every process's leave is logged, not only the first's
 
     def _plant_gone(self, ready: Readiness) -> bool:
         child = self.children.get("plant")
@@ -494,11 +501,19 @@ class DistributedRun:
             self._handle_telemetry(item, writer)
         elif kind == "ev":
             ev = self._handle_event(item)
-        elif kind == "joined":
-            self._log_line(item, "info", "joined the run (liveliness token declared)")
-        elif kind == "left":
-            self._log_line(item, "warning", "left the run (liveliness token gone)")
+        else:
+            self._log_presence(kind, item)
         return kind, item, ev
+
+    def _log_presence(self, kind: str, name) -> None:
+        """A join (once per process) or a leave, to events.log.  A leave is news, not a
+        failure: every process leaves at the end, and a loss mid-run is reported as an
+        error by whoever notices it (the plant's abort, the orchestrator's end)."""
+        if kind == "joined" and name not in self._joined:
+            self._joined.add(name)
+            self._log_line(name, "info", "joined the run (liveliness token declared)")
+        elif kind == "left":
+            self._log_line(name, "info", "left the run (liveliness token gone)")
 
     def _with_cause(self, error: str | None) -> str | None:
         """The run's error, with the failed process's own last error line when it sent one
