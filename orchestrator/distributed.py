@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Callable, Iterable
 import zenoh
 
 from orchestrator.procgroup import stop_groups
+from orchestrator.progress import RunProgress
 from zflock.net import wire
 
 if TYPE_CHECKING:
@@ -303,7 +304,7 @@ class DistributedRun:
         ready = None
         token = None
         subs: list = []
-        display = _Display(sc, self.progress)
+        display = RunProgress(sc.rounds, sc.dt_s, self.progress)
         try:
             session = self._open_session()
             subs = [session.declare_subscriber(self.keys.telemetry, self._on_telemetry),
@@ -582,49 +583,6 @@ class DistributedRun:
         if old:
             for s, h in old.items():
                 signal.signal(s, h)
-
-
-class _Display:
-    """Live progress (rich): startup count, then round, simulated time, rounds per second."""
-
-    def __init__(self, sc, enabled: bool):
-        self.sc = sc
-        self.enabled = enabled
-        self._p = None
-        self._last = 0.0
-
-    def start(self, text: str) -> None:
-        if not self.enabled:
-            return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self._p = Progress(
-            TextColumn("[bold]{task.description}"), MofNCompleteColumn(), BarColumn(),
-            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), transient=False,
-        )
-        self._p.start()
-        self._task = self._p.add_task(text, total=len(self.sc.followers) + 2, info="")
-
-    def update_startup(self, n_ready: int, total: int) -> None:
-        if self._p is None:
-            return
-        self._p.update(self._task, description="ready", completed=n_ready, total=total, info="processes")
-
-    def update_rounds(self, done: int, t_ready: float | None, final: bool = False) -> None:
-        if self._p is None:
-            return
-        now = time.perf_counter()
-        if not final and now - self._last < 0.1:
-            return
-        self._last = now
-        rate = done / (now - t_ready) if t_ready is not None and now > t_ready else 0.0
-        self._p.update(self._task, description="round", completed=done, total=self.sc.rounds,
-                       info=f"t = {done * self.sc.dt_s:.2f} s   {rate:.0f} rounds/s")
-
-    def stop(self) -> None:
-        if self._p is not None:
-            self._p.stop()
-            self._p = None
 
 
 def run_distributed(sc, run_dir: Path, run_id: str, meta: dict, **kw) -> DistributedResult:
