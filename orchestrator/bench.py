@@ -180,7 +180,7 @@ def print_table(rows: list[dict]) -> None:
 
     floor = {r["followers"]: r["rounds_per_s"] for r in rows if r["mode"] == "zenoh-floor"}
     t = Table(title="zflock bench (rounds per second)")
-    for col, just in (("followers", "right"), ("mode", "left"), ("rounds/s", "right"), ("round [ms]", "right"),
+    for col, just in (("followers", "right"), ("mode", "left"), ("rounds/s", "right"), (r"round \[ms]", "right"),
                       ("× floor round time", "right"), ("peak RSS [MB]", "right")):
         t.add_column(col, justify=just)
     for r in rows:

@@ -1,27 +1,40 @@
 """``zflock``: the command line (also ``python -m orchestrator``).
 
-    zflock run SCENARIO [--inproc] [--out DIR] [--duration S] [--dt S] [--set F=V ...]
+    zflock run SCENARIO [--inproc] [--out DIR [--overwrite]] [--duration S] [--dt S] [--set F=V ...]
                         [--rerun save|spawn|serve|off|connect URL]
     zflock scenarios                  list the shipped scenarios
-    zflock check SCENARIO             validate; graph at t = 0, λmin(H(0)), Theorem 2's bound
+    zflock check SCENARIO [--strict]  validate; graph at t = 0, λmin(H(0)), the theorem's assumptions
     zflock view RUN_DIR               replay a finished run into Rerun
     zflock compare RUN_A RUN_B        largest difference between two runs' logs
     zflock bench                      rounds per second, distributed / in-process / Zenoh floor
     zflock plant|leader|agent ...     start one role by hand (runs over several hosts)
 
-Errors a user can fix (bad scenario, busy port, missing dependency) print one line and exit
-with status 2; a run that fails mid-way exits 1 after writing what it logged.
+Exit status:
+
+    0    done
+    1    a run that failed mid-way (after writing what it logged); ``check --strict`` on a
+         scenario that breaks an assumption of the theorem for its law
+    2    an error a user can fix (bad scenario or argument, a run directory that cannot be
+         used, busy port, missing dependency, full disk), printed as one line
+    70   an internal error (a bug), printed as one line naming the file its traceback went
+         to (the run directory's logs/traceback.txt, or a temporary file)
+    130  interrupted by Ctrl-C (SIGINT); 143 by SIGTERM (128 + the signal, as shells do)
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 EXIT_USAGE = 2
 EXIT_RUN_FAILED = 1
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention (SIGTERM: 143)
+EXIT_INTERNAL = 70  # EX_SOFTWARE (sysexits.h)
 
 
 class CliError(Exception):
@@ -53,18 +66,26 @@ def _load(args):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from zflock import __version__
+
     ap = argparse.ArgumentParser(prog="zflock", description="Distributed adaptive flocking of Lagrange networks over Zenoh.")
+    ap.add_argument("--version", action="version", version=f"zflock {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="run a scenario (distributed by default)")
     _scenario_args(p)
     p.add_argument("--inproc", action="store_true", help="run every role in this process (no Zenoh)")
-    p.add_argument("--out", type=Path, metavar="DIR", help="run directory (default runs/<run id>)")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="run directory (default runs/<run id>); must be new or empty")
+    p.add_argument("--overwrite", action="store_true",
+                   help="let --out replace a directory that holds an earlier run (all of it is deleted first)")
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
-                   help="save (default: run.rrd in the run directory), spawn, serve, off, or connect URL")
+                   help="save (default: monitor.rrd in the run directory), spawn, serve, off, or connect URL")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress display")
-    p.add_argument("--zenoh-config", type=Path, metavar="FILE", help="a JSON5 Zenoh config merged into every process's")
+    p.add_argument("--zenoh-config", type=Path, metavar="FILE",
+                   help="a JSON5 Zenoh config file, the base of every process's Zenoh configuration "
+                        "(its settings win; zflock fills in only what it leaves unset, and the endpoints)")
     p.add_argument("--run-id", help="the run id (default: scenario name, time and a random suffix)")
     p.set_defaults(func=cmd_run)
 
@@ -74,11 +95,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check", help="validate a scenario and print its graph at t = 0")
     _scenario_args(p)
     p.add_argument("--json", action="store_true", help="print the check as JSON")
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 1 if the scenario breaks an assumption of the theorem for its law")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("view", help="replay a finished run into Rerun")
-    p.add_argument("run_dir", type=Path)
-    p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE", help="save (replay.rrd), spawn, serve or connect URL")
+    p.add_argument("run_dir", type=Path, help="a run directory written by `zflock run` (holds meta.json and log.msgpack)")
+    p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
+                   help="save (default: replay.rrd in the run directory), spawn, serve or connect URL")
     p.set_defaults(func=cmd_view)
 
     try:
@@ -143,52 +167,32 @@ def make_monitor(values: list[str], run_dir: Path, meta: dict, sc):
     return LiveMonitor(mon, sc)
 
 
-class Progress:
-    """A live progress line: round, simulated time, rounds per second."""
+@dataclass
+class RunOutcome:
+    """How a run went, whatever its mode: the error (None: it finished), the signal that
+    interrupted it, and its timing — ``wall_s`` the whole run, ``startup_s`` until the
+    rounds began, ``loop_s`` the rounds loop alone (None if it never started)."""
 
-    def __init__(self, total_rounds: int, dt_s: float, enabled: bool):
-        self.total, self.dt, self.enabled = total_rounds, dt_s, enabled
-        self._p = None
-        self._t0 = time.perf_counter()
-        self._last = 0.0
-
-    def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress as RP, TextColumn, TimeRemainingColumn
-
-            self._p = RP(
-                TextColumn("[bold]round"), MofNCompleteColumn(), BarColumn(),
-                TextColumn("t = {task.fields[sim_t]:.1f} s"), TextColumn("{task.fields[rate]:.0f} rounds/s"),
-                TimeRemainingColumn(), transient=False,
-            )
-            self._p.__enter__()
-            self._task = self._p.add_task("run", total=self.total, sim_t=0.0, rate=0.0)
-        return self
-
-    def update(self, rounds_done: int) -> None:
-        if self._p is None:
-            return
-        now = time.perf_counter()
-        if now - self._last < 0.1 and rounds_done < self.total:
-            return
-        self._last = now
-        rate = rounds_done / max(now - self._t0, 1e-9)
-        self._p.update(self._task, completed=rounds_done, sim_t=rounds_done * self.dt, rate=rate)
-
-    def __exit__(self, *exc):
-        if self._p is not None:
-            self._p.__exit__(*exc)
+    error: str | None
+    wall_s: float
+    startup_s: float | None = None
+    loop_s: float | None = None
+    signal: int | None = None
 
 
-def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False) -> tuple[float, str | None]:
-    """Run in-process into ``run_dir``; returns (wall seconds, error or None)."""
+def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False) -> RunOutcome:
+    """Run in-process into ``run_dir``."""
     from orchestrator.inproc import run_inproc
+    from orchestrator.progress import RunProgress
     from orchestrator.runlog import RunLogWriter
 
+    t0 = time.perf_counter()
     writer = RunLogWriter(run_dir, meta)
     batch: list[dict] = []
     batch_rounds = sc.runtime.telemetry_batch_rounds
-    error = None
+    error = interrupted = None
+    display = RunProgress(sc.rounds, sc.dt_s, progress)
+    done = 0
 
     def sink(rec: dict) -> None:
         writer.write(rec)
@@ -198,18 +202,38 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
                 monitor.log_records(batch)
                 batch.clear()
 
-    t0 = time.perf_counter()
+    def on_round(k: int) -> None:
+        nonlocal done
+        done = k
+        display.update_rounds(k, t_loop)
+
+    display.start("in-process run")
+    t_loop = time.perf_counter()
     try:
-        with Progress(sc.rounds, sc.dt_s, progress) as prog:
-            run_inproc(sc, sink, on_round=prog.update)
+        run_inproc(sc, sink, on_round=on_round)
     except KeyboardInterrupt:
-        error = "interrupted"
+        error, interrupted = f"interrupted by SIGINT after {done} rounds", signal.SIGINT
     finally:
-        wall = time.perf_counter() - t0
+        t_end = time.perf_counter()
+        display.update_rounds(done, t_loop, final=True)
+        display.stop()
         writer.close()
         if monitor is not None and batch:
             monitor.log_records(batch)
-    return wall, error
+    return RunOutcome(error, wall_s=time.perf_counter() - t0, startup_s=t_loop - t0, loop_s=t_end - t_loop,
+                      signal=interrupted)
+
+
+def _run_distributed(args, sc, run_dir: Path, run_id: str, meta: dict, monitor) -> RunOutcome:
+    from orchestrator.cli_roles import run_distributed_from_cli
+
+    t0 = time.perf_counter()
+    res = run_distributed_from_cli(args, sc, run_dir, run_id, meta, monitor)
+    # the plant times its own rounds loop; after a failure it has not, and the orchestrator's
+    # time from the plant's "ready" to the end stands in (None if the rounds never began)
+    loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.startup_s is not None else None)
+    return RunOutcome(res.error, wall_s=time.perf_counter() - t0, startup_s=res.startup_s, loop_s=loop_s,
+                      signal=res.signal)
 
 
 def cmd_run(args) -> int:
@@ -222,19 +246,25 @@ def cmd_run(args) -> int:
 
         zenoh_options_from_run_args(args)  # a bad --zenoh-config fails before the run directory exists
     run_id = args.run_id or new_run_id(sc)
-    run_dir = prepare_run_dir(args.out or default_run_dir(run_id), sc)
+    run_dir = prepare_run_dir(args.out or default_run_dir(run_id), sc, overwrite=args.overwrite)
+    args.run_dir = run_dir  # where main() writes the traceback of an internal error
+    note = _duration_note(sc)
+    if note:
+        print(f"zflock: note: {note}", file=sys.stderr)
+    _warn_assumptions(sc)
     mode = "inproc" if args.inproc else "distributed"
     meta = make_meta(sc, mode, run_id, overrides)
+    t0 = time.perf_counter()
     monitor = make_monitor(args.rerun, run_dir, meta, sc)
-    error = None
+    t_monitor = time.perf_counter()
+    outcome = None
     try:
         if args.inproc:
-            wall, error = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=not args.quiet)
+            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=not args.quiet)
         else:
-            from orchestrator.cli_roles import run_distributed_from_cli
-
-            wall, error = run_distributed_from_cli(args, sc, run_dir, run_id, meta, monitor)
+            outcome = _run_distributed(args, sc, run_dir, run_id, meta, monitor)
     finally:
+        error = outcome.error if outcome is not None else "the run did not complete"
         if monitor is not None:
             try:
                 monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
@@ -243,50 +273,117 @@ def cmd_run(args) -> int:
                     monitor.serve_until_interrupted()
             finally:
                 monitor.close()
-    summary = finalize(run_dir, sc, mode, wall, error, make_figures=not args.no_figures)
+    wall_s = time.perf_counter() - t0
+    # start-up includes the monitor's (a viewer spawned, a server bound)
+    startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
+    # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not
+    summary = finalize(run_dir, sc, mode, wall_s, error, make_figures=not args.no_figures and outcome.signal is None,
+                       timing={"startup_s": startup_s, "loop_s": outcome.loop_s})
     _print_summary(summary, run_dir)
+    if outcome.signal is not None:
+        print(f"zflock: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
+        return 128 + int(outcome.signal)  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
     if error is not None:
         print(f"zflock: run failed: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
 
 
-def _print_summary(summary: dict, run_dir: Path) -> None:
-    from rich.console import Console
+def _table(title: str, *columns: str, show_header: bool = True):
+    """A rich table whose title, headers and cells are plain text: brackets in a value or a
+    unit ("[s]", "[ms]", "[j, i]") are never read as rich markup (which swallows them)."""
     from rich.table import Table
+    from rich.text import Text
 
-    t = Table(title=f"{summary['scenario']} ({summary['mode']})", show_header=False)
+    class PlainTable(Table):
+        def add_row(self, *cells, **kw):
+            super().add_row(*[Text(str(c)) for c in cells], **kw)
+
+    t = PlainTable(title=Text(title), show_header=show_header)
+    for c in columns:
+        t.add_column(Text(c))
+    return t
+
+
+def _print(t) -> None:
+    from rich.console import Console
+
+    Console().print(t)
+
+
+LIST_SHOWN = 8
+"""Longest list printed whole in a table (edges at 200 followers run to ~900)."""
+
+
+def _short_list(items: list, shown: int = LIST_SHOWN, where: str = "") -> str:
+    """``[[0, 1], [1, 2]]`` whole when short; else a count, the first few, and where the rest is."""
+    if len(items) <= shown:
+        return str(items)
+    head = ", ".join(str(x) for x in items[:shown])
+    return f"{len(items)}: {head}, … and {len(items) - shown} more" + (f" ({where})" if where else "")
+
+
+def _seconds(x: float) -> str:
+    """A duration with the digits it needs: 600 s, 0.02 s, 1.5e-05 s."""
+    return f"{x:.6g} s"
+
+
+def _print_summary(summary: dict, run_dir: Path) -> None:
+    t = _table(f"{summary['scenario']} ({summary['mode']})", show_header=False)
+    rate = summary.get("rounds_per_s")
+    timing = [f"start-up {summary['startup_s']:.2f} s" if summary.get("startup_s") is not None else None,
+              f"rounds {summary['loop_s']:.2f} s" if summary.get("loop_s") is not None else None]
     rows = [
         ("status", summary["status"]),
-        ("rounds", f"{summary['rounds']} × dt {summary['dt']} s = {summary['duration_s']:.1f} s"),
-        ("wall time", f"{summary['wall_s']:.2f} s ({summary['rounds_per_s'] or 0:.0f} rounds/s)"),
+        ("rounds", f"{summary['rounds']} × dt {_seconds(summary['dt'])} = {_seconds(summary['duration_s'])}"),
+        ("wall time", f"{summary['wall_s']:.2f} s" + (f" ({', '.join(x for x in timing if x)})" if any(timing) else "")),
+        ("rounds per second", f"{rate:.0f} (the rounds loop alone)" if rate else "–"),
     ]
+    where = f"all in {run_dir / 'summary.json'}"
     if "final_velocity_error" in summary:
         rows += [
             ("final max ||q̇_i − q̇_0||", f"{summary['final_velocity_error']:.3e} m/s"),
             ("min pair distance", f"{summary['min_distance']:.2f} m"),
-            ("edges at t = 0", str(summary["edges_initial"])),
-            ("edges added", str(summary["edges_added"])),
-            ("edges lost", str(summary["edges_lost"])),
+            ("edges at t = 0 [j, i]", _short_list(summary["edges_initial"], where=where)),
+            ("edges added", _short_list(summary["edges_added"], where=where)),
+            ("edges lost", _short_list(summary["edges_lost"], where=where)),
         ]
+    for text in summary.get("assumptions", {}).get("warnings", []):
+        rows.append(("warning", text))
     rows.append(("run directory", str(run_dir)))
     for k, v in rows:
         t.add_row(k, v)
-    Console().print(t)
+    _print(t)
 
 
 def cmd_scenarios(args) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
     from zflock.core.scenario import load_scenario, scenario_names
 
-    t = Table("name", "law", "followers", "leader", "duration [s]", "dt [s]", "description")
+    t = _table("shipped scenarios (zflock/scenarios/)", "name", "law", "followers", "leader",
+               "duration [s]", "dt [s]", "description")
     for name in scenario_names():
         sc = load_scenario(name)
-        t.add_row(name, sc.law.kind, str(sc.n_followers), sc.leader.kind, f"{sc.duration_s:g}", f"{sc.dt_s:g}", sc.description)
-    Console().print(t)
+        t.add_row(name, sc.law.kind, sc.n_followers, sc.leader.kind, f"{sc.duration_s:g}", f"{sc.dt_s:g}", sc.description)
+    for col in t.columns[:-1]:
+        col.no_wrap = True  # a name is copied from here: only the description wraps
+    _print(t)
     return 0
+
+
+def _duration_note(sc) -> str | None:
+    """When scenario.duration_s is not a whole number of rounds: what is run instead."""
+    if abs(sc.rounds * sc.dt_s - sc.duration_s) <= 1e-9 * max(1.0, sc.duration_s):
+        return None
+    return (f"scenario.duration_s = {_seconds(sc.duration_s)} is {sc.duration_s / sc.dt_s:.4g} rounds of "
+            f"dt = {_seconds(sc.dt_s)}: the run is {sc.rounds} rounds = {_seconds(sc.rounds * sc.dt_s)}")
+
+
+def _warn_assumptions(sc) -> None:
+    """One line on stderr per assumption of the theorems the scenario breaks."""
+    from orchestrator.metrics import theorem_assumptions
+
+    for text in theorem_assumptions(sc)["warnings"]:
+        print(f"zflock: warning: {text}", file=sys.stderr)
 
 
 def cmd_check(args) -> int:
@@ -295,37 +392,84 @@ def cmd_check(args) -> int:
     sc, overrides = _load(args)
     chk = graph_check(sc)
     chk.update({"scenario": sc.name, "law": sc.law.kind, "followers": sc.n_followers, "rounds": sc.rounds, "digest": sc.digest})
+    broken = chk["assumptions"]["warnings"]
+    status = EXIT_RUN_FAILED if (broken and args.strict) else 0
     if args.json:
         print(json.dumps(chk, indent=2))
-        return 0
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=f"{sc.name}: valid ({sc.n_followers} followers, law {sc.law.kind}, {sc.rounds} rounds)", show_header=False)
-    t.add_row("edges of Ḡ(0) [j, i]", str(chk["edges_initial"]))
+        return status
+    verdict = "valid" if not broken else f"valid, but {len(broken)} assumption(s) of {chk['assumptions']['theorem']} broken"
+    t = _table(f"{sc.name}: {verdict} ({sc.n_followers} followers, law {sc.law.kind}, {sc.rounds} rounds)",
+               show_header=False)
+    t.add_row("edges of Ḡ(0) [j, i]", _short_list(chk["edges_initial"], where="all with --json"))
     t.add_row("λmin(H(0))", f"{chk['lambda_min_H0']:.4f}")
-    t.add_row("leader reaches every follower", "yes" if chk["leader_reaches_all"] else "NO — the theorems do not apply")
-    t.add_row("min distance at t = 0", f"{chk['min_distance_m']:.2f} m")
+    t.add_row("leader reaches every follower", "yes" if chk["leader_reaches_all"] else
+              f"NO — not follower(s) {', '.join(map(str, chk['followers_unreached']))}")
+    t.add_row("min distance at t = 0", f"{chk['min_distance_m']:.2f} m "
+              f"(collision distance {sc.collision_distance_m:g} m)")
     t.add_row("sup ||q̈_0||", f"{chk['leader_max_accel_m_s2']:.4e} m/s²")
-    t.add_row("σ_l = √n · sup ||q̈_0||", f"{chk['sigma_l']:.4e}")
-    t.add_row("Theorem 2 bound max{σ_l, σ_l/√λmin(H(0))}", f"{chk['theorem2_alpha_bound']:.4e}")
+    t.add_row("σ_l = √n · sup ||q̈_0||", f"{chk['sigma_l']:.4e} m/s²")
     if sc.law.kind == "B":
+        t.add_row("Theorem 2 bound max{σ_l, σ_l/√λmin(H(0))}", f"{chk['theorem2_alpha_bound']:.4e}")
         ok = "satisfies" if chk["alpha_satisfies_theorem2"] else "does NOT satisfy"
         t.add_row("law B α", f"{sc.law.alpha} ({ok} the bound)")
-    Console().print(t)
-    return 0
+    for text in broken:
+        t.add_row("assumption broken", text)
+    note = _duration_note(sc)
+    if note:
+        t.add_row("note", note)
+    _print(t)
+    if broken:
+        print(f"zflock: {len(broken)} assumption(s) of {chk['assumptions']['theorem']} broken"
+              + ("" if args.strict else " (with --strict the exit status would be 1)"), file=sys.stderr)
+    return status
 
 
 def cmd_view(args) -> int:
     from orchestrator.replay import replay_run
 
     mode, url = _rerun_mode(args.rerun)
-    if not (args.run_dir / "log.msgpack").exists():
-        raise CliError(f"{args.run_dir}: not a run directory (no log.msgpack)")
-    out = replay_run(args.run_dir, mode=mode, url=url)
+    if mode == "off":
+        raise CliError("--rerun off: nothing to replay into (save, spawn, serve or connect URL)")
+    run_dir = args.run_dir
+    if not run_dir.is_dir():
+        raise CliError(f"{run_dir}: no such run directory")
+    missing = [name for name in ("meta.json", "log.msgpack") if not (run_dir / name).is_file()]
+    if missing:
+        raise CliError(f"{run_dir}: not a complete run directory (no {' and no '.join(missing)})")
+    out = replay_run(run_dir, mode=mode, url=url)
     if out:
         print(f"recording written to {out}")
     return 0
+
+
+USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOENT, errno.ENOTDIR,
+               errno.EISDIR, errno.EEXIST, errno.EMFILE, errno.ENFILE}
+"""OSErrors that are the machine's state (a full disk, a read-only or vanished directory),
+not a bug: one line, status 2."""
+
+
+def _write_traceback(run_dir: Path | None) -> str:
+    """Write the current exception's traceback to the run directory's logs/traceback.txt,
+    or to a temporary file; returns where (or why it could not)."""
+    import tempfile
+    import traceback
+
+    text = f"zflock {' '.join(sys.argv[1:])}\n\n" + traceback.format_exc()
+    if run_dir is not None:
+        try:
+            path = Path(run_dir) / "logs" / "traceback.txt"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+            return str(path)
+        except OSError:
+            pass
+    try:
+        fd, name = tempfile.mkstemp(prefix="zflock-traceback-", suffix=".txt")
+        with open(fd, "w") as f:
+            f.write(text)
+        return name
+    except OSError as exc:
+        return f"nowhere ({exc.strerror})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -335,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, ScenarioError) as exc:
+    except (CliError, ScenarioError) as exc:  # runner.RunDirError is a CliError
         print(f"zflock: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except ModuleNotFoundError as exc:
@@ -343,7 +487,22 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("zflock: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except OSError as exc:
+        if exc.errno in USER_ERRNOS:
+            where = f": {exc.filename}" if exc.filename else ""
+            print(f"zflock: {exc.strerror or exc}{where}", file=sys.stderr)
+            return EXIT_USAGE
+        return _internal_error(exc, args)
+    except Exception as exc:  # noqa: BLE001 - a bug: one line here, the traceback in a file
+        return _internal_error(exc, args)
+
+
+def _internal_error(exc: BaseException, args) -> int:
+    path = _write_traceback(getattr(args, "run_dir", None))
+    text = " ".join(str(exc).split())[:300]
+    print(f"zflock: internal error (a bug): {type(exc).__name__}: {text} (traceback in {path})", file=sys.stderr)
+    return EXIT_INTERNAL
 
 
 if __name__ == "__main__":  # pragma: no cover

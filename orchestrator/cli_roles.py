@@ -57,7 +57,7 @@ def zenoh_options_from_run_args(args):
 
 
 def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, monitor=None):
-    """``zflock run`` (distributed): returns (wall seconds, error text or None)."""
+    """``zflock run`` (distributed): returns the ``DistributedResult``."""
     from orchestrator.cli import CliError
     from orchestrator.distributed import DistributedError, run_distributed
     from zflock.net.keys import KeyExprError
@@ -71,7 +71,7 @@ def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, m
         )
     except (DistributedError, KeyExprError) as exc:
         raise CliError(str(exc)) from None
-    return res.wall_s, res.error
+    return res
 
 
 # ----------------------------------------------------------------------------- roles
@@ -117,8 +117,8 @@ def register(sub) -> None:
         p.set_defaults(func=_role(role))
 
     p = sub.add_parser("compare", help="largest difference per quantity between two runs' logs")
-    p.add_argument("run_a", type=Path)
-    p.add_argument("run_b", type=Path)
+    p.add_argument("run_a", type=Path, metavar="RUN_A", help="a run directory written by `zflock run`")
+    p.add_argument("run_b", type=Path, metavar="RUN_B", help="the run directory to compare it with")
     p.add_argument("--tol", type=float, default=0.0, help="allowed absolute difference (default 0: bit for bit)")
     p.set_defaults(func=cmd_compare)
 

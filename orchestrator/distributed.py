@@ -100,6 +100,7 @@ class DistributedResult:
     peak_rss_mb: dict = field(default_factory=dict)  # per process, as reported or sampled
     rejected: dict = field(default_factory=dict)  # per process
     cpu_s: dict = field(default_factory=dict)  # per process, CPU seconds as reported at exit
+    signal: int | None = None  # the signal (SIGINT, SIGTERM) that interrupted the run
 
 
 def _endpoint_for_children(endpoint: str) -> str:
@@ -435,6 +436,7 @@ class DistributedRun:
                 session.close()
             writer.close()
             self.result.rounds = self.rounds_logged
+            self.result.signal = self.signal_received
             self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
             self._write_report()
             if self._events_file is not None:

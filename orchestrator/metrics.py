@@ -147,10 +147,29 @@ class LyapunovTracker:
         return records
 
 
+THEOREMS = {"A": "Theorem 1", "B": "Theorem 2", "C": "Theorem 3"}
+"""The paper's theorem for each law (law A: constant-velocity leader; B: varying velocity,
+gain α; C: fully distributed, adaptive gains)."""
+
+
+def _some(items: list, shown: int = 4) -> str:
+    """'a, b, c' or 'a, b, c, d and 7 more'."""
+    items = [str(x) for x in items]
+    if len(items) <= shown:
+        return ", ".join(items)
+    return f"{', '.join(items[:shown])} and {len(items) - shown} more"
+
+
+def _agent(a: int) -> str:
+    return "the leader" if a == 0 else f"follower {a}"
+
+
 def graph_check(sc: Scenario) -> dict:
-    """Ḡ(0), λmin(H(0)), leader reachability and Theorem 2's gain bound, at t = 0."""
+    """Ḡ(0), λmin(H(0)), leader reachability, the closest pair and Theorem 2's gain bound
+    at t = 0, and (``assumptions``) which assumptions of the theorem for the scenario's law
+    hold.  Theorem 2's bound is reported for law B only, the law whose gain α it bounds."""
     from leader.trajectories import leader_params_from_scenario, max_accel_norm
-    from zflock.core.graph import adjacency
+    from zflock.core.graph import adjacency, unreached_followers
 
     q = np.vstack([f.q0_m for f in sc.followers])
     A = adjacency(q, sc.leader.q0_m, sc.sensing_radius_m)
@@ -160,14 +179,62 @@ def graph_check(sc: Scenario) -> dict:
     bound = max(sigma_l, sigma_l / np.sqrt(lam)) if lam > 1e-12 else float("inf")
     d = pair_distances(q, sc.leader.q0_m)
     iu = np.triu_indices(d.shape[0], 1)
-    return {
+    unreached = unreached_followers(A)
+    close = [(int(a), int(b), float(d[a, b])) for a, b in zip(*iu) if d[a, b] <= sc.collision_distance_m]
+    close.sort(key=lambda x: x[2])
+    chk = {
         "edges_initial": [list(e) for e in sorted(edge_set(A))],
         "lambda_min_H0": lam,
-        "leader_reaches_all": leader_reaches_all(A),
+        "leader_reaches_all": not unreached,
+        "followers_unreached": unreached,
         "min_distance_m": float(d[iu].min()),
+        "pairs_within_collision_distance": [[a, b, dist] for a, b, dist in close],
         "leader_max_accel_m_s2": acc,
         "sigma_l": sigma_l,
-        "theorem2_alpha_bound": float(bound),
-        "alpha": sc.law.alpha,
-        "alpha_satisfies_theorem2": bool(sc.law.alpha > bound),
     }
+    if sc.law.kind == "B":
+        chk.update({"theorem2_alpha_bound": float(bound), "alpha": sc.law.alpha,
+                    "alpha_satisfies_theorem2": bool(sc.law.alpha > bound)})
+    chk["assumptions"] = _assumptions(sc, chk, acc)
+    return chk
+
+
+def _assumptions(sc: Scenario, chk: dict, leader_accel: float) -> dict:
+    """``{"theorem", "holds": {name: bool}, "warnings": [one line per broken assumption]}``."""
+    theorem = f"{THEOREMS[sc.law.kind]} (law {sc.law.kind})"
+    holds: dict[str, bool] = {}
+    warnings: list[str] = []
+
+    def check(name: str, ok: bool, text: str) -> None:
+        holds[name] = bool(ok)
+        if not ok:
+            warnings.append(f"{theorem} assumes {text}")
+
+    unreached = chk["followers_unreached"]
+    check("leader_reaches_all", not unreached,
+          "a directed path from the leader to every follower in Ḡ(0), but "
+          f"{'follower' if len(unreached) == 1 else 'followers'} {_some(unreached)} "
+          f"{'is' if len(unreached) == 1 else 'are'} out of range of every agent the leader reaches "
+          f"(graph.sensing_radius_m = {sc.sensing_radius_m:g} m)")
+    close = chk["pairs_within_collision_distance"]
+    check("no_collision_at_t0", not close,
+          f"no collision at t = 0, but {_some([f'{_agent(a)} and {_agent(b)} start {dist:.3g} m apart' for a, b, dist in close], 3)} "
+          f"(graph.collision_distance_m = {sc.collision_distance_m:g} m)")
+    check("model_satisfies_P2", sc.model.satisfies_p2,
+          f"property P2 (Ṁ − 2C skew-symmetric), which model '{sc.model.name}' does not have")
+    if sc.law.kind == "A":
+        check("leader_constant_velocity", leader_accel == 0.0,
+              f"a constant-velocity leader, but leader '{sc.leader.kind}' accelerates "
+              f"(sup ||q̈_0|| = {leader_accel:.3g} m/s²; laws B and C allow it)")
+    if sc.law.kind == "B":
+        check("alpha_above_theorem2_bound", chk["alpha_satisfies_theorem2"],
+              f"law.alpha > max{{σ_l, σ_l/√λmin(H(0))}} = {chk['theorem2_alpha_bound']:.4g}, "
+              f"but law.alpha = {sc.law.alpha:g}")
+    return {"theorem": theorem, "holds": holds, "warnings": warnings}
+
+
+def theorem_assumptions(sc: Scenario) -> dict:
+    """Which assumptions of the theorem for ``sc``'s law hold at t = 0 (``graph_check``):
+    ``{"theorem": "Theorem 2 (law B)", "holds": {name: bool}, "warnings": [str]}``, one
+    warning line per broken assumption (the run prints them and summary.json keeps them)."""
+    return graph_check(sc)["assumptions"]

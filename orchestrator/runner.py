@@ -6,12 +6,14 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
 from orchestrator import figures, metrics
+from orchestrator.cli import CliError
 from orchestrator.runlog import read_arrays
 from zflock.core.scenario import Scenario, write_scenario
 
@@ -49,10 +51,55 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
     }
 
 
-def prepare_run_dir(run_dir: Path, sc: Scenario) -> Path:
+class RunDirError(CliError):
+    """The run directory cannot be used (one line for the CLI, naming the directory)."""
+
+
+RUN_MARKERS = ("meta.json", "scenario.toml", "log.msgpack", "summary.json")
+"""A directory holding any of these holds a run (``--overwrite`` may replace it)."""
+
+
+def holds_run(path: Path) -> bool:
+    return any((Path(path) / name).exists() for name in RUN_MARKERS)
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
+def prepare_run_dir(run_dir: Path, sc: Scenario, overwrite: bool = False) -> Path:
+    """Create ``run_dir`` and write the resolved scenario into it.
+
+    A directory that is not empty is refused (``RunDirError``) and left exactly as it was:
+    a run never shares its directory with an earlier one.  ``overwrite`` replaces a
+    directory that holds a run (``RUN_MARKERS``) whole — everything in it is deleted
+    first, so nothing of the earlier run survives beside the new one; a non-empty
+    directory that holds no run is refused even then (``--out ~ --overwrite`` must not
+    empty a home directory)."""
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    write_scenario(sc, run_dir / "scenario.toml")
+    if run_dir.is_dir() and any(run_dir.iterdir()):
+        if not holds_run(run_dir):
+            raise RunDirError(f"--out {run_dir}: the directory is not empty and holds no run; "
+                              "choose a new or empty directory")
+        if not overwrite:
+            raise RunDirError(f"--out {run_dir}: already holds a run; choose another directory "
+                              "or pass --overwrite to replace it")
+        try:
+            for entry in run_dir.iterdir():
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
+        except OSError as exc:
+            raise RunDirError(f"--out {run_dir}: cannot remove the earlier run: {_why(exc)}: {exc.filename}") from None
+    elif run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"--out {run_dir}: exists and is not a directory")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_scenario(sc, run_dir / "scenario.toml")
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(run_dir) else ""
+        raise RunDirError(f"--out {run_dir}: cannot create the run directory: {_why(exc)}{where}") from None
     return run_dir
 
 
@@ -60,10 +107,23 @@ def _rounds_with_controls(arrays: dict) -> int:
     return int(arrays["u"].shape[0]) if arrays["u"].ndim > 1 else 0
 
 
+def run_rates(rounds: int, wall_s: float, startup_s: float | None = None, loop_s: float | None = -1.0) -> dict:
+    """The summary's timing: ``wall_s`` the whole run (start-up, the rounds, the shutdown),
+    ``startup_s`` until round 0 began, ``loop_s`` the rounds loop alone, and
+    ``rounds_per_s`` = rounds / ``loop_s``: the loop's rate, start-up not included (at 200
+    followers start-up is most of a short run's wall time).  A caller that gives no
+    ``loop_s`` timed the loop alone as ``wall_s``; ``loop_s`` None: no round ran."""
+    if loop_s is not None and loop_s < 0:
+        loop_s = wall_s
+    return {"wall_s": wall_s, "startup_s": startup_s, "loop_s": loop_s,
+            "rounds_per_s": rounds / loop_s if loop_s else None}
+
+
 def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str | None,
-              lyapunov: np.ndarray | None = None) -> dict:
+              lyapunov: np.ndarray | None = None, timing: dict | None = None) -> dict:
     """The summary of a run from its arrays; ``lyapunov`` is V per round when the caller
-    has it already (computed here otherwise)."""
+    has it already (computed here otherwise); ``timing``: ``startup_s`` and ``loop_s``
+    (``run_rates``)."""
     K = _rounds_with_controls(arrays)
     have_state = arrays["q"].ndim == 3 and arrays["q"].shape[0] > 0
     summary = {
@@ -77,8 +137,8 @@ def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str |
         "rounds_planned": sc.rounds,
         "dt": sc.dt_s,
         "duration_s": K * sc.dt_s,
-        "wall_s": wall_s,
-        "rounds_per_s": K / wall_s if wall_s > 0 else None,
+        **run_rates(K, wall_s, **(timing or {})),
+        "assumptions": metrics.theorem_assumptions(sc),
     }
     if have_state:
         ve = metrics.velocity_error(arrays)
@@ -113,12 +173,12 @@ def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str |
 
 
 def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str | None = None,
-             make_figures: bool = True) -> dict:
+             make_figures: bool = True, timing: dict | None = None) -> dict:
     """Write ``arrays.npz``, ``summary.json`` and the figures from what was logged."""
     run_dir = Path(run_dir)
     arrays = read_arrays(run_dir)  # the writer's arrays.npz, or rebuilt from log.msgpack
     lyap = metrics.lyapunov_series(arrays, sc) if _rounds_with_controls(arrays) > 0 else None
-    summary = summarise(arrays, sc, mode, wall_s, error, lyap)
+    summary = summarise(arrays, sc, mode, wall_s, error, lyap, timing)
     if make_figures:
         try:
             summary["figures"] = figures.write_all(arrays, sc, run_dir, lyap)

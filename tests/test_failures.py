@@ -107,7 +107,7 @@ def test_signal_on_the_orchestrator_stops_everything_cleanly(tmp_path, run_ids, 
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode != 0
+    assert proc.returncode == 128 + sig, err  # the shell's convention: 130 for Ctrl-C, 143 for SIGTERM
     assert f"interrupted by {sig.name} during round" in err, err
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["rounds"] >= 10

@@ -80,6 +80,15 @@ def test_a_model_field_the_model_does_not_have_names_the_model(model, override):
     assert exc.value.field == override.split("=")[0] and f"model '{model}'" in str(exc.value)
 
 
+def test_check_reports_theorem2_for_law_b_only():
+    for law, case in CASE.items():
+        r = zflock("check", case, "--json")
+        assert r.returncode == 0, r.stderr
+        chk = json.loads(r.stdout)
+        assert ("alpha_satisfies_theorem2" in chk) == (law == "B"), (law, sorted(chk))
+        assert ("theorem2_alpha_bound" in chk) == (law == "B")
+
+
 def test_shipped_scenarios_and_documented_overrides_load():
     """Every shipped scenario loads, and every `zflock run|check SCENARIO ... --set ...`
     command in the README and the docs is accepted by its scenario."""

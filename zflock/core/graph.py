@@ -71,15 +71,20 @@ def lambda_min_H(A: np.ndarray) -> float:
     return float(np.linalg.eigvalsh(topology_matrix(A)).min())
 
 
-def leader_reaches_all(A: np.ndarray) -> bool:
-    """Whether the leader has a directed path to every follower in Ḡ."""
+def unreached_followers(A: np.ndarray) -> list[int]:
+    """Ids of the followers the leader has no directed path to in Ḡ (sorted)."""
     from scipy.sparse.csgraph import breadth_first_order
 
     n = A.shape[0]
     M = np.zeros((n + 1, n + 1), dtype=bool)
     M[1:, :] = A  # M[i, j]: i hears j
     order = breadth_first_order(M.T.astype(np.int8), 0, directed=True, return_predecessors=False)
-    return len(order) == n + 1
+    return sorted(set(range(1, n + 1)) - {int(x) for x in order})
+
+
+def leader_reaches_all(A: np.ndarray) -> bool:
+    """Whether the leader has a directed path to every follower in Ḡ."""
+    return not unreached_followers(A)
 
 
 def pair_distances(q_followers: np.ndarray, q_leader: np.ndarray) -> np.ndarray:
