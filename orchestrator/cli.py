@@ -161,7 +161,8 @@ def make_monitor(values: list[str], run_dir: Path, meta: dict, sc):
     try:
         mon = Monitor(mode, run_dir, meta, url=url)
     except MonitorError as exc:
-        raise CliError(f"--rerun {mode}: {exc}") from None
+        text = str(exc)
+        raise CliError(text if text.startswith("--rerun") else f"--rerun {mode}: {text}") from None
     if getattr(mon, "address", None):
         print(f"rerun viewer: {mon.address}")
     return LiveMonitor(mon, sc)
@@ -246,7 +247,9 @@ def cmd_run(args) -> int:
 
         zenoh_options_from_run_args(args)  # a bad --zenoh-config fails before the run directory exists
     run_id = args.run_id or new_run_id(sc)
-    run_dir = prepare_run_dir(args.out or default_run_dir(run_id), sc, overwrite=args.overwrite)
+    run_dir = Path(args.out or default_run_dir(run_id))
+    created = not run_dir.exists()
+    run_dir = prepare_run_dir(run_dir, sc, overwrite=args.overwrite)
     args.run_dir = run_dir  # where main() writes the traceback of an internal error
     note = _duration_note(sc)
     if note:
@@ -255,14 +258,19 @@ def cmd_run(args) -> int:
     mode = "inproc" if args.inproc else "distributed"
     meta = make_meta(sc, mode, run_id, overrides)
     t0 = time.perf_counter()
-    monitor = make_monitor(args.rerun, run_dir, meta, sc)
-    t_monitor = time.perf_counter()
+    monitor = None
     outcome = None
+    not_started = False
     try:
+        monitor = make_monitor(args.rerun, run_dir, meta, sc)
+        t_monitor = time.perf_counter()
         if args.inproc:
             outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=not args.quiet)
         else:
             outcome = _run_distributed(args, sc, run_dir, run_id, meta, monitor)
+    except CliError:
+        not_started = True  # a user error before round 0 (no viewer, a busy port): nothing was run
+        raise
     finally:
         error = outcome.error if outcome is not None else "the run did not complete"
         if monitor is not None:
@@ -273,6 +281,8 @@ def cmd_run(args) -> int:
                     monitor.serve_until_interrupted()
             finally:
                 monitor.close()
+        if not_started:
+            _discard_run_dir(run_dir, created)  # so that the same --out works once the error is fixed
     wall_s = time.perf_counter() - t0
     # start-up includes the monitor's (a viewer spawned, a server bound)
     startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
@@ -287,6 +297,20 @@ def cmd_run(args) -> int:
         print(f"zflock: run failed: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
+
+
+def _discard_run_dir(run_dir: Path, created: bool) -> None:
+    """Remove what this invocation wrote into ``run_dir`` (all of it: it was new or empty)."""
+    import shutil
+
+    try:
+        if created:
+            shutil.rmtree(run_dir)
+        else:
+            for entry in run_dir.iterdir():
+                shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+    except OSError:
+        pass
 
 
 def _table(title: str, *columns: str, show_header: bool = True):

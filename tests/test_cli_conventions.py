@@ -198,3 +198,25 @@ def test_a_duration_between_rounds_prints_what_runs(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "2 × dt 0.01 s = 0.02 s" in r.stdout
     assert "scenario.duration_s = 0.015 s is 1.5 rounds of dt = 0.01 s: the run is 2 rounds = 0.02 s" in r.stderr
+
+
+def test_a_run_that_cannot_start_leaves_no_run_directory(tmp_path):
+    """A user error found after the directory was made (no display for the viewer, a busy
+    port) must not leave a 'run' behind that the corrected command would be refused."""
+    import socket
+
+    from zflock.net.transport import loopback
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    out = tmp_path / "run"
+    line = _one_line_error(zflock("run", "paper-case-3", "--inproc", "--quiet", "--duration", "0.5", "--rerun", "spawn",
+                                  "--out", str(out), env=env))
+    assert line.count("--rerun spawn") == 1 and "display" in line
+    assert not out.exists()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        line = _one_line_error(zflock("run", "paper-case-3", "--rerun", "off", "--quiet", "--duration", "0.1",
+                                      "--out", str(out), "--listen", loopback(s.getsockname()[1]), timeout=60))
+    assert "address already in use" in line and not out.exists()
+    assert zflock("run", "paper-case-3", *QUICK, "--out", str(out)).returncode == 0
