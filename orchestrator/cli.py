@@ -232,7 +232,7 @@ def _run_distributed(args, sc, run_dir: Path, run_id: str, meta: dict, monitor) 
     res = run_distributed_from_cli(args, sc, run_dir, run_id, meta, monitor)
     # the plant times its own rounds loop; after a failure it has not, and the orchestrator's
     # time from the plant's "ready" to the end stands in (None if the rounds never began)
-    loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.startup_s is not None else None)
+    loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.rounds > 0 else None)
     return RunOutcome(res.error, wall_s=time.perf_counter() - t0, startup_s=res.startup_s, loop_s=loop_s,
                       signal=res.signal)
 
@@ -272,24 +272,28 @@ def cmd_run(args) -> int:
         not_started = True  # a user error before round 0 (no viewer, a busy port): nothing was run
         raise
     finally:
-        error = outcome.error if outcome is not None else "the run did not complete"
-        if monitor is not None:
-            try:
-                monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
-                if rerun_mode == "serve" and error is None:
-                    print(f"the run is over; the web viewer stays up at {monitor.address} — Ctrl-C to stop it")
-                    monitor.serve_until_interrupted()
-            finally:
+        if outcome is None:  # nothing to summarise: close what was opened and leave
+            if monitor is not None:
                 monitor.close()
-        if not_started:
-            _discard_run_dir(run_dir, created)  # so that the same --out works once the error is fixed
+            if not_started:
+                _discard_run_dir(run_dir, created)  # so that the same --out works once the error is fixed
     wall_s = time.perf_counter() - t0
-    # start-up includes the monitor's (a viewer spawned, a server bound)
-    startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
-    # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not
-    summary = finalize(run_dir, sc, mode, wall_s, error, make_figures=not args.no_figures and outcome.signal is None,
-                       timing={"startup_s": startup_s, "loop_s": outcome.loop_s})
-    _print_summary(summary, run_dir)
+    error = outcome.error
+    try:
+        if monitor is not None:
+            monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
+        # start-up includes the monitor's (a viewer spawned, a server bound)
+        startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
+        # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not
+        summary = finalize(run_dir, sc, mode, wall_s, error, make_figures=not args.no_figures and outcome.signal is None,
+                           timing={"startup_s": startup_s, "loop_s": outcome.loop_s})
+        _print_summary(summary, run_dir)
+        if monitor is not None and rerun_mode == "serve" and error is None:
+            print(f"the run is over; the web viewer stays up at {monitor.address} — Ctrl-C to stop it", flush=True)
+            monitor.serve_until_interrupted()
+    finally:
+        if monitor is not None:
+            monitor.close()
     if outcome.signal is not None:
         print(f"zflock: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
         return 128 + int(outcome.signal)  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM

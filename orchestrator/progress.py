@@ -108,7 +108,8 @@ class RunProgress:
         text = (f"round {done}/{self.total} ({pct:.0f} %)  t = {done * self.dt:.2f} s  {rate:.0f} rounds/s  "
                 f"elapsed {now - self._t_start:.1f} s")
         if not final and 0 < done < self.total and rate > 0:
-            text += f"  left ~{(self.total - done) / rate:.0f} s"
+            left = (self.total - done) / rate
+            text += f"  left ~{left:.0f} s" if left >= 10 else f"  left ~{left:.1f} s"
         self._line(text)
 
     def stop(self) -> None:

@@ -220,3 +220,27 @@ def test_a_run_that_cannot_start_leaves_no_run_directory(tmp_path):
                                       "--out", str(out), "--listen", loopback(s.getsockname()[1]), timeout=60))
     assert "address already in use" in line and not out.exists()
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out)).returncode == 0
+
+
+def test_serve_prints_the_summary_before_it_waits_and_does_not_time_the_wait(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-3", "--inproc", "--quiet", "--no-figures",
+           "--rerun", "serve", "--duration", "0.5", "--out", str(out)]
+    t_start = time.monotonic()
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        before = []
+        for line in p.stdout:
+            if line.startswith("the run is over"):
+                break
+            before.append(line)
+        time.sleep(1.5)  # the user looks at the viewer, then presses Ctrl-C
+        t_sig = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err  # the run itself was complete
+    assert any("status" in ln and "ok" in ln for ln in before), before  # the summary came first
+    assert json.loads((out / "summary.json").read_text())["wall_s"] < t_sig - t_start - 1.4  # not the 1.5 s wait
