@@ -246,6 +246,13 @@ def cmd_run(args) -> int:
         from orchestrator.cli_roles import zenoh_options_from_run_args
 
         zenoh_options_from_run_args(args)  # a bad --zenoh-config fails before the run directory exists
+    if args.run_id is not None:  # a run id names a directory and a key prefix, in either mode
+        from zflock.net.keys import KeyExprError, check_run_id
+
+        try:
+            check_run_id(args.run_id)
+        except KeyExprError as exc:
+            raise CliError(f"--run-id: {exc}") from None
     run_id = args.run_id or new_run_id(sc)
     run_dir = Path(args.out or default_run_dir(run_id))
     created = not run_dir.exists()

@@ -94,6 +94,7 @@ def test_user_errors_are_one_line_with_status_2(tmp_path):
         (("view", str(no_meta)), "meta.json"),
         (("view", str(tmp_path / "nowhere")), "nowhere"),
         (("view", str(no_meta), "--rerun", "off"), "--rerun off"),
+        ((*run, str(tmp_path / "rid"), "--run-id", "bad/id"), "--run-id"),  # in-process too: it names the directory
     ]
     for args, needle in cases:
         line = _one_line_error(zflock(*args))
