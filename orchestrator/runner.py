@@ -107,13 +107,16 @@ def _rounds_with_controls(arrays: dict) -> int:
     return int(arrays["u"].shape[0]) if arrays["u"].ndim > 1 else 0
 
 
-def run_rates(rounds: int, wall_s: float, startup_s: float | None = None, loop_s: float | None = -1.0) -> dict:
+_WALL = object()
+
+
+def run_rates(rounds: int, wall_s: float, startup_s: float | None = None, loop_s=_WALL) -> dict:
     """The summary's timing: ``wall_s`` the whole run (start-up, the rounds, the shutdown),
     ``startup_s`` until round 0 began, ``loop_s`` the rounds loop alone, and
     ``rounds_per_s`` = rounds / ``loop_s``: the loop's rate, start-up not included (at 200
     followers start-up is most of a short run's wall time).  A caller that gives no
     ``loop_s`` timed the loop alone as ``wall_s``; ``loop_s`` None: no round ran."""
-    if loop_s is not None and loop_s < 0:
+    if loop_s is _WALL:
         loop_s = wall_s
     return {"wall_s": wall_s, "startup_s": startup_s, "loop_s": loop_s,
             "rounds_per_s": rounds / loop_s if loop_s else None}
