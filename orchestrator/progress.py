@@ -6,9 +6,10 @@ prints nothing until the end, so plain lines are printed instead, e.g.::
 
     round 6000/60000 (10 %)  t = 60.00 s  587 rounds/s  elapsed 10.2 s  left ~92 s
 
-one each time another tenth of the rounds is done (``PLAIN_STEPS``) or ``PLAIN_INTERVAL_S``
-has passed, whichever comes first, but never two within ``PLAIN_MIN_GAP_S`` (the last
-line, at the end of the run, is always printed).
+one every ``PLAIN_INTERVAL_S`` (10 s), and one each time another tenth of the rounds is
+done (``PLAIN_STEPS``) unless the last line is less than ``PLAIN_MIN_GAP_S`` (5 s) old: a
+slow run prints every 10 s, a fast one at most every 5 s, never two lines at once.  The
+last line, at the end of the run, is always printed.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from typing import Callable, TextIO
 
 PLAIN_INTERVAL_S = 10.0
 PLAIN_STEPS = 10  # a line each tenth of the rounds
-PLAIN_MIN_GAP_S = 1.0
+PLAIN_MIN_GAP_S = 5.0
 LIVE_REFRESH_S = 0.1
 
 
@@ -48,7 +49,7 @@ class RunProgress:
         self._bar = None
         self._t_start = clock()
         self._last = -1e18  # clock time of the last update shown
-        self._last_step = -1  # plain: the last tenth printed
+        self._last_step = 0  # plain: the last tenth printed (0: none yet)
         self._startup_done = False
         self._last_done = -1  # plain: the round count of the last line printed
 
@@ -98,10 +99,11 @@ class RunProgress:
                              info=f"t = {done * self.dt:.2f} s   {rate:.0f} rounds/s")
             return
         step = done * PLAIN_STEPS // self.total if self.total else 0
-        due = step > self._last_step or now - self._last >= PLAIN_INTERVAL_S
+        since = now - self._last
+        due = since >= PLAIN_INTERVAL_S or (step > self._last_step and since >= PLAIN_MIN_GAP_S)
         if final and (done == self._last_done or t_loop_start is None):
             return  # that line is out already, or the rounds never started
-        if not final and (not due or now - self._last < PLAIN_MIN_GAP_S):
+        if not final and not due:
             return
         self._last_step, self._last_done = step, done
         pct = 100.0 * done / self.total if self.total else 100.0

@@ -25,15 +25,25 @@ def test_plain_progress_every_tenth_or_every_interval():
     clock, out = Clock(), io.StringIO()
     p = RunProgress(1000, 0.01, True, stream=out, terminal=False, clock=clock)
     p.start("in-process run")
-    for k in range(1, 1001):  # 1000 rounds in 50 s: one line per 10 % (every 5 s)
-        clock.now = 0.05 * k
+    for k in range(1, 1001):  # 1000 rounds in 70 s: one line per 10 % (every 7 s)
+        clock.now = 0.07 * k
         p.update_rounds(k, 0.0)
     p.update_rounds(1000, 0.0, final=True)
     lines = out.getvalue().splitlines()
     assert lines[0] == "in-process run"
     done = [int(PLAIN.match(ln).group(1)) for ln in lines[1:]]
-    assert done == [20] + list(range(100, 1001, 100)), lines  # the first update after the 1 s gap, then each 10 %
+    assert done == list(range(100, 1001, 100)), lines
     assert "left ~" in lines[2] and "left" not in lines[-1]
+
+    clock, out = Clock(), io.StringIO()
+    p = RunProgress(1000, 0.01, True, stream=out, terminal=False, clock=clock)
+    p.start("in-process run")
+    for k in range(1, 1001):  # 1000 rounds in 10 s: a tenth each second, a line at most every 5 s
+        clock.now = 0.01 * k
+        p.update_rounds(k, 0.0)
+    p.update_rounds(1000, 0.0, final=True)
+    done = [int(PLAIN.match(ln).group(1)) for ln in out.getvalue().splitlines()[1:]]
+    assert done == [500, 1000], done
 
     clock, out = Clock(), io.StringIO()
     p = RunProgress(100_000, 0.01, True, stream=out, terminal=False, clock=clock)
