@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Callable, Iterable
 import zenoh
 
 from orchestrator.procgroup import stop_groups
+from orchestrator.progress import RunProgress
 from zflock.net import wire
 
 if TYPE_CHECKING:
@@ -99,6 +100,7 @@ class DistributedResult:
     peak_rss_mb: dict = field(default_factory=dict)  # per process, as reported or sampled
     rejected: dict = field(default_factory=dict)  # per process
     cpu_s: dict = field(default_factory=dict)  # per process, CPU seconds as reported at exit
+    signal: int | None = None  # the signal (SIGINT, SIGTERM) that interrupted the run
 
 
 def _endpoint_for_children(endpoint: str) -> str:
@@ -143,6 +145,7 @@ class DistributedRun:
         self.last_error: dict[str, str] = {}  # process name -> its last error event
         self.final_logged = False
         self.signal_received: int | None = None
+        self._joined: set[str] = set()  # processes whose join is in events.log
         self._events_file = None
         self.result = DistributedResult(wall_s=0.0, error=None)
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
@@ -263,6 +266,10 @@ class DistributedRun:
         except wire.WireError as exc:
             self._log_line("orchestrator", "warning", f"rejected an event: {exc}")
             return None
+        if ev.sender == "plant" and ev.kind == "ready":
+            # the plant declares its token before it sends "ready", but the token's news
+            # travels another way and can come second: the join goes first in events.log
+            self._log_presence("joined", "plant")
         self._log_line(ev.sender, ev.level, ev.text)
         if ev.level == "error" and ev.sender != "plant":
             self.last_error[ev.sender] = ev.text
@@ -298,7 +305,7 @@ class DistributedRun:
         ready = None
         token = None
         subs: list = []
-        display = _Display(sc, self.progress)
+        display = RunProgress(sc.rounds, sc.dt_s, self.progress)
         try:
             session = self._open_session()
             subs = [session.declare_subscriber(self.keys.telemetry, self._on_telemetry),
@@ -429,6 +436,7 @@ class DistributedRun:
                 session.close()
             writer.close()
             self.result.rounds = self.rounds_logged
+            self.result.signal = self.signal_received
             self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
             self._write_report()
             if self._events_file is not None:
@@ -458,6 +466,8 @@ class DistributedRun:
                 return
             if kind == "ev":
                 self._handle_event(item)
+            else:
+                self._log_presence(kind, item)  # every process's leave is logged, not only the first's
 
     def _plant_gone(self, ready: Readiness) -> bool:
         child = self.children.get("plant")
@@ -494,11 +504,19 @@ class DistributedRun:
             self._handle_telemetry(item, writer)
         elif kind == "ev":
             ev = self._handle_event(item)
-        elif kind == "joined":
-            self._log_line(item, "info", "joined the run (liveliness token declared)")
-        elif kind == "left":
-            self._log_line(item, "warning", "left the run (liveliness token gone)")
+        else:
+            self._log_presence(kind, item)
         return kind, item, ev
+
+    def _log_presence(self, kind: str, name) -> None:
+        """A join (once per process) or a leave, to events.log.  A leave is news, not a
+        failure: every process leaves at the end, and a loss mid-run is reported as an
+        error by whoever notices it (the plant's abort, the orchestrator's end)."""
+        if kind == "joined" and name not in self._joined:
+            self._joined.add(name)
+            self._log_line(name, "info", "joined the run (liveliness token declared)")
+        elif kind == "left":
+            self._log_line(name, "info", "left the run (liveliness token gone)")
 
     def _with_cause(self, error: str | None) -> str | None:
         """The run's error, with the failed process's own last error line when it sent one
@@ -567,49 +585,6 @@ class DistributedRun:
         if old:
             for s, h in old.items():
                 signal.signal(s, h)
-
-
-class _Display:
-    """Live progress (rich): startup count, then round, simulated time, rounds per second."""
-
-    def __init__(self, sc, enabled: bool):
-        self.sc = sc
-        self.enabled = enabled
-        self._p = None
-        self._last = 0.0
-
-    def start(self, text: str) -> None:
-        if not self.enabled:
-            return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self._p = Progress(
-            TextColumn("[bold]{task.description}"), MofNCompleteColumn(), BarColumn(),
-            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), transient=False,
-        )
-        self._p.start()
-        self._task = self._p.add_task(text, total=len(self.sc.followers) + 2, info="")
-
-    def update_startup(self, n_ready: int, total: int) -> None:
-        if self._p is None:
-            return
-        self._p.update(self._task, description="ready", completed=n_ready, total=total, info="processes")
-
-    def update_rounds(self, done: int, t_ready: float | None, final: bool = False) -> None:
-        if self._p is None:
-            return
-        now = time.perf_counter()
-        if not final and now - self._last < 0.1:
-            return
-        self._last = now
-        rate = done / (now - t_ready) if t_ready is not None and now > t_ready else 0.0
-        self._p.update(self._task, description="round", completed=done, total=self.sc.rounds,
-                       info=f"t = {done * self.sc.dt_s:.2f} s   {rate:.0f} rounds/s")
-
-    def stop(self) -> None:
-        if self._p is not None:
-            self._p.stop()
-            self._p = None
 
 
 def run_distributed(sc, run_dir: Path, run_id: str, meta: dict, **kw) -> DistributedResult:
