@@ -80,3 +80,12 @@ def test_overrides_apply_and_roundtrip(tmp_path):
     again = load_scenario(tmp_path / "s.toml")
     assert again.digest == sc.digest and again.law == sc.law
     assert load_scenario("paper-case-2").digest != sc.digest
+
+
+def test_a_directory_or_an_unreadable_file_is_named_not_a_traceback(tmp_path):
+    with pytest.raises(ScenarioError, match="is not a file"):
+        load_scenario(tmp_path)
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(b"[scenario]\nname = \"\xe9\"\n")
+    with pytest.raises(ScenarioError, match="cannot be read"):
+        load_scenario(bad)

@@ -620,7 +620,12 @@ def read_raw(path_or_name: str | Path) -> dict:
     if path.suffix == ".toml" or path.exists():
         if not path.exists():
             raise ScenarioError("scenario", str(path_or_name), "file not found")
-        text = path.read_text()
+        if not path.is_file():
+            raise ScenarioError("scenario", str(path_or_name), "is not a file (a shipped scenario name or a TOML file)")
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ScenarioError("scenario", str(path_or_name), f"cannot be read: {exc}") from None
     else:
         res = resources.files("zflock.scenarios") / f"{path_or_name}.toml"
         if not res.is_file():
