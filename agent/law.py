@@ -34,18 +34,38 @@ forward Euler on their own continuous-time right-hand sides evaluated at t_k:
 
 This is first order in dt, and the sampled closed loop converges to the continuous one
 as dt → 0 (tests/test_convergence.py measures the order).
+
+The law as a seam (``FollowerLaw``): initial state from the follower's parameters, one
+step from its ``Measurement`` alone — the information constraint is the interface.  The
+built-in laws have two implementations of it, equal bit for bit (tests/test_kernels.py):
+
+    PythonLaw     the formulas above on plain floats (``_rates``): the oracle, the
+                  fallback without the compiled kernels, and the shape a plugged-in
+                  Python law takes (#13)
+    CompiledLaw   the same formulas as one compiled call on flat float64 buffers
+                  (zflock/core/kernels.py ``law_step``; layouts there): the hot path
+
+``follower_law(params)`` picks one (compiled when the kernels are built and the model
+and potential have compiled forms); ``agent_init`` / ``agent_step`` are its two methods
+as functions, the step every process loop calls.  ``FollowerGroup`` steps every
+follower of the in-process run: with compiled laws in one call (``law_step_all``, the
+same kernel in a loop over the plant's stacked measurement), else law by law.
 """
 from __future__ import annotations
 
+import abc
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import cached_property
+from itertools import chain
 from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from zflock.core import kernels
 from zflock.core.models import LagrangeModel
 from zflock.core.scenario import LawSpec, Scenario
-from zflock.core.types import AgentOutput, Measurement
+from zflock.core.types import AgentOutput, Controls, Measurement, Measurements, output_floats
 
 
 class AgentError(ValueError):
@@ -74,10 +94,18 @@ class AgentParams:
     def __post_init__(self) -> None:
         object.__setattr__(self, "gamma_rows", tuple(tuple(float(x) for x in row) for row in np.asarray(self.Gamma)))
 
+    @cached_property
+    def implementation(self) -> "FollowerLaw":
+        """The implementation of the built-in law this follower runs (``follower_law``),
+        made once.  (It holds a copy of these parameters, not this object: a law that
+        pointed back at the parameters holding it would be a reference cycle, and the
+        round loops run with the cyclic collector held off.)"""
+        return follower_law(replace(self))
+
 
 class AgentState(NamedTuple):
-    """Follower i's controller state before round ``round`` (immutable; a named tuple
-    because a follower builds one every round)."""
+    """Follower i's controller state before round ``round`` in ``PythonLaw`` (immutable;
+    a named tuple because a follower builds one every round)."""
 
     round: int
     v: tuple  # p floats          v_i
@@ -85,6 +113,44 @@ class AgentState(NamedTuple):
     alpha: tuple  # n+1 floats    α_ij, j = 0..n
     beta: float  # β_i
     initial_neighbours: tuple | None  # n+1 bools, set from the round-0 measurement
+
+
+class FlatAgentState:
+    """Follower i's controller state before round ``round`` in ``CompiledLaw``: one
+    read-only float64 buffer (zflock/core/kernels.py: v ‖ θ̂ ‖ α ‖ β ‖ initial), with the
+    fields of ``AgentState`` as views of it."""
+
+    __slots__ = ("round", "buf", "_p", "_npar", "_n1")
+
+    def __init__(self, round: int, buf: np.ndarray, p: int, n_params: int, n1: int):
+        self.round, self.buf, self._p, self._npar, self._n1 = round, buf, p, n_params, n1
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.buf[:self._p]
+
+    @property
+    def theta_hat(self) -> np.ndarray:
+        return self.buf[self._p:self._p + self._npar]
+
+    @property
+    def alpha(self) -> np.ndarray:
+        lo = self._p + self._npar
+        return self.buf[lo:lo + self._n1]
+
+    @property
+    def beta(self) -> float:
+        return float(self.buf[self._p + self._npar + self._n1])
+
+    @property
+    def initial_neighbours(self) -> tuple | None:
+        if self.round == 0:
+            return None
+        return tuple(bool(x) for x in self.buf[self._p + self._npar + self._n1 + 1:])
+
+    def __repr__(self) -> str:
+        return (f"FlatAgentState(round={self.round}, v={self.v.tolist()}, theta_hat={self.theta_hat.tolist()}, "
+                f"beta={self.beta})")
 
 
 @dataclass(frozen=True)
@@ -121,15 +187,242 @@ def agent_params_from_scenario(sc: Scenario, follower_id: int) -> AgentParams:
     )
 
 
-def agent_init(params: AgentParams) -> AgentState:
-    return AgentState(
-        round=0,
-        v=tuple(np.asarray(params.v0, dtype=float).tolist()),
-        theta_hat=tuple(np.asarray(params.theta_hat0, dtype=float).tolist()),
-        alpha=(float(params.alpha0),) * (params.n_followers + 1),
-        beta=float(params.beta0),
-        initial_neighbours=None,
-    )
+# ----------------------------------------------------------------------------- the seam
+
+
+class FollowerLaw(abc.ABC):
+    """A follower's control law as the process loop and the in-process run use it:
+    an initial state from the follower's parameters, and one step from the follower's
+    ``Measurement`` alone (its own q_i, q̇_i and the relative states of its current
+    neighbours — the information constraint of SPEC.md is this signature).  The state
+    is the law's own value (opaque to the loop); the step returns the next one and the
+    ``AgentOutput`` the plant receives.
+
+    ``step_flat`` is the same step on the wire's flat float64 blocks (the measurement
+    block q ‖ q̇ ‖ rel_q ‖ rel_q̇ and the neighbour ids in, the ctrl block
+    ``types.output_floats`` out); a law written in Python gets it for free from
+    ``step``, the compiled built-in law implements it directly."""
+
+    def __init__(self, params: AgentParams):
+        self.params = params
+
+    @abc.abstractmethod
+    def initial_state(self):
+        """The state before round 0."""
+
+    @abc.abstractmethod
+    def step(self, state, meas: Measurement) -> tuple[object, AgentOutput]:
+        """u_i(t_k) and the state at t_{k+1} from the state at t_k and the measurement."""
+
+    def step_flat(self, state, k: int, ids, meas_block: np.ndarray, out: np.ndarray | None = None):
+        """``step`` on flat buffers: (the next state, the ctrl block, into ``out`` if given)."""
+        p = self.params.model.dof
+        nk = len(ids)
+        f = np.asarray(meas_block, dtype=float).tolist()
+        lo, mid = 2 * p, 2 * p + nk * p
+        meas = Measurement(round=k, follower_id=self.params.follower_id, q=tuple(f[:p]), qd=tuple(f[p:lo]),
+                           neighbour_ids=tuple(int(j) for j in ids),
+                           rel_q=tuple(tuple(f[a:a + p]) for a in range(lo, mid, p)),
+                           rel_qd=tuple(tuple(f[a:a + p]) for a in range(mid, mid + nk * p, p)))
+        new, o = self.step(state, meas)
+        vals = output_floats(o)
+        if out is None:
+            out = np.empty(len(vals))
+        out[:] = vals
+        return new, out
+
+    def _check(self, state_round: int, meas: Measurement) -> None:
+        fid = self.params.follower_id
+        if meas.follower_id != fid:
+            raise AgentError(f"measurement for follower {meas.follower_id} reached follower {fid}")
+        if meas.round != state_round:
+            raise AgentError(f"follower {fid} expects round {state_round}, got {meas.round}")
+
+
+class PythonLaw(FollowerLaw):
+    """Laws A, B, C on plain Python floats (``_rates``; the state is an ``AgentState`` of
+    tuples): the oracle of ``CompiledLaw`` and the fallback where the kernels are not
+    built."""
+
+    def initial_state(self) -> AgentState:
+        params = self.params
+        return AgentState(
+            round=0,
+            v=tuple(np.asarray(params.v0, dtype=float).tolist()),
+            theta_hat=tuple(np.asarray(params.theta_hat0, dtype=float).tolist()),
+            alpha=(float(params.alpha0),) * (params.n_followers + 1),
+            beta=float(params.beta0),
+            initial_neighbours=None,
+        )
+
+    def step(self, state: AgentState, meas: Measurement) -> tuple[AgentState, AgentOutput]:
+        """One sampled-data control round: u_i(t_k) and the controller state at t_{k+1}."""
+        params = self.params
+        self._check(state.round, meas)
+        initial = initial_neighbour_mask(state, meas, params.n_followers)
+        u, v_dot, s, th_dot, al_dot, beta_dot = _rates_at(state, meas, params, initial)
+        v, th, al, beta = _plain(state.v), _plain(state.theta_hat), _plain(state.alpha), float(state.beta)
+        dt = params.dt_s
+        out = AgentOutput(round=meas.round, follower_id=params.follower_id, u=tuple(u), v=state.v,
+                          v_dot=tuple(v_dot), s=tuple(s), theta_hat=state.theta_hat, alpha=state.alpha, beta=beta)
+        new = AgentState(round=state.round + 1,
+                         v=tuple([x + dt * xd for x, xd in zip(v, v_dot)]),
+                         theta_hat=tuple([x + dt * xd for x, xd in zip(th, th_dot)]),
+                         alpha=tuple([x + dt * xd for x, xd in zip(al, al_dot)]),
+                         beta=beta + dt * beta_dot,
+                         initial_neighbours=initial)
+        return new, out
+
+
+class CompiledLaw(FollowerLaw):
+    """Laws A, B, C as one compiled call per round (zflock/core/kernels.py ``law_step``)
+    on flat float64 buffers; the state is a ``FlatAgentState``.  Equal to ``PythonLaw``
+    bit for bit."""
+
+    def __init__(self, params: AgentParams):
+        super().__init__(params)
+        cfg = kernels.law_config(params) if kernels.AVAILABLE else None
+        if cfg is None:
+            raise ValueError(f"follower {params.follower_id}'s law has no compiled form ({kernels.STATUS})")
+        self.icfg, self.fcfg = cfg
+        self.p, self.n_params, self.n1 = int(params.model.dof), int(params.model.n_params), params.n_followers + 1
+        self.state_size = kernels.state_size(params.n_followers, self.p, self.n_params)
+        self.output_size = kernels.output_size(params.n_followers, self.p, self.n_params)
+        self._step = kernels.law_step
+
+    def initial_state(self) -> FlatAgentState:
+        params, p, npar, n1 = self.params, self.p, self.n_params, self.n1
+        buf = np.zeros(self.state_size)
+        buf[:p] = np.asarray(params.v0, dtype=float)
+        buf[p:p + npar] = np.asarray(params.theta_hat0, dtype=float)
+        buf[p + npar:p + npar + n1] = float(params.alpha0)
+        buf[p + npar + n1] = float(params.beta0)
+        buf.flags.writeable = False
+        return FlatAgentState(0, buf, p, npar, n1)
+
+    def step_flat(self, state: FlatAgentState, k: int, ids, meas_block: np.ndarray, out: np.ndarray | None = None):
+        if k != state.round:
+            raise AgentError(f"follower {self.params.follower_id} expects round {state.round}, got {k}")
+        new = np.empty(self.state_size)
+        if out is None:
+            out = np.empty(self.output_size)
+        self._step(self.icfg, self.fcfg, k, self.params.follower_id, ids, meas_block, state.buf, new, out)
+        new.flags.writeable = False
+        return FlatAgentState(k + 1, new, self.p, self.n_params, self.n1), out
+
+    def step(self, state: FlatAgentState, meas: Measurement) -> tuple[FlatAgentState, AgentOutput]:
+        self._check(state.round, meas)
+        ids, block = flat_measurement(meas)
+        new, out = self.step_flat(state, meas.round, ids, block)
+        return new, output_from_flat(out, meas.round, self.params.follower_id, self.p, self.n_params)
+
+
+def flat_measurement(meas: Measurement) -> tuple[np.ndarray, np.ndarray]:
+    """(ids int64 (k,), block float64 (2p + 2kp,)) of a measurement whose fields are numpy
+    arrays (the plant's) or tuples (decoded from the wire): the kernel's layout."""
+    q, qd, ids, rq, rv = meas.q, meas.qd, meas.neighbour_ids, meas.rel_q, meas.rel_qd
+    if type(q) is np.ndarray and type(rq) is np.ndarray and type(rv) is np.ndarray and type(ids) is np.ndarray:
+        block = np.concatenate((q, qd, rq.reshape(-1), rv.reshape(-1)))
+        return (ids if ids.dtype == np.int64 else ids.astype(np.int64)), block
+    block = np.fromiter(chain(q, qd, chain.from_iterable(rq), chain.from_iterable(rv)), dtype=float)
+    return np.array(ids, dtype=np.int64), block
+
+
+def output_from_flat(out: np.ndarray, k: int, follower_id: int, p: int, n_params: int) -> AgentOutput:
+    """The ``AgentOutput`` of a ctrl block (``types.output_floats`` order), as tuples of floats."""
+    f = out.tolist()
+    a = 4 * p + n_params
+    return AgentOutput(round=k, follower_id=follower_id, u=tuple(f[:p]), v=tuple(f[p:2 * p]),
+                       v_dot=tuple(f[2 * p:3 * p]), s=tuple(f[3 * p:4 * p]), theta_hat=tuple(f[4 * p:a]),
+                       alpha=tuple(f[a:-1]), beta=f[-1])
+
+
+def follower_law(params: AgentParams) -> FollowerLaw:
+    """The built-in law of ``params``: compiled where the kernels are built and the law,
+    model and potential have compiled forms, else on Python floats."""
+    if kernels.AVAILABLE and kernels.law_config(params) is not None:
+        return CompiledLaw(params)
+    return PythonLaw(params)
+
+
+def agent_init(params: AgentParams):
+    """Follower i's state before round 0."""
+    return params.implementation.initial_state()
+
+
+def agent_step(state, meas: Measurement, params: AgentParams) -> tuple[object, AgentOutput]:
+    """One sampled-data control round: u_i(t_k) and the controller state at t_{k+1}."""
+    return params.implementation.step(state, meas)
+
+
+# ----------------------------------------------------------------------------- every follower
+
+
+class GroupState(NamedTuple):
+    """Every follower's state of a compiled ``FollowerGroup``: row i−1 is follower i's
+    ``FlatAgentState`` buffer."""
+
+    round: int
+    bufs: np.ndarray  # (n, state size)
+
+
+class FollowerGroup:
+    """The followers of an in-process run, stepped round by round.  With compiled laws
+    all of them are one call (kernels ``law_step_all``: the same kernel as each
+    follower process's ``agent_step``, in a loop over the plant's stacked measurement),
+    which gives the same numbers as stepping them one by one; otherwise law by law."""
+
+    def __init__(self, params: Sequence[AgentParams], laws: Sequence[FollowerLaw] | None = None):
+        self.params = list(params)
+        self.laws = list(laws) if laws is not None else [p.implementation for p in self.params]
+        self.batched = bool(self.laws) and all(type(law) is CompiledLaw for law in self.laws)
+        if self.batched:
+            self._icfg = np.stack([law.icfg for law in self.laws])
+            self._fcfg = np.stack([law.fcfg for law in self.laws])
+            first = self.laws[0]
+            self._p, self._npar = first.p, first.n_params
+
+    def initial_states(self):
+        states = [law.initial_state() for law in self.laws]
+        if self.batched:
+            return GroupState(0, np.stack([s.buf for s in states]))
+        return states
+
+    def states(self, states) -> list:
+        """Each follower's own state (``FlatAgentState`` views of a ``GroupState``)."""
+        if isinstance(states, GroupState):
+            return [FlatAgentState(states.round, buf, law.p, law.n_params, law.n1)
+                    for buf, law in zip(states.bufs, self.laws)]
+        return list(states)
+
+    def step(self, states, meas: Sequence[Measurement]) -> tuple[object, Controls]:
+        """Every follower's round: (the next states, the stacked answers)."""
+        if not self.batched:
+            outs = []
+            new = []
+            for law, st, m in zip(self.laws, states, meas):
+                st, out = law.step(st, m)
+                new.append(st)
+                outs.append(out)
+            return new, Controls.from_outputs(outs)
+        if not isinstance(meas, Measurements):
+            meas = Measurements.from_list(meas)
+        k = states.round
+        if meas.round != k:
+            raise AgentError(f"the followers expect round {k}, got {meas.round}")
+        n = len(self.laws)
+        if len(meas) != n:
+            raise AgentError(f"{len(meas)} measurements for {n} followers")
+        new = np.empty_like(states.bufs)
+        out = np.empty((n, self.laws[0].output_size))
+        kernels.law_step_all(self._icfg, self._fcfg, k, meas.q, meas.qd, meas.offsets, meas.cols, meas.rel_q,
+                             meas.rel_qd, states.bufs, new, out)
+        new.flags.writeable = False
+        out.flags.writeable = False
+        return GroupState(k + 1, new), Controls(out, self._p, self._npar)
+
+
+# ----------------------------------------------------------------------------- the law on floats
 
 
 def _sgn(x: float) -> float:
@@ -163,7 +456,10 @@ def _rates(params: AgentParams, v: Sequence[float], theta_hat: Sequence[float],
     # P_i = Σ_j ∂V_ij/∂q_i = Σ_j (q_i − q_j) V'_ij(d_ij) / d_ij
     P = [0.0] * p
     for j, rq in zip(ids, rel_q):
-        d = math.hypot(*rq)
+        ss = 0.0
+        for x in rq:
+            ss += x * x
+        d = math.sqrt(ss)  # the kernel's d, summed in the same order
         w = slope(d, initial[j]) / d
         for c in cs:
             P[c] += rq[c] * w
@@ -257,22 +553,3 @@ def agent_rates(state: AgentState, meas: Measurement, params: AgentParams, initi
     return AgentRates(u=u, v_dot=v_dot, s=s, theta_hat_dot=theta_hat_dot, alpha_dot=alpha_dot, beta_dot=beta_dot)
 
 
-def agent_step(state: AgentState, meas: Measurement, params: AgentParams) -> tuple[AgentState, AgentOutput]:
-    """One sampled-data control round: u_i(t_k) and the controller state at t_{k+1}."""
-    if meas.follower_id != params.follower_id:
-        raise AgentError(f"measurement for follower {meas.follower_id} reached follower {params.follower_id}")
-    if meas.round != state.round:
-        raise AgentError(f"follower {params.follower_id} expects round {state.round}, got {meas.round}")
-    initial = initial_neighbour_mask(state, meas, params.n_followers)
-    u, v_dot, s, th_dot, al_dot, beta_dot = _rates_at(state, meas, params, initial)
-    v, th, al, beta = _plain(state.v), _plain(state.theta_hat), _plain(state.alpha), float(state.beta)
-    dt = params.dt_s
-    out = AgentOutput(round=meas.round, follower_id=params.follower_id, u=tuple(u), v=state.v, v_dot=tuple(v_dot),
-                      s=tuple(s), theta_hat=state.theta_hat, alpha=state.alpha, beta=beta)
-    new = AgentState(round=state.round + 1,
-                     v=tuple([x + dt * xd for x, xd in zip(v, v_dot)]),
-                     theta_hat=tuple([x + dt * xd for x, xd in zip(th, th_dot)]),
-                     alpha=tuple([x + dt * xd for x, xd in zip(al, al_dot)]),
-                     beta=beta + dt * beta_dot,
-                     initial_neighbours=initial)
-    return new, out

@@ -2,18 +2,19 @@
 order of docs/design.md.  This is the reference the distributed run must equal bit for bit;
 the transport is the only difference between the two.  Modelled impairments (the
 scenario's ``[network]``, ``plant.u_max_N``) are inside the step functions (``sense``,
-``plant_step``), so they are the same here as there.
+``plant_step``), so they are the same here as there.  The followers are stepped together
+(``agent.law.FollowerGroup``): with the compiled laws in one call of the kernel that every
+follower process calls for itself, which gives the same numbers (tests/test_kernels.py).
 """
 from __future__ import annotations
 
 from typing import Callable, Iterator
 
-from agent.law import agent_init, agent_params_from_scenario, agent_step
+from agent.law import FollowerGroup, agent_params_from_scenario
 from leader.trajectories import leader_params_from_scenario, leader_state
 from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
 from zflock.core.record import make_final_record, make_record
 from zflock.core.scenario import Scenario
-from zflock.core.types import Controls
 
 
 def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
@@ -21,20 +22,16 @@ def iter_rounds(sc: Scenario, rounds: int | None = None) -> Iterator[dict]:
     rounds = sc.rounds if rounds is None else rounds
     plant_params = plant_params_from_scenario(sc)
     leader_params = leader_params_from_scenario(sc)
-    agent_params = [agent_params_from_scenario(sc, i) for i in range(1, sc.n_followers + 1)]
-    agents = [agent_init(p) for p in agent_params]
+    followers = FollowerGroup([agent_params_from_scenario(sc, i) for i in range(1, sc.n_followers + 1)])
+    agents = followers.initial_states()
     plant = plant_init(sc)
     sensing = sensing_init(plant_params)
     leader = leader_state(leader_params, 0)
     R = sc.sensing_radius_m
     for k in range(rounds):
         meas, sensing, faults = sense(plant, leader, sensing, plant_params)
-        outs = []
-        for i0, (state, params) in enumerate(zip(agents, agent_params)):
-            agents[i0], out = agent_step(state, meas[i0], params)
-            outs.append(out)
+        agents, controls = followers.step(agents, meas)  # each follower's agent_step (agent/law.py)
         leader_next = leader_state(leader_params, k + 1)
-        controls = Controls.from_outputs(outs)
         yield make_record(plant, leader, meas, controls, faults)
         plant = plant_step(plant, controls.u, plant_params)
         leader = leader_next

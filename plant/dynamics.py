@@ -29,12 +29,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zflock.core import faults
+from zflock.core import faults, kernels
 from zflock.core.faults import LinkModel, RoundFaults, SensingState, Snapshot
-from zflock.core.graph import adjacency
+from zflock.core.graph import adjacency, adjacency_numpy
 from zflock.core.models import LagrangeModel
 from zflock.core.scenario import PlantSpec, Scenario
-from zflock.core.types import LeaderState, Measurement, PlantState
+from zflock.core.types import LeaderState, Measurements, PlantState
 
 
 @dataclass(frozen=True)
@@ -67,33 +67,36 @@ def plant_init(sc: Scenario) -> PlantState:
     )
 
 
-def measure(state: PlantState, leader: LeaderState, R: float) -> list[Measurement]:
-    """The range-gated measurement of every follower at t_k; element i−1 is follower i's.
+def measure(state: PlantState, leader: LeaderState, R: float) -> Measurements:
+    """The range-gated measurement of every follower at t_k, stacked (``Measurements``;
+    element i−1 is follower i's ``Measurement``).
 
-    All relative states are gathered at once over the edges of A (one subtraction for
-    every (i, j) pair in range); follower i's rows are then a contiguous slice of them.
-    The arrays of the measurements are read-only views of these gathers (nothing
-    downstream writes to a measurement)."""
+    The compiled kernels find Ḡ(t_k) and gather the relative states over its edges in
+    one call (zflock/core/kernels.py ``neighbour_csr``); without them, A comes from
+    ``graph.adjacency`` and the relative states are gathered over its edges with numpy
+    (one subtraction for every (i, j) pair in range).  Both give the same edges in the
+    same order (row-major: each follower's neighbours in ascending id) and the same
+    floats (a subtraction is exact either way)."""
     if leader.round != state.round:
         raise ValueError(f"leader state is for round {leader.round}, plant is at round {state.round}")
-    A = adjacency(state.q, leader.q, R)
+    if kernels.AVAILABLE:
+        q, qd = np.ascontiguousarray(state.q, dtype=float), np.ascontiguousarray(state.qd, dtype=float)
+        offsets, cols, rel_q, rel_qd = kernels.neighbour_csr(q, qd, np.ascontiguousarray(leader.q, dtype=float),
+                                                             np.ascontiguousarray(leader.qd, dtype=float), R)
+        return Measurements(state.round, state.q.copy(), state.qd.copy(), offsets, cols, rel_q, rel_qd)
+    return measure_numpy(state, leader, R)
+
+
+def measure_numpy(state: PlantState, leader: LeaderState, R: float) -> Measurements:
+    """``measure`` without the compiled kernels (their oracle)."""
+    A = adjacency_numpy(state.q, leader.q, R)
     q_all = np.vstack([leader.q[None, :], state.q])  # index = agent id
     qd_all = np.vstack([leader.qd[None, :], state.qd])
     rows, cols = np.nonzero(A)  # row-major: each follower's neighbours in ascending id
     rel_q = state.q[rows] - q_all[cols]
     rel_qd = state.qd[rows] - qd_all[cols]
-    q, qd = state.q.copy(), state.qd.copy()
-    for a in (q, qd, cols, rel_q, rel_qd):
-        a.flags.writeable = False
-    ends = np.cumsum(A.sum(axis=1)).tolist()
-    out = []
-    lo = 0
-    k = state.round
-    for i0, hi in enumerate(ends):
-        out.append(Measurement(round=k, follower_id=i0 + 1, q=q[i0], qd=qd[i0], neighbour_ids=cols[lo:hi],
-                               rel_q=rel_q[lo:hi], rel_qd=rel_qd[lo:hi]))
-        lo = hi
-    return out
+    offsets = np.concatenate([[0], np.cumsum(A.sum(axis=1))])
+    return Measurements(state.round, state.q.copy(), state.qd.copy(), offsets, cols, rel_q, rel_qd)
 
 
 def sensing_init(params: PlantParams) -> SensingState | None:
@@ -102,7 +105,7 @@ def sensing_init(params: PlantParams) -> SensingState | None:
 
 
 def sense(state: PlantState, leader: LeaderState, sensing: SensingState | None,
-          params: PlantParams) -> tuple[list[Measurement], SensingState | None, RoundFaults | None]:
+          params: PlantParams) -> tuple[Measurements, SensingState | None, RoundFaults | None]:
     """The round's sensing step: (measurements, the link state for the next round, what
     the round's log record adds — None when nothing is impaired).
 
@@ -184,14 +187,7 @@ def sense(state: PlantState, leader: LeaderState, sensing: SensingState | None,
     delivered = np.zeros((n, n + 1), dtype=bool)
     delivered[rows, cols] = True
     counts = np.bincount(rows, minlength=n)
-    for a in (q, qd, cols, rel_q, rel_qd):
-        a.flags.writeable = False
-    out = []
-    lo = 0
-    for i0, hi in enumerate(np.cumsum(counts).tolist()):
-        out.append(Measurement(round=k, follower_id=i0 + 1, q=q[i0], qd=qd[i0], neighbour_ids=cols[lo:hi],
-                               rel_q=rel_q[lo:hi], rel_qd=rel_qd[lo:hi]))
-        lo = hi
+    out = Measurements(k, q, qd, np.concatenate([[0], np.cumsum(counts)]), cols, rel_q, rel_qd)
     delayed = (np.bincount(rows[age > 0], minlength=n) if age is not None else np.zeros(n, dtype=np.int64))
     fields = {"delivered": delivered, "dropped": dropped, "delayed": delayed.astype(np.int64),
               "noisy": np.full(n, links.keys_noise is not None)}
@@ -223,6 +219,19 @@ def plant_step(state: PlantState, u: np.ndarray, params: PlantParams) -> PlantSt
         u = faults.saturate(u, params.actuator)[0]
     h = params.dt_s / params.substeps
     q, qd = state.q, state.qd
-    for _ in range(params.substeps):
-        q, qd = _rk4(params.model, q, qd, u, params.theta, h)
+    form = kernels.model_form(params.model) if kernels.AVAILABLE else None
+    if form is not None:  # the same RK4, compiled (zflock/core/kernels.py plant_rk4)
+        q, qd = np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(qd, dtype=float)
+        q_next, qd_next = np.empty_like(q), np.empty_like(qd)
+        kernels.plant_rk4(form[0], form[1], q, qd, u, params.theta, h, params.substeps, q_next, qd_next)
+        return PlantState(round=state.round + 1, t=(state.round + 1) * params.dt_s, q=q_next, qd=qd_next)
+    q, qd = integrate_numpy(params.model, q, qd, u, params.theta, h, params.substeps)
     return PlantState(round=state.round + 1, t=(state.round + 1) * params.dt_s, q=q, qd=qd)
+
+
+def integrate_numpy(model: LagrangeModel, q, qd, u, theta, h: float, substeps: int):
+    """``substeps`` RK4 steps of size h on numpy (the compiled ``plant_rk4``'s oracle, and
+    the path of a model without a compiled form)."""
+    for _ in range(substeps):
+        q, qd = _rk4(model, q, qd, u, theta, h)
+    return q, qd

@@ -10,19 +10,39 @@ the leader never listens).  a_ij ∈ {0, 1}.
     H = L_F + Λ     the leader-follower topology matrix; H > 0 iff the leader has a
                     directed path to every follower (Lemma 1)
 
-Neighbour search uses scipy's cKDTree (``query_pairs``, which is ≤ r; pairs at exactly
-d = R are then dropped to keep the strict inequality of the paper).
+Neighbour search: the compiled kernels' (cells of side R, or every pair for small
+flocks: zflock/core/kernels.py), else scipy's cKDTree (``query_pairs``, which is ≤ r;
+pairs at exactly d = R are then dropped to keep the strict inequality of the paper).
 """
 from __future__ import annotations
 
 import numpy as np
+
+from zflock.core import kernels
 
 # scipy is imported where it is used: the plant process needs only the dense path for
 # small flocks, and importing scipy costs it ~35 MB and start-up time.
 
 
 def adjacency(q_followers: np.ndarray, q_leader: np.ndarray, R: float) -> np.ndarray:
-    """A (n, n+1) bool with A[i−1, j] = a_ij (j = 0 is the leader)."""
+    """A (n, n+1) bool with A[i−1, j] = a_ij (j = 0 is the leader).
+
+    With the compiled kernels this is their neighbour search (the one the plant's
+    measurements use: zflock/core/kernels.py ``neighbour_csr``), else numpy's pairwise
+    distances for small flocks and scipy's cKDTree for larger ones."""
+    n = q_followers.shape[0]
+    if kernels.AVAILABLE:
+        q = np.ascontiguousarray(q_followers, dtype=np.float64)
+        q0 = np.ascontiguousarray(q_leader, dtype=np.float64).reshape(-1)
+        offsets, cols, _, _ = kernels.neighbour_csr(q, q, q0, q0, R)
+        A = np.zeros((n, n + 1), dtype=bool)
+        A[np.repeat(np.arange(n), np.diff(offsets)), cols] = True
+        return A
+    return adjacency_numpy(q_followers, q_leader, R)
+
+
+def adjacency_numpy(q_followers: np.ndarray, q_leader: np.ndarray, R: float) -> np.ndarray:
+    """``adjacency`` without the compiled kernels (the oracle of their neighbour search)."""
     n = q_followers.shape[0]
     pts = np.vstack([q_leader[None, :], q_followers])  # node index = agent id
     A = np.zeros((n + 1, n + 1), dtype=bool)

@@ -148,7 +148,8 @@ class SmoothPotential:
         if d >= R:
             return 0.0
         db = self.d_bar_m
-        return self.k_far * (d - db) * (R - d) ** 2 / (d * (R - db) ** 2) if d != 0.0 else -math.inf
+        r, r0 = R - d, R - db  # squares as products (the compiled kernel's, bit for bit)
+        return self.k_far * (d - db) * (r * r) / (d * (r0 * r0)) if d != 0.0 else -math.inf
 
     def dvdd(self, d, initially_connected):
         """``slope`` over an array of distances (and flags, broadcast)."""

@@ -32,7 +32,7 @@ from typing import Sequence
 
 from zflock.core.faults import FAULT_KEYS, RoundFaults
 from zflock.core.graph import adjacency, neighbour_lists
-from zflock.core.types import Controls, LeaderState, Measurement, PlantState
+from zflock.core.types import Controls, LeaderState, Measurement, Measurements, PlantState
 
 STATE_KEYS = ("q", "qd", "q0", "qd0", "qdd0")
 CONTROL_KEYS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
@@ -54,7 +54,8 @@ def make_record(
         "q0": leader.q,
         "qd0": leader.qd,
         "qdd0": leader.qdd,
-        "neighbours": [m.neighbour_ids.tolist() for m in measurements],
+        "neighbours": (measurements.neighbour_lists() if isinstance(measurements, Measurements)
+                       else [m.neighbour_ids.tolist() for m in measurements]),
         "u": controls.u,
         "v": controls.v,
         "v_dot": controls.v_dot,

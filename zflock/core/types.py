@@ -18,6 +18,7 @@ Symbols (paper, SPEC.md):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -44,6 +45,76 @@ class Measurement(NamedTuple):
     neighbour_ids: np.ndarray  # (k,) int64, sorted, values in 0..n, never follower_id
     rel_q: np.ndarray  # (k, p)
     rel_qd: np.ndarray  # (k, p)
+
+
+class Measurements(Sequence):
+    """Every follower's ``Measurement`` of one round, stacked: the plant's sensing step
+    builds them at once (CSR over the edges of the graph the followers use).
+
+    Follower i's neighbours are ``cols[offsets[i−1]:offsets[i]]`` (ascending, 0 =
+    leader) and its relative states the same rows of ``rel_q``, ``rel_qd``; ``q``,
+    ``qd`` (n, p) hold every follower's own state.  All arrays are read-only and
+    C-contiguous, ready for the compiled kernels (zflock/core/kernels.py).  As a
+    sequence, element i−1 is follower i's ``Measurement``, whose arrays are views of
+    these (``measure`` returned a list of the same values before)."""
+
+    __slots__ = ("round", "q", "qd", "offsets", "cols", "rel_q", "rel_qd")
+
+    def __init__(self, round: int, q, qd, offsets, cols, rel_q, rel_qd):
+        self.round = int(round)
+        arrays = []
+        for a, dtype in ((q, np.float64), (qd, np.float64), (offsets, np.int64), (cols, np.int64),
+                         (rel_q, np.float64), (rel_qd, np.float64)):
+            a = np.ascontiguousarray(a, dtype=dtype)
+            a.flags.writeable = False
+            arrays.append(a)
+        self.q, self.qd, self.offsets, self.cols, self.rel_q, self.rel_qd = arrays
+
+    @classmethod
+    def from_list(cls, measurements: "Sequence[Measurement]") -> "Measurements":
+        """Stack follower 1..n's measurements (element i−1 is follower i's)."""
+        ms = list(measurements)
+        for i0, m in enumerate(ms):
+            if m.follower_id != i0 + 1:
+                raise ValueError(f"element {i0} is follower {m.follower_id}'s measurement, expected {i0 + 1}'s")
+        p = len(ms[0].q)
+        ids = [np.asarray(m.neighbour_ids, dtype=np.int64).reshape(-1) for m in ms]
+        offsets = np.concatenate([[0], np.cumsum([len(x) for x in ids])])
+        rel = lambda name: np.concatenate([np.asarray(getattr(m, name), dtype=float).reshape(-1, p)  # noqa: E731
+                                           for m in ms])
+        return cls(ms[0].round, np.array([m.q for m in ms], dtype=float), np.array([m.qd for m in ms], dtype=float),
+                   offsets, np.concatenate(ids), rel("rel_q"), rel("rel_qd"))
+
+    def __len__(self) -> int:
+        return self.q.shape[0]
+
+    def __getitem__(self, i0):
+        if isinstance(i0, slice):
+            return [self[i] for i in range(*i0.indices(len(self)))]
+        n = len(self)
+        if i0 < 0:
+            i0 += n
+        if not 0 <= i0 < n:
+            raise IndexError(f"follower index {i0} out of range for {n} followers")
+        lo, hi = int(self.offsets[i0]), int(self.offsets[i0 + 1])
+        return Measurement(round=self.round, follower_id=i0 + 1, q=self.q[i0], qd=self.qd[i0],
+                           neighbour_ids=self.cols[lo:hi], rel_q=self.rel_q[lo:hi], rel_qd=self.rel_qd[lo:hi])
+
+    def __iter__(self):
+        offs = self.offsets.tolist()
+        k, q, qd, cols, rq, rv = self.round, self.q, self.qd, self.cols, self.rel_q, self.rel_qd
+        for i0 in range(len(self)):
+            lo, hi = offs[i0], offs[i0 + 1]
+            yield Measurement(round=k, follower_id=i0 + 1, q=q[i0], qd=qd[i0], neighbour_ids=cols[lo:hi],
+                              rel_q=rq[lo:hi], rel_qd=rv[lo:hi])
+
+    def neighbour_lists(self) -> list[list[int]]:
+        """Every follower's neighbour ids as lists of ints (the log record's ``neighbours``)."""
+        flat, offs = self.cols.tolist(), self.offsets.tolist()
+        return [flat[a:b] for a, b in zip(offs, offs[1:])]
+
+    def __repr__(self) -> str:
+        return f"Measurements(round={self.round}, n={len(self)}, edges={self.cols.shape[0]})"
 
 
 class AgentOutput(NamedTuple):

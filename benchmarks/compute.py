@@ -1,0 +1,346 @@
+"""What the compiled compute path costs per round, role by role, against the Python forms.
+
+    python benchmarks/compute.py [--followers 16 64 256] [--repeat 5]
+                                 [--base DIR] [--choice] [--sections follower plant search inproc]
+
+All in one invocation, so the ratios are measured on one machine state (the machine is
+shared: every figure is the best of ``--repeat``; cold figures are medians).
+
+* ``follower``: one follower's round at N = 4, 16, 64 — the law step alone (the compiled
+  kernel on flat buffers; ``CompiledLaw.step`` with its Measurement/AgentOutput adapter;
+  ``PythonLaw.step``, today's float implementation) and the whole round a follower
+  process does (wire decode + step + encode).  Hot: a tight loop.  Cold: one call right
+  after a 2 ms sleep (a follower process wakes once per round, its caches cold), the
+  median of 200, in CPU µs of this process.
+* ``plant``: the plant's serial path for the bench scenario (orchestrator/bench.py
+  ``scaled_scenario``: N followers on a 110 m grid) at each ``--followers``: ``measure``
+  and ``plant_step`` compiled and on numpy, the record, and — unchanged by this work,
+  for the whole picture — the N measurement encodings and N answer decodings.
+* ``search``: the neighbour search alone (the compiled every-pair and cell searches,
+  numpy's pairwise distances, scipy's cKDTree) at N = 16 … 1024, with the edges found:
+  how the cost grows with N.
+* ``inproc``: the in-process run's rounds/s (``zflock bench``'s in-process row: every
+  record packed as for the log) for this tree, with the Python forms
+  (``ZFLOCK_KERNELS=python``), and for the source tree ``--base DIR`` (e.g. a checkout
+  of the commit before the compiled path), measured in turn, best of ``--repeat``.
+* ``--choice``: the follower's kernel as typed Cython (zflock/core/_kernels.pyx) and as
+  numba (benchmarks/numba_law.py, when numba is installed), each in a fresh process:
+  import CPU, first call (numba: load from its cache, or compile), resident memory
+  added, hot and cold cost.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+import timeit
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def hot_us(f, number: int = 200, repeat: int = 5) -> float:
+    return min(timeit.repeat(f, number=number, repeat=repeat)) / number * 1e6
+
+
+def cold_us(f, samples: int = 200, sleep_s: float = 0.002) -> float:
+    """Median CPU µs of one call right after a ``sleep_s`` sleep."""
+    out = []
+    for _ in range(samples):
+        time.sleep(sleep_s)
+        t = time.thread_time_ns()
+        f()
+        out.append(time.thread_time_ns() - t)
+    return statistics.median(out) / 1e3
+
+
+def table(title: str, cols: list[str], rows: list[list]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=title)
+    for i, c in enumerate(cols):
+        t.add_column(c, justify="left" if i == 0 else "right")
+    for r in rows:
+        t.add_row(*[x if isinstance(x, str) else f"{x:.1f}" if x < 10 else f"{x:.0f}" for x in r])
+    Console().print(t)
+
+
+# ----------------------------------------------------------------------------- follower
+
+
+def follower_section(repeat: int) -> None:
+    from agent.law import CompiledLaw, PythonLaw, agent_params_from_scenario, flat_measurement
+    from leader.trajectories import leader_params_from_scenario, leader_state
+    from orchestrator.bench import scaled_scenario
+    from plant.dynamics import measure, plant_init
+    from zflock.core import kernels
+    from zflock.net import wire
+
+    rows = []
+    for n in (4, 16, 64):
+        sc = scaled_scenario(n, 100)
+        i = min(n, 6)  # an inner follower: several neighbours
+        params = agent_params_from_scenario(sc, i)
+        meas = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m)[i - 1]
+        dims, run = wire.Dims.of(sc), "bench"
+        payload = wire.encode_measurement(meas._replace(round=1), run)
+        laws = {"python": PythonLaw(params), "compiled": CompiledLaw(params)}
+        states = {name: law.step(law.initial_state(), meas)[0] for name, law in laws.items()}
+        d1 = wire.decode_measurement(payload, run=run, follower_id=i, dims=dims, round=1)
+        ids, block = flat_measurement(meas._replace(round=1))
+        cl = laws["compiled"]
+        new, out = np.empty(cl.state_size), np.empty(cl.output_size)
+        st_c = states["compiled"]
+
+        def kernel():
+            kernels.law_step(cl.icfg, cl.fcfg, 1, i, ids, block, st_c.buf, new, out)
+
+        def step(name):
+            law, st = laws[name], states[name]
+            return lambda: law.step(st, d1)
+
+        def whole(name):
+            law, st = laws[name], states[name]
+
+            def f():
+                m = wire.decode_measurement(payload, run=run, follower_id=i, dims=dims, round=1)
+                wire.encode_output(law.step(st, m)[1], run)
+            return f
+
+        cases = [("kernel law_step (flat buffers)", kernel), ("CompiledLaw.step (adapter)", step("compiled")),
+                 ("PythonLaw.step (today's)", step("python")), ("round: decode + compiled + encode", whole("compiled")),
+                 ("round: decode + Python + encode", whole("python"))]
+        for label, f in cases:
+            h = min(hot_us(f) for _ in range(repeat))
+            c = cold_us(f)
+            rows.append([f"N={n} {label}", h, c])
+    table("One follower's round [CPU µs]: hot (best) / cold (median after a 2 ms sleep)",
+          ["", "hot", "cold"], rows)
+
+
+# ----------------------------------------------------------------------------- plant
+
+
+def plant_section(followers: list[int], repeat: int) -> None:
+    from agent.law import FollowerGroup, agent_params_from_scenario
+    from leader.trajectories import leader_params_from_scenario, leader_state
+    from orchestrator.bench import scaled_scenario
+    from plant.dynamics import (integrate_numpy, measure, measure_numpy, plant_init, plant_params_from_scenario,
+                                plant_step)
+    from zflock.core.record import make_record
+    from zflock.net import wire
+
+    rows = []
+    for n in followers:
+        sc = scaled_scenario(n, 100)
+        pp = plant_params_from_scenario(sc)
+        plant, leader, R = plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m
+        meas = measure(plant, leader, R)
+        group = FollowerGroup([agent_params_from_scenario(sc, i) for i in range(1, n + 1)])
+        _, controls = group.step(group.initial_states(), meas)
+        u = controls.u
+        h = pp.dt_s / pp.substeps
+        dims, run = wire.Dims.of(sc), "bench"
+        answers = [wire.encode_output(o, run) for o in _outputs(controls, n)]
+        number = max(20, 4000 // n)
+        parts = {
+            "measure, compiled": lambda: measure(plant, leader, R),
+            "measure, numpy": lambda: measure_numpy(plant, leader, R),
+            "plant_step, compiled": lambda: plant_step(plant, u, pp),
+            "RK4 on numpy": lambda: integrate_numpy(pp.model, plant.q, plant.qd, u, pp.theta, h, pp.substeps),
+            "make_record": lambda: make_record(plant, leader, meas, controls),
+            "N encode_measurement": lambda: [wire.encode_measurement(m, run) for m in meas],
+            "N decode_output_block": lambda: [wire.decode_output_block(b, run=run, follower_id=i, dims=dims, round=0)
+                                              for i, b in enumerate(answers, start=1)],
+            "followers, one batched call": lambda: group.step(group.initial_states(), meas),
+        }
+        for label, f in parts.items():
+            hot = min(hot_us(f, number=number) for _ in range(repeat))
+            cold = cold_us(f, samples=100)
+            rows.append([f"N={n} {label}", hot, cold])
+        rows.append([f"N={n} (edges in range)", float(meas.cols.shape[0]), float("nan")])
+    table("The plant's serial path [CPU µs per round]: hot (best) / cold (median after a 2 ms sleep)",
+          ["", "hot", "cold"], rows)
+
+
+def _outputs(controls, n):
+    from agent.law import output_from_flat
+
+    return [output_from_flat(controls.flat[i], 0, i + 1, controls.p, controls.n_params) for i in range(n)]
+
+
+# ----------------------------------------------------------------------------- search
+
+
+def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    from orchestrator.bench import scaled_scenario
+
+    sc = scaled_scenario(n, 10)
+    return np.vstack([f.q0_m for f in sc.followers]).astype(float), np.asarray(sc.leader.q0_m, dtype=float)
+
+
+def search_section(repeat: int) -> None:
+    from scipy.spatial import cKDTree
+
+    from zflock.core import kernels
+    from zflock.core.graph import adjacency_numpy
+
+    rows = []
+    for n in (16, 64, 256, 1024, 4096):
+        q, q0 = _grid(n)
+        qd, z = np.zeros_like(q), np.zeros(3)
+        pts = np.vstack([q0[None, :], q])
+        number = max(5, 20000 // n)
+        E = kernels._ext.neighbour_csr(q, qd, q0, z, 200.0, True)[0][-1]
+        cases = {
+            "compiled, every pair": lambda: kernels._ext.neighbour_csr(q, qd, q0, z, 200.0, False),
+            "compiled, cells of side R": lambda: kernels._ext.neighbour_csr(q, qd, q0, z, 200.0, True),
+            "cKDTree.query_pairs": lambda: cKDTree(pts).query_pairs(200.0, output_type="ndarray"),
+        }
+        if n <= 1024:
+            cases["numpy pairwise / cKDTree (graph.adjacency_numpy)"] = lambda: adjacency_numpy(q, q0, 200.0)
+        for label, f in cases.items():
+            rows.append([f"N={n} {label}", min(hot_us(f, number=number) for _ in range(repeat)), float(E)])
+    table("Neighbour search, hot [µs]; the bench grid (≤ 8 neighbours each)", ["", "µs", "edges"], rows)
+
+
+# ----------------------------------------------------------------------------- inproc
+
+
+def _inproc_rate(tree: Path, n: int, rounds: int, env_extra: dict | None = None) -> float:
+    env = {**os.environ, "PYTHONPATH": str(tree), **(env_extra or {})}
+    out = subprocess.run([sys.executable, "-m", "orchestrator.bench", "--inproc-child", str(n), str(rounds)],
+                         capture_output=True, text=True, env=env, cwd=tree, timeout=1800)
+    if out.returncode != 0:
+        raise RuntimeError(f"in-process bench in {tree} failed: {out.stderr.strip()[-300:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])["rounds_per_s"]
+
+
+def inproc_section(followers: list[int], repeat: int, base: Path | None) -> None:
+    variants = {"this tree (compiled)": (ROOT, None), "this tree, ZFLOCK_KERNELS=python": (ROOT, {"ZFLOCK_KERNELS": "python"})}
+    if base is not None:
+        variants[f"base {base}"] = (base, None)
+    rows = []
+    for n in followers:
+        rounds = max(400, 20000 // n)
+        best = {k: 0.0 for k in variants}
+        for _ in range(repeat):
+            for name, (tree, env) in variants.items():
+                r = rounds if "compiled" in name else max(200, rounds // 8)
+                best[name] = max(best[name], _inproc_rate(tree, n, r, env))
+        ref = best.get(f"base {base}") if base is not None else best["this tree, ZFLOCK_KERNELS=python"]
+        for name, v in best.items():
+            rows.append([f"N={n} {name}", v, v / ref])
+    table("In-process run [rounds/s], best of the repeats, and × the base (or the Python forms)",
+          ["", "rounds/s", "× base"], rows)
+
+
+# ----------------------------------------------------------------------------- choice
+
+_CHOICE_CHILD = r'''
+import sys, time, statistics
+def rss_mb():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS"):
+            return int(line.split()[1]) / 1024
+mode = sys.argv[1]
+import numpy as np
+r0 = rss_mb(); c0 = time.process_time()
+if mode == "cython":
+    from zflock.core import _kernels as K
+else:
+    import numba_law as K
+c1 = time.process_time()
+from zflock.core import kernels
+from agent.law import CompiledLaw, agent_params_from_scenario, flat_measurement
+from leader.trajectories import leader_params_from_scenario, leader_state
+from orchestrator.bench import scaled_scenario
+from plant.dynamics import measure, plant_init
+sc = scaled_scenario(16, 100)
+params = agent_params_from_scenario(sc, 6)
+meas = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m)[5]
+law = CompiledLaw(params)
+ids, block = flat_measurement(meas)
+st = law.initial_state().buf
+new, out = np.empty(law.state_size), np.empty(law.output_size)
+c2 = time.process_time()
+K.law_step(law.icfg, law.fcfg, 0, 6, ids, block, st, new, out)
+c3 = time.process_time()
+ref_new, ref_out = np.empty_like(new), np.empty_like(out)
+kernels.law_step(law.icfg, law.fcfg, 0, 6, ids, block, st, ref_new, ref_out)
+assert out.tobytes() == ref_out.tobytes() and new.tobytes() == ref_new.tobytes(), "not the same floats"
+import timeit
+f = lambda: K.law_step(law.icfg, law.fcfg, 1, 6, ids, block, new, st, out)
+hot = min(timeit.repeat(f, number=2000, repeat=5)) / 2000 * 1e6
+cold = []
+for _ in range(200):
+    time.sleep(0.002)
+    t = time.thread_time_ns(); f(); cold.append(time.thread_time_ns() - t)
+import json
+print(json.dumps({"import_ms": 1e3 * (c1 - c0), "first_ms": 1e3 * (c3 - c2), "rss_mb": rss_mb() - r0, "hot_us": hot,
+                  "cold_us": statistics.median(cold) / 1e3}))
+'''
+
+
+def choice_section(repeat: int) -> None:
+    rows = []
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "benchmarks")])}
+    modes = ["cython"]
+    try:
+        import numba  # noqa: F401
+        modes.append("numba")
+    except ImportError:
+        rows.append(["numba (not installed)", float("nan"), float("nan"), float("nan"), float("nan"), float("nan")])
+    for mode in modes:
+        runs = []
+        for _ in range(repeat):
+            out = subprocess.run([sys.executable, "-c", _CHOICE_CHILD, mode], capture_output=True, text=True, env=env,
+                                 cwd=ROOT, timeout=600)
+            if out.returncode != 0:
+                raise RuntimeError(f"{mode}: {out.stderr.strip()[-400:]}")
+            runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        best = {k: min(r[k] for r in runs) for k in runs[0]}
+        rows.append([mode, best["import_ms"], best["first_ms"], best["rss_mb"], best["hot_us"], best["cold_us"]])
+    table("The follower's kernel, Cython against numba (fresh processes, best of the repeats; numba's first call "
+          "loads its cache, or compiles the first time)",
+          ["", "import [ms CPU]", "first call [ms CPU]", "+RSS [MB]", "hot [µs]", "cold [µs]"], rows)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--followers", type=int, nargs="+", default=[16, 64, 256])
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--base", type=Path, default=None, help="another source tree to time the in-process run of")
+    ap.add_argument("--choice", action="store_true", help="also time the Cython kernel against the numba one")
+    ap.add_argument("--sections", nargs="+", default=["follower", "plant", "search", "inproc"],
+                    choices=["follower", "plant", "search", "inproc"])
+    ns = ap.parse_args(argv)
+    from zflock.core import kernels
+
+    print(f"kernels: {kernels.STATUS}", file=sys.stderr)
+    if not kernels.AVAILABLE:
+        print("the compiled kernels are not in use: nothing to compare", file=sys.stderr)
+        return 1
+    if "follower" in ns.sections:
+        follower_section(ns.repeat)
+    if "plant" in ns.sections:
+        plant_section(ns.followers, ns.repeat)
+    if "search" in ns.sections:
+        search_section(ns.repeat)
+    if "inproc" in ns.sections:
+        inproc_section(ns.followers, ns.repeat, ns.base.resolve() if ns.base else None)
+    if ns.choice:
+        choice_section(ns.repeat)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
