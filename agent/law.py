@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import abc
 import math
+import struct
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from itertools import chain
@@ -115,42 +116,43 @@ class AgentState(NamedTuple):
     initial_neighbours: tuple | None  # n+1 bools, set from the round-0 measurement
 
 
-class FlatAgentState:
-    """Follower i's controller state before round ``round`` in ``CompiledLaw``: one
-    read-only float64 buffer (zflock/core/kernels.py: v ‖ θ̂ ‖ α ‖ β ‖ initial), with the
-    fields of ``AgentState`` as views of it."""
+class FlatAgentState(NamedTuple):
+    """Follower i's controller state before round ``round`` in ``CompiledLaw``: one bytes
+    value of float64 (zflock/core/kernels.py: v ‖ θ̂ ‖ α ‖ β ‖ initial), with the fields
+    of ``AgentState`` as read-only views of it."""
 
-    __slots__ = ("round", "buf", "_p", "_npar", "_n1")
+    round: int
+    buf: bytes
+    p: int
+    n_params: int
+    n1: int  # n + 1
 
-    def __init__(self, round: int, buf: np.ndarray, p: int, n_params: int, n1: int):
-        self.round, self.buf, self._p, self._npar, self._n1 = round, buf, p, n_params, n1
+    @property
+    def array(self) -> np.ndarray:
+        return np.frombuffer(self.buf, dtype=np.float64)
 
     @property
     def v(self) -> np.ndarray:
-        return self.buf[:self._p]
+        return self.array[:self.p]
 
     @property
     def theta_hat(self) -> np.ndarray:
-        return self.buf[self._p:self._p + self._npar]
+        return self.array[self.p:self.p + self.n_params]
 
     @property
     def alpha(self) -> np.ndarray:
-        lo = self._p + self._npar
-        return self.buf[lo:lo + self._n1]
+        lo = self.p + self.n_params
+        return self.array[lo:lo + self.n1]
 
     @property
     def beta(self) -> float:
-        return float(self.buf[self._p + self._npar + self._n1])
+        return float(self.array[self.p + self.n_params + self.n1])
 
     @property
     def initial_neighbours(self) -> tuple | None:
         if self.round == 0:
             return None
-        return tuple(bool(x) for x in self.buf[self._p + self._npar + self._n1 + 1:])
-
-    def __repr__(self) -> str:
-        return (f"FlatAgentState(round={self.round}, v={self.v.tolist()}, theta_hat={self.theta_hat.tolist()}, "
-                f"beta={self.beta})")
+        return tuple(bool(x) for x in self.array[self.p + self.n_params + self.n1 + 1:])
 
 
 @dataclass(frozen=True)
@@ -214,11 +216,13 @@ class FollowerLaw(abc.ABC):
     def step(self, state, meas: Measurement) -> tuple[object, AgentOutput]:
         """u_i(t_k) and the state at t_{k+1} from the state at t_k and the measurement."""
 
-    def step_flat(self, state, k: int, ids, meas_block: np.ndarray, out: np.ndarray | None = None):
-        """``step`` on flat buffers: (the next state, the ctrl block, into ``out`` if given)."""
+    def step_flat(self, state, k: int, ids, meas_block) -> tuple[object, bytes]:
+        """``step`` on flat buffers: (the next state, the ctrl block as bytes of native
+        float64) from the measurement block (bytes or a float64 array) and the ids."""
         p = self.params.model.dof
         nk = len(ids)
-        f = np.asarray(meas_block, dtype=float).tolist()
+        f = np.frombuffer(meas_block, dtype=np.float64).tolist() if isinstance(meas_block, bytes) \
+            else np.asarray(meas_block, dtype=float).tolist()
         lo, mid = 2 * p, 2 * p + nk * p
         meas = Measurement(round=k, follower_id=self.params.follower_id, q=tuple(f[:p]), qd=tuple(f[p:lo]),
                            neighbour_ids=tuple(int(j) for j in ids),
@@ -226,10 +230,7 @@ class FollowerLaw(abc.ABC):
                            rel_qd=tuple(tuple(f[a:a + p]) for a in range(mid, mid + nk * p, p)))
         new, o = self.step(state, meas)
         vals = output_floats(o)
-        if out is None:
-            out = np.empty(len(vals))
-        out[:] = vals
-        return new, out
+        return new, struct.pack(f"={len(vals)}d", *vals)
 
     def _check(self, state_round: int, meas: Measurement) -> None:
         fid = self.params.follower_id
@@ -275,9 +276,9 @@ class PythonLaw(FollowerLaw):
 
 
 class CompiledLaw(FollowerLaw):
-    """Laws A, B, C as one compiled call per round (zflock/core/kernels.py ``law_step``)
-    on flat float64 buffers; the state is a ``FlatAgentState``.  Equal to ``PythonLaw``
-    bit for bit."""
+    """Laws A, B, C as one compiled call per round (zflock/core/kernels.py
+    ``FollowerKernel``) on flat float64 buffers; the state is a ``FlatAgentState``.
+    Equal to ``PythonLaw`` bit for bit."""
 
     def __init__(self, params: AgentParams):
         super().__init__(params)
@@ -285,10 +286,13 @@ class CompiledLaw(FollowerLaw):
         if cfg is None:
             raise ValueError(f"follower {params.follower_id}'s law has no compiled form ({kernels.STATUS})")
         self.icfg, self.fcfg = cfg
+        self.kernel = kernels.FollowerKernel(self.icfg, self.fcfg)
         self.p, self.n_params, self.n1 = int(params.model.dof), int(params.model.n_params), params.n_followers + 1
-        self.state_size = kernels.state_size(params.n_followers, self.p, self.n_params)
-        self.output_size = kernels.output_size(params.n_followers, self.p, self.n_params)
-        self._step = kernels.law_step
+        self.state_size, self.output_size = self.kernel.state_size, self.kernel.output_size
+        self._unpack = struct.Struct(f"={self.output_size}d").unpack
+
+    def __reduce__(self):  # the kernel holds C memory: rebuild it from the parameters
+        return (CompiledLaw, (self.params,))
 
     def initial_state(self) -> FlatAgentState:
         params, p, npar, n1 = self.params, self.p, self.n_params, self.n1
@@ -297,29 +301,35 @@ class CompiledLaw(FollowerLaw):
         buf[p:p + npar] = np.asarray(params.theta_hat0, dtype=float)
         buf[p + npar:p + npar + n1] = float(params.alpha0)
         buf[p + npar + n1] = float(params.beta0)
-        buf.flags.writeable = False
-        return FlatAgentState(0, buf, p, npar, n1)
+        return FlatAgentState(0, buf.tobytes(), p, npar, n1)
 
-    def step_flat(self, state: FlatAgentState, k: int, ids, meas_block: np.ndarray, out: np.ndarray | None = None):
+    def step_flat(self, state: FlatAgentState, k: int, ids, meas_block) -> tuple[FlatAgentState, bytes]:
         if k != state.round:
             raise AgentError(f"follower {self.params.follower_id} expects round {state.round}, got {k}")
-        new = np.empty(self.state_size)
-        if out is None:
-            out = np.empty(self.output_size)
-        self._step(self.icfg, self.fcfg, k, self.params.follower_id, ids, meas_block, state.buf, new, out)
-        new.flags.writeable = False
+        new, out = self.kernel.step(k, self.params.follower_id, ids, meas_block, state.buf)
         return FlatAgentState(k + 1, new, self.p, self.n_params, self.n1), out
 
     def step(self, state: FlatAgentState, meas: Measurement) -> tuple[FlatAgentState, AgentOutput]:
         self._check(state.round, meas)
-        ids, block = flat_measurement(meas)
-        new, out = self.step_flat(state, meas.round, ids, block)
-        return new, output_from_flat(out, meas.round, self.params.follower_id, self.p, self.n_params)
+        k, fid = meas.round, self.params.follower_id
+        q = meas.q
+        if type(q) is np.ndarray and type(meas.rel_q) is np.ndarray:  # the plant's arrays: one block
+            rq, rv = meas.rel_q, meas.rel_qd
+            new, out = self.kernel.step(k, fid, meas.neighbour_ids,
+                                        np.concatenate((q, meas.qd, rq.reshape(-1), rv.reshape(-1))), state.buf)
+        else:  # the wire's tuples, read as they are
+            new, out = self.kernel.step_fields(k, fid, meas.neighbour_ids, q, meas.qd, meas.rel_q, meas.rel_qd,
+                                               state.buf)
+        f = self._unpack(out)
+        p, a = self.p, 4 * self.p + self.n_params
+        o = AgentOutput(round=k, follower_id=fid, u=f[:p], v=f[p:2 * p], v_dot=f[2 * p:3 * p], s=f[3 * p:4 * p],
+                        theta_hat=f[4 * p:a], alpha=f[a:-1], beta=f[-1])
+        return FlatAgentState(k + 1, new, p, self.n_params, self.n1), o
 
 
 def flat_measurement(meas: Measurement) -> tuple[np.ndarray, np.ndarray]:
     """(ids int64 (k,), block float64 (2p + 2kp,)) of a measurement whose fields are numpy
-    arrays (the plant's) or tuples (decoded from the wire): the kernel's layout."""
+    arrays (the plant's) or sequences (decoded from the wire): the kernel's layout."""
     q, qd, ids, rq, rv = meas.q, meas.qd, meas.neighbour_ids, meas.rel_q, meas.rel_qd
     if type(q) is np.ndarray and type(rq) is np.ndarray and type(rv) is np.ndarray and type(ids) is np.ndarray:
         block = np.concatenate((q, qd, rq.reshape(-1), rv.reshape(-1)))
@@ -328,9 +338,10 @@ def flat_measurement(meas: Measurement) -> tuple[np.ndarray, np.ndarray]:
     return np.array(ids, dtype=np.int64), block
 
 
-def output_from_flat(out: np.ndarray, k: int, follower_id: int, p: int, n_params: int) -> AgentOutput:
-    """The ``AgentOutput`` of a ctrl block (``types.output_floats`` order), as tuples of floats."""
-    f = out.tolist()
+def output_from_flat(out, k: int, follower_id: int, p: int, n_params: int) -> AgentOutput:
+    """The ``AgentOutput`` of a ctrl block (bytes or float64 array, ``types.output_floats``
+    order), as tuples of floats."""
+    f = np.frombuffer(out, dtype=np.float64).tolist() if isinstance(out, bytes) else np.asarray(out).tolist()
     a = 4 * p + n_params
     return AgentOutput(round=k, follower_id=follower_id, u=tuple(f[:p]), v=tuple(f[p:2 * p]),
                        v_dot=tuple(f[2 * p:3 * p]), s=tuple(f[3 * p:4 * p]), theta_hat=tuple(f[4 * p:a]),
@@ -385,13 +396,13 @@ class FollowerGroup:
     def initial_states(self):
         states = [law.initial_state() for law in self.laws]
         if self.batched:
-            return GroupState(0, np.stack([s.buf for s in states]))
+            return GroupState(0, np.stack([s.array for s in states]))
         return states
 
     def states(self, states) -> list:
-        """Each follower's own state (``FlatAgentState`` views of a ``GroupState``)."""
+        """Each follower's own state (a ``GroupState``'s rows as ``FlatAgentState``s)."""
         if isinstance(states, GroupState):
-            return [FlatAgentState(states.round, buf, law.p, law.n_params, law.n1)
+            return [FlatAgentState(states.round, buf.tobytes(), law.p, law.n_params, law.n1)
                     for buf, law in zip(states.bufs, self.laws)]
         return list(states)
 

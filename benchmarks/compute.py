@@ -96,12 +96,8 @@ def follower_section(repeat: int) -> None:
         states = {name: law.step(law.initial_state(), meas)[0] for name, law in laws.items()}
         d1 = wire.decode_measurement(payload, run=run, follower_id=i, dims=dims, round=1)
         ids, block = flat_measurement(meas._replace(round=1))
-        cl = laws["compiled"]
-        new, out = np.empty(cl.state_size), np.empty(cl.output_size)
-        st_c = states["compiled"]
-
-        def kernel():
-            kernels.law_step(cl.icfg, cl.fcfg, 1, i, ids, block, st_c.buf, new, out)
+        ids, block = ids.tolist(), block.tobytes()  # as phase B's wire blocks will hand them over
+        kern, st_c = laws["compiled"].kernel, states["compiled"].buf
 
         def step(name):
             law, st = laws[name], states[name]
@@ -115,8 +111,10 @@ def follower_section(repeat: int) -> None:
                 wire.encode_output(law.step(st, m)[1], run)
             return f
 
-        cases = [("kernel law_step (flat buffers)", kernel), ("CompiledLaw.step (adapter)", step("compiled")),
-                 ("PythonLaw.step (today's)", step("python")), ("round: decode + compiled + encode", whole("compiled")),
+        cases = [("FollowerKernel.step (flat block)", lambda: kern.step(1, i, ids, block, st_c)),
+                 ("CompiledLaw.step (wire tuples)", step("compiled")),
+                 ("PythonLaw.step (wire tuples, today's)", step("python")),
+                 ("round: decode + compiled + encode", whole("compiled")),
                  ("round: decode + Python + encode", whole("python"))]
         for label, f in cases:
             h = min(hot_us(f) for _ in range(repeat))
@@ -150,6 +148,7 @@ def plant_section(followers: list[int], repeat: int) -> None:
         h = pp.dt_s / pp.substeps
         dims, run = wire.Dims.of(sc), "bench"
         answers = [wire.encode_output(o, run) for o in _outputs(controls, n)]
+        states = group.initial_states()
         number = max(20, 4000 // n)
         parts = {
             "measure, compiled": lambda: measure(plant, leader, R),
@@ -160,7 +159,7 @@ def plant_section(followers: list[int], repeat: int) -> None:
             "N encode_measurement": lambda: [wire.encode_measurement(m, run) for m in meas],
             "N decode_output_block": lambda: [wire.decode_output_block(b, run=run, follower_id=i, dims=dims, round=0)
                                               for i, b in enumerate(answers, start=1)],
-            "followers, one batched call": lambda: group.step(group.initial_states(), meas),
+            "followers, one batched call": lambda: group.step(states, meas),
         }
         for label, f in parts.items():
             hot = min(hot_us(f, number=number) for _ in range(repeat))
@@ -259,6 +258,7 @@ if mode == "cython":
 else:
     import numba_law as K
 c1 = time.process_time()
+r1 = rss_mb()
 from zflock.core import kernels
 from agent.law import CompiledLaw, agent_params_from_scenario, flat_measurement
 from leader.trajectories import leader_params_from_scenario, leader_state
@@ -270,22 +270,29 @@ meas = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0),
 law = CompiledLaw(params)
 ids, block = flat_measurement(meas)
 st = law.initial_state().buf
-new, out = np.empty(law.state_size), np.empty(law.output_size)
 c2 = time.process_time()
-K.law_step(law.icfg, law.fcfg, 0, 6, ids, block, st, new, out)
+if mode == "cython":
+    kern = K.FollowerKernel(law.icfg, law.fcfg)
+    new, out = kern.step(0, 6, ids.tolist(), block.tobytes(), st)
+    f = lambda: kern.step(1, 6, ids.tolist(), block.tobytes(), new)
+else:
+    st_a = np.frombuffer(st).copy()
+    new_a, out_a = np.empty(law.state_size), np.empty(law.output_size)
+    K.law_step(law.icfg, law.fcfg, 0, 6, ids, block, st_a, new_a, out_a)
+    new, out = new_a.tobytes(), out_a.tobytes()
+    nn = np.empty_like(new_a)
+    f = lambda: K.law_step(law.icfg, law.fcfg, 1, 6, ids, block, new_a, nn, out_a)
 c3 = time.process_time()
-ref_new, ref_out = np.empty_like(new), np.empty_like(out)
-kernels.law_step(law.icfg, law.fcfg, 0, 6, ids, block, st, ref_new, ref_out)
-assert out.tobytes() == ref_out.tobytes() and new.tobytes() == ref_new.tobytes(), "not the same floats"
+ref_new, ref_out = law.kernel.step(0, 6, ids, block, st)
+assert out == ref_out and new == ref_new, "not the same floats"
 import timeit
-f = lambda: K.law_step(law.icfg, law.fcfg, 1, 6, ids, block, new, st, out)
 hot = min(timeit.repeat(f, number=2000, repeat=5)) / 2000 * 1e6
 cold = []
 for _ in range(200):
     time.sleep(0.002)
     t = time.thread_time_ns(); f(); cold.append(time.thread_time_ns() - t)
 import json
-print(json.dumps({"import_ms": 1e3 * (c1 - c0), "first_ms": 1e3 * (c3 - c2), "rss_mb": rss_mb() - r0, "hot_us": hot,
+print(json.dumps({"import_ms": 1e3 * (c1 - c0), "first_ms": 1e3 * (c3 - c2), "rss_mb": r1 - r0, "hot_us": hot,
                   "cold_us": statistics.median(cold) / 1e3}))
 '''
 

@@ -83,16 +83,18 @@ def test_compiled_law_is_the_python_law_bit_for_bit(model_kind, pot, law_kind, s
 
 def test_flat_step_of_a_python_law_is_the_compiled_one():
     """``FollowerLaw.step_flat`` (the wire-block form, which a plugged-in Python law gets
-    from its ``step``) gives the compiled law's ctrl block."""
+    from its ``step``) gives the compiled law's ctrl block, from an array or from bytes."""
     params = _params("lvlh", PaperPotential(), "C", "tanh")
     compiled, python = CompiledLaw(params), PythonLaw(params)
     sc, sp = compiled.initial_state(), python.initial_state()
     for k in range(5):
         m = _meas(params, k, RNG)
-        _, block = flat_measurement(m)
-        sc, oc = compiled.step_flat(sc, k, m.neighbour_ids, block)
-        sp, op = FollowerLaw.step_flat(python, sp, k, m.neighbour_ids, block)
-        assert oc.tobytes() == op.tobytes()
+        ids, block = flat_measurement(m)
+        if k % 2:
+            ids, block = ids.tolist(), block.tobytes()
+        sc, oc = compiled.step_flat(sc, k, ids, block)
+        sp, op = FollowerLaw.step_flat(python, sp, k, ids, block)
+        assert type(oc) is bytes and oc == op
 
 
 def test_wire_tuples_and_numpy_measurements_step_alike():
@@ -107,7 +109,7 @@ def test_wire_tuples_and_numpy_measurements_step_alike():
                         tuple(map(tuple, m.rel_q.tolist())), tuple(map(tuple, m.rel_qd.tolist())))
         s1, o1 = law.step(s1, m)
         s2, o2 = law.step(s2, t)
-        assert o1 == o2 and s1.buf.tobytes() == s2.buf.tobytes()
+        assert o1 == o2 and s1.buf == s2.buf
 
 
 @pytest.mark.parametrize("name", ["paper-case-2", "swarm-16"])
@@ -132,7 +134,7 @@ def test_batched_followers_equal_each_followers_own_step(name):
             outs.append(o)
         assert controls.flat.tobytes() == np.array([list(o.u + o.v + o.v_dot + o.s + o.theta_hat + o.alpha)
                                                     + [o.beta] for o in outs]).tobytes()
-        assert all(a.buf.tobytes() == b.buf.tobytes() for a, b in zip(group.states(gs), own))
+        assert all(a.buf == b.buf for a, b in zip(group.states(gs), own))
         plant = plant_step(plant, controls.u, pp)
 
 
@@ -178,7 +180,7 @@ def _flock(n, spread, rng, p=3):
     return q
 
 
-@pytest.mark.parametrize("n, spread", [(3, 150.0), (20, 300.0), (120, 900.0), (300, 2500.0), (300, 50.0)])
+@pytest.mark.parametrize("n, spread", [(3, 150.0), (20, 300.0), (120, 900.0), (200, 700.0), (300, 2500.0), (300, 50.0)])
 def test_neighbour_search_is_numpys_edge_for_edge(n, spread):
     """Both searches (every pair below ``GRID_MIN_AGENTS``, cells above) against numpy's
     pairwise distances / cKDTree: the same neighbours in the same order and the same
@@ -214,19 +216,22 @@ def test_neighbour_search_is_strict_and_survives_odd_positions():
 
 
 def test_kernels_refuse_buffers_of_the_wrong_size():
+    """A wrong size, dtype or neighbour id is an error, never a read or write past a buffer."""
     params = _params("lvlh", PaperPotential(), "C", "tanh", n=4, follower_id=2)
     law = CompiledLaw(params)
-    st = law.initial_state()
+    st = law.initial_state().buf
     ids = np.array([0, 3], dtype=np.int64)
     block = np.zeros(2 * 3 + 2 * 2 * 3)
-    new, out = np.empty(law.state_size), np.empty(law.output_size)
-    kernels.law_step(law.icfg, law.fcfg, 0, 2, ids, block, st.buf, new, out)
-    bad = [(ids, block[:-1], st.buf, new, out), (ids, block, st.buf[:-1], new, out),
-           (ids, block, st.buf, new, out[:-1]), (np.array([0, 5], dtype=np.int64), block, st.buf, new, out),
-           (np.array([2, 3], dtype=np.int64), block, st.buf, new, out)]
+    law.kernel.step(0, 2, ids, block, st)
+    law.kernel.step(0, 2, [0, 3], block.tobytes(), st)
+    bad = [(ids, block[:-1], st), (ids, block, st[:-8]), (ids, block.astype(np.float32), st),
+           (ids.astype(np.int32), block, st), (np.array([0, 5]), block, st), ([2, 3], block, st),
+           ([0, 1, 3, 4, 0], np.zeros(2 * 3 + 2 * 5 * 3), st)]
     for args in bad:
         with pytest.raises(ValueError):
-            kernels.law_step(law.icfg, law.fcfg, 0, 2, *args)
+            law.kernel.step(0, 2, *args)
+    with pytest.raises(ValueError):
+        law.kernel.step_fields(0, 2, [0], (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), ((1.0, 2.0),), ((1.0, 2.0, 3.0),), st)
     with pytest.raises(ValueError):
         kernels.plant_rk4(kernels.MODEL_LVLH, np.zeros(4), np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)),
                           np.ones((2, 1)), 0.01, 1, np.empty((2, 2)), np.empty((2, 2)))
@@ -269,3 +274,16 @@ def test_python_forms_when_asked_and_the_same_run_to_a_few_ulp(tmp_path):
         assert r.stdout.strip() == str(mode == "compiled")
         out[mode] = np.load(tmp_path / f"{mode}.npy")
     np.testing.assert_allclose(out["compiled"], out["python"], rtol=0, atol=1e-9)
+
+
+def test_a_follower_with_its_compiled_law_pickles():
+    """Parameters that have built their compiled law still pickle (a sweep sends work to
+    other processes); the copy steps alike."""
+    import pickle
+
+    params = _params("lvlh", PaperPotential(), "C", "tanh")
+    st = agent_init(params)
+    m = _meas(params, 0, np.random.default_rng(1))
+    copy = pickle.loads(pickle.dumps(params))
+    assert type(copy.implementation) is CompiledLaw
+    assert agent_step(st, m, params)[1] == agent_step(st, m, copy)[1]

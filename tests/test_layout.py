@@ -6,8 +6,8 @@ import sys
 from conftest import ROOT
 
 PURE = ["zflock.core.types", "zflock.core.models", "zflock.core.potentials", "zflock.core.graph",
-        "zflock.core.scenario", "zflock.core.record", "zflock.core.faults", "agent.law", "plant.dynamics", "leader.trajectories",
-        "orchestrator.inproc"]
+        "zflock.core.scenario", "zflock.core.record", "zflock.core.faults", "zflock.core.kernels", "agent.law",
+        "plant.dynamics", "leader.trajectories", "orchestrator.inproc"]
 
 
 def test_pure_core_imports_no_network_shell():

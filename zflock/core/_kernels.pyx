@@ -10,7 +10,11 @@ float implementation's results bit for bit.  No fast-math, no FMA contraction
 """
 from libc.math cimport sqrt, tanh, cos, sin, log1p, expm1, fabs, floor, INFINITY, isfinite
 from libc.stdint cimport int64_t
-from libc.stdlib cimport malloc, realloc, free, qsort
+from libc.stdlib cimport calloc, malloc, realloc, free, qsort
+from libc.string cimport memcpy
+from cpython.buffer cimport PyObject_GetBuffer, PyBuffer_Release, PyBUF_SIMPLE, PyBUF_C_CONTIGUOUS, PyBUF_FORMAT
+from cpython.bytes cimport PyBytes_FromStringAndSize, PyBytes_AS_STRING
+from cpython.float cimport PyFloat_AsDouble
 
 import numpy as np
 
@@ -332,26 +336,135 @@ cdef int _check_ids(const int64_t* ids, Py_ssize_t nk, int64_t n, int64_t self_i
     return 0
 
 
-def law_step(const int64_t[::1] icfg, const double[::1] fcfg, int64_t k, int64_t follower_id,
-             const int64_t[::1] ids, const double[::1] meas, const double[::1] state,
-             double[::1] new_state, double[::1] out):
-    """One follower's round on its flat buffers (layouts: zflock/core/kernels.py)."""
-    _check_cfg(icfg, fcfg.shape[0])
-    cdef int64_t p = icfg[I_P], npar = icfg[I_NPAR], n = icfg[I_N]
-    cdef Py_ssize_t nk = ids.shape[0]
-    if meas.shape[0] != 2 * p + 2 * nk * p:
-        raise ValueError(f"measurement block has {meas.shape[0]} floats, expected {2 * p + 2 * nk * p}")
-    if state.shape[0] != p + npar + 2 * (n + 1) + 1 or new_state.shape[0] != state.shape[0]:
-        raise ValueError(f"state buffers have {state.shape[0]}, {new_state.shape[0]} floats, "
-                         f"expected {p + npar + 2 * (n + 1) + 1}")
-    if out.shape[0] != 4 * p + npar + n + 2:
-        raise ValueError(f"output buffer has {out.shape[0]} floats, expected {4 * p + npar + n + 2}")
-    cdef const int64_t* idp = &ids[0] if nk else NULL
-    _check_ids(idp, nk, n, follower_id)
-    cdef const double* mp = &meas[0]
-    with nogil:
-        _law_one(&icfg[0], &fcfg[0], k, mp, mp + p, <int>nk, idp, mp + 2 * p, mp + 2 * p + nk * p,
-                 &state[0], &new_state[0], &out[0])
+cdef int _read_f8(object obj, double* dst, Py_ssize_t n, str name) except -1:
+    """Copy n float64 from ``obj`` (bytes, or a C-contiguous float64 buffer such as a numpy
+    array) into dst; anything else, or another length, is a ValueError."""
+    cdef Py_buffer view
+    cdef int flags = PyBUF_SIMPLE if type(obj) is bytes else PyBUF_C_CONTIGUOUS | PyBUF_FORMAT
+    PyObject_GetBuffer(obj, &view, flags)
+    try:
+        if type(obj) is not bytes:
+            fmt = (<bytes>view.format).decode() if view.format != NULL else "B"
+            if view.itemsize != 8 or fmt not in ("d", "<d", "=d"):
+                raise ValueError(f"{name} must hold float64, got format {fmt!r}")
+        if view.len != 8 * n:
+            raise ValueError(f"{name} has {view.len // 8} floats, expected {n}")
+        if n:
+            memcpy(dst, view.buf, 8 * n)
+    finally:
+        PyBuffer_Release(&view)
+    return 0
+
+
+cdef Py_ssize_t _read_ids(object ids, int64_t* dst, Py_ssize_t cap) except -1:
+    """Neighbour ids from a list/tuple of ints or an int64 buffer; returns how many."""
+    cdef Py_buffer view
+    cdef Py_ssize_t nk, r
+    if isinstance(ids, (list, tuple)):
+        nk = len(ids)
+        if nk > cap:
+            raise ValueError(f"{nk} neighbour ids, at most {cap}")
+        for r in range(nk):
+            dst[r] = <int64_t>(<object>ids[r]).__index__()
+        return nk
+    PyObject_GetBuffer(ids, &view, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT)
+    try:
+        fmt = (<bytes>view.format).decode() if view.format != NULL else "B"
+        if view.itemsize != 8 or fmt not in ("l", "q", "<l", "<q", "=l", "=q"):
+            raise ValueError(f"neighbour ids must be int64, got format {fmt!r}")
+        nk = view.len // 8
+        if nk > cap:
+            raise ValueError(f"{nk} neighbour ids, at most {cap}")
+        if nk:
+            memcpy(dst, view.buf, 8 * nk)
+    finally:
+        PyBuffer_Release(&view)
+    return nk
+
+
+cdef void _read_rows(object rows, double* dst, Py_ssize_t nk, Py_ssize_t p) except *:
+    cdef Py_ssize_t r, c
+    if len(rows) != nk:
+        raise ValueError(f"{len(rows)} rows of relative states for {nk} neighbours")
+    for r in range(nk):
+        row = rows[r]
+        if len(row) != p:
+            raise ValueError(f"a relative state of {len(row)} components, expected {p}")
+        for c in range(p):
+            dst[r * p + c] = PyFloat_AsDouble(row[c])
+
+
+cdef class FollowerKernel:
+    """One follower's compiled law (``law_step`` of zflock/core/kernels.py): built once
+    from its (icfg, fcfg), then one call per round.  The state and the answer are bytes
+    (native float64, the layouts of kernels.py): immutable values, and on a
+    little-endian host the answer is the wire's ctrl block itself."""
+
+    cdef int64_t icfg[ICFG_SIZE]
+    cdef double* fcfg
+    cdef int64_t* ids
+    cdef double* meas
+    cdef double* state
+    cdef readonly Py_ssize_t p, n_params, n, state_size, output_size
+
+    def __cinit__(self, const int64_t[::1] icfg not None, const double[::1] fcfg not None):
+        self.fcfg = NULL
+        self.ids = NULL
+        self.meas = NULL
+        self.state = NULL
+        _check_cfg(icfg, fcfg.shape[0])
+        cdef Py_ssize_t i
+        for i in range(ICFG_SIZE):
+            self.icfg[i] = icfg[i]
+        self.p, self.n_params, self.n = icfg[I_P], icfg[I_NPAR], icfg[I_N]
+        self.state_size = self.p + self.n_params + 2 * (self.n + 1) + 1
+        self.output_size = 4 * self.p + self.n_params + self.n + 2
+        self.fcfg = <double*>malloc(fcfg.shape[0] * sizeof(double))
+        self.ids = <int64_t*>malloc((self.n + 1) * sizeof(int64_t))
+        self.meas = <double*>malloc((2 + 2 * (self.n + 1)) * self.p * sizeof(double))
+        self.state = <double*>malloc(self.state_size * sizeof(double))
+        if self.fcfg == NULL or self.ids == NULL or self.meas == NULL or self.state == NULL:
+            raise MemoryError()
+        for i in range(fcfg.shape[0]):
+            self.fcfg[i] = fcfg[i]
+
+    def __dealloc__(self):
+        free(self.fcfg)
+        free(self.ids)
+        free(self.meas)
+        free(self.state)
+
+    cdef tuple _run(self, int64_t k, int64_t follower_id, Py_ssize_t nk, object state):
+        _check_ids(self.ids, nk, self.n, follower_id)
+        _read_f8(state, self.state, self.state_size, "state")
+        new = PyBytes_FromStringAndSize(NULL, self.state_size * 8)
+        out = PyBytes_FromStringAndSize(NULL, self.output_size * 8)
+        cdef double* newp = <double*>PyBytes_AS_STRING(new)
+        cdef double* outp = <double*>PyBytes_AS_STRING(out)
+        cdef Py_ssize_t p = self.p
+        with nogil:
+            _law_one(self.icfg, self.fcfg, k, self.meas, self.meas + p, <int>nk, self.ids, self.meas + 2 * p,
+                     self.meas + 2 * p + nk * p, self.state, newp, outp)
+        return new, out
+
+    def step(self, int64_t k, int64_t follower_id, ids, meas, state):
+        """(state at t_{k+1}, answer) from the state at t_k and the measurement as its flat
+        block q ‖ q̇ ‖ rel_q ‖ rel_q̇ (bytes or a float64 array) and its neighbour ids."""
+        cdef Py_ssize_t nk = _read_ids(ids, self.ids, self.n)
+        _read_f8(meas, self.meas, 2 * self.p + 2 * nk * self.p, "measurement block")
+        return self._run(k, follower_id, nk, state)
+
+    def step_fields(self, int64_t k, int64_t follower_id, ids, q, qd, rel_q, rel_qd, state):
+        """``step`` from the measurement's fields as sequences of floats (the wire's tuples)."""
+        cdef Py_ssize_t nk = _read_ids(ids, self.ids, self.n), c, p = self.p
+        if len(q) != p or len(qd) != p:
+            raise ValueError(f"q and qd must have {p} components")
+        for c in range(p):
+            self.meas[c] = PyFloat_AsDouble(q[c])
+            self.meas[p + c] = PyFloat_AsDouble(qd[c])
+        _read_rows(rel_q, self.meas + 2 * p, nk, p)
+        _read_rows(rel_qd, self.meas + 2 * p + nk * p, nk, p)
+        return self._run(k, follower_id, nk, state)
 
 
 def law_step_all(const int64_t[:, ::1] icfg, const double[:, ::1] fcfg, int64_t k, const double[:, ::1] q,
@@ -560,12 +673,14 @@ cdef bint _grid_fits(const double* pts, Py_ssize_t m, Py_ssize_t p, double R, do
 cdef int _grid(const double* pts, Py_ssize_t m, Py_ssize_t p, double R, const double* lo, const int64_t* span,
                int64_t* offsets, _Edges* e) except -1 nogil:
     """Cells of side R: a pair in range lies in the same or adjacent cells, so only the
-    3^p cells around a follower's are searched — O(N log N) to sort the cells plus the
-    pairs within 2R, instead of N²."""
+    3^p cells around a follower's are searched.  The agents are sorted by cell — by
+    counting when there are few cells (O(N + cells)), else by qsort (O(N log N)) with a
+    binary search per row of cells — and then the work is the pairs within 2R, not N²."""
     cdef _Cell* cells = <_Cell*>malloc(m * sizeof(_Cell))
     cdef int64_t* cell = <int64_t*>malloc(m * 3 * sizeof(int64_t))
-    cdef Py_ssize_t a, c, s, t, tt, lo_i, hi_i, mid, n_off = 1
-    cdef int64_t x, kk, k_hi, mult, b
+    cdef int64_t* start = NULL  # start[key]: first entry of cell ``key`` in cells (counting sort)
+    cdef Py_ssize_t a, c, s, t, tt, lo_i, hi_i, mid, n_off = 1, s_end
+    cdef int64_t x, kk, k_hi, mult, b, total = 1
     cdef bint ok
     if cells == NULL or cell == NULL:
         free(cells)
@@ -573,6 +688,8 @@ cdef int _grid(const double* pts, Py_ssize_t m, Py_ssize_t p, double R, const do
         with gil:
             raise MemoryError()
     try:
+        for c in range(p):
+            total *= span[c]
         for a in range(m):
             kk = 0
             for c in range(p):
@@ -583,12 +700,24 @@ cdef int _grid(const double* pts, Py_ssize_t m, Py_ssize_t p, double R, const do
                 kk = kk * span[c] + x
             cells[a].key = kk
             cells[a].agent = a
-        qsort(cells, m, sizeof(_Cell), _cmp_cell)
+        if total <= 4 * m + 64:
+            start = <int64_t*>calloc(total + 2, sizeof(int64_t))
+            if start == NULL:
+                with gil:
+                    raise MemoryError()
+            for a in range(m):
+                start[cells[a].key + 2] += 1
+            for kk in range(2, total + 2):
+                start[kk] += start[kk - 1]
+            # start[key + 1] is now the first entry of cell key: place agents in id order
+            _place(cells, cell, span, p, m, start)
+        else:
+            qsort(cells, m, sizeof(_Cell), _cmp_cell)
         for c in range(p - 1):
             n_off *= 3
         for a in range(1, m):
             # the 3^(p−1) rows of cells around a's along the last axis: each row's cells
-            # (last coordinate x−1, x, x+1) have consecutive keys, so one search per row
+            # (last coordinate x−1, x, x+1) have consecutive keys, so one range per row
             for t in range(n_off):
                 tt = t
                 kk = 0
@@ -607,16 +736,21 @@ cdef int _grid(const double* pts, Py_ssize_t m, Py_ssize_t p, double R, const do
                 x = cell[a * 3 + p - 1]
                 k_hi = kk + (x + 1 if x + 1 < span[p - 1] else x)
                 kk += x - 1 if x > 0 else x
-                lo_i = 0  # first cell entry with key ≥ kk
-                hi_i = m
-                while lo_i < hi_i:
-                    mid = (lo_i + hi_i) // 2
-                    if cells[mid].key < kk:
-                        lo_i = mid + 1
-                    else:
-                        hi_i = mid
-                s = lo_i
-                while s < m and cells[s].key <= k_hi:
+                if start != NULL:
+                    s = start[kk]
+                    s_end = start[k_hi + 1]
+                else:
+                    lo_i = 0  # first entry with key ≥ kk
+                    hi_i = m
+                    while lo_i < hi_i:
+                        mid = (lo_i + hi_i) // 2
+                        if cells[mid].key < kk:
+                            lo_i = mid + 1
+                        else:
+                            hi_i = mid
+                    s = lo_i
+                    s_end = m
+                while s < s_end and cells[s].key <= k_hi:
                     b = cells[s].agent
                     if b != a and _in_range(pts, p, a, b, R):
                         _push(e, b)
@@ -626,7 +760,24 @@ cdef int _grid(const double* pts, Py_ssize_t m, Py_ssize_t p, double R, const do
     finally:
         free(cells)
         free(cell)
+        free(start)
     return 0
+
+
+cdef void _place(_Cell* cells, const int64_t* cell, const int64_t* span, Py_ssize_t p, Py_ssize_t m,
+                 int64_t* start) noexcept nogil:
+    """Counting sort's last pass: with start[key + 1] = the first entry of cell ``key``,
+    write every agent (ascending id) to its cell's next entry; afterwards start[key] is
+    the first entry of cell ``key`` and start[key + 1] its end."""
+    cdef Py_ssize_t a, c
+    cdef int64_t kk
+    for a in range(m):
+        kk = 0
+        for c in range(p):
+            kk = kk * span[c] + cell[a * 3 + c]
+        cells[start[kk + 1]].key = kk
+        cells[start[kk + 1]].agent = a
+        start[kk + 1] += 1
 
 
 def neighbour_csr(const double[:, ::1] q, const double[:, ::1] qd, const double[::1] q0, const double[::1] qd0,

@@ -8,14 +8,14 @@ Cython (``zflock/core/_kernels.pyx``, built by ``pip install -e .`` through setu
 and are the same formulas as the Python/numpy forms they replace on the hot path, which
 stay as the tested oracles and as the fallback when the extension is not built:
 
-    law_step / law_step_all   agent/law.py ``PythonLaw`` (``_rates`` + forward Euler),
-                              laws A, B, C on the models' ``regressor_point`` and the
-                              potentials' ``slope``: equal bit for bit
-    plant_rk4                 plant/dynamics.py ``_rk4`` on the models' ``acceleration``:
-                              equal to a few ulp (numpy's log1p/expm1 are its own SIMD
-                              code on some CPUs, the kernel's are the C library's)
-    neighbour_csr             graph.adjacency (numpy/cKDTree) and the gathers of
-                              plant/dynamics.measure: the same edges, the same floats
+    FollowerKernel,     agent/law.py ``PythonLaw`` (``_rates`` + forward Euler), laws
+    law_step_all        A, B, C on the models' ``regressor_point`` and the potentials'
+                        ``slope``: equal bit for bit
+    plant_rk4           plant/dynamics.py ``_rk4`` on the models' ``acceleration``: equal
+                        to a few ulp (numpy's log1p/expm1 are its own SIMD code on some
+                        CPUs, the kernel's are the C library's)
+    neighbour_csr       graph.adjacency (numpy/cKDTree) and the gathers of
+                        plant/dynamics.measure: the same edges, the same floats
 
 (tests/test_kernels.py holds each pair together.)  Floating point is exact IEEE: no
 fast-math, no FMA contraction, so a kernel inlined into the in-process run's loop
@@ -41,12 +41,20 @@ all float64 unless said):
     out    [4p + pθ + n + 2]      u ‖ v ‖ v̇ ‖ s ‖ θ̂ ‖ α (n+1) ‖ β — the wire's ctrl block
                                   (types.output_floats order; v, θ̂, α, β as used at t_k)
 
-    law_step(icfg, fcfg, k, follower_id, ids, meas, state, new_state, out)
+    kernel = FollowerKernel(icfg, fcfg)                    # once per follower
+    new_state, out = kernel.step(k, follower_id, ids, meas, state)
 
-reads ``state`` and writes ``new_state`` (the state at t_{k+1}) and ``out``; round 0
-records the initial neighbours.  ``law_step_all`` is the same for every follower at
-once on the plant's stacked measurement (``types.Measurements``: CSR offsets, cols,
-rel_q, rel_qd) with the states and outputs as rows.
+``step`` takes the measurement block as bytes or a float64 array, the ids as a list,
+tuple or int64 array, the state as bytes, and returns the state at t_{k+1} and the
+answer as new bytes objects (native float64: on a little-endian host ``out`` is the
+wire's ctrl block ``f`` as it is sent); ``step_fields`` takes q, q̇, rel_q, rel_q̇ as
+sequences instead (the wire's tuples today).  Round 0 records the initial neighbours.
+Reading bytes and building bytes, not numpy arrays, keeps the call cheap in a process
+that wakes with cold caches: typed memoryviews and new arrays cost tens of µs there
+(benchmarks/README.md).  ``law_step_all(icfg (n, 7), fcfg (n, F), k, q, qd, offsets,
+cols, rel_q, rel_qd, states (n, S), new_states, out (n, W))`` is the same kernel for
+every follower at once (the in-process run) on the plant's stacked measurement
+(``types.Measurements``), states and answers as rows of float64 arrays.
 """
 from __future__ import annotations
 
@@ -71,7 +79,7 @@ MAX_P = MAX_NPAR = 16
 _LAWS = {"A": LAW_A, "B": LAW_B, "C": LAW_C}
 _SIGNS = {"sgn": SIGN_SGN, "tanh": SIGN_TANH}
 
-GRID_MIN_AGENTS = 96
+GRID_MIN_AGENTS = 48
 """From this many agents (followers + leader) the neighbour search uses cells of side R
 (O(N log N) plus the pairs within 2R); below it checking every pair is cheaper
 (benchmarks/compute.py measures both)."""
@@ -162,7 +170,7 @@ def output_size(n: int, p: int, n_params: int) -> int:
 
 
 if AVAILABLE:
-    law_step = _ext.law_step
+    FollowerKernel = _ext.FollowerKernel
     law_step_all = _ext.law_step_all
     plant_rk4 = _ext.plant_rk4
 
