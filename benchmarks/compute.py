@@ -23,6 +23,9 @@ shared: every figure is the best of ``--repeat``; cold figures are medians).
   record packed as for the log) for this tree, with the Python forms
   (``ZFLOCK_KERNELS=python``), and for the source tree ``--base DIR`` (e.g. a checkout
   of the commit before the compiled path), measured in turn, best of ``--repeat``.
+* ``growth`` (not by default): each piece of a distributed round (the plant's, one
+  follower's, the orchestrator's record decoding), hot, at N = 64 and 200, for this tree
+  and ``--base``: which grow faster than N.
 * ``--choice``: the follower's kernel as typed Cython (zflock/core/_kernels.pyx) and as
   numba (benchmarks/numba_law.py, when numba is installed), each in a fresh process:
   import CPU, first call (numba: load from its cache, or compile), resident memory
@@ -242,6 +245,71 @@ def inproc_section(followers: list[int], repeat: int, base: Path | None) -> None
           ["", "rounds/s", "× base"], rows)
 
 
+# ----------------------------------------------------------------------------- growth
+
+_GROWTH_CHILD = r'''
+import json, sys, timeit
+from agent.law import agent_init, agent_params_from_scenario, agent_step
+from leader.trajectories import leader_params_from_scenario, leader_state
+from orchestrator.bench import scaled_scenario
+from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step
+from zflock.net import wire
+from zflock.core.record import make_record
+from zflock.core.types import Controls
+n, repeat = int(sys.argv[1]), int(sys.argv[2])
+sc = scaled_scenario(n, 100)
+pp = plant_params_from_scenario(sc)
+aps = [agent_params_from_scenario(sc, i) for i in range(1, n + 1)]
+agents = [agent_init(p) for p in aps]
+plant, leader, R = plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m
+dims, run = wire.Dims.of(sc), "bench"
+meas = measure(plant, leader, R)
+outs = [agent_step(a, m, p)[1] for a, m, p in zip(agents, meas, aps)]
+answers = [wire.encode_output(o, run) for o in outs]
+blocks = [wire.decode_output_block(b, run=run, follower_id=i, dims=dims, round=0) for i, b in enumerate(answers, 1)]
+controls = Controls.from_blocks(blocks, dims.p, dims.n_params)
+rec = wire.pack_record(make_record(plant, leader, meas, controls))
+payload = wire.encode_measurement(meas[5], run)
+def t(f, number):
+    return min(min(timeit.repeat(f, number=number, repeat=3)) for _ in range(repeat)) / number * 1e6
+num = max(10, 2000 // n)
+print(json.dumps({
+    "plant: measure": t(lambda: measure(plant, leader, R), num),
+    "plant: N encode_measurement": t(lambda: [wire.encode_measurement(m, run) for m in meas], num),
+    "plant: N decode_output_block": t(lambda: [wire.decode_output_block(b, run=run, follower_id=i, dims=dims, round=0)
+                                              for i, b in enumerate(answers, 1)], num),
+    "plant: plant_step": t(lambda: plant_step(plant, controls.u, pp), num),
+    "plant: make_record + pack_record": t(lambda: wire.pack_record(make_record(plant, leader, meas, controls)), num),
+    "orchestrator: unpack_record": t(lambda: wire.unpack_record(rec, dims), num),
+    "follower: decode + agent_step + encode": t(lambda: wire.encode_output(agent_step(agents[5], wire.decode_measurement(
+        payload, run=run, follower_id=6, dims=dims, round=0), aps[5])[1], run), 200),
+    "ctrl message bytes": float(len(answers[0])), "record bytes": float(len(rec)),
+}))
+'''
+
+
+def growth_section(repeat: int, base: Path | None) -> None:
+    """Hot µs of each per-round piece of a distributed round at N = 64 and 200, for this
+    tree and the base: which pieces grow faster than N."""
+    trees = {"this tree": ROOT} | ({"base": base} if base is not None else {})
+    rows = []
+    res = {}
+    for name, tree in trees.items():
+        for n in (64, 200):
+            env = {**os.environ, "PYTHONPATH": str(tree)}
+            out = subprocess.run([sys.executable, "-c", _GROWTH_CHILD, str(n), str(repeat)], capture_output=True,
+                                 text=True, env=env, cwd=tree, timeout=1800)
+            if out.returncode != 0:
+                raise RuntimeError(f"{name}: {out.stderr.strip()[-400:]}")
+            res[(name, n)] = json.loads(out.stdout.strip().splitlines()[-1])
+    for name in trees:
+        for part in res[(name, 64)]:
+            a, b = res[(name, 64)][part], res[(name, 200)][part]
+            rows.append([f"{name}: {part}", a, b, b / a])
+    table("Per-round pieces, hot [µs], N = 64 and 200 (N grows 3.1×): the growth of each",
+          ["", "N=64", "N=200", "ratio"], rows)
+
+
 # ----------------------------------------------------------------------------- choice
 
 _CHOICE_CHILD = r'''
@@ -328,7 +396,7 @@ def main(argv=None) -> int:
     ap.add_argument("--base", type=Path, default=None, help="another source tree to time the in-process run of")
     ap.add_argument("--choice", action="store_true", help="also time the Cython kernel against the numba one")
     ap.add_argument("--sections", nargs="+", default=["follower", "plant", "search", "inproc"],
-                    choices=["follower", "plant", "search", "inproc"])
+                    choices=["follower", "plant", "search", "inproc", "growth"])
     ns = ap.parse_args(argv)
     from zflock.core import kernels
 
@@ -344,6 +412,8 @@ def main(argv=None) -> int:
         search_section(ns.repeat)
     if "inproc" in ns.sections:
         inproc_section(ns.followers, ns.repeat, ns.base.resolve() if ns.base else None)
+    if "growth" in ns.sections:
+        growth_section(ns.repeat, ns.base.resolve() if ns.base else None)
     if ns.choice:
         choice_section(ns.repeat)
     return 0

@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +91,8 @@ _SOURCE = Path(__file__).with_name("_kernels.pyx")
 def _load():
     if os.environ.get("ZFLOCK_KERNELS", "").lower() == "python":
         return None, "Python forms (ZFLOCK_KERNELS=python)"
+    if sys.byteorder != "little":  # the kernels' bytes are the wire's little-endian blocks only here
+        return None, "Python forms: the compiled kernels assume a little-endian host"
     try:
         from zflock.core import _kernels
     except ImportError as exc:
