@@ -338,6 +338,7 @@ meas = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0),
 law = CompiledLaw(params)
 ids, block = flat_measurement(meas)
 st = law.initial_state().buf
+r2 = rss_mb()
 c2 = time.process_time()
 if mode == "cython":
     kern = K.FollowerKernel(law.icfg, law.fcfg)
@@ -351,6 +352,7 @@ else:
     nn = np.empty_like(new_a)
     f = lambda: K.law_step(law.icfg, law.fcfg, 1, 6, ids, block, new_a, nn, out_a)
 c3 = time.process_time()
+r3 = rss_mb()
 ref_new, ref_out = law.kernel.step(0, 6, ids, block, st)
 assert out == ref_out and new == ref_new, "not the same floats"
 import timeit
@@ -360,7 +362,7 @@ for _ in range(200):
     time.sleep(0.002)
     t = time.thread_time_ns(); f(); cold.append(time.thread_time_ns() - t)
 import json
-print(json.dumps({"import_ms": 1e3 * (c1 - c0), "first_ms": 1e3 * (c3 - c2), "rss_mb": r1 - r0, "hot_us": hot,
+print(json.dumps({"import_ms": 1e3 * (c1 - c0), "first_ms": 1e3 * (c3 - c2), "rss_mb": (r1 - r0) + (r3 - r2), "hot_us": hot,
                   "cold_us": statistics.median(cold) / 1e3}))
 '''
 
@@ -385,7 +387,7 @@ def choice_section(repeat: int) -> None:
         best = {k: min(r[k] for r in runs) for k in runs[0]}
         rows.append([mode, best["import_ms"], best["first_ms"], best["rss_mb"], best["hot_us"], best["cold_us"]])
     table("The follower's kernel, Cython against numba (fresh processes, best of the repeats; numba's first call "
-          "loads its cache, or compiles the first time)",
+          "loads its cache, or compiles the first time; +RSS: the import and the first call)",
           ["", "import [ms CPU]", "first call [ms CPU]", "+RSS [MB]", "hot [µs]", "cold [µs]"], rows)
 
 
@@ -395,7 +397,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--base", type=Path, default=None, help="another source tree to time the in-process run of")
     ap.add_argument("--choice", action="store_true", help="also time the Cython kernel against the numba one")
-    ap.add_argument("--sections", nargs="+", default=["follower", "plant", "search", "inproc"],
+    ap.add_argument("--sections", nargs="*", default=["follower", "plant", "search", "inproc"],
                     choices=["follower", "plant", "search", "inproc", "growth"])
     ns = ap.parse_args(argv)
     from zflock.core import kernels
