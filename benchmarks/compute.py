@@ -84,7 +84,6 @@ def follower_section(repeat: int) -> None:
     from leader.trajectories import leader_params_from_scenario, leader_state
     from orchestrator.bench import scaled_scenario
     from plant.dynamics import measure, plant_init
-    from zflock.core import kernels
     from zflock.net import wire
 
     rows = []

@@ -21,7 +21,7 @@ from zflock.core.graph import adjacency, adjacency_numpy
 from zflock.core.models import make_model, TwoLinkArm
 from zflock.core.potentials import PaperPotential, SmoothPotential
 from zflock.core.scenario import LawSpec
-from zflock.core.types import LeaderState, Measurement, Measurements, PlantState, output_floats
+from zflock.core.types import LeaderState, Measurement, PlantState, output_floats
 
 if not kernels.AVAILABLE:
     if os.environ.get("ZFLOCK_REQUIRE_KERNELS") == "1":
