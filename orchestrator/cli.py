@@ -63,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: run.rrd in the run directory), spawn, serve, off, or connect URL")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--log-every", type=int, default=1, metavar="M",
+                   help="store every M-th round only (long runs; the summary's metrics then come from those rounds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE", help="a JSON5 Zenoh config merged into every process's")
     p.add_argument("--run-id", help="the run id (default: scenario name, time and a random suffix)")
@@ -183,9 +185,12 @@ class Progress:
 def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False) -> tuple[float, str | None]:
     """Run in-process into ``run_dir``; returns (wall seconds, error or None)."""
     from orchestrator.inproc import run_inproc
-    from orchestrator.runlog import RunLogWriter
+    from orchestrator.runlog import RunLogWriter, StoreError
 
-    writer = RunLogWriter(run_dir, meta)
+    try:
+        writer = RunLogWriter(run_dir, meta)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
     batch: list[dict] = []
     batch_rounds = sc.runtime.telemetry_batch_rounds
     error = None
@@ -204,9 +209,14 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
             run_inproc(sc, sink, on_round=prog.update)
     except KeyboardInterrupt:
         error = "interrupted"
+    except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
+        error = str(exc)
     finally:
         wall = time.perf_counter() - t0
-        writer.close()
+        try:
+            writer.close()
+        except StoreError as exc:
+            error = error or str(exc)
         if monitor is not None and batch:
             monitor.log_records(batch)
     return wall, error
@@ -224,7 +234,9 @@ def cmd_run(args) -> int:
     run_id = args.run_id or new_run_id(sc)
     run_dir = prepare_run_dir(args.out or default_run_dir(run_id), sc)
     mode = "inproc" if args.inproc else "distributed"
-    meta = make_meta(sc, mode, run_id, overrides)
+    if args.log_every < 1:
+        raise CliError(f"--log-every {args.log_every}: need a whole number >= 1")
+    meta = make_meta(sc, mode, run_id, overrides, log_every=args.log_every)
     monitor = make_monitor(args.rerun, run_dir, meta, sc)
     error = None
     try:
@@ -245,6 +257,9 @@ def cmd_run(args) -> int:
                 monitor.close()
     summary = finalize(run_dir, sc, mode, wall, error, make_figures=not args.no_figures)
     _print_summary(summary, run_dir)
+    for key in ("store_error", "summary_error"):
+        if summary.get(key):
+            print(f"zflock: {summary[key]}", file=sys.stderr)
     if error is not None:
         print(f"zflock: run failed: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
         return EXIT_RUN_FAILED
@@ -319,9 +334,16 @@ def cmd_check(args) -> int:
 def cmd_view(args) -> int:
     from orchestrator.replay import replay_run
 
+    from orchestrator.runlog import StoreError, open_run
+
     mode, url = _rerun_mode(args.rerun)
-    if not (args.run_dir / "log.msgpack").exists():
-        raise CliError(f"{args.run_dir}: not a run directory (no log.msgpack)")
+    try:
+        reader = open_run(args.run_dir)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
+    if reader.rounds == 0 and reader.final is None:
+        raise CliError(f"{args.run_dir}: the store holds no rounds: nothing to replay")
+    print(f"{args.run_dir}: {reader.describe()}")
     out = replay_run(args.run_dir, mode=mode, url=url)
     if out:
         print(f"recording written to {out}")

@@ -1,15 +1,19 @@
-"""Compare two runs' logs: the largest absolute difference per logged quantity.
+"""Compare two runs' stores: the largest absolute difference per logged quantity.
 
     zflock compare RUN_A RUN_B [--tol 0]
 
-Both runs' ``log.msgpack`` records are read (orchestrator/runlog.py) and matched by round
-k.  For every quantity of the record (t, q, qd, q0, qd0, qdd0, u, v, v_dot, s, theta_hat,
-alpha, beta) the largest |a − b| over all rounds is reported; ``neighbours`` are compared
-as sets (the count of rounds where any follower's neighbour set differs).  The runs
-differ when any difference exceeds ``tol``, when a quantity is missing or has another
-shape, or when the rounds logged are not the same (a non-finite value counts as infinite
-difference unless both runs hold the same one).  With ``tol = 0`` "equal" means bit for
-bit: every float64 identical.
+Both runs' stores (orchestrator/runlog.py) are read block by block (memory does not grow
+with the runs' length) and matched by round k.  For every quantity (t, q, qd, q0, qd0,
+qdd0, u, v, v_dot, s, theta_hat, alpha, beta, and any extra one both hold) the largest
+|a − b| over the common rounds is reported; ``neighbours`` (the stored adjacency) count
+the rounds where any follower's neighbour set differs; the final records are compared
+the same way.  The runs differ when any difference exceeds ``tol``, when a quantity is
+missing from one or has another shape, or when the rounds held are not the same: runs of
+different length are compared over the rounds both hold, and the report says how many
+rounds each holds and which are only in one (a non-finite value counts as infinite
+difference unless both runs hold the same one).  A store the writer did not close (a
+killed run) is compared over what it holds, and the report says so.  With ``tol = 0``
+"equal" means bit for bit: every float64 identical.
 """
 from __future__ import annotations
 
@@ -19,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.runlog import read_records
+from orchestrator.runlog import RunReader, StoreError, open_run
 from zflock.core.record import CONTROL_KEYS, STATE_KEYS
 
 QUANTITIES = ("t",) + STATE_KEYS + CONTROL_KEYS
@@ -31,7 +35,9 @@ class Comparison:
     rounds_b: int
     max_abs: dict[str, float] = field(default_factory=dict)  # quantity → max |a − b|
     problems: list[str] = field(default_factory=list)  # structural differences
+    notes: list[str] = field(default_factory=list)  # what each store holds, when worth saying
     neighbour_rounds_differ: int = 0
+    common_rounds: int = 0
 
     def differs(self, tol: float = 0.0) -> bool:
         if self.problems or self.neighbour_rounds_differ:
@@ -56,49 +62,91 @@ def _absdiff(a, b) -> float:
     return float(d.max())
 
 
-def compare_records(recs_a: list[dict], recs_b: list[dict]) -> Comparison:
-    cmp = Comparison(rounds_a=sum(1 for r in recs_a if not r.get("final")),
-                     rounds_b=sum(1 for r in recs_b if not r.get("final")))
-    by_a = {(r["k"], bool(r.get("final"))): r for r in recs_a}
-    by_b = {(r["k"], bool(r.get("final"))): r for r in recs_b}
-    only_a = sorted(set(by_a) - set(by_b))
-    only_b = sorted(set(by_b) - set(by_a))
-    if only_a:
-        cmp.problems.append(f"{len(only_a)} record(s) only in A (first k = {only_a[0][0]})")
-    if only_b:
-        cmp.problems.append(f"{len(only_b)} record(s) only in B (first k = {only_b[0][0]})")
-    for q in QUANTITIES:
+def _span(ks: np.ndarray) -> str:
+    if len(ks) == 0:
+        return "none"
+    if len(ks) == 1:
+        return f"k = {int(ks[0])}"
+    step = int(ks[1] - ks[0])
+    if np.all(np.diff(ks) == step):
+        return f"k = {int(ks[0])}..{int(ks[-1])}" + (f" every {step}" if step != 1 else "")
+    return f"k = {int(ks[0])}, {int(ks[1])}, ... {int(ks[-1])}"
+
+
+def _rows(reader: RunReader, name: str, idx: np.ndarray) -> np.ndarray:
+    """Rows ``idx`` (sorted) of one quantity: a slice when contiguous."""
+    if len(idx) and idx[-1] - idx[0] == len(idx) - 1:
+        return reader.array(name, int(idx[0]), int(idx[-1]) + 1)
+    return np.asarray(reader.zarr_array(name).oindex[idx])
+
+
+def compare_readers(A: RunReader, B: RunReader, block_rows: int | None = None) -> Comparison:
+    kA, kB = A.array("k") if A.rounds else np.zeros(0, np.int64), B.array("k") if B.rounds else np.zeros(0, np.int64)
+    cmp = Comparison(rounds_a=len(kA), rounds_b=len(kB))
+    for name, r in (("A", A), ("B", B)):
+        if not r.complete or r.rounds == 0 or r.log_every > 1:
+            cmp.notes.append(f"{name} holds {r.describe()}")
+    common, ia, ib = np.intersect1d(kA, kB, assume_unique=True, return_indices=True)
+    cmp.common_rounds = len(common)
+    only_a, only_b = np.setdiff1d(kA, kB), np.setdiff1d(kB, kA)
+    if len(only_a) or len(only_b):
+        cmp.problems.append(
+            f"the runs hold different rounds: A {len(kA)}, B {len(kB)}; compared over the {len(common)} "
+            f"they share ({_span(common)})"
+            + (f"; only in A: {len(only_a)} ({_span(only_a)})" if len(only_a) else "")
+            + (f"; only in B: {len(only_b)} ({_span(only_b)})" if len(only_b) else ""))
+    if len(kA) == 0 or len(kB) == 0:
+        empty = " and ".join(n for n, k in (("A", kA), ("B", kB)) if len(k) == 0)
+        cmp.problems.append(f"{empty} hold{'s' if ' and ' not in empty else ''} no rounds: nothing to compare")
+    qa, qb = set(A.quantities()) - {"k"}, set(B.quantities()) - {"k"}
+    names = [q for q in QUANTITIES if q in qa | qb] + sorted((qa | qb) - set(QUANTITIES) - {"adjacency"})
+    for q in names:
         cmp.max_abs[q] = 0.0
-    for key in sorted(set(by_a) & set(by_b)):
-        ra, rb = by_a[key], by_b[key]
-        for q in QUANTITIES:
-            in_a, in_b = q in ra, q in rb
-            if not in_a and not in_b:
-                continue
-            if in_a != in_b:
-                cmp.problems.append(f"'{q}' missing in {'B' if in_a else 'A'} at k = {key[0]}")
-                cmp.max_abs[q] = math.inf
-                continue
-            cmp.max_abs[q] = max(cmp.max_abs[q], _absdiff(ra[q], rb[q]))
-        na = [sorted(map(int, x)) for x in ra.get("neighbours", [])]
-        nb = [sorted(map(int, x)) for x in rb.get("neighbours", [])]
-        if na != nb:
+        if (q in qa) != (q in qb) and len(common):
+            cmp.problems.append(f"'{q}' only in {'A' if q in qa else 'B'}")
+            cmp.max_abs[q] = math.inf
+    both = [q for q in names if q in qa and q in qb]
+    adj = "adjacency" in qa and "adjacency" in qb
+    if len(common):
+        rows = block_rows or min(A.block_rows(both + ["adjacency"]), B.block_rows(both + ["adjacency"]))
+        for s in range(0, len(common), rows):
+            sa, sb = ia[s:s + rows], ib[s:s + rows]
+            for q in both:
+                cmp.max_abs[q] = max(cmp.max_abs[q], _absdiff(_rows(A, q, sa), _rows(B, q, sb)))
+            if adj:
+                ea, eb = _rows(A, "adjacency", sa), _rows(B, "adjacency", sb)
+                if ea.shape != eb.shape:
+                    cmp.neighbour_rounds_differ += len(sa)
+                else:
+                    cmp.neighbour_rounds_differ += int((ea != eb).reshape(len(sa), -1).any(axis=1).sum())
+    fa, fb = A.final, B.final
+    if (fa is None) != (fb is None):
+        cmp.problems.append(f"the final state (end of the horizon) is only in {'A' if fa is not None else 'B'}")
+    elif fa is not None:
+        if int(fa["k"]) != int(fb["k"]):
+            cmp.problems.append(f"final records at k = {int(fa['k'])} and {int(fb['k'])}")
+        for q in sorted(set(fa) & set(fb) - {"k", "adjacency"}):
+            cmp.max_abs[q] = max(cmp.max_abs.get(q, 0.0), _absdiff(fa[q], fb[q]))
+        if not np.array_equal(fa.get("adjacency"), fb.get("adjacency")):
             cmp.neighbour_rounds_differ += 1
     return cmp
 
 
 def compare_runs(run_a: Path, run_b: Path) -> Comparison:
+    readers = []
     for d in (run_a, run_b):
-        if not (Path(d) / "log.msgpack").exists():
-            raise FileNotFoundError(f"{d}: not a run directory (no log.msgpack)")
-    return compare_records(read_records(Path(run_a)), read_records(Path(run_b)))
+        try:
+            readers.append(open_run(Path(d)))
+        except StoreError as exc:  # the CLI shows a missing or unreadable run as one line
+            raise FileNotFoundError(str(exc)) from None
+    return compare_readers(*readers)
 
 
 def print_comparison(cmp: Comparison, tol: float, name_a: str = "A", name_b: str = "B") -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"{name_a} vs {name_b}", caption=f"tol = {tol:g}")
+    t = Table(title=f"A = {name_a}\nB = {name_b}", caption=f"tol = {tol:g}")
     t.add_column("quantity")
     t.add_column("max |A − B|", justify="right")
     t.add_column("", justify="left")
@@ -106,9 +154,13 @@ def print_comparison(cmp: Comparison, tol: float, name_a: str = "A", name_b: str
         t.add_row(q, "0" if d == 0 else f"{d:.3e}", "ok" if d <= tol else "[red]differs")
     t.add_row("neighbours", f"{cmp.neighbour_rounds_differ} round(s) differ",
               "ok" if not cmp.neighbour_rounds_differ else "[red]differs")
-    t.add_row("rounds", f"{cmp.rounds_a} / {cmp.rounds_b}", "ok" if not cmp.problems else "[red]differs")
+    same_rounds = cmp.rounds_a == cmp.rounds_b == cmp.common_rounds
+    t.add_row("rounds held", f"A {cmp.rounds_a}, B {cmp.rounds_b}, compared {cmp.common_rounds}",
+              "ok" if same_rounds else "[red]differs")
     con = Console()
     con.print(t)
+    for note in cmp.notes:
+        con.print(f"[yellow]{note}")
     for p in cmp.problems:
         con.print(f"[red]{p}")
     con.print("[red]runs differ" if cmp.differs(tol) else "[green]runs agree" + (" bit for bit" if tol == 0 else ""))

@@ -17,8 +17,9 @@ Sequence:
    stderr to ``logs/<name>.out|err``, the resolved scenario file from the run directory;
 3. every child declares its liveliness token once its publishers are matched; the plant
    starts round 0 once it sees every token (and announces ``ready``);
-4. telemetry batches are validated and appended to ``log.msgpack`` as they arrive (and
-   handed to the monitor); every event goes to ``logs/events.log`` (and the monitor);
+4. telemetry batches are validated and their records handed to the run's store writer
+   (orchestrator/runlog.py) as they arrive (and to the monitor); every event goes to
+   ``logs/events.log`` (and the monitor); a disk error ends the run like any failure;
 5. the plant's ``finished`` or ``abort`` event ends the run; the orchestrator waits for
    the batches the event counts, lets the children exit, then terminates whatever is left.
 
@@ -42,6 +43,7 @@ from typing import TYPE_CHECKING, Callable, Iterable
 import zenoh
 
 from orchestrator.procgroup import stop_groups
+from orchestrator.runlog import RunLogWriter, StoreError
 from zflock.net import wire
 
 if TYPE_CHECKING:
@@ -144,6 +146,7 @@ class DistributedRun:
         self.final_logged = False
         self.signal_received: int | None = None
         self._events_file = None
+        self.store_error: str | None = None  # the first disk error (store or events.log): it ends the run
         self.result = DistributedResult(wall_s=0.0, error=None)
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
         unknown = self.external - set(names)
@@ -225,7 +228,10 @@ class DistributedRun:
             except wire.WireError as exc:
                 self._log_line("orchestrator", "warning", f"rejected a telemetry record: {exc}")
                 continue
-            writer.write_packed(data, rec)
+            try:
+                writer.write(rec)
+            except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
+                self.store_error = self.store_error or str(exc)
             records.append(rec)
             if rec["final"]:
                 self.final_logged = True
@@ -243,8 +249,12 @@ class DistributedRun:
     def _log_line(self, sender: str, level: str, text: str) -> None:
         line = f"{time.strftime('%H:%M:%S')} [{sender}] {level}: {text}\n"
         if self._events_file is not None:
-            self._events_file.write(line)
-            self._events_file.flush()
+            try:
+                self._events_file.write(line)
+                self._events_file.flush()
+            except OSError as exc:  # a full disk: no more events.log, and the run stops
+                self._events_file = None
+                self.store_error = self.store_error or f"cannot write {self.run_dir / 'logs' / 'events.log'}: {exc.strerror}"
         if self.monitor is not None:  # events are few (joins, leaves, rejections, the end)
             try:
                 self.monitor.event(f"[{sender}] {text}", level)
@@ -287,10 +297,11 @@ class DistributedRun:
 
             write_scenario(sc, self.scenario_path)
         self.env = child_env(self.opts)
-        self._events_file = open(logs / "events.log", "a", encoding="utf-8")
-        from orchestrator.runlog import RunLogWriter
-
-        writer = RunLogWriter(self.run_dir, self.meta)
+        try:
+            self._events_file = open(logs / "events.log", "a", encoding="utf-8")
+            writer = RunLogWriter(self.run_dir, self.meta)
+        except (OSError, StoreError) as exc:
+            raise DistributedError(f"cannot write the run directory: {exc}") from None
         old_handlers = self._install_signals()
         t_start = time.perf_counter()
         t_ready = None
@@ -373,6 +384,8 @@ class DistributedRun:
                     ended = self._await_end_event(writer, 0.5)
                     break
                 kind, item, ev = self._pump(writer, 0.1)
+                if self.store_error is not None and error is None:
+                    error = self.store_error
                 if kind == "tel":
                     display.update_rounds(self.rounds_logged, t_ready)
                 elif ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
@@ -427,7 +440,10 @@ class DistributedRun:
                 ready.close()
             if session is not None:
                 session.close()
-            writer.close()
+            try:
+                writer.close()
+            except StoreError as exc:
+                self.result.error = self.result.error or str(exc)
             self.result.rounds = self.rounds_logged
             self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
             self._write_report()

@@ -147,6 +147,151 @@ class LyapunovTracker:
         return records
 
 
+def distance_rows(n: int, p: int, target_bytes: int = 16 << 20) -> int:
+    """Rows of positions whose pair distances (and their (K, m, m, p) differences) fit in
+    about ``target_bytes``: how finely a block is cut before ``pair_distances_of``."""
+    m = n + 1
+    return max(1, target_bytes // (8 * m * m * (p + 1)))
+
+
+MAX_EDGE_EVENTS = 200  # edge events listed in the summary (all are counted)
+
+SUMMARY_ROW_KEYS = ("k", "q", "qd", "q0", "qd0", "adjacency")
+SUMMARY_CONTROL_KEYS = ("v", "theta_hat", "alpha", "beta")
+
+
+class RunSummariser:
+    """The summary's figures of merit from a run's rows as they stream by, block after
+    block (``feed``), then the final record (``feed_final``): memory does not depend on
+    the number of rounds.  The numbers are those of the full-array functions above on
+    the same rows (velocity error, min distance, edge changes, λmin(H), V), with every
+    "round" reported as the stored round k.
+
+    Rows of state (t_k, k = 0..K, the final record included) feed the state metrics;
+    rows with controller states (k < K) feed V and the final estimates.  ``initial``
+    (which pairs were within R at t = 0, fixing each pair's potential family) comes from
+    the first row, as ``lyapunov_series`` takes it."""
+
+    def __init__(self, sc: Scenario):
+        self.sc = sc
+        self.rows = 0
+        self.control_rows = 0
+        self._ve_last = None
+        self._dmin = np.inf
+        self._dmin_k = None
+        self._e0 = None
+        self._prev_edges = None
+        self._prev_key = None
+        self._added: set = set()
+        self._lost: set = set()
+        self.events: list = []
+        self.events_total = 0
+        self._lam0 = None
+        self._lam_min = np.inf
+        self._lam_key = None
+        self._lam_val = 0.0
+        self._initial = None
+        self._V0 = None
+        self._V_last = None
+        self._V_runmin = np.inf
+        self._V_max_increase = -np.inf
+        self._last_controls: dict | None = None
+
+    def feed(self, block: dict, controls: bool = True) -> None:
+        """Rows of ``k, q, qd, q0, qd0, adjacency`` (and with ``controls`` also ``v,
+        theta_hat, alpha, beta``), in round order."""
+        K = len(block["k"])
+        if K == 0:
+            return
+        q, qd, q0, qd0 = (np.asarray(block[x], dtype=float) for x in ("q", "qd", "q0", "qd0"))
+        ks = np.asarray(block["k"], dtype=np.int64)
+        adj = np.asarray(block["adjacency"], dtype=bool)
+        if self._initial is None:
+            self._initial = initial_pairs(q[0], q0[0], self.sc.sensing_radius_m)
+        self._ve_last = velocity_errors(qd[-1:], qd0[-1:])[0]
+        step = distance_rows(q.shape[1], q.shape[2])
+        for s in range(0, K, step):
+            dmin = min_pair_distance(pair_distances_of(agent_positions(q0[s:s + step], q[s:s + step])))
+            i = int(np.argmin(dmin))
+            if dmin[i] < self._dmin:  # strictly less: the first round of the minimum, as np.argmin
+                self._dmin, self._dmin_k = float(dmin[i]), int(ks[s + i])
+        for r in range(K):
+            key = adj[r].tobytes()
+            if key != self._lam_key:
+                self._lam_key, self._lam_val = key, lambda_min_H(adj[r])
+            if self._lam0 is None:
+                self._lam0 = self._lam_val
+            self._lam_min = min(self._lam_min, self._lam_val)
+            if self._e0 is None:
+                self._e0 = self._prev_edges = edge_set(adj[r])
+                self._prev_key = key
+                continue
+            if key == self._prev_key:
+                continue
+            self._prev_key = key
+            cur = edge_set(adj[r])
+            if cur != self._prev_edges:
+                k = int(ks[r])
+                for kind, es in (("added", sorted(cur - self._prev_edges)), ("lost", sorted(self._prev_edges - cur))):
+                    for e in es:
+                        self.events_total += 1
+                        if len(self.events) < MAX_EDGE_EVENTS:
+                            self.events.append([k, kind, list(e)])
+                self._added |= cur - self._e0
+                self._lost |= self._e0 - cur
+                self._prev_edges = cur
+        self.rows += K
+        if controls:
+            self._feed_controls(block, q, qd, q0, qd0)
+
+    def _feed_controls(self, block, q, qd, q0, qd0) -> None:
+        v = np.asarray(block["v"], dtype=float)
+        th = np.asarray(block["theta_hat"], dtype=float)
+        V = lyapunov(q, qd, qd0, q0, v, th, self.sc, self._initial)
+        if self._V0 is None:
+            self._V0 = float(V[0])
+        self._V_last = float(V[-1])
+        cm = np.minimum.accumulate(np.concatenate([[self._V_runmin], V]))[1:]
+        self._V_runmin = float(cm[-1])
+        self._V_max_increase = max(self._V_max_increase, float(np.max(V - cm)))
+        self._last_controls = {x: np.asarray(block[x][-1]) for x in SUMMARY_CONTROL_KEYS}
+        self.control_rows += len(V)
+
+    def feed_final(self, final: dict) -> None:
+        """The final record's state (one row: ``k, q, qd, q0, qd0, adjacency``)."""
+        self.feed({x: np.asarray(final[x])[None] for x in SUMMARY_ROW_KEYS}, controls=False)
+
+    def result(self) -> dict:
+        """The summary's metrics (only those the rows fed allow)."""
+        out: dict = {}
+        if self.rows:
+            as_list = lambda es: [list(e) for e in sorted(es)]  # noqa: E731
+            out.update({
+                "final_velocity_error": float(self._ve_last.max()),
+                "final_velocity_error_per_follower": self._ve_last.tolist(),
+                "min_distance": self._dmin,
+                "min_distance_round": self._dmin_k,
+                "collision": bool(self._dmin <= self.sc.collision_distance_m),
+                "edges_initial": as_list(self._e0),
+                "edges_added": as_list(self._added),
+                "edges_lost": as_list(self._lost),
+                "edge_events": list(self.events),
+                "edge_events_total": self.events_total,
+                "lambda_min_H0": float(self._lam0),
+                "lambda_min_H_min": float(self._lam_min),
+            })
+        if self.control_rows:
+            last = self._last_controls
+            out["lyapunov_initial"] = self._V0
+            out["lyapunov_final"] = self._V_last
+            out["lyapunov_max_increase"] = self._V_max_increase
+            out["theta_hat_final"] = last["theta_hat"].tolist()
+            if self.sc.law.kind == "C":
+                out["beta_final"] = last["beta"].tolist()
+                out["alpha_max_final"] = float(last["alpha"].max())
+        return out
+
+
 def graph_check(sc: Scenario) -> dict:
     """Ḡ(0), λmin(H(0)), leader reachability and Theorem 2's gain bound, at t = 0."""
     from leader.trajectories import leader_params_from_scenario, max_accel_norm

@@ -1,8 +1,10 @@
 """``zflock view RUN_DIR``: replay a finished run's log into Rerun.
 
-The run directory's records (``log.msgpack``, read by ``orchestrator.runlog``) go to the
-same ``Monitor`` a live run uses, in large batches (one ``send_columns`` per entity per
-batch, not one call per value), so a replay shows exactly what the live view showed.
+The run's store (``store.zarr``, read block by block by ``orchestrator.runlog``, so memory
+does not grow with the run) goes, as per-round records, to the same ``Monitor`` a live run
+uses, in large batches (one ``send_columns`` per entity per batch, not one call per value),
+so a replay shows what the live view showed.  A store the writer did not close (a killed
+run) replays up to its last flush, with an event saying how many rounds it holds.
 In ``save`` mode the output is ``RUN_DIR/replay.rrd`` (its own recording id, so it does
 not merge with the live ``monitor.rrd`` when both are opened in one viewer).
 """
@@ -68,10 +70,16 @@ def replay_run(run_dir: Path, mode: str = "save", url: str | None = None) -> Pat
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise MonitorError(f"no run directory {run_dir}")
-    meta = runlog.read_meta(run_dir)
+    try:
+        reader = runlog.open_run(run_dir)
+        meta = reader.meta
+    except runlog.StoreError as exc:
+        raise MonitorError(str(exc)) from None
     notes: list[str] = []
+    if not reader.complete or reader.rounds == 0:
+        notes.append(f"replay of {run_dir}: the store holds {reader.describe()}")
     tracker = _lyapunov_tracker(run_dir, notes)
-    return replay_records(runlog.iter_records(run_dir), meta, run_dir, mode, url, notes=notes,
+    return replay_records(reader.iter_records(), meta, run_dir, mode, url, notes=notes,
                           annotate=tracker.annotate if tracker is not None else None)
 
 

@@ -1,149 +1,656 @@
-"""The run directory: what a run leaves behind, written as it goes.
+"""The run directory and its store: what a run leaves behind, written as it goes.
 
     RUN_DIR/
       scenario.toml   the resolved scenario (file + overrides) every process ran
       meta.json       run id, mode, scenario name and digest, overrides, sizes, true θ
-      log.msgpack     a stream of msgpack maps, one per round (zflock/core/record.py), appended
-                      and flushed as the run goes: a failed run keeps every round it logged
-      arrays.npz      the same, stacked (written at the end, or rebuilt from log.msgpack
-                      by ``rebuild_arrays``):
-                        t, q, qd, q0, qd0, qdd0, adjacency   K+1 entries (k = 0..K, the
-                                                             last is the final state)
-                        u, v, v_dot, s, theta_hat, alpha, beta   K entries (k = 0..K−1)
+      store.zarr/     the run's numbers, one array per quantity, written in chunks as the run
+                      goes (a Zarr format 2 group: zarr-python, xarray, Dask, MATLAB's and
+                      Julia's Zarr readers open it; layout below)
       summary.json    the run's figures of merit (orchestrator/runner.py)
       *.png           figures
       logs/           each child process's stdout and stderr (distributed runs)
 
-Arrays inside ``log.msgpack`` records are maps ``{"nd": 1, "dtype": "<f8", "shape": [...],
-"data": <bytes>}``: readable with msgpack alone (``np.frombuffer(data, dtype).reshape(shape)``).
-Reading back::
+``store.zarr`` (K = rounds logged; with ``log_every`` = m > 1 only rounds k ≡ 0 mod m are):
 
-    import msgpack, numpy as np
-    with open("log.msgpack", "rb") as f:
-        for rec in msgpack.Unpacker(f, raw=False):
-            ...
-    arrays = np.load("arrays.npz")
+    k (K,) int64, t (K,) float64 [s]           the round and t_k of each row
+    q, qd (K, n, p)                            true follower states at t_k
+    q0, qd0, qdd0 (K, p)                       leader state at t_k
+    adjacency (K, n, n+1) bool                 a_ij(t_k) as measured (column 0 = leader):
+                                               the record's neighbour lists, losslessly
+    u, v, v_dot, s (K, n, p)                   every follower's answer at t_k
+    theta_hat (K, n, pθ), alpha (K, n, n+1), beta (K, n)
+    <key> (K, ...)                             any other fixed-shape array (or number) a
+                                               record carries, e.g. fault counts, as it is
+    final/                                     the final record (k = rounds, the state at the
+                                               end of the horizon): k, t, q, qd, q0, qd0, qdd0,
+                                               adjacency, one row each; absent if the run
+                                               did not reach its end
+
+Every array's dimensions are named (``_ARRAY_DIMENSIONS``: round, follower, coord, param,
+agent), so ``xarray.open_zarr(RUN_DIR / "store.zarr")`` gives one Dataset.  The group's
+attributes say ``complete`` (the writer closed the store), ``rounds`` (K), ``log_every``.
+
+Chunks: ``chunk_rows`` rounds per chunk (about 4 MiB of the widest array, a power of two,
+64..4096), Blosc (LZ4, byte shuffle) over the chunk stored in Fortran order, so that each
+chunk holds every coordinate's time series contiguously: smooth series and constant ones
+(α_ij while a_ij = 0, adjacency) compress well (``benchmarks/store_formats.py``).
+
+Crash safety: the writer keeps at most one chunk of rows in memory; it writes the chunk
+when it is full, and the partly filled chunk at least every ``flush_s`` seconds, each file
+to a temporary name then renamed over the old one, then every array's metadata and the
+consolidated metadata (``.zmetadata``) the same way.  A run killed at any moment therefore
+leaves a store whose consolidated metadata names only rows that are on disk: every round
+up to the last flush reads back, with no repair step.  (Renames are atomic against a
+killed process, not against a power cut: no fsync.)
+
+Reading (``open_run``; zarr-python underneath)::
+
+    run = open_run("runs/<id>")                 # RunReader
+    run.quantities()                            # ['k', 't', 'q', ...]
+    q = run.array("q")                          # (K, n, p), whole
+    for block in run.iter_blocks(["q", "qd0"]): # the same in chunks of rows
+        ...
+    run.final, run.meta, run.summary, run.rounds, run.complete
+
+or with the users' own tools: ``zarr.open_group(path, mode="r")``, ``xarray.open_zarr(path)``.
 """
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import sys
+import time
+import uuid
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
 
-import msgpack
 import numpy as np
 
 from zflock.core.record import CONTROL_KEYS, STATE_KEYS
-from zflock.net.wire import pack_record  # the one record packer: telemetry's bytes are logged as they come
 
-LOG_NAME = "log.msgpack"
-ARRAYS_NAME = "arrays.npz"
+STORE_NAME = "store.zarr"
 META_NAME = "meta.json"
+SUMMARY_NAME = "summary.json"
+LEGACY_LOG_NAME = "log.msgpack"
+STORE_FORMAT = 1  # zflock's layout version inside the Zarr group
+
+FLUSH_S = 1.0  # the partly filled chunk reaches the disk at least this often
+CHUNK_TARGET_BYTES = 4 << 20
+CHUNK_ROWS_MIN, CHUNK_ROWS_MAX = 64, 4096
+BLOSC = {"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 1, "blocksize": 0}
+
+_DIMS = {  # record key -> names of its axes after "round"
+    "k": (), "t": (),
+    "q": ("follower", "coord"), "qd": ("follower", "coord"),
+    "q0": ("coord",), "qd0": ("coord",), "qdd0": ("coord",),
+    "adjacency": ("follower", "agent"),
+    "u": ("follower", "coord"), "v": ("follower", "coord"), "v_dot": ("follower", "coord"),
+    "s": ("follower", "coord"), "theta_hat": ("follower", "param"), "alpha": ("follower", "agent"),
+    "beta": ("follower",),
+}
+_UNITS = {"t": "s", "k": "round"}
+_NOT_ARRAYS = {"final", "neighbours"}
 
 
-def _hook(obj):
-    if obj.get("nd") == 1 and "data" in obj:
-        return np.frombuffer(obj["data"], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"])
-    return obj
+class StoreError(RuntimeError):
+    """The store cannot be written or read; the message is one line naming the path and cause."""
 
 
-def unpack_record(data: bytes) -> dict:
-    return msgpack.unpackb(data, object_hook=_hook, raw=False)
-
-
-class RunLogWriter:
-    """Appends records to ``log.msgpack`` as they come; ``close`` writes ``arrays.npz``."""
-
-    def __init__(self, run_dir: Path, meta: dict):
-        self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / META_NAME).write_text(json.dumps(meta, indent=2, default=_json_default))
-        (self.run_dir / ARRAYS_NAME).unlink(missing_ok=True)  # never leave another run's arrays beside this log
-        self._file = open(self.run_dir / LOG_NAME, "wb")
-        self.rounds_logged = 0  # records with controls
-        self.final_logged = False
-        self.last_k = -1
-
-    def write(self, record: dict) -> None:
-        self.write_packed(pack_record(record), record)
-
-    def write_packed(self, data: bytes, record: dict | None = None) -> None:
-        self._file.write(data)
-        self._file.flush()
-        if record is not None:
-            self.last_k = int(record["k"])
-            if record.get("final"):
-                self.final_logged = True
-            else:
-                self.rounds_logged += 1
-
-    def close(self) -> None:
-        if self._file.closed:
-            return
-        self._file.close()
-        rebuild_arrays(self.run_dir)
+# --------------------------------------------------------------------------- small helpers
 
 
 def _json_default(obj):
     if isinstance(obj, np.ndarray):
         return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
         return obj.item()
     raise TypeError(type(obj).__name__)
 
 
-def iter_records(run_dir: Path) -> Iterator[dict]:
-    """Every record of ``log.msgpack`` in order; a truncated last record (a crash mid-write)
-    is dropped."""
-    path = Path(run_dir) / LOG_NAME
-    with open(path, "rb") as f:
-        unpacker = msgpack.Unpacker(f, object_hook=_hook, raw=False)
+def _atomic_write(path: Path, data: bytes) -> None:
+    """``data`` to ``path`` via a temporary file renamed over it: a reader (or a killed
+    writer) sees the old file or the new one, never a part."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
         try:
-            for rec in unpacker:
-                yield rec
-        except (msgpack.OutOfData, ValueError):
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
+
+
+def _why(exc: OSError) -> str:
+    return exc.strerror or type(exc).__name__
+
+
+def _as_value(value):
+    """A record value as a numpy value: arrays, numbers, and the wire's array maps
+    (``{"nd": 1, "dtype", "shape", "data"}``, how extra fields arrive in telemetry)."""
+    if isinstance(value, dict) and value.get("nd") == 1 and "data" in value:
+        return np.frombuffer(value["data"], dtype=np.dtype(value["dtype"])).reshape(value["shape"])
+    if isinstance(value, (np.ndarray, np.generic, bool, int, float)):
+        return np.asarray(value)
+    return None
+
+
+def neighbours_to_adjacency(neighbours, n: int) -> np.ndarray:
+    A = np.zeros((n, n + 1), dtype=bool)
+    for i0, ids in enumerate(neighbours):
+        A[i0, list(ids)] = True
+    return A
+
+
+def adjacency_to_neighbours(A: np.ndarray) -> list[list[int]]:
+    return [np.flatnonzero(row).tolist() for row in A]
+
+
+def chunk_rows_for(row_bytes: int) -> int:
+    """Rows per chunk: a power of two giving chunks of about CHUNK_TARGET_BYTES."""
+    rows = max(1, CHUNK_TARGET_BYTES // max(1, row_bytes))
+    rows = 1 << (rows.bit_length() - 1)
+    return int(min(CHUNK_ROWS_MAX, max(CHUNK_ROWS_MIN, rows)))
+
+
+# --------------------------------------------------------------------------- the writer
+
+
+class _Array:
+    """One stored quantity: its buffer of the current chunk and its Zarr metadata."""
+
+    def __init__(self, name: str, dtype: np.dtype, shape: tuple, chunk_rows: int, n: int):
+        self.name = name
+        self.dtype = np.dtype(dtype)
+        self.shape = tuple(shape)
+        self.buf = np.zeros((chunk_rows,) + self.shape, dtype=self.dtype)
+        dims = _DIMS.get(name)
+        if dims is None or len(dims) != len(self.shape):
+            dims = tuple("follower" if (ax == 0 and size == n) else f"{name}_{ax}" for ax, size in enumerate(self.shape))
+        self.attrs = {"_ARRAY_DIMENSIONS": ["round", *dims]}
+        if name in _UNITS:
+            self.attrs["units"] = _UNITS[name]
+
+    def zarray(self, rows: int, chunk_rows: int) -> dict:
+        kind = self.dtype.kind
+        fill = False if kind == "b" else (0 if kind in "iu" else "NaN")
+        return {"zarr_format": 2, "shape": [rows, *self.shape], "chunks": [chunk_rows, *self.shape],
+                "dtype": self.dtype.str, "compressor": dict(BLOSC), "fill_value": fill, "order": "F",
+                "filters": None, "dimension_separator": "."}
+
+    def encode(self) -> bytes:
+        import numcodecs
+
+        # Fortran order: the transposed C-contiguous array has exactly those bytes
+        data = np.ascontiguousarray(self.buf.transpose())
+        return numcodecs.get_codec(BLOSC).encode(data)
+
+
+class RunLogWriter:
+    """Writes every record handed to ``write`` into ``RUN_DIR/store.zarr`` (see the module
+    docstring), chunk by chunk; ``close`` writes the last chunk, the final record and marks
+    the store complete.  ``log_every`` = m keeps rounds k ≡ 0 (mod m) only (and the final
+    record; by default ``meta["log_every"]``, else 1).  Any OSError while writing becomes a ``StoreError`` (one line); after one the
+    writer writes nothing more, and what was flushed before stays readable."""
+
+    def __init__(self, run_dir: Path, meta: dict, *, log_every: int | None = None, flush_s: float = FLUSH_S,
+                 chunk_rows: int | None = None):
+        if log_every is None:
+            log_every = int(meta.get("log_every", 1))
+        if int(log_every) < 1:
+            raise ValueError(f"log_every = {log_every}, need >= 1")
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / STORE_NAME
+        self.log_every = int(log_every)
+        self.flush_s = float(flush_s)
+        self._chunk_rows_fixed = chunk_rows
+        self.n = int(meta.get("n_followers", 0))
+        self.meta = dict(meta, log_every=self.log_every)
+        self.rounds_logged = 0  # records with controls received (whether stored or skipped)
+        self.rows = 0  # rows stored (rounds with controls that were kept)
+        self.final_logged = False
+        self.last_k = -1
+        self.failed: str | None = None
+        self._arrays: dict[str, _Array] | None = None
+        self._fill = 0  # rows of the current chunk in the buffers
+        self._chunk = 0  # index of the current chunk
+        self._flushed_rows = 0
+        self._last_flush = time.monotonic()
+        self._closed = False
+        self._final: dict | None = None
+        try:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            _atomic_write(self.run_dir / META_NAME, json.dumps(self.meta, indent=2, default=_json_default).encode())
+            for stale in (LEGACY_LOG_NAME, "arrays.npz"):  # never leave another run's numbers beside this store
+                (self.run_dir / stale).unlink(missing_ok=True)
+            if self.path.exists():
+                shutil.rmtree(self.path)
+            self.path.mkdir()
+            self._write_json(".zgroup", {"zarr_format": 2})
+            self._write_metadata()
+        except OSError as exc:
+            raise self._fail(exc, "cannot create") from None
+
+    # ----------------------------------------------------------------- public
+
+    def write(self, record: dict) -> None:
+        """Take one record (zflock/core/record.py, plus any extra fixed-shape keys)."""
+        if self.failed is not None or self._closed:
             return
+        k = int(record["k"])
+        self.last_k = k
+        if record.get("final"):
+            self.final_logged = True
+            self._final = record
+            return
+        self.rounds_logged += 1
+        if k % self.log_every:
+            return
+        if self._arrays is None:
+            self._create(record)
+        i = self._fill
+        for name, arr in self._arrays.items():
+            arr.buf[i] = self._value(record, name, arr)
+        self._fill += 1
+        self.rows += 1
+        if self._fill == self.chunk_rows:
+            self._flush(full=True)
+        elif time.monotonic() - self._last_flush >= self.flush_s:
+            self._flush(full=False)
+
+    def write_packed(self, data: bytes, record: dict) -> None:
+        """Telemetry's path: the decoded record is stored (the packed bytes are not kept)."""
+        self.write(record)
+
+    def flush(self) -> None:
+        """Write what is buffered now (the partly filled chunk and the metadata)."""
+        if self.failed is None and not self._closed and self._arrays is not None and self._fill:
+            self._flush(full=False)
+
+    def close(self) -> None:
+        """Write the last chunk, the final record, and mark the store complete.  Raises
+        StoreError if that fails (once: a failed writer's close does nothing)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.failed is not None:
+            return
+        try:
+            if self._arrays is not None and self._fill:
+                self._write_chunk()
+                self._flushed_rows = self.rows
+            if self._final is not None:
+                self._write_final(self._final)
+            self._write_metadata(complete=True)
+            self._remove_temporaries()
+        except OSError as exc:
+            raise self._fail(exc, "cannot write") from None
+
+    # ----------------------------------------------------------------- internals
+
+    def _create(self, record: dict) -> None:
+        specs: dict[str, tuple[np.dtype, tuple]] = {"k": (np.dtype(np.int64), ()), "t": (np.dtype(np.float64), ())}
+        for key in STATE_KEYS:
+            specs[key] = (np.dtype(np.float64), np.shape(record[key]))
+        specs["adjacency"] = (np.dtype(bool), (self.n, self.n + 1))
+        for key in CONTROL_KEYS:
+            specs[key] = (np.dtype(np.float64), np.shape(record[key]))
+        for key, value in record.items():  # extra fixed-shape keys, stored as they are
+            if key in specs or key in _NOT_ARRAYS:
+                continue
+            v = _as_value(value)
+            if v is None:
+                raise self._fail_value(f"record key {key!r} holds a {type(value).__name__}: only arrays and numbers are stored")
+            specs[key] = (v.dtype, v.shape)
+        row_bytes = max(dt.itemsize * int(np.prod(sh, dtype=np.int64)) for dt, sh in specs.values())
+        rows = self._chunk_rows_fixed or chunk_rows_for(row_bytes)
+        self.chunk_rows = int(rows)
+        self._arrays = {name: _Array(name, dt, sh, self.chunk_rows, self.n) for name, (dt, sh) in specs.items()}
+        try:
+            for name, arr in self._arrays.items():
+                (self.path / name).mkdir(exist_ok=True)
+                self._write_json(f"{name}/.zattrs", arr.attrs)
+            self._write_metadata()
+        except OSError as exc:
+            raise self._fail(exc, "cannot write") from None
+
+    def _value(self, record: dict, name: str, arr: _Array):
+        if name == "adjacency":
+            return neighbours_to_adjacency(record["neighbours"], self.n)
+        if name not in record:
+            raise self._fail_value(f"record k={record.get('k')} lacks {name!r}, which earlier records carried")
+        v = _as_value(record[name])
+        if v is None or v.shape != arr.shape:
+            raise self._fail_value(f"record k={record.get('k')}: {name!r} has shape {np.shape(record[name])}, "
+                                   f"earlier records {arr.shape}")
+        return v
+
+    def _flush(self, full: bool) -> None:
+        try:
+            self._write_chunk()
+            self._flushed_rows = self.rows
+            self._write_metadata()
+        except OSError as exc:
+            raise self._fail(exc, "cannot write") from None
+        self._last_flush = time.monotonic()
+        if full:
+            self._chunk += 1
+            self._fill = 0
+            for arr in self._arrays.values():
+                arr.buf[...] = 0
+
+    def _write_chunk(self) -> None:
+        for name, arr in self._arrays.items():
+            key = ".".join([str(self._chunk)] + ["0"] * len(arr.shape))
+            _atomic_write(self.path / name / key, arr.encode())
+
+    def _write_final(self, record: dict) -> None:
+        (self.path / "final").mkdir(exist_ok=True)
+        self._write_json("final/.zgroup", {"zarr_format": 2})
+        self._write_json("final/.zattrs", {"k": int(record["k"]), "t": float(record["t"])})
+        values = {"k": np.asarray(int(record["k"]), dtype=np.int64), "t": np.asarray(float(record["t"]))}
+        for key in STATE_KEYS:
+            values[key] = np.asarray(record[key], dtype=float)
+        values["adjacency"] = neighbours_to_adjacency(record["neighbours"], self.n)
+        for key, value in record.items():
+            v = _as_value(value)
+            if key not in values and key not in _NOT_ARRAYS and v is not None:
+                values[key] = v
+        self._final_arrays = {}
+        for key, v in values.items():
+            arr = _Array(key, v.dtype, v.shape, 1, self.n)
+            arr.buf[0] = v
+            (self.path / "final" / key).mkdir(exist_ok=True)
+            _atomic_write(self.path / "final" / key / ".".join(["0"] * (1 + v.ndim)), arr.encode())
+            self._write_json(f"final/{key}/.zattrs", arr.attrs)
+            self._write_json(f"final/{key}/.zarray", arr.zarray(1, 1))
+            self._final_arrays[key] = arr
+
+    def _group_attrs(self, complete: bool) -> dict:
+        return {"zflock_store": STORE_FORMAT, "complete": complete, "rounds": self._flushed_rows,
+                "rounds_received": self.rounds_logged, "log_every": self.log_every,
+                "final_logged": complete and self._final is not None,
+                "chunk_rows": getattr(self, "chunk_rows", None), "run_id": self.meta.get("run_id")}
+
+    def _write_metadata(self, complete: bool = False) -> None:
+        """Every array's .zarray, the group's .zattrs, then .zmetadata (what readers use)."""
+        group_attrs = self._group_attrs(complete)
+        consolidated = {".zgroup": {"zarr_format": 2}, ".zattrs": group_attrs}
+        for name, arr in (self._arrays or {}).items():
+            za = arr.zarray(self._flushed_rows, self.chunk_rows)
+            self._write_json(f"{name}/.zarray", za)
+            consolidated[f"{name}/.zarray"] = za
+            consolidated[f"{name}/.zattrs"] = arr.attrs
+        if complete and self._final is not None:
+            consolidated["final/.zgroup"] = {"zarr_format": 2}
+            consolidated["final/.zattrs"] = {"k": int(self._final["k"]), "t": float(self._final["t"])}
+            for key, arr in self._final_arrays.items():
+                consolidated[f"final/{key}/.zarray"] = arr.zarray(1, 1)
+                consolidated[f"final/{key}/.zattrs"] = arr.attrs
+        self._write_json(".zattrs", group_attrs)
+        self._write_json(".zmetadata", {"zarr_consolidated_format": 1, "metadata": consolidated})
+
+    def _write_json(self, rel: str, obj: dict) -> None:
+        _atomic_write(self.path / rel, json.dumps(obj, indent=1, default=_json_default).encode())
+
+    def _remove_temporaries(self) -> None:
+        for p in self.path.rglob(".*.tmp"):
+            p.unlink(missing_ok=True)
+
+    def _fail(self, exc: OSError, what: str) -> StoreError:
+        where = exc.filename or self.path
+        self.failed = f"{what} the run's store {self.path}: {_why(exc)}" + (
+            f" ({where})" if str(where) != str(self.path) else "")
+        self.failed += f"; it holds the {self._flushed_rows} rounds flushed before"
+        return StoreError(self.failed)
+
+    def _fail_value(self, why: str) -> StoreError:
+        self.failed = f"cannot store a record in {self.path}: {why}"
+        return StoreError(self.failed)
 
 
-def read_records(run_dir: Path) -> list[dict]:
-    return list(iter_records(run_dir))
+# --------------------------------------------------------------------------- the reader
+
+
+class RunReader:
+    """A run directory, read: ``meta``, ``summary``, the store's quantities as whole arrays
+    (``array``) or in blocks of rows (``iter_blocks``), the ``final`` record, and
+    ``records()`` in the old per-round record form (for the monitor's replay and compare).
+
+    ``rounds`` is the number of rows stored, ``complete`` whether the writer closed the
+    store (a killed run's store is readable up to its last flush, and says so here).
+    Raises StoreError (one line) when the directory holds no readable store."""
+
+    def __init__(self, run_dir: Path):
+        import zarr
+
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / STORE_NAME
+        if not self.run_dir.is_dir():
+            raise StoreError(f"{self.run_dir}: no such run directory")
+        if not self.path.is_dir():
+            if (self.run_dir / LEGACY_LOG_NAME).exists():
+                raise StoreError(f"{self.run_dir}: an older run directory (log.msgpack, no {STORE_NAME}); "
+                                 f"convert it with `python -m orchestrator.runlog {self.run_dir}`")
+            raise StoreError(f"{self.run_dir}: not a run directory (no {STORE_NAME})")
+        try:
+            self.group = zarr.open_consolidated(str(self.path), mode="r", zarr_format=2)
+        except Exception as exc:  # noqa: BLE001 - any unreadable store is one line
+            raise StoreError(f"{self.path}: not a readable store ({type(exc).__name__}: {exc})") from None
+        self.attrs = dict(self.group.attrs)
+        if self.attrs.get("zflock_store") != STORE_FORMAT:
+            raise StoreError(f"{self.path}: not a zflock store of format {STORE_FORMAT} (attrs {self.attrs})")
+        self._arrays = {name: a for name, a in self.group.arrays()}
+        self.rounds = int(self._arrays["k"].shape[0]) if "k" in self._arrays else 0
+        self.complete = bool(self.attrs.get("complete"))
+        self.log_every = int(self.attrs.get("log_every", 1))
+        self.chunk_rows = int(self.attrs.get("chunk_rows") or CHUNK_ROWS_MAX)
+
+    # ----------------------------------------------------------------- run directory
+
+    @property
+    def meta(self) -> dict:
+        return read_meta(self.run_dir)
+
+    @property
+    def summary(self) -> dict | None:
+        p = self.run_dir / SUMMARY_NAME
+        return json.loads(p.read_text()) if p.exists() else None
+
+    def describe(self) -> str:
+        """One line: how many rounds the store holds and whether the run reached its end."""
+        every = f" (every {self.log_every}th round)" if self.log_every > 1 else ""
+        if self.complete:
+            end = "and the final state" if self.final is not None else "and no final state (the run ended early)"
+            return f"{self.rounds} rounds{every} {end}"
+        return (f"{self.rounds} rounds{every}, up to its last flush: the store was not closed "
+                f"(the run was killed or crashed)")
+
+    # ----------------------------------------------------------------- arrays
+
+    def quantities(self) -> list[str]:
+        return list(self._arrays)
+
+    def zarr_array(self, name: str):
+        try:
+            return self._arrays[name]
+        except KeyError:
+            raise StoreError(f"{self.path}: no quantity {name!r} (has {', '.join(self._arrays)})") from None
+
+    def array(self, name: str, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """Rows ``start:stop`` of one quantity (all of them by default), in memory."""
+        return np.asarray(self.zarr_array(name)[start:self.rounds if stop is None else stop])
+
+    def block_rows(self, names: Iterable[str], target_bytes: int = 16 << 20) -> int:
+        """Rows per block so that one block of ``names`` is about ``target_bytes`` (a
+        multiple of the chunk rows)."""
+        row = sum(self._arrays[n].dtype.itemsize * int(np.prod(self._arrays[n].shape[1:], dtype=np.int64))
+                  for n in names)
+        chunks = max(1, target_bytes // max(1, row * self.chunk_rows))
+        return int(chunks * self.chunk_rows)
+
+    def iter_blocks(self, names: Iterable[str] | None = None, rows: int | None = None,
+                    start: int = 0, stop: int | None = None) -> Iterator[dict[str, np.ndarray]]:
+        """``{name: rows of it}`` for consecutive blocks of rows (each block also carries
+        ``_start``, its first row index); memory is one block, whatever the run's length."""
+        names = list(self._arrays) if names is None else list(names)
+        for n in names:
+            self.zarr_array(n)
+        rows = rows or self.block_rows(names)
+        stop = self.rounds if stop is None else min(stop, self.rounds)
+        for s in range(start, stop, rows):
+            e = min(s + rows, stop)
+            block = {n: np.asarray(self._arrays[n][s:e]) for n in names}
+            block["_start"] = s
+            yield block
+
+    @property
+    def final(self) -> dict | None:
+        """The final record's arrays (k = rounds planned), or None."""
+        if "final" not in self.group:
+            return None
+        g = self.group["final"]
+        return {name: np.asarray(a[0]) for name, a in g.arrays()}
+
+    # ----------------------------------------------------------------- records
+
+    def iter_records(self, rows: int | None = None) -> Iterator[dict]:
+        """The stored rounds as log records (zflock/core/record.py: neighbours from the
+        adjacency, every other quantity as stored), then the final record if there is one."""
+        names = self.quantities()
+        for block in self.iter_blocks(names, rows=rows):
+            for r in range(len(block["k"])):
+                rec = {"k": int(block["k"][r]), "t": float(block["t"][r]), "final": False}
+                for n in names:
+                    if n not in ("k", "t", "adjacency"):
+                        rec[n] = block[n][r]
+                rec["neighbours"] = adjacency_to_neighbours(block["adjacency"][r])
+                yield rec
+        fin = self.final
+        if fin is not None:
+            rec = {"k": int(fin["k"]), "t": float(fin["t"]), "final": True}
+            for n, v in fin.items():
+                if n not in ("k", "t", "adjacency"):
+                    rec[n] = v
+            rec["neighbours"] = adjacency_to_neighbours(fin["adjacency"])
+            yield rec
+
+
+def open_run(run_dir: Path) -> RunReader:
+    """Open a run directory for reading (see ``RunReader``)."""
+    return RunReader(Path(run_dir))
 
 
 def read_meta(run_dir: Path) -> dict:
-    return json.loads((Path(run_dir) / META_NAME).read_text())
+    path = Path(run_dir) / META_NAME
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise StoreError(f"{run_dir}: not a run directory (no {META_NAME})") from None
+    except (OSError, ValueError) as exc:
+        raise StoreError(f"{path}: unreadable ({exc})") from None
+
+
+def iter_records(run_dir: Path) -> Iterator[dict]:
+    """Every stored record of the run in order, then the final record (see
+    ``RunReader.iter_records``); memory is one block of rows."""
+    return open_run(run_dir).iter_records()
+
+
+def read_records(run_dir: Path) -> list[dict]:
+    """All records in a list (short runs and tests; long runs: ``iter_records``)."""
+    return list(iter_records(run_dir))
 
 
 def stack_records(records: list[dict], n_agents: int) -> dict[str, np.ndarray]:
-    """Stack records into arrays (see the module docstring for the layout)."""
-    states = [r for r in records]
+    """Records (in memory: short runs, tests) stacked into whole arrays: k, t, the state
+    keys and ``adjacency`` with K+1 rows (the final record last), the control keys with K."""
     controls = [r for r in records if not r.get("final")]
-    out: dict[str, np.ndarray] = {}
-    out["k"] = np.array([r["k"] for r in states], dtype=np.int64)
-    out["t"] = np.array([r["t"] for r in states], dtype=float)
+    out: dict[str, np.ndarray] = {
+        "k": np.array([r["k"] for r in records], dtype=np.int64),
+        "t": np.array([r["t"] for r in records], dtype=float),
+    }
     for key in STATE_KEYS:
-        out[key] = np.stack([np.asarray(r[key]) for r in states]) if states else np.empty((0,))
-    adj = np.zeros((len(states), n_agents, n_agents + 1), dtype=bool)
-    for kk, r in enumerate(states):
-        for i0, ids in enumerate(r["neighbours"]):
-            adj[kk, i0, list(ids)] = True
-    out["adjacency"] = adj
+        out[key] = np.stack([np.asarray(r[key]) for r in records]) if records else np.empty((0,))
+    out["adjacency"] = np.stack([neighbours_to_adjacency(r["neighbours"], n_agents) for r in records]) \
+        if records else np.zeros((0, n_agents, n_agents + 1), dtype=bool)
     for key in CONTROL_KEYS:
         out[key] = np.stack([np.asarray(r[key]) for r in controls]) if controls else np.empty((0,))
     return out
 
 
-def rebuild_arrays(run_dir: Path) -> dict[str, np.ndarray]:
+# --------------------------------------------------------------------------- older runs
+
+
+def iter_legacy_records(log_path: Path) -> tuple[Iterator[dict], dict]:
+    """The records of an older run's ``log.msgpack``; ``state["truncated"]`` is set when
+    it ends inside a record."""
+    import msgpack
+
+    def hook(obj):
+        if obj.get("nd") == 1 and "data" in obj:
+            return np.frombuffer(obj["data"], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"])
+        return obj
+
+    state = {"truncated": False, "records": 0}
+
+    def gen():
+        with open(log_path, "rb") as f:
+            unpacker = msgpack.Unpacker(f, object_hook=hook, raw=False)
+            while True:
+                try:
+                    rec = unpacker.unpack()
+                except msgpack.OutOfData:
+                    state["truncated"] = unpacker.tell() != os.fstat(f.fileno()).st_size
+                    return
+                except ValueError as exc:
+                    state["truncated"] = True
+                    state["error"] = str(exc)
+                    return
+                state["records"] += 1
+                yield rec
+
+    return gen(), state
+
+
+def convert_legacy(run_dir: Path) -> str:
+    """Write ``store.zarr`` from an older run's ``log.msgpack`` (kept); returns a line
+    saying what was converted."""
     run_dir = Path(run_dir)
     meta = read_meta(run_dir)
-    arrays = stack_records(read_records(run_dir), int(meta["n_followers"]))
-    np.savez_compressed(run_dir / ARRAYS_NAME, **arrays)
-    return arrays
+    recs, state = iter_legacy_records(run_dir / LEGACY_LOG_NAME)
+    work = run_dir / ".convert"  # the writer clears its own directory: keep log.msgpack out of its way
+    writer = RunLogWriter(work, meta)
+    for rec in recs:
+        writer.write(rec)
+    writer.close()
+    shutil.rmtree(run_dir / STORE_NAME, ignore_errors=True)
+    os.replace(work / STORE_NAME, run_dir / STORE_NAME)
+    shutil.rmtree(work, ignore_errors=True)
+    line = f"{run_dir}: {state['records']} records converted to {STORE_NAME}"
+    if state["truncated"]:
+        line += " (log.msgpack ends inside a record: the rounds after the last whole one are lost)"
+    return line
 
 
-def read_arrays(run_dir: Path) -> dict[str, np.ndarray]:
-    run_dir = Path(run_dir)
-    path = run_dir / ARRAYS_NAME
-    if not path.exists():
-        return rebuild_arrays(run_dir)
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
+def main(argv: list[str] | None = None) -> int:
+    """``python -m orchestrator.runlog RUN_DIR ...``: convert older run directories."""
+    args = sys.argv[1:] if argv is None else argv
+    if not args:
+        print("usage: python -m orchestrator.runlog RUN_DIR ... (convert log.msgpack to store.zarr)", file=sys.stderr)
+        return 2
+    status = 0
+    for d in args:
+        try:
+            print(convert_legacy(Path(d)))
+        except (StoreError, OSError) as exc:
+            print(f"zflock: {d}: {exc}", file=sys.stderr)
+            status = 2
+    return status
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

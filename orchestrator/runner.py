@@ -1,6 +1,6 @@
 """What every run does around its rounds, whatever the mode: a run id and directory, the
 meta file, and at the end ``summary.json`` and the figures (also after a failure, from
-whatever rounds were logged)."""
+whatever rounds were logged), read from the run's store in blocks."""
 from __future__ import annotations
 
 import json
@@ -9,10 +9,8 @@ import secrets
 import time
 from pathlib import Path
 
-import numpy as np
-
 from orchestrator import figures, metrics
-from orchestrator.runlog import read_arrays
+from orchestrator.runlog import StoreError, open_run
 from zflock.core.scenario import Scenario, write_scenario
 
 
@@ -25,7 +23,9 @@ def default_run_dir(run_id: str) -> Path:
     return Path("runs") / run_id
 
 
-def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = ()) -> dict:
+def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = (), log_every: int = 1) -> dict:
+    """The run's meta.json; ``log_every`` = m stores every m-th round only (the writer
+    reads it from here)."""
     return {
         "run_id": run_id,
         "mode": mode,
@@ -44,6 +44,7 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
         "sensing_radius_m": sc.sensing_radius_m,
         "d_bar_m": sc.potential.d_bar_m,
         "collision_bound_m": sc.collision_distance_m,
+        "log_every": int(log_every),
         "started_unix": time.time(),
         "pid": os.getpid(),
     }
@@ -56,16 +57,20 @@ def prepare_run_dir(run_dir: Path, sc: Scenario) -> Path:
     return run_dir
 
 
-def _rounds_with_controls(arrays: dict) -> int:
-    return int(arrays["u"].shape[0]) if arrays["u"].ndim > 1 else 0
-
-
-def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str | None,
-              lyapunov: np.ndarray | None = None) -> dict:
-    """The summary of a run from its arrays; ``lyapunov`` is V per round when the caller
-    has it already (computed here otherwise)."""
-    K = _rounds_with_controls(arrays)
-    have_state = arrays["q"].ndim == 3 and arrays["q"].shape[0] > 0
+def summarise_run(run, sc: Scenario, mode: str, wall_s: float, error: str | None) -> dict:
+    """The summary of a run from its store (``runlog.RunReader``), read block by block
+    (metrics.RunSummariser): memory does not grow with the run's length.  With
+    ``log_every`` = m > 1 the metrics come from the logged rounds only, and say so."""
+    summ = metrics.RunSummariser(sc)
+    keys = list(metrics.SUMMARY_ROW_KEYS + metrics.SUMMARY_CONTROL_KEYS)
+    if run is not None and run.rounds:
+        for block in run.iter_blocks(keys):
+            summ.feed(block)
+    final = run.final if run is not None else None
+    if final is not None:
+        summ.feed_final(final)
+    received = int(run.attrs.get("rounds_received", run.rounds)) if run is not None else 0
+    K = max(received, run.rounds) if run is not None else 0
     summary = {
         "scenario": sc.name,
         "mode": mode,
@@ -80,49 +85,39 @@ def summarise(arrays: dict, sc: Scenario, mode: str, wall_s: float, error: str |
         "wall_s": wall_s,
         "rounds_per_s": K / wall_s if wall_s > 0 else None,
     }
-    if have_state:
-        ve = metrics.velocity_error(arrays)
-        dmin = metrics.min_distance_series(arrays)
-        e0, added, lost, events = metrics.edge_changes(arrays["adjacency"])
-        lam = metrics.lambda_min_series(arrays["adjacency"])
-        summary.update(
-            {
-                "final_velocity_error": float(ve[-1].max()),
-                "final_velocity_error_per_follower": ve[-1].tolist(),
-                "min_distance": float(dmin.min()),
-                "min_distance_round": int(np.argmin(dmin)),
-                "collision": bool(dmin.min() <= sc.collision_distance_m),
-                "edges_initial": e0,
-                "edges_added": added,
-                "edges_lost": lost,
-                "edge_events": [[k, kind, e] for k, kind, e in events][:200],
-                "lambda_min_H0": float(lam[0]),
-                "lambda_min_H_min": float(lam.min()),
-            }
-        )
-    if K > 0:
-        V = metrics.lyapunov_series(arrays, sc) if lyapunov is None else lyapunov
-        summary["lyapunov_initial"] = float(V[0])
-        summary["lyapunov_final"] = float(V[-1])
-        summary["lyapunov_max_increase"] = float(np.max(V - np.minimum.accumulate(V)))
-        summary["theta_hat_final"] = arrays["theta_hat"][-1].tolist()
-        if sc.law.kind == "C":
-            summary["beta_final"] = arrays["beta"][-1].tolist()
-            summary["alpha_max_final"] = float(arrays["alpha"][-1].max())
+    if run is not None and run.log_every > 1:
+        summary["log_every"] = run.log_every
+        summary["rounds_logged"] = run.rounds
+        summary["metrics_from"] = (f"the logged rounds only: every {run.log_every}th round "
+                                   f"({run.rounds} of {K}) and the final state")
+    summary.update(summ.result())
     return summary
 
 
 def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str | None = None,
              make_figures: bool = True) -> dict:
-    """Write ``arrays.npz``, ``summary.json`` and the figures from what was logged."""
+    """Write ``summary.json`` and the figures from what the store holds (also after a
+    failure).  A store that cannot be read, or a summary that cannot be written (a full
+    disk), is reported in the summary (``store_error``, ``summary_error``) rather than
+    raised: the caller prints the summary either way."""
     run_dir = Path(run_dir)
-    arrays = read_arrays(run_dir)  # the writer's arrays.npz, or rebuilt from log.msgpack
-    lyap = metrics.lyapunov_series(arrays, sc) if _rounds_with_controls(arrays) > 0 else None
-    summary = summarise(arrays, sc, mode, wall_s, error, lyap)
-    if make_figures:
+    try:
+        run = open_run(run_dir)
+        store_error = None
+    except StoreError as exc:
+        run, store_error = None, str(exc)
+    summary = summarise_run(run, sc, mode, wall_s, error)
+    if store_error is not None:
+        summary["store_error"] = store_error
+    if run is not None and not run.complete:
+        summary["store_incomplete"] = run.describe()
+    if make_figures and run is not None:
         try:
-            summary["figures"] = figures.write_all(arrays, sc, run_dir, lyap)
+            summary["figures"] = figures.write_all(run, sc, run_dir)
         except Exception as exc:  # a figure must never cost the run its summary
             summary["figures_error"] = f"{type(exc).__name__}: {exc}"
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    try:
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    except OSError as exc:
+        summary["summary_error"] = f"cannot write {run_dir / 'summary.json'}: {exc.strerror or exc}"
     return summary

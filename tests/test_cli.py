@@ -4,6 +4,8 @@ import json
 import numpy as np
 import pytest
 
+from orchestrator.runlog import open_run
+
 from conftest import zflock
 
 
@@ -43,8 +45,11 @@ def test_run_inproc_writes_run_directory_and_records_overrides(tmp_path):
     meta = json.loads((out / "meta.json").read_text())
     assert "law.gamma1=0.01" in meta["overrides"] and "scenario.duration_s=3.0" in meta["overrides"]
     assert "gamma1 = 0.01" in (out / "scenario.toml").read_text()
-    a = np.load(out / "arrays.npz")
-    assert a["q"].shape == (151, 4, 3) and a["u"].shape == (150, 4, 3) and a["adjacency"].shape == (151, 4, 5)
+    run = open_run(out)
+    assert run.complete and run.rounds == 150 and int(run.final["k"]) == 150
+    assert run.array("q").shape == (150, 4, 3) and run.array("u").shape == (150, 4, 3)
+    assert run.array("adjacency").shape == (150, 4, 5) and run.final["q"].shape == (4, 3)
+    assert not (out / "log.msgpack").exists() and not (out / "arrays.npz").exists()  # one copy of the numbers
 
 
 @pytest.mark.parametrize(

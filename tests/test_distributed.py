@@ -11,6 +11,7 @@ import psutil
 import pytest
 
 from distributed_helpers import distributed_run, inproc_run
+from orchestrator.runlog import open_run
 from orchestrator.compare import compare_runs
 from conftest import ROOT, make_scenario, zflock
 from zflock.net.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
@@ -64,7 +65,11 @@ def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_p
     cmp = compare_runs(tmp_path / "dist", inproc_run(sc, tmp_path / "ref"))
     assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
     assert cmp.rounds_a == cmp.rounds_b == sc.rounds
-    assert (tmp_path / "dist" / "log.msgpack").read_bytes() == (tmp_path / "ref" / "log.msgpack").read_bytes()
+    dist, ref = open_run(tmp_path / "dist"), open_run(tmp_path / "ref")  # every stored array, bit for bit
+    assert dist.quantities() == ref.quantities() and dist.complete and ref.complete
+    for name in ref.quantities():
+        assert dist.array(name).tobytes() == ref.array(name).tobytes(), name
+    assert all(dist.final[name].tobytes() == ref.final[name].tobytes() for name in ref.final)
 
 
 def test_zflock_run_is_distributed_and_compare_reports_differences(tmp_path, run_ids):

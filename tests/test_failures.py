@@ -19,7 +19,7 @@ import zenoh
 from conftest import make_scenario
 from distributed_helpers import distributed_run, inproc_run, processes_of
 from orchestrator.compare import compare_runs
-from orchestrator.runlog import read_records
+from orchestrator.runlog import open_run, read_records
 from zflock.net import wire
 from zflock.net.keys import RunKeys
 from zflock.net.transport import ZenohOptions, free_port, loopback, open_session
@@ -37,10 +37,10 @@ def start_cli_run(run_dir: Path, run_id: str, *extra: str) -> subprocess.Popen:
 def wait_for_rounds(run_dir: Path, proc: subprocess.Popen, rounds: int, timeout_s: float = 60.0) -> None:
     """Poll the run's log until it holds ``rounds`` records (the test's own clock)."""
     deadline = time.monotonic() + timeout_s
-    log = run_dir / "log.msgpack"
+    store = run_dir / "store.zarr" / ".zmetadata"
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()
-        if log.exists() and log.stat().st_size > 0 and len(read_records(run_dir)) >= rounds:
+        if store.exists() and open_run(run_dir).rounds >= rounds:
             return
         time.sleep(0.05)
     raise AssertionError(f"the run did not log {rounds} rounds in {timeout_s} s")

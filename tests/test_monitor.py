@@ -387,8 +387,16 @@ def test_replay_matches_the_live_recording(tmp_path):
 def test_replay_run_reads_through_runlog(tmp_path, monkeypatch):
     recs = synthetic_records()
     fake = types.ModuleType("orchestrator.runlog")
-    fake.read_meta = lambda run_dir: synthetic_meta("from-runlog")
-    fake.iter_records = lambda run_dir: iter(recs)
+
+    class FakeReader:
+        meta = synthetic_meta("from-runlog")
+        complete, rounds = True, ROUNDS
+
+        def iter_records(self):
+            return iter(recs)
+
+    fake.StoreError = RuntimeError
+    fake.open_run = lambda run_dir: FakeReader()
     monkeypatch.setitem(sys.modules, "orchestrator.runlog", fake)
     out = replay_run(tmp_path)
     assert out == tmp_path / "replay.rrd"

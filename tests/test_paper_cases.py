@@ -4,7 +4,6 @@ import json
 import subprocess
 import sys
 
-import msgpack
 import numpy as np
 import pytest
 
@@ -44,15 +43,15 @@ def test_no_collision_and_no_initial_edge_lost(paper_runs, case):
     assert summary["collision"] is False
     assert summary["edges_lost"] == []
     assert summary["edges_initial"] == [[0, 1], [1, 2], [1, 4], [2, 3], [3, 4]]
-    # the summary agrees with the logs: recompute min distance from log.msgpack alone
-    with open(paper_runs[case] / "log.msgpack", "rb") as f:
-        dmin = np.inf
-        for rec in msgpack.Unpacker(f, raw=False):
-            q = np.frombuffer(rec["q"]["data"], "<f8").reshape(rec["q"]["shape"])
-            q0 = np.frombuffer(rec["q0"]["data"], "<f8")
-            pts = np.vstack([q0, q])
-            d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
-            dmin = min(dmin, d[np.triu_indices(len(pts), 1)].min())
+    # the summary agrees with the store: recompute min distance with zarr alone (a user's tool)
+    import zarr
+
+    g = zarr.open_group(str(paper_runs[case] / "store.zarr"), mode="r")
+    q = np.concatenate([g["q"][:], g["final"]["q"][:]])
+    q0 = np.concatenate([g["q0"][:], g["final"]["q0"][:]])
+    pts = np.concatenate([q0[:, None], q], axis=1)
+    d = np.linalg.norm(pts[:, :, None] - pts[:, None], axis=-1)
+    dmin = d[:, *np.triu_indices(pts.shape[1], 1)].min()
     assert dmin == pytest.approx(summary["min_distance"], rel=1e-12)
     for fig in ("trajectories.png", "velocity_errors.png", "distances.png", "adaptation.png"):
         assert (paper_runs[case] / fig).stat().st_size > 10_000

@@ -134,15 +134,18 @@ def test_unknown_extra_fields_are_ignored():
     assert wire.decode_output(data, run=RUN, follower_id=2, dims=DIMS, round=3).round == 3
 
 
-def test_record_bytes_match_the_run_log_format():
+def test_record_bytes_match_the_run_log_format(tmp_path):
     rec = {"k": 3, "t": 0.03, "final": False, "q": rand(4, 3), "qd": rand(4, 3), "q0": rand(3), "qd0": rand(3),
            "qdd0": rand(3), "neighbours": [[0, 2], [1], [], [3]], "u": rand(4, 3), "v": rand(4, 3),
            "v_dot": rand(4, 3), "s": rand(4, 3), "theta_hat": rand(4, 1), "alpha": rand(4, 5), "beta": rand(4)}
     rec["neighbours"][3] = [2]
     packed = wire.pack_record(rec)
-    logged = runlog.unpack_record(packed)  # the orchestrator logs the bytes as they came
-    assert logged["neighbours"] == rec["neighbours"] and all(same_bits(logged[k], rec[k]) for k in ("q", "alpha", "beta"))
     back = wire.unpack_record(packed, DIMS)
+    writer = runlog.RunLogWriter(tmp_path, {"n_followers": 4})  # the orchestrator stores the decoded record
+    writer.write(back)
+    writer.close()
+    (logged,) = runlog.read_records(tmp_path)
+    assert logged["neighbours"] == rec["neighbours"] and all(same_bits(logged[k], rec[k]) for k in ("q", "alpha", "beta"))
     for key in ("q", "u", "alpha", "beta", "theta_hat"):
         assert same_bits(back[key], rec[key])
     final = {k: rec[k] for k in ("k", "t", "q", "qd", "q0", "qd0", "qdd0", "neighbours")} | {"final": True}
