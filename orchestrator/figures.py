@@ -94,9 +94,9 @@ class Envelope:
     """Series sampled at ``total`` rows, reduced to per-bin min and max for drawing
     (``POINTS`` bins at most; with fewer rows every row is its own bin, kept as is)."""
 
-    def __init__(self, total: int, n_series: int, points: int = POINTS):
+    def __init__(self, total: int, n_series: int, points: int | None = None):
         self.total = max(1, int(total))
-        self.bins = min(self.total, points)
+        self.bins = min(self.total, POINTS if points is None else points)
         self.t = np.full(self.bins, np.nan)
         self.lo = np.full((self.bins, n_series), np.inf)
         self.hi = np.full((self.bins, n_series), -np.inf)

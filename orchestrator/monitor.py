@@ -19,34 +19,47 @@ What is logged (entity paths; "round" is a sequence timeline, "sim_time" a durat
 timeline in seconds; every temporal row carries both):
 
     /world/leader                Points3D, one row per round (label "leader")
-    /world/followers/<i>         Points3D, one row per round per follower (label "F<i>")
+    /world/followers             Points3D, n points per round (labels "F1" … "Fn")
     /world/velocities            Arrows3D, n+1 arrows per round, length q̇ · arrow_time_s
     /world/sensing               Ellipsoids3D, wire spheres of radius R, n+1 per round
     /world/edges/leader          LineStrips3D, leader edges present at t = 0, per round
     /world/edges/follower        LineStrips3D, follower edges present at t = 0, per round
     /world/edges/added           LineStrips3D, edges absent at t = 0 (either kind), per round
     /world/tracks                LineStrips3D, n+1 tracks (leader first), on "track ticks"
-    /series/velocity_error/<i>   Scalars ||q̇_i − q̇_0|| [m/s], per round per follower
-    /series/theta_hat/<i>/<par>  Scalars θ̂_i, per round per follower
-    /series/theta_true/<i>/<par> Scalars θ_i (from meta), beside θ̂_i
-    /series/alpha/<i>            Scalars, n per row: α_ij for j = 0..n, j ≠ i
-    /series/beta/<i>             Scalars β_i
+    /series/velocity_error       Scalars, n per row: ||q̇_i − q̇_0|| [m/s] (series "F<i>")
+    /series/theta_hat            Scalars, n·pθ per row: θ̂_i (series "θ̂_i <par>")
+    /series/theta_true           Scalars, n·pθ: θ_i (from meta), beside θ̂_i; a constant, so
+                                 written every ``CONSTANT_EVERY``-th round only
+    /series/alpha                Scalars, n·n per row: α_ij for i = 1..n, j = 0..n, j ≠ i
+    /series/beta                 Scalars, n per row: β_i
     /series/min_distance         Scalars min_{0≤i<j≤n} ||q_i − q_j|| [m]
-    /series/collision_bound      Scalars, the scenario's collision bound [m]
+    /series/collision_bound      Scalars, the scenario's collision bound [m] (a constant:
+                                 every ``CONSTANT_EVERY``-th round and the final one)
     /series/lambda_min_H         Scalars λmin(H(t_k))
     /series/lyapunov             Scalars V, only for records carrying "lyapunov"
     /events                      TextLog: graph at t = 0, edges added / lost, the run's
                                  end, and whatever ``Monitor.event`` is told
 
-α_ij is one entity per follower carrying n series (not one entity per pair): it keeps the
-number of ``send_columns`` calls per batch linear in n.
+Each per-follower quantity is one entity carrying a series per follower (not one entity
+per follower): a row costs a row id and two time stamps whatever it carries, so this
+keeps the recording small and the number of ``send_columns`` calls per batch constant in
+n.  A constant line drawn through a point every 64 rounds looks the same as one drawn
+through every round.
 
 Tracks: rerun 0.41's Python blueprint has no per-entity visible time range (which would
 draw trails from per-round segments), and re-sending the whole path every round costs
 O(K²), so a track row is written only
 on "track ticks" (every round up to 128, then every 2nd, 4th, ... round: about 64 rows per
-doubling of the run), each holding at most ``TRACK_MAX_POINTS`` points of the path so far.
-The ticks depend on k alone, so a recording's rows do not depend on how it was batched.
+doubling of the run), each holding at most ``TRACK_MAX_POINTS`` points of the path so far
+(every d-th round, d a power of two, and the tick's own).  The monitor keeps only those
+points (``TrackHistory``: at most 2·``TRACK_MAX_POINTS`` per agent), so its memory does not
+grow with the run.  The ticks and points depend on k alone, so a recording's rows do not
+depend on how it was batched.
+
+The 3-D scene's rows: every round, except in ``save`` mode (no viewer: only the .rrd),
+where they are written every ``world_every``-th round (``SAVE_WORLD_HZ`` per simulated
+second), on each round the graph changes and on the final one (``Monitor``); every
+time series keeps every round.
 
 Derived series are vectorised per batch: distances and velocity errors with the
 functions the run's summary and figures use (``orchestrator.metrics``), adjacency and
@@ -86,6 +99,10 @@ APP_ID = "zflock"
 TIMELINE_ROUND = "round"
 TIMELINE_TIME = "sim_time"
 TRACK_MAX_POINTS = 200
+LIVE_FLUSH_S = 0.2  # the worker sends what is queued this often with a viewer attached
+SAVE_FLUSH_S = 1.0  # ... and this often when only the .rrd is written (larger chunks, smaller file)
+SAVE_WORLD_HZ = 25.0  # save mode: 3-D scene rows per simulated second (see world_every)
+CONSTANT_EVERY = 64  # rounds between the points of a constant series (θ_i, the collision bound)
 DEFAULT_SPAWN_PORT = 9876
 
 LEADER_COLOR = (255, 196, 0)
@@ -108,6 +125,13 @@ _AGENT_KEYS = ("theta_hat", "alpha", "beta")
 VIEWER_STOP = ((signal.SIGINT, 5.0), (signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0))
 """How a Rerun server is stopped: SIGINT is its clean shutdown (it removes its temporary
 files), then harder."""
+
+
+MAX_PENDING_ROUNDS = 4000
+MAX_PENDING_BYTES = 32 << 20
+"""Records queued for the worker at most (``MAX_PENDING_ROUNDS``, fewer for large flocks:
+about ``MAX_PENDING_BYTES`` of records): beyond, ``log_records`` sends them itself (the
+caller waits), so a monitor slower than the run holds its caller back instead of growing."""
 
 
 class MonitorError(RuntimeError):
@@ -266,6 +290,34 @@ def is_track_tick(k: np.ndarray) -> np.ndarray:
     k = np.asarray(k, dtype=np.int64)
     b = np.frexp((k // 128).astype(float))[1].astype(np.int64)  # bit_length, exact below 2**53
     return (k % (np.int64(1) << b)) == 0
+
+
+class TrackHistory:
+    """Agents' positions at every ``stride``-th round (a power of two, doubled whenever more
+    than ``2 * max_points`` rounds are kept): what the track rows are drawn from."""
+
+    def __init__(self, n_agents: int, max_points: int = TRACK_MAX_POINTS):
+        self.max_points = max_points
+        self.stride = 1
+        self.k = np.zeros(0, dtype=np.int64)
+        self.P = np.zeros((0, n_agents, 3))
+
+    def add(self, k: np.ndarray, P: np.ndarray) -> None:
+        keep = (k % self.stride) == 0
+        self.k = np.concatenate([self.k, k[keep]])
+        self.P = np.concatenate([self.P, P[keep]])
+        while len(self.k) > 2 * self.max_points:
+            self.stride *= 2
+            keep = (self.k % self.stride) == 0
+            self.k, self.P = self.k[keep], self.P[keep]
+
+    def points(self, kk: int, P_kk: np.ndarray) -> np.ndarray:
+        """The track up to round ``kk``: at most ``max_points`` kept rounds, then ``kk``'s own
+        positions ``P_kk`` (n_agents, 3) -> (s, n_agents, 3)."""
+        need = -(-(kk + 1) // self.max_points)
+        d = max(self.stride, 1 << max(0, (need - 1).bit_length()))
+        sel = (self.k <= kk) & (self.k % d == 0) & (self.k != kk)
+        return np.concatenate([self.P[sel], P_kk[None]])
 
 
 def agent_label(a: int) -> str:
@@ -454,11 +506,16 @@ class Monitor:
     - ``connect``: also stream to the viewer at ``url`` (checked to be listening).
     - ``off``: every method is a no-op.
 
-    Every mode but ``off`` writes the .rrd, so a live run can be looked at again.
+    Every mode but ``off`` writes the .rrd, so a live run can be looked at again.  With a
+    viewer attached the .rrd holds what the viewer got; in ``save`` mode (no viewer) the
+    3-D scene (/world: points, arrows, spheres, edges) is written every ``world_every``-th
+    round (default: about ``SAVE_WORLD_HZ`` rows per simulated second), on every round the
+    graph changes, and on the final one; the time series every round.  The numbers are
+    all in the run's store; ``zflock view`` replays every round of it.
 
     Cost off the caller's path: ``log_records`` only queues (microseconds); a worker
-    thread sends what is queued every ``flush_interval_s`` (≈ 7 ms per send for n = 4,
-    25 ms for n = 32).  ``flush_interval_s = 0`` sends synchronously inside each call
+    thread sends what is queued every ``flush_interval_s`` (default ``LIVE_FLUSH_S`` with a
+    viewer, ``SAVE_FLUSH_S`` in save mode; ≈ 7 ms per send for n = 4, 25 ms for n = 32).  ``flush_interval_s = 0`` sends synchronously inside each call
     instead (replay, tests).  ``event``, ``flush`` and ``close`` send what is queued first.
     Thread-safe: telemetry callbacks may call ``log_records`` while the main thread calls
     ``event``.  A record the worker cannot log is dropped with a logged error and kept in
@@ -478,7 +535,8 @@ class Monitor:
         *,
         rrd_name: str = "monitor.rrd",
         recording_id: str | None = None,
-        flush_interval_s: float = 0.2,
+        flush_interval_s: float | None = None,
+        world_every: int | None = None,
     ) -> None:
         if mode not in MODES:
             raise MonitorError(f"unknown --rerun mode {mode!r}; one of {', '.join(MODES)}")
@@ -492,7 +550,10 @@ class Monitor:
         self._lock = threading.Lock()  # guards _pending and _closed
         self._send_lock = threading.RLock()  # serialises everything sent to rerun
         self._pending: list[dict] = []
+        if flush_interval_s is None:  # no viewer waiting in save mode: fewer, larger chunks
+            flush_interval_s = SAVE_FLUSH_S if mode == "save" else LIVE_FLUSH_S
         self._flush_interval = float(flush_interval_s)
+        self._world_every_arg = world_every
         self._stop = threading.Event()
         self._worker: threading.Thread | None = None
         self.errors: list[Exception] = []
@@ -611,7 +672,7 @@ class Monitor:
         series = [
             TimeSeries(origin="/series/velocity_error", name="‖q̇_i − q̇_0‖ [m/s]"),
             TimeSeries(origin="/series", name="θ̂_i and θ_i",
-                       contents=["/series/theta_hat/**", "/series/theta_true/**"]),
+                       contents=["/series/theta_hat", "/series/theta_true"]),
             TimeSeries(origin="/series/alpha", name="α_ij"),
             TimeSeries(origin="/series/beta", name="β_i"),
             TimeSeries(origin="/series", name="min pair distance [m]",
@@ -641,7 +702,16 @@ class Monitor:
         self._edge0: np.ndarray | None = None  # (E,) edges at the reference round
         self._last_edges: np.ndarray | None = None
         self._last_k: int | None = None
-        self._hist = np.full((256, n + 1, 3), np.nan)
+        self._tracks = TrackHistory(n + 1)
+        # the 3-D scene every round with a viewer; every world_every-th round when only the
+        # .rrd is written (about SAVE_WORLD_HZ frames per simulated second)
+        every = self._world_every_arg
+        if every is None:
+            dt = self.meta.dt_s
+            every = max(1, int(round(1.0 / (SAVE_WORLD_HZ * dt)))) if self.mode == "save" and dt else 1
+        self.world_every = int(every)
+        record_bytes = 8 * (n * (n + 1) + 24 * n + 16)  # α and the (n, p) blocks dominate
+        self._max_pending = max(100, min(MAX_PENDING_ROUNDS, MAX_PENDING_BYTES // record_bytes))
         self._arrow_time: float | None = self.meta.arrow_time_s
         self._ended = False
         self._t_of_last = 0.0
@@ -654,10 +724,9 @@ class Monitor:
         pt_r = 0.04 * R
         rec.log("/world/leader", rr.Points3D.from_fields(
             colors=[LEADER_COLOR], radii=[pt_r], labels=["leader"], show_labels=True), static=True)
-        for i in range(1, n + 1):
-            rec.log(f"/world/followers/{i}", rr.Points3D.from_fields(
-                colors=[self._colors[i - 1]], radii=[pt_r], labels=[f"F{i}"], show_labels=True),
-                static=True)
+        rec.log("/world/followers", rr.Points3D.from_fields(
+            colors=self._colors, radii=[pt_r], labels=[f"F{i}" for i in range(1, n + 1)], show_labels=True),
+            static=True)
         rec.log("/world/velocities", rr.Arrows3D.from_fields(
             colors=agent_colors, radii=rr.components.Radius.ui_points([1.5])), static=True)
         sphere_colors = np.hstack([agent_colors, np.full((n + 1, 1), 50, dtype=np.uint8)])
@@ -670,20 +739,21 @@ class Monitor:
                 static=True)
         rec.log("/world/tracks", rr.LineStrips3D.from_fields(
             colors=agent_colors, radii=rr.components.Radius.ui_points([1.0])), static=True)
-        for i in range(1, n + 1):
-            c = self._colors[i - 1]
-            light = (c.astype(int) + 255) // 2
-            rec.log(f"/series/velocity_error/{i}", rr.SeriesLines(colors=[c], names=[f"F{i}"]), static=True)
-            rec.log(f"/series/beta/{i}", rr.SeriesLines(colors=[c], names=[f"β_{i}"]), static=True)
-            js = [j for j in range(n + 1) if j != i]
-            rec.log(f"/series/alpha/{i}", rr.SeriesLines(
-                names=[f"α_{i}{j}" for j in js], colors=[c] * len(js)), static=True)
-            for par in m.param_names:
-                rec.log(f"/series/theta_hat/{i}/{par}", rr.SeriesLines(
-                    colors=[c], names=[f"θ̂_{i} {par}"], widths=[2.0]), static=True)
-                if m.theta_true is not None:
-                    rec.log(f"/series/theta_true/{i}/{par}", rr.SeriesLines(
-                        colors=[light], names=[f"θ_{i} {par} (true)"], widths=[1.0]), static=True)
+        cols = [c for c in self._colors]
+        light = [(c.astype(int) + 255) // 2 for c in self._colors]
+        ids = range(1, n + 1)
+        rec.log("/series/velocity_error", rr.SeriesLines(colors=cols, names=[f"F{i}" for i in ids]), static=True)
+        rec.log("/series/beta", rr.SeriesLines(colors=cols, names=[f"β_{i}" for i in ids]), static=True)
+        rec.log("/series/alpha", rr.SeriesLines(
+            names=[f"α_{i}{j}" for i in ids for j in range(n + 1) if j != i],
+            colors=[cols[i - 1] for i in ids for j in range(n)]), static=True)
+        rec.log("/series/theta_hat", rr.SeriesLines(
+            colors=[cols[i - 1] for i in ids for _ in m.param_names],
+            names=[f"θ̂_{i} {par}" for i in ids for par in m.param_names], widths=[2.0]), static=True)
+        if m.theta_true is not None:
+            rec.log("/series/theta_true", rr.SeriesLines(
+                colors=[light[i - 1] for i in ids for _ in m.param_names],
+                names=[f"θ_{i} {par} (true)" for i in ids for par in m.param_names], widths=[1.0]), static=True)
         rec.log("/series/min_distance", rr.SeriesLines(colors=[[240, 240, 240]], names=["min ‖q_i − q_j‖"]),
                 static=True)
         rec.log("/series/collision_bound", rr.SeriesLines(colors=[[255, 60, 60]], names=["collision bound"]),
@@ -702,7 +772,8 @@ class Monitor:
             if self._closed:
                 return
             self._pending.extend(records)
-        if self._worker is None:
+            backlog = len(self._pending) > self._max_pending
+        if self._worker is None or backlog:
             self.flush()
 
     def event(self, text: str, level: str = "info", *, k: int | None = None, t: float | None = None) -> None:
@@ -818,23 +889,33 @@ class Monitor:
         A[b.nb_rows] = b.A_nb
         lam = lambda_min_h(A)  # (K,)
 
+        # --- the 3-D scene's rows: every round, or every world_every-th (and every change of
+        # the graph, and the final record) when only the .rrd is written
+        E = edge_mask(A)
+        prev = np.vstack([(self._last_edges if self._last_edges is not None else E[0])[None], E[:-1]])
+        changed = (E != prev).any(axis=1)
+        w = (b.k % self.world_every == 0) | b.final | changed
+        if self._last_k is None:
+            w[0] = True
+        Kw = int(w.sum())
+        Pw = P[w]
+        idx_w = self._index(b.k[w], b.t[w])
+
         # --- 3D: agents, velocity arrows, sensing spheres
-        rec.send_columns("/world/leader", indexes=idx, columns=rr.Points3D.columns(positions=P[:, 0]))
-        for i in range(1, n + 1):
-            rec.send_columns(f"/world/followers/{i}", indexes=idx,
-                             columns=rr.Points3D.columns(positions=P[:, i]))
+        rec.send_columns("/world/leader", indexes=idx_w, columns=rr.Points3D.columns(positions=Pw[:, 0]))
+        rec.send_columns("/world/followers", indexes=idx_w,
+                         columns=rr.Points3D.columns(positions=Pw[:, 1:].reshape(-1, 3)).partition(np.full(Kw, n)))
         if self._arrow_time is None:  # fixed by the first batch that moves
             vmax = float(np.max(np.linalg.norm(V, axis=2)))
             if vmax > 1e-12:
                 self._arrow_time = 0.3 * R / vmax
         scale = 1.0 if self._arrow_time is None else self._arrow_time
-        rec.send_columns("/world/velocities", indexes=idx, columns=rr.Arrows3D.columns(
-            origins=P.reshape(-1, 3), vectors=(V * scale).reshape(-1, 3)).partition(np.full(K, n + 1)))
-        rec.send_columns("/world/sensing", indexes=idx, columns=rr.Ellipsoids3D.columns(
-            centers=P.reshape(-1, 3)).partition(np.full(K, n + 1)))
+        rec.send_columns("/world/velocities", indexes=idx_w, columns=rr.Arrows3D.columns(
+            origins=Pw.reshape(-1, 3), vectors=(V[w] * scale).reshape(-1, 3)).partition(np.full(Kw, n + 1)))
+        rec.send_columns("/world/sensing", indexes=idx_w, columns=rr.Ellipsoids3D.columns(
+            centers=Pw.reshape(-1, 3)).partition(np.full(Kw, n + 1)))
 
         # --- graph: edges by class, and events for changes
-        E = edge_mask(A)
         texts: list[str] = []
         ev_k: list[int] = []
         ev_t: list[float] = []
@@ -853,12 +934,12 @@ class Monitor:
         is_leader_edge = self._pairs[:, 1] == 0
         for kind, mask in (("leader", E & e0 & is_leader_edge), ("follower", E & e0 & ~is_leader_edge),
                            ("added", E & ~e0)):
+            mask = mask[w]
             rows, cols = np.nonzero(mask)
             a, c = self._pairs[cols, 0], self._pairs[cols, 1]
-            strips = np.stack([P[rows, a], P[rows, c]], axis=1) if rows.size else np.zeros((0, 2, 3))
-            rec.send_columns(f"/world/edges/{kind}", indexes=idx,
+            strips = np.stack([Pw[rows, a], Pw[rows, c]], axis=1) if rows.size else np.zeros((0, 2, 3))
+            rec.send_columns(f"/world/edges/{kind}", indexes=idx_w,
                              columns=rr.LineStrips3D.columns(strips=strips).partition(mask.sum(axis=1)))
-        prev = np.vstack([(self._last_edges if self._last_edges is not None else E[0])[None], E[:-1]])
         rows, cols = np.nonzero(E != prev)
         for r, c in zip(rows, cols):
             a, j = self._pairs[c]
@@ -871,20 +952,20 @@ class Monitor:
         self._last_edges = E[-1].copy()
 
         # --- tracks on ticks
-        self._remember(b.k, P)
         tick = is_track_tick(b.k) | b.final
+        done = 0
         if tick.any():
             strips, lens = [], []
-            for kk in b.k[tick]:
-                d = max(1, -(-(int(kk) + 1) // TRACK_MAX_POINTS))
-                sel = np.unique(np.append(np.arange(0, kk + 1, d), kk))
-                h = self._hist[sel]  # (s, n+1, 3)
+            for r in np.flatnonzero(tick):  # the history holds the rounds up to each tick, no later
+                self._tracks.add(b.k[done:r + 1], P[done:r + 1])
+                done = r + 1
+                h = self._tracks.points(int(b.k[r]), P[r])  # (s, n+1, 3)
                 for a in range(n + 1):
-                    pts = h[:, a]
-                    strips.append(pts[~np.isnan(pts).any(axis=1)])
+                    strips.append(h[:, a])
                 lens.append(n + 1)
             rec.send_columns("/world/tracks", indexes=self._index(b.k[tick], b.t[tick]),
                              columns=rr.LineStrips3D.columns(strips=strips).partition(lens))
+        self._tracks.add(b.k[done:], P[done:])
 
         # --- derived series
         verr = velocity_errors(b.qd, b.qd0)
@@ -893,11 +974,11 @@ class Monitor:
             if key in b.carried:
                 rows_c, vals = b.carried[key]
                 arr[rows_c] = vals.reshape(arr[rows_c].shape)
-        for i in range(1, n + 1):
-            self._scalars(f"/series/velocity_error/{i}", b.k, b.t, verr[:, i - 1])
+        self._scalars("/series/velocity_error", b.k, b.t, verr)
         self._scalars("/series/min_distance", b.k, b.t, dmin)
-        if m.collision_bound_m is not None:
-            self._scalars("/series/collision_bound", b.k, b.t, np.full(K, m.collision_bound_m))
+        const = (b.k % CONSTANT_EVERY == 0) | b.final  # a constant: a point every CONSTANT_EVERY rounds
+        if m.collision_bound_m is not None and const.any():
+            self._scalars("/series/collision_bound", b.k[const], b.t[const], np.full(int(const.sum()), m.collision_bound_m))
         self._scalars("/series/lambda_min_H", b.k, b.t, lam)
         if "lyapunov" in b.carried:
             rows_c, vals = b.carried["lyapunov"]
@@ -905,17 +986,15 @@ class Monitor:
 
         # --- estimator and gains
         if b.ka.size:
-            pth = b.theta_hat.shape[2]
-            names = m.param_names if len(m.param_names) == pth else tuple(f"theta{c}" for c in range(pth))
-            for i in range(1, n + 1):
-                for c, par in enumerate(names):
-                    self._scalars(f"/series/theta_hat/{i}/{par}", b.ka, b.ta, b.theta_hat[:, i - 1, c])
-                    if m.theta_true is not None and c < m.theta_true.shape[1]:
-                        self._scalars(f"/series/theta_true/{i}/{par}", b.ka, b.ta,
-                                      np.full(b.ka.size, m.theta_true[i - 1, c]))
-                js = [j for j in range(n + 1) if j != i]
-                self._scalars(f"/series/alpha/{i}", b.ka, b.ta, b.alpha[:, i - 1, js])
-                self._scalars(f"/series/beta/{i}", b.ka, b.ta, b.beta[:, i - 1])
+            Ka = b.ka.size
+            self._scalars("/series/theta_hat", b.ka, b.ta, b.theta_hat.reshape(Ka, -1))
+            const = b.ka % CONSTANT_EVERY == 0
+            if m.theta_true is not None and m.theta_true.shape == b.theta_hat.shape[1:] and const.any():
+                self._scalars("/series/theta_true", b.ka[const], b.ta[const],
+                              np.broadcast_to(m.theta_true.reshape(1, -1), (int(const.sum()), m.theta_true.size)))
+            off = ~np.eye(n, n + 1, k=1, dtype=bool)  # α_ij, j ≠ i, row by row
+            self._scalars("/series/alpha", b.ka, b.ta, b.alpha[:, off])
+            self._scalars("/series/beta", b.ka, b.ta, b.beta)
 
         # --- the run's end
         for r in np.nonzero(b.final)[0]:
@@ -931,12 +1010,3 @@ class Monitor:
                               [texts[o] for o in order], [ev_lv[o] for o in order])
         self._last_k = int(b.k[-1])
         self._t_of_last = float(b.t[-1])
-
-    def _remember(self, k: np.ndarray, P: np.ndarray) -> None:
-        need = int(k.max()) + 1
-        if need > self._hist.shape[0]:
-            cap = max(need, 2 * self._hist.shape[0])
-            grown = np.full((cap,) + self._hist.shape[1:], np.nan)
-            grown[: self._hist.shape[0]] = self._hist
-            self._hist = grown
-        self._hist[k] = P

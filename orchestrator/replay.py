@@ -42,7 +42,7 @@ def replay_records(
     run_dir = Path(run_dir)
     rid = f"{meta.get('run_id', run_dir.name)}-replay"
     with Monitor(mode, run_dir, meta, url=url, rrd_name=rrd_name, recording_id=rid,
-                 flush_interval_s=0.0) as mon:
+                 flush_interval_s=0.0, world_every=1) as mon:  # a replay shows every round
         it = iter(records)
         count = 0
         notes = list(notes)

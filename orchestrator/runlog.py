@@ -76,6 +76,7 @@ LEGACY_LOG_NAME = "log.msgpack"
 STORE_FORMAT = 1  # zflock's layout version inside the Zarr group
 
 FLUSH_S = 1.0  # the partly filled chunk reaches the disk at least this often
+BLOCK_BYTES = 16 << 20  # readers go through a store in blocks of about this size
 CHUNK_TARGET_BYTES = 4 << 20
 CHUNK_ROWS_MIN, CHUNK_ROWS_MAX = 64, 4096
 BLOSC = {"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 1, "blocksize": 0}
@@ -484,9 +485,10 @@ class RunReader:
         """Rows ``start:stop`` of one quantity (all of them by default), in memory."""
         return np.asarray(self.zarr_array(name)[start:self.rounds if stop is None else stop])
 
-    def block_rows(self, names: Iterable[str], target_bytes: int = 16 << 20) -> int:
-        """Rows per block so that one block of ``names`` is about ``target_bytes`` (a
-        multiple of the chunk rows)."""
+    def block_rows(self, names: Iterable[str], target_bytes: int | None = None) -> int:
+        """Rows per block so that one block of ``names`` is about ``target_bytes`` (default
+        ``BLOCK_BYTES``; a multiple of the chunk rows)."""
+        target_bytes = BLOCK_BYTES if target_bytes is None else target_bytes
         row = sum(self._arrays[n].dtype.itemsize * int(np.prod(self._arrays[n].shape[1:], dtype=np.int64))
                   for n in names)
         chunks = max(1, target_bytes // max(1, row * self.chunk_rows))

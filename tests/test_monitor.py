@@ -32,15 +32,14 @@ pytest.importorskip("pyarrow")
 N = N_FOLLOWERS
 
 PER_ROUND = (  # entities with one row per record carrying the true state (rounds + final)
-    ["/world/leader", "/world/velocities", "/world/sensing", "/world/edges/leader",
-     "/world/edges/follower", "/world/edges/added", "/series/min_distance",
-     "/series/collision_bound", "/series/lambda_min_H"]
-    + [f"/world/followers/{i}" for i in range(1, N + 1)]
-    + [f"/series/velocity_error/{i}" for i in range(1, N + 1)])
+    ["/world/leader", "/world/followers", "/world/velocities", "/world/sensing", "/world/edges/leader",
+     "/world/edges/follower", "/world/edges/added", "/series/min_distance", "/series/lambda_min_H",
+     "/series/velocity_error"])
 PER_AGENT_ROUND = (  # one row per record carrying the followers' telemetry (rounds only)
-    ["/series/lyapunov"]
-    + [f"/series/{s}/{i}" for s in ("alpha", "beta") for i in range(1, N + 1)]
-    + [f"/series/theta_{w}/{i}/m" for w in ("hat", "true") for i in range(1, N + 1)])
+    ["/series/lyapunov", "/series/alpha", "/series/beta", "/series/theta_hat"])
+CONSTANT = {  # constants: a row every CONSTANT_EVERY rounds (and the final one, for the bound)
+    "/series/collision_bound": len([k for k in range(ROUNDS) if k % mon_mod.CONSTANT_EVERY == 0]) + 1,
+    "/series/theta_true": len([k for k in range(ROUNDS) if k % mon_mod.CONSTANT_EVERY == 0])}
 
 
 def _save(tmp_path: Path, records, batch: int = 7, **kw) -> Path:
@@ -154,13 +153,15 @@ def test_saved_recording_has_the_expected_entities_and_rows(tmp_path):
     elapsed = time.perf_counter() - t0
     assert path == tmp_path / "monitor.rrd"
     rows = rrd_rows(path)
-    expected = set(PER_ROUND) | set(PER_AGENT_ROUND) | {"/world/tracks", "/events"}
+    expected = set(PER_ROUND) | set(PER_AGENT_ROUND) | set(CONSTANT) | {"/world/tracks", "/events"}
     assert set(rows) == expected
     assert expected <= rrd_entities(path)
     for e in PER_ROUND:
         assert rows[e] == ROUNDS + 1, e  # the final record carries the state too
     for e in PER_AGENT_ROUND:
         assert rows[e] == ROUNDS, e
+    for e, n_rows in CONSTANT.items():
+        assert rows[e] == n_rows, e
     assert rows["/world/tracks"] == ROUNDS + 1  # every round is a track tick below 128
     assert elapsed < 5.0
 
@@ -192,14 +193,18 @@ def test_values_read_back(tmp_path):
     ref[5] = 12.5
     np.testing.assert_allclose([v[0] for v in dmin], ref, rtol=1e-12)
 
-    ks, th = _column(path, "/series/theta_hat/3/m", "Scalars:scalars")
-    np.testing.assert_allclose([v[0] for v in th], [r["theta_hat"][2, 0] for r in recs[:ROUNDS]])
-    ks, al = _column(path, "/series/alpha/2", "Scalars:scalars")
-    assert all(len(v) == N for v in al)  # α_2j for j = 0, 1, 3, 4
-    np.testing.assert_allclose(al[-1], recs[ROUNDS - 1]["alpha"][1, [0, 1, 3, 4]])
+    ks, th = _column(path, "/series/theta_hat", "Scalars:scalars")
+    np.testing.assert_allclose([v[2] for v in th], [r["theta_hat"][2, 0] for r in recs[:ROUNDS]])  # θ̂_3
+    ks, al = _column(path, "/series/alpha", "Scalars:scalars")
+    assert all(len(v) == N * N for v in al)  # α_ij, j ≠ i, follower by follower
+    np.testing.assert_allclose(al[-1][N:2 * N], recs[ROUNDS - 1]["alpha"][1, [0, 1, 3, 4]])  # α_2j, j = 0, 1, 3, 4
+    ks, tt = _column(path, "/series/theta_true", "Scalars:scalars")
+    assert ks == [k for k in range(ROUNDS) if k % mon_mod.CONSTANT_EVERY == 0]
+    np.testing.assert_allclose(tt[0], np.asarray(synthetic_meta()["theta_true"], dtype=float).reshape(-1))
 
-    ks, pos = _column(path, "/world/followers/2", "Points3D:positions")
-    np.testing.assert_allclose(pos[17][0], recs[17]["q"][1], rtol=1e-6)  # stored as f32
+    ks, pos = _column(path, "/world/followers", "Points3D:positions")
+    assert all(len(p) == N for p in pos)
+    np.testing.assert_allclose(pos[17][1], recs[17]["q"][1], rtol=1e-6)  # follower 2, stored as f32
 
 
 def test_edges_are_split_by_class_and_changes_become_events(tmp_path):
@@ -257,7 +262,7 @@ def test_buffered_records_are_all_sent_by_close(tmp_path):
         for th in threads:
             th.join()
     rows = rrd_rows(mon.rrd_path)
-    assert rows["/world/leader"] == ROUNDS + 1 and rows["/series/beta/1"] == ROUNDS
+    assert rows["/world/leader"] == ROUNDS + 1 and rows["/series/beta"] == ROUNDS
 
 
 def test_worker_sends_in_the_background_and_survives_a_bad_batch(tmp_path, caplog):
@@ -293,7 +298,9 @@ def test_planar_model_with_two_parameters(tmp_path):
     with Monitor("save", tmp_path, meta, flush_interval_s=0) as mon:
         mon.log_records(recs)
     rows = rrd_rows(mon.rrd_path)
-    assert rows["/series/theta_hat/4/l1"] == 10 and rows["/series/theta_true/1/m1"] == 10
+    assert rows["/series/theta_hat"] == 10 and rows["/series/theta_true"] == 1  # θ_i: a constant, at k = 0
+    _, th = _column(mon.rrd_path, "/series/theta_hat", "Scalars:scalars")
+    assert len(th[0]) == 2 * N
     _, pos = _column(mon.rrd_path, "/world/leader", "Points3D:positions")
     assert pos[0][0][2] == 0.0
 
@@ -400,7 +407,7 @@ def test_replay_run_reads_through_runlog(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "orchestrator.runlog", fake)
     out = replay_run(tmp_path)
     assert out == tmp_path / "replay.rrd"
-    assert rrd_rows(out)["/world/followers/4"] == ROUNDS + 1
+    assert rrd_rows(out)["/world/followers"] == ROUNDS + 1
     assert replay_run(tmp_path, mode="off") is None
     with pytest.raises(MonitorError, match="no run directory"):
         replay_run(tmp_path / "missing")
@@ -414,14 +421,15 @@ def test_replay_of_a_long_run_is_batched(tmp_path):
     out = replay_records(recs, synthetic_meta(), tmp_path)
     elapsed = time.perf_counter() - t0
     rows = rrd_rows(out)
-    assert rows["/world/followers/1"] == 2000
+    assert rows["/world/followers"] == 2000
     assert rows["/world/tracks"] == int(mon_mod.is_track_tick(np.arange(2000)).sum())
     assert elapsed < 10.0, elapsed
 
 
 def test_a_real_short_run_records_and_replays(tmp_path):
     """The real core end to end: ``zflock run --rerun save`` writes monitor.rrd with one row
-    per round, and ``replay_run`` of its directory gives the same rows plus V."""
+    per round in every time series and the 3-D scene every world_every-th round (save mode:
+    no viewer), and ``replay_run`` of its directory gives every round of both, plus V."""
     pytest.importorskip("orchestrator.runlog")
     run_dir = tmp_path / "run"
     res = subprocess.run(
@@ -431,8 +439,12 @@ def test_a_real_short_run_records_and_replays(tmp_path):
     assert res.returncode == 0, res.stderr[-1000:]
     live = rrd_rows(run_dir / "monitor.rrd")
     rounds = 100
-    assert live["/world/leader"] == rounds + 1 and live["/series/beta/4"] == rounds
+    every = round(1.0 / (mon_mod.SAVE_WORLD_HZ * 0.02))
+    assert every == 2
+    assert live["/world/leader"] == rounds // every + 1 and live["/series/beta"] == rounds  # no edge changes here
     assert live["/series/lyapunov"] == rounds  # V is attached live (cli.LiveMonitor), one row per round
     replayed = rrd_rows(replay_run(run_dir))
     assert replayed["/series/lyapunov"] == rounds
-    assert {k: v for k, v in replayed.items() if k != "/events"} == {k: v for k, v in live.items() if k != "/events"}
+    assert replayed["/world/leader"] == replayed["/world/followers"] == rounds + 1
+    series = lambda rows: {k: v for k, v in rows.items() if k.startswith("/series")}  # noqa: E731
+    assert series(replayed) == series(live)

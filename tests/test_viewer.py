@@ -229,7 +229,7 @@ def test_connect_mode_streams_into_the_viewer(viewer, tmp_path):
     _show(client, ids[0])
     schema = client.get_recording_schema(ids[0], paths_only=True)
     paths = {e.entity_path for e in schema.entities}
-    assert {"/world/leader", "/world/followers/1", "/world/edges/added", "/events"} <= paths, paths
+    assert {"/world/leader", "/world/followers", "/world/edges/added", "/events"} <= paths, paths
 
     png = _screenshot(client, ids[0])
     (tmp_path / "live.png").write_bytes(png)
