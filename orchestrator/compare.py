@@ -77,7 +77,7 @@ def _rows(reader: RunReader, name: str, idx: np.ndarray) -> np.ndarray:
     """Rows ``idx`` (sorted) of one quantity: a slice when contiguous."""
     if len(idx) and idx[-1] - idx[0] == len(idx) - 1:
         return reader.array(name, int(idx[0]), int(idx[-1]) + 1)
-    return np.asarray(reader.zarr_array(name).oindex[idx])
+    return reader.take(name, idx)
 
 
 def compare_readers(A: RunReader, B: RunReader, block_rows: int | None = None) -> Comparison:

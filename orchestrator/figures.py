@@ -54,7 +54,7 @@ def follower_colours(n: int) -> np.ndarray:
     return plt.get_cmap("turbo")(np.linspace(0.05, 0.95, n))
 
 
-def _colour_key(fig, ax, n: int, colours) -> None:
+def _colour_key(fig, ax, n: int, colours, pad: float = 0.02) -> None:
     """A legend of followers (n <= LEGEND_MAX) or a colour bar of follower ids."""
     if n <= LEGEND_MAX:
         handles = [Line2D([], [], color=colours[i], lw=1.5, label=f"follower {i + 1}") for i in range(n)]
@@ -64,7 +64,8 @@ def _colour_key(fig, ax, n: int, colours) -> None:
 
         cmap = ListedColormap(colours)
         sm = plt.cm.ScalarMappable(norm=BoundaryNorm(np.arange(0.5, n + 1.5), n), cmap=cmap)
-        cb = fig.colorbar(sm, ax=ax, fraction=0.04, pad=0.02)
+        cb = fig.colorbar(sm, ax=ax, fraction=0.04, pad=pad)
+        cb.set_ticks(sorted(set(np.linspace(1, n, min(n, 9)).round().astype(int).tolist())))
         cb.set_label("follower i", fontsize=8)
         cb.ax.tick_params(labelsize=7)
 
@@ -212,7 +213,7 @@ def trajectories(run, sc: Scenario, path: Path) -> None:
     first, last = _state_row(run, 0), _state_row(run, total - 1)
     e0 = edge_set(first["adjacency"])
     fig = plt.figure(figsize=(14, 9.5))
-    gs = fig.add_gridspec(2, 4, height_ratios=[2.1, 1.0], hspace=0.32, wspace=0.3)
+    gs = fig.add_gridspec(2, 4, height_ratios=[2.1, 1.0], hspace=0.4, wspace=0.3)
     ax = fig.add_subplot(gs[0, :2])
     a, b = choose_plane(q0, q)
     if p == 1:  # one coordinate: against time
@@ -238,7 +239,7 @@ def trajectories(run, sc: Scenario, path: Path) -> None:
                Line2D([], [], ls="none", marker="o", mfc="none", mec="0.2", label=f"start, t = {t[0]:g} s"),
                Line2D([], [], ls="none", marker="o", color="0.2", label=f"end, t = {t[-1]:g} s"),
                Line2D([], [], ls="none", marker="s", color=LEADER_COLOUR, label="leader (square)")]
-    ax.legend(handles=handles, fontsize=7, loc="best")
+    ax.legend(handles=handles, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=5, frameon=False)
     ax.set_title(f"{sc.name}: tracks ({names[a]}–{names[b]} plane: the flock's motion)" if p > 1
                  else f"{sc.name}: tracks")
     ax.grid(alpha=0.3)
@@ -260,7 +261,7 @@ def trajectories(run, sc: Scenario, path: Path) -> None:
         ax3.set_ylabel(f"y [{unit}]")
         ax3.set_zlabel(f"z [{unit}]")
         ax3.set_title("3-D: graph at the start (dotted, open markers) and the end (solid)", fontsize=10)
-        _colour_key(fig, ax3, n, colours)
+        _colour_key(fig, ax3, n, colours, pad=0.1)
     else:
         _colour_key(fig, ax, n, colours)
 
@@ -393,9 +394,11 @@ def distances(run, sc: Scenario, path: Path) -> None:
                 xx = x[0::2]
             else:
                 xx = x
-            ax.fill_between(xx, lo, hi, color=colour, alpha=0.25 if ls == "-" else 0.12, lw=0)
-            handles.append(plt.Rectangle((0, 0), 1, 1, color=colour, alpha=0.25 if ls == "-" else 0.12,
-                                         label=f"{label}: range over pairs"))
+            ax.fill_between(xx, lo, hi, color=colour, alpha=0.2 if ls == "-" else 0.08, lw=0)
+            ax.plot(xx, lo, ls, color=colour, lw=0.8)  # the band's edges, in the class's line style
+            ax.plot(xx, hi, ls, color=colour, lw=0.8)
+            handles.append(plt.Rectangle((0, 0), 1, 1, facecolor=colour, alpha=0.35 if ls == "-" else 0.15,
+                                         edgecolor=colour, ls=ls, label=f"{label}: range over pairs"))
     x, y = dmin_all.lines()
     ax.plot(x, y[:, 0], "--", color="tab:purple", lw=1.3, zorder=4)
     handles.append(Line2D([], [], color="tab:purple", ls="--", lw=1.3, label="smallest distance over all pairs"))
@@ -449,8 +452,8 @@ def adaptation(run, sc: Scenario, path: Path) -> None:
                 alpha.add(s, t, np.stack([a.min(axis=1), a.max(axis=1)], axis=1))
         if initial is None:
             initial = metrics.initial_pairs(block["q"][0], block["q0"][0], sc.sensing_radius_m)
-        Vb = metrics.lyapunov(block["q"], block["qd"], block["qd0"], block["q0"], block["v"], block["theta_hat"],
-                              sc, initial)
+        Vb = metrics.lyapunov_rows(block["q"], block["qd"], block["qd0"], block["q0"], block["v"],
+                                   block["theta_hat"], sc, initial)
         V.add(s, t, Vb[:, None])
     lam = Envelope(_state_rows(run), 1)
     cache: dict[bytes, float] = {}
@@ -470,13 +473,19 @@ def adaptation(run, sc: Scenario, path: Path) -> None:
     ax = axes[0, 0]
     x, y = theta.lines()
     y = y.reshape(len(x), n, n_par)
+    true = np.array([sc.follower(i + 1).theta for i in range(n)])  # (n, pθ)
     for i in range(n):
         for c in range(n_par):
             ax.plot(x, y[:, i, c], color=colours[i], lw=lw)
-            ax.axhline(sc.follower(i + 1).theta[c], color=colours[i], lw=0.6, ls="--")
+            if n <= ALPHA_LINES_MAX_FOLLOWERS:
+                ax.axhline(true[i, c], color=colours[i], lw=0.6, ls="--")
+    if n > ALPHA_LINES_MAX_FOLLOWERS:  # a dashed line each would hide the estimates: ticks at the right edge
+        for c in range(n_par):
+            ax.scatter(np.full(n, x[-1]), true[:, c], marker="_", s=60, c=colours, lw=1.0, zorder=3)
     labels = [param_label(nm) for nm in sc.model.param_names]
     ax.set_ylabel("θ̂_i, θ_i: " + ", ".join(labels), fontsize=8)
-    ax.set_title("parameter estimates θ̂_i (solid) and true θ_i (dashed)", fontsize=10)
+    how = "dashed" if n <= ALPHA_LINES_MAX_FOLLOWERS else "ticks at the right edge"
+    ax.set_title(f"parameter estimates θ̂_i (solid) and true θ_i ({how})", fontsize=10)
     ax = axes[0, 1]
     if law_c:
         x, y = alpha.lines()

@@ -120,6 +120,17 @@ def lyapunov(q, qd, qd0, q0, v, theta_hat, sc: Scenario, initial: np.ndarray) ->
     return V1 + Vv + V2
 
 
+def lyapunov_rows(q, qd, qd0, q0, v, theta_hat, sc: Scenario, initial: np.ndarray) -> np.ndarray:
+    """``lyapunov`` over K rows, ``distance_rows`` at a time (its pair distances take
+    (K, n+1, n+1, p) floats): the same values in bounded memory."""
+    step = distance_rows(q.shape[1], q.shape[2])
+    if q.shape[0] <= step:
+        return lyapunov(q, qd, qd0, q0, v, theta_hat, sc, initial)
+    return np.concatenate([lyapunov(q[s:s + step], qd[s:s + step], qd0[s:s + step], q0[s:s + step],
+                                    v[s:s + step], theta_hat[s:s + step], sc, initial)
+                           for s in range(0, q.shape[0], step)])
+
+
 def lyapunov_series(arrays: dict, sc: Scenario) -> np.ndarray:
     """V(t_k) for k = 0..K−1 (rounds with controller states), from true values."""
     K = arrays["u"].shape[0]
@@ -147,7 +158,7 @@ class LyapunovTracker:
         return records
 
 
-def distance_rows(n: int, p: int, target_bytes: int = 16 << 20) -> int:
+def distance_rows(n: int, p: int, target_bytes: int = 8 << 20) -> int:
     """Rows of positions whose pair distances (and their (K, m, m, p) differences) fit in
     about ``target_bytes``: how finely a block is cut before ``pair_distances_of``."""
     m = n + 1
@@ -247,7 +258,7 @@ class RunSummariser:
     def _feed_controls(self, block, q, qd, q0, qd0) -> None:
         v = np.asarray(block["v"], dtype=float)
         th = np.asarray(block["theta_hat"], dtype=float)
-        V = lyapunov(q, qd, qd0, q0, v, th, self.sc, self._initial)
+        V = lyapunov_rows(q, qd, qd0, q0, v, th, self.sc, self._initial)
         if self._V0 is None:
             self._V0 = float(V[0])
         self._V_last = float(V[-1])

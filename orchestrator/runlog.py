@@ -43,7 +43,7 @@ leaves a store whose consolidated metadata names only rows that are on disk: eve
 up to the last flush reads back, with no repair step.  (Renames are atomic against a
 killed process, not against a power cut: no fsync.)
 
-Reading (``open_run``; zarr-python underneath)::
+Reading (``open_run``: our own chunk reader with numcodecs, see ``StoredArray``)::
 
     run = open_run("runs/<id>")                 # RunReader
     run.quantities()                            # ['k', 't', 'q', ...]
@@ -76,7 +76,7 @@ LEGACY_LOG_NAME = "log.msgpack"
 STORE_FORMAT = 1  # zflock's layout version inside the Zarr group
 
 FLUSH_S = 1.0  # the partly filled chunk reaches the disk at least this often
-BLOCK_BYTES = 16 << 20  # readers go through a store in blocks of about this size
+BLOCK_BYTES = 4 << 20  # readers go through a store in blocks of about this size (at least one chunk)
 CHUNK_TARGET_BYTES = 4 << 20
 CHUNK_ROWS_MIN, CHUNK_ROWS_MAX = 64, 4096
 BLOSC = {"id": "blosc", "cname": "lz4", "clevel": 5, "shuffle": 1, "blocksize": 0}
@@ -416,6 +416,68 @@ class RunLogWriter:
 # --------------------------------------------------------------------------- the reader
 
 
+class StoredArray:
+    """One array of the store, read chunk by chunk (our own reader of the layout the writer
+    writes: Zarr format 2, one compressor, C or F order within a chunk).  zarr-python reads
+    the same files; this reader avoids its per-read cost (≈ 2 ms a call) and its decoding
+    threads, whose per-thread malloc arenas grew the process by tens of MB over long reads.
+    The last chunk decoded is kept, so consecutive reads of nearby rows decode it once."""
+
+    def __init__(self, path: Path, zarray: dict):
+        import numcodecs
+
+        self.path = path
+        self.shape = tuple(zarray["shape"])
+        self.chunks = tuple(zarray["chunks"])
+        self.dtype = np.dtype(zarray["dtype"])
+        self.order = zarray.get("order", "C")
+        self.sep = zarray.get("dimension_separator", ".")
+        self.codec = numcodecs.get_codec(zarray["compressor"]) if zarray.get("compressor") else None
+        fill = zarray.get("fill_value")
+        self.fill = np.nan if fill == "NaN" else (0 if fill is None else fill)
+        self._cached: tuple[int, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def chunk(self, c: int) -> np.ndarray:
+        """Chunk ``c`` (rows c·C .. (c+1)·C − 1) decoded, full size."""
+        if self._cached is not None and self._cached[0] == c:
+            return self._cached[1]
+        key = self.sep.join([str(c)] + ["0"] * (len(self.shape) - 1))
+        try:
+            data = (self.path / key).read_bytes()
+        except FileNotFoundError:
+            arr = np.full(self.chunks, self.fill, dtype=self.dtype)
+        else:
+            raw = self.codec.decode(data) if self.codec is not None else data
+            flat = np.frombuffer(raw, dtype=self.dtype)
+            arr = flat.reshape(self.chunks[::-1]).transpose() if self.order == "F" else flat.reshape(self.chunks)
+        self._cached = (c, arr)
+        return arr
+
+    def read(self, start: int, stop: int) -> np.ndarray:
+        """Rows ``start:stop`` (clipped to the array) as a new array."""
+        stop = min(stop, self.shape[0])
+        start = min(max(0, start), stop)
+        out = np.empty((stop - start,) + self.shape[1:], dtype=self.dtype)
+        C = self.chunks[0]
+        for c in range(start // C, (stop - 1) // C + 1 if stop > start else start // C):
+            lo, hi = max(start, c * C), min(stop, (c + 1) * C)
+            out[lo - start:hi - start] = self.chunk(c)[lo - c * C:hi - c * C]
+        return out
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """Rows at the (sorted) indices ``rows``."""
+        rows = np.asarray(rows, dtype=np.int64)
+        out = np.empty((len(rows),) + self.shape[1:], dtype=self.dtype)
+        C = self.chunks[0]
+        for c in np.unique(rows // C):
+            sel = (rows // C) == c
+            out[sel] = self.chunk(int(c))[rows[sel] - c * C]
+        return out
+
+
 class RunReader:
     """A run directory, read: ``meta``, ``summary``, the store's quantities as whole arrays
     (``array``) or in blocks of rows (``iter_blocks``), the ``final`` record, and
@@ -423,11 +485,10 @@ class RunReader:
 
     ``rounds`` is the number of rows stored, ``complete`` whether the writer closed the
     store (a killed run's store is readable up to its last flush, and says so here).
-    Raises StoreError (one line) when the directory holds no readable store."""
+    What it reads is the consolidated metadata (``.zmetadata``), the snapshot the writer
+    updates last.  Raises StoreError (one line) when the directory holds no readable store."""
 
     def __init__(self, run_dir: Path):
-        import zarr
-
         self.run_dir = Path(run_dir)
         self.path = self.run_dir / STORE_NAME
         if not self.run_dir.is_dir():
@@ -438,14 +499,20 @@ class RunReader:
                                  f"convert it with `python -m orchestrator.runlog {self.run_dir}`")
             raise StoreError(f"{self.run_dir}: not a run directory (no {STORE_NAME})")
         try:
-            self.group = zarr.open_consolidated(str(self.path), mode="r", zarr_format=2)
-        except Exception as exc:  # noqa: BLE001 - any unreadable store is one line
+            meta = json.loads((self.path / ".zmetadata").read_text())["metadata"]
+            self.attrs = dict(meta[".zattrs"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
             raise StoreError(f"{self.path}: not a readable store ({type(exc).__name__}: {exc})") from None
-        self.attrs = dict(self.group.attrs)
         if self.attrs.get("zflock_store") != STORE_FORMAT:
             raise StoreError(f"{self.path}: not a zflock store of format {STORE_FORMAT} (attrs {self.attrs})")
-        self._arrays = {name: a for name, a in self.group.arrays()}
-        self.rounds = int(self._arrays["k"].shape[0]) if "k" in self._arrays else 0
+        try:
+            self._arrays = {key[:-len("/.zarray")]: StoredArray(self.path / key[:-len("/.zarray")], za)
+                            for key, za in meta.items() if key.endswith("/.zarray") and key.count("/") == 1}
+            self._final = {key.split("/")[1]: StoredArray(self.path / key.rsplit("/", 1)[0], za)
+                           for key, za in meta.items() if key.startswith("final/") and key.endswith("/.zarray")}
+        except (KeyError, TypeError, ValueError) as exc:
+            raise StoreError(f"{self.path}: not a readable store ({type(exc).__name__}: {exc})") from None
+        self.rounds = len(self._arrays["k"]) if "k" in self._arrays else 0
         self.complete = bool(self.attrs.get("complete"))
         self.log_every = int(self.attrs.get("log_every", 1))
         self.chunk_rows = int(self.attrs.get("chunk_rows") or CHUNK_ROWS_MAX)
@@ -475,7 +542,7 @@ class RunReader:
     def quantities(self) -> list[str]:
         return list(self._arrays)
 
-    def zarr_array(self, name: str):
+    def stored(self, name: str) -> StoredArray:
         try:
             return self._arrays[name]
         except KeyError:
@@ -483,7 +550,11 @@ class RunReader:
 
     def array(self, name: str, start: int = 0, stop: int | None = None) -> np.ndarray:
         """Rows ``start:stop`` of one quantity (all of them by default), in memory."""
-        return np.asarray(self.zarr_array(name)[start:self.rounds if stop is None else stop])
+        return self.stored(name).read(start, self.rounds if stop is None else stop)
+
+    def take(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """The rows at the sorted indices ``rows`` of one quantity."""
+        return self.stored(name).take(rows)
 
     def block_rows(self, names: Iterable[str], target_bytes: int | None = None) -> int:
         """Rows per block so that one block of ``names`` is about ``target_bytes`` (default
@@ -500,22 +571,21 @@ class RunReader:
         ``_start``, its first row index); memory is one block, whatever the run's length."""
         names = list(self._arrays) if names is None else list(names)
         for n in names:
-            self.zarr_array(n)
+            self.stored(n)
         rows = rows or self.block_rows(names)
         stop = self.rounds if stop is None else min(stop, self.rounds)
         for s in range(start, stop, rows):
             e = min(s + rows, stop)
-            block = {n: np.asarray(self._arrays[n][s:e]) for n in names}
+            block = {n: self._arrays[n].read(s, e) for n in names}
             block["_start"] = s
             yield block
 
     @property
     def final(self) -> dict | None:
         """The final record's arrays (k = rounds planned), or None."""
-        if "final" not in self.group:
+        if not self._final:
             return None
-        g = self.group["final"]
-        return {name: np.asarray(a[0]) for name, a in g.arrays()}
+        return {name: a.read(0, 1)[0] for name, a in self._final.items()}
 
     # ----------------------------------------------------------------- records
 

@@ -345,15 +345,22 @@ def test_an_older_run_directory_is_converted_and_a_truncated_log_says_so(tmp_pat
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A 1 MiB tmpfs (root only; skipped where it cannot be mounted), unmounted afterwards."""
-    mnt = tmp_path / "disk"
-    mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a small tmpfs here: {res.stderr.strip()[:100]}")
-    try:
-        yield mnt
-    finally:
+    """``small_disk(size)``: a tmpfs of that size (root only; skipped where it cannot be
+    mounted), unmounted afterwards."""
+    mounted = []
+
+    def mount(size: str) -> Path:
+        mnt = tmp_path / f"disk-{size}"
+        mnt.mkdir()
+        res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)],
+                             capture_output=True, text=True)
+        if res.returncode != 0:
+            pytest.skip(f"cannot mount a small tmpfs here: {res.stderr.strip()[:100]}")
+        mounted.append(mnt)
+        return mnt
+
+    yield mount
+    for mnt in mounted:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
@@ -370,13 +377,13 @@ def _assert_full_disk_failure(r, run_dir: Path, sc) -> None:
 
 
 def test_a_full_disk_in_process_is_one_line_and_keeps_what_was_flushed(small_disk):
-    run_dir = small_disk / "run"
+    run_dir = small_disk("4m") / "run"  # room for the first flushes (a second of rounds each), not for the run
     r = zflock("run", "paper-case-1", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--out", str(run_dir))
     _assert_full_disk_failure(r, run_dir, make_scenario("paper-case-1"))
 
 
 def test_a_full_disk_distributed_stops_every_process(small_disk, run_ids):
-    rid, run_dir = run_ids("disk"), small_disk / "run"
+    rid, run_dir = run_ids("disk"), small_disk("1m") / "run"
     r = zflock("run", "paper-case-1", "--quiet", "--rerun", "off", "--no-figures", "--out", str(run_dir),
                "--run-id", rid)
     _assert_full_disk_failure(r, run_dir, make_scenario("paper-case-1"))
