@@ -67,6 +67,7 @@ def measure(n: int, rounds: int, mode: str, rerun: str, tmp: Path) -> dict:
     rep = out / "logs" / "distributed.json"
     if rep.exists():
         peaks = json.loads(rep.read_text()).get("peak_rss_mb", {})
+        row["orchestrator_run_mb"] = peaks.get("orchestrator")  # its peak when the rounds ended (before the summary)
         row["plant_mb"] = peaks.get("plant")
         row["leader_mb"] = peaks.get("leader")
         agents = [v for k, v in peaks.items() if k.startswith("agent-")]

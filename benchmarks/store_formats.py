@@ -7,6 +7,10 @@ array per quantity (t, q, qd, q0, qd0, qdd0, u, v, v_dot, s, theta_hat, alpha, b
 the adjacency as bool) and written block by block, ``--block`` rounds at a time (as a
 run's writer flushes), by each candidate:
 
+* ``zflock``: the run's own writer (orchestrator/runlog.py), fed records as a run feeds
+  it: Zarr format 2 written by hand, Blosc-LZ4 + shuffle, Fortran order within a chunk,
+  chunks of about 4 MiB, flushed when full and every second (its own chunking: ``--chunk``
+  and ``--block`` do not apply);
 * ``npy``: one ``.npy`` per quantity, rows appended, the header's shape rewritten in place
   after each block (numpy alone reads it, memory-mapped);
 * ``zarr-zstd``: Zarr format 2 (zarr-python 3), Blosc(zstd, level 3, byte shuffle), chunks of
@@ -176,7 +180,49 @@ def h5_read(path: Path) -> dict:
         return {key: f[key][:] for key in QUANTITIES}
 
 
+class ZflockWriter:
+    """The run's own writer (orchestrator/runlog.py): Zarr format 2, Blosc-LZ4 + shuffle over
+    Fortran-ordered chunks, written by hand (chunk files and metadata renamed into place),
+    flushed when a chunk fills and every second; fed records, as a run feeds it."""
+
+    def __init__(self, path: Path, like: dict, chunk: int):
+        from orchestrator.runlog import RunLogWriter
+
+        n = like["q"].shape[1]
+        self.w = RunLogWriter(path, {"n_followers": n})
+        self.n = n
+
+    def append_records(self, records) -> None:
+        for r in records:
+            self.w.write(r)
+
+    def close(self):
+        self.w.close()
+
+
+def records_of(arrays: dict, start: int = 0, stop: int | None = None) -> list[dict]:
+    from orchestrator.runlog import adjacency_to_neighbours
+
+    stop = len(arrays["t"]) if stop is None else stop
+    out = []
+    for r in range(start, stop):
+        rec = {"k": r, "t": float(arrays["t"][r]), "final": False,
+               "neighbours": adjacency_to_neighbours(arrays["adjacency"][r])}
+        for key in QUANTITIES[1:-1]:
+            rec[key] = arrays[key][r]
+        out.append(rec)
+    return out
+
+
+def zflock_read(path: Path) -> dict:
+    from orchestrator.runlog import open_run
+
+    run = open_run(path)
+    return {key: run.array(key) for key in QUANTITIES}
+
+
 FORMATS = {
+    "zflock": (lambda p, like, c: ZflockWriter(p, like, c), zflock_read, "dir"),
     "npy": (lambda p, like, c: NpyWriter(p, like, c), npy_read, "dir"),
     "zarr-zstd": (lambda p, like, c: ZarrWriter(p, like, c, "zstd"), zarr_read, "dir"),
     "zarr-lz4": (lambda p, like, c: ZarrWriter(p, like, c, "lz4"), zarr_read, "dir"),
@@ -212,10 +258,14 @@ def measure(fmt: str, arrays: dict, block: int, chunk: int, tmp: Path) -> dict:
     make, read, _ = FORMATS[fmt]
     path = tmp / fmt
     like = {k: a[:1] for k, a in arrays.items()}
+    recs = records_of(arrays) if fmt == "zflock" else None
     t0 = time.process_time()
     w = make(path, like, chunk)
-    for b in blocks_of(arrays, block):
-        w.append(b)
+    if recs is not None:
+        w.append_records(recs)
+    else:
+        for b in blocks_of(arrays, block):
+            w.append(b)
     w.close()
     cpu = time.process_time() - t0
     K = len(arrays["t"])
@@ -236,8 +286,12 @@ def _kill_child(fmt: str, npz: str, path: str, block: int, chunk: int) -> None:
         arrays = {k: z[k] for k in z.files}
     make = FORMATS[fmt][0]
     w = make(Path(path), {k: a[:1] for k, a in arrays.items()}, chunk)
+    recs = records_of(arrays) if fmt == "zflock" else None
     print("started", flush=True)
     while True:
+        if recs is not None:
+            w.append_records(recs)
+            continue
         for b in blocks_of(arrays, block):
             w.append(b)
 

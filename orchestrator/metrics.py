@@ -110,14 +110,24 @@ def lyapunov(q, qd, qd0, q0, v, theta_hat, sc: Scenario, initial: np.ndarray) ->
     vt = v - qd0[:, None, :]
     Vv = 0.5 * np.einsum("kni,kni->k", vt, vt)
     d = pair_distance_series({"q": q, "q0": q0})
-    pot = sc.potential
     n = q.shape[1]
-    V2 = np.zeros(K)
-    for i in range(1, n + 1):
-        V2 += pot.value(d[:, i, 0], initial[i, 0])  # leader pair, counted once
-        for j in range(i + 1, n + 1):
-            V2 += pot.value(d[:, i, j], initial[i, j])  # ½ Σ_i Σ_j: each follower pair once
+    a, b = _v2_pairs(n)
+    # V2 = Σ_i V_i0 + ½ Σ_i Σ_j V_ij: each pair once, leader pair of i then i's pairs j > i,
+    # accumulated in that order (a running sum, as a loop over the pairs would)
+    vals = sc.potential.value(d[:, a, b], initial[a, b])
+    V2 = np.cumsum(vals, axis=1)[:, -1] if vals.shape[1] else np.zeros(K)
     return V1 + Vv + V2
+
+
+def _v2_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Agent index pairs of V2 in the order they are summed: (i, 0), (i, i+1) … (i, n), i = 1..n."""
+    a, b = [], []
+    for i in range(1, n + 1):
+        a.append(i)
+        b.append(0)
+        a.extend([i] * (n - i))
+        b.extend(range(i + 1, n + 1))
+    return np.asarray(a, dtype=np.int64), np.asarray(b, dtype=np.int64)
 
 
 def lyapunov_rows(q, qd, qd0, q0, v, theta_hat, sc: Scenario, initial: np.ndarray) -> np.ndarray:
