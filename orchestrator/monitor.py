@@ -5,7 +5,7 @@ This is the only module of the project that imports ``rerun`` (and only when a
 ``Monitor`` is opened in a mode other than ``off``, so ``--rerun off`` pays nothing).
 It reads nothing from inside the plant: its input is the per-round log record
 (docs/design.md, "Log record") as it arrives in telemetry batches on Zenoh, or as a
-finished run's ``log.msgpack`` replays it (``orchestrator/replay.py``).
+finished run's store replays it (``orchestrator/replay.py``).
 
 Symbols (SPEC.md):
     q_0, q̇_0          leader position / velocity              (p,)      [m], [m/s]
@@ -815,7 +815,7 @@ class Monitor:
         while not self._stop.wait(self._flush_interval):
             try:
                 self.flush()
-            except Exception as err:  # keep the run going; the records stay in log.msgpack
+            except Exception as err:  # keep the run going; the records are in the store
                 self.errors.append(err)
                 log.error("monitor dropped a batch: %s", err, exc_info=len(self.errors) == 1)
 
