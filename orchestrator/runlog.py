@@ -140,9 +140,12 @@ def _as_value(value):
 
 
 def neighbours_to_adjacency(neighbours, n: int) -> np.ndarray:
+    """Follower i's neighbour ids (0 = leader), row i−1 -> (n, n+1) bool: one scatter."""
     A = np.zeros((n, n + 1), dtype=bool)
-    for i0, ids in enumerate(neighbours):
-        A[i0, list(ids)] = True
+    lens = [len(ids) for ids in neighbours]
+    if sum(lens):
+        cols = np.fromiter((j for ids in neighbours for j in ids), dtype=np.int64, count=sum(lens))
+        A[np.repeat(np.arange(len(lens)), lens), cols] = True
     return A
 
 
@@ -321,6 +324,9 @@ class RunLogWriter:
     def _value(self, record: dict, name: str, arr: _Array):
         if name == "adjacency":
             return neighbours_to_adjacency(record["neighbours"], self.n)
+        v = record.get(name)
+        if type(v) is np.ndarray and v.shape == arr.shape:  # the usual case, checked cheaply
+            return v
         if name not in record:
             raise self._fail_value(f"record k={record.get('k')} lacks {name!r}, which earlier records carried")
         v = _as_value(record[name])
