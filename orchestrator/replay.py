@@ -19,6 +19,7 @@ from orchestrator.monitor import Monitor, MonitorError
 
 REPLAY_RRD = "replay.rrd"
 BATCH_ROUNDS = 2000
+BATCH_BYTES = 32 << 20  # a replay batch holds about this much of records at most (large flocks: fewer rounds)
 
 
 def replay_records(
@@ -79,7 +80,10 @@ def replay_run(run_dir: Path, mode: str = "save", url: str | None = None) -> Pat
     if not reader.complete or reader.rounds == 0:
         notes.append(f"replay of {run_dir}: the store holds {reader.describe()}")
     tracker = _lyapunov_tracker(run_dir, notes)
-    return replay_records(reader.iter_records(), meta, run_dir, mode, url, notes=notes,
+    n = int(meta.get("n_followers", 1))
+    record_bytes = 8 * (n * (n + 1) + 24 * n + 16)  # α and the (n, p) blocks dominate
+    batch = int(max(50, min(BATCH_ROUNDS, BATCH_BYTES // record_bytes)))
+    return replay_records(reader.iter_records(), meta, run_dir, mode, url, notes=notes, batch_rounds=batch,
                           annotate=tracker.annotate if tracker is not None else None)
 
 
