@@ -82,6 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: monitor.rrd in the run directory), spawn, serve, off, or connect URL")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--log-every", type=int, default=1, metavar="M",
+                   help="store every M-th round only (long runs; the summary's metrics then come from those rounds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE",
                    help="a JSON5 Zenoh config file, the base of every process's Zenoh configuration "
@@ -100,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("view", help="replay a finished run into Rerun")
-    p.add_argument("run_dir", type=Path, help="a run directory written by `zflock run` (holds meta.json and log.msgpack)")
+    p.add_argument("run_dir", type=Path, help="a run directory written by `zflock run` (holds meta.json and store.zarr)")
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: replay.rrd in the run directory), spawn, serve or connect URL")
     p.set_defaults(func=cmd_view)
@@ -185,10 +187,13 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     """Run in-process into ``run_dir``."""
     from orchestrator.inproc import run_inproc
     from orchestrator.progress import RunProgress
-    from orchestrator.runlog import RunLogWriter
+    from orchestrator.runlog import RunLogWriter, StoreError
 
     t0 = time.perf_counter()
-    writer = RunLogWriter(run_dir, meta)
+    try:
+        writer = RunLogWriter(run_dir, meta)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
     batch: list[dict] = []
     batch_rounds = sc.runtime.telemetry_batch_rounds
     error = interrupted = None
@@ -214,11 +219,16 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
         run_inproc(sc, sink, on_round=on_round)
     except KeyboardInterrupt:
         error, interrupted = f"interrupted by SIGINT after {done} rounds", signal.SIGINT
+    except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
+        error = str(exc)
     finally:
         t_end = time.perf_counter()
         display.update_rounds(done, t_loop, final=True)
         display.stop()
-        writer.close()
+        try:
+            writer.close()
+        except StoreError as exc:
+            error = error or str(exc)
         if monitor is not None and batch:
             monitor.log_records(batch)
     return RunOutcome(error, wall_s=time.perf_counter() - t0, startup_s=t_loop - t0, loop_s=t_end - t_loop,
@@ -263,7 +273,9 @@ def cmd_run(args) -> int:
         print(f"zflock: note: {note}", file=sys.stderr)
     _warn_assumptions(sc)
     mode = "inproc" if args.inproc else "distributed"
-    meta = make_meta(sc, mode, run_id, overrides)
+    if args.log_every < 1:
+        raise CliError(f"--log-every {args.log_every}: need a whole number >= 1")
+    meta = make_meta(sc, mode, run_id, overrides, log_every=args.log_every)
     t0 = time.perf_counter()
     monitor = None
     outcome = None
@@ -301,6 +313,9 @@ def cmd_run(args) -> int:
     finally:
         if monitor is not None:
             monitor.close()
+    for key in ("store_error", "summary_error"):
+        if summary.get(key):
+            print(f"zflock: {summary[key]}", file=sys.stderr)
     if outcome.signal is not None:
         print(f"zflock: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
         return 128 + int(outcome.signal)  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
@@ -462,15 +477,23 @@ def cmd_check(args) -> int:
 def cmd_view(args) -> int:
     from orchestrator.replay import replay_run
 
+    from orchestrator.runlog import StoreError, open_run
+
     mode, url = _rerun_mode(args.rerun)
     if mode == "off":
         raise CliError("--rerun off: nothing to replay into (save, spawn, serve or connect URL)")
     run_dir = args.run_dir
     if not run_dir.is_dir():
         raise CliError(f"{run_dir}: no such run directory")
-    missing = [name for name in ("meta.json", "log.msgpack") if not (run_dir / name).is_file()]
-    if missing:
-        raise CliError(f"{run_dir}: not a complete run directory (no {' and no '.join(missing)})")
+    if not (run_dir / "meta.json").is_file():
+        raise CliError(f"{run_dir}: not a run directory (no meta.json)")
+    try:
+        reader = open_run(run_dir)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
+    if reader.rounds == 0 and reader.final is None:
+        raise CliError(f"{run_dir}: the store holds no rounds: nothing to replay")
+    print(f"{run_dir}: {reader.describe()}")
     out = replay_run(run_dir, mode=mode, url=url)
     if out:
         print(f"recording written to {out}")

@@ -59,8 +59,7 @@ def test_overwrite_replaces_the_earlier_run_whole(tmp_path):
     assert not (out / "replay.rrd").exists() and not (out / "logs" / "events.log").exists()
     assert json.loads((out / "meta.json").read_text())["run_id"] == "second"
     assert json.loads((out / "summary.json").read_text())["scenario"] == "paper-case-1"
-    assert sorted(p.name for p in out.iterdir()) == sorted(["arrays.npz", "log.msgpack", "meta.json", "scenario.toml",
-                                                            "summary.json"])
+    assert sorted(p.name for p in out.iterdir()) == sorted(["store.zarr", "meta.json", "scenario.toml", "summary.json"])
 
 
 def test_a_non_empty_directory_that_holds_no_run_is_never_emptied(tmp_path):
@@ -85,7 +84,7 @@ def test_user_errors_are_one_line_with_status_2(tmp_path):
     run = ("run", "paper-case-3", *QUICK, "--out")
     no_meta = tmp_path / "no-meta"
     no_meta.mkdir()
-    (no_meta / "log.msgpack").write_bytes(b"")
+    (no_meta / "store.zarr").mkdir()
     cases = [
         ((*run, str(afile / "run")), str(afile / "run")),  # under a regular file
         ((*run, str(afile)), str(afile)),  # a regular file
@@ -105,12 +104,12 @@ def test_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
     from orchestrator import runlog
 
     def full(self, rec):
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "run" / "log.msgpack"))
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "run" / "store.zarr" / "q" / "0.0.0"))
 
     monkeypatch.setattr(runlog.RunLogWriter, "write", full)
     status = cli.main(["run", "paper-case-3", *QUICK, "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip().splitlines()
-    assert status == 2 and len(err) == 1 and "No space left on device" in err[0] and "log.msgpack" in err[0], err
+    assert status == 2 and len(err) == 1 and "No space left on device" in err[0] and "store.zarr" in err[0], err
 
 
 def test_an_internal_error_is_one_line_naming_its_traceback(tmp_path, monkeypatch, capsys):
@@ -143,6 +142,15 @@ def test_an_internal_error_is_one_line_naming_its_traceback(tmp_path, monkeypatc
 # ----------------------------------------------------------------------------- conventions
 
 
+def _rounds_stored(run_dir) -> int:
+    from orchestrator.runlog import StoreError, open_run
+
+    try:
+        return open_run(run_dir).rounds
+    except StoreError:  # not created yet
+        return 0
+
+
 def test_ctrl_c_on_an_inprocess_run_exits_130_and_keeps_its_rounds(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off",
@@ -150,7 +158,7 @@ def test_ctrl_c_on_an_inprocess_run_exits_130_and_keeps_its_rounds(tmp_path):
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        while not ((out / "log.msgpack").exists() and (out / "log.msgpack").stat().st_size > 50_000):
+        while _rounds_stored(out) < 2000:
             assert time.monotonic() < deadline and p.poll() is None, p.communicate()
             time.sleep(0.05)
         p.send_signal(signal.SIGINT)
