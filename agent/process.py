@@ -7,9 +7,11 @@ Loop (design.md "Round k", step 3): for k = 0, 1, ...
     meas/<i>  →  decode (run, sender "plant", follower i, round k, shapes, finite)
               →  (state, out) = agent_step(state, meas, params)
               →  ctrl/<i>
-A message that fails decoding is logged with the reason and dropped; the loop waits for
-the real one.  The plant ends the run with a ``stop`` event on ``meas/<i>``; if the
-plant's liveliness token vanishes instead, the follower exits with status 3.
+A message that fails decoding is counted with the reason and dropped; the loop waits for
+the real one (zflock/net/roleproc.py ``answer_plant``: checks before queueing, replays,
+a second different measurement for a round).  The plant ends the run with a ``stop``
+event on ``meas/<i>`` and then leaves; if the plant's liveliness token vanishes without
+a stop, the follower exits with status 3.
 
 Readiness: the follower declares its liveliness token ``alive/agent/<i>`` only once its
 subscriber exists and its ``ctrl/<i>`` publisher is matched by the plant's subscriber,
@@ -32,15 +34,20 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
     params = agent_params_from_scenario(sc, follower_id)
     state = agent_init(params)
 
+    def validate(msg: dict, k: int):
+        return wire.decode_measurement(msg, run=keys.run_id, follower_id=follower_id, dims=dims, round=k,
+                                       digest=sc.digest)
+
     def answer(msg: dict, k: int) -> bytes:
         nonlocal state
-        meas = wire.decode_measurement(msg, run=keys.run_id, follower_id=follower_id, dims=dims, round=k, digest=sc.digest)
-        state, out = agent_step(state, meas, params)
+        state, out = agent_step(state, validate(msg, k), params)
         return wire.encode_output(out, keys.run_id, sc.digest)
 
     return answer_plant(sc, keys, opts, name=f"agent-{follower_id}", alive_key=keys.alive("agent", follower_id),
                         in_key=keys.meas(follower_id), out_key=keys.ctrl(follower_id), answer=answer,
-                        startup_timeout_s=startup_timeout_s, unit="rounds")
+                        validate=validate, expected=lambda k: k, request_type="meas",
+                        max_bytes=wire.Limits.of(sc, keys.run_id).meas, startup_timeout_s=startup_timeout_s,
+                        unit="rounds")
 
 
 def build_parser(ap) -> None:

@@ -6,9 +6,9 @@
 Loop (design.md "Round k", steps 1 and 4): ``leader/req`` for rounds k .. k+n−1 →
 decode (run, sender "plant", and k the first round not sent yet: the plant asks for
 consecutive batches in order, ``runtime.leader_batch_rounds`` at a time, one batch ahead)
-→ ``leader_state(params, j)`` for each j → one ``leader/state`` message.  Rejected messages are logged and
-dropped; a ``stop`` event on ``leader/req`` ends the process; a vanished plant ends it with
-status 3.  The liveliness token ``alive/leader/0`` is declared once the ``leader/state``
+→ ``leader_state(params, j)`` for each j → one ``leader/state`` message.  Rejected messages are counted and
+dropped; a ``stop`` event on ``leader/req`` ends the process once the plant has left; a
+vanished plant ends it with status 3 (zflock/net/roleproc.py ``answer_plant``).  The liveliness token ``alive/leader/0`` is declared once the ``leader/state``
 publisher is matched by the plant.
 """
 from __future__ import annotations
@@ -25,18 +25,25 @@ def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:
     params = leader_params_from_scenario(sc)
     next_round = 0
 
+    def validate(msg: dict, first_round: int) -> tuple[int, int]:
+        first, count = wire.decode_leader_request(msg, run=keys.run_id, round=first_round)
+        if first + count > sc.rounds + 1 or count > sc.runtime.leader_batch_rounds:
+            raise wire.WireError(f"rounds {first}..{first + count - 1} asked for; the run has rounds 0..{sc.rounds} "
+                                 f"in batches of at most {sc.runtime.leader_batch_rounds}")
+        return first, count
+
     def answer(msg: dict, _requests: int) -> bytes:
         nonlocal next_round
-        first, count = wire.decode_leader_request(msg, run=keys.run_id, round=next_round)
-        if first + count > sc.rounds + 1:
-            raise wire.WireError(f"rounds {first}..{first + count - 1} asked for; the run has rounds 0..{sc.rounds}")
+        first, count = validate(msg, next_round)
         reply = wire.encode_leader_states([leader_state(params, j) for j in range(first, first + count)],
                                           keys.run_id, sc.digest)
         next_round = first + count
         return reply
 
     return answer_plant(sc, keys, opts, name="leader", alive_key=keys.alive("leader"), in_key=keys.leader_req,
-                        out_key=keys.leader_state, answer=answer, startup_timeout_s=startup_timeout_s, unit="requests")
+                        out_key=keys.leader_state, answer=answer, validate=validate, expected=lambda _: next_round,
+                        request_type="leader_req", max_bytes=wire.Limits.of(sc, keys.run_id).leader_req,
+                        startup_timeout_s=startup_timeout_s, unit="requests")
 
 
 def build_parser(ap) -> None:

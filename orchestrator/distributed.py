@@ -18,15 +18,44 @@ Sequence:
 3. every child declares its liveliness token once its publishers are matched; the plant
    starts round 0 once it sees every token (and announces ``ready``);
 4. telemetry batches are validated and appended to ``log.msgpack`` as they arrive (and
-   handed to the monitor); every event goes to ``logs/events.log`` (and the monitor);
+   handed to the monitor, through a queue and thread of its own: a slow viewer queues or
+   loses its own data, never the run's log); every event goes to ``logs/events.log`` (and
+   the monitor);
 5. the plant's ``finished`` or ``abort`` event ends the run; the orchestrator waits for
    the batches the event counts, lets the children exit, then terminates whatever is left.
 
 SIGINT / SIGTERM on the orchestrator sends the plant a ``stop`` and ends the same way.
 A child that exits early, or a plant that vanishes, ends the run with a message naming it.
+
+The verdict cannot be faked by a message (issue 9).  With ``--security off`` any process
+that reaches a listener can publish on any key, so an end event on ``event/plant`` is a
+*claim*, checked against what the orchestrator sees:
+
+* the run is ``ok`` only if the plant's ``finished`` came on ``event/plant``, every planned
+  round and the final record were logged, and the telemetry is whole — no batch lost, no
+  two different versions of one (``wire.TelemetryAssembler``), records in round order;
+  otherwise the error names what is missing ("the plant reported 'finished' after 301 of
+  6000 rounds, but 301 of 6000 rounds were logged ...");
+* a ``finished`` ends the run only once the final record is in (or the plant is gone); an
+  ``abort`` only once the plant is gone, or ``CLAIM_CONFIRM_S`` have passed with no round
+  logged since — an abort after which rounds go on being logged was not the plant's, and
+  is reported and ignored;
+* a ``stop`` on ``event/orchestrator`` is never this orchestrator's own (its publisher is
+  remote-only), so a plant stopped by it is named as stopped by a forged stop;
+* a watchdog on round progress: no round logged for ``runtime.round_timeout_s`` +
+  ``WATCHDOG_MARGIN_S`` (the plant's own timeout would have reported by then) ends the run
+  naming what it knows — the plant's process state, its last line on stderr (it reports
+  a put it is stuck in), who has lost its liveliness token.
+
+Inbound messages go through an ``Inbox`` (zflock/net/inbox.py): size and header checked in
+the Zenoh callback, bounded per key, rejections counted per reason and written to
+events.log at most once per reason per second; a process's own events are limited to
+``EVENT_LINES_PER_S`` lines a second in events.log, and every text there is printable
+(``wire.printable``) under the sender named by the key, not by the message.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import queue
@@ -35,6 +64,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Iterable
@@ -43,6 +73,7 @@ import zenoh
 
 from orchestrator.procgroup import stop_groups
 from zflock.net import wire
+from zflock.net.inbox import CONTROL, Gate, Inbox, RejectLog
 
 if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
@@ -55,7 +86,11 @@ from zflock.net.transport import (
 BLOCK = zenoh.CongestionControl.BLOCK
 GRACE_S = 5.0  # children's time to exit on their own after the run ends
 GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by itself)
-DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces
+DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces (from the last batch taken in)
+CLAIM_CONFIRM_S = 2.0  # an abort claim stands once the plant is gone, or this long after it with no round logged
+WATCHDOG_MARGIN_S = 2.0  # beyond runtime.round_timeout_s: no round logged for that long and the run is stuck
+EVENT_LINES_PER_S = 100  # events.log lines per sender per second; beyond, counted
+MONITOR_BACKLOG = 2048  # telemetry batches waiting for the monitor; beyond, the monitor skips (and counts) them
 
 
 class DistributedError(RuntimeError):
@@ -99,6 +134,7 @@ class DistributedResult:
     peak_rss_mb: dict = field(default_factory=dict)  # per process, as reported or sampled
     rejected: dict = field(default_factory=dict)  # per process
     cpu_s: dict = field(default_factory=dict)  # per process, CPU seconds as reported at exit
+    integrity: dict = field(default_factory=dict)  # what the checks of the verdict found (see the module docstring)
 
 
 def _endpoint_for_children(endpoint: str) -> str:
@@ -136,13 +172,36 @@ class DistributedRun:
         self.use_forkserver = bool(forkserver) and hasattr(os, "fork")  # orchestrator/forkserver.py
         self.forkserver = None
         self.dims = wire.Dims.of(sc)
+        self.limits = wire.Limits.of(sc, run_id)
         self.children: dict[str, Child] = {}
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
-        self.assembler = wire.TelemetryAssembler()
+        self.rejects = RejectLog(self._report_rejects)
+        self.inbox = Inbox(self.rejects)
+        self.tel_gate = Gate("telemetry", key=self.keys.telemetry, max_bytes=self.limits.telemetry, capacity=8192,
+                             prefixes=(wire.header_prefix("telemetry", run_id),),
+                             explain=lambda d: wire.explain_header(d, "telemetry", run_id))
+        self.ev_gate = Gate("events", max_bytes=self.limits.event, capacity=1024,
+                            prefixes=(wire.header_prefix("event", run_id),),
+                            explain=lambda d: wire.explain_header(d, "event", run_id))
+        self.assembler = wire.TelemetryAssembler(max_parts=self.limits.telemetry_parts,
+                                                 max_records=self.limits.telemetry_records)
         self.rounds_logged = 0
+        self.last_k = -1  # the last round logged
         self.last_error: dict[str, str] = {}  # process name -> its last error event
         self.final_logged = False
         self.signal_received: int | None = None
+        self.claims: list[_Claim] = []  # end events on event/plant, not yet confirmed or refuted
+        self.refuted: list[str] = []  # end events on event/plant that the run went on after (forged)
+        self.forged_stops: list[str] = []  # texts of stops on event/orchestrator (never this orchestrator's)
+        self.stop_sent = False
+        self.record_problems: list[str] = []
+        self._conflicts_logged = 0
+        self._last_progress = time.monotonic()
+        self._events_seen: deque[bytes] = deque(maxlen=4096)  # digests of the events taken, to drop replays
+        self._events_seen_set: set[bytes] = set()
+        self._ev_lines: dict[str, int] = {}  # sender -> lines this second
+        self._ev_suppressed: dict[str, int] = {}
+        self._ev_window_t0 = time.monotonic()
+        self.feed: _MonitorFeed | None = None
         self._events_file = None
         self.result = DistributedResult(wall_s=0.0, error=None)
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
@@ -152,23 +211,17 @@ class DistributedRun:
                                    f"(plant, leader, agent-1..agent-{sc.n_followers})")
         self.names = names
 
-    # ------------------------------------------------------------------ callbacks (Zenoh threads)
-
-    def _on_telemetry(self, sample: zenoh.Sample) -> None:
-        self.q.put(("tel", sample.payload.to_bytes()))
-
-    def _on_event(self, sample: zenoh.Sample) -> None:
-        self.q.put(("ev", (str(sample.key_expr), sample.payload.to_bytes())))
+    # ------------------------------------------------------------------ callbacks (other threads)
 
     def _on_leave(self, name: str) -> None:
-        self.q.put(("left", name))
+        self.inbox.put("left", name)
 
     def _on_join(self, name: str) -> None:
-        self.q.put(("joined", name))
+        self.inbox.put("joined", name)
 
     def _on_signal(self, signum, _frame) -> None:
         self.signal_received = signum
-        self.q.put(("sig", signum))
+        self.inbox.put("sig", signum)
 
     # ------------------------------------------------------------------ launching
 
@@ -212,44 +265,74 @@ class DistributedRun:
     def _handle_telemetry(self, payload: bytes, writer) -> None:
         try:
             part = wire.decode_telemetry_part(payload, run=self.run_id)
-            packed = self.assembler.feed(part)
+            batches = self.assembler.feed(part)
         except wire.WireError as exc:
-            self._log_line("orchestrator", "warning", f"rejected a telemetry message: {exc}")
+            self.rejects.note(self.keys.telemetry, str(exc), payload)
             return
-        if packed is None:
-            return
+        self._log_conflicts()
+        for _seq, packed in batches:
+            self._take_batch(packed, writer)
+
+    def _log_conflicts(self) -> None:
+        conflicts = self.assembler.conflicts
+        while self._conflicts_logged < len(conflicts):
+            self._log_line("orchestrator", "error", f"telemetry: {conflicts[self._conflicts_logged]} — a process "
+                           "other than the plant publishes on its key (nothing authenticates senders with "
+                           "--security off); the run cannot be reported ok")
+            self._conflicts_logged += 1
+
+    def _take_batch(self, packed: list[bytes], writer) -> None:
+        """Log a released batch's records, in round order; a record out of order is kept out
+        of the log and counted against the verdict."""
         records = []
         for data in packed:
             try:
                 rec = wire.unpack_record(data, self.dims)
             except wire.WireError as exc:
-                self._log_line("orchestrator", "warning", f"rejected a telemetry record: {exc}")
+                self.rejects.note(self.keys.telemetry, f"a record of a telemetry batch: {exc}")
+                self._record_problem(f"a telemetry record did not decode ({exc})")
                 continue
+            k, final = rec["k"], rec["final"]
+            want = self.last_k + 1 if not self.final_logged else None
+            if final and (want is None or k != want or k != self.sc.rounds):
+                self._record_problem(f"a final record for round {k} where round {want} was next "
+                                     f"(the run has {self.sc.rounds} rounds)")
+                continue
+            if not final and (want is None or k < want or k >= self.sc.rounds):
+                self._record_problem(f"a record for round {k} where round {want} was next")
+                continue
+            if not final and k > want:
+                self._record_problem(f"rounds {want}..{k - 1} missing from the telemetry")
             writer.write_packed(data, rec)
             records.append(rec)
-            if rec["final"]:
+            self.last_k = k
+            if final:
                 self.final_logged = True
             else:
                 self.rounds_logged += 1
-        if self.monitor is not None and records:
-            try:
-                self.monitor.log_records(records)
-            except Exception as exc:  # noqa: BLE001 - a viewer problem must not cost the run
-                self._log_line("orchestrator", "warning", f"monitor failed, disabled: {type(exc).__name__}: {exc}")
-                self.monitor = None
+        if records:
+            self._last_progress = time.monotonic()
+            if self.feed is not None:
+                self.feed.records(records)
         if self.on_round is not None:
             self.on_round(self, self.rounds_logged)
 
+    def _record_problem(self, text: str) -> None:
+        if len(self.record_problems) < 20:
+            self.record_problems.append(text)
+            self._log_line("orchestrator", "error", f"telemetry: {text}")
+
     def _log_line(self, sender: str, level: str, text: str) -> None:
-        line = f"{time.strftime('%H:%M:%S')} [{sender}] {level}: {text}\n"
+        text = wire.printable(text)
+        line = f"{time.strftime('%H:%M:%S')} [{wire.printable(sender)}] {level}: {text}\n"
         if self._events_file is not None:
             self._events_file.write(line)
             self._events_file.flush()
-        if self.monitor is not None:  # events are few (joins, leaves, rejections, the end)
-            try:
-                self.monitor.event(f"[{sender}] {text}", level)
-            except Exception:  # noqa: BLE001
-                pass
+        if self.feed is not None:  # events are few (joins, leaves, rejections, the end): rate-limited below
+            self.feed.event(f"[{sender}] {text}", level)
+
+    def _report_rejects(self, text: str, total: int) -> None:
+        self._log_line("orchestrator", "warning", text)
 
     def _handle_event(self, item: tuple[str, bytes]):
         """An event, its sender taken from the key it came on (``event/<name>``: only
@@ -261,19 +344,63 @@ class DistributedRun:
                 raise wire.WireError(f"{key!r} is not a process's event key")
             ev = wire.decode_event(payload, run=self.run_id, sender=sender)
         except wire.WireError as exc:
-            self._log_line("orchestrator", "warning", f"rejected an event: {exc}")
+            self.rejects.note(key, str(exc), payload)
             return None
-        self._log_line(ev.sender, ev.level, ev.text)
+        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        if digest in self._events_seen_set:
+            self.rejects.note(key, "an exact copy of an event already taken (a replay)", payload)
+            return None
+        if len(self._events_seen) == self._events_seen.maxlen:
+            self._events_seen_set.discard(self._events_seen[0])
+        self._events_seen.append(digest)
+        self._events_seen_set.add(digest)
+        if sender == "orchestrator":  # never this orchestrator's own: its publisher is remote-only
+            if len(self.forged_stops) < 20:
+                self.forged_stops.append(ev.text)
+                self._log_line("orchestrator", "warning",
+                               f"a '{ev.kind}' on {key} that this orchestrator did not send ({ev.text!r}): another "
+                               "process publishes as the orchestrator (nothing authenticates senders with "
+                               "--security off)")
+            return None
+        if ev.kind in ("log", "rejected") and not self._may_log(sender):
+            pass
+        else:
+            self._log_line(sender, ev.level, ev.text)
         if ev.level == "error" and ev.sender != "plant":
-            self.last_error[ev.sender] = ev.text
+            self.last_error[sender] = ev.text
         st = ev.stats or {}
         if isinstance(st.get("peak_rss_mb"), (int, float)):
-            self.result.peak_rss_mb[ev.sender] = float(st["peak_rss_mb"])
+            self.result.peak_rss_mb[sender] = float(st["peak_rss_mb"])
         if isinstance(st.get("cpu_s"), (int, float)):
-            self.result.cpu_s[ev.sender] = float(st["cpu_s"])
+            self.result.cpu_s[sender] = float(st["cpu_s"])
         if isinstance(st.get("rejected"), int):
-            self.result.rejected[ev.sender] = st["rejected"]
+            self.result.rejected[sender] = st["rejected"]
         return ev
+
+    def _may_log(self, sender: str) -> bool:
+        """At most EVENT_LINES_PER_S log lines a second from one sender in events.log."""
+        n = self._ev_lines.get(sender, 0) + 1
+        self._ev_lines[sender] = n
+        if n <= EVENT_LINES_PER_S:
+            return True
+        self._ev_suppressed[sender] = self._ev_suppressed.get(sender, 0) + 1
+        return False
+
+    def _tick(self) -> None:
+        """Once a second: the rejections and the events not shown."""
+        self.rejects.flush()
+        now = time.monotonic()
+        if now - self._ev_window_t0 >= 1.0:
+            for sender, count in self._ev_suppressed.items():
+                self._log_line("orchestrator", "warning",
+                               f"{count} more events from {sender} in the last {now - self._ev_window_t0:.1f} s "
+                               f"not shown (more than {EVENT_LINES_PER_S} a second)")
+            self._ev_lines.clear()
+            self._ev_suppressed.clear()
+            self._ev_window_t0 = now
+        if self.feed is not None and self.feed.failed is not None:
+            exc, self.feed = self.feed.failed, None
+            self._log_line("orchestrator", "warning", f"monitor failed, disabled: {type(exc).__name__}: {exc}")
 
     # ------------------------------------------------------------------ the run
 
@@ -297,14 +424,17 @@ class DistributedRun:
         session = None
         ready = None
         token = None
-        subs: list = []
         display = _Display(sc, self.progress)
+        if self.monitor is not None:
+            self.feed = _MonitorFeed(self.monitor)
         try:
             session = self._open_session()
-            subs = [session.declare_subscriber(self.keys.telemetry, self._on_telemetry),
-                    session.declare_subscriber(self.keys.event_all, self._on_event)]
+            self.inbox.subscribe(session, self.keys.telemetry, self.tel_gate)
+            self.inbox.subscribe(session, self.keys.event_all, self.ev_gate)
             ready = Readiness(session, self.keys, on_leave=self._on_leave, on_join=self._on_join)
-            stop_pub = session.declare_publisher(self.keys.event("orchestrator"), congestion_control=BLOCK)
+            # remote-only: a stop on event/orchestrator that this orchestrator hears is someone else's
+            stop_pub = session.declare_publisher(self.keys.event("orchestrator"), congestion_control=BLOCK,
+                                                 allowed_destination=zenoh.Locality.REMOTE)
             token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
             self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
 
@@ -356,54 +486,53 @@ class DistributedRun:
                 display.update_startup(n_ready, len(self.names))
             self.result.startup_s = time.perf_counter() - t_start
 
-            # the rounds
-            stop_sent = False
+            # the rounds: until an end claim is confirmed, the plant is gone, or an error
             stop_deadline = 0.0
+            self._last_progress = time.monotonic()
             while ended is None and t_ready is not None:  # a failed startup ends with SIGTERM
-                if error is not None and not stop_sent:
+                if error is not None and not self.stop_sent:
                     # ask the plant to end the run: its abort event comes after the telemetry it has
                     try:
                         stop_pub.put(wire.encode_event("stop", error, run=self.run_id, sender="orchestrator",
                                                        k=max(self.rounds_logged, 0), level="error"))
                     except zenoh.ZError:
                         pass
-                    stop_sent = True
+                    self.stop_sent = True
                     stop_deadline = time.monotonic() + 3.0
-                if stop_sent and (time.monotonic() > stop_deadline or self._plant_gone(ready)):
+                if self.stop_sent and (time.monotonic() > stop_deadline or self._plant_gone(ready)):
                     ended = self._await_end_event(writer, 0.5)
                     break
                 kind, item, ev = self._pump(writer, 0.1)
                 if kind == "tel":
                     display.update_rounds(self.rounds_logged, t_ready)
-                elif ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
-                    ended = ev
-                    if ev.kind == "abort" and error is None:
-                        error = ev.text
-                        self.result.failed_process = ev.who
-                    if ev.kind == "finished":
-                        self.result.loop_s = ev.stats.get("loop_s")
                 elif kind == "sig" and error is None:
                     error = f"interrupted by {signal.Signals(item).name} after {self.rounds_logged} logged rounds"
-                if ended is None and error is None and ((kind == "left" and item == "plant")
-                                                        or self._plant_gone(ready)):
+                if self.stop_sent:
+                    ended = next((c.ev for c in self.claims if c.ev.kind == "abort"), None)
+                    continue
+                if error is not None:
+                    continue
+                ended = self._confirmed_end(ready)
+                if ended is None and ((kind == "left" and item == "plant") or self._plant_gone(ready)):
                     # a plant that ends on its own sends its end event before its token leaves;
-                    # give that event a moment to come through the other callback thread (an
-                    # end event already read, the plant gone since, is the end: not a loss)
-                    ended = self._await_end_event(writer)
+                    # give that event a moment to come through (an end event already read,
+                    # the plant gone since, is the end: not a loss)
+                    ended = self._confirmed_end(ready) or self._await_end_event(writer)
                     if ended is None:
                         error = self._lost_message("plant")
                         self.result.failed_process = "plant"
-                    elif ended.kind == "abort":
-                        error = ended.text
-                        self.result.failed_process = ended.who
-                    else:
-                        self.result.loop_s = ended.stats.get("loop_s")
+                    break
+                if ended is None:
+                    error = self._stalled(ready)
             if ended is not None:
-                if self.signal_received is not None and ended.kind == "abort":
-                    error = f"interrupted by {signal.Signals(self.signal_received).name} during round {ended.k}"
+                if ended.kind == "finished":
+                    self.result.loop_s = ended.stats.get("loop_s")
                 self._drain(ended, writer)
+            for _seq, packed in self.assembler.finish(self._claimed_batches(ended)):
+                self._take_batch(packed, writer)
+            self._log_conflicts()
             display.update_rounds(self.rounds_logged, t_ready, final=True)
-            self.result.error = self._with_cause(error)
+            self.result.error = self._verdict(error, ended)
         except TransportError as exc:
             raise DistributedError(str(exc)) from None
         finally:
@@ -414,13 +543,15 @@ class DistributedRun:
             if self.forkserver is not None:
                 self.forkserver.close()
             self._drain_events()
+            self.rejects.flush(force=True)
             self.result.exit_codes = {n: c.popen.returncode for n, c in self.children.items()}
             self.result.peak_rss_mb.setdefault("orchestrator", peak_rss_mb())
-            for sub in subs:
-                try:
-                    sub.undeclare()
-                except (zenoh.ZError, RuntimeError):
-                    pass
+            self.inbox.close()
+            if self.feed is not None:
+                self.feed.close()  # the run ends once the monitor's backlog is in
+                if self.feed.dropped:
+                    self._log_line("orchestrator", "warning", f"the monitor fell behind: {self.feed.dropped} "
+                                   f"telemetry batches were not shown (the run's log has them all)")
             if token is not None:
                 token.undeclare()
             if ready is not None:
@@ -437,27 +568,36 @@ class DistributedRun:
         return self.result
 
     def _drain(self, ended: wire.Event, writer) -> None:
-        """Take in the telemetry batches the plant's end event says it sent."""
-        want = ended.stats.get("batches")
-        if not isinstance(want, int):
+        """Take in the telemetry batches the plant's end event says it sent (waiting up to
+        DRAIN_S from the last batch that came: a backlog may still be on its way)."""
+        want = self._claimed_batches(ended)
+        if want is None or (ended.kind == "finished" and self.final_logged):
             return
         deadline = time.monotonic() + DRAIN_S
         while self.assembler.next_seq < want and time.monotonic() < deadline:
-            if self._pump(writer, 0.1)[0] is not None:
+            seq = self.assembler.next_seq
+            self._pump(writer, 0.1)
+            if self.assembler.next_seq > seq:
                 deadline = time.monotonic() + DRAIN_S  # still working through a backlog
         if self.assembler.next_seq < want:
             self._log_line("orchestrator", "warning",
                            f"only {self.assembler.next_seq} of {want} telemetry batches arrived")
 
+    @staticmethod
+    def _claimed_batches(ended: wire.Event | None) -> int | None:
+        want = ended.stats.get("batches") if ended is not None else None
+        return want if isinstance(want, int) and 0 <= want < 1 << 40 else None
+
     def _drain_events(self, quiet_s: float = 0.1) -> None:
         """Log the events still in flight from children that have just exited."""
-        while True:
+        deadline = time.monotonic() + 2.0  # a flood must not keep this going
+        while time.monotonic() < deadline:
             try:
-                kind, item = self.q.get(timeout=quiet_s)
+                gate, key, item = self.inbox.get(timeout=quiet_s)
             except queue.Empty:
                 return
-            if kind == "ev":
-                self._handle_event(item)
+            if gate is self.ev_gate:
+                self._handle_event((key, item))
 
     def _plant_gone(self, ready: Readiness) -> bool:
         child = self.children.get("plant")
@@ -466,39 +606,166 @@ class DistributedRun:
         with ready.cond:
             return "plant" not in ready.present
 
+    def _claim(self, ev: wire.Event) -> None:
+        """An end event on event/plant: a claim until what follows confirms it."""
+        if len(self.claims) < 32:
+            self.claims.append(_Claim(ev, time.monotonic(), self.rounds_logged))
+
+    def _confirmed_end(self, ready: Readiness) -> wire.Event | None:
+        """The end of the run, once a claim stands: a ``finished`` with the final record
+        logged; an ``abort`` with the plant gone, or CLAIM_CONFIRM_S after it with no round
+        logged since.  An abort after which rounds went on is dropped as forged."""
+        gone = None
+        for c in list(self.claims):
+            ev = c.ev
+            if ev.kind == "finished":
+                if self.final_logged:
+                    return ev
+                continue
+            if self.last_k >= ev.k or (self.rounds_logged > c.rounds_logged
+                                       and time.monotonic() - c.t >= CLAIM_CONFIRM_S):
+                self.claims.remove(c)
+                text = (f"ignored an 'abort' on event/plant ({ev.text!r}, blaming {ev.who or 'no one'}): "
+                        f"the plant went on to log round {self.last_k} — not the plant's (forged)")
+                self.refuted.append(text)
+                self._log_line("orchestrator", "warning", text)
+                continue
+            if gone is None:
+                gone = self._plant_gone(ready)
+            if gone or time.monotonic() - c.t >= CLAIM_CONFIRM_S:
+                return ev
+        return None
+
     def _await_end_event(self, writer, wait_s: float = 1.0) -> wire.Event | None:
         """The plant's finished/abort event, if it arrives within ``wait_s`` of the last
         message taken in: a backlog of telemetry queued ahead of it (a monitor slower than
         the run) is worked through first, however long that takes."""
         deadline = time.monotonic() + wait_s
-        while time.monotonic() < deadline:
-            kind, _, ev = self._pump(writer, 0.05)
-            if kind is None:
-                continue
-            deadline = time.monotonic() + wait_s
-            if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
-                return ev
-        return None
+        while True:
+            if self.claims:
+                fin = [c.ev for c in self.claims if c.ev.kind == "finished"]
+                return (fin or [self.claims[-1].ev])[-1]
+            if time.monotonic() >= deadline:
+                return None
+            kind, _, _ = self._pump(writer, 0.05)
+            if kind == "tel":
+                deadline = time.monotonic() + wait_s
 
     def _pump(self, writer, timeout_s: float):
         """Take one queued message (waiting up to ``timeout_s``) and do what every phase
-        does with it: telemetry is logged, an event decoded and logged, a join or a leave
-        written to events.log.  Returns ``(kind, item, event)``: ``event`` the decoded
-        event or None, ``kind`` None if nothing came."""
+        does with it: telemetry is logged, an event decoded and logged (an end event on
+        event/plant becomes a claim), a join or a leave written to events.log.  Returns
+        ``(kind, item, event)``: ``event`` the decoded event or None, ``kind`` None if
+        nothing came."""
         try:
-            kind, item = self.q.get(timeout=timeout_s)
+            gate, key, item = self.inbox.get(timeout=timeout_s)
         except queue.Empty:
+            self._tick()
             return None, None, None
         ev = None
-        if kind == "tel":
+        if gate is self.tel_gate:
+            kind = "tel"
             self._handle_telemetry(item, writer)
-        elif kind == "ev":
-            ev = self._handle_event(item)
-        elif kind == "joined":
-            self._log_line(item, "info", "joined the run (liveliness token declared)")
-        elif kind == "left":
-            self._log_line(item, "warning", "left the run (liveliness token gone)")
+        elif gate is self.ev_gate:
+            kind = "ev"
+            ev = self._handle_event((key, item))
+            if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
+                self._claim(ev)
+        else:
+            kind = key
+            if kind == "joined":
+                self._log_line(item, "info", "joined the run (liveliness token declared)")
+            elif kind == "left":
+                self._log_line(item, "warning", "left the run (liveliness token gone)")
+        if self.rejects.due():
+            self._tick()
         return kind, item, ev
+
+    # ------------------------------------------------------------------ the verdict
+
+    def _verdict(self, error: str | None, ended: wire.Event | None) -> str | None:
+        """The run's error, or None when it is ok (module docstring): every planned round
+        and the final record logged, a 'finished' from event/plant, the telemetry whole."""
+        planned = self.sc.rounds
+        if error is None and ended is not None and ended.kind == "abort":
+            error = ended.text
+            self.result.failed_process = ended.who
+            if self.forged_stops and not self.stop_sent and "stopped by the orchestrator" in ended.text:
+                error = (f"the plant was stopped by a 'stop' on event/orchestrator that this orchestrator did not "
+                         f"send (forged): {ended.text}")
+                self.result.failed_process = None
+        if self.signal_received is not None and ended is not None and ended.kind == "abort":
+            error = f"interrupted by {signal.Signals(self.signal_received).name} during round {ended.k}"
+        error = self._with_cause(error)
+        problems = []
+        if error is None:
+            if ended is None:
+                problems.append(f"the plant ended without reporting 'finished' ({self.rounds_logged} of {planned} "
+                                "rounds logged)")
+            elif self.rounds_logged != planned or not self.final_logged:
+                claimed = ended.stats.get("rounds", ended.k)
+                what = f"{self.rounds_logged} of {planned} rounds" + ("" if self.final_logged else
+                                                                      " and no final record")
+                problems.append(f"the plant reported 'finished' after {claimed} of {planned} rounds, but {what} "
+                                "were logged")
+        lost = self.assembler.lost
+        if lost:
+            shown = ", ".join(map(str, lost[:8])) + (f" and {len(lost) - 8} more" if len(lost) > 8 else "")
+            problems.append(f"telemetry batch{'es' if len(lost) > 1 else ''} {shown} lost")
+        dropped = (ended.stats.get("telemetry_dropped") if ended is not None else None) or 0
+        if isinstance(dropped, int) and dropped > 0:
+            problems.append(f"the plant dropped {dropped} telemetry batches (its sender was blocked up to "
+                            f"{ended.stats.get('telemetry_blocked_max_s')} s: a telemetry reader that stopped reading)")
+        if self.assembler.conflicts:
+            problems.append(f"conflicting telemetry ({self.assembler.conflicts[0]}"
+                            + (f" and {len(self.assembler.conflicts) - 1} more" if len(self.assembler.conflicts) > 1
+                               else "") + "): another process publishes on the telemetry key")
+        if self.record_problems:
+            problems.append(f"telemetry records out of order ({self.record_problems[0]})")
+        self.result.integrity = {
+            "telemetry_lost": list(lost[:100]), "telemetry_conflicts": list(self.assembler.conflicts),
+            "telemetry_duplicates": self.assembler.duplicates, "record_problems": list(self.record_problems),
+            "refuted_end_events": list(self.refuted), "forged_stops": list(self.forged_stops),
+            "end_events": [f"{c.ev.kind}: {c.ev.text}" for c in self.claims][:32],
+            "rejected_by_orchestrator": self.rejects.total,
+        }
+        if not problems:
+            return error
+        return "; ".join(([error] if error else []) + problems)
+
+    def _stalled(self, ready: Readiness) -> str | None:
+        """The watchdog on round progress: None while rounds are being logged; once none has
+        been for runtime.round_timeout_s + WATCHDOG_MARGIN_S (the plant's own watchdog would
+        have reported by then), what is known of the cause."""
+        quiet = time.monotonic() - self._last_progress
+        timeout = float(self.sc.runtime.round_timeout_s)
+        if quiet <= timeout + WATCHDOG_MARGIN_S:
+            return None
+        head = (f"no round logged for {quiet:.1f} s (" + (f"the last was round {self.last_k}" if self.last_k >= 0
+                                                          else "none yet")
+                + f"; runtime.round_timeout_s = {timeout:g} s) and no timeout reported by the plant")
+        causes, others = [], []
+        plant = self.children.get("plant")
+        if plant is not None and _process_state(plant.pid) in ("T", "t"):
+            causes.append("the plant's process is stopped (SIGSTOP or a debugger)")
+        said = plant.last_error_line() if plant is not None else ""
+        if "blocked for" in said:
+            causes.append(f"the plant says: {said}")
+        with ready.cond:
+            present = set(ready.present)
+        for name in self.names:
+            c = self.children.get(name)
+            if c is not None and name != "plant" and _process_state(c.pid) in ("T", "t"):
+                others.append((name, f"{name}'s process is stopped (SIGSTOP or a debugger)"))
+            elif name not in present:
+                (causes.append if name == "plant" else others.append)(
+                    f"the plant's liveliness token is gone" if name == "plant"
+                    else (name, f"{name}'s liveliness token is gone"))
+        if not causes and not others:
+            causes.append("the plant is alive (liveliness token present) but neither advances nor reports")
+        self.result.failed_process = "plant" if causes else others[0][0]
+        causes += [text for _, text in others]
+        return f"{head}: {'; '.join(causes)}"
 
     def _with_cause(self, error: str | None) -> str | None:
         """The run's error, with the failed process's own last error line when it sent one
@@ -548,6 +815,7 @@ class DistributedRun:
             "rounds_logged": r.rounds, "final_logged": self.final_logged,
             "wall_s": r.wall_s, "loop_s": r.loop_s, "startup_s": r.startup_s,
             "exit_codes": r.exit_codes, "peak_rss_mb": r.peak_rss_mb, "rejected": r.rejected, "cpu_s": r.cpu_s,
+            "integrity": r.integrity,
             "processes": {n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
             "external": sorted(self.external),
         }
@@ -567,6 +835,80 @@ class DistributedRun:
         if old:
             for s, h in old.items():
                 signal.signal(s, h)
+
+
+@dataclass
+class _Claim:
+    """An end event on event/plant, when it came and how many rounds were logged then."""
+
+    ev: wire.Event
+    t: float
+    rounds_logged: int
+
+
+def _process_state(pid: int) -> str | None:
+    """The state letter of process ``pid`` in /proc (R, S, T stopped, Z, ...), or None."""
+    try:
+        with open(f"/proc/{int(pid)}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0].decode()
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class _MonitorFeed:
+    """The live view's own queue and thread: the orchestrator hands each batch of records
+    (and each events.log line) over and goes on, so a monitor slower than the run never
+    holds up the collection of telemetry.  Up to MONITOR_BACKLOG batches wait — the
+    monitor then lags; beyond that it skips batches (``dropped``; the run's log has them
+    all).  ``close`` waits for the backlog.  A monitor that raises on records is disabled
+    (``failed``); one that cannot show events only loses the events."""
+
+    def __init__(self, monitor, max_batches: int = MONITOR_BACKLOG):
+        self.monitor = monitor
+        self.max_batches = int(max_batches)
+        self.dropped = 0
+        self.failed: BaseException | None = None
+        self._waiting = 0
+        self._lock = threading.Lock()
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="zflock-monitor-feed", daemon=True)
+        self._thread.start()
+
+    def records(self, records: list[dict]) -> None:
+        with self._lock:
+            if self.failed is not None or self._waiting >= self.max_batches:
+                self.dropped += self.failed is None
+                return
+            self._waiting += 1
+        self._q.put(("records", records))
+
+    def event(self, text: str, level: str) -> None:
+        if self.failed is None and self._waiting < self.max_batches:
+            self._q.put(("event", (text, level)))
+
+    def _run(self) -> None:
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            what, data = item
+            if what == "records":
+                with self._lock:
+                    self._waiting -= 1
+                if self.failed is None:
+                    try:
+                        self.monitor.log_records(data)
+                    except Exception as exc:  # noqa: BLE001 - a viewer problem must not cost the run
+                        self.failed = exc
+            elif self.failed is None:
+                try:
+                    self.monitor.event(*data)
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def close(self) -> None:
+        self._q.put(None)
+        self._thread.join()
 
 
 class _Display:

@@ -15,15 +15,29 @@ the true state and true parameters and runs the lock-step rounds (design.md "Rou
                      plant_{k+1} = plant_step(plant_k, stack(u_i), params)
     after the last   make_final_record → telemetry; "finished" event; "stop" to everyone
 
-Receiving: one FIFO subscriber on the run's whole prefix (its own publishers are
-``allowed_destination = REMOTE``, so it never hears itself), dispatching on the key.  Every
-message is validated (zflock/net/wire.py) against the key it came on, the round and the
-scenario's shapes; a failure is logged with its reason and dropped, as is a second answer
-from the same follower in one round.
+Receiving: subscribers on the keys addressed to the plant only (``ctrl/*``,
+``leader/state``, ``event/orchestrator``) feed one bounded inbox (zflock/net/inbox.py): in
+Zenoh's callback a payload is checked for size (``wire.Limits``) and header (its type, run
+and a round the plant can act on) before it is queued, so a flood of junk never reaches
+the round loop, and nothing ever blocks a Zenoh thread.  Every message that got through is
+validated (zflock/net/wire.py) against the key it came on, the round and the scenario's
+shapes; a failure is counted with its reason (a line per reason per second) and dropped.
+An exact copy of an answer already taken is dropped too; a second, *different* valid answer
+of a follower for a round (this one or the last ``CONFLICT_WINDOW``), or a second leader
+batch for rounds already taken, aborts the run naming it: without authentication nothing
+says which one is genuine, and the round may already rest on the forged one.
+
+Telemetry goes out from a thread of its own (``TelemetrySender``) on a session of its own
+that connects only where the plant connects (the orchestrator) and listens nowhere, so
+no one who connects to the plant's endpoint receives it, and no reader, however slow,
+holds up a round: a backlog beyond ``TELEMETRY_BACKLOG`` batches is dropped and counted
+(the orchestrator sees the missing sequence numbers).
 
 Failures (``Abort``): a follower or the leader that does not answer within
-``runtime.round_timeout_s`` (a watchdog thread wakes the receive loop with a local
-message), a process whose liveliness token vanishes (reported by Zenoh in milliseconds for a
+``runtime.round_timeout_s`` of the round's start (a watchdog thread wakes the receive
+loop; if the loop is itself stuck in a put — Zenoh's lowlatency transport writes to a
+subscriber's socket with no timeout, so one that stopped reading blocks the sender — the
+watchdog says so on stderr, where the orchestrator's own watchdog reads it), a process whose liveliness token vanishes (reported by Zenoh in milliseconds for a
 killed process), a ``stop`` event from the orchestrator, or SIGINT/SIGTERM.  The plant then
 publishes every record it has, an ``abort`` event naming the process and the round, and
 ``stop`` to the others, and exits with status 1.
@@ -34,7 +48,10 @@ one of its publishers is matched, then declares ``alive/plant/0`` and starts rou
 """
 from __future__ import annotations
 
+import dataclasses
+import queue
 import sys
+import threading
 import time
 import traceback
 from collections import deque
@@ -45,16 +62,21 @@ from plant.dynamics import measure, plant_init, plant_params_from_scenario, plan
 from zflock.net import wire
 from zflock.core.record import make_final_record, make_record
 from zflock.core.types import Controls
+from zflock.net.inbox import WAKE, Gate, Inbox
 from zflock.net.roleproc import (
-    EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals, load_role_inputs, peak_rss_mb,
-    role_main,
+    CONFLICT_WINDOW, EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals,
+    load_role_inputs, peak_rss_mb, role_main,
 )
 from zflock.net.cliargs import add_role_arguments
-from zflock.net.transport import Readiness, Waker, Watchdog, open_session
+from zflock.net.transport import Readiness, Watchdog, open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
 REMOTE = zenoh.Locality.REMOTE
 TELEMETRY_MAX_AGE_S = 0.2
+TELEMETRY_BACKLOG = 1024
+"""Most telemetry batches waiting for the sender thread (50 rounds each by default)."""
+TELEMETRY_CLOSE_S = 5.0
+"""How long the plant waits, at the end, for its telemetry backlog to go out."""
 
 
 def _some(names: list[str], shown: int = 8) -> str:
@@ -68,6 +90,79 @@ class Abort(Exception):
     def __init__(self, text: str, who: str | None, k: int):
         super().__init__(text)
         self.text, self.who, self.k = text, who, k
+
+
+class TelemetrySender:
+    """The plant's telemetry batches, put by a thread of their own: the round loop hands a
+    batch over and goes on, so a reader that stops reading (with Zenoh's lowlatency
+    transport a put waits for every subscriber's socket) holds up this thread, never a
+    round.  At most ``max_batches`` wait; beyond that a batch is dropped and counted — its
+    sequence number stays used, so the orchestrator sees the gap and the run is not
+    reported ok."""
+
+    def __init__(self, publisher, max_batches: int = TELEMETRY_BACKLOG):
+        self._pub = publisher
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._waiting = 0
+        self.max_batches = int(max_batches)
+        self.sent = 0
+        self.dropped = 0
+        self.failed = 0
+        self.put_since: float | None = None  # when the put under way began
+        self.blocked_max_s = 0.0
+        self._thread = threading.Thread(target=self._run, name="zflock-telemetry", daemon=True)
+        self._thread.start()
+
+    def send(self, parts: list[bytes]) -> bool:
+        with self._lock:
+            if self._waiting >= self.max_batches:
+                self.dropped += 1
+                return False
+            self._waiting += 1
+        self._q.put(parts)
+        return True
+
+    def _run(self) -> None:
+        while True:
+            parts = self._q.get()
+            if parts is None:
+                return
+            t0 = self.put_since = time.monotonic()
+            try:
+                for part in parts:
+                    self._pub.put(part)
+            except zenoh.ZError:
+                self.failed += 1
+            self.put_since = None
+            self.blocked_max_s = max(self.blocked_max_s, time.monotonic() - t0)
+            with self._lock:
+                self._waiting -= 1
+                self.sent += 1
+
+    @property
+    def waiting(self) -> int:
+        return self._waiting
+
+    def close(self, timeout_s: float) -> bool:
+        """Let the backlog go out (up to ``timeout_s``); False if the thread is stuck."""
+        self._q.put(None)
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def stats(self) -> dict:
+        return {"telemetry_sent": self.sent, "telemetry_dropped": self.dropped, "telemetry_unsent": self._waiting,
+                "telemetry_failed": self.failed, "telemetry_blocked_max_s": round(self.blocked_max_s, 3)}
+
+
+def collector_options(opts):
+    """Zenoh options of the plant's telemetry session: connect where the plant connects
+    (the orchestrator), listen nowhere — peers do not forward between other peers, so only
+    the processes the plant connects to receive it.  None when the plant connects nowhere
+    (the orchestrator connects to it instead): telemetry then goes out on the main session."""
+    if not opts.connect:
+        return None
+    return dataclasses.replace(opts.connecting_only(), listen=())
 
 
 class Plant:
@@ -96,6 +191,11 @@ class Plant:
         self._last_flush = time.monotonic()
         self._seq = 0
         self._done = None  # (plant_k, leader_k, meas, controls) of the last completed round, not yet logged
+        self.telemetry: TelemetrySender | None = None
+        # what was taken, to tell replays from conflicting second messages
+        self._ctrl_taken: dict[int, list] = {}  # round -> [payload of follower i's answer or None]
+        self._leader_taken: dict[int, bytes] = {}  # first round of a batch -> its payload (the last few)
+        self._putting: tuple[float, str] | None = None  # (since, what) while the round loop is in a put
         # leader states, asked for in batches of B rounds, a batch ahead
         self.leader_batch = int(sc.runtime.leader_batch_rounds)
         self._leader: dict[int, object] = {}  # round -> LeaderState, received, not yet used
@@ -121,9 +221,8 @@ class Plant:
         self._last_flush = time.monotonic()
         if not self._pending:
             return
-        for part in wire.encode_telemetry(self._pending, self._pending_first_k, self._pending_last_k,
-                                          self._seq, self.run_id):
-            self.tel_pub.put(part)
+        self.telemetry.send(wire.encode_telemetry(self._pending, self._pending_first_k, self._pending_last_k,
+                                                  self._seq, self.run_id))
         self._seq += 1
         self._pending = []
 
@@ -132,7 +231,18 @@ class Plant:
     def _on_leave(self, name: str) -> None:
         if self.running and name in self.watched:
             self.lost.append(name)
-            self.waker.wake()
+            self.inbox.wake()
+
+    def wake(self) -> None:
+        """The watchdog's deadline passed: wake the round loop — and if it is stuck in a
+        put, say so on stderr (a put to Zenoh would block the same way)."""
+        putting = self._putting
+        if putting is not None:
+            since, what = putting
+            print(f"{time.strftime('%H:%M:%S')} [plant] error: blocked for {time.monotonic() - since:.1f} s in a put "
+                  f"on {what}: a subscriber that stopped reading holds up Zenoh's lowlatency transport, which has "
+                  "no send timeout", file=sys.stderr, flush=True)
+        self.inbox.wake()
 
     # ------------------------------------------------------------------ receiving
 
@@ -143,9 +253,19 @@ class Plant:
         while self._leader_asked <= min(up_to_round, last):
             first = self._leader_asked
             count = min(self.leader_batch, last + 1 - first)
-            self.req_pub.put(wire.encode_leader_request(first, self.run_id, count))
             self._leader_pending.append((first, count))
+            self._open_leader()  # before the request: the answer may come right after it
+            self._putting = (time.monotonic(), self.keys.leader_req)
+            self.req_pub.put(wire.encode_leader_request(first, self.run_id, count))
+            self._putting = None
             self._leader_asked = first + count
+
+    def _open_leader(self) -> None:
+        """Admit leader batches for the rounds asked for, and for those taken lately (to
+        spot a second, different batch for them)."""
+        rounds = [f for f, _ in self._leader_pending] + list(self._leader_taken)
+        self.leader_gate.prefixes = wire.header_prefixes("leader_state", self.run_id, rounds)
+        self.leader_gate.seen = {(self.keys.leader_state, p) for p in self._leader_taken.values()}
 
     def _take_leader(self, payload: bytes) -> None:
         """A leader/state message: the batch asked for first, or rejected."""
@@ -160,67 +280,132 @@ class Plant:
         except wire.DigestMismatch as exc:
             raise Abort(f"the leader cannot take part in this run: {exc}", "leader", first) from None
         except wire.WireError as exc:
-            self.log.reject(key, str(exc), payload)
+            self._second_leader(payload, exc)
             return
         self._leader_pending.popleft()
         for st in states:
             self._leader[st.round] = st
+        self._leader_taken[first] = payload
+        if len(self._leader_taken) > CONFLICT_WINDOW:
+            del self._leader_taken[next(iter(self._leader_taken))]
+        self._open_leader()
+
+    def _second_leader(self, payload: bytes, exc: wire.WireError) -> None:
+        """A leader batch that is not the one wanted: a conflict if it is a valid, different
+        batch for rounds already taken; else rejected with ``exc``."""
+        key = self.keys.leader_state
+        try:
+            msg = wire.unpack(payload)
+            first = msg["k"]
+            taken = self._leader_taken.get(first)
+            if taken is None:
+                raise exc
+            if taken == payload:
+                raise wire.WireError("an exact copy of a message already taken (a replay)")
+            wire.decode_leader_states(msg, run=self.run_id, dims=self.dims, round=first, digest=self.digest)
+        except wire.WireError as why:
+            self.log.reject(key, str(why), payload)
+            return
+        raise Abort(f"two different leader batches for rounds from {first} on {key}: a process other than the "
+                    "leader publishes on its key (with --security off nothing authenticates the sender); the run's "
+                    "numbers cannot be trusted", None, self.k)
+
+    def _open_round(self, k: int) -> None:
+        """Admit answers of round k (and of the last CONFLICT_WINDOW rounds, to spot a
+        second, different one); forget what was taken before."""
+        old = self._ctrl_taken.pop(k - CONFLICT_WINDOW - 1, None)
+        if old is not None:
+            seen = self.ctrl_gate.seen
+            for key, payload in zip(self.ctrl_index, old):
+                seen.discard((key, payload))
+        self._ctrl_taken[k] = [None] * self.n
+        self.ctrl_window = [j for j in range(k, k - CONFLICT_WINDOW - 1, -1) if j >= 0]  # waited for first
+        self.ctrl_gate.prefixes = wire.header_prefixes("ctrl", self.run_id, self.ctrl_window)
+
+    def _explain_ctrl(self, data: bytes) -> str:
+        return wire.explain_header(data, "ctrl", self.run_id, self.ctrl_window,
+                                   none_open="an answer while no round is open (waiting for the leader's round 0)")
 
     def _wait(self, k: int, want_ctrl: bool, leader_round: int):
         """Collect round k's answers (if ``want_ctrl``: each follower's validated float
         block) until the leader state of ``leader_round`` is in too; returns (blocks, that
-        state).  Raises Abort on timeout, a lost process or a stop request."""
+        state).  Raises Abort on timeout, a lost process, a stop request or a conflict."""
         n = self.n
         blocks: list = [None] * n
         missing = n if want_ctrl else 0
+        taken = self._ctrl_taken.get(k) if want_ctrl else None
         have = self._leader
-        sub, log = self.sub, self.log
-        ctrl_head, n_prefix, index_of = self.ctrl_head, len(self.keys.prefix) + 1, self.keys.index_of
-        leader_key, wake_key, stop_key = self.keys.leader_state, self.waker.key, self.keys.event("orchestrator")
-        event_head = self.keys.prefix + "/event/"
+        get, log, ctrl_index = self.inbox.get, self.log, self.ctrl_index
+        ctrl_gate, leader_gate = self.ctrl_gate, self.leader_gate
         run_id, dims, digest = self.run_id, self.dims, self.digest
-        self.watchdog.arm(self.timeout_s)
         while missing or leader_round not in have:
-            sample = sub.recv()
-            key = str(sample.key_expr)
-            payload = sample.payload.to_bytes()
-            if key.startswith(ctrl_head):
-                i = index_of(key[n_prefix:], "ctrl") or 0
-                if not 1 <= i <= n:
-                    log.reject(key, f"no follower {key[len(ctrl_head):]!r} in this run (followers 1..{n})", payload)
+            try:
+                gate, key, payload = get(timeout=1.0)
+            except queue.Empty:
+                log.tick()
+                continue
+            if gate is ctrl_gate:
+                i = ctrl_index.get(key)
+                if i is None:
+                    log.reject(key, f"no follower {key.rsplit('/', 1)[-1]!r} in this run (followers 1..{n})", payload)
                     continue
                 try:
                     block = wire.decode_output_block(payload, run=run_id, follower_id=i, dims=dims, round=k,
-                                                   digest=digest)
+                                                     digest=digest)
                 except wire.DigestMismatch as exc:
                     raise Abort(f"agent-{i} cannot take part in this run: {exc}", f"agent-{i}", k) from None
                 except wire.WireError as exc:
-                    log.reject(key, str(exc), payload)
+                    self._second_ctrl(i, key, payload, exc, k)
                     continue
-                if not want_ctrl:
-                    log.reject(key, f"an answer while no round is open (waiting for the leader's round {leader_round})")
+                if taken is None:
+                    log.reject(key, f"an answer while no round is open (waiting for the leader's round {leader_round})",
+                               payload)
                     continue
-                if blocks[i - 1] is not None:
-                    log.reject(key, f"duplicate answer from agent-{i} for round {k}", payload)
+                if taken[i - 1] is not None:
+                    self._conflict_ctrl(i, key, payload, taken[i - 1], k)
                     continue
+                taken[i - 1] = payload
+                ctrl_gate.seen.add((key, payload))
                 blocks[i - 1] = block
                 missing -= 1
-            elif key == leader_key:
+            elif gate is leader_gate:
                 self._take_leader(payload)
-            elif key == wake_key:
-                if self.waker.is_wake(payload):
-                    self._check(k, blocks if want_ctrl else None, have.get(leader_round))
-                else:
-                    log.reject(key, "a wake-up that this process did not send", payload)
-            elif key == stop_key:
-                self._on_event(payload, k)
-            elif key.startswith(event_head):
-                continue  # the other processes' events are for the orchestrator
+            elif gate is WAKE:
+                self._check(k, blocks if want_ctrl else None, have.get(leader_round))
             else:
-                log.reject(key, "nothing is addressed to the plant on this key", payload)
+                self._on_event(payload, k)
         self.watchdog.disarm()
         have.pop(leader_round - 2, None)  # rounds arrive in order and each round drops the one before
         return blocks, have[leader_round]
+
+    def _second_ctrl(self, i: int, key: str, payload: bytes, exc: wire.WireError, k: int) -> None:
+        """An answer of agent-i that is not one for round k: a conflict if it is a valid,
+        different answer for a round already taken; else rejected with ``exc``."""
+        try:
+            msg = wire.unpack(payload)
+            kk = msg["k"]
+            taken = self._ctrl_taken.get(kk) if kk < k else None
+            if taken is None or taken[i - 1] is None:
+                raise exc
+            prev = taken[i - 1]
+        except wire.WireError as why:
+            self.log.reject(key, str(why), payload)
+            return
+        self._conflict_ctrl(i, key, payload, prev, kk, msg)
+
+    def _conflict_ctrl(self, i: int, key: str, payload: bytes, prev: bytes, kk: int, msg: dict | None = None) -> None:
+        if payload == prev:
+            self.log.reject(key, "an exact copy of a message already taken (a replay)", payload)
+            return
+        try:
+            wire.decode_output_block(payload if msg is None else msg, run=self.run_id, follower_id=i, dims=self.dims,
+                                     round=kk, digest=self.digest)
+        except wire.WireError as why:
+            self.log.reject(key, str(why), payload)
+            return
+        raise Abort(f"two different answers on {key} for round {kk}: a process other than agent-{i} publishes on its "
+                    "key (with --security off nothing authenticates the sender); the run's numbers cannot be trusted",
+                    None, self.k)
 
     def _on_event(self, payload: bytes, k: int) -> None:
         """An event on the orchestrator's key: a ``stop`` ends the run."""
@@ -254,18 +439,34 @@ class Plant:
         params = plant_params_from_scenario(sc)
         R = sc.sensing_radius_m
         n = self.n
+        tel_opts = collector_options(self.opts) if self.collector else None
+        tel_session = open_session(tel_opts) if tel_opts is not None else None
         with open_session(self.opts) as session:
             self.log = log = ProcessLog("plant", self.run_id, session, keys)
-            self.sub = session.declare_subscriber(keys.everything)
-            self.ctrl_head = keys.prefix + "/ctrl/"
-            self.waker = Waker(session, keys.wake("plant"))
-            self.watchdog = Watchdog(self.waker)
+            lim = wire.Limits.of(sc, self.run_id)
+            self.inbox = Inbox(log.rejects)
+            self.ctrl_index = {keys.ctrl(i): i for i in range(1, n + 1)}
+            self.ctrl_window: list[int] = []
+            self.ctrl_gate = Gate("ctrl", max_bytes=lim.ctrl, explain=self._explain_ctrl, capacity=4 * n + 16)
+            self.leader_gate = Gate("leader", key=keys.leader_state, max_bytes=lim.leader_state, capacity=16,
+                                    explain=lambda d: wire.explain_header(
+                                        d, "leader_state", self.run_id,
+                                        [f for f, _ in self._leader_pending] + list(self._leader_taken),
+                                        none_open="leader states that were not asked for"))
+            stop_gate = Gate("stop", key=keys.event("orchestrator"), max_bytes=lim.event, capacity=16,
+                             prefixes=(wire.header_prefix("event", self.run_id),),
+                             explain=lambda d: wire.explain_header(d, "event", self.run_id))
+            self.inbox.subscribe(session, keys.prefix + "/ctrl/*", self.ctrl_gate)
+            self.inbox.subscribe(session, keys.leader_state, self.leader_gate)
+            self.inbox.subscribe(session, keys.event("orchestrator"), stop_gate)
+            self.watchdog = Watchdog(self)
             ready = Readiness(session, keys, on_leave=self._on_leave)
-            pub = lambda key: ready.watch(session.declare_publisher(  # noqa: E731
+            pub = lambda key, s=session: ready.watch(s.declare_publisher(  # noqa: E731
                 key, congestion_control=BLOCK, express=True, allowed_destination=REMOTE))
             meas_pubs = [pub(keys.meas(i)) for i in range(1, n + 1)]
             self.req_pub = req_pub = pub(keys.leader_req)
-            self.tel_pub = pub(keys.telemetry)
+            self.tel_pub = pub(keys.telemetry, tel_session or session)
+            self.telemetry = TelemetrySender(self.tel_pub)
             token = None
             k = 0
             status = EXIT_OK
@@ -282,6 +483,8 @@ class Plant:
                 token = session.liveliness().declare_token(keys.alive("plant"))
                 log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds")
                 run_id, digest = self.run_id, self.digest
+                watchdog, meas_key = self.watchdog, keys.prefix + "/meas"
+                watchdog.arm(self.timeout_s)
                 self._ask_leader(0)
                 _, leader = self._wait(0, False, 0)
                 plant = plant_init(sc)
@@ -291,9 +494,14 @@ class Plant:
                 for k in range(sc.rounds):
                     self.k = log.k = k
                     loop_gc.tick(k)
+                    log.tick()
+                    watchdog.arm(self.timeout_s)  # the round's bound covers its puts too
+                    self._open_round(k)  # before the measurements: the answers may come right after them
                     meas = measure(plant, leader, R)
+                    self._putting = (time.monotonic(), meas_key)
                     for p, m in zip(meas_pubs, meas):
                         p.put(wire.encode_measurement(m, run_id, digest))
+                    self._putting = None
                     self._ask_leader(k + self.leader_batch)
                     self._log_done()  # log round k−1 while the followers compute round k
                     blocks, leader_next = self._wait(k, True, k + 1)
@@ -308,9 +516,13 @@ class Plant:
                 self._log_record(make_final_record(plant, leader, R))
                 self._flush()
                 self.running = False
+                tel_done = self.telemetry.close(TELEMETRY_CLOSE_S)
                 stats = {"rounds": sc.rounds, "loop_s": loop_s, "batches": self._seq,
                          "rejected": log.rejected, "peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(),
-                         "loop_cpu_s": cpu_s() - cpu0}
+                         "loop_cpu_s": cpu_s() - cpu0, **self.telemetry.stats()}
+                if not tel_done:
+                    log.error(f"{self.telemetry.waiting} telemetry batches not sent after {TELEMETRY_CLOSE_S:g} s: "
+                              f"the telemetry sender is blocked in a put (a reader that stopped reading)")
                 log.event("finished", f"{sc.rounds} rounds in {loop_s:.3f} s", stats=stats)
                 self._stop_all(meas_pubs, req_pub, "run finished", "info")
             except Exception as exc:  # noqa: BLE001 - every failure ends the run the same clean way
@@ -322,13 +534,16 @@ class Plant:
                     traceback.print_exc()
                     exc = Abort(f"plant failed during round {k}: {type(exc).__name__}: {exc}", "plant", k)
                 self.watchdog.disarm()
-                try:
-                    self._log_done()
-                    self._flush()
-                except zenoh.ZError:
-                    pass
                 stats = {"rounds": exc.k, "batches": self._seq, "rejected": log.rejected,
                          "peak_rss_mb": peak_rss_mb()}
+                if self.telemetry is not None:
+                    try:
+                        self._log_done()
+                        self._flush()
+                    except zenoh.ZError:
+                        pass
+                    self.telemetry.close(TELEMETRY_CLOSE_S / 2)
+                    stats.update(self.telemetry.stats())
                 log.event("abort", exc.text, level="error", who=exc.who, stats=stats)
                 self._stop_all(meas_pubs, req_pub, exc.text, "error")
                 status = EXIT_ABORTED
@@ -336,11 +551,13 @@ class Plant:
                 loop_gc.stop()
                 self.running = False
                 self.watchdog.close()
-                self.waker.close()  # callbacks must not touch a closing session
+                self.inbox.close()  # callbacks must not touch a closing session
                 ready.close()
                 if token is not None:
                     token.undeclare()
                 log.close()
+        if tel_session is not None and (self.telemetry is None or self.telemetry.put_since is None):
+            tel_session.close()  # (a sender stuck in a put would keep close waiting: the exit ends it)
         return status
 
     def _stop_all(self, meas_pubs, req_pub, text: str, level: str) -> None:

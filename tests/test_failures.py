@@ -150,7 +150,9 @@ class Injector:
         tampered = lambda **ch: msgpack.packb({**msg, **ch}, use_bin_type=True)  # noqa: E731
         self.put(key, data)  # duplicated (or, if it overtakes the original, the original is)
         if len(hist) > 1:
-            self.put(key, hist[-2])  # stale: last round's message again
+            self.put(key, hist[-2])  # last round's message again: a replay (the receiver still checks that round)
+        if len(hist) > 3:
+            self.put(key, hist[-4])  # stale: a round before the ones the receiver still checks
         self.put(key, os.urandom(40))  # malformed
         self.put(key, b"")  # empty
         self.put(key, tampered(v=99))  # another schema version
@@ -205,11 +207,16 @@ def test_bad_messages_are_rejected_without_disturbing_the_run(tmp_path, run_ids)
                    "sender 'agent-2' may not send on this key (only 'agent-3')", "no follower '9'",
                    "measurement for follower 1 on follower 2's key", "sender 'agent-1' may not send",
                    "sender 'agent-2' may not send on this key (only 'orchestrator')",
-                   "sender 'plant' may not send on this key (only 'agent-2')", "nothing is addressed to the plant"):
+                   "sender 'plant' may not send on this key (only 'agent-2')"):
         assert reason in logged, reason
-    # a copy that arrives in the same round is a duplicate, one that arrives later is stale;
+    # the plant subscribes only to the keys addressed to it: follower 1's measurement put on
+    # follower 2's key reaches agent-2 (rejected above), never the plant
+    assert not [ln for ln in logged.splitlines() if "[plant]" in ln and "/meas/" in ln]
+    # a copy that arrives while its round is one the receiver still checks is a replay (dropped
+    # before it is queued), one that arrives later is stale; rejections are reported as a count
+    # per reason per second, so a reason shows once a second, not once a message;
     # field checks come after the round check, so which ones show depends on timing
-    assert "duplicate answer from agent-2" in logged or logged.count("stale message") > 30
+    assert "an exact copy of a message already taken (a replay)" in logged and "stale message" in logged
     assert any(r in logged for r in ("'u' holds a non-finite", "'dims' = [3, 1, 2]", "names an agent outside"))
 
 

@@ -161,12 +161,47 @@ def test_telemetry_is_split_below_the_lowlatency_frame_and_reassembled():
     assert len(parts) > 1 and all(len(p) < wire.MAX_MESSAGE_BYTES for p in parts)
     asm = wire.TelemetryAssembler()
     got = [asm.feed(wire.decode_telemetry_part(p, run=RUN)) for p in parts]
-    assert got[:-1] == [None] * (len(parts) - 1) and got[-1] == records and asm.last_k == 16
+    assert got[:-1] == [[]] * (len(parts) - 1) and got[-1] == [(0, records)] and asm.last_k == 16
     second = wire.encode_telemetry(records[:1], 17, 17, seq=1, run=RUN)
-    assert asm.feed(wire.decode_telemetry_part(second[0], run=RUN)) == records[:1]
-    gap = wire.encode_telemetry(records[:1], 19, 19, seq=3, run=RUN)
-    with pytest.raises(WireError, match="out of order"):
-        asm.feed(wire.decode_telemetry_part(gap[0], run=RUN))
+    assert asm.feed(wire.decode_telemetry_part(second[0], run=RUN)) == [(1, records[:1])]
+    assert not asm.conflicts and not asm.lost and asm.duplicates == 0
+
+
+def _batch(seq: int, k: int, fill: int = 0) -> bytes:
+    """A one-part telemetry batch of one fake record for round k (``fill`` tells versions apart)."""
+    return wire.encode_telemetry([bytes([fill]) * 100], k, k, seq=seq, run=RUN)[0]
+
+
+def _feed(asm, data: bytes):
+    return asm.feed(wire.decode_telemetry_part(data, run=RUN))
+
+
+def test_a_second_different_telemetry_batch_is_a_conflict_never_a_silent_replacement():
+    """A forged batch with the next sequence number, sent before the plant's, must neither
+    replace the plant's nor knock it out as "out of order" unnoticed: the first is kept,
+    the second is a conflict, and an exact copy is only a duplicate."""
+    asm = wire.TelemetryAssembler()
+    assert _feed(asm, _batch(0, 0)) == [(0, [bytes(100)])]
+    forged, genuine = _batch(1, 1, fill=7), _batch(1, 1, fill=0)
+    assert _feed(asm, forged) == [(1, [bytes([7]) * 100])]
+    assert _feed(asm, genuine) == [] and len(asm.conflicts) == 1 and "batch 1" in asm.conflicts[0]
+    assert _feed(asm, forged) == [] and asm.duplicates == 1 and len(asm.conflicts) == 1
+    assert _feed(asm, _batch(2, 2)) == [(2, [bytes(100)])]  # the genuine stream goes on
+
+
+def test_a_lost_telemetry_batch_is_counted_and_skipped_and_a_gap_can_fill():
+    asm = wire.TelemetryAssembler(hold=3)
+    _feed(asm, _batch(0, 0))
+    assert _feed(asm, _batch(2, 2)) == []  # batch 1 is late: held
+    assert _feed(asm, _batch(1, 1)) == [(1, [bytes(100)]), (2, [bytes(100)])] and not asm.lost
+    for seq in (4, 5):
+        assert _feed(asm, _batch(seq, seq)) == []
+    assert [s for s, _ in _feed(asm, _batch(6, 6))] == [4, 5, 6] and asm.lost == [3]  # 3 later ones complete
+    assert _feed(asm, _batch(3, 3)) == [] and "counted lost" in asm.conflicts[0]
+    assert [s for s, _ in _feed(asm, _batch(8, 8))] == []
+    assert [s for s, _ in asm.finish(batches=10)] == [8] and asm.lost == [3, 7, 9]
+    with pytest.raises(WireError, match="too far ahead"):
+        _feed(wire.TelemetryAssembler(hold=2), _batch(9, 9))
 
 
 def test_oversized_message_refused_at_encoding():

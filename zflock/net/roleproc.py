@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import queue
 import resource
 import signal
 import sys
@@ -24,8 +25,9 @@ import traceback
 import zenoh
 
 from zflock.net import wire
+from zflock.net.inbox import WAKE, Gate, Inbox, RejectLog
 from zflock.net.keys import KeyExprError, RunKeys, check_run_id
-from zflock.net.transport import Readiness, TransportError, Waker, open_session, options_from_args
+from zflock.net.transport import Readiness, TransportError, open_session, options_from_args
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -34,7 +36,11 @@ EXIT_PEER_LOST = 3
 EXIT_SIGINT = 130
 EXIT_SIGTERM = 143
 
-_REJECT_EVENTS_FULL = 20  # first rejections published one by one, then every 100th
+CONFLICT_WINDOW = 2
+"""Rounds back a receiver keeps the messages it acted on, to tell a replayed copy (the
+same bytes: dropped) from a second, different message for a round already taken (a
+conflict: without authentication nothing says which of the two is genuine, so the run
+must not be reported ok)."""
 
 
 class Stopped(Exception):
@@ -141,21 +147,30 @@ def load_role_inputs(ns: argparse.Namespace):
 
 class ProcessLog:
     """Log lines of one process: to stderr (its logs/<name>.err in a launched run) and
-    as ``event`` messages to the orchestrator."""
+    as ``event`` messages to the orchestrator.  Rejected messages go through a
+    ``RejectLog``: a count per reason per second, the first examples kept (``tick`` from
+    the main loop reports them, ``close`` whatever is left)."""
 
     def __init__(self, name: str, run_id: str, session: zenoh.Session | None = None, keys: RunKeys | None = None):
         self.name = name
         self.run_id = run_id
         self._pub = None
-        self.rejected = 0
         self.k = 0
+        self.rejects = RejectLog(self._report_rejects)
         if session is not None and keys is not None:
-            self._pub = session.declare_publisher(keys.event(name), congestion_control=zenoh.CongestionControl.BLOCK)
+            # REMOTE: a process never hears its own events (the plant's own put into its own
+            # full inbound channel was the deadlock of issue 9)
+            self._pub = session.declare_publisher(keys.event(name), congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  allowed_destination=zenoh.Locality.REMOTE)
+
+    @property
+    def rejected(self) -> int:
+        return self.rejects.total
 
     def _emit(self, kind: str, level: str, text: str, who: str | None = None, stats: dict | None = None,
               publish: bool = True) -> None:
         stamp = time.strftime("%H:%M:%S")
-        print(f"{stamp} [{self.name}] {level}: {text}", file=sys.stderr, flush=True)
+        print(f"{stamp} [{self.name}] {level}: {wire.printable(text)}", file=sys.stderr, flush=True)
         if publish and self._pub is not None:
             try:
                 self._pub.put(wire.encode_event(kind, text, run=self.run_id, sender=self.name, k=self.k,
@@ -176,17 +191,19 @@ class ProcessLog:
         self._emit(kind, level, text, **kw)
 
     def reject(self, key: str, reason: str, payload: bytes | None = None) -> None:
-        """A message that failed validation: logged with the reason, never acted on."""
-        self.rejected += 1
-        n = self.rejected
-        sender = wire.sender_of(payload) if payload is not None else None
-        text = f"rejected a message on {key}" + (f" (claims to be from {sender!r})" if sender else "") + f": {reason}"
-        publish = n <= _REJECT_EVENTS_FULL or n % 100 == 0
-        if n == _REJECT_EVENTS_FULL + 1:
-            text += " (further rejections are counted; every 100th is reported)"
-        self._emit("rejected", "warning", text, publish=publish, stats={"rejected": n})
+        """A message that failed validation: counted with the reason, never acted on."""
+        self.rejects.note(key, reason, payload)
+
+    def _report_rejects(self, text: str, total: int) -> None:
+        self._emit("rejected", "warning", text, stats={"rejected": total})
+
+    def tick(self) -> None:
+        """Report the rejections of the last period, if it is over (cheap when not)."""
+        if self.rejects.due():
+            self.rejects.flush()
 
     def close(self) -> None:
+        self.rejects.flush(force=True)
         if self._pub is not None:
             try:
                 self._pub.undeclare()
@@ -217,39 +234,96 @@ def role_run(run: callable, ns: argparse.Namespace, prog: str) -> int:
         return EXIT_USAGE
 
 
-def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer,
-                 startup_timeout_s: float | None = None, unit: str = "rounds") -> int:
-    """The loop of a process that answers the plant, one message per round (the followers
-    and the leader): ``answer(msg, k) -> bytes`` decodes the k-th request (raising
-    ``wire.WireError`` for one to reject), calls the role's step function and encodes the
-    reply, which is published on ``out_key``.
+STOP_IN_FLIGHT_S = 0.25
+"""How long a process whose plant has left waits for the plant's stop still in flight."""
+
+
+def _last_stop(inbox: Inbox, run_id: str, wait_s: float) -> tuple[wire.Event, float] | None:
+    """A stop from the plant among what arrives within ``wait_s`` (the rest is dropped:
+    the plant is gone)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            got, _, payload = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            return None
+        if got is WAKE:
+            continue
+        try:
+            ev = wire.decode_event(payload, run=run_id, sender="plant")
+        except wire.WireError:
+            continue
+        if ev.kind == "stop":
+            return ev, 0.0
+
+
+def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer, validate,
+                 expected, request_type: str, max_bytes: int, startup_timeout_s: float | None = None,
+                 unit: str = "rounds") -> int:
+    """The loop of a process that answers the plant, one message per request (the
+    followers and the leader): ``answer(msg, k) -> bytes`` decodes the k-th request
+    (raising ``wire.WireError`` for one to reject), calls the role's step function and
+    encodes the reply, which is published on ``out_key``; ``validate(msg, header_k)``
+    decodes a request without acting on it; ``expected(k)`` is the round (header ``k``) of
+    the k-th request, of type ``request_type``, at most ``max_bytes`` long.
 
     Readiness: the liveliness token ``alive_key`` is declared only once the subscriber on
-    ``in_key`` exists and the ``out_key`` publisher is matched by the plant.  A ``stop``
-    event from the plant ends the loop (status 0, or 1 for an abort); a vanished plant ends
-    it with status 3; SIGINT / SIGTERM with 130 / 143.  A rejected message is logged with its
-    reason and dropped, and the loop waits for the real one — except a scenario-digest
-    mismatch, which no later message can repair: it is logged as an error and the process
-    exits with status 2 (the plant then names it).
+    ``in_key`` exists and the ``out_key`` publisher is matched by the plant.  A vanished
+    plant ends the loop with status 3; SIGINT / SIGTERM with 130 / 143.  A ``stop`` event
+    from the plant ends it (status 0, or 1 for an abort) once the plant has left too — the
+    genuine plant exits right after its stop, while a stop that someone else forged is
+    followed by the plant's next request: that stop is reported and ignored.  (Only a plant
+    that neither leaves nor asks within ``max(runtime.round_timeout_s, 2 s)`` is obeyed
+    anyway.)  A rejected message is counted with its reason (zflock/net/inbox.py) and the
+    loop waits for the real one — except a scenario-digest mismatch, which no later message
+    can repair: logged as an error, exit status 2 — and a second, different request for a
+    round already answered (``CONFLICT_WINDOW``): logged as an error naming it, exit status
+    1, since an answer may rest on a forged request.
     """
     run_id = keys.run_id
     startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
+    stop_wait_s = max(float(sc.runtime.round_timeout_s), 2.0)
+    event_prefix = wire.header_prefix("event", run_id)
+    window: list[int] = []
+
+    def explain(data: bytes) -> str:
+        if data.startswith(event_prefix, 1):
+            return "an event that is not the plant's stop"
+        return wire.explain_header(data, request_type, run_id, window)
+
     with open_session(opts.connecting_only()) as session:
         log = ProcessLog(name, run_id, session, keys)
-        sub = session.declare_subscriber(in_key)
-        waker = Waker(session, in_key)
+        inbox = Inbox(log.rejects)
+        gate = Gate(in_key, key=in_key, max_bytes=max(max_bytes, wire.MAX_EVENT_BYTES), explain=explain, capacity=64)
+        recent: dict[int, bytes] = {}  # header k -> the request answered for it, the last CONFLICT_WINDOW
+
+        def open_window(k: int) -> None:
+            window[:] = [expected(k), *recent]
+            gate.prefixes = wire.header_prefixes(request_type, run_id, window) + (event_prefix,)
+            gate.seen = {(in_key, payload) for payload in recent.values()}
+
+        open_window(0)
+        inbox.subscribe(session, in_key, gate)
         plant_gone = threading.Event()
 
         def on_leave(who: str) -> None:
             if who == "plant":
                 plant_gone.set()
-                waker.wake()
+                inbox.wake()
 
         ready = Readiness(session, keys, on_leave=on_leave)
         pub = ready.watch(session.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True))
         token = None
         k = 0
+        stop: tuple[wire.Event, float] | None = None  # a stop from the plant, not yet followed by its leaving
         loop_gc = RoundLoopGC()
+
+        def stopping(ev: wire.Event) -> int:
+            (log.info if ev.level == "info" else log.warning)(
+                f"stopping after {k} {unit}: {ev.text}",
+                stats={"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "rounds": k, "rejected": log.rejected})
+            return EXIT_OK if ev.level == "info" else EXIT_ABORTED
+
         try:
             if ready.wait_for_names((), startup, [pub]):
                 log.error(f"not ready after {startup:g} s: no plant subscribed to {out_key}")
@@ -257,9 +331,20 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
             token = session.liveliness().declare_token(alive_key)
             loop_gc.start()
             while True:
-                payload = sub.recv().payload.to_bytes()
-                if waker.is_wake(payload):
+                try:
+                    got, _, payload = inbox.get(timeout=1.0 if stop is None else max(0.0, stop[1] - time.monotonic()))
+                except queue.Empty:
+                    log.tick()
+                    if stop is not None and time.monotonic() >= stop[1]:
+                        return stopping(stop[0])
+                    continue
+                if got is WAKE:
                     if plant_gone.is_set():
+                        # the plant's stop and its leaving travel apart (the departure may be
+                        # reported as its link closes): a stop may still be on its way
+                        stop = stop or _last_stop(inbox, run_id, STOP_IN_FLIGHT_S)
+                        if stop is not None:
+                            return stopping(stop[0])
                         log.error(f"the plant vanished (liveliness lost) while waiting for {unit[:-1]} {k}")
                         return EXIT_PEER_LOST
                     continue
@@ -267,12 +352,22 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                     msg = wire.unpack(payload)
                     if msg["type"] == "event":
                         ev = wire.decode_event(msg, run=run_id, sender="plant")
-                        if ev.kind == "stop":
-                            (log.info if ev.level == "info" else log.warning)(
-                                f"stopping after {k} {unit}: {ev.text}",
-                                stats={"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "rounds": k, "rejected": log.rejected})
-                            return EXIT_OK if ev.level == "info" else EXIT_ABORTED
-                        raise wire.WireError(f"unexpected '{ev.kind}' event")
+                        if ev.kind != "stop":
+                            raise wire.WireError(f"unexpected '{ev.kind}' event")
+                        if plant_gone.is_set():
+                            return stopping(ev)
+                        if stop is None:
+                            stop = (ev, time.monotonic() + stop_wait_s)
+                        continue
+                    hk = msg["k"]
+                    if hk in recent:
+                        if payload == recent[hk]:
+                            raise wire.WireError("an exact copy of a message already taken (a replay)")
+                        validate(msg, hk)
+                        log.error(f"two different requests on {in_key} for round {hk}: a process other than the "
+                                  "plant publishes on this key (with --security off nothing authenticates the "
+                                  f"sender); stopping, since an answer may rest on the forged one")
+                        return EXIT_ABORTED
                     reply = answer(msg, k)
                 except wire.DigestMismatch as exc:
                     log.error(f"cannot take part in this run: {exc}")
@@ -280,10 +375,19 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 except wire.WireError as exc:
                     log.reject(in_key, str(exc), payload)
                     continue
-                pub.put(reply)
+                if stop is not None:
+                    log.warning(f"ignored a 'stop' on {in_key} that claimed to be the plant's ({stop[0].text!r}): "
+                                f"the plant went on with {unit[:-1]} {k} (forged?)")
+                    stop = None
+                recent[hk] = payload
+                if len(recent) > CONFLICT_WINDOW:
+                    del recent[next(iter(recent))]
                 k += 1
                 log.k = k
+                open_window(k)  # before the reply: the plant's next request may come right after it
+                pub.put(reply)
                 loop_gc.tick(k)
+                log.tick()
         except Stopped as exc:
             ignore_stop_signals()
             log.warning(f"stopped by {exc} at {unit[:-1]} {k}")
@@ -294,9 +398,8 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
             return EXIT_ABORTED
         finally:
             loop_gc.stop()
-            waker.close()  # before anything else: callbacks must not touch a closing session
+            inbox.close()  # before anything else: callbacks must not touch a closing session
             ready.close()
             if token is not None:
                 token.undeclare()
             log.close()
-

@@ -39,15 +39,33 @@ against the key the message came on; the round (int ≥ 0, and the one expected 
 caller says which); ``dims`` and the block's length against ``Dims``; every float finite.
 Anything wrong raises ``WireError`` (a ``ValueError``) whose text is the reason, and the
 message never reaches the step functions.
+
+Before any decoding, a receiver checks two things on the raw bytes, in the Zenoh callback
+(zflock/net/inbox.py), so that junk never reaches its queue:
+
+* the length, against ``Limits`` — the largest message of each type this scenario can
+  produce (its n, p, pθ, leader batch and telemetry batch; a measurement is largest with
+  all n other agents in range), derived by encoding that largest message;
+* the header layout: every encoder here packs the header first, in the order
+  v, type, run, k, from, as a msgpack map of at most 15 entries, so a message of a given
+  type, run and round starts with known bytes (``header_prefix``).  A receiver admits only
+  the rounds it can act on (the one it waits for, and the last few, to spot a second,
+  different message for a round already taken: ``explain_header`` says why a payload was
+  turned away).
+
+Event texts are made printable on decoding (``printable``): control characters, line
+and paragraph separators and bidi controls are escaped, so no text can forge a line of a
+log.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import struct
 import sys
 from itertools import chain
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import msgpack
 import numpy as np
@@ -63,7 +81,10 @@ MAX_MESSAGE_BYTES = 48_000
 """Largest non-telemetry message encoded (Zenoh's lowlatency transport has no
 fragmentation, and a larger message is lost silently).  At p = 3 this allows ~990
 neighbours per measurement."""
-MAX_TEXT = 8000
+MAX_TEXT = 2000
+"""Longest event text [characters]; longer texts are cut (also to fit ``MAX_EVENT_BYTES``)."""
+MAX_EVENT_BYTES = 12_000
+"""Largest encoded event: its text, a few header fields and a small ``stats`` map."""
 EVENT_KINDS = ("log", "ready", "finished", "abort", "stop", "rejected")
 LEVELS = ("debug", "info", "warning", "error")
 
@@ -266,6 +287,76 @@ def sender_of(data: bytes) -> str | None:
         return s if isinstance(s, str) and len(s) < 64 else None
     except Exception:  # noqa: BLE001
         return None
+
+
+_FIXMAPS = frozenset(bytes([b]) for b in range(0x80, 0x90))
+
+
+def header_prefix(type_: str, run: str, k: int | None = None) -> bytes:
+    """The bytes a message of ``type_`` for ``run`` (and round ``k``) starts with after
+    its map byte: its header packed as ``_header`` packs it (v, type, run, k first)."""
+    head = {"v": SCHEMA_VERSION, "type": type_, "run": run}
+    if k is not None:
+        head["k"] = int(k)
+    return msgpack.packb(head, use_bin_type=True)[1:]
+
+
+def header_prefixes(type_: str, run: str, rounds: Iterable[int]) -> tuple[bytes, ...]:
+    """``header_prefix`` for each of ``rounds`` (what a receiver admits; rebuilt per round,
+    so only the round is packed anew)."""
+    base = _BASES.get((type_, run))
+    if base is None:
+        base = _BASES[(type_, run)] = header_prefix(type_, run) + b"\xa1k"
+    pack = msgpack.packb
+    return tuple(base + pack(int(k)) for k in rounds)
+
+
+_BASES: dict[tuple[str, str], bytes] = {}
+
+
+def has_header(data: bytes, prefixes: tuple[bytes, ...]) -> bool:
+    """Whether ``data`` is a msgpack map (of ≤ 15 entries) starting with one of
+    ``prefixes`` (``header_prefix``): two C calls, cheap enough for every message."""
+    return data[:1] in _FIXMAPS and data.startswith(prefixes, 1)
+
+
+def explain_header(data: bytes, type_: str, run: str, rounds: Sequence[int] | None = None,
+                   none_open: str | None = None) -> str:
+    """Why ``data`` does not start with a header of ``type_``, ``run`` and one of
+    ``rounds`` — the first of them the round waited for, the others those still checked
+    for conflicts (the reason a receiver logs for a payload it turned away); ``none_open``
+    is the reason when ``rounds`` is empty."""
+    try:
+        msg = unpack(data)
+    except WireError as exc:
+        return str(exc)
+    if msg["type"] != type_:
+        return f"a '{msg['type'][:32]}' message where a '{type_}' message belongs"
+    if msg["run"] != run:
+        return f"message of run {msg['run'][:140]!r}, this is run {run!r}"
+    if rounds is not None:
+        if not rounds:
+            return none_open or f"a '{type_}' message while none is expected"
+        k = msg["k"]
+        if k not in rounds:
+            return f"{'stale' if k < min(rounds) else 'early'} message: round {k}, expected round {rounds[0]}"
+    return "header not packed as this build packs it (v, type, run, k first)"
+
+
+def printable(text: str) -> str:
+    """``text`` with every character that is not printable (control characters, line and
+    paragraph separators, format characters such as bidi overrides) escaped as ``\\xNN``
+    / ``\\uNNNN``: one line, shown as it is."""
+    if text.isprintable():
+        return text
+    out = []
+    for ch in text:
+        if ch.isprintable():
+            out.append(ch)
+        else:
+            o = ord(ch)
+            out.append(f"\\x{o:02x}" if o < 0x100 else f"\\u{o:04x}" if o < 0x10000 else f"\\U{o:08x}")
+    return "".join(out)
 
 
 # ----------------------------------------------------------------------------- float blocks
@@ -594,34 +685,131 @@ def decode_telemetry_part(data: bytes, *, run: str) -> TelemetryPart:
 
 
 class TelemetryAssembler:
-    """Rebuilds batches from parts (one publisher, reliable and ordered: parts of a batch
-    arrive in order, batches in sequence).  ``feed`` returns the batch's packed records
-    once its last part is in, else None; a gap raises ``WireError``."""
+    """Rebuilds the plant's telemetry batches from their parts, and keeps what it hands on
+    honest when another process publishes on the telemetry key too.
 
-    def __init__(self) -> None:
+    The plant sends batches 0, 1, 2, ... in order, each in parts 0 .. parts−1.  ``feed``
+    returns the batches that became complete and in sequence with it (several when it
+    fills a gap), as ``(seq, records)``.  A part whose (batch, part) was taken already is a
+    duplicate (counted) if its bytes are the same and a *conflict* if not: the first one is
+    kept — without authentication nothing says which one is the plant's — and
+    ``conflicts`` says so, so the run is not reported ok.  A batch still missing when
+    ``hold`` later batches are complete is counted lost (``lost``) and skipped, so a lost
+    batch costs its own rounds and no more; a part of it arriving after that is a conflict.
+    Memory stays bounded: batches ``next_seq .. next_seq + 4·hold`` only, each of at most
+    ``max_parts`` parts and ``max_records`` records (``Limits``)."""
+
+    def __init__(self, max_parts: int = 1 << 20, max_records: int = 1 << 20, hold: int = 8):
         self.next_seq = 0
-        self._parts: list[bytes] = []
         self.last_k = -1
+        self.hold = int(hold)
+        self.max_parts, self.max_records = int(max_parts), int(max_records)
+        self.duplicates = 0
+        self.conflicts: list[str] = []
+        self.lost: list[int] = []
+        self._open: dict[int, dict] = {}  # seq -> {"parts", "n_records", "last_k", "k", "data": {part: bytes}}
+        self._taken: dict[int, dict[int, bytes]] = {}  # released seq -> {part: digest}
+        self._skipped: set[int] = set()
 
-    def feed(self, part: TelemetryPart) -> list[bytes] | None:
-        if part.seq != self.next_seq or part.part != len(self._parts):
-            expected = (self.next_seq, len(self._parts))
-            self._parts = []
-            raise WireError(f"telemetry part {(part.seq, part.part)} out of order, expected {expected}")
-        self._parts.append(part.data)
-        if len(self._parts) < part.parts:
-            return None
-        blob = b"".join(self._parts)
-        self._parts = []
-        self.next_seq += 1
+    @staticmethod
+    def _digest(data: bytes) -> bytes:
+        return hashlib.blake2b(data, digest_size=16).digest()
+
+    def _conflict(self, text: str) -> None:
+        if len(self.conflicts) < 100:
+            self.conflicts.append(text)
+
+    def feed(self, part: TelemetryPart) -> list[tuple[int, list[bytes]]]:
+        seq, j = part.seq, part.part
+        if seq < self.next_seq:
+            taken = self._taken.get(seq)
+            if taken is None:
+                if seq in self._skipped:
+                    self._conflict(f"part {j} of telemetry batch {seq} arrived after the batch was counted lost")
+                else:
+                    raise WireError(f"telemetry batch {seq} is too old to check (batch {self.next_seq} is next)")
+            elif taken.get(j) == self._digest(part.data):
+                self.duplicates += 1
+            else:
+                self._conflict(f"two different versions of part {j} of telemetry batch {seq} "
+                               f"(rounds {part.k}..{part.last_k})")
+            return []
+        if seq > self.next_seq + 4 * self.hold:
+            raise WireError(f"telemetry batch {seq} is too far ahead (batch {self.next_seq} is next)")
+        if part.parts > self.max_parts or part.n_records > self.max_records:
+            raise WireError(f"telemetry batch {seq} claims {part.parts} parts / {part.n_records} records; "
+                            f"this run's batches have at most {self.max_parts} / {self.max_records}")
+        batch = self._open.get(seq)
+        if batch is None:
+            batch = self._open[seq] = {"parts": part.parts, "n_records": part.n_records, "last_k": part.last_k,
+                                       "k": part.k, "data": {}}
+        elif (part.parts, part.n_records, part.last_k, part.k) != (batch["parts"], batch["n_records"],
+                                                                   batch["last_k"], batch["k"]):
+            self._conflict(f"two different headers for telemetry batch {seq}")
+            return []
+        have = batch["data"].get(j)
+        if have is not None:
+            if have == part.data:
+                self.duplicates += 1
+            else:
+                self._conflict(f"two different versions of part {j} of telemetry batch {seq} "
+                               f"(rounds {part.k}..{part.last_k})")
+            return []
+        batch["data"][j] = part.data
+        return self._release()
+
+    def _complete(self, seq: int) -> bool:
+        b = self._open.get(seq)
+        return b is not None and len(b["data"]) == b["parts"]
+
+    def _release(self, final: bool = False) -> list[tuple[int, list[bytes]]]:
+        out = []
+        while True:
+            if self._complete(self.next_seq):
+                got = self._take(self.next_seq)
+                if got is not None:
+                    out.append((self.next_seq, got))
+            elif final and any(s > self.next_seq for s in self._open) or (
+                    sum(1 for s in self._open if s > self.next_seq and self._complete(s)) >= self.hold):
+                self._open.pop(self.next_seq, None)
+                self.lost.append(self.next_seq)
+                self._skipped.add(self.next_seq)
+            else:
+                return out
+            self.next_seq += 1
+            self._taken.pop(self.next_seq - 4096, None)
+
+    def _take(self, seq: int) -> list[bytes] | None:
+        batch = self._open.pop(seq)
+        parts = [batch["data"][j] for j in range(batch["parts"])]
+        self._taken[seq] = {j: self._digest(d) for j, d in enumerate(parts)}
         try:
-            items = msgpack.unpackb(blob, raw=False)
+            items = msgpack.unpackb(b"".join(parts), raw=False)
         except Exception as exc:  # noqa: BLE001
-            raise WireError(f"telemetry batch {part.seq} is not msgpack ({type(exc).__name__})") from None
-        if type(items) is not list or len(items) != part.n_records or not all(type(b) is bytes for b in items):
-            raise WireError(f"telemetry batch {part.seq} is not {part.n_records} packed records")
-        self.last_k = part.last_k
+            items = exc
+        if type(items) is not list or len(items) != batch["n_records"] or not all(type(b) is bytes for b in items):
+            self._conflict(f"telemetry batch {seq} does not decode to {batch['n_records']} packed records "
+                           "(a part that is not the plant's?)")
+            self.lost.append(seq)
+            return None
+        self.last_k = batch["last_k"]
         return items
+
+    def finish(self, batches: int | None = None) -> list[tuple[int, list[bytes]]]:
+        """At the end of the run: release what is complete, count what is missing as lost
+        (up to ``batches``, the number the plant says it sent, when known)."""
+        out = self._release(final=True)
+        if self._open:  # an incomplete last batch
+            last = max(self._open)
+            self.lost.extend(range(self.next_seq, last + 1))
+            self._skipped.update(range(self.next_seq, last + 1))
+            self.next_seq = last + 1
+        if batches is not None and self.next_seq < batches:
+            self.lost.extend(range(self.next_seq, batches))
+            self._skipped.update(range(self.next_seq, batches))
+            self.next_seq = batches
+        self._open.clear()
+        return out
 
 
 # ----------------------------------------------------------------------------- events
@@ -631,26 +819,35 @@ class TelemetryAssembler:
 class Event:
     kind: str  # one of EVENT_KINDS
     level: str  # one of LEVELS
-    text: str
+    text: str  # printable: one line (``printable``)
     sender: str
     k: int
-    who: str | None = None  # the process an abort names
+    who: str | None = None  # the process an abort names (as the sender says: not checked)
     stats: dict = field(default_factory=dict)
 
 
 def encode_event(kind: str, text: str, *, run: str, sender: str, k: int = 0, level: str = "info",
                  who: str | None = None, stats: dict | None = None) -> bytes:
+    """An event; its text is cut to ``MAX_TEXT`` characters, and further if the message
+    would exceed ``MAX_EVENT_BYTES``."""
     if kind not in EVENT_KINDS:
         raise WireError(f"unknown event kind {kind!r}")
     if level not in LEVELS:
         raise WireError(f"unknown event level {level!r}")
     msg = _header("event", run, max(int(k), 0), sender, None)
-    msg.update(kind=kind, level=level, text=str(text)[:MAX_TEXT])
+    text = str(text)[:MAX_TEXT]
+    msg.update(kind=kind, level=level, text=text)
     if who is not None:
         msg["who"] = who
     if stats:
         msg["stats"] = stats
-    return _pack(msg)
+    data = _pack(msg, limit=None)
+    while len(data) > MAX_EVENT_BYTES and msg["text"]:
+        msg["text"] = msg["text"][:len(msg["text"]) // 2]
+        data = _pack(msg, limit=None)
+    if len(data) > MAX_EVENT_BYTES:
+        raise WireError(f"an event of {len(data)} bytes exceeds the {MAX_EVENT_BYTES}-byte limit")
+    return data
 
 
 def decode_event(data: bytes, *, run: str, sender: str | None = None) -> Event:
@@ -668,5 +865,72 @@ def decode_event(data: bytes, *, run: str, sender: str | None = None) -> Event:
     stats = msg.get("stats", {})
     if type(stats) is not dict:
         raise WireError("field 'stats' is not a map")
-    return Event(kind=kind, level=level, text=_str(msg.get("text"), "text", MAX_TEXT),
-                 sender=_str(msg["from"], "from", 64), k=msg["k"], who=who, stats=stats)
+    return Event(kind=kind, level=level, text=printable(_str(msg.get("text"), "text", MAX_TEXT)),
+                 sender=_str(msg["from"], "from", 64), k=msg["k"], who=None if who is None else printable(who),
+                 stats=stats)
+
+
+# ----------------------------------------------------------------------------- size limits
+
+
+_BIG_K = 1 << 62  # the largest round / sequence number a header may carry: packed in 9 bytes
+_EXTRA_BYTES = 256  # room for fields a newer sender adds (they are ignored, see above)
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The largest payload [bytes] of each message type of one run, checked on a payload's
+    length before it is decoded or even copied out of Zenoh (zflock/net/inbox.py).
+
+    Each is the length of the largest message this run's scenario can produce, encoded by
+    the encoder above — every follower in range of every other and of the leader (a
+    measurement of n neighbours), round and sequence numbers as large as a header allows,
+    the round-0 scenario digest — plus ``_EXTRA_BYTES``.  A telemetry batch holds at most
+    ``runtime.telemetry_batch_rounds`` records in at most ``telemetry_parts`` parts (its
+    records sized for twice the base record and 4 KB, room for the optional per-round
+    fields of zflock/core/record.py)."""
+
+    meas: int
+    ctrl: int
+    leader_req: int
+    leader_state: int
+    telemetry: int  # one telemetry part
+    telemetry_records: int  # records in one batch
+    telemetry_parts: int  # parts of one batch
+    event: int = MAX_EVENT_BYTES
+
+    @classmethod
+    def of(cls, sc, run: str) -> "Limits":
+        dims = Dims.of(sc)
+        n, p = dims.n, dims.p
+        digest = sc.digest
+        zeros = (0.0,) * p
+        meas = Measurement(round=0, follower_id=n, q=zeros, qd=zeros, neighbour_ids=tuple(range(n)),
+                           rel_q=(zeros,) * n, rel_qd=(zeros,) * n)
+        out = AgentOutput(round=0, follower_id=n, u=zeros, v=zeros, v_dot=zeros, s=zeros,
+                          theta_hat=(0.0,) * dims.n_params, alpha=(0.0,) * (n + 1), beta=0.0)
+        z = np.zeros(p)
+        batch = [LeaderState(round=j, t=0.0, q=z, qd=z, qdd=z) for j in range(int(sc.runtime.leader_batch_rounds))]
+        k_growth = 8  # round 0 packs k in 1 byte, the largest round in 9
+        records = int(sc.runtime.telemetry_batch_rounds)
+        part = encode_telemetry([b"\0" * PART_BYTES], _BIG_K, _BIG_K, _BIG_K, run)[0]
+        record = _worst_record(dims)
+        parts = -(-(records * (2 * record + 4096) + 16) // PART_BYTES)
+        return cls(
+            meas=len(encode_measurement(meas, run, digest)) + k_growth + _EXTRA_BYTES,
+            ctrl=len(encode_output(out, run, digest)) + k_growth + _EXTRA_BYTES,
+            leader_req=len(encode_leader_request(_BIG_K, run, MAX_LEADER_BATCH)) + _EXTRA_BYTES,
+            leader_state=len(encode_leader_states(batch, run, digest)) + k_growth + _EXTRA_BYTES,
+            telemetry=len(part) + 16 + _EXTRA_BYTES,
+            telemetry_records=records,
+            telemetry_parts=parts,
+        )
+
+
+def _worst_record(dims: Dims) -> int:
+    """Packed size [bytes] of the largest log record of ``dims`` (every agent a neighbour)."""
+    rec: dict = {"k": _BIG_K, "t": 0.0, "final": False}
+    for key in STATE_KEYS + CONTROL_KEYS:
+        rec[key] = np.zeros(_RECORD_SHAPES[key](dims))
+    rec["neighbours"] = [list(range(dims.n)) for _ in range(dims.n)]
+    return len(pack_record(rec))
