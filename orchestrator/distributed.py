@@ -608,8 +608,14 @@ class DistributedRun:
 
     def _claim(self, ev: wire.Event) -> None:
         """An end event on event/plant: a claim until what follows confirms it."""
-        if len(self.claims) < 32:
-            self.claims.append(_Claim(ev, time.monotonic(), self.rounds_logged))
+        if len(self.claims) >= 32:
+            return
+        self.claims.append(_Claim(ev, time.monotonic(), self.rounds_logged))
+        planned = self.sc.rounds
+        if ev.kind == "finished" and (ev.k != planned or ev.stats.get("rounds") != planned):
+            self._log_line("orchestrator", "warning",
+                           f"a 'finished' on event/plant at round {ev.k} of {planned} ({self.rounds_logged} logged): "
+                           "the run ends only once the plant's final record is in (or the plant is gone)")
 
     def _confirmed_end(self, ready: Readiness) -> wire.Event | None:
         """The end of the run, once a claim stands: a ``finished`` with the final record

@@ -269,9 +269,8 @@ class Plant:
 
     def _take_leader(self, payload: bytes) -> None:
         """A leader/state message: the batch asked for first, or rejected."""
-        key = self.keys.leader_state
         if not self._leader_pending:
-            self.log.reject(key, "leader states that were not asked for", payload)
+            self._second_leader(payload, wire.WireError("leader states that were not asked for"))
             return
         first, count = self._leader_pending[0]
         try:

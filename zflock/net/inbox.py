@@ -97,7 +97,9 @@ class RejectLog:
             total = self.total
         for kind, (count, examples) in window.items():
             first = _example(*examples[0])
-            if count == 1:
+            if kind == self.OTHER:
+                text = f"rejected {count} messages for still other reasons in {dt:.1f} s, the first {first}"
+            elif count == 1:
                 text = f"rejected {first}"
             else:
                 text = f"rejected {count} messages in {dt:.1f} s, the first {first}"
