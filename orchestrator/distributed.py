@@ -549,6 +549,9 @@ class DistributedRun:
             self.inbox.close()
             if self.feed is not None:
                 self.feed.close()  # the run ends once the monitor's backlog is in
+                if self.feed.stuck:
+                    self._log_line("orchestrator", "warning", f"the monitor took no telemetry for 30 s; "
+                                   f"{self.feed._waiting} batches not shown (the run's log has them all)")
                 if self.feed.dropped:
                     self._log_line("orchestrator", "warning", f"the monitor fell behind: {self.feed.dropped} "
                                    f"telemetry batches were not shown (the run's log has them all)")
@@ -912,9 +915,18 @@ class _MonitorFeed:
                 except Exception:  # noqa: BLE001
                     pass
 
-    def close(self) -> None:
+    def close(self, stuck_s: float = 30.0) -> None:
+        """Wait for the backlog — as long as the monitor takes batches in; one that has
+        taken none for ``stuck_s`` is left behind (``stuck``)."""
         self._q.put(None)
-        self._thread.join()
+        while self._thread.is_alive():
+            waiting = self._waiting
+            self._thread.join(stuck_s)
+            if self._thread.is_alive() and self._waiting >= waiting:
+                self.stuck = True
+                return
+
+    stuck = False
 
 
 class _Display:

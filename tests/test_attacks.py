@@ -182,27 +182,27 @@ def test_a_forged_telemetry_batch_is_detected_not_logged_as_the_run(tmp_path, ru
     1, logged as the run while the plant's own was rejected as out of order.  Now the two
     versions of that batch are a conflict: the run is not ok, and the error says why."""
     sc = scenario(400, "runtime.telemetry_batch_rounds=10")
-    state = {"asm": wire.TelemetryAssembler(), "forged": False}
+    state = {"parts": {}, "forged": False}
 
     def on_telemetry(_key, payload):
-        if state["forged"]:
+        msg = msgpack.unpackb(payload, raw=False)  # the outsider's own reassembly: the wire format only
+        parts = state["parts"].setdefault(msg["seq"], {})
+        parts[msg["part"]] = msg["data"]
+        seq = msg["seq"]
+        if state["forged"] or len(parts) < msg["parts"] or seq < 2 or state["out"].to_orch is None:
             return
-        part = wire.decode_telemetry_part(payload, run=state["rid"])
-        for seq, packed in state["asm"].feed(part):
-            if seq < 2 or state["out"].to_orch is None:
-                continue
-            last = msgpack.unpackb(packed[-1], raw=False)
-            q = np.frombuffer(last["q"]["data"], "<f8").reshape(last["q"]["shape"]).copy()
-            q[1] = q[0] + [1.0, 0.0, 0.0]  # follower 2 one metre from follower 1
-            forged = []
-            for j in range(1, 11):
-                rec = dict(last, k=last["k"] + j, t=last["t"] + j * sc.dt_s)
-                rec["q"] = dict(last["q"], data=q.tobytes())
-                forged.append(msgpack.packb(rec, use_bin_type=True))
-            for p in wire.encode_telemetry(forged, last["k"] + 1, last["k"] + 10, seq + 1, state["rid"]):
-                state["out"].to_orch.put(state["out"].keys.telemetry, p)
-            state["forged"] = True
-            return
+        packed = msgpack.unpackb(b"".join(parts[j] for j in range(msg["parts"])), raw=False)
+        last = msgpack.unpackb(packed[-1], raw=False)
+        q = np.frombuffer(last["q"]["data"], "<f8").reshape(last["q"]["shape"]).copy()
+        q[1] = q[0] + [1.0, 0.0, 0.0]  # follower 2 one metre from follower 1
+        forged = []
+        for j in range(1, 11):
+            rec = dict(last, k=last["k"] + j, t=last["t"] + j * sc.dt_s)
+            rec["q"] = dict(last["q"], data=q.tobytes())
+            forged.append(msgpack.packb(rec, use_bin_type=True))
+        for p in wire.encode_telemetry(forged, last["k"] + 1, last["k"] + 10, seq + 1, state["rid"]):
+            state["out"].to_orch.put(state["out"].keys.telemetry, p)
+        state["forged"] = True
 
     def setup(out):
         state["out"], state["rid"] = out, out.run_id
@@ -406,6 +406,30 @@ def test_a_frozen_reader_of_every_key_stalls_the_plant_and_the_watchdog_names_it
     assert "no round logged for" in res.error and "blocked for" in res.error and "/meas" in res.error, res.error
     assert res.failed_process == "plant"
     assert took < 60, took
+
+
+def test_a_frozen_monitor_holds_up_no_round(tmp_path, run_ids):
+    """The monitor is fed through a queue and thread of its own: frozen for 8 s on its first
+    batch, it lags, and the run's rounds do not wait for it (they take ~1 s)."""
+    sc = scenario(300, "runtime.telemetry_batch_rounds=10")
+    gate = threading.Event()
+
+    class FrozenMonitor:
+        batches = 0
+
+        def log_records(self, records):
+            if not self.batches:
+                gate.wait(8.0)
+            self.batches += 1
+
+        def event(self, text, level):
+            pass
+
+    mon = FrozenMonitor()
+    res = distributed_run(sc, tmp_path / "run", run_ids("frozen-monitor"), monitor=mon)
+    assert res.error is None, res.error
+    assert res.loop_s < 6.0 and mon.batches >= sc.rounds // 10, (res.loop_s, mon.batches)
+    assert same_as_unattacked(tmp_path, sc)
 
 
 # ----------------------------------------------------------------------------- texts and sizes
