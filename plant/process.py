@@ -62,7 +62,7 @@ from plant.dynamics import measure, plant_init, plant_params_from_scenario, plan
 from zflock.net import wire
 from zflock.core.record import make_final_record, make_record
 from zflock.core.types import Controls
-from zflock.net.inbox import WAKE, Gate, Inbox
+from zflock.net.inbox import CONTROL, WAKE, Gate, Inbox
 from zflock.net.roleproc import (
     CONFLICT_WINDOW, EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals,
     load_role_inputs, peak_rss_mb, role_main,
@@ -90,6 +90,18 @@ class Abort(Exception):
     def __init__(self, text: str, who: str | None, k: int):
         super().__init__(text)
         self.text, self.who, self.k = text, who, k
+
+
+class _Round:
+    """The answers of one round, filled in by the answer thread (``Plant._on_ctrl``)."""
+
+    __slots__ = ("k", "blocks", "missing", "taken")
+
+    def __init__(self, k: int, n: int, taken: list):
+        self.k = k
+        self.blocks: list = [None] * n  # agent-i's validated float block at i − 1
+        self.missing = n
+        self.taken = taken  # the payloads taken, for replays and conflicts (Plant._ctrl_taken[k])
 
 
 class TelemetrySender:
@@ -196,6 +208,8 @@ class Plant:
         self._ctrl_taken: dict[int, list] = {}  # round -> [payload of follower i's answer or None]
         self._leader_taken: dict[int, bytes] = {}  # first round of a batch -> its payload (the last few)
         self._putting: tuple[float, str] | None = None  # (since, what) while the round loop is in a put
+        self._round: _Round | None = None  # the round whose answers are being gathered (None before round 0)
+        self._abort: Abort | None = None  # posted by the answer thread
         # leader states, asked for in batches of B rounds, a batch ahead
         self.leader_batch = int(sc.runtime.leader_batch_rounds)
         self._leader: dict[int, object] = {}  # round -> LeaderState, received, not yet used
@@ -317,67 +331,98 @@ class Plant:
             seen = self.ctrl_gate.seen
             for key, payload in zip(self.ctrl_index, old):
                 seen.discard((key, payload))
-        self._ctrl_taken[k] = [None] * self.n
+        self._ctrl_taken[k] = taken = [None] * self.n
         self.ctrl_window = [j for j in range(k, k - CONFLICT_WINDOW - 1, -1) if j >= 0]  # waited for first
         self.ctrl_gate.prefixes = wire.header_prefixes("ctrl", self.run_id, self.ctrl_window)
+        self._round = _Round(k, self.n, taken)  # last: from here on the answer thread fills it in
 
     def _explain_ctrl(self, data: bytes) -> str:
         return wire.explain_header(data, "ctrl", self.run_id, self.ctrl_window,
                                    none_open="an answer while no round is open (waiting for the leader's round 0)")
 
+    def _post_abort(self, abort: "Abort") -> None:
+        """From the answer thread: the round loop raises ``abort`` when it next wakes."""
+        if self._abort is None:
+            self._abort = abort
+            self.inbox.wake()
+
+    def _on_ctrl(self, key: str, payload: bytes) -> None:
+        """A follower's answer, in the callback thread of the ``ctrl/*`` subscription (it
+        passed its gate: zflock/net/inbox.py): validated and stored in the open round, whose
+        last answer wakes the round loop.  Answers are the per-round hot path: worked on
+        where they arrive, the round loop wakes once per round, not once per answer."""
+        if self._abort is not None:
+            return
+        r = self._round
+        i = self.ctrl_index.get(key)
+        if i is None:
+            self.log.reject(key, f"no follower {key.rsplit('/', 1)[-1]!r} in this run (followers 1..{self.n})", payload)
+            return
+        if r is None:
+            self.log.reject(key, "an answer while no round is open (waiting for the leader's round 0)", payload)
+            return
+        k = r.k
+        try:
+            block = wire.decode_output_block(payload, run=self.run_id, follower_id=i, dims=self.dims, round=k,
+                                             digest=self.digest)
+        except wire.DigestMismatch as exc:
+            self._post_abort(Abort(f"agent-{i} cannot take part in this run: {exc}", f"agent-{i}", k))
+            return
+        except wire.WireError as exc:
+            abort = self._second_ctrl(i, key, payload, exc, k)
+            if abort is not None:
+                self._post_abort(abort)
+            return
+        taken = r.taken
+        if taken[i - 1] is not None:
+            abort = self._conflict_ctrl(i, key, payload, taken[i - 1], k)
+            if abort is not None:
+                self._post_abort(abort)
+            return
+        taken[i - 1] = payload
+        self.ctrl_gate.seen.add((key, payload))
+        r.blocks[i - 1] = block
+        r.missing -= 1
+        if not r.missing:
+            self.inbox.wake()
+
     def _wait(self, k: int, want_ctrl: bool, leader_round: int):
-        """Collect round k's answers (if ``want_ctrl``: each follower's validated float
-        block) until the leader state of ``leader_round`` is in too; returns (blocks, that
-        state).  Raises Abort on timeout, a lost process, a stop request or a conflict."""
-        n = self.n
-        blocks: list = [None] * n
-        missing = n if want_ctrl else 0
-        taken = self._ctrl_taken.get(k) if want_ctrl else None
+        """Wait for round k's answers (if ``want_ctrl``: each follower's validated float
+        block, gathered by ``_on_ctrl``) and the leader state of ``leader_round``; returns
+        (blocks, that state).  Raises Abort on timeout, a lost process, a stop request or a
+        conflict."""
+        r = self._round if want_ctrl else None
         have = self._leader
-        get, log, ctrl_index = self.inbox.get, self.log, self.ctrl_index
-        ctrl_gate, leader_gate = self.ctrl_gate, self.leader_gate
-        run_id, dims, digest = self.run_id, self.dims, self.digest
-        while missing or leader_round not in have:
+        get, log = self.inbox.get, self.log
+        leader_gate = self.leader_gate
+        while True:
+            if self._abort is not None:
+                raise self._abort
+            if self.lost:
+                self._check(k, r.blocks if r is not None else None, have.get(leader_round))
+            complete = r is None or not r.missing
+            if complete and leader_round in have:
+                break
             try:
-                gate, key, payload = get(timeout=1.0)
+                gate, what, payload = get(timeout=1.0)
             except queue.Empty:
                 log.tick()
                 continue
-            if gate is ctrl_gate:
-                i = ctrl_index.get(key)
-                if i is None:
-                    log.reject(key, f"no follower {key.rsplit('/', 1)[-1]!r} in this run (followers 1..{n})", payload)
-                    continue
-                try:
-                    block = wire.decode_output_block(payload, run=run_id, follower_id=i, dims=dims, round=k,
-                                                     digest=digest)
-                except wire.DigestMismatch as exc:
-                    raise Abort(f"agent-{i} cannot take part in this run: {exc}", f"agent-{i}", k) from None
-                except wire.WireError as exc:
-                    self._second_ctrl(i, key, payload, exc, k)
-                    continue
-                if taken is None:
-                    log.reject(key, f"an answer while no round is open (waiting for the leader's round {leader_round})",
-                               payload)
-                    continue
-                if taken[i - 1] is not None:
-                    self._conflict_ctrl(i, key, payload, taken[i - 1], k)
-                    continue
-                taken[i - 1] = payload
-                ctrl_gate.seen.add((key, payload))
-                blocks[i - 1] = block
-                missing -= 1
-            elif gate is leader_gate:
+            if gate is leader_gate:
                 self._take_leader(payload)
-            elif gate is WAKE:
-                self._check(k, blocks if want_ctrl else None, have.get(leader_round))
+            elif gate is WAKE:  # a lost process, the watchdog, or the round's last answer
+                if self.lost or not (r is None or not r.missing) or leader_round not in have:
+                    self._check(k, r.blocks if r is not None else None, have.get(leader_round))
+            elif gate is CONTROL:
+                if what == "error":
+                    raise payload
             else:
                 self._on_event(payload, k)
         self.watchdog.disarm()
         have.pop(leader_round - 2, None)  # rounds arrive in order and each round drops the one before
-        return blocks, have[leader_round]
+        return (r.blocks if r is not None else [None] * self.n), have[leader_round]
 
-    def _second_ctrl(self, i: int, key: str, payload: bytes, exc: wire.WireError, k: int) -> None:
+    def _second_ctrl(self, i: int, key: str, payload: bytes, exc: wire.WireError, k: int) -> "Abort | None":
         """An answer of agent-i that is not one for round k: a conflict if it is a valid,
         different answer for a round already taken; else rejected with ``exc``."""
         try:
@@ -389,22 +434,23 @@ class Plant:
             prev = taken[i - 1]
         except wire.WireError as why:
             self.log.reject(key, str(why), payload)
-            return
-        self._conflict_ctrl(i, key, payload, prev, kk, msg)
+            return None
+        return self._conflict_ctrl(i, key, payload, prev, kk, msg)
 
-    def _conflict_ctrl(self, i: int, key: str, payload: bytes, prev: bytes, kk: int, msg: dict | None = None) -> None:
+    def _conflict_ctrl(self, i: int, key: str, payload: bytes, prev: bytes, kk: int,
+                       msg: dict | None = None) -> "Abort | None":
         if payload == prev:
             self.log.reject(key, "an exact copy of a message already taken (a replay)", payload)
-            return
+            return None
         try:
             wire.decode_output_block(payload if msg is None else msg, run=self.run_id, follower_id=i, dims=self.dims,
                                      round=kk, digest=self.digest)
         except wire.WireError as why:
             self.log.reject(key, str(why), payload)
-            return
-        raise Abort(f"two different answers on {key} for round {kk}: a process other than agent-{i} publishes on its "
-                    "key (with --security off nothing authenticates the sender); the run's numbers cannot be trusted",
-                    None, self.k)
+            return None
+        return Abort(f"two different answers on {key} for round {kk}: a process other than agent-{i} publishes on "
+                     "its key (with --security off nothing authenticates the sender); the run's numbers cannot be "
+                     "trusted", None, kk)
 
     def _on_event(self, payload: bytes, k: int) -> None:
         """An event on the orchestrator's key: a ``stop`` ends the run."""
@@ -446,7 +492,7 @@ class Plant:
             self.inbox = Inbox(log.rejects)
             self.ctrl_index = {keys.ctrl(i): i for i in range(1, n + 1)}
             self.ctrl_window: list[int] = []
-            self.ctrl_gate = Gate("ctrl", max_bytes=lim.ctrl, explain=self._explain_ctrl, capacity=4 * n + 16)
+            self.ctrl_gate = Gate("ctrl", max_bytes=lim.ctrl, explain=self._explain_ctrl, handler=self._on_ctrl)
             self.leader_gate = Gate("leader", key=keys.leader_state, max_bytes=lim.leader_state, capacity=16,
                                     explain=lambda d: wire.explain_header(
                                         d, "leader_state", self.run_id,

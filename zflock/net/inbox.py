@@ -36,6 +36,7 @@ import queue
 import re
 import threading
 import time
+import traceback
 from typing import Callable, Iterable
 
 from zflock.net import wire
@@ -121,10 +122,11 @@ class Gate:
     main thread may replace ``prefixes`` and mutate ``seen`` at any time (the callback
     reads each once per message)."""
 
-    __slots__ = ("name", "key", "max_bytes", "prefixes", "seen", "explain", "capacity", "queued")
+    __slots__ = ("name", "key", "max_bytes", "prefixes", "seen", "explain", "capacity", "queued", "handler")
 
     def __init__(self, name: str, *, max_bytes: int, prefixes: tuple[bytes, ...] = (),
-                 explain: Callable[[bytes], str] | None = None, capacity: int = 256, key: str | None = None):
+                 explain: Callable[[bytes], str] | None = None, capacity: int = 256, key: str | None = None,
+                 handler: Callable[[str, bytes], None] | None = None):
         self.name = name
         self.key = key  # the one key of a single-key subscription (saves formatting it per message)
         self.max_bytes = int(max_bytes)
@@ -133,6 +135,7 @@ class Gate:
         self.explain = explain or (lambda data: "header not as expected")
         self.capacity = int(capacity)
         self.queued = 0
+        self.handler = handler  # called in the callback thread instead of queueing (see Inbox.subscribe)
 
     def __repr__(self) -> str:
         return f"Gate({self.name!r})"
@@ -154,7 +157,15 @@ class Inbox:
         self._subs: list = []
 
     def subscribe(self, session, key_expr: str, gate: Gate, **options):
-        """Declare a subscriber on ``key_expr`` whose samples pass through ``gate``."""
+        """Declare a subscriber on ``key_expr`` whose samples pass through ``gate``.
+
+        A gate with a ``handler`` hands what passes to ``handler(key, payload)`` right in
+        the callback thread instead of queueing it: the per-round messages (a follower's
+        measurement, the followers' answers at the plant) are worked on where they arrive,
+        one thread hop from Zenoh as with a channel read in the main thread (a hop more per
+        message costs 5–15 µs of CPU, measured).  Zenoh calls one subscription's callback
+        from one thread, one sample at a time.  A handler that raises posts
+        ``(CONTROL, "error", exc)``."""
         q_put, lock, note = self._q.put, self._lock, self.rejects.note
         has_header = wire.has_header
 
@@ -173,6 +184,14 @@ class Inbox:
                     return
                 if (key, data) in gate.seen:
                     note(key, "an exact copy of a message already taken (a replay)", data)
+                    return
+                handler = gate.handler
+                if handler is not None:
+                    try:
+                        handler(key, data)
+                    except Exception as exc:  # noqa: BLE001 - a bug: the main thread ends the process with it
+                        traceback.print_exc()
+                        q_put((CONTROL, "error", exc))
                     return
                 with lock:
                     full = gate.queued >= gate.capacity

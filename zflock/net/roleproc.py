@@ -25,7 +25,7 @@ import traceback
 import zenoh
 
 from zflock.net import wire
-from zflock.net.inbox import WAKE, Gate, Inbox, RejectLog
+from zflock.net.inbox import CONTROL, Gate, Inbox, RejectLog
 from zflock.net.keys import KeyExprError, RunKeys, check_run_id
 from zflock.net.transport import Readiness, TransportError, open_session, options_from_args
 
@@ -238,25 +238,6 @@ STOP_IN_FLIGHT_S = 0.25
 """How long a process whose plant has left waits for the plant's stop still in flight."""
 
 
-def _last_stop(inbox: Inbox, run_id: str, wait_s: float) -> tuple[wire.Event, float] | None:
-    """A stop from the plant among what arrives within ``wait_s`` (the rest is dropped:
-    the plant is gone)."""
-    deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            got, _, payload = inbox.get(timeout=max(0.0, deadline - time.monotonic()))
-        except queue.Empty:
-            return None
-        if got is WAKE:
-            continue
-        try:
-            ev = wire.decode_event(payload, run=run_id, sender="plant")
-        except wire.WireError:
-            continue
-        if ev.kind == "stop":
-            return ev, 0.0
-
-
 def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer, validate,
                  expected, request_type: str, max_bytes: int, startup_timeout_s: float | None = None,
                  unit: str = "rounds") -> int:
@@ -267,6 +248,10 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
     decodes a request without acting on it; ``expected(k)`` is the round (header ``k``) of
     the k-th request, of type ``request_type``, at most ``max_bytes`` long.
 
+    The requests are answered in the Zenoh callback thread of the ``in_key`` subscription,
+    as they pass its gate (zflock/net/inbox.py); the main thread waits for the end: a lost
+    plant, a stop, a signal, or what the answering thread posts (a conflict, a bug).
+
     Readiness: the liveliness token ``alive_key`` is declared only once the subscriber on
     ``in_key`` exists and the ``out_key`` publisher is matched by the plant.  A vanished
     plant ends the loop with status 3; SIGINT / SIGTERM with 130 / 143.  A ``stop`` event
@@ -274,11 +259,11 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
     genuine plant exits right after its stop, while a stop that someone else forged is
     followed by the plant's next request: that stop is reported and ignored.  (Only a plant
     that neither leaves nor asks within ``max(runtime.round_timeout_s, 2 s)`` is obeyed
-    anyway.)  A rejected message is counted with its reason (zflock/net/inbox.py) and the
-    loop waits for the real one — except a scenario-digest mismatch, which no later message
-    can repair: logged as an error, exit status 2 — and a second, different request for a
-    round already answered (``CONFLICT_WINDOW``): logged as an error naming it, exit status
-    1, since an answer may rest on a forged request.
+    anyway.)  A rejected message is counted with its reason and the loop waits for the real
+    one — except a scenario-digest mismatch, which no later message can repair: logged as
+    an error, exit status 2 — and a second, different request for a round already answered
+    (``CONFLICT_WINDOW``): logged as an error naming it, exit status 1, since an answer may
+    rest on a forged request.
     """
     run_id = keys.run_id
     startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
@@ -287,21 +272,73 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
     window: list[int] = []
 
     def explain(data: bytes) -> str:
-        if data.startswith(event_prefix, 1):
-            return "an event that is not the plant's stop"
         return wire.explain_header(data, request_type, run_id, window)
 
     with open_session(opts.connecting_only()) as session:
         log = ProcessLog(name, run_id, session, keys)
         inbox = Inbox(log.rejects)
-        gate = Gate(in_key, key=in_key, max_bytes=max(max_bytes, wire.MAX_EVENT_BYTES), explain=explain, capacity=64)
+        gate = Gate(in_key, key=in_key, max_bytes=max(max_bytes, wire.MAX_EVENT_BYTES), explain=explain)
         recent: dict[int, bytes] = {}  # header k -> the request answered for it, the last CONFLICT_WINDOW
+        st = _Answering()
+        loop_gc = RoundLoopGC()
+        pub = None
 
         def open_window(k: int) -> None:
             window[:] = [expected(k), *recent]
             gate.prefixes = wire.header_prefixes(request_type, run_id, window) + (event_prefix,)
             gate.seen = {(in_key, payload) for payload in recent.values()}
 
+        def finish(status: int, text: str) -> None:
+            if st.done is None:
+                st.done = (status, text)
+                inbox.put("done")
+
+        def on_request(key: str, payload: bytes) -> None:
+            """One request, in the subscription's callback thread (Inbox.subscribe)."""
+            if st.done is not None or not st.started:
+                return
+            k = st.k
+            try:
+                msg = wire.unpack(payload)
+                if msg["type"] == "event":
+                    ev = wire.decode_event(msg, run=run_id, sender="plant")
+                    if ev.kind != "stop":
+                        raise wire.WireError(f"unexpected '{ev.kind}' event")
+                    if st.stop is None:
+                        st.stop = (ev, time.monotonic() + stop_wait_s)
+                    inbox.wake()
+                    return
+                hk = msg["k"]
+                if hk in recent:
+                    if payload == recent[hk]:
+                        raise wire.WireError("an exact copy of a message already taken (a replay)")
+                    validate(msg, hk)
+                    finish(EXIT_ABORTED, f"two different requests on {in_key} for round {hk}: a process other than "
+                                         "the plant publishes on this key (with --security off nothing authenticates "
+                                         "the sender); stopping, since an answer may rest on the forged one")
+                    return
+                reply = answer(msg, k)
+            except wire.DigestMismatch as exc:
+                finish(EXIT_USAGE, f"cannot take part in this run: {exc}")
+                return
+            except wire.WireError as exc:
+                log.reject(key, str(exc), payload)
+                return
+            if st.stop is not None:
+                log.warning(f"ignored a 'stop' on {in_key} that claimed to be the plant's ({st.stop[0].text!r}): "
+                            f"the plant went on with {unit[:-1]} {k} (forged?)")
+                st.stop = None
+            recent[hk] = payload
+            if len(recent) > CONFLICT_WINDOW:
+                del recent[next(iter(recent))]
+            st.k = k + 1
+            log.k = k + 1
+            open_window(k + 1)  # before the reply: the plant's next request may come right after it
+            pub.put(reply)
+            loop_gc.tick(k + 1)
+            log.tick()
+
+        gate.handler = on_request
         open_window(0)
         inbox.subscribe(session, in_key, gate)
         plant_gone = threading.Event()
@@ -314,92 +351,77 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
         ready = Readiness(session, keys, on_leave=on_leave)
         pub = ready.watch(session.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True))
         token = None
-        k = 0
-        stop: tuple[wire.Event, float] | None = None  # a stop from the plant, not yet followed by its leaving
-        loop_gc = RoundLoopGC()
 
         def stopping(ev: wire.Event) -> int:
             (log.info if ev.level == "info" else log.warning)(
-                f"stopping after {k} {unit}: {ev.text}",
-                stats={"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "rounds": k, "rejected": log.rejected})
+                f"stopping after {st.k} {unit}: {ev.text}",
+                stats={"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "rounds": st.k, "rejected": log.rejected})
             return EXIT_OK if ev.level == "info" else EXIT_ABORTED
 
         try:
             if ready.wait_for_names((), startup, [pub]):
                 log.error(f"not ready after {startup:g} s: no plant subscribed to {out_key}")
                 return EXIT_ABORTED
-            token = session.liveliness().declare_token(alive_key)
             loop_gc.start()
+            st.started = True
+            token = session.liveliness().declare_token(alive_key)  # the plant may ask from now on
             while True:
+                stop = st.stop
                 try:
-                    got, _, payload = inbox.get(timeout=1.0 if stop is None else max(0.0, stop[1] - time.monotonic()))
+                    got, what, item = inbox.get(timeout=1.0 if stop is None else max(0.0, stop[1] - time.monotonic()))
                 except queue.Empty:
-                    log.tick()
-                    if stop is not None and time.monotonic() >= stop[1]:
-                        return stopping(stop[0])
-                    continue
-                if got is WAKE:
-                    if plant_gone.is_set():
-                        # the plant's stop and its leaving travel apart (the departure may be
-                        # reported as its link closes): a stop may still be on its way
-                        stop = stop or _last_stop(inbox, run_id, STOP_IN_FLIGHT_S)
-                        if stop is not None:
-                            return stopping(stop[0])
-                        log.error(f"the plant vanished (liveliness lost) while waiting for {unit[:-1]} {k}")
-                        return EXIT_PEER_LOST
-                    continue
-                try:
-                    msg = wire.unpack(payload)
-                    if msg["type"] == "event":
-                        ev = wire.decode_event(msg, run=run_id, sender="plant")
-                        if ev.kind != "stop":
-                            raise wire.WireError(f"unexpected '{ev.kind}' event")
-                        if plant_gone.is_set():
-                            return stopping(ev)
-                        if stop is None:
-                            stop = (ev, time.monotonic() + stop_wait_s)
-                        continue
-                    hk = msg["k"]
-                    if hk in recent:
-                        if payload == recent[hk]:
-                            raise wire.WireError("an exact copy of a message already taken (a replay)")
-                        validate(msg, hk)
-                        log.error(f"two different requests on {in_key} for round {hk}: a process other than the "
-                                  "plant publishes on this key (with --security off nothing authenticates the "
-                                  f"sender); stopping, since an answer may rest on the forged one")
-                        return EXIT_ABORTED
-                    reply = answer(msg, k)
-                except wire.DigestMismatch as exc:
-                    log.error(f"cannot take part in this run: {exc}")
-                    return EXIT_USAGE
-                except wire.WireError as exc:
-                    log.reject(in_key, str(exc), payload)
-                    continue
-                if stop is not None:
-                    log.warning(f"ignored a 'stop' on {in_key} that claimed to be the plant's ({stop[0].text!r}): "
-                                f"the plant went on with {unit[:-1]} {k} (forged?)")
-                    stop = None
-                recent[hk] = payload
-                if len(recent) > CONFLICT_WINDOW:
-                    del recent[next(iter(recent))]
-                k += 1
-                log.k = k
-                open_window(k)  # before the reply: the plant's next request may come right after it
-                pub.put(reply)
-                loop_gc.tick(k)
+                    got = what = item = None
+                if st.done is not None:
+                    status, text = st.done
+                    log.error(text)
+                    return status
+                if got is CONTROL and what == "error":
+                    raise item
+                stop = st.stop
+                if plant_gone.is_set():
+                    # the plant's stop and its leaving travel apart (the departure may be
+                    # reported as its link closes): a stop may still be on its way
+                    deadline = time.monotonic() + STOP_IN_FLIGHT_S
+                    while st.stop is None and time.monotonic() < deadline:
+                        try:
+                            inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+                        except queue.Empty:
+                            pass
+                    if st.stop is not None:
+                        return stopping(st.stop[0])
+                    log.error(f"the plant vanished (liveliness lost) while waiting for {unit[:-1]} {st.k}")
+                    return EXIT_PEER_LOST
+                if stop is not None and time.monotonic() >= stop[1]:
+                    return stopping(stop[0])
                 log.tick()
         except Stopped as exc:
             ignore_stop_signals()
-            log.warning(f"stopped by {exc} at {unit[:-1]} {k}")
+            st.done = (exc.exit_status, "")
+            log.warning(f"stopped by {exc} at {unit[:-1]} {st.k}")
             return exc.exit_status
         except Exception as exc:  # noqa: BLE001 - a bug must still leave a line in the run's log
+            st.done = (EXIT_ABORTED, "")
             traceback.print_exc()
-            log.error(f"failed at round {k}: {type(exc).__name__}: {exc}")
+            log.error(f"failed at round {st.k}: {type(exc).__name__}: {exc}")
             return EXIT_ABORTED
         finally:
-            loop_gc.stop()
+            st.done = st.done or (EXIT_OK, "")
             inbox.close()  # before anything else: callbacks must not touch a closing session
+            loop_gc.stop()
             ready.close()
             if token is not None:
                 token.undeclare()
             log.close()
+
+
+class _Answering:
+    """What the answering thread and the main thread of ``answer_plant`` share (each field
+    is written by one of them, read by the other)."""
+
+    __slots__ = ("k", "stop", "done", "started")
+
+    def __init__(self):
+        self.k = 0  # requests answered
+        self.stop: tuple[wire.Event, float] | None = None  # a stop from the plant, and until when to wait for its leaving
+        self.done: tuple[int, str] | None = None  # (exit status, error line) posted by the answering thread
+        self.started = False  # the liveliness token is declared: requests may come
