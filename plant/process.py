@@ -210,6 +210,8 @@ class Plant:
         self._putting: tuple[float, str] | None = None  # (since, what) while the round loop is in a put
         self._round: _Round | None = None  # the round whose answers are being gathered (None before round 0)
         self._abort: Abort | None = None  # posted by the answer thread
+        self._ctrl_prefixes = wire.HeaderPrefixes("ctrl", self.run_id)
+        self._leader_prefixes = wire.HeaderPrefixes("leader_state", self.run_id)
         # leader states, asked for in batches of B rounds, a batch ahead
         self.leader_batch = int(sc.runtime.leader_batch_rounds)
         self._leader: dict[int, object] = {}  # round -> LeaderState, received, not yet used
@@ -278,7 +280,7 @@ class Plant:
         """Admit leader batches for the rounds asked for, and for those taken lately (to
         spot a second, different batch for them)."""
         rounds = [f for f, _ in self._leader_pending] + list(self._leader_taken)
-        self.leader_gate.prefixes = wire.header_prefixes("leader_state", self.run_id, rounds)
+        self.leader_gate.prefixes = self._leader_prefixes.of(rounds)
         self.leader_gate.seen = {(self.keys.leader_state, p) for p in self._leader_taken.values()}
 
     def _take_leader(self, payload: bytes) -> None:
@@ -333,7 +335,7 @@ class Plant:
                 seen.discard((key, payload))
         self._ctrl_taken[k] = taken = [None] * self.n
         self.ctrl_window = [j for j in range(k, k - CONFLICT_WINDOW - 1, -1) if j >= 0]  # waited for first
-        self.ctrl_gate.prefixes = wire.header_prefixes("ctrl", self.run_id, self.ctrl_window)
+        self.ctrl_gate.prefixes = self._ctrl_prefixes.of(self.ctrl_window)
         self._round = _Round(k, self.n, taken)  # last: from here on the answer thread fills it in
 
     def _explain_ctrl(self, data: bytes) -> str:

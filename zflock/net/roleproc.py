@@ -283,9 +283,11 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
         loop_gc = RoundLoopGC()
         pub = None
 
+        prefixes = wire.HeaderPrefixes(request_type, run_id)
+
         def open_window(k: int) -> None:
             window[:] = [expected(k), *recent]
-            gate.prefixes = wire.header_prefixes(request_type, run_id, window) + (event_prefix,)
+            gate.prefixes = prefixes.of(window) + (event_prefix,)
             gate.seen = {(in_key, payload) for payload in recent.values()}
 
         def finish(status: int, text: str) -> None:

@@ -301,17 +301,31 @@ def header_prefix(type_: str, run: str, k: int | None = None) -> bytes:
     return msgpack.packb(head, use_bin_type=True)[1:]
 
 
+class HeaderPrefixes:
+    """``header_prefix(type_, run, k)`` for the rounds a receiver admits, rebuilt every
+    round: only a round not seen lately is packed anew (``of(rounds)``)."""
+
+    def __init__(self, type_: str, run: str, keep: int = 8):
+        self._base = header_prefix(type_, run) + b"\xa1k"
+        self._cache: dict[int, bytes] = {}
+        self._keep = int(keep)
+
+    def of(self, rounds: Iterable[int]) -> tuple[bytes, ...]:
+        cache = self._cache
+        out = []
+        for k in rounds:
+            p = cache.get(k)
+            if p is None:
+                if len(cache) >= self._keep:
+                    del cache[min(cache)]
+                p = cache[k] = self._base + msgpack.packb(int(k))
+            out.append(p)
+        return tuple(out)
+
+
 def header_prefixes(type_: str, run: str, rounds: Iterable[int]) -> tuple[bytes, ...]:
-    """``header_prefix`` for each of ``rounds`` (what a receiver admits; rebuilt per round,
-    so only the round is packed anew)."""
-    base = _BASES.get((type_, run))
-    if base is None:
-        base = _BASES[(type_, run)] = header_prefix(type_, run) + b"\xa1k"
-    pack = msgpack.packb
-    return tuple(base + pack(int(k)) for k in rounds)
-
-
-_BASES: dict[tuple[str, str], bytes] = {}
+    """``header_prefix`` for each of ``rounds``."""
+    return HeaderPrefixes(type_, run).of(rounds)
 
 
 def has_header(data: bytes, prefixes: tuple[bytes, ...]) -> bool:
