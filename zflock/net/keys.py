@@ -118,7 +118,8 @@ class RunKeys:
 
     @property
     def everything(self) -> str:
-        """Every key of the run (the plant's one inbound subscriber)."""
+        """Every key of the run (the floor's hub subscribes to it; the plant subscribes only to
+        the keys addressed to it)."""
         return f"{self.prefix}/**"
 
     # --- liveliness
