@@ -2,22 +2,23 @@
 
 ``register(subparsers)`` adds
 
-    zflock plant  --run ID --scenario FILE [--listen EP] [--connect EP] [--zenoh-config FILE]
-    zflock leader --run ID --scenario FILE --connect EP ...
-    zflock agent  --run ID --scenario FILE --id I --connect EP ...
+    zflock plant  --run ID --scenario FILE [--listen EP] [--connect EP] [--zenoh-config FILE] [--tls-dir DIR]
+    zflock leader --run ID --scenario FILE --connect EP --tls-dir DIR ...
+    zflock agent  --run ID --scenario FILE --id I --connect EP --tls-dir DIR ...
     zflock compare RUN_A RUN_B [--tol X]
     zflock bench [--followers 4 16 64] [--rounds N] [--repeat K] [--json FILE]
 
 and the distributed flags of ``zflock run`` (``--listen``, ``--plant-listen``, ``--connect``,
-``--external``, ``--zenoh-plain``); ``run_distributed_from_cli`` is what ``zflock run``
-calls when it is not ``--inproc``.
+``--external``, ``--zenoh-plain``, ``--security``, ``--tls-san``, ``--tls-bundles``);
+``run_distributed_from_cli`` is what ``zflock run`` calls when it is not ``--inproc``.
 
-One run over several machines (every process needs the same scenario file and run id):
+One run over several machines (every process needs the same scenario file and run id, and
+each process started by hand the certificate bundle the run writes for it):
 
-    host A$ zflock run SC --run-id r1 --listen tcp/0.0.0.0:7450 --plant-listen tcp/0.0.0.0:7451 \\
-                --external agent-3,agent-4
-    host B$ zflock agent --run r1 --scenario scenario.toml --id 3 \\
-                --connect tcp/HOST_A:7451 --connect tcp/HOST_A:7450
+    host A$ zflock run SC --run-id r1 --listen tls/0.0.0.0:7450 --plant-listen tls/0.0.0.0:7451 \\
+                --external agent-3,agent-4 --tls-san HOST_A --tls-bundles bundles/
+    host B$ zflock agent --run r1 --scenario scenario.toml --id 3 --tls-dir bundles/agent-3 \\
+                --connect tls/HOST_A:7451 --connect tls/HOST_A:7450
 """
 from __future__ import annotations
 
@@ -29,6 +30,8 @@ from pathlib import Path
 def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
     """The ``run`` subcommand's flags for the distributed mode (``--zenoh-config`` is
     defined with ``run`` itself, orchestrator/cli.py, as the in-process run reads it too)."""
+    from zflock.net.cliargs import add_security_argument
+
     add = run_parser.add_argument_group("distributed run").add_argument
 
     add("--listen", action="append", default=[], metavar="ENDPOINT",
@@ -38,7 +41,16 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
     add("--connect", action="append", default=[], metavar="ENDPOINT",
         help="connect the orchestrator to this endpoint too (e.g. an external plant's)")
     add("--external", default="", metavar="NAMES",
-        help="processes started by hand elsewhere, e.g. agent-3,agent-4 (the run waits for them)")
+        help="processes started by hand elsewhere, e.g. agent-3,agent-4 (the run waits for them; "
+             "each gets a certificate bundle to copy to its host; 'monitor': a read-only subscriber's bundle)")
+    add_security_argument(run_parser.add_argument_group("security"))
+    add("--tls-san", action="append", default=[], metavar="ADDR",
+        help="an address (IP or DNS name) the listeners are dialled on from other hosts, written into the "
+             "certificates (repeatable; loopback, explicit listen hosts and, for a 0.0.0.0 listener, this "
+             "host's interface addresses are always in)")
+    add("--tls-bundles", type=Path, default=None, metavar="DIR",
+        help="write the --external processes' certificate bundles into DIR/<name>/ (default: the run's "
+             "private key directory, printed); removed when the run ends")
     add("--zenoh-plain", action="store_true",
         help="do not apply zflock's Zenoh latency tuning (lowlatency, QoS off, handover runtime)")
     add("--no-forkserver", dest="forkserver", action="store_false",
@@ -68,6 +80,8 @@ def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, m
             sc, run_dir, run_id, meta, monitor=monitor, progress=not getattr(args, "quiet", False),
             opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
             external=external, forkserver=getattr(args, "forkserver", True),
+            security=getattr(args, "security", "on") == "on", tls_sans=getattr(args, "tls_san", None) or (),
+            bundles=getattr(args, "tls_bundles", None),
         )
     except (DistributedError, KeyExprError) as exc:
         raise CliError(str(exc)) from None

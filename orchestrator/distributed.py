@@ -27,6 +27,7 @@ A child that exits early, or a plant that vanishes, ends the run with a message 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import queue
@@ -48,8 +49,9 @@ if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
 from zflock.net.keys import RunKeys, check_run_id
 from zflock.net.roleproc import ignore_stop_signals, peak_rss_mb
+from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
 from zflock.net.transport import (
-    Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session,
+    Readiness, TransportError, ZenohOptions, name_order, child_env, free_port, loopback, open_session,
 )
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -99,6 +101,7 @@ class DistributedResult:
     peak_rss_mb: dict = field(default_factory=dict)  # per process, as reported or sampled
     rejected: dict = field(default_factory=dict)  # per process
     cpu_s: dict = field(default_factory=dict)  # per process, CPU seconds as reported at exit
+    credentials_s: float | None = None  # time to make the run's CA and certificates (secured runs)
 
 
 def _endpoint_for_children(endpoint: str) -> str:
@@ -119,7 +122,8 @@ class DistributedRun:
                  opts: ZenohOptions | None = None, plant_listen: Iterable[str] = (),
                  external: Iterable[str] = (), on_round: Callable[["DistributedRun", int], None] | None = None,
                  also_connect: Iterable[str] = (),
-                 forkserver: bool = True):
+                 forkserver: bool = True, security: bool = True, tls_sans: Iterable[str] = (),
+                 bundles: Path | None = None):
         self.sc = sc
         self.run_dir = Path(run_dir)
         self.run_id = check_run_id(run_id)
@@ -146,11 +150,25 @@ class DistributedRun:
         self._events_file = None
         self.result = DistributedResult(wall_s=0.0, error=None)
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
-        unknown = self.external - set(names)
+        unknown = self.external - set(names) - {MONITOR}
         if unknown:
             raise DistributedError(f"--external {', '.join(sorted(unknown))}: not a process of this run "
-                                   f"(plant, leader, agent-1..agent-{sc.n_followers})")
-        self.names = names
+                                   f"(plant, leader, agent-1..agent-{sc.n_followers}, or monitor)")
+        self.names = names  # the processes the run waits for (a monitor only reads: it is not waited for)
+        self.bundle_names = sorted(self.external, key=name_order)  # each gets a certificate bundle
+        self.external.discard(MONITOR)
+        self.security = bool(security)
+        self.scheme = "tls" if self.security else "tcp"
+        self.tls_sans = tuple(tls_sans)
+        self.bundles = Path(bundles) if bundles is not None else None
+        self.credentials = None  # zflock/net/security.RunCredentials of a secured run
+        for what, eps in (("--listen", self.opts.listen), ("--plant-listen", self.plant_listen),
+                          ("--connect", self.opts.connect)):
+            for ep in eps:
+                if not ep.startswith(self.scheme + "/"):
+                    raise DistributedError(
+                        f"{what} {ep}: with --security {'on' if self.security else 'off'} the endpoints are "
+                        f"{self.scheme}/HOST:PORT" + (" (or run with --security off)" if self.security else ""))
 
     # ------------------------------------------------------------------ callbacks (Zenoh threads)
 
@@ -194,12 +212,36 @@ class DistributedRun:
                                      start_new_session=True, close_fds=True)
         self.children[name] = Child(name, cmd, p, out_path, err_path)
 
+    def _issue_credentials(self) -> None:
+        """The run's CA and a certificate for every process (zflock/net/security.py):
+        certificates into the run directory, keys into a private directory, a bundle for
+        each external process; the orchestrator's own session uses its certificate."""
+        names = [n for n in self.names if n not in self.external] + ["orchestrator"]
+        sans = listener_sans(list(self.opts.listen) + list(self.plant_listen), self.tls_sans)
+        t0 = time.perf_counter()
+        try:
+            self.credentials = RunCredentials(self.run_id, names, cert_dir=self.run_dir / "certs",
+                                              external=self.bundle_names, sans=sans, bundles=self.bundles)
+        except SecurityError as exc:
+            raise DistributedError(str(exc)) from None
+        self.result.credentials_s = time.perf_counter() - t0
+        self.opts = dataclasses.replace(self.opts, tls_dir=self.credentials.key_dir,
+                                        identity=Identity("orchestrator", self.run_id, self.sc.n_followers))
+        self._log_line("orchestrator", "info",
+                       f"{len(names) + len(self.bundle_names)} certificates of the run's own CA in "
+                       f"{self.result.credentials_s * 1000:.0f} ms (certs/; names for the listeners: {', '.join(sans)})")
+        for name, where in self.credentials.bundle_dirs.items():
+            text = (f"certificate bundle for {name}: {where} — copy it to the host that runs {name} and give "
+                    f"it as --tls-dir (it is removed when the run ends)")
+            self._log_line("orchestrator", "info", text)
+            print(f"zflock: {text}", file=sys.stderr, flush=True)
+
     def _open_session(self) -> zenoh.Session:
         if self.opts.listen:
             self.my_listen = list(self.opts.listen)
             return open_session(self.opts)
         for attempt in range(3):  # a free port can be taken between the probe and the bind
-            self.my_listen = [loopback(free_port())]
+            self.my_listen = [loopback(free_port(), self.scheme)]
             try:
                 return open_session(self.opts.with_endpoints(listen=self.my_listen))
             except TransportError as exc:
@@ -300,6 +342,8 @@ class DistributedRun:
         subs: list = []
         display = _Display(sc, self.progress)
         try:
+            if self.security:
+                self._issue_credentials()
             session = self._open_session()
             subs = [session.declare_subscriber(self.keys.telemetry, self._on_telemetry),
                     session.declare_subscriber(self.keys.event_all, self._on_event)]
@@ -311,12 +355,12 @@ class DistributedRun:
             # endpoints of the children
             my_eps = [_endpoint_for_children(e) for e in self.my_listen]
             if "plant" not in self.external:
-                plant_listen = list(self.plant_listen) or [loopback(free_port())]
+                plant_listen = list(self.plant_listen) or [loopback(free_port(), self.scheme)]
                 plant_eps = [_endpoint_for_children(e) for e in plant_listen]
             else:
                 plant_listen, plant_eps = [], list(self.opts.connect)
             base = ZenohOptions(config_file=self.opts.config_file, tuned=self.opts.tuned,
-                                connect_timeout_ms=self.opts.connect_timeout_ms)
+                                connect_timeout_ms=self.opts.connect_timeout_ms, tls_dir=self.opts.tls_dir)
             display.start(f"starting {len(self.names) - len(self.external)} processes")
             taps = list(self.also_connect)
             if "plant" not in self.external:
@@ -427,6 +471,8 @@ class DistributedRun:
                 ready.close()
             if session is not None:
                 session.close()
+            if self.credentials is not None:
+                self.credentials.close()  # every process of ours is gone: no key outlives the run
             writer.close()
             self.result.rounds = self.rounds_logged
             self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
@@ -550,6 +596,10 @@ class DistributedRun:
             "exit_codes": r.exit_codes, "peak_rss_mb": r.peak_rss_mb, "rejected": r.rejected, "cpu_s": r.cpu_s,
             "processes": {n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
             "external": sorted(self.external),
+            "security": {"mode": "on" if self.security else "off", "credentials_s": r.credentials_s,
+                         "certificates": "certs/" if self.security else None,
+                         "bundles": {n: str(p) for n, p in self.credentials.bundle_dirs.items()}
+                         if self.credentials is not None else {}},
         }
         try:
             (self.run_dir / "logs" / "distributed.json").write_text(json.dumps(report, indent=2))

@@ -68,3 +68,44 @@ def distributed_run(sc, run_dir: Path, run_id: str, **kw):
     write_scenario(sc, run_dir / "scenario.toml")
     kw.setdefault("progress", False)
     return run_distributed(sc, run_dir, run_id, make_meta(sc, "distributed", run_id), **kw)
+
+
+class StartedByHand:
+    """A role process started by hand, as on another host: once the run has written its
+    certificate bundle (``ready_file``, e.g. ``bundles/agent-2/agent-2.key``), ``cmd``
+    starts with stderr to ``err_path`` (or a pipe).  ``wait`` / ``kill`` as Popen's."""
+
+    def __init__(self, cmd: list[str], ready_file: Path | None, err_path: Path | None = None,
+                 timeout_s: float = 30.0, cwd: Path | None = None, env: dict | None = None):
+        import subprocess
+        import threading
+
+        self.proc = None
+        self._ready = threading.Event()
+        self._stop = threading.Event()
+
+        def start() -> None:
+            deadline = time.monotonic() + timeout_s
+            while ready_file is not None and not ready_file.exists() and time.monotonic() < deadline:
+                if self._stop.wait(0.02):
+                    break
+            if not self._stop.is_set():
+                err = open(err_path, "wb") if err_path is not None else subprocess.PIPE
+                self.proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL, stderr=err,
+                                             start_new_session=True)
+            self._ready.set()
+
+        self._thread = threading.Thread(target=start, daemon=True)
+        self._thread.start()
+
+    def wait(self, timeout: float) -> int:
+        assert self._ready.wait(timeout), "the process was never started (no bundle)"
+        return self.proc.wait(timeout=timeout)
+
+    def kill(self) -> None:
+        self._stop.set()
+        self._ready.wait(5)
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+        if self.proc is not None:
+            self.proc.wait()

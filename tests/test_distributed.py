@@ -10,7 +10,7 @@ import sys
 import psutil
 import pytest
 
-from distributed_helpers import distributed_run, inproc_run
+from distributed_helpers import StartedByHand, distributed_run, inproc_run
 from orchestrator.compare import compare_runs
 from conftest import ROOT, make_scenario, zflock
 from zflock.net.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
@@ -92,8 +92,9 @@ def test_zflock_run_is_distributed_and_compare_reports_differences(tmp_path, run
 
 
 def test_follower_started_by_hand_with_a_user_zenoh_config(tmp_path, run_ids):
-    """One run spanning "machines": agent-2 is started by hand with endpoints, like on
-    another host, and every process reads the user's JSON5 Zenoh file."""
+    """One run spanning "machines": agent-2 is started by hand with endpoints and the
+    certificate bundle the run wrote for it, like on another host, and every process
+    reads the user's JSON5 Zenoh file."""
     sc = short("paper-case-1", 30)
     rid = run_ids("hand")
     run_dir = tmp_path / "run"
@@ -105,20 +106,21 @@ def test_follower_started_by_hand_with_a_user_zenoh_config(tmp_path, run_ids):
     user_cfg.write_text("{\n  // the user's own settings, kept by every process\n"
                         "  transport: { link: { tx: { lease: 4000 } } },\n}\n")
     p_port, o_port = free_port(), free_port()
+    bundle = tmp_path / "bundles" / "agent-2"
     cmd = [sys.executable, "-m", "orchestrator", "agent", "--run", rid, "--scenario", str(run_dir / "scenario.toml"),
-           "--id", "2", "--connect", loopback(p_port), "--connect", loopback(o_port), "--zenoh-config", str(user_cfg)]
-    with open(tmp_path / "agent-2.err", "wb") as err:
-        agent = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+           "--id", "2", "--connect", loopback(p_port, "tls"), "--connect", loopback(o_port, "tls"),
+           "--zenoh-config", str(user_cfg), "--tls-dir", str(bundle)]
+    agent = StartedByHand(cmd, bundle / "agent-2.key", tmp_path / "agent-2.err", cwd=ROOT)
     try:
-        res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port)],
-                              opts=ZenohOptions(listen=(loopback(o_port),), config_file=user_cfg))
+        res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port, "tls")],
+                              opts=ZenohOptions(listen=(loopback(o_port, "tls"),), config_file=user_cfg),
+                              bundles=tmp_path / "bundles")
         assert res.error is None, res.error
         assert agent.wait(timeout=10) == 0
     finally:
-        if agent.poll() is None:
-            agent.kill()
-            agent.wait()
+        agent.kill()
     assert "agent-2" not in res.exit_codes  # not ours to start
+    assert not bundle.exists() and (run_dir / "certs" / "agent-2.pem").is_file()  # the key went with the run
     assert not compare_runs(run_dir, inproc_run(sc, tmp_path / "ref")).differs(0.0)
     assert "stopping after 30 rounds" in (tmp_path / "agent-2.err").read_text()
 
@@ -177,13 +179,16 @@ def test_cli_errors_are_one_line_without_traceback(tmp_path):
         s.listen()
         busy = s.getsockname()[1]
         cases.append(("run", "paper-case-1", "--rerun", "off", "--quiet", "--duration", "0.1",
-                      "--out", str(tmp_path / "busy"), "--listen", loopback(busy)))
-        cases.append(("plant", "--run", "ok-run", "--scenario", "paper-case-1", "--listen", loopback(busy)))
+                      "--out", str(tmp_path / "busy"), "--listen", loopback(busy, "tls")))
+        cases.append(("plant", "--run", "ok-run", "--scenario", "paper-case-1", "--listen", loopback(busy),
+                      "--security", "off"))
         for args in cases:
             r = zflock(*args, timeout=60)
             assert r.returncode == 2, (args, r.returncode, r.stderr)
             lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
             assert len(lines) == 1 and "Traceback" not in r.stderr, (args, r.stderr)
+            if "--listen" in args:
+                assert "address already in use" in r.stderr, (args, r.stderr)
     assert "address already in use" in r.stderr
 
 

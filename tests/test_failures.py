@@ -17,7 +17,7 @@ import pytest
 import zenoh
 
 from conftest import make_scenario
-from distributed_helpers import distributed_run, inproc_run, processes_of
+from distributed_helpers import StartedByHand, distributed_run, inproc_run, processes_of
 from orchestrator.compare import compare_runs
 from orchestrator.runlog import read_records
 from zflock.net import wire
@@ -123,7 +123,7 @@ class Injector:
         self.keys = RunKeys(run_id)
         self.run_id = run_id
         self.dims = dims
-        self.session = open_session(ZenohOptions(listen=(loopback(port),)))
+        self.session = open_session(ZenohOptions(listen=(loopback(port),)))  # plain tcp: an insider's tap
         self.captured: dict[str, list[bytes]] = {}
         self.sent = 0
         self._lock = threading.Lock()
@@ -191,7 +191,10 @@ def test_bad_messages_are_rejected_without_disturbing_the_run(tmp_path, run_ids)
     port = free_port()
     inj = Injector(rid, port, wire.Dims.of(sc))
     try:
-        res = distributed_run(sc, tmp_path / "run", rid, also_connect=[loopback(port)])
+        # --security off: every process links to this tap, which must reach each of them with
+        # messages of every kind to test what their own validation rejects (with security on,
+        # access control refuses most of them before they are decoded: tests/test_security.py)
+        res = distributed_run(sc, tmp_path / "run", rid, also_connect=[loopback(port)], security=False)
     finally:
         inj.close()
     assert res.error is None, res.error
@@ -230,18 +233,16 @@ def test_a_follower_with_another_scenario_is_named_with_the_reason(tmp_path, run
     run_dir.mkdir()
     write_scenario(other, tmp_path / "other.toml")
     p_port, o_port = free_port(), free_port()
+    bundle = tmp_path / "bundles" / "agent-2"
     cmd = [sys.executable, "-m", "agent", "--run", rid, "--scenario", str(tmp_path / "other.toml"), "--id", "2",
-           "--connect", loopback(p_port), "--connect", loopback(o_port)]
-    agent = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                             start_new_session=True)
+           "--connect", loopback(p_port, "tls"), "--connect", loopback(o_port, "tls"), "--tls-dir", str(bundle)]
+    agent = StartedByHand(cmd, bundle / "agent-2.key", tmp_path / "agent-2.err", cwd=ROOT)
     try:
-        res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port)],
-                              opts=ZenohOptions(listen=(loopback(o_port),)))
+        res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port, "tls")],
+                              opts=ZenohOptions(listen=(loopback(o_port, "tls"),)), bundles=tmp_path / "bundles")
         assert agent.wait(timeout=20) == 2
     finally:
-        if agent.poll() is None:
-            agent.kill()
-        agent.wait()
+        agent.kill()
     assert res.error is not None and res.failed_process == "agent-2", (res.error, res.failed_process)
     assert "round 0" in res.error and "scenario digest" in res.error, res.error
-    assert "scenario digest" in agent.stderr.read()
+    assert "scenario digest" in (tmp_path / "agent-2.err").read_text()

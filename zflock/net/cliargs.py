@@ -17,18 +17,29 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, listen_help: str | None
     """The transport flags every zflock role takes (see zflock/net/transport.py)."""
     g = parser.add_argument_group("Zenoh")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help=listen_help or "endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                   help=listen_help or "endpoint to listen on, e.g. tls/127.0.0.1:7447 (repeatable)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+                   help="endpoint to connect to, e.g. tls/10.0.0.5:7447 (repeatable)")
+    add_security_argument(g)
+    g.add_argument("--tls-dir", type=Path, default=None, metavar="DIR",
+                   help="this process's certificate bundle: ca.pem, NAME.pem and NAME.key (NAME = plant, leader, "
+                        "agent-I), as `zflock run --external NAME` writes it")
     g.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
                    help="your own Zenoh configuration (JSON5): endpoints, TLS, access control; its settings win")
     g.add_argument("--zenoh-plain", action="store_true",
                    help="do not apply zflock's latency tuning (lowlatency transport, QoS off, handover runtime)")
 
 
+def add_security_argument(group) -> None:
+    group.add_argument("--security", choices=("on", "off"), default="on",
+                       help="on (default): mutual TLS with certificates of the run's own CA and per-role access "
+                            "control, tls/ endpoints only; off: plain tcp, anyone who reaches a port may join")
+
+
 def add_role_arguments(parser: argparse.ArgumentParser, role: str) -> None:
     """Flags of ``zflock plant|leader|agent`` and ``python -m plant|leader|agent``."""
     parser.description = ROLE_HELP[role]
+    parser.set_defaults(role=role)
     parser.add_argument("--run", "--run-id", dest="run_id", required=True,
                         help="the run id shared by every process of the run")
     parser.add_argument("--scenario", required=True,

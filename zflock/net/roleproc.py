@@ -25,7 +25,7 @@ import zenoh
 
 from zflock.net import wire
 from zflock.net.keys import KeyExprError, RunKeys, check_run_id
-from zflock.net.transport import Readiness, TransportError, Waker, open_session, options_from_args
+from zflock.net.transport import Readiness, TransportError, Waker, open_session, options_from_args, role_identity
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -133,7 +133,7 @@ def load_role_inputs(ns: argparse.Namespace):
     try:
         check_run_id(ns.run_id)
         sc = load_scenario(ns.scenario, ns.overrides)
-        opts = options_from_args(ns)
+        opts = options_from_args(ns, role_identity(ns, sc.n_followers))
     except (ScenarioError, KeyExprError, TransportError) as exc:
         raise RoleSetupError(str(exc)) from None
     return sc, RunKeys(ns.run_id), opts

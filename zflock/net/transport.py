@@ -17,6 +17,14 @@ command line, and applies the tuning only where the file keeps Zenoh's defaults.
 file's listen endpoints serve the plant and the orchestrator; the leader and the followers
 only connect (plus any --listen of their own), so one file can be given to every process.
 
+Security (``tls_dir``, zflock/net/security.py): with a certificate bundle every endpoint
+is ``tls/`` (a ``tcp/`` one is refused with a one-line error, and the link protocols are
+limited to TLS, so no plaintext listener can exist), mutual TLS is on with this process's
+certificate for both listening and dialling, and the process's own ``access_control``
+config (default deny, generated from its ``Identity``) is installed.  The user's file
+wins here too: TLS keys or an ``access_control`` section it sets are kept as they are.
+Without a bundle (``--security off``) the session is plain tcp, as before.
+
 Readiness (``Readiness``): liveliness tokens of other processes and the matching status
 of this process's publishers, both delivered by Zenoh callbacks into one condition
 variable, waited on with a deadline — never by sleeping.
@@ -42,7 +50,8 @@ from typing import Callable, Iterable
 
 import zenoh
 
-from zflock.net.keys import RunKeys
+from zflock.net.keys import KeyExprError, RunKeys, process_name
+from zflock.net.security import Identity, SecurityError, access_control, tls_config, tls_files
 
 RUNTIME_ENV = {
     "ZENOH_RUNTIME": "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
@@ -66,6 +75,17 @@ class ZenohOptions:
     tuned: bool = True
     connect_timeout_ms: int = CONNECT_TIMEOUT_MS
     file_listen: bool = True  # use the config file's listen endpoints when --listen is absent
+    tls_dir: Path | None = None  # the certificate bundle (security.py); None: --security off, plain tcp
+    identity: Identity | None = None  # who this process is (its certificate files and its access control)
+
+    @property
+    def secure(self) -> bool:
+        return self.tls_dir is not None
+
+    @property
+    def scheme(self) -> str:
+        """The link protocol of this process's endpoints."""
+        return "tls" if self.secure else "tcp"
 
     def with_endpoints(self, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> "ZenohOptions":
         return dataclasses.replace(self, listen=tuple(self.listen) + tuple(listen),
@@ -76,30 +96,64 @@ class ZenohOptions:
         leader and the followers connect, so one file can serve every process."""
         return dataclasses.replace(self, file_listen=False)
 
-    def cli_args(self, endpoints: bool = True) -> list[str]:
-        """The command-line flags that give a child process these options (without
-        ``--listen`` / ``--connect`` if not ``endpoints``)."""
+    def tuning_args(self) -> list[str]:
+        """``--zenoh-config`` / ``--zenoh-plain``, as every zflock command takes them."""
         out: list[str] = []
-        for e in self.listen if endpoints else ():
-            out += ["--listen", e]
-        for e in self.connect if endpoints else ():
-            out += ["--connect", e]
         if self.config_file is not None:
             out += ["--zenoh-config", str(self.config_file)]
         if not self.tuned:
             out += ["--zenoh-plain"]
         return out
 
+    def cli_args(self, endpoints: bool = True) -> list[str]:
+        """The command-line flags that give a child role process these options (without
+        ``--listen`` / ``--connect`` if not ``endpoints``): the bundle's path (never a
+        key), or ``--security off``."""
+        out: list[str] = []
+        for e in self.listen if endpoints else ():
+            out += ["--listen", e]
+        for e in self.connect if endpoints else ():
+            out += ["--connect", e]
+        out += self.tuning_args()
+        out += ["--tls-dir", str(self.tls_dir)] if self.secure else ["--security", "off"]
+        return out
 
-def options_from_args(ns: argparse.Namespace) -> ZenohOptions:
+
+def role_identity(ns: argparse.Namespace, n_followers: int) -> Identity:
+    """The identity of the role process ``ns`` describes (``zflock plant|leader|agent``)."""
+    try:
+        return Identity(process_name(ns.role, getattr(ns, "id", 0) or 0), ns.run_id, int(n_followers))
+    except KeyExprError as exc:
+        raise TransportError(str(exc)) from None
+
+
+def options_from_args(ns: argparse.Namespace, identity: Identity | None = None) -> ZenohOptions:
+    """Options from the Zenoh flags (zflock/net/cliargs.py).  With ``identity`` (a process
+    that opens its own session) and ``--security on`` (the default) the flags must name a
+    bundle holding its certificate (``--tls-dir``); without ``identity`` (``zflock run``)
+    the run makes its own credentials and ``--tls-dir`` is not read."""
     cfg = getattr(ns, "zenoh_config", None)
     if cfg is not None and not Path(cfg).is_file():
         raise TransportError(f"--zenoh-config {cfg}: no such file")
+    tls_dir = getattr(ns, "tls_dir", None)
+    secure = getattr(ns, "security", "on") == "on"
+    if identity is not None and secure:
+        if tls_dir is None:
+            raise TransportError(f"no certificate for {identity.name}: give --tls-dir DIR (the bundle "
+                                 f"`zflock run --external {identity.name}` writes) or --security off")
+        try:
+            tls_files(Path(tls_dir), identity.name)
+        except SecurityError as exc:
+            raise TransportError(str(exc)) from None
+    elif tls_dir is not None and not secure:
+        raise TransportError("--tls-dir and --security off contradict each other: give one of them")
     return ZenohOptions(
         listen=tuple(getattr(ns, "listen", None) or ()),
         connect=tuple(getattr(ns, "connect", None) or ()),
         config_file=Path(cfg).resolve() if cfg is not None else None,
         tuned=not getattr(ns, "zenoh_plain", False),
+        tls_dir=Path(tls_dir).resolve() if identity is not None and secure else None,
+        identity=identity,
     )
 
 
@@ -155,9 +209,35 @@ def session_config(opts: ZenohOptions) -> zenoh.Config:
             for key, value in (("transport/unicast/lowlatency", True), ("transport/unicast/qos/enabled", False)):
                 if _get(cfg, key) == _get(default, key):
                     _set(cfg, key, value)
+        if opts.secure:
+            _secure(cfg, default, opts)
     except zenoh.ZError as exc:
         raise TransportError(f"Zenoh configuration: {_first_line(exc)}") from None
     return cfg
+
+
+def _secure(cfg: zenoh.Config, default: zenoh.Config, opts: ZenohOptions) -> None:
+    """Mutual TLS with the bundle's files, TLS links only, and this process's access
+    control — each where the user's file has not set it (module docstring)."""
+    if opts.identity is None:
+        raise TransportError("a secured session needs the identity of its process")
+    try:
+        files = tls_files(opts.tls_dir, opts.identity.name)
+    except SecurityError as exc:
+        raise TransportError(str(exc)) from None
+    for key, value in tls_config(files).items():
+        if _get(cfg, f"transport/link/tls/{key}") == _get(default, f"transport/link/tls/{key}"):
+            _set(cfg, f"transport/link/tls/{key}", value)
+    if _get(cfg, "transport/link/protocols") is None:
+        _set(cfg, "transport/link/protocols", ["tls"])
+    for what in ("listen", "connect"):
+        eps = _get(cfg, f"{what}/endpoints")
+        for ep in (eps if isinstance(eps, list) else []):
+            if not str(ep).startswith("tls/"):
+                raise TransportError(f"{what} endpoint {ep}: with security on (the default) every endpoint "
+                                     f"is tls/HOST:PORT (or run every process with --security off)")
+    if _get(cfg, "access_control") == _get(default, "access_control"):
+        _set(cfg, "access_control", access_control(opts.identity))
 
 
 def apply_runtime_env(opts: ZenohOptions) -> None:
@@ -196,7 +276,8 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
             msg = f"cannot listen on {', '.join(opts.listen) or 'the configured endpoint'}: address already in use"
         elif "Unable to connect" in str(exc):
             msg = (f"cannot connect to {', '.join(opts.connect) or 'the configured endpoints'} "
-                   f"within {opts.connect_timeout_ms / 1000:g} s (is the listening process up?)")
+                   f"within {opts.connect_timeout_ms / 1000:g} s (is the listening process up?"
+                   + (" is the certificate bundle of this run?)" if opts.secure else ")"))
         elif "RuntimeParam" in str(exc) or "ZENOH_RUNTIME" in str(exc):
             msg = f"the ZENOH_RUNTIME environment variable is not valid: {os.environ.get('ZENOH_RUNTIME')!r}"
         elif not isinstance(exc, zenoh.ZError):
@@ -211,8 +292,9 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def loopback(port: int) -> str:
-    return f"tcp/127.0.0.1:{int(port)}"
+def loopback(port: int, scheme: str = "tcp") -> str:
+    """``tcp/127.0.0.1:PORT`` (or ``tls/...``)."""
+    return f"{scheme}/127.0.0.1:{int(port)}"
 
 
 # ----------------------------------------------------------------------------- readiness
@@ -272,7 +354,7 @@ class Readiness:
         pubs = list(publishers)
 
         def missing() -> list[str]:
-            out = sorted(names - self.present, key=_name_order)
+            out = sorted(names - self.present, key=name_order)
             out += [f"a subscriber for {p.key_expr}" for p in pubs if not p.matching_status.matching]
             return out
 
@@ -293,7 +375,7 @@ class Readiness:
             pass
 
 
-def _name_order(name: str) -> tuple:
+def name_order(name: str) -> tuple:
     if name.startswith("agent-") and name[6:].isdigit():
         return (1, int(name[6:]))
     return (0, name)
