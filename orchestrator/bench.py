@@ -2,7 +2,7 @@
 bare Zenoh floor (orchestrator/floor.py: the same fan-out/fan-in between the same number
 of processes, no math) — measured in one invocation, on one machine state.
 
-    zflock bench [--followers 4 16 64] [--rounds R] [--repeat K] [--json FILE]
+    zflock bench [--followers 4 16 64] [--rounds R] [--repeat K] [--security on|off|both] [--json FILE]
 
 The scenario for N followers is ``scaled_scenario(N)``: swarm-16's settings (law C, the
 paper's sinusoidal leader and gains) with the followers on a square grid 110 m apart
@@ -16,6 +16,11 @@ leader above the top row.  Rates:
   as for the log (no disk);
 * zenoh-floor: the floor's hub timing of its loop, with payloads of the size of this
   scenario's real measurement, control and leader-batch messages, and its leader batch.
+
+Security: like ``zflock run``, the distributed run and the floor are secured by default
+(each with its own CA, mutual TLS on tls/ endpoints, per-role access control);
+``--security off`` measures them on plain tcp, ``--security both`` measures every row both
+ways in turn and prints what mutual TLS + access control cost per round.
 
 Peak memory is the largest ``VmHWM`` among the processes of that measurement.  The floor's
 processes and the run's are started the same way: forked from a fork server
@@ -110,9 +115,10 @@ def bench_inproc(n: int, rounds: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True) -> dict:
+def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, security: bool = True) -> dict:
     """``zflock run`` of the scaled scenario in a fresh orchestrator process (so its memory
-    is the orchestrator's own), timed by the plant's round loop."""
+    is the orchestrator's own), timed by the plant's round loop; secured (``--security
+    on``: its own CA, mutual TLS, access control) unless ``security`` is False."""
     from zflock.core.scenario import write_scenario
     from zflock.net.transport import ZenohOptions, child_env
 
@@ -124,7 +130,7 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True) -
         write_scenario(sc, path)
         run_dir = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "orchestrator", "run", str(path), "--rerun", "off", "--quiet", "--no-figures",
-               "--out", str(run_dir), "--run-id", run_id] + opts.cli_args(endpoints=False)
+               "--out", str(run_dir), "--run-id", run_id, "--security", "on" if security else "off"] + opts.tuning_args()
         if not forkserver:
             cmd.append("--no-forkserver")
         out = subprocess.run(cmd, capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)),
@@ -137,59 +143,83 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True) -
             "startup_s": report["startup_s"], "loop_s": loop, "cpu_s": report["cpu_s"]}
 
 
-def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True, **floor_kw) -> dict:
+def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True, security: bool = True, **floor_kw) -> dict:
     """``run_floor`` with the real message sizes of the scaled scenario for ``n``
-    followers; ``floor_kw`` goes to ``run_floor`` (e.g. synthetic work)."""
+    followers, secured as the runtime is unless ``security`` is False; ``floor_kw`` goes
+    to ``run_floor`` (e.g. synthetic work)."""
     from orchestrator.floor import run_floor
 
     sizes = message_sizes(scaled_scenario(n, 10))
-    return {**run_floor(n, rounds, opts=opts, forkserver=forkserver, **sizes, **floor_kw), **sizes}
+    return {**run_floor(n, rounds, opts=opts, forkserver=forkserver, security=security, **sizes, **floor_kw),
+            **sizes}
 
 
 def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),
-              opts=None, log=print, repeat: int = 1, forkserver: bool = True) -> list[dict]:
-    """One row per (N, mode).  With ``repeat`` > 1 the modes are measured in turn that many
-    times (floor, distributed, in-process, floor, ...) and each row keeps the fastest:
-    on a shared machine noise only ever slows a run down."""
+              opts=None, log=print, repeat: int = 1, forkserver: bool = True, security=("on",)) -> list[dict]:
+    """One row per (N, mode, security): ``security`` lists "on" (mutual TLS and access
+    control, as ``zflock run`` by default) and/or "off" (plain tcp); the in-process run
+    has no network, so one row (security None).  With ``repeat`` > 1 the modes are
+    measured in turn that many times (floor, distributed, in-process, floor, ..., each
+    secured and not in turn) and each row keeps the fastest: on a shared machine noise
+    only ever slows a run down."""
     rows = []
+    settings = [(mode, sec) for mode in modes for sec in ((None,) if mode == "inproc" else security)]
     for n in followers:
         r = rounds or default_rounds(n)
-        best: dict[str, dict] = {}
+        best: dict[tuple, dict] = {}
         for rep in range(max(1, int(repeat))):
-            for mode in modes:
-                log(f"bench: {n} followers, {mode}, {r} rounds" + (f" ({rep + 1}/{repeat})" if repeat > 1 else "") + " ...")
+            for mode, sec in settings:
+                log(f"bench: {n} followers, {mode}" + (f", security {sec}" if sec else "") + f", {r} rounds"
+                    + (f" ({rep + 1}/{repeat})" if repeat > 1 else "") + " ...")
                 if mode == "zenoh-floor":
-                    res = bench_floor(n, max(r, 200), opts, forkserver)
+                    res = bench_floor(n, max(r, 200), opts, forkserver, security=sec == "on")
                 elif mode == "distributed":
-                    res = bench_distributed(n, r, opts, forkserver)
+                    res = bench_distributed(n, r, opts, forkserver, security=sec == "on")
                 elif mode == "inproc":
                     res = bench_inproc(n, r)
                 else:
                     raise ValueError(f"unknown bench mode {mode!r}")
-                row = {"followers": n, "mode": mode, "rounds_per_s": float(res["rounds_per_s"]),
+                row = {"followers": n, "mode": mode, "security": sec, "rounds_per_s": float(res["rounds_per_s"]),
                        "peak_rss_mb": float(res["peak_rss_mb"])}
-                if mode not in best or row["rounds_per_s"] > best[mode]["rounds_per_s"]:
-                    best[mode] = row
-        rows.extend(best[mode] for mode in modes)
+                if (mode, sec) not in best or row["rounds_per_s"] > best[mode, sec]["rounds_per_s"]:
+                    best[mode, sec] = row
+        rows.extend(best[key] for key in settings)
     return rows
+
+
+def security_cost(rows: list[dict]) -> dict[tuple[int, str], float]:
+    """(N, mode) → the extra round time of mutual TLS + access control, as a fraction of
+    the round time with security off (rows of one invocation)."""
+    rate = {(r["followers"], r["mode"], r["security"]): r["rounds_per_s"] for r in rows}
+    return {(n, mode): rate[n, mode, "off"] / rate[n, mode, "on"] - 1.0
+            for (n, mode, sec) in rate if sec == "on" and (n, mode, "off") in rate}
 
 
 def print_table(rows: list[dict]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    floor = {r["followers"]: r["rounds_per_s"] for r in rows if r["mode"] == "zenoh-floor"}
+    floor = {(r["followers"], r["security"]): r["rounds_per_s"] for r in rows if r["mode"] == "zenoh-floor"}
+    cost = security_cost(rows)
     t = Table(title="zflock bench (rounds per second)")
-    for col, just in (("followers", "right"), ("mode", "left"), ("rounds/s", "right"), ("round [ms]", "right"),
-                      ("× floor round time", "right"), ("peak RSS [MB]", "right")):
+    cols = [("followers", "right"), ("mode", "left"), ("security", "left"), ("rounds/s", "right"),
+            ("round [ms]", "right"), ("× floor round time", "right"), ("peak RSS [MB]", "right")]
+    if cost:
+        cols.append(("mTLS + ACL cost per round", "right"))
+    for col, just in cols:
         t.add_column(col, justify=just)
     for r in rows:
         ratio = ""
-        if r["mode"] != "zenoh-floor" and r["followers"] in floor:
-            x = floor[r["followers"]] / r["rounds_per_s"]
+        ref = floor.get((r["followers"], r["security"] or "on"))  # in-process: against the default floor
+        if r["mode"] != "zenoh-floor" and ref:
+            x = ref / r["rounds_per_s"]
             ratio = f"{x:.2f}" + (" [red](> 1.5)" if r["mode"] == "distributed" and x > 1.5 else "")
-        t.add_row(str(r["followers"]), r["mode"], f"{r['rounds_per_s']:.0f}", f"{1000 / r['rounds_per_s']:.2f}",
-                  ratio, f"{r['peak_rss_mb']:.0f}")
+        cells = [str(r["followers"]), r["mode"], r["security"] or "—", f"{r['rounds_per_s']:.0f}",
+                 f"{1000 / r['rounds_per_s']:.2f}", ratio, f"{r['peak_rss_mb']:.0f}"]
+        if cost:
+            c = cost.get((r["followers"], r["mode"])) if r["security"] == "on" else None
+            cells.append(f"{100 * c:+.1f} %" if c is not None else "")
+        t.add_row(*cells)
     Console().print(t)
 
 
@@ -204,6 +234,9 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeat", type=int, default=1, metavar="K",
                    help="measure every mode K times, in turn, and keep the fastest of each (default 1)")
     p.add_argument("--zenoh-plain", action="store_true", help="measure without zflock's Zenoh tuning")
+    p.add_argument("--security", choices=("on", "off", "both"), default="on",
+                   help="on (default, as `zflock run`): mutual TLS + access control, floor and runtime alike; "
+                        "off: plain tcp; both: each row both ways, in turn, and the cost of security per round")
     p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE")
 
 
@@ -217,10 +250,14 @@ def main_from_args(args) -> int:
         return 2
     rows = run_bench(args.followers, args.rounds, args.modes, opts,
                      log=lambda s: print(s, file=sys.stderr, flush=True), repeat=args.repeat,
-                     forkserver=args.forkserver)
+                     forkserver=args.forkserver, security=("on", "off") if args.security == "both" else (args.security,))
     print_table(rows)
     if args.json is not None:
-        args.json.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+        out = {"rows": rows}
+        cost = security_cost(rows)
+        if cost:
+            out["security_cost"] = [{"followers": n, "mode": mode, "extra_round_time": c} for (n, mode), c in cost.items()]
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
     return 0
 
 

@@ -10,13 +10,17 @@ waits for N fixed answers of the size of a real ``ctrl`` message; like the plant
 the leader echo for batches of ``--leader-batch`` rounds a batch ahead (answers of the
 size of a real batch) and needs round k+1's batch in before it closes round k.  Nothing
 is encoded, decoded, validated or computed, so its round rate bounds what the runtime
-can reach on this machine.
+can reach on this machine.  Its processes are secured like the runtime's (their own CA,
+mutual TLS, the runtime's access control under the runtime's process names) unless
+``--security off``, so the floor and the runtime pay the same for it.
 
     python -m orchestrator.floor --followers 16 --rounds 2000
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -31,6 +35,7 @@ import zenoh
 from zflock.net.cliargs import add_zenoh_arguments
 from zflock.net.keys import RunKeys
 from zflock.net.roleproc import cpu_s, peak_rss_mb
+from zflock.net.security import Identity, RunCredentials
 from zflock.net.transport import (
     Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session, options_from_args,
 )
@@ -149,40 +154,62 @@ def _echo(ns, opts: ZenohOptions) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _floor_session(opts: ZenohOptions, run_id: str, followers: int, port: int, security: bool):
+    """(the caller's session, a temp dir, the children's options): with ``security`` the
+    floor's processes get certificates of their own CA and the runtime's access control,
+    under the runtime's process names (hub = plant, echo 0 = leader, echo i = agent-i)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="zflock-floor-") as tmp:
+        creds = None
+        try:
+            if security:
+                names = ["plant", "leader", *(f"agent-{i}" for i in range(1, followers + 1)), "orchestrator"]
+                creds = RunCredentials(run_id, names, cert_dir=Path(tmp) / "certs")
+                opts = dataclasses.replace(opts, tls_dir=creds.key_dir)
+            mine = dataclasses.replace(opts.with_endpoints(listen=[loopback(port, opts.scheme)]),
+                                       identity=Identity("orchestrator", run_id, followers))
+            with open_session(mine) as s:
+                yield s, tmp, opts
+        finally:
+            if creds is not None:
+                creds.close()
+
+
 def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_bytes: int = 700,
               ctrl_bytes: int = 900, leader_batch: int = 16, leader_bytes: int = 2000,
               opts: ZenohOptions | None = None, express: bool = True, forkserver: bool = True,
               timeout_s: float = 300.0, echo_work_us: float = 0.0,
-              hub_work_us: float = 0.0) -> dict:
+              hub_work_us: float = 0.0, security: bool = True) -> dict:
     """Launch hub + leader echo + ``followers`` echoes, return the hub's measurement:
     ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process).
     The processes are started as the runtime's are: forked from a fork server
-    (orchestrator/forkserver.py) unless ``forkserver`` is False."""
-    import tempfile
-
+    (orchestrator/forkserver.py) unless ``forkserver`` is False, and secured as the
+    runtime's are (mutual TLS and access control) unless ``security`` is False."""
     from orchestrator.procgroup import signal_groups
 
     opts = opts or ZenohOptions()
     run_id = f"floor-{followers}-{int(time.time() * 1000) % 10**9}"
     keys = RunKeys(run_id)
     o_port = free_port()
-    my_opts = opts.with_endpoints(listen=[loopback(o_port)])
     env = child_env(opts)
     server = None
-    with open_session(my_opts) as s, tempfile.TemporaryDirectory(prefix="zflock-floor-") as tmp:
+    with _floor_session(opts, run_id, followers, o_port, security) as (s, tmp, opts):
         ready = Readiness(s, keys)
         p_port = free_port()
+        scheme = opts.scheme
         args = ["--run", run_id, "--followers", str(followers), "--meas-bytes", str(meas_bytes),
                 "--ctrl-bytes", str(ctrl_bytes), "--leader-batch", str(leader_batch), "--leader-bytes", str(leader_bytes),
                 "--echo-work-us", repr(float(echo_work_us)), "--hub-work-us", repr(float(hub_work_us))]
         if not express:
             args.append("--no-express")
         settings = opts.cli_args(endpoints=False)
-        argvs = [("hub", args + ["hub", "--rounds", str(rounds), "--warmup", str(warmup), "--listen", loopback(p_port),
-                                 "--connect", loopback(o_port)] + settings)]
+        argvs = [("hub", args + ["hub", "--rounds", str(rounds), "--warmup", str(warmup),
+                                 "--listen", loopback(p_port, scheme), "--connect", loopback(o_port, scheme)] + settings)]
         for i in range(0, followers + 1):
-            argvs.append((f"echo-{i}", args + ["echo", "--id", str(i), "--connect", loopback(p_port),
-                                               "--connect", loopback(o_port)] + settings))
+            argvs.append((f"echo-{i}", args + ["echo", "--id", str(i), "--connect", loopback(p_port, scheme),
+                                               "--connect", loopback(o_port, scheme)] + settings))
         outs = {name: Path(tmp) / f"{name}.out" for name, _ in argvs}
         procs = []
         try:
@@ -248,7 +275,11 @@ def main(argv: list[str] | None = None) -> int:
     add_zenoh_arguments(ap)
     ns = ap.parse_args(argv)
     try:
-        opts = options_from_args(ns)
+        identity = None
+        if ns.role in ("hub", "echo"):  # under the runtime's process names, for their certificates
+            name = "plant" if ns.role == "hub" else ("leader" if ns.id == 0 else f"agent-{ns.id}")
+            identity = Identity(name, ns.run, ns.followers)
+        opts = options_from_args(ns, identity)
         if ns.role == "hub":
             return _hub(ns, opts)
         if ns.role == "echo":
@@ -256,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         res = run_floor(ns.followers, ns.rounds, warmup=ns.warmup, meas_bytes=ns.meas_bytes,
                         ctrl_bytes=ns.ctrl_bytes, leader_batch=ns.leader_batch, leader_bytes=ns.leader_bytes,
                         echo_work_us=ns.echo_work_us, hub_work_us=ns.hub_work_us,
-                        opts=opts, express=ns.express)
+                        opts=opts, express=ns.express, security=ns.security == "on")
         print(json.dumps(res))
         return 0
     except TransportError as exc:

@@ -213,7 +213,8 @@ def test_bench_writes_the_rows_it_prints(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert {row["mode"] for row in rows} == {"distributed", "inproc", "zenoh-floor"}
     for row in rows:
-        assert set(row) == {"followers", "mode", "rounds_per_s", "peak_rss_mb"} and row["followers"] == 2
+        assert set(row) == {"followers", "mode", "security", "rounds_per_s", "peak_rss_mb"} and row["followers"] == 2
+        assert row["security"] == (None if row["mode"] == "inproc" else "on")  # secured by default, as `zflock run`
         assert row["rounds_per_s"] > 0 and 5 < row["peak_rss_mb"] < 2000
     assert "zenoh-floor" in r.stdout and "rounds/s" in r.stdout
 
