@@ -220,7 +220,7 @@ def print_table(rows: list[dict]) -> None:
             c = cost.get((r["followers"], r["mode"])) if r["security"] == "on" else None
             cells.append(f"{100 * c:+.1f} %" if c is not None else "")
         t.add_row(*cells)
-    Console().print(t)
+    Console(width=None if sys.stdout.isatty() else 140).print(t)  # a pipe or a file gets the whole table
 
 
 def add_bench_arguments(p: argparse.ArgumentParser) -> None:
