@@ -1,10 +1,13 @@
 """Start-up time of a distributed run: launch to "every process ready", with and without
-the fork server (orchestrator/forkserver.py).
+the fork server (orchestrator/forkserver.py), secured (the default) and with --security off,
+and what the run's certificates cost to make.
 
     python benchmarks/startup.py [--followers 4 16 64] [--repeat 2]
 
 Each figure is the orchestrator's ``startup_s`` (logs/distributed.json) of a run of
-``zflock bench``'s scenario for N followers, smallest of ``--repeat`` runs.
+``zflock bench``'s scenario for N followers, smallest of ``--repeat`` runs; the
+certificates column is its ``security.credentials_s`` (the run's CA and N + 3
+certificates, written; the ``cryptography`` import included).
 """
 from __future__ import annotations
 
@@ -12,10 +15,12 @@ import argparse
 import sys
 
 
-def startup_s(n: int, forkserver: bool) -> float:
+def startup(n: int, forkserver: bool, security: bool = True) -> tuple[float, float | None]:
+    """(start-up [s], certificates [s] or None)."""
     from orchestrator.bench import bench_distributed
 
-    return float(bench_distributed(n, 20, forkserver=forkserver)["startup_s"])
+    res = bench_distributed(n, 20, forkserver=forkserver, security=security)
+    return float(res["startup_s"]), res["credentials_s"]
 
 
 def main(argv=None) -> int:
@@ -27,13 +32,18 @@ def main(argv=None) -> int:
     from rich.table import Table
 
     t = Table(title="start-up (s): launch to every process ready")
-    for col in ("followers", "fork server", "fresh interpreters"):
+    for col in ("followers", "fork server", "fork server, --security off", "fresh interpreters",
+                "certificates [ms]"):
         t.add_column(col, justify="right")
     for n in ns.followers:
         print(f"startup: {n} followers ...", file=sys.stderr, flush=True)
-        fs = min(startup_s(n, True) for _ in range(ns.repeat))
-        fresh = min(startup_s(n, False) for _ in range(ns.repeat))
-        t.add_row(str(n), f"{fs:.2f}", f"{fresh:.2f}")
+        fs, off, fresh = [], [], []
+        for _ in range(ns.repeat):  # in turn, so that the machine's state is shared alike
+            fs.append(startup(n, True))
+            off.append(startup(n, True, security=False))
+            fresh.append(startup(n, False))
+        t.add_row(str(n), f"{min(x for x, _ in fs):.2f}", f"{min(x for x, _ in off):.2f}",
+                  f"{min(x for x, _ in fresh):.2f}", f"{1000 * min(c for _, c in fs):.0f}")
     Console().print(t)
     return 0
 

@@ -140,7 +140,8 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, s
         report = json.loads((run_dir / "logs" / "distributed.json").read_text())
     loop = report["loop_s"] or report["wall_s"]
     return {"rounds_per_s": rounds / loop, "peak_rss_mb": max(report["peak_rss_mb"].values()),
-            "startup_s": report["startup_s"], "loop_s": loop, "cpu_s": report["cpu_s"]}
+            "startup_s": report["startup_s"], "loop_s": loop, "cpu_s": report["cpu_s"],
+            "credentials_s": report["security"]["credentials_s"]}
 
 
 def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True, security: bool = True, **floor_kw) -> dict:

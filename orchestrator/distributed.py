@@ -342,6 +342,10 @@ class DistributedRun:
         subs: list = []
         display = _Display(sc, self.progress)
         try:
+            if self.use_forkserver:  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
+                from orchestrator.forkserver import ForkServer
+
+                self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
             if self.security:
                 self._issue_credentials()
             session = self._open_session()
