@@ -29,7 +29,7 @@ material.
 Least privilege (``access_control``).  Each process builds its own Zenoh
 ``access_control`` config from its identity (name, run id, number of followers): default
 deny, subjects matched by the certificate common name of the process at the other end of
-a link, and exactly the flows of docs/design.md (``FLOWS``): only the plant publishes
+a link, and exactly the flows of docs/design.md (``flows``): only the plant publishes
 ``meas/<i>`` (to agent-i alone), ``leader/req``, ``telemetry`` and ``event/plant``; only
 agent-i publishes ``ctrl/<i>`` and ``event/agent-<i>``; only the leader publishes
 ``leader/state``; only the orchestrator publishes ``event/orchestrator`` (the stop); the
@@ -38,7 +38,7 @@ orchestrator and the monitor read telemetry and events; the liveliness token
 enforce the same table — the sender's egress and the receiver's ingress — so a peer with
 a valid certificate of another role is refused by whichever honest process it talks to.
 A rule must *include* the key expression a subscriber declares, so the rules name each
-process's own declarations (``SUBSCRIPTIONS``: the plant's one subscriber on the run's
+process's own declarations (``subscriptions``: the plant's one subscriber on the run's
 whole prefix, the orchestrator's ``event/*``).
 """
 from __future__ import annotations
