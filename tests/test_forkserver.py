@@ -28,7 +28,7 @@ def test_children_are_own_sessions_and_report_exit_statuses(server, tmp_path):
     assert "python -m agent" in (tmp_path / "a.err").read_text()
     # a child that waits (a floor echo with nobody to talk to), then is killed
     echo = server.spawn("echo", "orchestrator.floor", ["--run", "fs-test-run", "echo", "--id", "1",
-                                                       "--connect", "tcp/127.0.0.1:9"], None, None)
+                                                       "--connect", "tcp/127.0.0.1:9", "--security", "off"], None, None)
     p = psutil.Process(echo.pid)
     assert p.ppid() == server.proc.pid and os.getpgid(echo.pid) == echo.pid  # its own session
     assert echo.poll() is None or echo.poll() == 2  # (a dead endpoint may already have ended it)
@@ -50,7 +50,8 @@ def test_closing_the_server_kills_what_is_left(tmp_path):
 
     write_scenario(load_scenario("paper-case-3", ["runtime.startup_timeout_s=600"]), sc)
     plant = s.spawn("plant", "plant.process", ["--run", "fs-test-run-2", "--scenario", str(sc), "--listen",
-                                                "tcp/127.0.0.1:0", "--no-collector"], tmp_path / "p.out", tmp_path / "p.err")
+                                                "tcp/127.0.0.1:0", "--no-collector", "--security", "off"],
+                    tmp_path / "p.out", tmp_path / "p.err")
     time.sleep(0.5)
     assert psutil.pid_exists(plant.pid) and plant.poll() is None
     s.close()
