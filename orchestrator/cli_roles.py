@@ -32,7 +32,8 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
     defined with ``run`` itself, orchestrator/cli.py, as the in-process run reads it too)."""
     from zflock.net.cliargs import add_security_argument
 
-    add = run_parser.add_argument_group("distributed run").add_argument
+    group = run_parser.add_argument_group("distributed run")
+    add = group.add_argument
 
     add("--listen", action="append", default=[], metavar="ENDPOINT",
         help="the orchestrator's endpoint (default: a free port on 127.0.0.1)")
@@ -43,7 +44,7 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
     add("--external", default="", metavar="NAMES",
         help="processes started by hand elsewhere, e.g. agent-3,agent-4 (the run waits for them; "
              "each gets a certificate bundle to copy to its host; 'monitor': a read-only subscriber's bundle)")
-    add_security_argument(run_parser.add_argument_group("security"))
+    add_security_argument(group)
     add("--tls-san", action="append", default=[], metavar="ADDR",
         help="an address (IP or DNS name) the listeners are dialled on from other hosts, written into the "
              "certificates (repeatable; loopback, explicit listen hosts and, for a 0.0.0.0 listener, this "

@@ -203,7 +203,7 @@ def _attacker(endpoints: list[str], tls: dict | None) -> zenoh.Session:
     c = zenoh.Config()
     for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
                        ("listen/endpoints", []), ("connect/endpoints", endpoints),
-                       ("connect/exit_on_failure", False)):
+                       ("connect/exit_on_failure", False), ("scouting/delay", 0)):
         c.insert_json5(key, json.dumps(value))
     if tls is not None:
         c.insert_json5("transport/link/tls", json.dumps(tls))
@@ -216,6 +216,12 @@ def _long_run(rounds: int = 4000):
     return make_scenario("paper-case-1", [f"scenario.duration_s={rounds * 0.02}", "scenario.dt_s=0.02",
                                           "runtime.telemetry_batch_rounds=20", "runtime.round_timeout_s=5",
                                           "runtime.startup_timeout_s=20"])
+
+
+@pytest.fixture(scope="module")
+def long_reference(tmp_path_factory):
+    """The in-process run of ``_long_run()`` (one for the module's attacked runs)."""
+    return inproc_run(_long_run(), tmp_path_factory.mktemp("long-ref"))
 
 
 class _Attack:
@@ -251,12 +257,13 @@ class _Attack:
             raise self.error
 
 
-def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids):
+def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids, long_reference):
     """agent-2's valid certificate (stolen from the run's key directory) cannot read
     meas/3, answer for agent-3 on ctrl/3, forge the plant's 'finished' or 'abort', its
     telemetry, the leader's state, the orchestrator's stop, or agent-3's liveliness
-    token; the monitor's certificate reads telemetry and events but is heard by no one.
-    None of it reaches a decoder: the plant rejects nothing."""
+    token, nor flood any of those keys with junk; the monitor's certificate reads
+    telemetry and events but is heard by no one.  None of it reaches a decoder: the plant
+    rejects nothing."""
     sc = _long_run()
     rid = run_ids("insider")
     keys = RunKeys(rid)
@@ -313,6 +320,13 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids)
                     m.declare_subscriber(keys.telemetry, counter("monitor telemetry"), **remote),
                     m.declare_subscriber(keys.event_all, counter("monitor event/*"), **remote),
                     m.declare_subscriber(keys.everything, counter("monitor **"), **remote)]
+            # 1000 junk messages in a burst on each key agent-2 may not send on
+            denied = [keys.ctrl(3), keys.meas(1), keys.meas(3), keys.leader_req, keys.leader_state, keys.telemetry,
+                      keys.event("plant"), keys.event("orchestrator"), keys.event("agent-3")]
+            for j in range(1000):
+                for key in denied:
+                    a2.put(key, os.urandom(64))
+            sent["n"] += 1000 * len(denied)
             t_end = time.monotonic() + 2.0
             token = None
             while time.monotonic() < t_end:
@@ -352,7 +366,7 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids)
                                                                      "event/orchestrator"}, keys_seen
     assert res.rejected.get("plant", 0) == 0 and res.rounds == sc.rounds
     assert "rejected" not in (tmp_path / "run" / "logs" / "events.log").read_text()
-    cmp = compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref"))
+    cmp = compare_runs(tmp_path / "run", long_reference)
     assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
 
 
@@ -362,7 +376,7 @@ def _leader(sc, j):
     return leader_state(leader_params_from_scenario(sc), j)
 
 
-def test_outsiders_get_no_link_and_read_nothing(tmp_path, run_ids):
+def test_outsiders_get_no_link_and_read_nothing(tmp_path, run_ids, long_reference):
     """With no certificate (plain tcp to the run's ports, as tests the before-stop hook;
     TLS without a client certificate) or with a certificate of another run's CA (named
     'plant'), a session gets no link: in 3 s it reads nothing, and what it puts is lost.
@@ -388,6 +402,11 @@ def test_outsiders_get_no_link_and_read_nothing(tmp_path, run_ids):
                 seen[name] = 0
                 s.declare_subscriber("zflock/**", lambda _s, name=name: seen.__setitem__(name, seen[name] + 1),
                                      allowed_origin=zenoh.Locality.REMOTE)
+            for s in outsiders.values():  # a burst of junk on every key of the run
+                for key in [keys.meas(1), keys.ctrl(1), keys.leader_req, keys.leader_state, keys.telemetry,
+                            keys.event("plant"), keys.event("orchestrator")]:
+                    for _ in range(300):
+                        s.put(key, os.urandom(64))
             t_end = time.monotonic() + 3.0
             while time.monotonic() < t_end:
                 for s in outsiders.values():
@@ -411,10 +430,10 @@ def test_outsiders_get_no_link_and_read_nothing(tmp_path, run_ids):
     assert attack.rounds_at_end < sc.rounds
     assert seen == {"plain tcp": 0, "tls, no certificate": 0, "another CA": 0}, seen
     assert peers == {"plain tcp": 0, "tls, no certificate": 0, "another CA": 0}, peers
-    assert not compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref")).differs(0.0)
+    assert not compare_runs(tmp_path / "run", long_reference).differs(0.0)
 
     # the same outsider against a run with --security off reads its traffic
-    sc_off = make_scenario("paper-case-1", ["scenario.duration_s=30", "scenario.dt_s=0.02"])
+    sc_off = make_scenario("paper-case-1", ["scenario.duration_s=10", "scenario.dt_s=0.02"])
     rid = run_ids("outsider-off")
     p_port, o_port = free_port(), free_port()
     eps = [loopback(p_port), loopback(o_port)]
