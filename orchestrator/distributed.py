@@ -51,7 +51,7 @@ from zflock.net.keys import RunKeys, check_run_id
 from zflock.net.roleproc import ignore_stop_signals, peak_rss_mb
 from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
 from zflock.net.transport import (
-    Readiness, TransportError, ZenohOptions, name_order, child_env, free_port, loopback, open_session,
+    Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, name_order, open_session,
 )
 
 BLOCK = zenoh.CongestionControl.BLOCK

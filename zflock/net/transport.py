@@ -137,14 +137,9 @@ def options_from_args(ns: argparse.Namespace, identity: Identity | None = None) 
         raise TransportError(f"--zenoh-config {cfg}: no such file")
     tls_dir = getattr(ns, "tls_dir", None)
     secure = getattr(ns, "security", "on") == "on"
-    if identity is not None and secure:
-        if tls_dir is None:
-            raise TransportError(f"no certificate for {identity.name}: give --tls-dir DIR (the bundle "
-                                 f"`zflock run --external {identity.name}` writes) or --security off")
-        try:
-            tls_files(Path(tls_dir), identity.name)
-        except SecurityError as exc:
-            raise TransportError(str(exc)) from None
+    if identity is not None and secure and tls_dir is None:  # (the bundle's files are read at open_session)
+        raise TransportError(f"no certificate for {identity.name}: give --tls-dir DIR (the bundle "
+                             f"`zflock run --external {identity.name}` writes) or --security off")
     elif tls_dir is not None and not secure:
         raise TransportError("--tls-dir and --security off contradict each other: give one of them")
     return ZenohOptions(
