@@ -162,6 +162,8 @@ class DistributedRun:
         self.tls_sans = tuple(tls_sans)
         self.bundles = Path(bundles) if bundles is not None else None
         self.credentials = None  # zflock/net/security.RunCredentials of a secured run
+        if not self.security and (self.tls_sans or self.bundles is not None):
+            raise DistributedError("--tls-san and --tls-bundles are for certificates: with --security off there are none")
         for what, eps in (("--listen", self.opts.listen), ("--plant-listen", self.plant_listen),
                           ("--connect", self.opts.connect)):
             for ep in eps:

@@ -452,3 +452,25 @@ def test_outsiders_get_no_link_and_read_nothing(tmp_path, run_ids, long_referenc
                           on_round=attack.on_round, security=False)
     attack.join()
     assert res.error is None and seen_off["n"] > 0
+
+
+def test_contradicting_or_insecure_flags_are_one_line_errors(tmp_path):
+    from conftest import zflock
+
+    common = ["--rerun", "off", "--quiet", "--duration", "0.1"]
+    cases = [
+        (("run", "paper-case-1", *common, "--out", str(tmp_path / "a"), "--listen", "tcp/127.0.0.1:7"),
+         "with --security on the endpoints are tls/HOST:PORT"),
+        (("run", "paper-case-1", *common, "--out", str(tmp_path / "b"), "--security", "off", "--tls-san", "10.0.0.1"),
+         "with --security off there are none"),
+        (("agent", "--run", "r1", "--scenario", "paper-case-1", "--id", "1", "--connect", "tls/127.0.0.1:7"),
+         "no certificate for agent-1: give --tls-dir DIR"),
+        (("agent", "--run", "r1", "--scenario", "paper-case-1", "--id", "1", "--security", "off",
+          "--tls-dir", str(tmp_path)), "contradict each other"),
+        (("leader", "--run", "r1", "--scenario", "paper-case-1", "--tls-dir", str(tmp_path),
+          "--connect", "tls/127.0.0.1:7"), "no ca.pem (the bundle of 'leader' holds ca.pem, leader.pem and leader.key)"),
+    ]
+    for args, text in cases:
+        r = zflock(*args, timeout=60)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and text in lines[0], (args, r.stderr)
