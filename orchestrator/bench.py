@@ -156,13 +156,15 @@ def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True, securit
 
 
 def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),
-              opts=None, log=print, repeat: int = 1, forkserver: bool = True, security=("on",)) -> list[dict]:
+              opts=None, log=print, repeat: int = 1, forkserver: bool = True, security=("on",),
+              samples: dict | None = None) -> list[dict]:
     """One row per (N, mode, security): ``security`` lists "on" (mutual TLS and access
     control, as ``zflock run`` by default) and/or "off" (plain tcp); the in-process run
     has no network, so one row (security None).  With ``repeat`` > 1 the modes are
     measured in turn that many times (floor, distributed, in-process, floor, ..., each
     secured and not in turn) and each row keeps the fastest: on a shared machine noise
-    only ever slows a run down."""
+    only ever slows a run down.  ``samples``, if given, receives every measurement's rate
+    under (N, mode, security), in the order measured (``security_cost`` pairs them)."""
     rows = []
     settings = [(mode, sec) for mode in modes for sec in ((None,) if mode == "inproc" else security)]
     for n in followers:
@@ -184,29 +186,39 @@ def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("ze
                        "peak_rss_mb": float(res["peak_rss_mb"])}
                 if (mode, sec) not in best or row["rounds_per_s"] > best[mode, sec]["rounds_per_s"]:
                     best[mode, sec] = row
+                if samples is not None:
+                    samples.setdefault((n, mode, sec), []).append(row["rounds_per_s"])
         rows.extend(best[key] for key in settings)
     return rows
 
 
-def security_cost(rows: list[dict]) -> dict[tuple[int, str], float]:
+def security_cost(rows: list[dict], samples: dict | None = None) -> dict[tuple[int, str], float]:
     """(N, mode) → the extra round time of mutual TLS + access control, as a fraction of
-    the round time with security off (rows of one invocation)."""
+    the round time with security off, from one invocation: the median over the repeats of
+    each secured measurement against the plain one taken right after it (``samples`` of
+    ``run_bench``: the pair shares the machine's state, which on a shared machine swings
+    more than the cost), or without ``samples`` the fastest of each."""
+    import statistics
+
+    if samples:
+        return {(n, mode): statistics.median(off / on - 1.0 for on, off in zip(rates, samples[n, mode, "off"]))
+                for (n, mode, sec), rates in samples.items() if sec == "on" and (n, mode, "off") in samples}
     rate = {(r["followers"], r["mode"], r["security"]): r["rounds_per_s"] for r in rows}
     return {(n, mode): rate[n, mode, "off"] / rate[n, mode, "on"] - 1.0
             for (n, mode, sec) in rate if sec == "on" and (n, mode, "off") in rate}
 
 
-def print_table(rows: list[dict]) -> None:
+def print_table(rows: list[dict], samples: dict | None = None) -> None:
     from rich.console import Console
     from rich.table import Table
 
     floor = {(r["followers"], r["security"]): r["rounds_per_s"] for r in rows if r["mode"] == "zenoh-floor"}
-    cost = security_cost(rows)
+    cost = security_cost(rows, samples)
     t = Table(title="zflock bench (rounds per second)")
     cols = [("followers", "right"), ("mode", "left"), ("security", "left"), ("rounds/s", "right"),
             ("round [ms]", "right"), ("× floor round time", "right"), ("peak RSS [MB]", "right")]
     if cost:
-        cols.append(("mTLS + ACL cost per round", "right"))
+        cols.append(("mTLS + ACL cost per round" + (" (median of pairs)" if samples else ""), "right"))
     for col, just in cols:
         t.add_column(col, justify=just)
     for r in rows:
@@ -249,15 +261,20 @@ def main_from_args(args) -> int:
     if args.repeat < 1:
         print(f"zflock bench: --repeat must be at least 1, got {args.repeat}", file=sys.stderr)
         return 2
+    samples: dict = {}
     rows = run_bench(args.followers, args.rounds, args.modes, opts,
                      log=lambda s: print(s, file=sys.stderr, flush=True), repeat=args.repeat,
-                     forkserver=args.forkserver, security=("on", "off") if args.security == "both" else (args.security,))
-    print_table(rows)
+                     forkserver=args.forkserver, security=("on", "off") if args.security == "both" else (args.security,),
+                     samples=samples)
+    print_table(rows, samples)
     if args.json is not None:
         out = {"rows": rows}
-        cost = security_cost(rows)
+        cost, fastest = security_cost(rows, samples), security_cost(rows)
         if cost:
-            out["security_cost"] = [{"followers": n, "mode": mode, "extra_round_time": c} for (n, mode), c in cost.items()]
+            out["security_cost"] = [
+                {"followers": n, "mode": mode, "extra_round_time": c, "extra_round_time_of_fastest": fastest[n, mode],
+                 "rounds_per_s_on": samples[n, mode, "on"], "rounds_per_s_off": samples[n, mode, "off"]}
+                for (n, mode), c in cost.items()]
         args.json.write_text(json.dumps(out, indent=2) + "\n")
     return 0
 

@@ -474,3 +474,15 @@ def test_contradicting_or_insecure_flags_are_one_line_errors(tmp_path):
         r = zflock(*args, timeout=60)
         lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
         assert r.returncode == 2 and len(lines) == 1 and text in lines[0], (args, r.stderr)
+
+
+def test_bench_security_cost_pairs_each_secured_measurement_with_the_plain_one_after_it():
+    from orchestrator.bench import security_cost
+
+    rows = [{"followers": 4, "mode": "distributed", "security": "on", "rounds_per_s": 900.0},
+            {"followers": 4, "mode": "distributed", "security": "off", "rounds_per_s": 1000.0}]
+    assert security_cost(rows) == {(4, "distributed"): pytest.approx(1000 / 900 - 1)}
+    # the machine slowed down between the pairs: each pair says 10 % (1.1 = off / on); the
+    # fastest of each side would say 1000 / 550 - 1 = 82 %
+    samples = {(4, "distributed", "on"): [550.0, 300.0, 200.0], (4, "distributed", "off"): [605.0, 330.0, 1000.0]}
+    assert security_cost(rows, samples) == {(4, "distributed"): pytest.approx(0.1)}

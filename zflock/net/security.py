@@ -6,7 +6,7 @@ P-256, in memory only: its private key is never written, so no certificate can b
 to the run once it has started) and signs one certificate per process, common name = the
 process name: ``plant``, ``leader``, ``agent-<i>``, ``orchestrator`` and, for a read-only
 subscriber of telemetry and events, ``monitor``.  Leaves are X.509 v3 with both the
-serverAuth and clientAuth usages (each process both listens or dials), and SubjectAltNames
+serverAuth and clientAuth usages (a process listens and dials with one certificate), and SubjectAltNames
 for the addresses the listeners are dialled on (loopback always; ``--tls-san`` and the
 hosts of explicit listen endpoints; every local interface address for a wildcard
 listener).  Zenoh's ``tls/`` transport then runs with ``enable_mtls`` on both sides: a
