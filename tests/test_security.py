@@ -81,9 +81,10 @@ def test_run_credentials_layout_modes_and_certificates(tmp_path):
             assert isinstance(c.public_key(), ec.EllipticCurvePublicKey) and c.public_key().curve.name == "secp256r1"
         key_pem = (kd / "plant.key").read_bytes()
         assert key_pem.startswith(b"-----BEGIN PRIVATE KEY-----")  # PKCS#8
+        other = RunCredentials("r-2", ["plant"], cert_dir=tmp_path / "other")
+        other.close()
         with pytest.raises(Exception):  # another run's CA does not vouch for this run's processes
-            _cert(run_dir / "certs" / "plant.pem").verify_directly_issued_by(
-                _cert(RunCredentials("r-2", ["plant"], cert_dir=tmp_path / "other").cert_dir / "ca.pem"))
+            _cert(run_dir / "certs" / "plant.pem").verify_directly_issued_by(_cert(tmp_path / "other" / "ca.pem"))
     finally:
         creds.close()
     assert not creds.key_dir.exists() and not (tmp_path / "bundles" / "agent-2").exists()
@@ -365,6 +366,8 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids,
     assert got["monitor telemetry"] > 0 and keys_seen["monitor"] <= {"telemetry", "event/plant",
                                                                      "event/orchestrator"}, keys_seen
     assert res.rejected.get("plant", 0) == 0 and res.rounds == sc.rounds
+    assert not attack.run.credentials.key_dir.exists()  # the run's keys went with it (the bundles too)
+    assert not attack.run.credentials.bundle_dirs["monitor"].exists()
     assert "rejected" not in (tmp_path / "run" / "logs" / "events.log").read_text()
     cmp = compare_runs(tmp_path / "run", long_reference)
     assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
