@@ -366,7 +366,11 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids,
     assert got["monitor telemetry"] > 0 and keys_seen["monitor"] <= {"telemetry", "event/plant",
                                                                      "event/orchestrator"}, keys_seen
     assert res.rejected.get("plant", 0) == 0 and res.rounds == sc.rounds
-    assert not attack.run.credentials.key_dir.exists()  # the run's keys went with it (the bundles too)
+    key_dir = attack.run.credentials.key_dir
+    for name, proc in json.loads((tmp_path / "run" / "logs" / "processes.json").read_text()).items():
+        cmd = proc["cmd"]  # a path to the bundle on the command line, never key material
+        assert cmd[cmd.index("--tls-dir") + 1] == str(key_dir) and "PRIVATE KEY" not in " ".join(cmd), name
+    assert not key_dir.exists()  # the run's keys went with it (the bundles too)
     assert not attack.run.credentials.bundle_dirs["monitor"].exists()
     assert "rejected" not in (tmp_path / "run" / "logs" / "events.log").read_text()
     cmp = compare_runs(tmp_path / "run", long_reference)
