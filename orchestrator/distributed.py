@@ -56,6 +56,7 @@ events.log at most once per reason per second; a process's own events are limite
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -82,8 +83,9 @@ if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
 from zflock.net.keys import RunKeys, check_run_id
 from zflock.net.roleproc import ignore_stop_signals, peak_rss_mb
+from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
 from zflock.net.transport import (
-    Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, open_session,
+    Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, name_order, open_session,
 )
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -139,6 +141,7 @@ class DistributedResult:
     cpu_s: dict = field(default_factory=dict)  # per process, CPU seconds as reported at exit
     signal: int | None = None  # the signal (SIGINT, SIGTERM) that interrupted the run
     integrity: dict = field(default_factory=dict)  # what the checks of the verdict found (see the module docstring)
+    credentials_s: float | None = None  # time to make the run's CA and certificates (secured runs)
 
 
 def _endpoint_for_children(endpoint: str) -> str:
@@ -159,7 +162,8 @@ class DistributedRun:
                  opts: ZenohOptions | None = None, plant_listen: Iterable[str] = (),
                  external: Iterable[str] = (), on_round: Callable[["DistributedRun", int], None] | None = None,
                  also_connect: Iterable[str] = (),
-                 forkserver: bool = True):
+                 forkserver: bool = True, security: bool = True, tls_sans: Iterable[str] = (),
+                 bundles: Path | None = None):
         self.sc = sc
         self.run_dir = Path(run_dir)
         self.run_id = check_run_id(run_id)
@@ -211,11 +215,27 @@ class DistributedRun:
         self.store_error: str | None = None  # the first disk error (store or events.log): it ends the run
         self.result = DistributedResult(wall_s=0.0, error=None)
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
-        unknown = self.external - set(names)
+        unknown = self.external - set(names) - {MONITOR}
         if unknown:
             raise DistributedError(f"--external {', '.join(sorted(unknown))}: not a process of this run "
-                                   f"(plant, leader, agent-1..agent-{sc.n_followers})")
-        self.names = names
+                                   f"(plant, leader, agent-1..agent-{sc.n_followers}, or monitor)")
+        self.names = names  # the processes the run waits for (a monitor only reads: it is not waited for)
+        self.bundle_names = sorted(self.external, key=name_order)  # each gets a certificate bundle
+        self.external.discard(MONITOR)
+        self.security = bool(security)
+        self.scheme = "tls" if self.security else "tcp"
+        self.tls_sans = tuple(tls_sans)
+        self.bundles = Path(bundles) if bundles is not None else None
+        self.credentials = None  # zflock/net/security.RunCredentials of a secured run
+        if not self.security and (self.tls_sans or self.bundles is not None):
+            raise DistributedError("--tls-san and --tls-bundles are for certificates: with --security off there are none")
+        for what, eps in (("--listen", self.opts.listen), ("--plant-listen", self.plant_listen),
+                          ("--connect", self.opts.connect)):
+            for ep in eps:
+                if not ep.startswith(self.scheme + "/"):
+                    raise DistributedError(
+                        f"{what} {ep}: with --security {'on' if self.security else 'off'} the endpoints are "
+                        f"{self.scheme}/HOST:PORT" + (" (or run with --security off)" if self.security else ""))
 
     # ------------------------------------------------------------------ callbacks (other threads)
 
@@ -253,12 +273,36 @@ class DistributedRun:
                                      start_new_session=True, close_fds=True)
         self.children[name] = Child(name, cmd, p, out_path, err_path)
 
+    def _issue_credentials(self) -> None:
+        """The run's CA and a certificate for every process (zflock/net/security.py):
+        certificates into the run directory, keys into a private directory, a bundle for
+        each external process; the orchestrator's own session uses its certificate."""
+        names = [n for n in self.names if n not in self.external] + ["orchestrator"]
+        sans = listener_sans(list(self.opts.listen) + list(self.plant_listen), self.tls_sans)
+        t0 = time.perf_counter()
+        try:
+            self.credentials = RunCredentials(self.run_id, names, cert_dir=self.run_dir / "certs",
+                                              external=self.bundle_names, sans=sans, bundles=self.bundles)
+        except SecurityError as exc:
+            raise DistributedError(str(exc)) from None
+        self.result.credentials_s = time.perf_counter() - t0
+        self.opts = dataclasses.replace(self.opts, tls_dir=self.credentials.key_dir,
+                                        identity=Identity("orchestrator", self.run_id, self.sc.n_followers))
+        self._log_line("orchestrator", "info",
+                       f"{len(names) + len(self.bundle_names)} certificates of the run's own CA in "
+                       f"{self.result.credentials_s * 1000:.0f} ms (certs/; names for the listeners: {', '.join(sans)})")
+        for name, where in self.credentials.bundle_dirs.items():
+            text = (f"certificate bundle for {name}: {where} — copy it to the host that runs {name} and give "
+                    f"it as --tls-dir (it is removed when the run ends)")
+            self._log_line("orchestrator", "info", text)
+            print(f"zflock: {text}", file=sys.stderr, flush=True)
+
     def _open_session(self) -> zenoh.Session:
         if self.opts.listen:
             self.my_listen = list(self.opts.listen)
             return open_session(self.opts)
         for attempt in range(3):  # a free port can be taken between the probe and the bind
-            self.my_listen = [loopback(free_port())]
+            self.my_listen = [loopback(free_port(), self.scheme)]
             try:
                 return open_session(self.opts.with_endpoints(listen=self.my_listen))
             except TransportError as exc:
@@ -446,6 +490,12 @@ class DistributedRun:
         if self.monitor is not None:
             self.feed = _MonitorFeed(self.monitor)
         try:
+            if self.use_forkserver:  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
+                from orchestrator.forkserver import ForkServer
+
+                self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
+            if self.security:
+                self._issue_credentials()
             session = self._open_session()
             self.inbox.subscribe(session, self.keys.telemetry, self.tel_gate)
             self.inbox.subscribe(session, self.keys.event_all, self.ev_gate)
@@ -459,12 +509,12 @@ class DistributedRun:
             # endpoints of the children
             my_eps = [_endpoint_for_children(e) for e in self.my_listen]
             if "plant" not in self.external:
-                plant_listen = list(self.plant_listen) or [loopback(free_port())]
+                plant_listen = list(self.plant_listen) or [loopback(free_port(), self.scheme)]
                 plant_eps = [_endpoint_for_children(e) for e in plant_listen]
             else:
                 plant_listen, plant_eps = [], list(self.opts.connect)
             base = ZenohOptions(config_file=self.opts.config_file, tuned=self.opts.tuned,
-                                connect_timeout_ms=self.opts.connect_timeout_ms)
+                                connect_timeout_ms=self.opts.connect_timeout_ms, tls_dir=self.opts.tls_dir)
             display.start(f"starting {len(self.names) - len(self.external)} processes")
             taps = list(self.also_connect)
             if "plant" not in self.external:
@@ -581,6 +631,8 @@ class DistributedRun:
                 ready.close()
             if session is not None:
                 session.close()
+            if self.credentials is not None:
+                self.credentials.close()  # every process of ours is gone: no key outlives the run
             try:
                 writer.close()
             except StoreError as exc:
@@ -860,6 +912,10 @@ class DistributedRun:
             "integrity": r.integrity,
             "processes": {n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
             "external": sorted(self.external),
+            "security": {"mode": "on" if self.security else "off", "credentials_s": r.credentials_s,
+                         "certificates": "certs/" if self.security else None,
+                         "bundles": {n: str(p) for n, p in self.credentials.bundle_dirs.items()}
+                         if self.credentials is not None else {}},
         }
         try:
             (self.run_dir / "logs" / "distributed.json").write_text(json.dumps(report, indent=2))

@@ -39,7 +39,7 @@ class Outsider:
 
     def run_kw(self) -> dict:
         """The keyword arguments of ``distributed_run`` that link the run to the outsider."""
-        return {"also_connect": [loopback(self.tap_port)],
+        return {"also_connect": [loopback(self.tap_port)], "security": False,  # plain tcp: the outsider's case
                 "opts": ZenohOptions(listen=(loopback(self.orch_port),), tuned=self.tuned)}
 
     def _link_orchestrator(self, timeout_s: float = 60.0) -> None:

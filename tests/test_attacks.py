@@ -378,7 +378,8 @@ def _frozen_reader(tmp_path, run_ids, keys: list[str], rounds: int):
 
     t0 = time.monotonic()
     try:
-        res = distributed_run(sc, tmp_path / "run", rid, on_round=freeze, plant_listen=[loopback(port)])
+        res = distributed_run(sc, tmp_path / "run", rid, on_round=freeze, plant_listen=[loopback(port)],
+                              security=False)  # plain tcp: the outsider reaches the plant
     finally:
         if reader is not None:
             os.killpg(reader.pid, signal.SIGKILL)

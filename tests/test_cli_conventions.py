@@ -195,7 +195,7 @@ def test_help_is_whole_and_names_the_real_files():
 def test_tables_show_their_units():
     text = zflock("scenarios", env=WIDE).stdout
     assert "duration [s]" in text and "dt [s]" in text and "paper-case-1" in text
-    row = {"followers": 4, "mode": "zenoh-floor", "rounds_per_s": 4000.0, "peak_rss_mb": 50.0}
+    row = {"followers": 4, "mode": "zenoh-floor", "security": "on", "rounds_per_s": 4000.0, "peak_rss_mb": 50.0}
     r = subprocess.run([sys.executable, "-c", f"from orchestrator.bench import print_table; print_table([{row!r}])"],
                        cwd=ROOT, env=WIDE, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "round [ms]" in r.stdout, r.stdout + r.stderr
@@ -226,7 +226,8 @@ def test_a_run_that_cannot_start_leaves_no_run_directory(tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         line = _one_line_error(zflock("run", "paper-case-3", "--rerun", "off", "--quiet", "--duration", "0.1",
-                                      "--out", str(out), "--listen", loopback(s.getsockname()[1]), timeout=60))
+                                      "--out", str(out), "--listen", loopback(s.getsockname()[1], scheme="tls"),
+                                      timeout=60))
     assert "address already in use" in line and not out.exists()
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out)).returncode == 0
 

@@ -27,7 +27,7 @@ import zenoh
 from zflock.net import wire
 from zflock.net.inbox import CONTROL, Gate, Inbox, RejectLog
 from zflock.net.keys import KeyExprError, RunKeys, check_run_id
-from zflock.net.transport import Readiness, TransportError, open_session, options_from_args
+from zflock.net.transport import Readiness, TransportError, open_session, options_from_args, role_identity
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -139,7 +139,7 @@ def load_role_inputs(ns: argparse.Namespace):
     try:
         check_run_id(ns.run_id)
         sc = load_scenario(ns.scenario, ns.overrides)
-        opts = options_from_args(ns)
+        opts = options_from_args(ns, role_identity(ns, sc.n_followers))
     except (ScenarioError, KeyExprError, TransportError) as exc:
         raise RoleSetupError(str(exc)) from None
     return sc, RunKeys(ns.run_id), opts
