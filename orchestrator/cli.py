@@ -25,10 +25,7 @@ from __future__ import annotations
 import argparse
 import errno
 import json
-import signal
 import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 EXIT_USAGE = 2
@@ -49,20 +46,10 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                    help="override any scenario field, e.g. law.gamma=0.05 or followers.2.theta=[40.0]")
 
 
-def _overrides(args) -> list[str]:
-    out = list(args.overrides)
-    if args.duration is not None:
-        out.append(f"scenario.duration_s={args.duration!r}")
-    if args.dt is not None:
-        out.append(f"scenario.dt_s={args.dt!r}")
-    return out
-
-
 def _load(args):
-    from zflock.core.scenario import load_scenario
+    from orchestrator.api import load
 
-    overrides = _overrides(args)
-    return load_scenario(args.scenario, overrides), overrides
+    return load(args.scenario, duration_s=args.duration, dt_s=args.dt, overrides=args.overrides)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -115,213 +102,48 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _rerun_mode(values: list[str]) -> tuple[str, str | None]:
-    mode = values[0]
-    if mode not in ("save", "spawn", "serve", "connect", "off"):
-        raise CliError(f"--rerun {mode!r}: expected save, spawn, serve, off or connect URL")
-    if mode == "connect":
-        if len(values) != 2:
-            raise CliError("--rerun connect needs the viewer's URL, e.g. --rerun connect rerun+http://127.0.0.1:9876/proxy")
-        return mode, values[1]
-    if len(values) != 1:
-        raise CliError(f"--rerun {mode} takes no further argument, got {values[1:]}")
-    return mode, None
+    from orchestrator.api import rerun_mode
 
-
-class LiveMonitor:
-    """The Rerun monitor fed with telemetry batches, each record annotated with the
-    Lyapunov function V (metrics.LyapunovTracker) so that V is watched live too."""
-
-    def __init__(self, monitor, sc):
-        from orchestrator.metrics import LyapunovTracker
-
-        self._monitor = monitor
-        self._tracker = LyapunovTracker(sc)
-        self.address = getattr(monitor, "address", None)
-
-    def log_records(self, records: list[dict]) -> None:
-        self._monitor.log_records(self._tracker.annotate(records))
-
-    def event(self, text: str, level: str = "info") -> None:
-        self._monitor.event(text, level)
-
-    def serve_until_interrupted(self) -> None:
-        self._monitor.flush()
-        self._monitor.serve_until_interrupted()
-
-    def close(self) -> None:
-        self._monitor.close()
-
-
-def make_monitor(values: list[str], run_dir: Path, meta: dict, sc):
-    mode, url = _rerun_mode(values)
-    if mode == "off":
-        return None
-    from orchestrator.monitor import Monitor, MonitorError
-
-    try:
-        mon = Monitor(mode, run_dir, meta, url=url)
-    except MonitorError as exc:
-        text = str(exc)
-        raise CliError(text if text.startswith("--rerun") else f"--rerun {mode}: {text}") from None
-    if getattr(mon, "address", None):
-        print(f"rerun viewer: {mon.address}")
-    return LiveMonitor(mon, sc)
-
-
-@dataclass
-class RunOutcome:
-    """How a run went, whatever its mode: the error (None: it finished), the signal that
-    interrupted it, and its timing — ``wall_s`` the whole run, ``startup_s`` until the
-    rounds began, ``loop_s`` the rounds loop alone (None if it never started)."""
-
-    error: str | None
-    wall_s: float
-    startup_s: float | None = None
-    loop_s: float | None = None
-    signal: int | None = None
-
-
-def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False) -> RunOutcome:
-    """Run in-process into ``run_dir``."""
-    from orchestrator.inproc import run_inproc
-    from orchestrator.progress import RunProgress
-    from orchestrator.runlog import RunLogWriter
-
-    t0 = time.perf_counter()
-    writer = RunLogWriter(run_dir, meta)
-    batch: list[dict] = []
-    batch_rounds = sc.runtime.telemetry_batch_rounds
-    error = interrupted = None
-    display = RunProgress(sc.rounds, sc.dt_s, progress)
-    done = 0
-
-    def sink(rec: dict) -> None:
-        writer.write(rec)
-        if monitor is not None:
-            batch.append(rec)
-            if len(batch) >= batch_rounds or rec["final"]:
-                monitor.log_records(batch)
-                batch.clear()
-
-    def on_round(k: int) -> None:
-        nonlocal done
-        done = k
-        display.update_rounds(k, t_loop)
-
-    display.start("in-process run")
-    t_loop = time.perf_counter()
-    try:
-        run_inproc(sc, sink, on_round=on_round)
-    except KeyboardInterrupt:
-        error, interrupted = f"interrupted by SIGINT after {done} rounds", signal.SIGINT
-    finally:
-        t_end = time.perf_counter()
-        display.update_rounds(done, t_loop, final=True)
-        display.stop()
-        writer.close()
-        if monitor is not None and batch:
-            monitor.log_records(batch)
-    return RunOutcome(error, wall_s=time.perf_counter() - t0, startup_s=t_loop - t0, loop_s=t_end - t_loop,
-                      signal=interrupted)
-
-
-def _run_distributed(args, sc, run_dir: Path, run_id: str, meta: dict, monitor) -> RunOutcome:
-    from orchestrator.cli_roles import run_distributed_from_cli
-
-    t0 = time.perf_counter()
-    res = run_distributed_from_cli(args, sc, run_dir, run_id, meta, monitor)
-    # the plant times its own rounds loop; after a failure it has not, and the orchestrator's
-    # time from the plant's "ready" to the end stands in (None if the rounds never began)
-    loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.rounds > 0 else None)
-    return RunOutcome(res.error, wall_s=time.perf_counter() - t0, startup_s=res.startup_s, loop_s=loop_s,
-                      signal=res.signal)
+    return rerun_mode(values)
 
 
 def cmd_run(args) -> int:
-    from orchestrator.runner import default_run_dir, finalize, make_meta, new_run_id, prepare_run_dir
+    """``zflock run``: ``zflock.load`` and ``zflock.run`` (orchestrator/api.py), printed."""
+    from orchestrator import api
 
-    sc, overrides = _load(args)
+    sc = _load(args)
     rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
+    options = {}
     if not args.inproc:
-        from orchestrator.cli_roles import zenoh_options_from_run_args
+        from orchestrator.cli_roles import distributed_options_from_cli
 
-        zenoh_options_from_run_args(args)  # a bad --zenoh-config fails before the run directory exists
-    if args.run_id is not None:  # a run id names a directory and a key prefix, in either mode
-        from zflock.net.keys import KeyExprError, check_run_id
+        options = distributed_options_from_cli(args)  # a bad --zenoh-config fails before the run directory exists
 
-        try:
-            check_run_id(args.run_id)
-        except KeyExprError as exc:
-            raise CliError(f"--run-id: {exc}") from None
-    run_id = args.run_id or new_run_id(sc)
-    run_dir = Path(args.out or default_run_dir(run_id))
-    created = not run_dir.exists()
-    run_dir = prepare_run_dir(run_dir, sc, overwrite=args.overwrite)
-    args.run_dir = run_dir  # where main() writes the traceback of an internal error
-    note = _duration_note(sc)
-    if note:
-        print(f"zflock: note: {note}", file=sys.stderr)
-    _warn_assumptions(sc)
-    mode = "inproc" if args.inproc else "distributed"
-    meta = make_meta(sc, mode, run_id, overrides)
-    t0 = time.perf_counter()
-    monitor = None
-    outcome = None
-    not_started = False
+    def started(run_dir: Path) -> None:
+        args.run_dir = run_dir  # where main() writes the traceback of an internal error
+        note = _duration_note(sc)
+        if note:
+            print(f"zflock: note: {note}", file=sys.stderr)
+        _warn_assumptions(sc)
+
     try:
-        monitor = make_monitor(args.rerun, run_dir, meta, sc)
-        t_monitor = time.perf_counter()
-        if args.inproc:
-            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=not args.quiet)
-        else:
-            outcome = _run_distributed(args, sc, run_dir, run_id, meta, monitor)
-    except CliError:
-        not_started = True  # a user error before round 0 (no viewer, a busy port): nothing was run
-        raise
-    finally:
-        if outcome is None:  # nothing to summarise: close what was opened and leave
-            if monitor is not None:
-                monitor.close()
-            if not_started:
-                _discard_run_dir(run_dir, created)  # so that the same --out works once the error is fixed
-    wall_s = time.perf_counter() - t0
-    error = outcome.error
-    try:
-        if monitor is not None:
-            monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
-        # start-up includes the monitor's (a viewer spawned, a server bound)
-        startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
-        # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not
-        summary = finalize(run_dir, sc, mode, wall_s, error, make_figures=not args.no_figures and outcome.signal is None,
-                           timing={"startup_s": startup_s, "loop_s": outcome.loop_s})
-        _print_summary(summary, run_dir)
-        if monitor is not None and rerun_mode == "serve" and error is None:
-            print(f"the run is over; the web viewer stays up at {monitor.address} — Ctrl-C to stop it", flush=True)
-            monitor.serve_until_interrupted()
-    finally:
-        if monitor is not None:
-            monitor.close()
-    if outcome.signal is not None:
-        print(f"zflock: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
-        return 128 + int(outcome.signal)  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
-    if error is not None:
-        print(f"zflock: run failed: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
+        result = api.run(sc, "inproc" if args.inproc else "distributed", args.out, overwrite=args.overwrite,
+                         run_id=args.run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
+                         keep_monitor=rerun_mode == "serve", on_start=started, **options)
+    except api.RunInterrupted as exc:
+        _print_summary(exc.result.summary, exc.result.run_dir)
+        print(f"zflock: {exc}", file=sys.stderr)
+        return 128 + exc.signal  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
+    with result:
+        _print_summary(result.summary, result.run_dir)
+        if result.monitor is not None and result.ok:
+            print(f"the run is over; the web viewer stays up at {result.monitor.address} — Ctrl-C to stop it", flush=True)
+            result.monitor.serve_until_interrupted()
+    if not result.ok:
+        print(f"zflock: run failed: {result.error} (logs up to round {result.summary['rounds']} are in {result.run_dir})",
+              file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
-
-
-def _discard_run_dir(run_dir: Path, created: bool) -> None:
-    """Remove what this invocation wrote into ``run_dir`` (all of it: it was new or empty)."""
-    import shutil
-
-    try:
-        if created:
-            shutil.rmtree(run_dir)
-        else:
-            for entry in run_dir.iterdir():
-                shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
-    except OSError:
-        pass
 
 
 def _table(title: str, *columns: str, show_header: bool = True):
@@ -424,7 +246,7 @@ def _warn_assumptions(sc) -> None:
 def cmd_check(args) -> int:
     from orchestrator.metrics import graph_check
 
-    sc, overrides = _load(args)
+    sc = _load(args)
     chk = graph_check(sc)
     chk.update({"scenario": sc.name, "law": sc.law.kind, "followers": sc.n_followers, "rounds": sc.rounds, "digest": sc.digest})
     broken = chk["assumptions"]["warnings"]

@@ -9,8 +9,8 @@
     zflock bench [--followers 4 16 64] [--rounds N] [--repeat K] [--json FILE]
 
 and the distributed flags of ``zflock run`` (``--listen``, ``--plant-listen``, ``--connect``,
-``--external``, ``--zenoh-plain``); ``run_distributed_from_cli`` is what ``zflock run``
-calls when it is not ``--inproc``.
+``--external``, ``--zenoh-plain``); ``distributed_options_from_cli`` turns them into the options
+``zflock.run`` passes to the distributed run when it is not ``--inproc``.
 
 One run over several machines (every process needs the same scenario file and run id):
 
@@ -56,22 +56,14 @@ def zenoh_options_from_run_args(args):
         raise CliError(str(exc)) from None
 
 
-def run_distributed_from_cli(args, sc, run_dir: Path, run_id: str, meta: dict, monitor=None):
-    """``zflock run`` (distributed): returns the ``DistributedResult``."""
-    from orchestrator.cli import CliError
-    from orchestrator.distributed import DistributedError, run_distributed
-    from zflock.net.keys import KeyExprError
-
+def distributed_options_from_cli(args) -> dict:
+    """The options of the distributed run that ``zflock run``'s flags give: the keyword
+    arguments ``zflock.run(sc, "distributed", ...)`` passes on to
+    ``orchestrator.distributed.run_distributed``.  A bad ``--zenoh-config`` fails here,
+    before the run directory exists."""
     external = [x.strip() for x in (getattr(args, "external", "") or "").split(",") if x.strip()]
-    try:
-        res = run_distributed(
-            sc, run_dir, run_id, meta, monitor=monitor, progress=not getattr(args, "quiet", False),
-            opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
-            external=external, forkserver=getattr(args, "forkserver", True),
-        )
-    except (DistributedError, KeyExprError) as exc:
-        raise CliError(str(exc)) from None
-    return res
+    return dict(opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
+                external=external, forkserver=getattr(args, "forkserver", True))
 
 
 # ----------------------------------------------------------------------------- roles

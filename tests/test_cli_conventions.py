@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, zflock
-from orchestrator import cli
+from orchestrator import api, cli
 
 QUICK = ("--inproc", "--quiet", "--rerun", "off", "--no-figures", "--duration", "0.5")
 WIDE = dict(os.environ, COLUMNS="400")
@@ -117,7 +117,7 @@ def test_an_internal_error_is_one_line_naming_its_traceback(tmp_path, monkeypatc
     def bug(*_a, **_k):
         raise ZeroDivisionError("a bug\nover two lines")
 
-    monkeypatch.setattr(cli, "run_inproc_to_dir", bug)
+    monkeypatch.setattr(api, "run_inproc_to_dir", bug)
     out = tmp_path / "run"
     status = cli.main(["run", "paper-case-3", *QUICK, "--out", str(out)])
     err = capsys.readouterr().err.strip().splitlines()

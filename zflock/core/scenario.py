@@ -174,6 +174,7 @@ class Scenario:
     network: NetworkSpec
     plant: PlantSpec
     raw_json: str = field(repr=False)  # the validated raw table, canonical JSON
+    overrides: tuple[str, ...] = field(default=(), repr=False, compare=False)  # the --set texts applied to the file
 
     @property
     def rounds(self) -> int:
@@ -679,8 +680,11 @@ def apply_overrides(raw: dict, overrides: Iterable[str]) -> dict:
 
 def load_scenario(path_or_name: str | Path, overrides: Iterable[str] = ()) -> Scenario:
     """Load a shipped scenario by name, or a TOML file by path, apply ``--set`` style
-    overrides, and validate."""
-    return scenario_from_dict(apply_overrides(read_raw(path_or_name), overrides))
+    overrides, and validate.  ``sc.overrides`` records the override texts (provenance:
+    the resolved table, and so ``digest``, already holds their values)."""
+    overrides = tuple(overrides)
+    sc = scenario_from_dict(apply_overrides(read_raw(path_or_name), overrides))
+    return dataclasses.replace(sc, overrides=overrides) if overrides else sc
 
 
 def write_scenario(sc: Scenario, path: Path) -> None:

@@ -1,0 +1,479 @@
+"""zflock's Python API: load a scenario, run it, open a finished run.
+
+    import zflock
+    sc = zflock.load("paper-case-2", duration_s=300, overrides={"law.alpha": 0.06})
+    result = zflock.run(sc, mode="inproc")        # or "distributed"; out=None: a temporary run
+    result.summary["final_velocity_error"]; result.arrays["q"]
+    again = zflock.open_run(result.run_dir)       # a finished run directory, the same object
+
+``zflock run`` on the command line is these functions plus printing (orchestrator/cli.py):
+``load`` is its ``SCENARIO --duration --dt --set``, ``run`` its run, and the errors are the
+exceptions the command line turns into one-line messages with exit status 2 —
+``ScenarioError`` (a field, by its dotted name) and ``CliError`` (anything else a user can
+fix: the run directory, a busy port, an argument).  docs/api.md documents every parameter.
+
+A run's numbers are always in a run directory (``out``, or with ``out=None`` a temporary
+one that the result owns and removes when it is closed or collected): the distributed run
+needs one anyway (every process reads the resolved scenario from it, and writes its logs
+there), the run's store is written as the run goes so memory does not grow with its length,
+and ``result.arrays`` then reads the same files whether the result is fresh or opened later.
+"""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import signal as _signal
+import tempfile
+import time
+import weakref
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Literal, Sequence
+
+from orchestrator.cli import CliError
+from zflock.core.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict, apply_overrides
+
+Mode = Literal["inproc", "distributed"]
+MODES = ("inproc", "distributed")
+
+__all__ = ["load", "run", "open_run", "RunResult", "RunInterrupted", "Mode", "CliError", "ScenarioError",
+           "override_text"]
+
+
+# ----------------------------------------------------------------------------- load
+
+
+def _toml_literal(value: Any, path: str) -> str:
+    """``value`` as the TOML literal ``--set`` would read back as the same value."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)  # shortest repr: reads back as the same double
+    if isinstance(value, str):
+        import json
+
+        return json.dumps(value)  # a TOML basic string
+    if hasattr(value, "tolist"):  # numpy arrays and scalars
+        return _toml_literal(value.tolist(), path)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_toml_literal(v, path) for v in value) + "]"
+    raise ScenarioError(path, value, "an override must be a number, a bool, a string or a list of them")
+
+
+def override_text(field_path: str, value: Any) -> str:
+    """``("law.alpha", 0.06)`` → ``"law.alpha=0.06"``: the ``--set`` text of an override,
+    which ``zflock run --set`` reads back as exactly ``value``."""
+    return f"{field_path}={_toml_literal(value, field_path)}"
+
+
+def _override_list(overrides: Mapping[str, Any] | Iterable[str]) -> list[str]:
+    if isinstance(overrides, Mapping):
+        return [override_text(str(k), v) for k, v in overrides.items()]
+    if isinstance(overrides, str):
+        return [overrides]
+    return [str(x) for x in overrides]
+
+
+def load(scenario: str | os.PathLike | Scenario, *, duration_s: float | None = None, dt_s: float | None = None,
+         overrides: Mapping[str, Any] | Iterable[str] = ()) -> Scenario:
+    """A validated, frozen ``Scenario``: a shipped scenario's name, a TOML file, or a
+    ``Scenario`` to override further.  ``overrides`` are ``{"law.alpha": 0.06,
+    "followers.2.theta": [42.0]}`` or ``--set`` texts ``["law.alpha=0.06"]``;
+    ``duration_s`` and ``dt_s`` are ``--duration`` and ``--dt``.  They apply in the command
+    line's order (the overrides, then the duration, then the step), are validated exactly
+    like the file, and are recorded in ``sc.overrides`` (and so in the run's meta.json).
+    A bad field raises ``ScenarioError`` naming its dotted path and value."""
+    texts = _override_list(overrides)
+    if duration_s is not None:
+        texts.append(f"scenario.duration_s={float(duration_s)!r}")
+    if dt_s is not None:
+        texts.append(f"scenario.dt_s={float(dt_s)!r}")
+    if isinstance(scenario, Scenario):
+        sc = scenario_from_dict(apply_overrides(scenario.raw, texts))
+        import dataclasses
+
+        return dataclasses.replace(sc, overrides=tuple(scenario.overrides) + tuple(texts))
+    return load_scenario(scenario, texts)
+
+
+# ----------------------------------------------------------------------------- results
+
+
+class _Arrays(Mapping):
+    """The run's stacked arrays by name (as in arrays.npz), read from the run directory on
+    first use."""
+
+    def __init__(self, run_dir: Path):
+        self._run_dir = run_dir
+        self._data: dict | None = None
+
+    def _load(self) -> dict:
+        if self._data is None:
+            from orchestrator.runlog import read_arrays
+
+            self._data = read_arrays(self._run_dir)
+        return self._data
+
+    def __getitem__(self, name: str):
+        return self._load()[name]
+
+    def __iter__(self):
+        return iter(self._load())
+
+    def __len__(self) -> int:
+        return len(self._load())
+
+    def __repr__(self) -> str:
+        return f"<arrays of {self._run_dir}: {', '.join(self._load())}>"
+
+
+def _remove_tree(path: str) -> None:
+    shutil.rmtree(path, ignore_errors=True)
+
+
+class RunResult:
+    """A run: its directory, ``summary`` (summary.json), ``meta`` (meta.json), the
+    resolved ``scenario`` and its ``arrays``.  ``ok`` is whether it ran to its end;
+    ``error`` says why not.  A result of ``run(out=None)`` owns its temporary directory:
+    ``close()`` (or leaving a ``with`` block, or the result being collected) removes it."""
+
+    def __init__(self, run_dir: Path, summary: dict, meta: dict, scenario: Scenario, *,
+                 temporary: bool = False, signal: int | None = None, monitor=None):
+        self.run_dir = Path(run_dir)
+        self.summary = summary
+        self.meta = meta
+        self.scenario = scenario
+        self.temporary = temporary
+        self.signal = signal  # the signal that interrupted the run (None: it was not)
+        self.monitor = monitor  # only with run(keep_monitor=True): the caller closes it (close())
+        self.arrays: Mapping[str, Any] = _Arrays(self.run_dir)
+        self._cleanup = weakref.finalize(self, _remove_tree, str(self.run_dir)) if temporary else None
+
+    @property
+    def error(self) -> str | None:
+        return self.summary.get("error")
+
+    @property
+    def ok(self) -> bool:
+        return self.summary.get("status") == "ok"
+
+    @property
+    def mode(self) -> str:
+        return self.summary.get("mode", self.meta.get("mode"))
+
+    def close(self) -> None:
+        """Close a kept monitor, and remove the directory of a temporary run."""
+        if self.monitor is not None:
+            self.monitor.close()
+            self.monitor = None
+        if self._cleanup is not None:
+            self._cleanup()
+
+    def __enter__(self) -> "RunResult":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        fve = self.summary.get("final_velocity_error")
+        tail = f", final_velocity_error={fve:.3e}" if isinstance(fve, float) else ""
+        return (f"RunResult({self.summary.get('scenario')!r}, mode={self.mode!r}, status={self.summary.get('status')!r}, "
+                f"rounds={self.summary.get('rounds')}{tail}, run_dir={str(self.run_dir)!r})")
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """The run was stopped by SIGINT (Ctrl-C) or SIGTERM.  Its summary was written first:
+    ``result`` holds the rounds that ran; ``signal`` is the signal's number."""
+
+    def __init__(self, result: RunResult, signal: int):
+        self.result = result
+        self.signal = int(signal)
+        super().__init__(f"{result.error} (logs up to round {result.summary.get('rounds')} are in {result.run_dir})")
+
+
+def open_run(run_dir: str | os.PathLike) -> RunResult:
+    """A finished run directory (one ``zflock run`` or ``zflock.run`` wrote) as the same
+    ``RunResult`` the run returned."""
+    import json
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise CliError(f"{run_dir}: no such run directory")
+    missing = [name for name in ("meta.json", "scenario.toml", "summary.json") if not (run_dir / name).is_file()]
+    if missing:
+        raise CliError(f"{run_dir}: not a finished run directory (no {' and no '.join(missing)})")
+    try:
+        meta = json.loads((run_dir / "meta.json").read_text())
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise CliError(f"{run_dir}: cannot read the run: {exc}") from None
+    sc = load_scenario(run_dir / "scenario.toml")
+    import dataclasses
+
+    sc = dataclasses.replace(sc, overrides=tuple(meta.get("overrides", ())))
+    return RunResult(run_dir, summary, meta, sc)
+
+
+# ----------------------------------------------------------------------------- running
+
+
+@dataclass
+class RunOutcome:
+    """How a run went, whatever its mode: the error (None: it finished), the signal that
+    interrupted it, and its timing — ``wall_s`` the whole run, ``startup_s`` until the
+    rounds began, ``loop_s`` the rounds loop alone (None if it never started)."""
+
+    error: str | None
+    wall_s: float
+    startup_s: float | None = None
+    loop_s: float | None = None
+    signal: int | None = None
+
+
+class LiveMonitor:
+    """The Rerun monitor fed with telemetry batches, each record annotated with the
+    Lyapunov function V (metrics.LyapunovTracker) so that V is watched live too."""
+
+    def __init__(self, monitor, sc):
+        from orchestrator.metrics import LyapunovTracker
+
+        self._monitor = monitor
+        self._tracker = LyapunovTracker(sc)
+        self.address = getattr(monitor, "address", None)
+
+    def log_records(self, records: list[dict]) -> None:
+        self._monitor.log_records(self._tracker.annotate(records))
+
+    def event(self, text: str, level: str = "info") -> None:
+        self._monitor.event(text, level)
+
+    def serve_until_interrupted(self) -> None:
+        self._monitor.flush()
+        self._monitor.serve_until_interrupted()
+
+    def close(self) -> None:
+        self._monitor.close()
+
+
+def rerun_mode(values: str | Sequence[str]) -> tuple[str, str | None]:
+    """``"save"``, ``["connect", URL]`` (``--rerun``'s words) → (mode, URL or None)."""
+    values = values.split() if isinstance(values, str) else list(values)
+    if not values:
+        raise CliError("--rerun: expected save, spawn, serve, off or connect URL")
+    mode = values[0]
+    if mode not in ("save", "spawn", "serve", "connect", "off"):
+        raise CliError(f"--rerun {mode!r}: expected save, spawn, serve, off or connect URL")
+    if mode == "connect":
+        if len(values) != 2:
+            raise CliError("--rerun connect needs the viewer's URL, e.g. --rerun connect rerun+http://127.0.0.1:9876/proxy")
+        return mode, values[1]
+    if len(values) != 1:
+        raise CliError(f"--rerun {mode} takes no further argument, got {values[1:]}")
+    return mode, None
+
+
+def make_monitor(values: str | Sequence[str], run_dir: Path, meta: dict, sc):
+    """The live monitor ``--rerun`` asks for (None for ``off``)."""
+    mode, url = rerun_mode(values)
+    if mode == "off":
+        return None
+    from orchestrator.monitor import Monitor, MonitorError
+
+    try:
+        mon = Monitor(mode, run_dir, meta, url=url)
+    except MonitorError as exc:
+        text = str(exc)
+        raise CliError(text if text.startswith("--rerun") else f"--rerun {mode}: {text}") from None
+    if getattr(mon, "address", None):
+        print(f"rerun viewer: {mon.address}")
+    return LiveMonitor(mon, sc)
+
+
+def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False) -> RunOutcome:
+    """Run in-process into ``run_dir``."""
+    from orchestrator.inproc import run_inproc
+    from orchestrator.progress import RunProgress
+    from orchestrator.runlog import RunLogWriter
+
+    t0 = time.perf_counter()
+    writer = RunLogWriter(run_dir, meta)
+    batch: list[dict] = []
+    batch_rounds = sc.runtime.telemetry_batch_rounds
+    error = interrupted = None
+    display = RunProgress(sc.rounds, sc.dt_s, progress)
+    done = 0
+
+    def sink(rec: dict) -> None:
+        writer.write(rec)
+        if monitor is not None:
+            batch.append(rec)
+            if len(batch) >= batch_rounds or rec["final"]:
+                monitor.log_records(batch)
+                batch.clear()
+
+    def on_round(k: int) -> None:
+        nonlocal done
+        done = k
+        display.update_rounds(k, t_loop)
+
+    display.start("in-process run")
+    t_loop = time.perf_counter()
+    try:
+        run_inproc(sc, sink, on_round=on_round)
+    except KeyboardInterrupt:
+        error, interrupted = f"interrupted by SIGINT after {done} rounds", _signal.SIGINT
+    finally:
+        t_end = time.perf_counter()
+        display.update_rounds(done, t_loop, final=True)
+        display.stop()
+        writer.close()
+        if monitor is not None and batch:
+            monitor.log_records(batch)
+    return RunOutcome(error, wall_s=time.perf_counter() - t0, startup_s=t_loop - t0, loop_s=t_end - t_loop,
+                      signal=interrupted)
+
+
+def run_distributed_to_dir(sc, run_dir: Path, run_id: str, meta: dict, monitor=None, progress: bool = False,
+                           **options) -> RunOutcome:
+    """Run as separate processes into ``run_dir``; ``options``: the keyword options of
+    ``orchestrator.distributed.run_distributed`` (``opts``, ``plant_listen``, ``external``,
+    ``forkserver``, ...)."""
+    from orchestrator.distributed import DistributedError, run_distributed
+    from zflock.net.keys import KeyExprError
+
+    t0 = time.perf_counter()
+    try:
+        res = run_distributed(sc, run_dir, run_id, meta, monitor=monitor, progress=progress, **options)
+    except (DistributedError, KeyExprError) as exc:
+        raise CliError(str(exc)) from None
+    # the plant times its own rounds loop; after a failure it has not, and the orchestrator's
+    # time from the plant's "ready" to the end stands in (None if the rounds never began)
+    loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.rounds > 0 else None)
+    return RunOutcome(res.error, wall_s=time.perf_counter() - t0, startup_s=res.startup_s, loop_s=loop_s,
+                      signal=res.signal)
+
+
+def _discard_run_dir(run_dir: Path, created: bool) -> None:
+    """Remove what this invocation wrote into ``run_dir`` (all of it: it was new or empty)."""
+    try:
+        if created:
+            shutil.rmtree(run_dir)
+        else:
+            for entry in run_dir.iterdir():
+                shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+    except OSError:
+        pass
+
+
+def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = None, *,
+        overwrite: bool = False, run_id: str | None = None, figures: bool | None = None,
+        rerun: str | Sequence[str] = "off", progress: bool = False, keep_monitor: bool = False,
+        on_start: Callable[[Path], None] | None = None, **distributed: Any) -> RunResult:
+    """Run ``sc`` and return its ``RunResult``.
+
+    ``mode``: ``"inproc"`` (every role's step function in this process) or
+    ``"distributed"`` (plant, leader and one process per follower over Zenoh); the two
+    give the same numbers bit for bit.  ``out``: the run directory (new or empty;
+    ``overwrite`` replaces an earlier run in it whole), or None for a temporary one that
+    the result owns.  ``run_id`` names the run (its key prefix; default: scenario name,
+    time, random suffix).  ``figures``: write the PNG figures (default: only with ``out``).
+    ``rerun``: the monitor, as ``--rerun`` (``"off"`` by default, ``"save"``,
+    ``"spawn"``, ``"serve"``, ``["connect", URL]``); ``keep_monitor`` leaves it open in
+    ``result.monitor`` (``result.close()`` closes it).  ``progress``: the progress line.
+    ``on_start(run_dir)`` is called once the directory is ready, before round 0.
+    ``distributed``: options of the distributed run (``opts`` a
+    ``zflock.net.transport.ZenohOptions``, ``plant_listen``, ``external``, ``forkserver``;
+    ``orchestrator.distributed.DistributedRun``).
+
+    A run that fails mid-way returns its result (``ok`` False, ``error`` why), with every
+    round it logged; Ctrl-C or SIGTERM raises ``RunInterrupted`` (a ``KeyboardInterrupt``)
+    once the summary is written.  A run that cannot start raises ``CliError`` or
+    ``ScenarioError`` and leaves no run directory behind."""
+    from orchestrator.runner import default_run_dir, finalize, make_meta, new_run_id, prepare_run_dir
+
+    if mode not in MODES:
+        raise CliError(f"mode {mode!r}: expected 'inproc' or 'distributed'")
+    if mode == "inproc" and distributed:
+        raise CliError(f"{', '.join(sorted(distributed))}: options of the distributed run (mode='distributed')")
+    if not isinstance(sc, Scenario):
+        raise CliError(f"zflock.run needs a Scenario (zflock.load(...)), got {type(sc).__name__}")
+    rerun_kind, _ = rerun_mode(rerun)  # validate before starting anything
+    if run_id is not None:  # a run id names a directory and a key prefix, in either mode
+        from zflock.net.keys import KeyExprError, check_run_id
+
+        try:
+            check_run_id(run_id)
+        except KeyExprError as exc:
+            raise CliError(f"--run-id: {exc}") from None
+    run_id = run_id or new_run_id(sc)
+    temporary = out is None
+    if temporary:
+        run_dir = Path(tempfile.mkdtemp(prefix=f"zflock-{run_id}-"))
+        created = True
+    else:
+        run_dir = Path(out)
+        created = not run_dir.exists()
+    if figures is None:
+        figures = not temporary
+    try:
+        run_dir = prepare_run_dir(run_dir, sc, overwrite=overwrite)
+    except BaseException:
+        if temporary:
+            _remove_tree(str(run_dir))
+        raise
+    if on_start is not None:
+        on_start(run_dir)
+    meta = make_meta(sc, mode, run_id, sc.overrides)
+    t0 = time.perf_counter()
+    monitor = None
+    outcome = None
+    not_started = False
+    try:
+        monitor = make_monitor(rerun, run_dir, meta, sc)
+        t_monitor = time.perf_counter()
+        if mode == "inproc":
+            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=progress)
+        else:
+            outcome = run_distributed_to_dir(sc, run_dir, run_id, meta, monitor, progress=progress, **distributed)
+    except CliError:
+        not_started = True  # a user error before round 0 (no viewer, a busy port): nothing was run
+        raise
+    finally:
+        if outcome is None:  # nothing to summarise: close what was opened and leave
+            if monitor is not None:
+                monitor.close()
+            if not_started or temporary:
+                _discard_run_dir(run_dir, created)  # so that the same out works once the error is fixed
+    wall_s = time.perf_counter() - t0
+    error = outcome.error
+    try:
+        if monitor is not None:
+            monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
+        # start-up includes the monitor's (a viewer spawned, a server bound)
+        startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
+        # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not
+        summary = finalize(run_dir, sc, mode, wall_s, error, make_figures=figures and outcome.signal is None,
+                           timing={"startup_s": startup_s, "loop_s": outcome.loop_s})
+    except BaseException:
+        if monitor is not None:
+            monitor.close()
+        if temporary:
+            _remove_tree(str(run_dir))
+        raise
+    keep = keep_monitor and monitor is not None and rerun_kind != "off"
+    if monitor is not None and not keep:
+        monitor.close()
+    result = RunResult(run_dir, summary, meta, sc, temporary=temporary, signal=outcome.signal,
+                       monitor=monitor if keep else None)
+    if outcome.signal is not None:
+        raise RunInterrupted(result, outcome.signal)
+    return result
