@@ -20,6 +20,7 @@ and ``result.arrays`` then reads the same files whether the result is fresh or o
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import shutil
@@ -82,10 +83,10 @@ def _override_list(overrides: Mapping[str, Any] | Iterable[str]) -> list[str]:
     return [str(x) for x in overrides]
 
 
-def load(scenario: str | os.PathLike | Scenario, *, duration_s: float | None = None, dt_s: float | None = None,
+def load(scenario: str | os.PathLike | Scenario | Mapping, *, duration_s: float | None = None, dt_s: float | None = None,
          overrides: Mapping[str, Any] | Iterable[str] = ()) -> Scenario:
-    """A validated, frozen ``Scenario``: a shipped scenario's name, a TOML file, or a
-    ``Scenario`` to override further.  ``overrides`` are ``{"law.alpha": 0.06,
+    """A validated, frozen ``Scenario``: a shipped scenario's name, a TOML file, a raw
+    table as TOML parses it (a dict), or a ``Scenario`` to override further.  ``overrides`` are ``{"law.alpha": 0.06,
     "followers.2.theta": [42.0]}`` or ``--set`` texts ``["law.alpha=0.06"]``;
     ``duration_s`` and ``dt_s`` are ``--duration`` and ``--dt``.  They apply in the command
     line's order (the overrides, then the duration, then the step), are validated exactly
@@ -98,9 +99,10 @@ def load(scenario: str | os.PathLike | Scenario, *, duration_s: float | None = N
         texts.append(f"scenario.dt_s={float(dt_s)!r}")
     if isinstance(scenario, Scenario):
         sc = scenario_from_dict(apply_overrides(scenario.raw, texts))
-        import dataclasses
-
         return dataclasses.replace(sc, overrides=tuple(scenario.overrides) + tuple(texts))
+    if isinstance(scenario, Mapping):
+        sc = scenario_from_dict(apply_overrides(dict(scenario), texts))
+        return dataclasses.replace(sc, overrides=tuple(texts))
     return load_scenario(scenario, texts)
 
 
@@ -217,8 +219,6 @@ def open_run(run_dir: str | os.PathLike) -> RunResult:
     except (OSError, ValueError) as exc:
         raise CliError(f"{run_dir}: cannot read the run: {exc}") from None
     sc = load_scenario(run_dir / "scenario.toml")
-    import dataclasses
-
     sc = dataclasses.replace(sc, overrides=tuple(meta.get("overrides", ())))
     return RunResult(run_dir, summary, meta, sc)
 

@@ -3,6 +3,8 @@
     zflock run SCENARIO [--inproc] [--out DIR [--overwrite]] [--duration S] [--dt S] [--set F=V ...]
                         [--rerun save|spawn|serve|off|connect URL]
     zflock scenarios                  list the shipped scenarios
+    zflock sweep SCENARIO --grid F=V1,V2 [--grid ...] [--seeds K] [--workers W] --out DIR
+                                      a grid of runs on Dask into one table (results.parquet)
     zflock check SCENARIO [--strict]  validate; graph at t = 0, λmin(H(0)), the theorem's assumptions
     zflock view RUN_DIR               replay a finished run into Rerun
     zflock compare RUN_A RUN_B        largest difference between two runs' logs
@@ -76,6 +78,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", help="the run id (default: scenario name, time and a random suffix)")
     p.set_defaults(func=cmd_run)
 
+    p = sub.add_parser("sweep", help="run a grid of scenario fields (x seeds) on Dask into one table and a figure")
+    _scenario_args(p)
+    p.add_argument("--grid", action="append", required=True, metavar="FIELD=V1,V2,...",
+                   help="a scenario field and its values, e.g. law.alpha=0.02,0.04 or 'init.theta_hat0=[0.0],[20.0]' "
+                        "(repeat for the product of several)")
+    p.add_argument("--seeds", type=int, default=1, metavar="K",
+                   help="run each point that has random parts (a [network] loss, jitter or noise) with K seeds: "
+                        "network.seed = s0 .. s0+K-1")
+    p.add_argument("--workers", type=int, default=None, metavar="W",
+                   help="worker processes of the local Dask cluster (default: the CPU count)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="the sweep's directory: results.parquet, the figure, sweep.json; re-running resumes it")
+    p.add_argument("--scheduler", metavar="URL", help="an existing Dask scheduler, e.g. tcp://HOST:8786, instead of a local cluster")
+    p.add_argument("--mode", choices=("inproc", "distributed"), default="inproc",
+                   help="run each point in-process (default) or as a distributed run")
+    p.add_argument("--keep-runs", action="store_true", help="keep each point's run directory (DIR/runs/<digest>/, with figures)")
+    p.add_argument("--plot", default="final_velocity_error", metavar="FIELD",
+                   help="the summary field drawn against the first grid field (default final_velocity_error)")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.set_defaults(func=cmd_sweep)
+
     p = sub.add_parser("scenarios", help="list the shipped scenarios")
     p.set_defaults(func=cmd_scenarios)
 
@@ -142,6 +165,23 @@ def cmd_run(args) -> int:
     if not result.ok:
         print(f"zflock: run failed: {result.error} (logs up to round {result.summary['rounds']} are in {result.run_dir})",
               file=sys.stderr)
+        return EXIT_RUN_FAILED
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    """``zflock sweep``: ``zflock.sweep`` (orchestrator/sweep.py), printed."""
+    from orchestrator.sweep import sweep
+
+    res = sweep(args.scenario, args.grid, out=args.out, seeds=args.seeds, workers=args.workers,
+                duration_s=args.duration, dt_s=args.dt, overrides=args.overrides, scheduler=args.scheduler,
+                mode=args.mode, keep_runs=args.keep_runs, plot=args.plot, progress=not args.quiet,
+                echo=(lambda text: None) if args.quiet else None)
+    print(f"{len(res.rows)} points in {res.table_path} (ran {res.ran}, already there {res.skipped}, "
+          f"failed {res.failed})" + (f"; figure {res.figure}" if res.figure else ""))
+    if res.failed:
+        print(f"zflock: {res.failed} point(s) failed: their rows say why (status, error); "
+              "the same command runs them again", file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
 

@@ -147,6 +147,13 @@ class NetworkSpec:
         return (self.drop_probability > 0 or self.delay_rounds > 0 or self.delay_jitter_rounds > 0
                 or self.noise_position_m > 0 or self.noise_velocity_m_s > 0)
 
+    @property
+    def random(self) -> bool:
+        """Whether the sensing step draws from ``seed``'s streams (a loss, a jittered delay,
+        noise): only then do runs that differ in ``seed`` alone differ."""
+        return (self.drop_probability > 0 or self.delay_jitter_rounds > 0
+                or self.noise_position_m > 0 or self.noise_velocity_m_s > 0)
+
 
 @dataclass(frozen=True)
 class PlantSpec:
