@@ -1,0 +1,135 @@
+"""Sweeps (orchestrator/sweep.py): a point is the single run with the same overrides, bit
+for bit; seeds only where the scenario draws random numbers; resumable; one table."""
+import json
+
+import numpy as np
+import pytest
+
+import zflock
+from conftest import zflock as zflock_cli
+from orchestrator.sweep import SweepTable, _theorem2_bound, parse_grid, read_table
+from zflock.core.scenario import read_raw
+
+TIMING = {"wall_s", "startup_s", "loop_s", "rounds_per_s", "mode"}
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """One small Dask cluster for the API's sweeps (the CLI test starts its own)."""
+    import logging
+
+    from distributed import LocalCluster
+
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    yield cluster.scheduler_address
+    cluster.close()
+
+
+def _same_arrays(a, b) -> None:
+    assert sorted(a) == sorted(b)
+    for key in a:
+        assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
+
+
+def test_a_sweep_point_equals_the_single_run_bit_for_bit(tmp_path):
+    out = tmp_path / "sweep"
+    r = zflock_cli("sweep", "paper-case-3", "--duration", "0.3", "--set", "law.gamma2=0.01",
+                   "--grid", "law.gamma1=0.003,0.01", "--workers", "2", "--keep-runs", "--out", str(out), timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "2 points in" in r.stdout and "ran 2" in r.stdout
+    rows = read_table(out / "results.parquet")
+    assert sorted(r_["law.gamma1"] for r_ in rows) == [0.003, 0.01]
+    row = next(r_ for r_ in rows if r_["law.gamma1"] == 0.01)
+    assert row["overrides"] == ["law.gamma2=0.01", "law.gamma1=0.01", "scenario.duration_s=0.3"]
+    single = tmp_path / "single"
+    r = zflock_cli("run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--set",
+                   "law.gamma2=0.01", "--set", "law.gamma1=0.01", "--duration", "0.3", "--out", str(single))
+    assert r.returncode == 0, r.stderr
+    point, ref = zflock.open_run(row["run_dir"]), zflock.open_run(single)
+    _same_arrays(point.arrays, ref.arrays)
+    assert point.meta["overrides"] == ref.meta["overrides"] and point.scenario.digest == ref.scenario.digest == row["digest"]
+    summary = json.loads((single / "summary.json").read_text())
+    for key, value in summary.items():  # the table's row is the run's summary, flattened
+        if key not in TIMING and not isinstance(value, dict):
+            assert row[key] == value, key
+    assert row["final_velocity_error"] == summary["final_velocity_error"]  # exactly, not approximately
+    assert (out / "final_velocity_error.png").stat().st_size > 10_000
+    assert (point.run_dir / "velocity_errors.png").exists()  # a kept run has its figures
+
+
+def test_resume_skips_the_points_in_the_table_and_a_wider_grid_runs_only_the_new(tmp_path, scheduler):
+    out = tmp_path / "sweep"
+    kw = dict(out=out, duration_s=0.2, scheduler=scheduler, echo=lambda _t: None)
+    first = zflock.sweep("paper-case-3", {"law.gamma1": [0.003, 0.01]}, **kw)
+    assert (first.ran, first.skipped, first.failed) == (2, 0, 0) and len(first.rows) == 2
+    again = zflock.sweep("paper-case-3", ["law.gamma1=0.003,0.01"], **kw)
+    assert (again.ran, again.skipped) == (0, 2)
+    assert [r["wall_s"] for r in again.rows] == [r["wall_s"] for r in first.rows]  # the same rows, not re-run
+    wider = zflock.sweep("paper-case-3", {"law.gamma1": [0.003, 0.01, 0.03]}, **kw)
+    assert (wider.ran, wider.skipped) == (1, 2) and len(read_table(out / "results.parquet")) == 3
+    with pytest.raises(zflock.CliError, match="another base scenario"):
+        zflock.sweep("paper-case-3", {"law.gamma1": [0.003]}, **{**kw, "duration_s": 0.3})
+
+
+def test_seeds_vary_only_the_points_that_draw_random_numbers(tmp_path, scheduler):
+    res = zflock.sweep("paper-case-3", {"network.drop_probability": [0.0, 0.3]}, seeds=2, out=tmp_path / "s",
+                       duration_s=0.3, scheduler=scheduler, echo=lambda _t: None)
+    assert res.notes == ["1 of 2 grid points have no random parts and run once each, not 2 times"]
+    by = {(r["network.drop_probability"], r["network.seed"]): r for r in res.rows}
+    assert sorted(by) == [(0.0, 0), (0.3, 0), (0.3, 1)]
+    assert by[(0.3, 0)]["faults.totals.dropped"] != by[(0.3, 1)]["faults.totals.dropped"]  # other seed, other drops
+    assert "faults.totals.dropped" not in by[(0.0, 0)] or by[(0.0, 0)]["faults.totals.dropped"] is None
+    line = zflock_cli("sweep", "paper-case-3", "--grid", "law.gamma1=0.003,0.01", "--seeds", "3",
+                      "--out", str(tmp_path / "no"))
+    assert line.returncode == 2 and len(line.stderr.strip().splitlines()) == 1
+    assert "--seeds 3: no point of this sweep has random parts" in line.stderr
+    assert not (tmp_path / "no").exists()
+
+
+def test_a_distributed_sweep_point_equals_the_inprocess_run(tmp_path, scheduler):
+    from distributed_helpers import processes_of
+
+    res = zflock.sweep("paper-case-3", {"law.gamma1": [0.01]}, mode="distributed", keep_runs=True, out=tmp_path / "d",
+                       duration_s=0.2, scheduler=scheduler, echo=lambda _t: None)
+    assert res.ok, res.rows
+    point = zflock.open_run(res.rows[0]["run_dir"])
+    assert point.mode == "distributed"
+    with zflock.run(zflock.load("paper-case-3", duration_s=0.2, overrides={"law.gamma1": 0.01})) as ref:
+        _same_arrays(point.arrays, ref.arrays)
+    assert processes_of(point.meta["run_id"]) == []
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("--grid", "law.gamma1=0.003", "--set", "law.gamma1=0.01"), "--grid law.gamma1: also fixed by 'law.gamma1=0.01'"),
+    (("--grid", "law.gamma1=0.003,-1"), "--grid point law.gamma1=-1: scenario field 'law.gamma1'"),
+    (("--grid", "law.alpha=0.04"), "'law.alpha'"),  # law C never reads it: the ux check, per point
+    (("--grid", "law.gamma1"), "must look like FIELD=V1,V2"),
+    (("--grid", "law.gamma1=0.1,0.1"), "given twice"),
+    (("--grid", "law.gamma1=0.1", "--workers", "0"), "--workers 0"),
+])
+def test_a_bad_sweep_is_one_line(tmp_path, args, needle):
+    r = zflock_cli("sweep", "paper-case-3", *args, "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
+
+
+def test_grid_values_and_the_table_round_trip(tmp_path):
+    axis = parse_grid('init.theta_hat0=[0.0],[20.0, 1e-3] , [3]')
+    assert axis.field == "init.theta_hat0" and axis.values == ([0.0], [20.0, 1e-3], [3])
+    assert parse_grid("law.sign=tanh,sgn").values == ("tanh", "sgn")
+    table = SweepTable(tmp_path / "results.parquet")
+    rows = [{"law.alpha": 0.04, "status": "ok", "edge_events": [[12, "added", [0, 2]]], "digest": "a", "x": None},
+            {"law.alpha": 0.08, "status": "ok", "edge_events": [], "digest": "b", "x": [1.5, 2.0]}]
+    for row in rows:
+        table.add(row)
+    assert read_table(table.path) == rows  # edge_events (mixed types) as JSON text, decoded on reading
+    table.add({**rows[0], "status": "error"})  # a point run again replaces its row
+    assert [r["digest"] for r in read_table(table.path)] == ["b", "a"]
+
+
+def test_the_figure_marks_theorem2s_bound_on_law_bs_alpha():
+    chk = zflock_cli("check", "paper-case-2", "--json")
+    bound = json.loads(chk.stdout)["theorem2_alpha_bound"]
+    assert _theorem2_bound(read_raw("paper-case-2"), [], [], {"init.theta_hat0": [0.0]}) == bound
+    assert _theorem2_bound(read_raw("paper-case-3"), [], [], {}) is None  # law C: no such bound
