@@ -473,6 +473,7 @@ def _run_points(todo: list[Point], raw: dict, out: Path, mode: str, keep_runs: b
     echo(f"running {len(todo)} point{'s' if len(todo) > 1 else ''} ({mode}) on {where}")
     client, cluster = _make_client(workers, scheduler)
     lock = threading.Lock()
+    stopping = threading.Event()
     counts = {"done": 0, "failed": 0}
     errors: list[BaseException] = []
     bar = progress and sys.stdout.isatty()
@@ -482,6 +483,8 @@ def _run_points(todo: list[Point], raw: dict, out: Path, mode: str, keep_runs: b
     def collect() -> None:
         try:
             for fut in as_completed(futures):
+                if stopping.is_set() or fut.cancelled():
+                    break  # interrupted: a cancelled point is not a failed one, and is not written
                 try:
                     row = fut.result()
                 except Exception as exc:  # noqa: BLE001 - a worker that died: the point's row says so
@@ -489,6 +492,8 @@ def _run_points(todo: list[Point], raw: dict, out: Path, mode: str, keep_runs: b
                     row = {**task["head"], "status": "error", "error": f"{type(exc).__name__}: {exc}",
                            "digest": task["digest"], "overrides": task["overrides"], "run_dir": task["out"]}
                 with lock:
+                    if stopping.is_set():
+                        break
                     table.add(row)
                     counts["done"] += 1
                     ok = row.get("status") == "ok"
@@ -515,6 +520,7 @@ def _run_points(todo: list[Point], raw: dict, out: Path, mode: str, keep_runs: b
         if errors:
             raise errors[0]
     except KeyboardInterrupt:
+        stopping.set()
         for fut in futures:
             fut.cancel()
         with lock:

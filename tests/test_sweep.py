@@ -133,3 +133,51 @@ def test_the_figure_marks_theorem2s_bound_on_law_bs_alpha():
     bound = json.loads(chk.stdout)["theorem2_alpha_bound"]
     assert _theorem2_bound(read_raw("paper-case-2"), [], [], {"init.theta_hat0": [0.0]}) == bound
     assert _theorem2_bound(read_raw("paper-case-3"), [], [], {}) is None  # law C: no such bound
+
+
+def _spawned() -> set[int]:
+    import psutil
+
+    out = set()
+    for p in psutil.process_iter(["pid", "cmdline"]):
+        if "multiprocessing.spawn" in " ".join(p.info["cmdline"] or ()) or "spawn_main" in " ".join(p.info["cmdline"] or ()):
+            out.add(p.pid)
+    return out
+
+
+def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT
+
+    out = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "orchestrator", "sweep", "paper-case-3", "--duration", "5", "--workers", "1",
+           "--grid", "law.gamma1=0.001,0.002,0.003,0.004", "--out", str(out)]
+    before = _spawned()
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "results.parquet").exists():
+            assert time.monotonic() < deadline and p.poll() is None, p.communicate()
+            time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr
+    written = read_table(out / "results.parquet")
+    assert 1 <= len(written) < 4 and all(r["status"] == "ok" for r in written)  # no cancelled point as a failure
+    assert f"interrupted: {len(written)} of 4 points were written" in stdout
+    deadline = time.monotonic() + 10
+    while _spawned() - before and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _spawned() - before, "the sweep's Dask workers outlived it"
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"ran {4 - len(written)}, already there {len(written)}" in r.stdout
+    assert len(read_table(out / "results.parquet")) == 4
