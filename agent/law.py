@@ -103,6 +103,8 @@ class AgentRates:
 def agent_params_from_scenario(sc: Scenario, follower_id: int) -> AgentParams:
     if not 1 <= follower_id <= sc.n_followers:
         raise AgentError(f"follower id {follower_id!r} is not in 1..{sc.n_followers}")
+    if not sc.law.builtin:  # until the follower's law is a seam a plugged-in law fits
+        raise AgentError(f"law {sc.law.kind}: plugged-in laws cannot run in this build yet")
     f = sc.follower(follower_id)
     return AgentParams(
         follower_id=follower_id,

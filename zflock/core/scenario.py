@@ -57,6 +57,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from zflock.core.lawplugin import BUILTIN_LAWS, validate_parameters
 from zflock.core.models import MODEL_KINDS, LagrangeModel, make_model
 from zflock.core.potentials import POTENTIAL_KINDS, PotentialError
 
@@ -75,14 +76,22 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class LawSpec:
-    """Control law A, B or C of SPEC.md and its common gains."""
+    """Control law A, B or C of SPEC.md and its common gains, or a plugged-in law
+    (zflock/core/lawplugin.py): ``target`` is its class ("module:Name"), ``params`` its
+    validated ``Parameters``, and the built-in gains are unused."""
 
-    kind: str  # "A" | "B" | "C"
+    kind: str  # "A" | "B" | "C" | "package.module:Name" | an entry point's name
     gamma: float  # γ, law A velocity-matching gain
     alpha: float  # α, law B gain
     sign: str  # "sgn" | "tanh"
     tanh_gain: float  # k in tanh(k ·)
     deadzone: float  # law C: no gain growth while the 1-norm on the RHS is below this
+    target: str | None = None  # a plugged-in law's class, "module:Name" (None: built-in)
+    params: Any = None  # a plugged-in law's Parameters instance
+
+    @property
+    def builtin(self) -> bool:
+        return self.target is None
 
 
 @dataclass(frozen=True)
@@ -245,14 +254,53 @@ _LAW_ONLY: dict[str, tuple[str, str]] = {
 }
 
 
-def _check_law_fields(path: str, tab: dict, kind: str, sign: str | None = None) -> None:
-    """Each field of ``tab`` that law ``kind`` never reads fails, naming the law."""
+def _check_law_fields(path: str, tab: dict, kind: str, sign: str | None = None, plugin=None) -> None:
+    """Each field of ``tab`` that law ``kind`` never reads fails, naming the law.  A
+    plugged-in law (``plugin``, a ``lawplugin.LawPlugin``) reads none of the built-in laws'
+    own fields and of the shared ones (``lawplugin.SHARED_FIELDS``) only those it declares in
+    ``reads``; its own parameters are checked by ``lawplugin.validate_parameters``."""
+    if plugin is not None:
+        from zflock.core.lawplugin import SHARED_FIELDS
+
+        own = {f.name for f in plugin.fields} if path == "law" else set()
+        for key in sorted(tab):
+            if key in own or key == "kind" and path == "law":
+                continue
+            if key in _LAW_ONLY:
+                raise ScenarioError(f"{path}.{key}", tab[key],
+                                    f"does not apply to law {kind} (it is {_LAW_ONLY[key][1]})")
+            if key in SHARED_FIELDS and key not in plugin.reads:
+                raise ScenarioError(f"{path}.{key}", tab[key], f"does not apply to law {kind} (it is "
+                                    f"{SHARED_FIELDS[key]}; the law reads {', '.join(sorted(plugin.reads)) or 'none of them'})")
+            if path == "law":
+                from zflock.core.lawplugin import parameter_doc
+
+                doc = parameter_doc(plugin)
+                known = ", ".join(["kind", *doc, *sorted(plugin.reads & {"Gamma"})])
+                raise ScenarioError(f"{path}.{key}", tab[key], f"unknown key of law {kind} (its fields: {known})")
+        return
     for key in sorted(tab):
         if key in _LAW_ONLY and kind not in _LAW_ONLY[key][0]:
             raise ScenarioError(f"{path}.{key}", tab[key], f"does not apply to law {kind} (it is {_LAW_ONLY[key][1]})")
     if sign is not None and sign != "tanh" and "tanh_gain" in tab:
         raise ScenarioError(f"{path}.tanh_gain", tab["tanh_gain"],
                             f"applies only with law.sign = 'tanh' (law.sign is {sign!r})")
+
+
+def _fail(path: str, value: Any, reason: str):
+    raise ScenarioError(path, value, reason)
+
+
+def _plugin_law(kind: Any):
+    """The plugged-in law ``law.kind`` names (zflock/core/lawplugin.py)."""
+    from zflock.core.lawplugin import LawPluginError, resolve_law
+
+    if not isinstance(kind, str) or not kind:
+        raise ScenarioError("law.kind", kind, "must be 'A', 'B', 'C', 'package.module:Name' or a registered law's name")
+    try:
+        return resolve_law(kind)
+    except LawPluginError as exc:
+        raise ScenarioError("law.kind", kind, str(exc)) from None
 
 
 def _num(path: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
@@ -390,35 +438,47 @@ def scenario_from_dict(raw: dict) -> Scenario:
     except PotentialError as exc:
         raise ScenarioError("potential", ptab, str(exc)) from None
 
-    ltab = _table(raw, "law")
-    lkind = _require(ltab, "law", "kind")
-    if lkind not in ("A", "B", "C"):
-        raise ScenarioError("law.kind", lkind, "must be 'A', 'B' or 'C'")
-    if lkind == "A":
-        _require(ltab, "law", "gamma")
-    if lkind == "B":
-        _require(ltab, "law", "alpha")
-    if lkind == "C":
-        _require(ltab, "law", "gamma1")
-        _require(ltab, "law", "gamma2")
-    sign = ltab.get("sign", "sgn")
-    _check_law_fields("law", ltab, lkind, sign)
-    if sign not in ("sgn", "tanh"):
-        raise ScenarioError("law.sign", sign, "must be 'sgn' or 'tanh'")
-    law = LawSpec(
-        kind=lkind,
-        gamma=_num("law.gamma", ltab.get("gamma", 0.0), nonneg=True),
-        alpha=_num("law.alpha", ltab.get("alpha", 0.0), nonneg=True),
-        sign=sign,
-        tanh_gain=_num("law.tanh_gain", ltab.get("tanh_gain", 1000.0), positive=True),
-        deadzone=_num("law.deadzone", ltab.get("deadzone", 0.0), nonneg=True),
-    )
-    law_gamma1 = ltab.get("gamma1", 0.0)
-    law_gamma2 = ltab.get("gamma2", 0.0)
-    law_Gamma = _require(ltab, "law", "Gamma")
+    lraw = raw.get("law")
+    lkind = _require(lraw, "law", "kind") if isinstance(lraw, dict) else None
+    plugin = None
+    if lkind is None or lkind in BUILTIN_LAWS:
+        ltab = _table(raw, "law")
+        lkind = _require(ltab, "law", "kind")
+    else:
+        plugin = _plugin_law(lkind)
+        ltab = lraw
+    if plugin is not None:
+        _check_law_fields("law", ltab, lkind, plugin=plugin)
+        law = LawSpec(kind=lkind, gamma=0.0, alpha=0.0, sign="sgn", tanh_gain=1000.0, deadzone=0.0, target=plugin.target,
+                      params=validate_parameters(plugin, ltab, _fail))
+        law_gamma1 = law_gamma2 = 0.0
+        law_Gamma = _require(ltab, "law", "Gamma") if "Gamma" in plugin.reads else 1.0  # Γ unread: I
+    else:
+        if lkind == "A":
+            _require(ltab, "law", "gamma")
+        if lkind == "B":
+            _require(ltab, "law", "alpha")
+        if lkind == "C":
+            _require(ltab, "law", "gamma1")
+            _require(ltab, "law", "gamma2")
+        sign = ltab.get("sign", "sgn")
+        _check_law_fields("law", ltab, lkind, sign)
+        if sign not in ("sgn", "tanh"):
+            raise ScenarioError("law.sign", sign, "must be 'sgn' or 'tanh'")
+        law = LawSpec(
+            kind=lkind,
+            gamma=_num("law.gamma", ltab.get("gamma", 0.0), nonneg=True),
+            alpha=_num("law.alpha", ltab.get("alpha", 0.0), nonneg=True),
+            sign=sign,
+            tanh_gain=_num("law.tanh_gain", ltab.get("tanh_gain", 1000.0), positive=True),
+            deadzone=_num("law.deadzone", ltab.get("deadzone", 0.0), nonneg=True),
+        )
+        law_gamma1 = ltab.get("gamma1", 0.0)
+        law_gamma2 = ltab.get("gamma2", 0.0)
+        law_Gamma = _require(ltab, "law", "Gamma")
 
     itab = _table(raw, "init", required=False)
-    _check_law_fields("init", itab, lkind)
+    _check_law_fields("init", itab, lkind, plugin=plugin)
     init_defaults = {
         "v0_m_s": itab.get("v0_m_s", [0.0] * p),
         "theta_hat0": itab.get("theta_hat0", [0.0] * ptheta),
@@ -455,7 +515,7 @@ def scenario_from_dict(raw: dict) -> Scenario:
         if fid != idx + 1:
             raise ScenarioError(f"{path}.id", fid, f"followers must be numbered 1..n in order; expected {idx + 1}")
         path = f"followers.{fid}"
-        _check_law_fields(path, ftab, lkind)
+        _check_law_fields(path, ftab, lkind, plugin=plugin)
         followers.append(
             FollowerSpec(
                 id=fid,
