@@ -200,7 +200,10 @@ def graph_check(sc: Scenario) -> dict:
 
 
 def _assumptions(sc: Scenario, chk: dict, leader_accel: float) -> dict:
-    """``{"theorem", "holds": {name: bool}, "warnings": [one line per broken assumption]}``."""
+    """``{"theorem", "holds": {name: bool}, "warnings": [one line per broken assumption]}``;
+    a plugged-in law has no theorem of the paper (theorem None, nothing checked)."""
+    if not sc.law.builtin:
+        return {"theorem": None, "holds": {}, "warnings": []}
     theorem = f"{THEOREMS[sc.law.kind]} (law {sc.law.kind})"
     holds: dict[str, bool] = {}
     warnings: list[str] = []
