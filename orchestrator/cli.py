@@ -177,6 +177,8 @@ def cmd_sweep(args) -> int:
                 duration_s=args.duration, dt_s=args.dt, overrides=args.overrides, scheduler=args.scheduler,
                 mode=args.mode, keep_runs=args.keep_runs, plot=args.plot, progress=not args.quiet,
                 echo=(lambda text: None) if args.quiet else None)
+    if res.rows and not args.quiet:
+        _print_sweep_rows(res.rows, [_grid_field(g) for g in args.grid], args.plot)
     print(f"{len(res.rows)} points in {res.table_path} (ran {res.ran}, already there {res.skipped}, "
           f"failed {res.failed})" + (f"; figure {res.figure}" if res.figure else ""))
     if res.failed:
@@ -184,6 +186,32 @@ def cmd_sweep(args) -> int:
               "the same command runs them again", file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
+
+
+SWEEP_ROWS_SHOWN = 40
+
+
+def _grid_field(text: str) -> str:
+    return text.split("=", 1)[0].strip()
+
+
+def _print_sweep_rows(rows: list[dict], fields: list[str], plot: str) -> None:
+    """The sweep's points: grid values (and seed), status, the plotted field."""
+    seeds = any(r.get("network.seed") is not None for r in rows)
+    cols = fields + (["network.seed"] if seeds and "network.seed" not in fields else [])
+    t = _table(f"{len(rows)} points", *cols, "status", plot)
+
+    def cell(v) -> str:
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return "–" if v is None else json.dumps(v) if isinstance(v, (list, dict)) else str(v)
+
+    shown = rows if len(rows) <= SWEEP_ROWS_SHOWN else rows[:SWEEP_ROWS_SHOWN]
+    for r in shown:
+        t.add_row(*[cell(r.get(c)) for c in cols], r.get("status", "–"), cell(r.get(plot)))
+    if len(rows) > len(shown):
+        t.add_row(*(["…"] * (len(cols) + 2)))
+    _print(t)
 
 
 def _table(title: str, *columns: str, show_header: bool = True):
