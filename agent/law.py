@@ -171,8 +171,6 @@ class AgentRates:
 def agent_params_from_scenario(sc: Scenario, follower_id: int) -> AgentParams:
     if not 1 <= follower_id <= sc.n_followers:
         raise AgentError(f"follower id {follower_id!r} is not in 1..{sc.n_followers}")
-    if not sc.law.builtin:  # until the follower's law is a seam a plugged-in law fits
-        raise AgentError(f"law {sc.law.kind}: plugged-in laws cannot run in this build yet")
     f = sc.follower(follower_id)
     return AgentParams(
         follower_id=follower_id,
@@ -351,8 +349,17 @@ def output_from_flat(out, k: int, follower_id: int, p: int, n_params: int) -> Ag
 
 
 def follower_law(params: AgentParams) -> FollowerLaw:
-    """The built-in law of ``params``: compiled where the kernels are built and the law,
-    model and potential have compiled forms, else on Python floats."""
+    """The law of ``params``: a plugged-in law's class (``law.kind`` "module:Name" or an
+    entry point, zflock/core/lawplugin.py) made from the parameters; a built-in law
+    compiled where the kernels are built and the law, model and potential have compiled
+    forms, else on Python floats."""
+    if not params.law.builtin:
+        from zflock.core.lawplugin import resolve_law
+
+        law = resolve_law(params.law.kind).cls(params)
+        if not isinstance(law, FollowerLaw):
+            raise AgentError(f"law {params.law.kind}: {type(law).__name__} is not an agent.law.FollowerLaw")
+        return law
     if kernels.AVAILABLE and kernels.law_config(params) is not None:
         return CompiledLaw(params)
     return PythonLaw(params)
