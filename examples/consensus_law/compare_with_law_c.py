@@ -4,7 +4,8 @@ zflock's Python API:
     python examples/consensus_law/compare_with_law_c.py [--duration S] [--out FIGURE.png]
 
 writes docs/figures/consensus-vs-law-c.png by default: max_i ||q̇_i − q̇_0|| and the
-smallest pair distance over time, and prints each run's summary figures.
+smallest pair distance over time, for law C, the example law on its nominal mass, and the
+example law on the true masses; and prints each run's summary figures.
 """
 from __future__ import annotations
 
@@ -39,8 +40,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     runs = {
         "law C (paper-case-3)": zflock.load("paper-case-3", duration_s=args.duration),
-        "consensus, nominal mass (example law)": zflock.load(HERE / "paper-case-3-consensus.toml",
-                                                             duration_s=args.duration),
+        "consensus, nominal mass 20 kg (example law)": zflock.load(HERE / "paper-case-3-consensus.toml",
+                                                                   duration_s=args.duration),
+        "consensus, the true masses": zflock.load(
+            HERE / "paper-case-3-consensus.toml", duration_s=args.duration,
+            overrides={f"followers.{i}.theta_hat0": [30.0 + 5 * i] for i in range(1, 5)}),
     }
     curves = {}
     for label, sc in runs.items():
