@@ -109,32 +109,44 @@ def load(scenario: str | os.PathLike | Scenario | Mapping, *, duration_s: float 
 # ----------------------------------------------------------------------------- results
 
 
-class _Arrays(Mapping):
-    """The run's stacked arrays by name (as in arrays.npz), read from the run directory on
-    first use."""
+class RunArrays(Mapping):
+    """The run's logged quantities by name, each a numpy array with one row per stored
+    round (k, t, q, qd, q0, qd0, qdd0, adjacency, u, v, v_dot, s, theta_hat, alpha, beta,
+    and the fault keys of a run with impairments; the store's layout, orchestrator/runlog.py).
+    Each is read from the run's store on first use and kept; ``reader`` is the store's
+    ``RunReader`` (blocks of rows, the final record), opened on first use too."""
 
     def __init__(self, run_dir: Path):
         self._run_dir = run_dir
-        self._data: dict | None = None
+        self._reader = None
+        self._data: dict = {}
 
-    def _load(self) -> dict:
-        if self._data is None:
-            from orchestrator.runlog import read_arrays
+    @property
+    def reader(self):
+        if self._reader is None:
+            from orchestrator.runlog import StoreError, open_run
 
-            self._data = read_arrays(self._run_dir)
-        return self._data
+            try:
+                self._reader = open_run(self._run_dir)
+            except StoreError as exc:
+                raise CliError(str(exc)) from None
+        return self._reader
 
     def __getitem__(self, name: str):
-        return self._load()[name]
+        if name not in self._data:
+            if name not in self.reader.quantities():
+                raise KeyError(name)
+            self._data[name] = self.reader.array(name)
+        return self._data[name]
 
     def __iter__(self):
-        return iter(self._load())
+        return iter(self.reader.quantities())
 
     def __len__(self) -> int:
-        return len(self._load())
+        return len(self.reader.quantities())
 
     def __repr__(self) -> str:
-        return f"<arrays of {self._run_dir}: {', '.join(self._load())}>"
+        return f"<arrays of {self._run_dir}: {', '.join(self)}>"
 
 
 def _remove_tree(path: str) -> None:
@@ -156,8 +168,20 @@ class RunResult:
         self.temporary = temporary
         self.signal = signal  # the signal that interrupted the run (None: it was not)
         self.monitor = monitor  # only with run(keep_monitor=True): the caller closes it (close())
-        self.arrays: Mapping[str, Any] = _Arrays(self.run_dir)
+        self.arrays = RunArrays(self.run_dir)
         self._cleanup = weakref.finalize(self, _remove_tree, str(self.run_dir)) if temporary else None
+
+    @property
+    def final(self) -> dict | None:
+        """The final record (k = rounds planned: the state at the end of the horizon) as
+        arrays by name, or None if the run did not reach its end."""
+        return self.arrays.reader.final
+
+    @property
+    def reader(self):
+        """The run store's ``orchestrator.runlog.RunReader`` (``iter_blocks`` for runs too
+        long to hold in memory)."""
+        return self.arrays.reader
 
     @property
     def error(self) -> str | None:
@@ -302,10 +326,13 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     """Run in-process into ``run_dir``."""
     from orchestrator.inproc import run_inproc
     from orchestrator.progress import RunProgress
-    from orchestrator.runlog import RunLogWriter
+    from orchestrator.runlog import RunLogWriter, StoreError
 
     t0 = time.perf_counter()
-    writer = RunLogWriter(run_dir, meta)
+    try:
+        writer = RunLogWriter(run_dir, meta)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
     batch: list[dict] = []
     batch_rounds = sc.runtime.telemetry_batch_rounds
     error = interrupted = None
@@ -331,11 +358,16 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
         run_inproc(sc, sink, on_round=on_round)
     except KeyboardInterrupt:
         error, interrupted = f"interrupted by SIGINT after {done} rounds", _signal.SIGINT
+    except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
+        error = str(exc)
     finally:
         t_end = time.perf_counter()
         display.update_rounds(done, t_loop, final=True)
         display.stop()
-        writer.close()
+        try:
+            writer.close()
+        except StoreError as exc:
+            error = error or str(exc)
         if monitor is not None and batch:
             monitor.log_records(batch)
     return RunOutcome(error, wall_s=time.perf_counter() - t0, startup_s=t_loop - t0, loop_s=t_end - t_loop,
@@ -377,7 +409,7 @@ def _discard_run_dir(run_dir: Path, created: bool) -> None:
 def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = None, *,
         overwrite: bool = False, run_id: str | None = None, figures: bool | None = None,
         rerun: str | Sequence[str] = "off", progress: bool = False, keep_monitor: bool = False,
-        on_start: Callable[[Path], None] | None = None, **distributed: Any) -> RunResult:
+        log_every: int = 1, on_start: Callable[[Path], None] | None = None, **distributed: Any) -> RunResult:
     """Run ``sc`` and return its ``RunResult``.
 
     ``mode``: ``"inproc"`` (every role's step function in this process) or
@@ -389,6 +421,8 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     ``rerun``: the monitor, as ``--rerun`` (``"off"`` by default, ``"save"``,
     ``"spawn"``, ``"serve"``, ``["connect", URL]``); ``keep_monitor`` leaves it open in
     ``result.monitor`` (``result.close()`` closes it).  ``progress``: the progress line.
+    ``log_every`` = m > 1 stores every m-th round only (``--log-every``; the summary's
+    metrics then come from those rounds).
     ``on_start(run_dir)`` is called once the directory is ready, before round 0.
     ``distributed``: options of the distributed run (``opts`` a
     ``zflock.net.transport.ZenohOptions``, ``plant_listen``, ``external``, ``forkserver``;
@@ -407,6 +441,8 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     if not isinstance(sc, Scenario):
         raise CliError(f"zflock.run needs a Scenario (zflock.load(...)), got {type(sc).__name__}")
     rerun_kind, _ = rerun_mode(rerun)  # validate before starting anything
+    if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 1:
+        raise CliError(f"--log-every {log_every}: need a whole number >= 1")
     if run_id is not None:  # a run id names a directory and a key prefix, in either mode
         from zflock.net.keys import KeyExprError, check_run_id
 
@@ -432,7 +468,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         raise
     if on_start is not None:
         on_start(run_dir)
-    meta = make_meta(sc, mode, run_id, sc.overrides)
+    meta = make_meta(sc, mode, run_id, sc.overrides, log_every=log_every)
     t0 = time.perf_counter()
     monitor = None
     outcome = None

@@ -71,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: monitor.rrd in the run directory), spawn, serve, off, or connect URL")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--log-every", type=int, default=1, metavar="M",
+                   help="store every M-th round only (long runs; the summary's metrics then come from those rounds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE",
                    help="a JSON5 Zenoh config file, the base of every process's Zenoh configuration "
@@ -110,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("view", help="replay a finished run into Rerun")
-    p.add_argument("run_dir", type=Path, help="a run directory written by `zflock run` (holds meta.json and log.msgpack)")
+    p.add_argument("run_dir", type=Path, help="a run directory written by `zflock run` (holds meta.json and store.zarr)")
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: replay.rrd in the run directory), spawn, serve or connect URL")
     p.set_defaults(func=cmd_view)
@@ -152,13 +154,15 @@ def cmd_run(args) -> int:
     try:
         result = api.run(sc, "inproc" if args.inproc else "distributed", args.out, overwrite=args.overwrite,
                          run_id=args.run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
-                         keep_monitor=rerun_mode == "serve", on_start=started, **options)
+                         keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started, **options)
     except api.RunInterrupted as exc:
         _print_summary(exc.result.summary, exc.result.run_dir)
+        _print_store_errors(exc.result.summary)
         print(f"zflock: {exc}", file=sys.stderr)
         return 128 + exc.signal  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
     with result:
         _print_summary(result.summary, result.run_dir)
+        _print_store_errors(result.summary)
         if result.monitor is not None and result.ok:
             print(f"the run is over; the web viewer stays up at {result.monitor.address} — Ctrl-C to stop it", flush=True)
             result.monitor.serve_until_interrupted()
@@ -186,6 +190,13 @@ def cmd_sweep(args) -> int:
               "the same command runs them again", file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
+
+
+def _print_store_errors(summary: dict) -> None:
+    """A store that could not be read or a summary that could not be written: one line each."""
+    for key in ("store_error", "summary_error"):
+        if summary.get(key):
+            print(f"zflock: {summary[key]}", file=sys.stderr)
 
 
 SWEEP_ROWS_SHOWN = 40
@@ -352,15 +363,23 @@ def cmd_check(args) -> int:
 def cmd_view(args) -> int:
     from orchestrator.replay import replay_run
 
+    from orchestrator.runlog import StoreError, open_run
+
     mode, url = _rerun_mode(args.rerun)
     if mode == "off":
         raise CliError("--rerun off: nothing to replay into (save, spawn, serve or connect URL)")
     run_dir = args.run_dir
     if not run_dir.is_dir():
         raise CliError(f"{run_dir}: no such run directory")
-    missing = [name for name in ("meta.json", "log.msgpack") if not (run_dir / name).is_file()]
-    if missing:
-        raise CliError(f"{run_dir}: not a complete run directory (no {' and no '.join(missing)})")
+    if not (run_dir / "meta.json").is_file():
+        raise CliError(f"{run_dir}: not a run directory (no meta.json)")
+    try:
+        reader = open_run(run_dir)
+    except StoreError as exc:
+        raise CliError(str(exc)) from None
+    if reader.rounds == 0 and reader.final is None:
+        raise CliError(f"{run_dir}: the store holds no rounds: nothing to replay")
+    print(f"{run_dir}: {reader.describe()}")
     out = replay_run(run_dir, mode=mode, url=url)
     if out:
         print(f"recording written to {out}")

@@ -1,8 +1,10 @@
 """``zflock view RUN_DIR``: replay a finished run's log into Rerun.
 
-The run directory's records (``log.msgpack``, read by ``orchestrator.runlog``) go to the
-same ``Monitor`` a live run uses, in large batches (one ``send_columns`` per entity per
-batch, not one call per value), so a replay shows exactly what the live view showed.
+The run's store (``store.zarr``, read block by block by ``orchestrator.runlog``, so memory
+does not grow with the run) goes, as per-round records, to the same ``Monitor`` a live run
+uses, in large batches (one ``send_columns`` per entity per batch, not one call per value),
+so a replay shows what the live view showed.  A store the writer did not close (a killed
+run) replays up to its last flush, with an event saying how many rounds it holds.
 In ``save`` mode the output is ``RUN_DIR/replay.rrd`` (its own recording id, so it does
 not merge with the live ``monitor.rrd`` when both are opened in one viewer).
 """
@@ -17,6 +19,7 @@ from orchestrator.monitor import Monitor, MonitorError
 
 REPLAY_RRD = "replay.rrd"
 BATCH_ROUNDS = 2000
+BATCH_BYTES = 32 << 20  # a replay batch holds about this much of records at most (large flocks: fewer rounds)
 
 
 def replay_records(
@@ -40,7 +43,7 @@ def replay_records(
     run_dir = Path(run_dir)
     rid = f"{meta.get('run_id', run_dir.name)}-replay"
     with Monitor(mode, run_dir, meta, url=url, rrd_name=rrd_name, recording_id=rid,
-                 flush_interval_s=0.0) as mon:
+                 flush_interval_s=0.0, world_every=1) as mon:  # a replay shows every round
         it = iter(records)
         count = 0
         notes = list(notes)
@@ -68,10 +71,19 @@ def replay_run(run_dir: Path, mode: str = "save", url: str | None = None) -> Pat
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise MonitorError(f"no run directory {run_dir}")
-    meta = runlog.read_meta(run_dir)
+    try:
+        reader = runlog.open_run(run_dir)
+        meta = reader.meta
+    except runlog.StoreError as exc:
+        raise MonitorError(str(exc)) from None
     notes: list[str] = []
+    if not reader.complete or reader.rounds == 0:
+        notes.append(f"replay of {run_dir}: the store holds {reader.describe()}")
     tracker = _lyapunov_tracker(run_dir, notes)
-    return replay_records(runlog.iter_records(run_dir), meta, run_dir, mode, url, notes=notes,
+    n = int(meta.get("n_followers", 1))
+    record_bytes = 8 * (n * (n + 1) + 24 * n + 16)  # α and the (n, p) blocks dominate
+    batch = int(max(50, min(BATCH_ROUNDS, BATCH_BYTES // record_bytes)))
+    return replay_records(reader.iter_records(), meta, run_dir, mode, url, notes=notes, batch_rounds=batch,
                           annotate=tracker.annotate if tracker is not None else None)
 
 

@@ -85,7 +85,7 @@ def test_run_equals_the_cli_run_and_open_run_is_the_same_object(tmp_path):
     assert _untimed(res.summary) == _untimed(cli_summary)
     cli_run = zflock.open_run(cli_dir)
     _same_arrays(res.arrays, cli_run.arrays)
-    assert res.arrays["q"].shape == (51, 4, 3)
+    assert res.arrays["q"].shape == (50, 4, 3) and res.final["q"].shape == (4, 3) and res.final["k"] == 50
     assert res.meta["overrides"] == cli_run.meta["overrides"] == ["law.gamma1=0.01", "scenario.duration_s=0.5",
                                                                   "scenario.dt_s=0.01"]
     again = zflock.open_run(res.run_dir)
@@ -106,7 +106,7 @@ def test_a_run_without_out_owns_a_temporary_directory(tmp_path):
         assert res.temporary and where.is_dir() and res.summary["rounds"] == 50
         assert not list(where.glob("*.png"))  # no figures unless asked: nobody would see them
         q = res.arrays["q"]
-    assert not where.exists() and q.shape == (51, 4, 3)
+    assert not where.exists() and q.shape == (50, 4, 3)
     res = zflock.run(sc)
     where = res.run_dir
     del res  # collected: removed too

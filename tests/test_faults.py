@@ -13,8 +13,9 @@ import pytest
 from conftest import make_scenario
 from distributed_helpers import distributed_run, inproc_run
 from orchestrator.inproc import iter_rounds
-from orchestrator.runlog import read_arrays, read_records
-from orchestrator.runner import summarise
+from orchestrator.compare import compare_runs
+from orchestrator.runlog import open_run, read_records
+from orchestrator.runner import summarise_run
 from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
 from zflock.core import faults
 from zflock.core.graph import adjacency
@@ -430,10 +431,10 @@ def test_record_keeps_the_true_graph_and_the_summary_counts_the_records(tmp_path
     delivered = np.stack([r["delivered"] for r in recs[:-1]])
     adj = np.stack([adjacency(np.asarray(r["q"]), np.asarray(r["q0"]), sc.sensing_radius_m) for r in recs[:-1]])
     assert dropped[1:].any() and not np.array_equal(delivered, adj)
-    arrays = read_arrays(run)
+    store = open_run(run)
     for key in faults.FAULT_KEYS:
-        assert arrays[key].shape[0] == sc.rounds
-    s = summarise(arrays, sc, "inproc", 1.0, None)
+        assert store.array(key).shape[0] == sc.rounds
+    s = summarise_run(store, sc, "inproc", 1.0, None)
     f = s["faults"]
     assert f["per_follower"]["dropped"] == dropped.sum(axis=(0, 2)).tolist()
     assert f["per_follower"]["rounds_with_drop"] == dropped.any(axis=2).sum(axis=0).tolist()
@@ -442,13 +443,12 @@ def test_record_keeps_the_true_graph_and_the_summary_counts_the_records(tmp_path
     sat = np.stack([r["saturated"] for r in recs[:-1]])
     assert f["per_follower"]["saturated_rounds"] == sat.sum(axis=0).tolist() and sat.any()
     assert f["drop_rate"] == dropped.sum() / (dropped.sum() + delivered.sum())
-    assert s["edges_lost"] == summarise(arrays, sc, "inproc", 1.0, None)["edges_lost"]
-    assert "faults" not in summarise(read_arrays(inproc_run(short("swarm-16", 5), tmp_path / "plain")),
-                                     short("swarm-16", 5), "inproc", 1.0, None)
+    assert s["edges_lost"] == summarise_run(store, sc, "inproc", 1.0, None)["edges_lost"]
+    assert "faults" not in summarise_run(open_run(inproc_run(short("swarm-16", 5), tmp_path / "plain")),
+                                         short("swarm-16", 5), "inproc", 1.0, None)
 
 
 def test_compare_reports_the_fault_keys(tmp_path):
-    from orchestrator.compare import compare_runs
 
     a = inproc_run(short(rounds=40, extra=ALL_ON), tmp_path / "a")
     b = inproc_run(short(rounds=40, extra=[*ALL_ON[1:], "network.seed=8"]), tmp_path / "b")
@@ -510,10 +510,11 @@ def test_distributed_equals_inproc_bit_for_bit_with_every_impairment_on(tmp_path
     res = distributed_run(sc, tmp_path / "dist", run_ids("faults"))
     assert res.error is None, res.error
     ref = inproc_run(sc, tmp_path / "ref")
-    assert (tmp_path / "dist" / "log.msgpack").read_bytes() == (ref / "log.msgpack").read_bytes()
+    assert not compare_runs(tmp_path / "dist", ref).differs(0.0)  # every stored number, bit for bit
+    assert set(faults.FAULT_KEYS) <= set(open_run(tmp_path / "dist").quantities())
     recs = read_records(tmp_path / "dist")
     assert all(set(faults.FAULT_KEYS) <= set(r) for r in recs[:-1])
     assert np.stack([r["dropped"] for r in recs[:-1]]).any()
     assert np.stack([r["saturated"] for r in recs[:-1]]).any()
-    assert json.loads(json.dumps(summarise(read_arrays(ref), sc, "x", 1.0, None)["faults"])) == \
-        summarise(read_arrays(tmp_path / "dist"), sc, "x", 1.0, None)["faults"]
+    assert json.loads(json.dumps(summarise_run(open_run(ref), sc, "x", 1.0, None)["faults"])) == \
+        summarise_run(open_run(tmp_path / "dist"), sc, "x", 1.0, None)["faults"]
