@@ -378,7 +378,7 @@ def _make_client(workers: int, scheduler: str | None):
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError) as exc:
             raise CliError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                            silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
@@ -472,6 +472,10 @@ def _run_points(todo: list[Point], raw: dict, out: Path, mode: str, keep_runs: b
     where = scheduler or f"a local cluster of {workers} worker process{'es' if workers > 1 else ''}"
     echo(f"running {len(todo)} point{'s' if len(todo) > 1 else ''} ({mode}) on {where}")
     client, cluster = _make_client(workers, scheduler)
+    import importlib.util
+
+    if importlib.util.find_spec("bokeh") is not None and getattr(client, "dashboard_link", None):
+        echo(f"Dask dashboard: {client.dashboard_link}")  # only with bokeh installed
     lock = threading.Lock()
     stopping = threading.Event()
     counts = {"done": 0, "failed": 0}

@@ -20,7 +20,7 @@ def scheduler():
 
     from distributed import LocalCluster
 
-    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
                            silence_logs=logging.ERROR)
     yield cluster.scheduler_address
     cluster.close()
@@ -155,8 +155,8 @@ def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_p
     from conftest import ROOT
 
     out = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "orchestrator", "sweep", "paper-case-3", "--duration", "5", "--workers", "1",
-           "--grid", "law.gamma1=0.001,0.002,0.003,0.004", "--out", str(out)]
+    cmd = [sys.executable, "-m", "orchestrator", "sweep", "paper-case-3", "--duration", "40", "--workers", "1",
+           "--grid", "law.gamma1=0.001,0.002,0.003,0.004,0.005", "--out", str(out)]
     before = _spawned()
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -171,13 +171,13 @@ def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_p
             p.kill()
     assert p.returncode == 130, stderr
     written = read_table(out / "results.parquet")
-    assert 1 <= len(written) < 4 and all(r["status"] == "ok" for r in written)  # no cancelled point as a failure
-    assert f"interrupted: {len(written)} of 4 points were written" in stdout
+    assert 1 <= len(written) < 5 and all(r["status"] == "ok" for r in written)  # no cancelled point as a failure
+    assert f"interrupted: {len(written)} of 5 points were written" in stdout
     deadline = time.monotonic() + 10
     while _spawned() - before and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not _spawned() - before, "the sweep's Dask workers outlived it"
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert f"ran {4 - len(written)}, already there {len(written)}" in r.stdout
-    assert len(read_table(out / "results.parquet")) == 4
+    assert f"ran {5 - len(written)}, already there {len(written)}" in r.stdout
+    assert len(read_table(out / "results.parquet")) == 5
