@@ -26,8 +26,9 @@ def short(name: str, rounds: int = 40, *extra: str):
 def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_path, run_ids, name, law, forkserver):
     """Law B runs with every process started by ``subprocess`` (no fork server), A and C
     with the fork server (orchestrator/forkserver.py): the numbers must not care."""
-    # the first telemetry batch (10 rounds) reaches the callback while ~190 rounds remain
-    sc = short(name, 200, "runtime.telemetry_batch_rounds=10")
+    # the first telemetry batch (10 rounds) reaches the callback while ~990 rounds remain
+    # (with the compiled kernels 200 rounds could be over, and the processes gone, by then)
+    sc = short(name, 1000, "runtime.telemetry_batch_rounds=10")
     assert sc.law.kind == law
     seen = {}
 
