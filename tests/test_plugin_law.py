@@ -131,3 +131,13 @@ def test_with_the_true_masses_and_a_constant_leader_the_flock_energy_never_incre
     err0 = np.linalg.norm(qd[0] - qd0[0], axis=-1).max()
     assert s["final_velocity_error"] < 0.25 * err0  # 0.245 -> 0.042 m/s in 100 s (slowly: the paper's potential)
     assert not s["collision"] and s["edges_lost"] == []
+
+
+def test_check_on_a_plugged_in_law_names_no_theorem():
+    """``zflock check`` looked the law up in the paper's theorems (KeyError, an internal error)."""
+    r = subprocess.run([sys.executable, "-m", "orchestrator", "check", str(SCENARIO), "--json"], capture_output=True,
+                       text=True, cwd=ROOT, env=dict(os.environ), timeout=60)
+    assert r.returncode == 0, r.stderr
+    chk = json.loads(r.stdout)
+    assert chk["law"] == KIND and chk["assumptions"] == {"theorem": None, "holds": {}, "warnings": []}
+    assert chk["leader_reaches_all"] is True
