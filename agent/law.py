@@ -349,8 +349,17 @@ def output_from_flat(out, k: int, follower_id: int, p: int, n_params: int) -> Ag
 
 
 def follower_law(params: AgentParams) -> FollowerLaw:
-    """The built-in law of ``params``: compiled where the kernels are built and the law,
-    model and potential have compiled forms, else on Python floats."""
+    """The law of ``params``: a plugged-in law's class (``law.kind`` "module:Name" or an
+    entry point, zflock/core/lawplugin.py) made from the parameters; a built-in law
+    compiled where the kernels are built and the law, model and potential have compiled
+    forms, else on Python floats."""
+    if not params.law.builtin:
+        from zflock.core.lawplugin import resolve_law
+
+        law = resolve_law(params.law.kind).cls(params)
+        if not isinstance(law, FollowerLaw):
+            raise AgentError(f"law {params.law.kind}: {type(law).__name__} is not an agent.law.FollowerLaw")
+        return law
     if kernels.AVAILABLE and kernels.law_config(params) is not None:
         return CompiledLaw(params)
     return PythonLaw(params)

@@ -3,6 +3,8 @@
     zflock run SCENARIO [--inproc] [--out DIR [--overwrite]] [--duration S] [--dt S] [--set F=V ...]
                         [--rerun save|spawn|serve|off|connect URL]
     zflock scenarios                  list the shipped scenarios
+    zflock sweep SCENARIO --grid F=V1,V2 [--grid ...] [--seeds K] [--workers W] --out DIR
+                                      a grid of runs on Dask into one table (results.parquet)
     zflock check SCENARIO [--strict]  validate; graph at t = 0, λmin(H(0)), the theorem's assumptions
     zflock view RUN_DIR               replay a finished run into Rerun
     zflock compare RUN_A RUN_B        largest difference between two runs' logs
@@ -25,10 +27,7 @@ from __future__ import annotations
 import argparse
 import errno
 import json
-import signal
 import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 EXIT_USAGE = 2
@@ -49,20 +48,10 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                    help="override any scenario field, e.g. law.gamma=0.05 or followers.2.theta=[40.0]")
 
 
-def _overrides(args) -> list[str]:
-    out = list(args.overrides)
-    if args.duration is not None:
-        out.append(f"scenario.duration_s={args.duration!r}")
-    if args.dt is not None:
-        out.append(f"scenario.dt_s={args.dt!r}")
-    return out
-
-
 def _load(args):
-    from zflock.core.scenario import load_scenario
+    from orchestrator.api import load
 
-    overrides = _overrides(args)
-    return load_scenario(args.scenario, overrides), overrides
+    return load(args.scenario, duration_s=args.duration, dt_s=args.dt, overrides=args.overrides)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,6 +80,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-id", help="the run id (default: scenario name, time and a random suffix)")
     p.set_defaults(func=cmd_run)
 
+    p = sub.add_parser("sweep", help="run a grid of scenario fields (x seeds) on Dask into one table and a figure")
+    _scenario_args(p)
+    p.add_argument("--grid", action="append", required=True, metavar="FIELD=V1,V2,...",
+                   help="a scenario field and its values, e.g. law.alpha=0.02,0.04 or 'init.theta_hat0=[0.0],[20.0]' "
+                        "(repeat for the product of several)")
+    p.add_argument("--seeds", type=int, default=1, metavar="K",
+                   help="run each point that has random parts (a [network] loss, jitter or noise) with K seeds: "
+                        "network.seed = s0 .. s0+K-1")
+    p.add_argument("--workers", type=int, default=None, metavar="W",
+                   help="worker processes of the local Dask cluster (default: the CPU count)")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="the sweep's directory: results.parquet, the figure, sweep.json; re-running resumes it")
+    p.add_argument("--scheduler", metavar="URL", help="an existing Dask scheduler, e.g. tcp://HOST:8786, instead of a local cluster")
+    p.add_argument("--mode", choices=("inproc", "distributed"), default="inproc",
+                   help="run each point in-process (default) or as a distributed run")
+    p.add_argument("--keep-runs", action="store_true", help="keep each point's run directory (DIR/runs/<digest>/, with figures)")
+    p.add_argument("--plot", default="final_velocity_error", metavar="FIELD",
+                   help="the summary field drawn against the first grid field (default final_velocity_error)")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.set_defaults(func=cmd_sweep)
+
     p = sub.add_parser("scenarios", help="list the shipped scenarios")
     p.set_defaults(func=cmd_scenarios)
 
@@ -117,226 +127,102 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _rerun_mode(values: list[str]) -> tuple[str, str | None]:
-    mode = values[0]
-    if mode not in ("save", "spawn", "serve", "connect", "off"):
-        raise CliError(f"--rerun {mode!r}: expected save, spawn, serve, off or connect URL")
-    if mode == "connect":
-        if len(values) != 2:
-            raise CliError("--rerun connect needs the viewer's URL, e.g. --rerun connect rerun+http://127.0.0.1:9876/proxy")
-        return mode, values[1]
-    if len(values) != 1:
-        raise CliError(f"--rerun {mode} takes no further argument, got {values[1:]}")
-    return mode, None
+    from orchestrator.api import rerun_mode
 
-
-class LiveMonitor:
-    """The Rerun monitor fed with telemetry batches, each record annotated with the
-    Lyapunov function V (metrics.LyapunovTracker) so that V is watched live too."""
-
-    def __init__(self, monitor, sc):
-        from orchestrator.metrics import LyapunovTracker
-
-        self._monitor = monitor
-        self._tracker = LyapunovTracker(sc)
-        self.address = getattr(monitor, "address", None)
-
-    def log_records(self, records: list[dict]) -> None:
-        self._monitor.log_records(self._tracker.annotate(records))
-
-    def event(self, text: str, level: str = "info") -> None:
-        self._monitor.event(text, level)
-
-    def serve_until_interrupted(self) -> None:
-        self._monitor.flush()
-        self._monitor.serve_until_interrupted()
-
-    def close(self) -> None:
-        self._monitor.close()
-
-
-def make_monitor(values: list[str], run_dir: Path, meta: dict, sc):
-    mode, url = _rerun_mode(values)
-    if mode == "off":
-        return None
-    from orchestrator.monitor import Monitor, MonitorError
-
-    try:
-        mon = Monitor(mode, run_dir, meta, url=url)
-    except MonitorError as exc:
-        text = str(exc)
-        raise CliError(text if text.startswith("--rerun") else f"--rerun {mode}: {text}") from None
-    if getattr(mon, "address", None):
-        print(f"rerun viewer: {mon.address}")
-    return LiveMonitor(mon, sc)
-
-
-@dataclass
-class RunOutcome:
-    """How a run went, whatever its mode: the error (None: it finished), the signal that
-    interrupted it, and its timing — ``wall_s`` the whole run, ``startup_s`` until the
-    rounds began, ``loop_s`` the rounds loop alone (None if it never started)."""
-
-    error: str | None
-    wall_s: float
-    startup_s: float | None = None
-    loop_s: float | None = None
-    signal: int | None = None
-
-
-def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False) -> RunOutcome:
-    """Run in-process into ``run_dir``."""
-    from orchestrator.inproc import run_inproc
-    from orchestrator.progress import RunProgress
-    from orchestrator.runlog import RunLogWriter, StoreError
-
-    t0 = time.perf_counter()
-    try:
-        writer = RunLogWriter(run_dir, meta)
-    except StoreError as exc:
-        raise CliError(str(exc)) from None
-    batch: list[dict] = []
-    batch_rounds = sc.runtime.telemetry_batch_rounds
-    error = interrupted = None
-    display = RunProgress(sc.rounds, sc.dt_s, progress)
-    done = 0
-
-    def sink(rec: dict) -> None:
-        writer.write(rec)
-        if monitor is not None:
-            batch.append(rec)
-            if len(batch) >= batch_rounds or rec["final"]:
-                monitor.log_records(batch)
-                batch.clear()
-
-    def on_round(k: int) -> None:
-        nonlocal done
-        done = k
-        display.update_rounds(k, t_loop)
-
-    display.start("in-process run")
-    t_loop = time.perf_counter()
-    try:
-        run_inproc(sc, sink, on_round=on_round)
-    except KeyboardInterrupt:
-        error, interrupted = f"interrupted by SIGINT after {done} rounds", signal.SIGINT
-    except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
-        error = str(exc)
-    finally:
-        t_end = time.perf_counter()
-        display.update_rounds(done, t_loop, final=True)
-        display.stop()
-        try:
-            writer.close()
-        except StoreError as exc:
-            error = error or str(exc)
-        if monitor is not None and batch:
-            monitor.log_records(batch)
-    return RunOutcome(error, wall_s=time.perf_counter() - t0, startup_s=t_loop - t0, loop_s=t_end - t_loop,
-                      signal=interrupted)
-
-
-def _run_distributed(args, sc, run_dir: Path, run_id: str, meta: dict, monitor) -> RunOutcome:
-    from orchestrator.cli_roles import run_distributed_from_cli
-
-    t0 = time.perf_counter()
-    res = run_distributed_from_cli(args, sc, run_dir, run_id, meta, monitor)
-    # the plant times its own rounds loop; after a failure it has not, and the orchestrator's
-    # time from the plant's "ready" to the end stands in (None if the rounds never began)
-    loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.rounds > 0 else None)
-    return RunOutcome(res.error, wall_s=time.perf_counter() - t0, startup_s=res.startup_s, loop_s=loop_s,
-                      signal=res.signal)
+    return rerun_mode(values)
 
 
 def cmd_run(args) -> int:
-    from orchestrator.runner import default_run_dir, finalize, make_meta, new_run_id, prepare_run_dir
+    """``zflock run``: ``zflock.load`` and ``zflock.run`` (orchestrator/api.py), printed."""
+    from orchestrator import api
 
-    sc, overrides = _load(args)
+    sc = _load(args)
     rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
+    options = {}
     if not args.inproc:
-        from orchestrator.cli_roles import zenoh_options_from_run_args
+        from orchestrator.cli_roles import distributed_options_from_cli
 
-        zenoh_options_from_run_args(args)  # a bad --zenoh-config fails before the run directory exists
-    if args.run_id is not None:  # a run id names a directory and a key prefix, in either mode
-        from zflock.net.keys import KeyExprError, check_run_id
+        options = distributed_options_from_cli(args)  # a bad --zenoh-config fails before the run directory exists
 
-        try:
-            check_run_id(args.run_id)
-        except KeyExprError as exc:
-            raise CliError(f"--run-id: {exc}") from None
-    run_id = args.run_id or new_run_id(sc)
-    run_dir = Path(args.out or default_run_dir(run_id))
-    created = not run_dir.exists()
-    run_dir = prepare_run_dir(run_dir, sc, overwrite=args.overwrite)
-    args.run_dir = run_dir  # where main() writes the traceback of an internal error
-    note = _duration_note(sc)
-    if note:
-        print(f"zflock: note: {note}", file=sys.stderr)
-    _warn_assumptions(sc)
-    mode = "inproc" if args.inproc else "distributed"
-    if args.log_every < 1:
-        raise CliError(f"--log-every {args.log_every}: need a whole number >= 1")
-    meta = make_meta(sc, mode, run_id, overrides, log_every=args.log_every)
-    t0 = time.perf_counter()
-    monitor = None
-    outcome = None
-    not_started = False
+    def started(run_dir: Path) -> None:
+        args.run_dir = run_dir  # where main() writes the traceback of an internal error
+        note = _duration_note(sc)
+        if note:
+            print(f"zflock: note: {note}", file=sys.stderr)
+        _warn_assumptions(sc)
+
     try:
-        monitor = make_monitor(args.rerun, run_dir, meta, sc)
-        t_monitor = time.perf_counter()
-        if args.inproc:
-            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=not args.quiet)
-        else:
-            outcome = _run_distributed(args, sc, run_dir, run_id, meta, monitor)
-    except CliError:
-        not_started = True  # a user error before round 0 (no viewer, a busy port): nothing was run
-        raise
-    finally:
-        if outcome is None:  # nothing to summarise: close what was opened and leave
-            if monitor is not None:
-                monitor.close()
-            if not_started:
-                _discard_run_dir(run_dir, created)  # so that the same --out works once the error is fixed
-    wall_s = time.perf_counter() - t0
-    error = outcome.error
-    try:
-        if monitor is not None:
-            monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
-        # start-up includes the monitor's (a viewer spawned, a server bound)
-        startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
-        # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not
-        summary = finalize(run_dir, sc, mode, wall_s, error, make_figures=not args.no_figures and outcome.signal is None,
-                           timing={"startup_s": startup_s, "loop_s": outcome.loop_s})
-        _print_summary(summary, run_dir)
-        if monitor is not None and rerun_mode == "serve" and error is None:
-            print(f"the run is over; the web viewer stays up at {monitor.address} — Ctrl-C to stop it", flush=True)
-            monitor.serve_until_interrupted()
-    finally:
-        if monitor is not None:
-            monitor.close()
-    for key in ("store_error", "summary_error"):
-        if summary.get(key):
-            print(f"zflock: {summary[key]}", file=sys.stderr)
-    if outcome.signal is not None:
-        print(f"zflock: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
-        return 128 + int(outcome.signal)  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
-    if error is not None:
-        print(f"zflock: run failed: {error} (logs up to round {summary['rounds']} are in {run_dir})", file=sys.stderr)
+        result = api.run(sc, "inproc" if args.inproc else "distributed", args.out, overwrite=args.overwrite,
+                         run_id=args.run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
+                         keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started, **options)
+    except api.RunInterrupted as exc:
+        _print_summary(exc.result.summary, exc.result.run_dir)
+        _print_store_errors(exc.result.summary)
+        print(f"zflock: {exc}", file=sys.stderr)
+        return 128 + exc.signal  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
+    with result:
+        _print_summary(result.summary, result.run_dir)
+        _print_store_errors(result.summary)
+        if result.monitor is not None and result.ok:
+            print(f"the run is over; the web viewer stays up at {result.monitor.address} — Ctrl-C to stop it", flush=True)
+            result.monitor.serve_until_interrupted()
+    if not result.ok:
+        print(f"zflock: run failed: {result.error} (logs up to round {result.summary['rounds']} are in {result.run_dir})",
+              file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
 
 
-def _discard_run_dir(run_dir: Path, created: bool) -> None:
-    """Remove what this invocation wrote into ``run_dir`` (all of it: it was new or empty)."""
-    import shutil
+def cmd_sweep(args) -> int:
+    """``zflock sweep``: ``zflock.sweep`` (orchestrator/sweep.py), printed."""
+    from orchestrator.sweep import sweep
 
-    try:
-        if created:
-            shutil.rmtree(run_dir)
-        else:
-            for entry in run_dir.iterdir():
-                shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
-    except OSError:
-        pass
+    res = sweep(args.scenario, args.grid, out=args.out, seeds=args.seeds, workers=args.workers,
+                duration_s=args.duration, dt_s=args.dt, overrides=args.overrides, scheduler=args.scheduler,
+                mode=args.mode, keep_runs=args.keep_runs, plot=args.plot, progress=not args.quiet,
+                echo=(lambda text: None) if args.quiet else None)
+    if res.rows and not args.quiet:
+        _print_sweep_rows(res.rows, [_grid_field(g) for g in args.grid], args.plot)
+    print(f"{len(res.rows)} points in {res.table_path} (ran {res.ran}, already there {res.skipped}, "
+          f"failed {res.failed})" + (f"; figure {res.figure}" if res.figure else ""))
+    if res.failed:
+        print(f"zflock: {res.failed} point(s) failed: their rows say why (status, error); "
+              "the same command runs them again", file=sys.stderr)
+        return EXIT_RUN_FAILED
+    return 0
+
+
+def _print_store_errors(summary: dict) -> None:
+    """A store that could not be read or a summary that could not be written: one line each."""
+    for key in ("store_error", "summary_error"):
+        if summary.get(key):
+            print(f"zflock: {summary[key]}", file=sys.stderr)
+
+
+SWEEP_ROWS_SHOWN = 40
+
+
+def _grid_field(text: str) -> str:
+    return text.split("=", 1)[0].strip()
+
+
+def _print_sweep_rows(rows: list[dict], fields: list[str], plot: str) -> None:
+    """The sweep's points: grid values (and seed), status, the plotted field."""
+    seeds = any(r.get("network.seed") is not None for r in rows)
+    cols = fields + (["network.seed"] if seeds and "network.seed" not in fields else [])
+    t = _table(f"{len(rows)} points", *cols, "status", plot)
+
+    def cell(v) -> str:
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return "–" if v is None else json.dumps(v) if isinstance(v, (list, dict)) else str(v)
+
+    shown = rows if len(rows) <= SWEEP_ROWS_SHOWN else rows[:SWEEP_ROWS_SHOWN]
+    for r in shown:
+        t.add_row(*[cell(r.get(c)) for c in cols], r.get("status", "–"), cell(r.get(plot)))
+    if len(rows) > len(shown):
+        t.add_row(*(["…"] * (len(cols) + 2)))
+    _print(t)
 
 
 def _table(title: str, *columns: str, show_header: bool = True):
@@ -439,7 +325,7 @@ def _warn_assumptions(sc) -> None:
 def cmd_check(args) -> int:
     from orchestrator.metrics import graph_check
 
-    sc, overrides = _load(args)
+    sc = _load(args)
     chk = graph_check(sc)
     chk.update({"scenario": sc.name, "law": sc.law.kind, "followers": sc.n_followers, "rounds": sc.rounds, "digest": sc.digest})
     broken = chk["assumptions"]["warnings"]
