@@ -96,6 +96,7 @@ CLAIM_CONFIRM_S = 2.0  # an abort claim stands once the plant is gone, or this l
 WATCHDOG_MARGIN_S = 2.0  # beyond runtime.round_timeout_s: no round logged for that long and the run is stuck
 EVENT_LINES_PER_S = 100  # events.log lines per sender per second; beyond, counted
 MONITOR_BACKLOG = 2048  # telemetry batches waiting for the monitor; beyond, the monitor skips (and counts) them
+MONITOR_BACKLOG_BYTES = 128 * 2**20  # and the most bytes of their arrays (a batch at N = 64 is megabytes)
 
 
 class DistributedError(RuntimeError):
@@ -956,14 +957,16 @@ def _process_state(pid: int) -> str | None:
 class _MonitorFeed:
     """The live view's own queue and thread: the orchestrator hands each batch of records
     (and each events.log line) over and goes on, so a monitor slower than the run never
-    holds up the collection of telemetry.  Up to MONITOR_BACKLOG batches wait — the
-    monitor then lags; beyond that it skips batches (``dropped``; the run's log has them
-    all).  ``close`` waits for the backlog.  A monitor that raises on records is disabled
+    holds up the collection of telemetry.  Up to MONITOR_BACKLOG batches and
+    MONITOR_BACKLOG_BYTES bytes of their arrays wait — the monitor then lags; beyond that it
+    skips batches (``dropped``; the run's log has them all).  ``close`` waits for the backlog.  A monitor that raises on records is disabled
     (``failed``); one that cannot show events only loses the events."""
 
-    def __init__(self, monitor, max_batches: int = MONITOR_BACKLOG):
+    def __init__(self, monitor, max_batches: int = MONITOR_BACKLOG, max_bytes: int = MONITOR_BACKLOG_BYTES):
         self.monitor = monitor
         self.max_batches = int(max_batches)
+        self.max_bytes = int(max_bytes)
+        self._waiting_bytes = 0
         self.dropped = 0
         self.failed: BaseException | None = None
         self._waiting = 0
@@ -972,13 +975,21 @@ class _MonitorFeed:
         self._thread = threading.Thread(target=self._run, name="zflock-monitor-feed", daemon=True)
         self._thread.start()
 
+    @staticmethod
+    def batch_bytes(records: list[dict]) -> int:
+        """The bytes a batch holds: its arrays' buffers, plus a little per other value."""
+        return sum(getattr(value, "nbytes", 64) for record in records for value in record.values())
+
     def records(self, records: list[dict]) -> None:
+        size = self.batch_bytes(records)
         with self._lock:
-            if self.failed is not None or self._waiting >= self.max_batches:
+            if self.failed is not None or self._waiting >= self.max_batches or (
+                    self._waiting and self._waiting_bytes + size > self.max_bytes):
                 self.dropped += self.failed is None
                 return
             self._waiting += 1
-        self._q.put(("records", records))
+            self._waiting_bytes += size
+        self._q.put(("records", (records, size)))
 
     def event(self, text: str, level: str) -> None:
         if self.failed is None and self._waiting < self.max_batches:
@@ -991,8 +1002,10 @@ class _MonitorFeed:
                 return
             what, data = item
             if what == "records":
+                data, size = data
                 with self._lock:
                     self._waiting -= 1
+                    self._waiting_bytes -= size
                 if self.failed is None:
                     try:
                         self.monitor.log_records(data)

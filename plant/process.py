@@ -75,6 +75,9 @@ REMOTE = zenoh.Locality.REMOTE
 TELEMETRY_MAX_AGE_S = 0.2
 TELEMETRY_BACKLOG = 1024
 """Most telemetry batches waiting for the sender thread (50 rounds each by default)."""
+TELEMETRY_BACKLOG_BYTES = 64 * 2**20
+"""Most bytes of telemetry waiting for the sender thread: with many followers a batch is
+megabytes, and a count alone would let a stalled reader hold gigabytes in the plant."""
 TELEMETRY_CLOSE_S = 5.0
 """How long the plant waits, at the end, for its telemetry backlog to go out."""
 
@@ -108,16 +111,19 @@ class TelemetrySender:
     """The plant's telemetry batches, put by a thread of their own: the round loop hands a
     batch over and goes on, so a reader that stops reading (with Zenoh's lowlatency
     transport a put waits for every subscriber's socket) holds up this thread, never a
-    round.  At most ``max_batches`` wait; beyond that a batch is dropped and counted — its
-    sequence number stays used, so the orchestrator sees the gap and the run is not
-    reported ok."""
+    round.  At most ``max_batches`` batches and ``max_bytes`` bytes wait (a batch alone
+    larger than ``max_bytes`` still goes when nothing waits); beyond that a batch is dropped
+    and counted — its sequence number stays used, so the orchestrator sees the gap and the
+    run is not reported ok."""
 
-    def __init__(self, publisher, max_batches: int = TELEMETRY_BACKLOG):
+    def __init__(self, publisher, max_batches: int = TELEMETRY_BACKLOG, max_bytes: int = TELEMETRY_BACKLOG_BYTES):
         self._pub = publisher
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._waiting = 0
+        self._waiting_bytes = 0
         self.max_batches = int(max_batches)
+        self.max_bytes = int(max_bytes)
         self.sent = 0
         self.dropped = 0
         self.failed = 0
@@ -127,19 +133,22 @@ class TelemetrySender:
         self._thread.start()
 
     def send(self, parts: list[bytes]) -> bool:
+        size = sum(len(part) for part in parts)
         with self._lock:
-            if self._waiting >= self.max_batches:
+            if self._waiting >= self.max_batches or (self._waiting and self._waiting_bytes + size > self.max_bytes):
                 self.dropped += 1
                 return False
             self._waiting += 1
-        self._q.put(parts)
+            self._waiting_bytes += size
+        self._q.put((parts, size))
         return True
 
     def _run(self) -> None:
         while True:
-            parts = self._q.get()
-            if parts is None:
+            item = self._q.get()
+            if item is None:
                 return
+            parts, size = item
             t0 = self.put_since = time.monotonic()
             try:
                 for part in parts:
@@ -150,11 +159,16 @@ class TelemetrySender:
             self.blocked_max_s = max(self.blocked_max_s, time.monotonic() - t0)
             with self._lock:
                 self._waiting -= 1
+                self._waiting_bytes -= size
                 self.sent += 1
 
     @property
     def waiting(self) -> int:
         return self._waiting
+
+    @property
+    def waiting_bytes(self) -> int:
+        return self._waiting_bytes
 
     def close(self, timeout_s: float) -> bool:
         """Let the backlog go out (up to ``timeout_s``); False if the thread is stuck."""
