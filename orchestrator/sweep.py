@@ -35,8 +35,10 @@ only what is missing, and a wider grid runs only the new points.  A table of ano
 (another scenario, --set, --duration or --dt) is refused.
 
 Where points run: a ``distributed.LocalCluster`` of ``workers`` worker processes (one
-thread each: a point is one CPU-bound run), or the existing cluster at ``scheduler``
-(``tcp://HOST:8786``; its workers need this zflock installed — the worker checks that it
+thread each: a point is one CPU-bound run) on loopback with Dask's temporary TLS
+credentials (mutual TLS: no other client can reach it), or the existing cluster at
+``scheduler`` (``tcp://HOST:8786``, or ``tls://`` with the credentials of Dask's own
+configuration, ``distributed.comm.tls``; its workers need this zflock installed — the worker checks that it
 resolves each point's scenario to the same digest).  Points run in-process by default,
 ``mode="distributed"`` runs each as a distributed run.
 """
@@ -378,8 +380,12 @@ def _make_client(workers: int, scheduler: str | None):
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError) as exc:
             raise CliError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+    # security=True: Dask's temporary credentials — the scheduler listens on tls:// and takes
+    # only clients and workers that hold this cluster's certificate, so another user of the
+    # host cannot connect to the loopback port and have code run as ours (a tcp:// scheduler
+    # runs whatever a client sends)
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                           silence_logs=logging.ERROR)
+                           host="127.0.0.1", security=True, silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 

@@ -181,3 +181,27 @@ def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_p
     assert r.returncode == 0, r.stderr
     assert f"ran {5 - len(written)}, already there {len(written)}" in r.stdout
     assert len(read_table(out / "results.parquet")) == 5
+
+
+def test_the_local_cluster_takes_no_client_without_its_credentials():
+    """A tcp:// Dask scheduler runs whatever a client sends: on a shared host any local user
+    could reach the sweep's loopback port and run code as the sweep's user.  The local
+    cluster is mutual TLS with Dask's temporary credentials."""
+    from distributed import Client
+    from distributed.security import Security
+
+    from orchestrator.sweep import _make_client
+
+    client, cluster = _make_client(1, None)
+    try:
+        address = cluster.scheduler_address
+        assert address.startswith("tls://127.0.0.1:"), address
+        assert client.submit(sum, [1, 2]).result(timeout=60) == 3
+        for stranger in (address, address.replace("tls://", "tcp://")):
+            with pytest.raises(Exception):  # noqa: B017 - Dask raises TypeError (no TLS context) or a comm error
+                Client(stranger, timeout=3)
+        with pytest.raises(Exception):  # noqa: B017 - a certificate of its own is not the cluster's
+            Client(address, security=Security.temporary(), timeout=3)
+    finally:
+        client.close()
+        cluster.close()
