@@ -43,7 +43,7 @@ import os
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -215,6 +215,18 @@ def run_metrics(result, base_adjacency: np.ndarray | None, period_s: float) -> d
 # ----------------------------------------------------------------------------- running
 
 
+class SerialExecutor(Executor):
+    """``--workers 1``: every run in this process, in submission order."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        f = Future()
+        try:
+            f.set_result(fn(*args, **kwargs))
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller by .result()
+            f.set_exception(exc)
+        return f
+
+
 def _load(point: Point, duration_s: float | None):
     import zflock
 
@@ -267,7 +279,7 @@ def study(cases=CASES, families=FAMILIES, seeds: int = 3, seed: int = 0, duratio
     series: dict = {}
     base: dict = {}
     with tempfile.TemporaryDirectory(prefix="zflock-robustness-") as tmp, \
-            ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
+            (ProcessPoolExecutor(max_workers=workers) if workers > 1 else SerialExecutor()) as pool:
         adj = {c: os.path.join(tmp, f"{c}-adjacency.npy") for c in cases}
         t0 = time.perf_counter()
         futs = {c: pool.submit(run_baseline, baseline_point(c), duration_s, adj[c]) for c in cases}
