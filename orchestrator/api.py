@@ -326,6 +326,7 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     """Run in-process into ``run_dir``."""
     from orchestrator.inproc import run_inproc
     from orchestrator.progress import RunProgress
+    from plant.dynamics import NonFiniteInput
     from orchestrator.runlog import RunLogWriter, StoreError
 
     t0 = time.perf_counter()
@@ -359,6 +360,8 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     except KeyboardInterrupt:
         error, interrupted = f"interrupted by SIGINT after {done} rounds", _signal.SIGINT
     except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
+        error = str(exc)
+    except NonFiniteInput as exc:  # a follower's law diverged: the run fails, as the distributed one does
         error = str(exc)
     finally:
         t_end = time.perf_counter()

@@ -209,12 +209,28 @@ def _rk4(model: LagrangeModel, q, qd, u, theta, h: float):
     )
 
 
+class NonFiniteInput(ValueError):
+    """A follower's commanded input holds a NaN or an infinity: the plant cannot integrate
+    it (the distributed plant refuses the same message, zflock/net/wire.py)."""
+
+
+def _check_finite(u: np.ndarray, k: int) -> None:
+    if np.isfinite(u.sum()) or np.isfinite(u).all():  # the sum is the fast path; it may overflow
+        return
+    i, c = (int(x[0]) for x in np.nonzero(~np.isfinite(u)))
+    raise NonFiniteInput(f"follower {i + 1}'s input u at round {k} holds a non-finite number "
+                         f"({float(u[i, c])!r} at element {c})")
+
+
 def plant_step(state: PlantState, u: np.ndarray, params: PlantParams) -> PlantState:
     """Integrate every follower over [t_k, t_k + dt] under the held inputs u (n, p): the
-    commanded ones, limited first when the scenario sets ``plant.u_max_N``."""
+    commanded ones, limited first when the scenario sets ``plant.u_max_N``.  A non-finite
+    u raises ``NonFiniteInput`` (a law that diverged, e.g. a barrier potential evaluated
+    at a noisy distance beyond R), rather than integrating it into a NaN state."""
     u = np.asarray(u, dtype=float)
     if u.shape != state.q.shape:
         raise ValueError(f"controls have shape {u.shape}, expected {state.q.shape}")
+    _check_finite(u, state.round)
     if params.actuator is not None:
         u = faults.saturate(u, params.actuator)[0]
     h = params.dt_s / params.substeps
