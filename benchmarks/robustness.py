@@ -61,10 +61,13 @@ DELAY_LEVELS = (1, 5, 20)
 NOISE_LEVELS = (0.1, 1.0)
 NOISE_VELOCITY_PER_M = 0.01  # σ_v [m/s] per σ_q [m]
 U_MAX_FACTORS = (2.0, 1.0, 0.5)
+CASE_DURATION_S = {"swarm-16": 900.0}
+"""Horizons other than the scenario's own: swarm-16's 300 s ends before its unimpaired
+velocities match (0.11 m/s over the last leader period; 3.5 mm/s at 900 s)."""
 EDGE_ROUNDS_LOST_NOTE = "edge-rounds lost: Σ_k |E_base(k) \\ E(k)| / Σ_k |E_base(k)|"
 
 COLUMNS = ("case", "family", "level", "setting", "seed", "status", "vel_err_end_m_s", "vel_err_last_period_m_s",
-           "min_distance_m", "collision", "edges_lost_end", "edges_gained_end", "edge_rounds_lost",
+           "min_distance_m", "collision", "max_initial_edge_distance_m", "edges_lost_end", "edges_gained_end", "edge_rounds_lost",
            "V_end_over_V0", "V_max_rise", "alpha_max_end", "beta_max_end", "drop_rate", "delayed_frac",
            "saturated_frac")
 
@@ -161,6 +164,32 @@ def edges_lost_against(base_adjacency: np.ndarray, adjacency: np.ndarray) -> dic
             "edge_rounds": (int(missing.sum()) / total) if total else 0.0}
 
 
+def edge_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Agent ids (a, b) of the columns of ``undirected_edges``: (0, i) for i = 1..n, then
+    the follower pairs (a, b), a < b."""
+    iu = np.triu_indices(n, k=1)
+    return (np.concatenate([np.zeros(n, dtype=np.int64), iu[0] + 1]),
+            np.concatenate([np.arange(1, n + 1), iu[1] + 1]))
+
+
+def separation_series(q: np.ndarray, q0: np.ndarray, initial_edges: np.ndarray,
+                      chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Per round: the smallest distance between any two agents (leader included) and the
+    largest distance of a pair of Ḡ(0) (``initial_edges``, a row of ``undirected_edges``):
+    the margins to a collision and to R.  (K, n, p), (K, p) → (K,), (K,), in chunks of
+    rounds so that memory stays small for long runs."""
+    n = q.shape[1]
+    a, b = edge_pairs(n)
+    sel = np.asarray(initial_edges, dtype=bool)
+    dmin, dmax = np.empty(q.shape[0]), np.empty(q.shape[0])
+    for s in range(0, q.shape[0], chunk):
+        P = np.concatenate([q0[s:s + chunk, None, :], q[s:s + chunk]], axis=1)  # (k, n+1, p)
+        d = np.linalg.norm(P[:, a] - P[:, b], axis=-1)  # (k, pairs)
+        dmin[s:s + chunk] = d.min(axis=1)
+        dmax[s:s + chunk] = d[:, sel].max(axis=1) if sel.any() else np.nan
+    return dmin, dmax
+
+
 def velocity_error_series(qd: np.ndarray, qd0: np.ndarray) -> np.ndarray:
     """max_i ||q̇_i − q̇_0|| per round: (K, n, p), (K, p) → (K,)."""
     return np.linalg.norm(qd - qd0[:, None, :], axis=-1).max(axis=1)
@@ -176,8 +205,6 @@ def window_reduce(x: np.ndarray, every: int, how) -> np.ndarray:
 
 def run_metrics(result, base_adjacency: np.ndarray | None, period_s: float) -> dict:
     """The row and the plotted series of one finished run (a ``zflock.RunResult``)."""
-    from orchestrator.metrics import min_distance_series
-
     s, a = result.summary, result.arrays
     t, qd, qd0 = a["t"], a["qd"], a["qd0"]
     ve = velocity_error_series(qd, qd0)
@@ -206,9 +233,12 @@ def run_metrics(result, base_adjacency: np.ndarray | None, period_s: float) -> d
     else:
         row.update(edges_lost_end=0, edges_gained_end=0, edge_rounds_lost=0.0)
     every = max(1, int(round(1.0 / result.scenario.dt_s)))  # one point per simulated second
-    dmin = min_distance_series({"q": a["q"], "q0": a["q0"]})
+    e0 = undirected_edges(np.asarray(a["adjacency"][:1]))[0]
+    dmin, dmax = separation_series(np.asarray(a["q"]), np.asarray(a["q0"]), e0)
+    row["max_initial_edge_distance_m"] = float(dmax.max())
     series = {"t": t[::every].copy(), "vel_err": window_reduce(ve, every, np.maximum),
-              "min_distance": window_reduce(dmin, every, np.minimum)}
+              "min_distance": window_reduce(dmin, every, np.minimum),
+              "max_initial_edge_distance": window_reduce(dmax, every, np.maximum)}
     return {"row": row, "series": series, "wall_s": s.get("wall_s", math.nan)}
 
 
@@ -248,6 +278,8 @@ def run_baseline(point: Point, duration_s: float | None, adjacency_path: str) ->
         out["u_abs_max"] = float(np.abs(u).max())
         out["u_norm_max"] = float(np.linalg.norm(u, axis=-1).max())
         out["collision_distance_m"] = sc.collision_distance_m
+        out["sensing_radius_m"] = sc.sensing_radius_m
+        out["duration_s"] = sc.duration_s
         out["d_bar_m"] = getattr(sc.potential, "d_bar_m", None)
     return out
 
@@ -282,14 +314,15 @@ def study(cases=CASES, families=FAMILIES, seeds: int = 3, seed: int = 0, duratio
             (ProcessPoolExecutor(max_workers=workers) if workers > 1 else SerialExecutor()) as pool:
         adj = {c: os.path.join(tmp, f"{c}-adjacency.npy") for c in cases}
         t0 = time.perf_counter()
-        futs = {c: pool.submit(run_baseline, baseline_point(c), duration_s, adj[c]) for c in cases}
+        horizon = {c: duration_s if duration_s is not None else CASE_DURATION_S.get(c) for c in cases}
+        futs = {c: pool.submit(run_baseline, baseline_point(c), horizon[c], adj[c]) for c in cases}
         for c in cases:
             base[c] = futs[c].result()
-            echo(f"{c}: unimpaired run, {base[c]['wall_s']:.1f} s; largest |u_c| = {base[c]['u_abs_max']:.4g} N "
+            echo(f"{c}: unimpaired run of {base[c]['duration_s']:g} s in {base[c]['wall_s']:.1f} s; largest |u_c| = {base[c]['u_abs_max']:.4g} N "
                  f"(largest ||u|| = {base[c]['u_norm_max']:.4g} N)")
         points = [(c, p) for c in cases for p in study_points(c, families, seeds, seed, base[c]["u_abs_max"])]
         echo(f"{len(points)} impaired runs on {workers} worker(s) ...")
-        futs2 = [pool.submit(run_point, p, duration_s, adj[c]) for c, p in points]
+        futs2 = [pool.submit(run_point, p, horizon[c], adj[c]) for c, p in points]
         results = []
         for (c, p), f in zip(points, futs2):
             m = f.result()
@@ -306,7 +339,8 @@ def study(cases=CASES, families=FAMILIES, seeds: int = 3, seed: int = 0, duratio
             if p.case == c:
                 rows.append(_row(p, m))
                 series[(c, p.family, p.level, p.seed)] = m["series"]
-    facts = {c: {k: base[c][k] for k in ("u_abs_max", "u_norm_max", "collision_distance_m", "d_bar_m")}
+    facts = {c: {k: base[c][k] for k in ("u_abs_max", "u_norm_max", "collision_distance_m", "sensing_radius_m",
+                                         "d_bar_m", "duration_s")}
              for c in cases}
     return rows, facts, series
 
@@ -348,6 +382,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
             "vel_err_end_m_s": float(np.mean([r["vel_err_end_m_s"] for r in rs])),
             "min_distance_m": min(r["min_distance_m"] for r in rs),
             "collisions": sum(r["collision"] for r in rs),
+            "max_initial_edge_distance_m": max(r["max_initial_edge_distance_m"] for r in rs),
             "edges_lost_end": float(np.mean([r["edges_lost_end"] for r in rs])),
             "edge_rounds_lost": float(np.mean([r["edge_rounds_lost"] for r in rs])),
             "V_end_over_V0": float(np.mean([r["V_end_over_V0"] for r in rs])),
@@ -362,9 +397,9 @@ def aggregate(rows: list[dict]) -> list[dict]:
 def markdown_table(rows: list[dict]) -> str:
     """The aggregated table as GitHub markdown (velocities in mm/s)."""
     head = ("| case | impairment | runs | max ‖q̇_i − q̇_0‖, last period [mm/s] (seeds' range) | at the end [mm/s] "
-            "| min distance [m] | collisions | edges lost at the end | edge-rounds lost | V_end / V(0) "
+            "| min distance [m] | collisions | largest distance of a Ḡ(0) pair [m] | edges lost at the end | edge-rounds lost | V_end / V(0) "
             "| largest rise of V | max α_ij at the end | max β_i at the end | saturated rounds |")
-    lines = [head, "|" + "|".join(["---"] * 2 + ["---:"] * 12) + "|"]
+    lines = [head, "|" + "|".join(["---"] * 2 + ["---:"] * 13) + "|"]
     for r in aggregate(rows):
         fam = "none" if r["family"] == "none" else f"{r['family']}: {r['setting']}"
         if r["family"] == "none":
@@ -374,6 +409,7 @@ def markdown_table(rows: list[dict]) -> str:
         lines.append(
             f"| {r['case']} | {fam} | {r['runs']}{failed} | {r['vel_err_last_period_m_s'] * 1e3:.3g}{spread} "
             f"| {r['vel_err_end_m_s'] * 1e3:.3g} | {r['min_distance_m']:.4g} | {r['collisions']} "
+            f"| {r['max_initial_edge_distance_m']:.4g} "
             f"| {r['edges_lost_end']:.3g} | {r['edge_rounds_lost']:.3g} | {r['V_end_over_V0']:.4g} "
             f"| {_fmt(r['V_max_rise'])} | {r['alpha_max_end']:.3g} | {r['beta_max_end']:.3g} "
             f"| {r['saturated_frac']:.3g} |")
@@ -446,17 +482,25 @@ def figures(rows: list[dict], facts: dict, series: dict, out_dir: Path, families
     plt.close(fig)
     written.append(p)
 
-    # 2. minimum distance against the level, with the collision line
-    fig, axes = plt.subplots(1, len(fams), figsize=(4.2 * len(fams), 3.8), sharey=True, squeeze=False)
+    # 2. the margins: the smallest distance (to a collision) and the largest distance of a
+    #    pair of Ḡ(0) (to R, where an initial edge would be lost), against the level
+    fig, axes = plt.subplots(2, len(fams), figsize=(4.2 * len(fams), 6.6), sharey="row", squeeze=False)
+    d_col = min(f["collision_distance_m"] for f in facts.values())
+    R = min(f["sensing_radius_m"] for f in facts.values())
     for ax, fam in zip(axes[0], fams):
         level_panel(ax, fam, "min_distance_m", lambda v: v)
-        d_col = min(f["collision_distance_m"] for f in facts.values())
         ax.axhline(d_col, color="red", lw=1.5, label=f"collision distance {d_col:g} m")
         ax.set_ylim(bottom=0)
         ax.set_title(fam)
+    for ax, fam in zip(axes[1], fams):
+        level_panel(ax, fam, "max_initial_edge_distance_m", lambda v: v)
+        ax.axhline(R, color="red", lw=1.5, label=f"R = {R:g} m: an edge of Ḡ(0) lost")
+        ax.set_ylim(0, 1.05 * R)
     axes[0][0].set_ylabel("smallest distance between two agents [m]")
+    axes[1][0].set_ylabel("largest distance of a pair of Ḡ(0) [m]")
     axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.suptitle("Separation under impairments (red: collision)")
+    axes[1][0].legend(fontsize=7, loc="lower left")
+    fig.suptitle("Separation margins under impairments (red: collision, top; an initial edge lost, bottom)")
     fig.tight_layout()
     p = out_dir / "robustness-min-distance.png"
     fig.savefig(p, dpi=110)
