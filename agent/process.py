@@ -13,6 +13,13 @@ a second different measurement for a round).  The plant ends the run with a ``st
 event on ``meas/<i>`` and then leaves; if the plant's liveliness token vanishes without
 a stop, the follower exits with status 3.
 
+Rejoining (``--rejoin``: a follower restarted under ``runtime.on_follower_loss`` =
+"restart", or started by hand for a lost one): the first measurement it gets may be of any
+round k₂; its controller is fresh (``agent_init``: v0, θ̂0, α0, β0 of the scenario) and
+counts its own rounds from there — the measurement of round k is stepped as its round
+k − k₂, so its first one fixes the pair families (zflock/core/outages.py); its answers
+carry the run's round k.
+
 Readiness: the follower declares its liveliness token ``alive/agent/<i>`` only once its
 subscriber exists and its ``ctrl/<i>`` publisher is matched by the plant's subscriber,
 so the plant may start round 0 as soon as it sees every token.
@@ -23,11 +30,11 @@ import sys
 
 from agent.law import agent_init, agent_params_from_scenario, agent_step
 from zflock.net import wire
-from zflock.net.cliargs import add_role_arguments
+from zflock.net.cliargs import add_rejoin_argument, add_role_arguments
 from zflock.net.roleproc import RoleSetupError, answer_plant, load_role_inputs, role_main
 
 
-def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None = None) -> int:
+def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None = None, rejoin: bool = False) -> int:
     if not 1 <= follower_id <= sc.n_followers:
         raise RoleSetupError(f"--id {follower_id}: the scenario has followers 1..{sc.n_followers}")
     dims = wire.Dims.of(sc)
@@ -38,25 +45,35 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
         return wire.decode_measurement(msg, run=keys.run_id, follower_id=follower_id, dims=dims, round=k,
                                        digest=sc.digest)
 
+    first = None  # the round this controller started at (0, or the round it rejoined at)
+
     def answer(msg: dict, k: int) -> bytes:
-        nonlocal state
-        state, out = agent_step(state, validate(msg, k), params)
+        nonlocal state, first
+        meas = validate(msg, k)
+        if first is None:
+            first = k
+        if first:  # a rejoined controller counts its own rounds (module docstring)
+            state, out = agent_step(state, meas._replace(round=k - first), params)
+            out = out._replace(round=k)
+        else:
+            state, out = agent_step(state, meas, params)
         return wire.encode_output(out, keys.run_id, sc.digest)
 
     return answer_plant(sc, keys, opts, name=f"agent-{follower_id}", alive_key=keys.alive("agent", follower_id),
                         in_key=keys.meas(follower_id), out_key=keys.ctrl(follower_id), answer=answer,
                         validate=validate, expected=lambda k: k, request_type="meas",
                         max_bytes=wire.Limits.of(sc, keys.run_id).meas, startup_timeout_s=startup_timeout_s,
-                        unit="rounds")
+                        unit="rounds", rejoin=rejoin)
 
 
 def build_parser(ap) -> None:
     add_role_arguments(ap, "agent")
+    add_rejoin_argument(ap)
 
 
 def _run(ns) -> int:
     sc, keys, opts = load_role_inputs(ns)
-    return run_agent(sc, keys, opts, ns.id, ns.startup_timeout)
+    return run_agent(sc, keys, opts, ns.id, ns.startup_timeout, rejoin=getattr(ns, "rejoin", False))
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m agent") -> int:

@@ -189,7 +189,9 @@ class RunResult:
 
     @property
     def ok(self) -> bool:
-        return self.summary.get("status") == "ok"
+        """It ran to its end: status "ok", or "ok_with_faults" (followers were lost and the
+        run went on, ``runtime.on_follower_loss``; summary ``faults.outages``)."""
+        return self.summary.get("status") in ("ok", "ok_with_faults")
 
     @property
     def mode(self) -> str:
@@ -261,6 +263,7 @@ class RunOutcome:
     startup_s: float | None = None
     loop_s: float | None = None
     signal: int | None = None
+    faults: dict | None = None  # lost followers: outages (and late answers, restarts) — zflock/core/outages.py
 
 
 class LiveMonitor:
@@ -322,9 +325,11 @@ def make_monitor(values: str | Sequence[str], run_dir: Path, meta: dict, sc):
     return LiveMonitor(mon, sc)
 
 
-def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False) -> RunOutcome:
-    """Run in-process into ``run_dir``."""
+def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False,
+                      outages=None) -> RunOutcome:
+    """Run in-process into ``run_dir``; ``outages``: an ``OutageSchedule`` to replay."""
     from orchestrator.inproc import run_inproc
+    from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
     from orchestrator.progress import RunProgress
     from orchestrator.runlog import RunLogWriter, StoreError
 
@@ -338,8 +343,11 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     error = interrupted = None
     display = RunProgress(sc.rounds, sc.dt_s, progress)
     done = 0
+    tracker = OutageTracker(sc.n_followers) if (outages or records_answered(sc.runtime.on_follower_loss)) else None
 
     def sink(rec: dict) -> None:
+        if tracker is not None and not rec["final"]:
+            tracker.feed(rec["k"], rec[ANSWERED_KEY])
         writer.write(rec)
         if monitor is not None:
             batch.append(rec)
@@ -355,7 +363,7 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     display.start("in-process run")
     t_loop = time.perf_counter()
     try:
-        run_inproc(sc, sink, on_round=on_round)
+        run_inproc(sc, sink, on_round=on_round, outages=outages)
     except KeyboardInterrupt:
         error, interrupted = f"interrupted by SIGINT after {done} rounds", _signal.SIGINT
     except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
@@ -371,7 +379,7 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
         if monitor is not None and batch:
             monitor.log_records(batch)
     return RunOutcome(error, wall_s=time.perf_counter() - t0, startup_s=t_loop - t0, loop_s=t_end - t_loop,
-                      signal=interrupted)
+                      signal=interrupted, faults={"outages": tracker.outages} if tracker is not None else None)
 
 
 def run_distributed_to_dir(sc, run_dir: Path, run_id: str, meta: dict, monitor=None, progress: bool = False,
@@ -390,8 +398,11 @@ def run_distributed_to_dir(sc, run_dir: Path, run_id: str, meta: dict, monitor=N
     # the plant times its own rounds loop; after a failure it has not, and the orchestrator's
     # time from the plant's "ready" to the end stands in (None if the rounds never began)
     loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.rounds > 0 else None)
+    faults = None
+    if res.outages or res.late_answers is not None or res.restarts:
+        faults = {"outages": res.outages, "late_answers": res.late_answers, "restarts": res.restarts}
     return RunOutcome(res.error, wall_s=time.perf_counter() - t0, startup_s=res.startup_s, loop_s=loop_s,
-                      signal=res.signal)
+                      signal=res.signal, faults=faults)
 
 
 def _discard_run_dir(run_dir: Path, created: bool) -> None:
@@ -409,7 +420,8 @@ def _discard_run_dir(run_dir: Path, created: bool) -> None:
 def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = None, *,
         overwrite: bool = False, run_id: str | None = None, figures: bool | None = None,
         rerun: str | Sequence[str] = "off", progress: bool = False, keep_monitor: bool = False,
-        log_every: int = 1, on_start: Callable[[Path], None] | None = None, **distributed: Any) -> RunResult:
+        log_every: int = 1, on_start: Callable[[Path], None] | None = None, outages=None,
+        **distributed: Any) -> RunResult:
     """Run ``sc`` and return its ``RunResult``.
 
     ``mode``: ``"inproc"`` (every role's step function in this process) or
@@ -424,6 +436,10 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     ``log_every`` = m > 1 stores every m-th round only (``--log-every``; the summary's
     metrics then come from those rounds).
     ``on_start(run_dir)`` is called once the directory is ready, before round 0.
+    ``outages`` (in-process only): replay a distributed run's lost followers — a finished
+    run's directory or summary.json, or its ``faults.outages`` list (``zflock run --inproc
+    --outages RUN``; zflock/core/outages.py); the run then gives that run's numbers bit for
+    bit (its scenario must be that run's, ``runs/RUN/scenario.toml``).
     ``distributed``: options of the distributed run (``opts`` a
     ``zflock.net.transport.ZenohOptions``, ``plant_listen``, ``external``, ``forkserver``;
     ``orchestrator.distributed.DistributedRun``).
@@ -438,6 +454,16 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         raise CliError(f"mode {mode!r}: expected 'inproc' or 'distributed'")
     if mode == "inproc" and distributed:
         raise CliError(f"{', '.join(sorted(distributed))}: options of the distributed run (mode='distributed')")
+    schedule = None
+    if outages is not None:
+        from zflock.core.outages import OutageError, load_schedule
+
+        if mode != "inproc":
+            raise CliError("--outages: an outage schedule is replayed by the in-process run (--inproc)")
+        try:
+            schedule = load_schedule(outages, sc.n_followers, sc.rounds)
+        except OutageError as exc:
+            raise CliError(f"--outages: {exc}") from None
     if not isinstance(sc, Scenario):
         raise CliError(f"zflock.run needs a Scenario (zflock.load(...)), got {type(sc).__name__}")
     rerun_kind, _ = rerun_mode(rerun)  # validate before starting anything
@@ -477,7 +503,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         monitor = make_monitor(rerun, run_dir, meta, sc)
         t_monitor = time.perf_counter()
         if mode == "inproc":
-            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=progress)
+            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=progress, outages=schedule)
         else:
             outcome = run_distributed_to_dir(sc, run_dir, run_id, meta, monitor, progress=progress, **distributed)
     except CliError:
@@ -498,7 +524,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
         # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not
         summary = finalize(run_dir, sc, mode, wall_s, error, make_figures=figures and outcome.signal is None,
-                           timing={"startup_s": startup_s, "loop_s": outcome.loop_s})
+                           timing={"startup_s": startup_s, "loop_s": outcome.loop_s}, run_faults=outcome.faults)
     except BaseException:
         if monitor is not None:
             monitor.close()

@@ -78,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a JSON5 Zenoh config file, the base of every process's Zenoh configuration "
                         "(its settings win; zflock fills in only what it leaves unset, and the endpoints)")
     p.add_argument("--run-id", help="the run id (default: scenario name, time and a random suffix)")
+    p.add_argument("--outages", metavar="RUN|FILE",
+                   help="with --inproc: replay the lost followers of a finished run (its directory or summary.json, "
+                        "or a JSON list of {follower, from_round, to_round}); with that run's scenario.toml it gives "
+                        "that run's numbers bit for bit")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="run a grid of scenario fields (x seeds) on Dask into one table and a figure")
@@ -154,7 +158,8 @@ def cmd_run(args) -> int:
     try:
         result = api.run(sc, "inproc" if args.inproc else "distributed", args.out, overwrite=args.overwrite,
                          run_id=args.run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
-                         keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started, **options)
+                         keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started,
+                         outages=args.outages, **options)
     except api.RunInterrupted as exc:
         _print_summary(exc.result.summary, exc.result.run_dir)
         _print_store_errors(exc.result.summary)

@@ -113,7 +113,7 @@ def register(sub) -> None:
     """Add the distributed runtime's subcommands to ``zflock``'s subparsers.  Nothing
     here imports Zenoh or the step functions: those load when a command runs."""
     from orchestrator.bench import add_bench_arguments, main_from_args
-    from zflock.net.cliargs import add_role_arguments
+    from zflock.net.cliargs import add_rejoin_argument, add_role_arguments
 
     if "run" in sub.choices:
         _add_run_flags(sub.choices["run"])
@@ -122,6 +122,8 @@ def register(sub) -> None:
                        ("agent", "start follower --id I of a run by hand")):
         p = sub.add_parser(role, help=text)
         add_role_arguments(p, role)
+        if role == "agent":
+            add_rejoin_argument(p)
         p.set_defaults(func=_role(role))
 
     p = sub.add_parser("compare", help="largest difference per quantity between two runs' logs")

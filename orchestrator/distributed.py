@@ -26,6 +26,16 @@ Sequence:
    the batches the event counts, lets the children exit, then terminates whatever is left.
 
 SIGINT / SIGTERM on the orchestrator sends the plant a ``stop`` and ends the same way.
+
+Lost followers (``runtime.on_follower_loss`` "drift" / "restart", plant/process.py): the
+run goes on.  Its outages are read from the telemetry itself — every record of such a run
+carries ``answered`` (zflock/core/outages.py ``OutageTracker``) — and must equal the
+outages the plant's ``finished`` lists, else the run is not ok.  Under "restart" the
+plant's warning that follower i is lost (``stats.outage``) makes the orchestrator kill
+what is left of its process (a frozen one) and start it again with ``--rejoin`` after
+``runtime.restart_backoff_s`` (doubled for each further restart of it), at most
+``runtime.restart_attempts`` times per follower; the new process uses the same
+certificate and key (issued for its name at the start) and the fork server if there is one.
 A child that exits early, or a plant that vanishes, ends the run with a message naming it.
 
 The verdict cannot be faked by a message (issue 9).  With ``--security off`` any process
@@ -73,9 +83,10 @@ from typing import TYPE_CHECKING, Callable, Iterable
 
 import zenoh
 
-from orchestrator.procgroup import stop_groups
+from orchestrator.procgroup import signal_groups, stop_groups
 from orchestrator.progress import RunProgress
 from orchestrator.runlog import RunLogWriter, StoreError
+from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
 from zflock.net import wire
 from zflock.net.inbox import CONTROL, Gate, Inbox, RejectLog
 
@@ -142,6 +153,9 @@ class DistributedResult:
     signal: int | None = None  # the signal (SIGINT, SIGTERM) that interrupted the run
     integrity: dict = field(default_factory=dict)  # what the checks of the verdict found (see the module docstring)
     credentials_s: float | None = None  # time to make the run's CA and certificates (secured runs)
+    outages: list = field(default_factory=list)  # [{follower, from_round, to_round}] from the telemetry
+    late_answers: list | None = None  # per follower, answers of a lost follower the plant dropped
+    restarts: dict = field(default_factory=dict)  # follower name -> processes started again
 
 
 def _endpoint_for_children(endpoint: str) -> str:
@@ -182,6 +196,7 @@ class DistributedRun:
         self.dims = wire.Dims.of(sc)
         self.limits = wire.Limits.of(sc, run_id)
         self.children: dict[str, Child] = {}
+        self._launch_args: dict[str, tuple] = {}  # name -> _launch's (module, extra, endpoints), to start it again
         self.rejects = RejectLog(self._report_rejects)
         self.inbox = Inbox(self.rejects)
         self.tel_gate = Gate("telemetry", key=self.keys.telemetry, max_bytes=self.limits.telemetry, capacity=8192,
@@ -214,6 +229,11 @@ class DistributedRun:
         self._events_file = None
         self.store_error: str | None = None  # the first disk error (store or events.log): it ends the run
         self.result = DistributedResult(wall_s=0.0, error=None)
+        self.tolerant = records_answered(sc.runtime.on_follower_loss)
+        self.outage_tracker = OutageTracker(sc.n_followers)
+        self.retired: list[Child] = []  # processes of followers that were started again
+        self._restart_due: dict[int, float] = {}  # follower -> when to start it again
+        self._restarts: dict[int, int] = {}  # follower -> restarts so far
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
         unknown = self.external - set(names) - {MONITOR}
         if unknown:
@@ -272,6 +292,64 @@ class DistributedRun:
                 p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self.env,
                                      start_new_session=True, close_fds=True)
         self.children[name] = Child(name, cmd, p, out_path, err_path)
+        self._launch_args[name] = (module, extra, endpoints)
+
+    # ------------------------------------------------------------------ lost followers
+
+    def _on_outage(self, outage) -> None:
+        """The plant lost a follower (its warning's ``stats.outage``): under "restart",
+        plan to start it again (bounded attempts, back-off)."""
+        if self.sc.runtime.on_follower_loss != "restart" or not isinstance(outage, dict):
+            return
+        i = outage.get("follower")
+        name = f"agent-{i}"
+        if type(i) is not int or name not in self._launch_args or i in self._restart_due:
+            return
+        done = self._restarts.get(i, 0)
+        rt = self.sc.runtime
+        if done >= rt.restart_attempts:
+            self._log_line("orchestrator", "warning", f"{name} lost again: not restarted ({done} of "
+                           f"runtime.restart_attempts = {rt.restart_attempts} restarts used); it drifts")
+            return
+        wait_s = rt.restart_backoff_s * 2 ** done
+        self._restart_due[i] = time.monotonic() + wait_s
+        self._log_line("orchestrator", "info", f"{name} lost: restarting it in {wait_s:g} s "
+                       f"(restart {done + 1} of {rt.restart_attempts})")
+
+    def _restart_due_followers(self) -> None:
+        """Start again the followers whose back-off is over: what is left of the old
+        process (a frozen one) is killed first."""
+        if not self._restart_due:
+            return
+        now = time.monotonic()
+        for i in [i for i, t in self._restart_due.items() if t <= now]:
+            del self._restart_due[i]
+            name = f"agent-{i}"
+            old = self.children.get(name)
+            if old is not None:
+                signal_groups([old.popen], signal.SIGKILL, 2.0)
+                self.retired.append(old)
+            module, extra, endpoints = self._launch_args[name]
+            logs = self.run_dir / "logs"
+            n = self._restarts[i] = self._restarts.get(i, 0) + 1
+            for suffix in ("out", "err"):  # the old process's logs stay, renamed
+                path = logs / f"{name}.{suffix}"
+                if path.exists():
+                    path.replace(logs / f"{name}.{n - 1}.{suffix}")
+            extra = [*extra, "--rejoin"] if "--rejoin" not in extra else extra
+            try:
+                self._launch(name, module, extra, endpoints)
+            except OSError as exc:
+                self._log_line("orchestrator", "error", f"cannot start {name} again: {exc}")
+                continue
+            self.result.restarts[name] = n
+            try:
+                (logs / "processes.json").write_text(json.dumps(
+                    {nm: {"pid": c.pid, "cmd": c.cmd} for nm, c in self.children.items()}, indent=1) + "\n")
+            except OSError:
+                pass
+            self._log_line("orchestrator", "info", f"started {name} again (pid {self.children[name].pid}, "
+                           f"--rejoin; restart {n} of {self.sc.runtime.restart_attempts})")
 
     def _issue_credentials(self) -> None:
         """The run's CA and a certificate for every process (zflock/net/security.py):
@@ -353,6 +431,13 @@ class DistributedRun:
                 continue
             if not final and k > want:
                 self._record_problem(f"rounds {want}..{k - 1} missing from the telemetry")
+            if self.tolerant and not final:
+                answered = rec.get(ANSWERED_KEY)
+                if answered is None:
+                    self._record_problem(f"the record of round {k} has no '{ANSWERED_KEY}' (the run's "
+                                         f"runtime.on_follower_loss is {self.sc.runtime.on_follower_loss!r})")
+                    continue
+                self.outage_tracker.feed(k, answered)
             try:
                 writer.write(rec)
             except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
@@ -430,6 +515,8 @@ class DistributedRun:
         if ev.level == "error" and ev.sender != "plant":
             self.last_error[sender] = ev.text
         st = ev.stats or {}
+        if sender == "plant" and ev.kind == "log" and "outage" in st:
+            self._on_outage(st["outage"])
         if isinstance(st.get("peak_rss_mb"), (int, float)):
             self.result.peak_rss_mb[sender] = float(st["peak_rss_mb"])
         if isinstance(st.get("cpu_s"), (int, float)):
@@ -571,6 +658,8 @@ class DistributedRun:
                     ended = self._await_end_event(writer, 0.5)
                     break
                 kind, item, ev = self._pump(writer, 0.1)
+                if self._restart_due and not self.stop_sent:
+                    self._restart_due_followers()
                 if self.store_error is not None and error is None:
                     error = self.store_error
                 if kind == "tel":
@@ -816,6 +905,17 @@ class DistributedRun:
                                else "") + "): another process publishes on the telemetry key")
         if self.record_problems:
             problems.append(f"telemetry records out of order ({self.record_problems[0]})")
+        self.result.outages = [dict(o) for o in self.outage_tracker.outages]
+        if self.tolerant and ended is not None and ended.kind == "finished":
+            claimed = ended.stats.get("outages")
+            total = ended.stats.get("outages_total")
+            late = ended.stats.get("late_answers")
+            if isinstance(late, list) and len(late) == self.sc.n_followers and all(type(x) is int for x in late):
+                self.result.late_answers = late
+            if total != len(self.result.outages) or (claimed != self.result.outages[:len(claimed)]
+                                                     if isinstance(claimed, list) else True):
+                problems.append(f"the plant reported {total!r} outages ({str(claimed)[:200]}), the telemetry shows "
+                                f"{len(self.result.outages)} ({str(self.result.outages)[:200]})")
         self.result.integrity = {
             "telemetry_lost": list(lost[:100]), "telemetry_conflicts": list(self.assembler.conflicts),
             "telemetry_duplicates": self.assembler.duplicates, "record_problems": list(self.record_problems),
@@ -823,6 +923,8 @@ class DistributedRun:
             "end_events": [f"{c.ev.kind}: {c.ev.text}" for c in self.claims][:32],
             "rejected_by_orchestrator": self.rejects.total,
         }
+        if self.tolerant:
+            self.result.integrity["outages"] = self.result.outages[:100]
         if not problems:
             return error
         return "; ".join(([error] if error else []) + problems)
@@ -894,9 +996,9 @@ class DistributedRun:
                 c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
-        stop_groups([c.popen for c in self.children.values()])
+        stop_groups([c.popen for c in [*self.children.values(), *self.retired]])
         # a process group may hold grandchildren: make sure none survive
-        for c in self.children.values():
+        for c in [*self.children.values(), *self.retired]:
             try:
                 os.killpg(c.pid, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
@@ -910,6 +1012,7 @@ class DistributedRun:
             "wall_s": r.wall_s, "loop_s": r.loop_s, "startup_s": r.startup_s,
             "exit_codes": r.exit_codes, "peak_rss_mb": r.peak_rss_mb, "rejected": r.rejected, "cpu_s": r.cpu_s,
             "integrity": r.integrity,
+            "outages": r.outages, "late_answers": r.late_answers, "restarts": r.restarts,
             "processes": {n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
             "external": sorted(self.external),
             "security": {"mode": "on" if self.security else "off", "credentials_s": r.credentials_s,

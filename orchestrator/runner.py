@@ -122,11 +122,14 @@ def run_rates(rounds: int, wall_s: float, startup_s: float | None = None, loop_s
 
 
 def summarise_run(run, sc: Scenario, mode: str, wall_s: float, error: str | None,
-                  timing: dict | None = None) -> dict:
+                  timing: dict | None = None, run_faults: dict | None = None) -> dict:
     """The summary of a run from its store (``runlog.RunReader``), read block by block
     (metrics.RunSummariser): memory does not grow with the run's length; ``timing``:
     ``startup_s`` and ``loop_s`` (``run_rates``).  With
-    ``log_every`` = m > 1 the metrics come from the logged rounds only, and say so."""
+    ``log_every`` = m > 1 the metrics come from the logged rounds only, and say so.
+    ``run_faults``: what the run itself counted of lost followers (``outages``, and in a
+    distributed run ``late_answers``, ``restarts``: zflock/core/outages.py), into
+    ``faults``; a run that finished with outages has status "ok_with_faults"."""
     summ = metrics.RunSummariser(sc)
     tally = FaultTally(sc.n_followers)  # the modelled impairments' counts (zflock/core/faults.py)
     keys = list(metrics.SUMMARY_ROW_KEYS + metrics.SUMMARY_CONTROL_KEYS)
@@ -144,7 +147,8 @@ def summarise_run(run, sc: Scenario, mode: str, wall_s: float, error: str | None
     summary = {
         "scenario": sc.name,
         "mode": mode,
-        "status": "ok" if error is None else "failed",
+        "status": "failed" if error is not None else
+                  ("ok_with_faults" if run_faults and run_faults.get("outages") else "ok"),
         "error": error,
         "law": sc.law.kind,
         "followers": sc.n_followers,
@@ -163,11 +167,15 @@ def summarise_run(run, sc: Scenario, mode: str, wall_s: float, error: str | None
     summary.update(summ.result())
     if tally.any:
         summary["faults"] = tally.summary()
+    if run_faults is not None:
+        extra = {k: v for k, v in run_faults.items() if v is not None}
+        extra["policy"] = sc.runtime.on_follower_loss
+        summary.setdefault("faults", {}).update(extra)
     return summary
 
 
 def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str | None = None,
-             make_figures: bool = True, timing: dict | None = None) -> dict:
+             make_figures: bool = True, timing: dict | None = None, run_faults: dict | None = None) -> dict:
     """Write ``summary.json`` and the figures from what the store holds (also after a
     failure).  A store that cannot be read, or a summary that cannot be written (a full
     disk), is reported in the summary (``store_error``, ``summary_error``) rather than
@@ -178,7 +186,7 @@ def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str |
         store_error = None
     except StoreError as exc:
         run, store_error = None, str(exc)
-    summary = summarise_run(run, sc, mode, wall_s, error, timing)
+    summary = summarise_run(run, sc, mode, wall_s, error, timing, run_faults)
     if store_error is not None:
         summary["store_error"] = store_error
     if run is not None and not run.complete:

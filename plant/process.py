@@ -33,6 +33,20 @@ no one who connects to the plant's endpoint receives it, and no reader, however 
 holds up a round: a backlog beyond ``TELEMETRY_BACKLOG`` batches is dropped and counted
 (the orchestrator sees the missing sequence numbers).
 
+Lost followers (``runtime.on_follower_loss``, zflock/core/outages.py): under "abort" (the
+default) a lost follower ends the run as below.  Under "drift" and "restart" a follower
+whose liveliness token vanishes, or that has not answered round k within
+``runtime.round_timeout_s``, is *lost* from that round (from k + 1 if its answer for k
+was in): its row is ``outages.lost_row`` (u = 0, integrated by ``plant_step``), it gets
+no more measurements but a ``stop`` (so a frozen process that wakes up leaves), an answer
+it sends later is dropped and counted (``late_answers``), and a warning event carries
+``stats.outage`` = {follower, from_round, to_round: None} (the orchestrator restarts it
+under "restart").  Every round's record then has ``answered``.  A process that declares
+``alive/agent/<i>`` again while i is lost (a restart, or ``zflock agent --rejoin``) is
+taken back at the next round boundary k₂: it is sent round k₂'s measurement and its answer
+is waited for like any other (the outage's ``to_round`` = k₂; if it does not answer, the
+outage goes on).  The plant and the leader stay fail-fast.
+
 Failures (``Abort``): a follower or the leader that does not answer within
 ``runtime.round_timeout_s`` of the round's start (a watchdog thread wakes the receive
 loop; if the loop is itself stuck in a put — Zenoh's lowlatency transport writes to a
@@ -56,9 +70,11 @@ import time
 import traceback
 from collections import deque
 
+import numpy as np
 import zenoh
 
 from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
+from zflock.core.outages import ANSWERED_KEY, lost_row, records_answered
 from zflock.net import wire
 from zflock.core.record import make_final_record, make_record
 from zflock.core.types import Controls
@@ -75,6 +91,8 @@ REMOTE = zenoh.Locality.REMOTE
 TELEMETRY_MAX_AGE_S = 0.2
 TELEMETRY_BACKLOG = 1024
 """Most telemetry batches waiting for the sender thread (50 rounds each by default)."""
+MAX_OUTAGES_SENT = 64
+"""Most outages the plant's end event lists (with their total: an event stays small)."""
 TELEMETRY_CLOSE_S = 5.0
 """How long the plant waits, at the end, for its telemetry backlog to go out."""
 
@@ -217,6 +235,17 @@ class Plant:
         self._leader: dict[int, object] = {}  # round -> LeaderState, received, not yet used
         self._leader_asked = 0  # rounds 0 .. _leader_asked−1 have been asked for
         self._leader_pending: deque[tuple[int, int]] = deque()  # (first, count) asked, not yet received
+        # lost followers (module docstring): only under "drift" / "restart"
+        self.tolerant = records_answered(sc.runtime.on_follower_loss)
+        self.out: set[int] = set()  # followers lost and not back
+        self.outages: list[dict] = []  # {follower, from_round, to_round}, in the order they began
+        self.late = [0] * self.n  # answers of lost followers, dropped
+        self._joins: list[int] = []  # lost followers whose liveliness token came back (Zenoh's thread)
+        self._take_lock = threading.Lock()  # a loss and an answer of the same follower never cross
+        self._answered = None  # this round's answered flags (n,) bool
+        self._done_answered = None  # ... of the round in ``_done``
+        self._rows = None  # the last round's control rows (for ``lost_row``)
+        self._late_prefixes: tuple[bytes, ...] = ()  # ctrl headers of the rounds lost followers were lost in
 
     # ------------------------------------------------------------------ telemetry
 
@@ -230,7 +259,10 @@ class Plant:
 
     def _log_done(self) -> None:
         if self._done is not None:
-            self._log_record(make_record(*self._done))
+            rec = make_record(*self._done)
+            if self._done_answered is not None:
+                rec[ANSWERED_KEY] = self._done_answered
+            self._log_record(rec)
             self._done = None
 
     def _flush(self) -> None:
@@ -246,8 +278,77 @@ class Plant:
 
     def _on_leave(self, name: str) -> None:
         if self.running and name in self.watched:
+            if self.tolerant and name.startswith("agent-") and int(name[6:]) in self.out:
+                return  # already lost: its process leaving is no news
             self.lost.append(name)
             self.inbox.wake()
+
+    def _on_join(self, name: str) -> None:
+        """A liveliness token declared: a lost follower's new process (taken back at the
+        next round boundary, ``_take_back``)."""
+        if self.running and self.tolerant and name.startswith("agent-") and name in self.watched \
+                and int(name[6:]) in self.out:
+            self._joins.append(int(name[6:]))
+
+    # ------------------------------------------------------------------ lost followers
+
+    def _lose(self, i: int, k: int, why: str) -> None:
+        """Follower i is lost from round k (from k + 1 if its answer for k is in)."""
+        if i in self.out:
+            return
+        r = self._round
+        with self._take_lock:
+            self.out.add(i)
+            answered = r is not None and r.k == k and r.blocks[i - 1] is not None
+            if r is not None and r.k == k and not answered:
+                r.blocks[i - 1] = self._lost_block(i)
+                self._answered[i - 1] = False
+                r.missing -= 1
+        start = k + 1 if answered else k
+        last = next((o for o in reversed(self.outages) if o["follower"] == i), None)
+        if last is not None and last["to_round"] == start:  # taken back, never answered: the same outage
+            last["to_round"] = None
+            outage = last
+        else:
+            outage = {"follower": i, "from_round": start, "to_round": None}
+            self.outages.append(outage)
+        self._late_prefixes = wire.header_prefixes("ctrl", self.run_id, sorted({o["from_round"] for o in self.outages
+                                                                                if o["to_round"] is None}))
+        self.log.warning(f"agent-{i} lost from round {start}: {why}; runtime.on_follower_loss = "
+                         f"{self.sc.runtime.on_follower_loss!r}: it drifts with u = 0", stats={"outage": dict(outage)})
+        try:  # a frozen process that wakes up must leave, not answer rounds it no longer has
+            self.meas_pubs[i - 1].put(wire.encode_event("stop", f"agent-{i} lost from round {start}: {why}",
+                                                        run=self.run_id, sender="plant", k=k, level="error"))
+        except zenoh.ZError:
+            pass
+
+    def _lost_block(self, i: int) -> bytes:
+        prev = self._rows[i - 1] if self._rows is not None else None
+        return lost_row(prev, self.dims_width, self.dims.p).astype("<f8").tobytes()
+
+    def _fill_lost(self, r: "_Round") -> None:
+        """The rows of the followers lost before round r.k (right after ``_open_round``)."""
+        answered = self._answered = np.ones(self.n, dtype=bool)
+        if self.out:
+            with self._take_lock:
+                for i in self.out:
+                    r.blocks[i - 1] = self._lost_block(i)
+                    answered[i - 1] = False
+                    r.missing -= 1
+            if not r.missing:
+                self.inbox.wake()
+
+    def _take_back(self, k: int) -> None:
+        """Lost followers whose process came back answer again from round k."""
+        while self._joins:
+            i = self._joins.pop(0)
+            if i not in self.out:
+                continue
+            self.out.discard(i)
+            outage = next(o for o in reversed(self.outages) if o["follower"] == i)
+            outage["to_round"] = k
+            self.log.info(f"agent-{i} rejoined: it answers from round {k} with a fresh controller",
+                          stats={"rejoin": {"follower": i, "round": k}})
 
     def wake(self) -> None:
         """The watchdog's deadline passed: wake the round loop — and if it is stuck in a
@@ -335,7 +436,7 @@ class Plant:
                 seen.discard((key, payload))
         self._ctrl_taken[k] = taken = [None] * self.n
         self.ctrl_window = [j for j in range(k, k - CONFLICT_WINDOW - 1, -1) if j >= 0]  # waited for first
-        self.ctrl_gate.prefixes = self._ctrl_prefixes.of(self.ctrl_window)
+        self.ctrl_gate.prefixes = self._ctrl_prefixes.of(self.ctrl_window) + self._late_prefixes
         self._round = _Round(k, self.n, taken)  # last: from here on the answer thread fills it in
 
     def _explain_ctrl(self, data: bytes) -> str:
@@ -360,6 +461,9 @@ class Plant:
         if i is None:
             self.log.reject(key, f"no follower {key.rsplit('/', 1)[-1]!r} in this run (followers 1..{self.n})", payload)
             return
+        if i in self.out:
+            self.late[i - 1] += 1  # a late answer of a lost follower: dropped
+            return
         if r is None:
             self.log.reject(key, "an answer while no round is open (waiting for the leader's round 0)", payload)
             return
@@ -381,10 +485,14 @@ class Plant:
             if abort is not None:
                 self._post_abort(abort)
             return
-        taken[i - 1] = payload
-        self.ctrl_gate.seen.add((key, payload))
-        r.blocks[i - 1] = block
-        r.missing -= 1
+        with self._take_lock:
+            if i in self.out:  # lost while this answer was being checked
+                self.late[i - 1] += 1
+                return
+            taken[i - 1] = payload
+            self.ctrl_gate.seen.add((key, payload))
+            r.blocks[i - 1] = block
+            r.missing -= 1
         if not r.missing:
             self.inbox.wake()
 
@@ -468,11 +576,20 @@ class Plant:
         raise Abort(f"stopped by the orchestrator during round {k}: {ev.text}", None, k)
 
     def _check(self, k: int, answers, leader) -> None:
+        if self.lost and self.tolerant:
+            for who in [w for w in self.lost if w.startswith("agent-")]:
+                self.lost.remove(who)
+                self._lose(int(who[6:]), k, "its process exited (its liveliness token vanished)")
         if self.lost:
             who = self.lost[0]
             raise Abort(f"{who} exited (its liveliness token vanished) during round {k}", who, k)
         if self.watchdog.expired():
             late = [f"agent-{i + 1}" for i, a in enumerate(answers) if a is None] if answers is not None else []
+            if self.tolerant and late and leader is not None:
+                for who in late:
+                    self._lose(int(who[6:]), k, f"it did not answer round {k} within {self.timeout_s:g} s "
+                                                "(runtime.round_timeout_s)")
+                return
             if leader is None:
                 late.append("leader")
             names = _some(late)
@@ -507,10 +624,11 @@ class Plant:
             self.inbox.subscribe(session, keys.leader_state, self.leader_gate)
             self.inbox.subscribe(session, keys.event("orchestrator"), stop_gate)
             self.watchdog = Watchdog(self)
-            ready = Readiness(session, keys, on_leave=self._on_leave)
+            ready = Readiness(session, keys, on_leave=self._on_leave, on_join=self._on_join)
             pub = lambda key, s=session: ready.watch(s.declare_publisher(  # noqa: E731
                 key, congestion_control=BLOCK, express=True, allowed_destination=REMOTE))
-            meas_pubs = [pub(keys.meas(i)) for i in range(1, n + 1)]
+            self.meas_pubs = meas_pubs = [pub(keys.meas(i)) for i in range(1, n + 1)]
+            self.dims_width = 4 * self.dims.p + self.dims.n_params + n + 2  # types.output_floats
             self.req_pub = req_pub = pub(keys.leader_req)
             self.tel_pub = pub(keys.telemetry, tel_session or session)
             self.telemetry = TelemetrySender(self.tel_pub)
@@ -530,6 +648,7 @@ class Plant:
                 token = session.liveliness().declare_token(keys.alive("plant"))
                 log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds")
                 run_id, digest = self.run_id, self.digest
+                tolerant = self.tolerant
                 watchdog, meas_key = self.watchdog, keys.prefix + "/meas"
                 watchdog.arm(self.timeout_s)
                 self._ask_leader(0)
@@ -544,16 +663,25 @@ class Plant:
                     loop_gc.tick(k)
                     log.tick()
                     watchdog.arm(self.timeout_s)  # the round's bound covers its puts too
+                    if self._joins:
+                        self._take_back(k)
                     self._open_round(k)  # before the measurements: the answers may come right after them
+                    if tolerant:
+                        self._fill_lost(self._round)
                     meas, sensing, faults = sense(plant, leader, sensing, params)
                     self._putting = (time.monotonic(), meas_key)
-                    for p, m in zip(meas_pubs, meas):
+                    out = self.out
+                    for i0, (p, m) in enumerate(zip(meas_pubs, meas)):
+                        if out and i0 + 1 in out:
+                            continue  # a lost follower: no measurement (its body is still sensed by the others)
                         p.put(wire.encode_measurement(m, run_id, digest))
                     self._putting = None
                     self._ask_leader(k + self.leader_batch)
                     self._log_done()  # log round k−1 while the followers compute round k
                     blocks, leader_next = self._wait(k, True, k + 1)
                     controls = Controls.from_blocks(blocks, self.dims.p, self.dims.n_params)
+                    if tolerant:
+                        self._rows, self._done_answered = controls.flat, self._answered
                     self._done = (plant, leader, meas, controls, faults)
                     plant = plant_step(plant, controls.u, params)
                     leader = leader_next
@@ -568,6 +696,9 @@ class Plant:
                 stats = {"rounds": sc.rounds, "loop_s": loop_s, "batches": self._seq,
                          "rejected": log.rejected, "peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(),
                          "loop_cpu_s": cpu_s() - cpu0, **self.telemetry.stats()}
+                if tolerant:
+                    stats.update(outages=self.outages[:MAX_OUTAGES_SENT], outages_total=len(self.outages),
+                                 late_answers=self.late)
                 if not tel_done:
                     log.error(f"{self.telemetry.waiting} telemetry batches not sent after {TELEMETRY_CLOSE_S:g} s: "
                               f"the telemetry sender is blocked in a put (a reader that stopped reading)")
@@ -584,6 +715,9 @@ class Plant:
                 self.watchdog.disarm()
                 stats = {"rounds": exc.k, "batches": self._seq, "rejected": log.rejected,
                          "peak_rss_mb": peak_rss_mb()}
+                if self.tolerant:
+                    stats.update(outages=self.outages[:MAX_OUTAGES_SENT], outages_total=len(self.outages),
+                                 late_answers=self.late)
                 if self.telemetry is not None:
                     try:
                         self._log_done()

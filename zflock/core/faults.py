@@ -260,13 +260,17 @@ ACTUATION_KEYS = ("saturated", "u_applied")
     saturated (n,) bool       follower i's commanded u was beyond the limit
     u_applied (n, p)          the input the plant integrated (``u`` stays the commanded one)
 """
+OUTAGE_KEYS = ("answered",)
+"""Optional per-round record key of a run whose ``runtime.on_follower_loss`` is not
+"abort" (zflock/core/outages.py): answered (n,) bool, follower i's answer was used."""
 FAULT_KEYS = SENSING_KEYS + ACTUATION_KEYS
 
 
 def fault_key_shapes(n: int, p: int) -> dict[str, tuple[tuple[int, ...], str]]:
     """key → (shape, dtype string) of every optional fault key of a record."""
     return {"delivered": ((n, n + 1), "|b1"), "dropped": ((n, n + 1), "|b1"), "delayed": ((n,), "<i8"),
-            "noisy": ((n,), "|b1"), "saturated": ((n,), "|b1"), "u_applied": ((n, p), "<f8")}
+            "noisy": ((n,), "|b1"), "saturated": ((n,), "|b1"), "u_applied": ((n, p), "<f8"),
+            "answered": ((n,), "|b1")}
 
 
 class RoundFaults(NamedTuple):

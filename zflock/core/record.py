@@ -25,18 +25,21 @@ Optional keys, only in rounds of a scenario with impairments (zflock/core/faults
     saturated (n,) bool, u_applied (n, p)
                             when ``plant.u_max_N`` is set: u beyond the limit, and the u the
                             plant integrated (``u`` stays the commanded one)
+    answered (n,) bool      in every round of a run whose ``runtime.on_follower_loss`` is
+                            not "abort": follower i's answer was used (False: lost, its row
+                            of u is 0; zflock/core/outages.py)
 """
 from __future__ import annotations
 
 from typing import Sequence
 
-from zflock.core.faults import FAULT_KEYS, RoundFaults
+from zflock.core.faults import FAULT_KEYS, OUTAGE_KEYS, RoundFaults
 from zflock.core.graph import adjacency, neighbour_lists
 from zflock.core.types import Controls, LeaderState, Measurement, Measurements, PlantState
 
 STATE_KEYS = ("q", "qd", "q0", "qd0", "qdd0")
 CONTROL_KEYS = ("u", "v", "v_dot", "s", "theta_hat", "alpha", "beta")
-OPTIONAL_KEYS = FAULT_KEYS  # fixed-shape arrays some rounds carry (the shapes: faults.fault_key_shapes)
+OPTIONAL_KEYS = FAULT_KEYS + OUTAGE_KEYS  # fixed-shape arrays some rounds carry (the shapes: faults.fault_key_shapes)
 
 
 def make_record(

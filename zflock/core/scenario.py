@@ -14,7 +14,8 @@ File layout (see the shipped ``zflock/scenarios/*.toml`` for complete examples):
                 sign = "sgn" | "tanh", tanh_gain (k in tanh(k·)), deadzone
     [init]      defaults for every follower's controller state: v0_m_s, theta_hat0, alpha0, beta0
     [leader]    kind = "constant" | "sinusoid" | "waypoints", q0_m, + its parameters
-    [runtime]   round_timeout_s, startup_timeout_s, telemetry_batch_rounds, leader_batch_rounds
+    [runtime]   round_timeout_s, startup_timeout_s, telemetry_batch_rounds, leader_batch_rounds,
+                on_follower_loss (abort | drift | restart), restart_attempts, restart_backoff_s
     [network]   optional, modelled link impairments (zflock/core/faults.py); absent or all
                 zero = perfect links, today's run bit for bit:
                   seed                 int ≥ 0, keys every random stream (one per link and
@@ -135,6 +136,12 @@ class RuntimeSpec:
     startup_timeout_s: float  # every process must be ready within this long
     telemetry_batch_rounds: int  # rounds per telemetry message to the orchestrator
     leader_batch_rounds: int  # leader states per leader/state message (the plant asks a batch ahead)
+    # what the plant does with a follower that is lost (its process dead, or silent past
+    # round_timeout_s): "abort" ends the run; "drift" integrates it with u = 0 from then on;
+    # "restart" as drift, and the orchestrator starts its process again (docs/robustness.md)
+    on_follower_loss: str = "abort"
+    restart_attempts: int = 3  # restarts per follower and run ("restart")
+    restart_backoff_s: float = 0.5  # wait before the first restart; doubled for each further one
 
 
 @dataclass(frozen=True)
@@ -231,7 +238,8 @@ _SCHEMA: dict[str, set[str]] = {
         "kind", "q0_m", "velocity_m_s", "amplitude_m_s", "phase_rad", "offset_m_s", "period_s",
         "times_s", "positions_m",
     },
-    "runtime": {"round_timeout_s", "startup_timeout_s", "telemetry_batch_rounds", "leader_batch_rounds"},
+    "runtime": {"round_timeout_s", "startup_timeout_s", "telemetry_batch_rounds", "leader_batch_rounds",
+                "on_follower_loss", "restart_attempts", "restart_backoff_s"},
     "network": {"seed", "drop_probability", "burst_mean_rounds", "delay_rounds", "delay_jitter_rounds",
                 "noise_position_m", "noise_velocity_m_s"},
     "plant": {"u_max_N", "u_saturation"},
@@ -314,6 +322,17 @@ def _num(path: str, value: Any, *, positive: bool = False, nonneg: bool = False)
     if nonneg and not x >= 0:
         raise ScenarioError(path, value, "must be >= 0")
     return x
+
+
+FOLLOWER_LOSS_POLICIES = ("abort", "drift", "restart")
+"""``runtime.on_follower_loss``: what a lost follower does to the run (docs/robustness.md,
+"A lost spacecraft")."""
+
+
+def _choice(path: str, value: Any, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ScenarioError(path, value, "must be one of " + ", ".join(f'"{c}"' for c in choices))
+    return value
 
 
 MAX_LEADER_BATCH = 256
@@ -494,6 +513,10 @@ def scenario_from_dict(raw: dict) -> Scenario:
         startup_timeout_s=_num("runtime.startup_timeout_s", rtab.get("startup_timeout_s", 60.0), positive=True),
         telemetry_batch_rounds=_int("runtime.telemetry_batch_rounds", rtab.get("telemetry_batch_rounds", 50), minimum=1),
         leader_batch_rounds=_int("runtime.leader_batch_rounds", rtab.get("leader_batch_rounds", 16), minimum=1),
+        on_follower_loss=_choice("runtime.on_follower_loss", rtab.get("on_follower_loss", "abort"),
+                                 FOLLOWER_LOSS_POLICIES),
+        restart_attempts=_int("runtime.restart_attempts", rtab.get("restart_attempts", 3), minimum=0),
+        restart_backoff_s=_num("runtime.restart_backoff_s", rtab.get("restart_backoff_s", 0.5), nonneg=True),
     )
     if runtime.leader_batch_rounds > MAX_LEADER_BATCH:
         raise ScenarioError("runtime.leader_batch_rounds", runtime.leader_batch_rounds,

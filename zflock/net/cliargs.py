@@ -55,3 +55,10 @@ def add_role_arguments(parser: argparse.ArgumentParser, role: str) -> None:
                         help="give up when the others are not ready after S seconds "
                              "(default: scenario runtime.startup_timeout_s)")
     add_zenoh_arguments(parser)
+
+
+def add_rejoin_argument(ap) -> None:
+    """``--rejoin`` of a follower (``zflock agent``, ``python -m agent``): agent/process.py."""
+    ap.add_argument("--rejoin", action="store_true",
+                    help="join a run under way as a follower the plant has lost (runtime.on_follower_loss = drift "
+                         "or restart): a fresh controller from the round the plant takes it back at")

@@ -240,7 +240,7 @@ STOP_IN_FLIGHT_S = 0.25
 
 def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer, validate,
                  expected, request_type: str, max_bytes: int, startup_timeout_s: float | None = None,
-                 unit: str = "rounds") -> int:
+                 unit: str = "rounds", rejoin: bool = False) -> int:
     """The loop of a process that answers the plant, one message per request (the
     followers and the leader): ``answer(msg, k) -> bytes`` decodes the k-th request
     (raising ``wire.WireError`` for one to reject), calls the role's step function and
@@ -264,6 +264,11 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
     an error, exit status 2 — and a second, different request for a round already answered
     (``CONFLICT_WINDOW``): logged as an error naming it, exit status 1, since an answer may
     rest on a forged request.
+
+    ``rejoin``: the process joins a run under way (a restarted follower, ``--rejoin``): the
+    first request it answers may be of any round (header ``k``), and it counts from there
+    (``answer(msg, k)`` with that round first; plant/process.py takes it back at a round
+    boundary).
     """
     run_id = keys.run_id
     startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
@@ -286,6 +291,10 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
         prefixes = wire.HeaderPrefixes(request_type, run_id)
 
         def open_window(k: int) -> None:
+            if rejoin and not st.joined:  # any round: the plant is where it is
+                window[:] = []
+                gate.prefixes = (wire.header_prefix(request_type, run_id), event_prefix)
+                return
             window[:] = [expected(k), *recent]
             gate.prefixes = prefixes.of(window) + (event_prefix,)
             gate.seen = {(in_key, payload) for payload in recent.values()}
@@ -319,7 +328,10 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                                          "the plant publishes on this key (with --security off nothing authenticates "
                                          "the sender); stopping, since an answer may rest on the forged one")
                     return
+                if rejoin and not st.joined:
+                    k = hk if type(hk) is int and hk >= 0 else k
                 reply = answer(msg, k)
+                st.joined = True
             except wire.DigestMismatch as exc:
                 finish(EXIT_USAGE, f"cannot take part in this run: {exc}")
                 return
@@ -420,10 +432,11 @@ class _Answering:
     """What the answering thread and the main thread of ``answer_plant`` share (each field
     is written by one of them, read by the other)."""
 
-    __slots__ = ("k", "stop", "done", "started")
+    __slots__ = ("k", "stop", "done", "started", "joined")
 
     def __init__(self):
         self.k = 0  # requests answered
         self.stop: tuple[wire.Event, float] | None = None  # a stop from the plant, and until when to wait for its leaving
         self.done: tuple[int, str] | None = None  # (exit status, error line) posted by the answering thread
         self.started = False  # the liveliness token is declared: requests may come
+        self.joined = False  # a request answered (``rejoin``: the round it counts from is known)
