@@ -282,3 +282,30 @@ def test_a_follower_started_by_hand_with_rejoin_takes_the_place_of_a_lost_one(tm
     assert outage["follower"] == 2 and outage["to_round"] is not None and res.restarts == {}
     ref = _replay(sc, res.outages, tmp_path / "ref")
     assert not compare_runs(run_dir, ref).differs(0.0)
+
+
+def test_the_verdict_takes_the_outages_from_the_telemetry_and_rejects_a_different_claim(tmp_path):
+    """A drift run is ok only with every round and the final record logged (as any run) and
+    the plant's claimed outages equal to those its telemetry shows."""
+    from orchestrator.distributed import DistributedRun
+    from zflock.net import wire
+
+    sc = _scenario("drift", 0.2)
+    shown = [{"follower": 2, "from_round": 4, "to_round": None}]
+
+    def verdict(claimed, total, final=True):
+        run = DistributedRun(sc, tmp_path, "zt-verdict", {})
+        run.rounds_logged, run.final_logged = sc.rounds, final
+        for k in range(sc.rounds):
+            run.outage_tracker.feed(k, np.array([True, k < 4, True, True]))
+        ended = wire.Event("finished", "info", "done", "plant", sc.rounds,
+                           stats={"rounds": sc.rounds, "outages": claimed, "outages_total": total})
+        return run._verdict(None, ended), run.result.outages
+
+    assert verdict(shown, 1) == (None, shown)
+    error, _ = verdict([], 0)  # an outage the plant did not report
+    assert error is not None and "outages" in error
+    error, _ = verdict([{"follower": 2, "from_round": 5, "to_round": None}], 1)
+    assert error is not None and "telemetry shows" in error
+    error, _ = verdict(shown, 1, final=False)  # a 'finished' without the final record stays a failure
+    assert error is not None and "no final record" in error
