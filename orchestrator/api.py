@@ -363,7 +363,7 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     display.start("in-process run")
     t_loop = time.perf_counter()
     try:
-        run_inproc(sc, sink, on_round=on_round, outages=outages)
+        run_inproc(sc, sink, on_round=on_round, **({"outages": outages} if outages else {}))
     except KeyboardInterrupt:
         error, interrupted = f"interrupted by SIGINT after {done} rounds", _signal.SIGINT
     except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
