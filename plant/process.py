@@ -312,8 +312,7 @@ class Plant:
         else:
             outage = {"follower": i, "from_round": start, "to_round": None}
             self.outages.append(outage)
-        self._late_prefixes = wire.header_prefixes("ctrl", self.run_id, sorted({o["from_round"] for o in self.outages
-                                                                                if o["to_round"] is None}))
+        self._open_late()
         self.log.warning(f"agent-{i} lost from round {start}: {why}; runtime.on_follower_loss = "
                          f"{self.sc.runtime.on_follower_loss!r}: it drifts with u = 0", stats={"outage": dict(outage)})
         try:  # a frozen process that wakes up must leave, not answer rounds it no longer has
@@ -321,6 +320,12 @@ class Plant:
                                                         run=self.run_id, sender="plant", k=k, level="error"))
         except zenoh.ZError:
             pass
+
+    def _open_late(self) -> None:
+        """Admit at the ctrl gate the answers for the rounds the lost followers were lost in
+        (a frozen one woken up sends one): ``_on_ctrl`` drops and counts them."""
+        self._late_prefixes = wire.header_prefixes("ctrl", self.run_id, sorted({o["from_round"] for o in self.outages
+                                                                                if o["to_round"] is None}))
 
     def _lost_block(self, i: int) -> bytes:
         prev = self._rows[i - 1] if self._rows is not None else None
@@ -347,6 +352,7 @@ class Plant:
             self.out.discard(i)
             outage = next(o for o in reversed(self.outages) if o["follower"] == i)
             outage["to_round"] = k
+            self._open_late()
             self.log.info(f"agent-{i} rejoined: it answers from round {k} with a fresh controller",
                           stats={"rejoin": {"follower": i, "round": k}})
 

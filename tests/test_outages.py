@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -216,27 +215,29 @@ def test_kill_9_under_restart_rejoins_and_answers_rounds(tmp_path, run_ids):
 
 def test_sigstop_past_the_round_timeout_under_drift_and_sigcont_after(tmp_path, run_ids):
     """agent-3 frozen past runtime.round_timeout_s: lost from the round it did not answer;
-    woken 2 s later it answers that round late (dropped, counted) and is stopped — every
-    later round is exactly the in-process replay's."""
-    sc = _scenario("drift", extra=["runtime.round_timeout_s=0.5"])
+    woken 200 logged rounds later (rounds go on only once it is lost, so it is lost by
+    then, and the run has 1000 rounds more) it answers that round late (dropped, counted)
+    and is stopped — every later round is exactly the in-process replay's."""
+    sc = _scenario("drift", 30.0, extra=["runtime.round_timeout_s=0.5"])
     frozen = {}
 
     def freeze(run, rounds_logged):
         if rounds_logged >= 20 and not frozen:
-            frozen["pid"] = run.children["agent-3"].pid
+            frozen["pid"], frozen["at"] = run.children["agent-3"].pid, rounds_logged
             os.kill(frozen["pid"], signal.SIGSTOP)
-            frozen["timer"] = threading.Timer(2.0, os.kill, (frozen["pid"], signal.SIGCONT))
-            frozen["timer"].start()
+        elif frozen and "woken" not in frozen and rounds_logged >= frozen["at"] + 200:
+            frozen["woken"] = rounds_logged
+            os.kill(frozen["pid"], signal.SIGCONT)
 
     try:
         res = distributed_run(sc, tmp_path / "run", run_ids("stop"), on_round=freeze)
     finally:
         if frozen:
-            frozen["timer"].cancel()
             try:
                 os.kill(frozen["pid"], signal.SIGCONT)
             except ProcessLookupError:
                 pass
+    assert frozen.get("woken", sc.rounds) < sc.rounds - 1000, frozen  # woken well before the end
     assert frozen and res.error is None, res.error
     (outage,) = res.outages
     assert outage["follower"] == 3 and outage["to_round"] is None
@@ -309,3 +310,12 @@ def test_the_verdict_takes_the_outages_from_the_telemetry_and_rejects_a_differen
     assert error is not None and "telemetry shows" in error
     error, _ = verdict(shown, 1, final=False)  # a 'finished' without the final record stays a failure
     assert error is not None and "no final record" in error
+
+
+@pytest.mark.parametrize("extra,says", [(["--outages", "nowhere"], "in-process run (--inproc)"),
+                                        (["--inproc", "--outages", "nowhere"], "cannot read it")])
+def test_outages_option_errors_are_one_line(tmp_path, extra, says):
+    p = subprocess.run([sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--quiet", "--out",
+                        str(tmp_path / "r"), *extra], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and says in p.stderr, p.stderr
+    assert not (tmp_path / "r").exists()
