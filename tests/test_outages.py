@@ -319,3 +319,29 @@ def test_outages_option_errors_are_one_line(tmp_path, extra, says):
                         str(tmp_path / "r"), *extra], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and says in p.stderr, p.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
+    """runtime.restart_attempts = 1: agent-2 killed, restarted, rejoins; killed again, it is
+    not restarted and drifts to the end (the run still completes)."""
+    sc = _scenario("restart", 30.0, extra=["runtime.restart_attempts=1"])
+    kills: list = []
+
+    def on_round(run, rounds_logged):
+        child = run.children["agent-2"]
+        if not kills and rounds_logged >= 30:
+            kills.append((child.pid, rounds_logged))
+            os.kill(child.pid, signal.SIGKILL)
+        elif len(kills) == 1 and child.pid != kills[0][0] and rounds_logged >= kills[0][1] + 400:
+            kills.append((child.pid, rounds_logged))
+            os.kill(child.pid, signal.SIGKILL)
+
+    res = distributed_run(sc, tmp_path / "run", run_ids("bounded"), on_round=on_round)
+    assert len(kills) == 2 and res.error is None, (kills, res.error)
+    first, second = res.outages
+    assert first["follower"] == second["follower"] == 2 and first["to_round"] is not None
+    assert second["from_round"] > first["to_round"] and second["to_round"] is None
+    assert res.restarts == {"agent-2": 1}
+    assert "not restarted (1 of runtime.restart_attempts = 1 restarts used)" in \
+        (tmp_path / "run" / "logs" / "events.log").read_text()
+    assert not compare_runs(tmp_path / "run", _replay(sc, res.outages, tmp_path / "ref")).differs(0.0)
