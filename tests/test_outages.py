@@ -12,14 +12,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from conftest import ROOT, make_scenario
-from distributed_helpers import distributed_run, inproc_run
+from distributed_helpers import StartedByHand, distributed_run
 from orchestrator.compare import compare_runs
 from orchestrator.inproc import iter_rounds
 from orchestrator.runlog import RunLogWriter, open_run, read_records
@@ -345,3 +344,40 @@ def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
     assert "not restarted (1 of runtime.restart_attempts = 1 restarts used)" in \
         (tmp_path / "run" / "logs" / "events.log").read_text()
     assert not compare_runs(tmp_path / "run", _replay(sc, res.outages, tmp_path / "ref")).differs(0.0)
+
+
+def test_an_external_follower_rejoins_by_hand_with_its_certificate_bundle(tmp_path, run_ids):
+    """Secured (mutual TLS, access control): agent-2 runs by hand (``--external agent-2``,
+    its bundle); killed, it is started again by hand with ``--rejoin`` and the same bundle,
+    and the plant takes it back."""
+    sc = _scenario("drift")
+    rid, run_dir = run_ids("extrejoin"), tmp_path / "run"
+    run_dir.mkdir()
+    p_port, o_port = free_port(), free_port()
+    bundle = tmp_path / "bundles" / "agent-2"
+    base = [sys.executable, "-m", "orchestrator", "agent", "--id", "2", "--run", rid, "--scenario",
+            str(run_dir / "scenario.toml"), "--connect", loopback(p_port, "tls"), "--connect", loopback(o_port, "tls"),
+            "--tls-dir", str(bundle)]
+    first = StartedByHand(base, bundle / "agent-2.key", tmp_path / "first.err", cwd=ROOT)
+    again = {}
+
+    def on_round(run, rounds_logged):
+        if rounds_logged >= 30 and not again:
+            first.proc.kill()
+            again["p"] = subprocess.Popen(base + ["--rejoin"], cwd=ROOT, stdout=subprocess.DEVNULL,
+                                          stderr=open(tmp_path / "again.err", "wb"), start_new_session=True)
+
+    try:
+        res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port, "tls")],
+                              opts=ZenohOptions(listen=(loopback(o_port, "tls"),)), bundles=tmp_path / "bundles",
+                              on_round=on_round)
+        assert again and again["p"].wait(timeout=20) == 0, (tmp_path / "again.err").read_text()
+    finally:
+        first.kill()
+        if again and again["p"].poll() is None:
+            again["p"].kill()
+            again["p"].wait()
+    assert res.error is None, res.error
+    (outage,) = res.outages
+    assert outage["follower"] == 2 and outage["to_round"] is not None and res.restarts == {}
+    assert not compare_runs(run_dir, _replay(sc, res.outages, tmp_path / "ref")).differs(0.0)
