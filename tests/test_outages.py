@@ -152,7 +152,7 @@ def test_kill_9_under_drift_finishes_ok_with_faults_and_replays_bit_for_bit(tmp_
     from test_failures import pid_of, start_cli_run, wait_for_rounds
 
     rid, run_dir = run_ids("drift"), tmp_path / "run"
-    proc = start_cli_run(run_dir, rid, "--duration", "20", "--set", "runtime.on_follower_loss='drift'")
+    proc = start_cli_run(run_dir, rid, "--duration", "60", "--set", "runtime.on_follower_loss='drift'")
     try:
         wait_for_rounds(run_dir, proc, 30)
         logged = open_run(run_dir).rounds
@@ -191,7 +191,7 @@ def test_kill_9_under_drift_finishes_ok_with_faults_and_replays_bit_for_bit(tmp_
 
 
 def test_kill_9_under_restart_rejoins_and_answers_rounds(tmp_path, run_ids):
-    sc = _scenario("restart")
+    sc = _scenario("restart", 60.0)  # 3000 rounds: the restart (≈ 0.2 s back-off + start-up) comes well before the end
     killer = _killer("agent-2", 30)
     res = distributed_run(sc, tmp_path / "run", run_ids("restart"), on_round=killer)
     assert killer.done and res.error is None, res.error
@@ -251,32 +251,50 @@ def test_sigstop_past_the_round_timeout_under_drift_and_sigcont_after(tmp_path, 
     assert not compare_runs(tmp_path / "run", ref).differs(0.0)
 
 
+def _armed_agent(argv: list[str], go: Path, err: Path) -> subprocess.Popen:
+    """``zflock agent ARGV`` as started by hand, its imports done ahead: it waits for the
+    file ``go`` and then runs (the CLI's own ``main``), so it joins within a few Zenoh
+    round trips of being asked however loaded the machine is."""
+    code = ("import pathlib, sys, time\n"
+            "import numpy, zenoh\n"
+            "import agent.process, orchestrator.cli\n"
+            f"go = pathlib.Path({str(go)!r})\n"
+            "while not go.exists():\n"
+            "    time.sleep(0.01)\n"
+            f"sys.exit(orchestrator.cli.main({argv!r}))\n")
+    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=open(err, "wb"), start_new_session=True)
+
+
+def _stop(proc) -> None:
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
 def test_a_follower_started_by_hand_with_rejoin_takes_the_place_of_a_lost_one(tmp_path, run_ids):
     """``zflock agent --rejoin`` (as on another host) for agent-2, killed under "drift":
     the plant takes it back at a round boundary and it answers until the end."""
-    sc = _scenario("drift")
+    sc = _scenario("drift", 60.0)
     rid, run_dir = run_ids("rejoin"), tmp_path / "run"
     p_port, o_port = free_port(), free_port()
-    hand = {}
+    go = tmp_path / "go"
+    hand = _armed_agent(["agent", "--id", "2", "--rejoin", "--run", rid, "--scenario", str(run_dir / "scenario.toml"),
+                         "--security", "off", "--connect", loopback(p_port, "tcp"),
+                         "--connect", loopback(o_port, "tcp")], go, tmp_path / "hand.err")
 
     def kill_then_rejoin(run, rounds_logged):
-        if rounds_logged >= 30 and not hand:
+        if rounds_logged >= 30 and not go.exists():
             os.kill(run.children["agent-2"].pid, signal.SIGKILL)
-            cmd = [sys.executable, "-m", "orchestrator", "agent", "--id", "2", "--rejoin", "--run", rid,
-                   "--scenario", str(run_dir / "scenario.toml"), "--security", "off",
-                   "--connect", loopback(p_port, "tcp"), "--connect", loopback(o_port, "tcp")]
-            hand["proc"] = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL,
-                                            stderr=open(tmp_path / "hand.err", "wb"), start_new_session=True)
+            go.touch()
 
     try:
         res = distributed_run(sc, run_dir, rid, on_round=kill_then_rejoin, security=False,
                               plant_listen=[loopback(p_port, "tcp")],
                               opts=ZenohOptions(listen=(loopback(o_port, "tcp"),)))
-        assert hand and hand["proc"].wait(timeout=20) == 0, (tmp_path / "hand.err").read_text()
+        assert go.exists() and hand.wait(timeout=20) == 0, (tmp_path / "hand.err").read_text()
     finally:
-        if hand and hand["proc"].poll() is None:
-            hand["proc"].kill()
-            hand["proc"].wait()
+        _stop(hand)
     assert res.error is None, res.error
     (outage,) = res.outages
     assert outage["follower"] == 2 and outage["to_round"] is not None and res.restarts == {}
@@ -323,7 +341,7 @@ def test_outages_option_errors_are_one_line(tmp_path, extra, says):
 def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
     """runtime.restart_attempts = 1: agent-2 killed, restarted, rejoins; killed again, it is
     not restarted and drifts to the end (the run still completes)."""
-    sc = _scenario("restart", 30.0, extra=["runtime.restart_attempts=1"])
+    sc = _scenario("restart", 90.0, extra=["runtime.restart_attempts=1"])
     kills: list = []
 
     def on_round(run, rounds_logged):
@@ -350,33 +368,31 @@ def test_an_external_follower_rejoins_by_hand_with_its_certificate_bundle(tmp_pa
     """Secured (mutual TLS, access control): agent-2 runs by hand (``--external agent-2``,
     its bundle); killed, it is started again by hand with ``--rejoin`` and the same bundle,
     and the plant takes it back."""
-    sc = _scenario("drift")
+    sc = _scenario("drift", 60.0)
     rid, run_dir = run_ids("extrejoin"), tmp_path / "run"
     run_dir.mkdir()
     p_port, o_port = free_port(), free_port()
     bundle = tmp_path / "bundles" / "agent-2"
-    base = [sys.executable, "-m", "orchestrator", "agent", "--id", "2", "--run", rid, "--scenario",
-            str(run_dir / "scenario.toml"), "--connect", loopback(p_port, "tls"), "--connect", loopback(o_port, "tls"),
-            "--tls-dir", str(bundle)]
-    first = StartedByHand(base, bundle / "agent-2.key", tmp_path / "first.err", cwd=ROOT)
-    again = {}
+    argv = ["agent", "--id", "2", "--run", rid, "--scenario", str(run_dir / "scenario.toml"),
+            "--connect", loopback(p_port, "tls"), "--connect", loopback(o_port, "tls"), "--tls-dir", str(bundle)]
+    first = StartedByHand([sys.executable, "-m", "orchestrator", *argv], bundle / "agent-2.key",
+                          tmp_path / "first.err", cwd=ROOT)
+    go = tmp_path / "go"
+    again = _armed_agent([*argv, "--rejoin"], go, tmp_path / "again.err")
 
     def on_round(run, rounds_logged):
-        if rounds_logged >= 30 and not again:
+        if rounds_logged >= 30 and not go.exists():
             first.proc.kill()
-            again["p"] = subprocess.Popen(base + ["--rejoin"], cwd=ROOT, stdout=subprocess.DEVNULL,
-                                          stderr=open(tmp_path / "again.err", "wb"), start_new_session=True)
+            go.touch()
 
     try:
         res = distributed_run(sc, run_dir, rid, external=["agent-2"], plant_listen=[loopback(p_port, "tls")],
                               opts=ZenohOptions(listen=(loopback(o_port, "tls"),)), bundles=tmp_path / "bundles",
                               on_round=on_round)
-        assert again and again["p"].wait(timeout=20) == 0, (tmp_path / "again.err").read_text()
+        assert go.exists() and again.wait(timeout=20) == 0, (tmp_path / "again.err").read_text()
     finally:
         first.kill()
-        if again and again["p"].poll() is None:
-            again["p"].kill()
-            again["p"].wait()
+        _stop(again)
     assert res.error is None, res.error
     (outage,) = res.outages
     assert outage["follower"] == 2 and outage["to_round"] is not None and res.restarts == {}
