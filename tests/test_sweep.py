@@ -1,6 +1,7 @@
 """Sweeps (orchestrator/sweep.py): a point is the single run with the same overrides, bit
 for bit; seeds only where the scenario draws random numbers; resumable; one table."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -183,25 +184,42 @@ def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_p
     assert len(read_table(out / "results.parquet")) == 5
 
 
+_CREDENTIALS_PROBE = r"""
+import sys
+from distributed import Client
+from distributed.security import Security
+from orchestrator.sweep import _make_client
+
+client, cluster = _make_client(1, None)
+try:
+    address = cluster.scheduler_address
+    assert address.startswith("tls://127.0.0.1:"), address
+    assert client.submit(sum, [1, 2]).result(timeout=60) == 3
+    let_in = []
+    for name, attempt in (("no TLS context", lambda: Client(address, timeout=3)),
+                          ("tcp://", lambda: Client(address.replace("tls://", "tcp://"), timeout=3)),
+                          ("a certificate of its own", lambda: Client(address, security=Security.temporary(), timeout=3))):
+        try:
+            attempt().close()
+            let_in.append(name)
+        except Exception:  # Dask raises TypeError (no TLS context) or a comm error
+            pass
+    assert not let_in, f"the sweep's scheduler let in a client with {let_in}"
+finally:
+    client.close()
+    cluster.close()
+print("refused")
+"""
+
+
 def test_the_local_cluster_takes_no_client_without_its_credentials():
     """A tcp:// Dask scheduler runs whatever a client sends: on a shared host any local user
     could reach the sweep's loopback port and run code as the sweep's user.  The local
-    cluster is mutual TLS with Dask's temporary credentials."""
-    from distributed import Client
-    from distributed.security import Security
+    cluster is mutual TLS with Dask's temporary credentials.  (In a fresh interpreter: Dask's
+    event-loop thread outlives a closed client and makes garbage in later tests' windows.)"""
+    import subprocess
+    import sys
 
-    from orchestrator.sweep import _make_client
-
-    client, cluster = _make_client(1, None)
-    try:
-        address = cluster.scheduler_address
-        assert address.startswith("tls://127.0.0.1:"), address
-        assert client.submit(sum, [1, 2]).result(timeout=60) == 3
-        for stranger in (address, address.replace("tls://", "tcp://")):
-            with pytest.raises(Exception):  # noqa: B017 - Dask raises TypeError (no TLS context) or a comm error
-                Client(stranger, timeout=3)
-        with pytest.raises(Exception):  # noqa: B017 - a certificate of its own is not the cluster's
-            Client(address, security=Security.temporary(), timeout=3)
-    finally:
-        client.close()
-        cluster.close()
+    r = subprocess.run([sys.executable, "-c", _CREDENTIALS_PROBE], capture_output=True, text=True, timeout=120,
+                       cwd=str(Path(__file__).resolve().parents[1]))
+    assert r.returncode == 0 and "refused" in r.stdout, r.stderr[-2000:]
