@@ -217,11 +217,12 @@ class FollowerLaw(abc.ABC):
         """u_i(t_k) and the state at t_{k+1} from the state at t_k and the measurement."""
 
     def step_flat(self, state, k: int, ids, meas_block) -> tuple[object, bytes]:
-        """``step`` on flat buffers: (the next state, the ctrl block as bytes of native
-        float64) from the measurement block (bytes or a float64 array) and the ids."""
+        """``step`` on flat buffers: (the next state, the ctrl block as bytes of
+        little-endian float64) from the measurement block (little-endian bytes, as it
+        comes off the wire, or a float64 array) and the ids."""
         p = self.params.model.dof
         nk = len(ids)
-        f = np.frombuffer(meas_block, dtype=np.float64).tolist() if isinstance(meas_block, bytes) \
+        f = np.frombuffer(meas_block, dtype="<f8").tolist() if isinstance(meas_block, bytes) \
             else np.asarray(meas_block, dtype=float).tolist()
         lo, mid = 2 * p, 2 * p + nk * p
         meas = Measurement(round=k, follower_id=self.params.follower_id, q=tuple(f[:p]), qd=tuple(f[p:lo]),
@@ -230,7 +231,7 @@ class FollowerLaw(abc.ABC):
                            rel_qd=tuple(tuple(f[a:a + p]) for a in range(mid, mid + nk * p, p)))
         new, o = self.step(state, meas)
         vals = output_floats(o)
-        return new, struct.pack(f"={len(vals)}d", *vals)
+        return new, struct.pack(f"<{len(vals)}d", *vals)
 
     def _check(self, state_round: int, meas: Measurement) -> None:
         fid = self.params.follower_id
@@ -373,6 +374,13 @@ def agent_init(params: AgentParams):
 def agent_step(state, meas: Measurement, params: AgentParams) -> tuple[object, AgentOutput]:
     """One sampled-data control round: u_i(t_k) and the controller state at t_{k+1}."""
     return params.implementation.step(state, meas)
+
+
+def agent_step_flat(state, k: int, ids, meas_block, params: AgentParams) -> tuple[object, bytes]:
+    """``agent_step`` on the wire's flat blocks (``FollowerLaw.step_flat``): the
+    follower process's step — the measurement block in, the ctrl block out, no object
+    per element.  The same numbers as ``agent_step`` (tests/test_kernels.py)."""
+    return params.implementation.step_flat(state, k, ids, meas_block)
 
 
 # ----------------------------------------------------------------------------- every follower

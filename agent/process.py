@@ -5,8 +5,11 @@
 
 Loop (design.md "Round k", step 3): for k = 0, 1, ...
     meas/<i>  →  decode (run, sender "plant", follower i, round k, shapes, finite)
-              →  (state, out) = agent_step(state, meas, params)
+              →  (state, out) = agent_step_flat(state, k, ids, block, params)
               →  ctrl/<i>
+(the flat blocks of zflock/net/wire.py: the measurement's float block goes to the law as
+it came, the law's answer block to the encoder; the compiled codec parses and writes the
+canonical layout, anything else takes the general decoder, which accepts it or says why)
 A message that fails decoding is counted with the reason and dropped; the loop waits for
 the real one (zflock/net/roleproc.py ``answer_plant``: checks before queueing, replays,
 a second different measurement for a round).  The plant ends the run with a ``stop``
@@ -21,7 +24,7 @@ from __future__ import annotations
 
 import sys
 
-from agent.law import agent_init, agent_params_from_scenario, agent_step
+from agent.law import agent_init, agent_params_from_scenario, agent_step_flat
 from zflock.net import wire
 from zflock.net.cliargs import add_role_arguments
 from zflock.net.roleproc import RoleSetupError, answer_plant, load_role_inputs, role_main
@@ -33,19 +36,26 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
     dims = wire.Dims.of(sc)
     params = agent_params_from_scenario(sc, follower_id)
     state = agent_init(params)
+    codec = wire.FollowerCodec(keys.run_id, sc.digest, dims, follower_id)
 
     def validate(msg: dict, k: int):
-        return wire.decode_measurement(msg, run=keys.run_id, follower_id=follower_id, dims=dims, round=k,
-                                       digest=sc.digest)
+        return codec.decode(msg, k)
+
+    def step(k: int, ids, block) -> bytes:
+        nonlocal state
+        state, out = agent_step_flat(state, k, ids, block, params)
+        return codec.encode(k, out)
 
     def answer(msg: dict, k: int) -> bytes:
-        nonlocal state
-        state, out = agent_step(state, validate(msg, k), params)
-        return wire.encode_output(out, keys.run_id, sc.digest)
+        return step(k, *codec.decode(msg, k))
+
+    def answer_fast(payload: bytes, k: int) -> bytes | None:
+        got = codec.parse(payload, k)  # None: not the compiled codec's layout, or to reject (answer() says why)
+        return None if got is None else step(k, *got)
 
     return answer_plant(sc, keys, opts, name=f"agent-{follower_id}", alive_key=keys.alive("agent", follower_id),
                         in_key=keys.meas(follower_id), out_key=keys.ctrl(follower_id), answer=answer,
-                        validate=validate, expected=lambda k: k, request_type="meas",
+                        validate=validate, answer_fast=answer_fast, expected=lambda k: k, request_type="meas",
                         max_bytes=wire.Limits.of(sc, keys.run_id).meas, startup_timeout_s=startup_timeout_s,
                         unit="rounds")
 

@@ -211,6 +211,7 @@ class Plant:
         self._round: _Round | None = None  # the round whose answers are being gathered (None before round 0)
         self._abort: Abort | None = None  # posted by the answer thread
         self._ctrl_prefixes = wire.HeaderPrefixes("ctrl", self.run_id)
+        self.ctrl_codec = wire.CtrlDecoder(self.run_id, self.digest, self.dims)
         self._leader_prefixes = wire.HeaderPrefixes("leader_state", self.run_id)
         # leader states, asked for in batches of B rounds, a batch ahead
         self.leader_batch = int(sc.runtime.leader_batch_rounds)
@@ -365,8 +366,7 @@ class Plant:
             return
         k = r.k
         try:
-            block = wire.decode_output_block(payload, run=self.run_id, follower_id=i, dims=self.dims, round=k,
-                                             digest=self.digest)
+            block = self.ctrl_codec.decode_block(payload, i, k)  # wire.decode_output_block, compiled
         except wire.DigestMismatch as exc:
             self._post_abort(Abort(f"agent-{i} cannot take part in this run: {exc}", f"agent-{i}", k))
             return
@@ -529,7 +529,7 @@ class Plant:
                 self.running = True
                 token = session.liveliness().declare_token(keys.alive("plant"))
                 log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds")
-                run_id, digest = self.run_id, self.digest
+                meas_codec = wire.MeasEncoder(self.run_id, self.digest)
                 watchdog, meas_key = self.watchdog, keys.prefix + "/meas"
                 watchdog.arm(self.timeout_s)
                 self._ask_leader(0)
@@ -546,9 +546,10 @@ class Plant:
                     watchdog.arm(self.timeout_s)  # the round's bound covers its puts too
                     self._open_round(k)  # before the measurements: the answers may come right after them
                     meas, sensing, faults = sense(plant, leader, sensing, params)
+                    payloads = meas_codec.encode_all(meas)  # N wire.encode_measurement in one compiled call
                     self._putting = (time.monotonic(), meas_key)
-                    for p, m in zip(meas_pubs, meas):
-                        p.put(wire.encode_measurement(m, run_id, digest))
+                    for p, m in zip(meas_pubs, payloads):
+                        p.put(m)
                     self._putting = None
                     self._ask_leader(k + self.leader_batch)
                     self._log_done()  # log round k−1 while the followers compute round k

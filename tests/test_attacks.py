@@ -158,7 +158,8 @@ def test_a_forged_stop_to_the_plant_is_named_and_blames_no_one(tmp_path, run_ids
 
 
 def test_a_forged_stop_to_a_follower_is_ignored_when_the_plant_goes_on(tmp_path, run_ids):
-    sc = scenario(300)
+    sc = scenario(1500)  # long enough that the plant still goes on when the forged stop arrives (the compiled
+    # codec runs 300 rounds in about the time the stop takes to be forged from the telemetry)
 
     def forge(out, run, rounds):
         if rounds < 30:

@@ -227,7 +227,8 @@ GOOD_CTRL = wire.encode_output(output(), RUN)
         (b"\xc1garbage", "not msgpack"),
         (msgpack.packb([1, 2, 3]), "expected a map"),
         (tamper(GOOD_CTRL, v=KeyError), "schema version"),
-        (tamper(GOOD_CTRL, v=1), "schema version 1, this build speaks \\[2\\]"),  # v1 leader messages were per round
+        (tamper(GOOD_CTRL, v=1), "schema version 1, this build speaks \\[3\\]"),  # v1 leader messages were per round
+        (tamper(GOOD_CTRL, v=2), "schema version 2, this build speaks \\[3\\]"),  # v2 ctrl carried α dense
         (tamper(GOOD_CTRL, type="meas"), "'meas' message"),
         (tamper(GOOD_CTRL, run="other-run"), "run 'other-run'"),
         (tamper(GOOD_CTRL, **{"from": "agent-3"}), "sender 'agent-3'"),
@@ -239,7 +240,15 @@ GOOD_CTRL = wire.encode_output(output(), RUN)
         (tamper(GOOD_CTRL, f=KeyError), "float block"),
         (tamper(GOOD_CTRL, f=[1.0, 2.0]), "float block"),
         (tamper(GOOD_CTRL, f=b"\0" * 16), "16 bytes"),
-        (tamper(GOOD_CTRL, dims=[3, 1, 5]), r"'dims' = \[3, 1, 5\], expected \[3, 1, 4\]"),
+        (tamper(GOOD_CTRL, dims=[3, 1, 5]), r"'dims' = \[3, 1, 5\], expected \[3, 1, 4, m\] \(0 <= m <= 4\)"),
+        (tamper(GOOD_CTRL, dims=[3, 1, 4]), r"'dims' = \[3, 1, 4\], expected \[3, 1, 4, m\]"),  # v2's dims
+        (tamper(GOOD_CTRL, dims=[3, 1, 4, 5]), r"'dims' = \[3, 1, 4, 5\]"),
+        (tamper(GOOD_CTRL, dims=[3, 1, 4, 3]), "field 'aj' is not a list of 3 integers"),
+        (tamper(GOOD_CTRL, aj=[0, 1, 3, 3]), "'aj' = \\[0, 1, 3, 3\\] is not ascending"),
+        (tamper(GOOD_CTRL, aj=[0, 1, 2, 4]), "without 2"),
+        (tamper(GOOD_CTRL, aj=[0, 1, 3, 5]), "in 0..4"),
+        (tamper(GOOD_CTRL, aj=[4, 3, 1, 0]), "is not ascending"),
+        (tamper(GOOD_CTRL, aj="0134"), "'aj' is not a list"),
         (tamper(GOOD_CTRL, dims=KeyError), "'dims' = None"),
         (wire.encode_output(AgentOutput(**{**output()._asdict(), "u": np.array([1.0, np.nan, 2.0])}), RUN),
          "'u' holds a non-finite number"),
@@ -365,3 +374,116 @@ def test_stacked_controls_from_messages_equal_those_from_outputs():
     bad = AgentOutput(**{**outs[0]._asdict(), "s": np.array([0.0, np.inf, 1.0])})
     with pytest.raises(WireError, match="'s' holds a non-finite"):
         wire.decode_output_block(wire.encode_output(bad, RUN), run=RUN, follower_id=1, dims=DIMS, round=3)
+
+
+# ----------------------------------------------------------------------------- the compiled codec
+
+from zflock.core import kernels  # noqa: E402
+from zflock.core.types import Measurements, output_floats  # noqa: E402
+
+needs_kernels = pytest.mark.skipif(not kernels.AVAILABLE, reason=kernels.STATUS)
+
+
+def _stacked(k, n, p, rows):
+    """Measurements of n followers with neighbour lists ``rows`` and awkward floats."""
+    counts = [len(r) for r in rows]
+    E = sum(counts)
+    return Measurements(k, rand(n, p), rand(n, p), np.concatenate([[0], np.cumsum(counts)]),
+                        np.array([j for r in rows for j in r], dtype=np.int64), rand(E, p), rand(E, p))
+
+
+@needs_kernels
+@pytest.mark.parametrize("k, digest", [(0, DIGEST), (0, None), (1, DIGEST), (127, None), (128, None), (70000, DIGEST),
+                                       (1 << 40, None)])
+def test_compiled_codec_writes_the_bytes_of_the_general_encoders(k, digest):
+    """MeasEncoder / FollowerCodec.encode (compiled) give byte for byte what
+    encode_measurement / encode_output give, over msgpack's integer, array and bin widths
+    (ids past 127 and 255, more than 15 of them, blocks past 255 bytes), and their parsers
+    give back what the general decoders give."""
+    n, p = 300, 3
+    rows = [[0, 2], [], list(range(4, 40)), list(range(100, 300)), [1, 2, 3, 299]] + [[0]] * (n - 5)
+    meas = _stacked(k, n, p, rows)
+    dims = Dims(n=n, p=p, n_params=2)
+    got = wire.MeasEncoder(RUN, digest).encode_all(meas)
+    want = [wire.encode_measurement(m, RUN, digest) for m in meas]
+    assert got == want
+    for i in (1, 2, 3, 4, 5, n):
+        codec = wire.FollowerCodec(RUN, digest, dims, i)
+        ids, f = codec.parse(got[i - 1], k)
+        assert (k, ids, f) == wire.decode_measurement_flat(got[i - 1], run=RUN, follower_id=i, dims=dims, round=k,
+                                                           digest=digest)
+        assert ids == tuple(rows[i - 1])
+        alpha = np.full(n + 1, 0.25)
+        alpha[list(rows[i - 1])] = rand(len(rows[i - 1]))
+        if i == 3:
+            alpha[i + 1] = -0.25  # another sign: listed
+            alpha[i] = -0.0  # α_ii = -0.0 stands for the +0.0 entries' complement: both kinds listed
+            alpha[0] = 0.0
+        o = AgentOutput(round=k, follower_id=i, u=rand(p), v=rand(p), v_dot=rand(p), s=rand(p), theta_hat=rand(2),
+                        alpha=alpha, beta=float(rand(1)[0]))
+        block = np.array(output_floats(o)).tobytes()
+        ctrl = codec.encode(k, block)
+        assert ctrl == wire.encode_output(o, RUN, digest)
+        aj = msgpack.unpackb(ctrl)["aj"]
+        assert aj == [j for j in range(n + 1) if alpha[j].tobytes() != alpha[i].tobytes()]  # sparse: only the moved α_ij
+        back = wire.CtrlDecoder(RUN, digest, dims).decode_block(ctrl, i, k)
+        assert back == block == wire.decode_output_block(ctrl, run=RUN, follower_id=i, dims=dims, round=k,
+                                                         digest=digest)
+        assert same_bits(wire.decode_output(ctrl, run=RUN, follower_id=i, dims=dims, round=k, digest=digest).alpha,
+                         alpha)
+
+
+def _bad_ctrl_cases():
+    return [c.values[0] for c in test_bad_control_messages_are_rejected_with_a_reason.pytestmark[0].args[1]]
+
+
+@needs_kernels
+def test_the_compiled_parsers_take_nothing_the_general_decoders_reject():
+    """Every rejected control message of the table above, and every bad measurement, is
+    left to the general decoder by the compiled parse (None), which then rejects it; a
+    good message in another layout (an extra field, another order) is left to it too and
+    accepted."""
+    dec = wire.CtrlDecoder(RUN, None, DIMS)
+    for payload in [c[0] for c in test_bad_control_messages_are_rejected_with_a_reason.pytestmark[0].args[1]]:
+        assert kernels._ext.parse_ctrl(payload, dec._head.common(3), dec._senders[2], 2, 4, 3, 1) is None
+        with pytest.raises(WireError):
+            dec.decode_block(payload, 2, 3)
+    # a flipped byte anywhere in a good message: never a different accepted answer
+    good = wire.encode_output(output(), RUN)
+    block = dec.decode_block(good, 2, 3)
+    for pos in range(len(good)):
+        for flip in (0x01, 0x80):
+            bad = bytearray(good)
+            bad[pos] ^= flip
+            fast = kernels._ext.parse_ctrl(bytes(bad), dec._head.common(3), dec._senders[2], 2, 4, 3, 1)
+            try:
+                general = wire.decode_output_block(bytes(bad), run=RUN, follower_id=2, dims=DIMS, round=3)
+            except WireError:
+                general = None
+            assert fast is None or fast == general, pos
+            if fast is not None:
+                assert fast != block or bytes(bad) == good
+    codec = wire.FollowerCodec(RUN, None, DIMS, 2)
+    good_m = wire.encode_measurement(meas(), RUN)
+    for changes in ({"ids": [0, 2]}, {"ids": [3, 1, 0]}, {"ids": [0, 7, 8]}, {"ids": [0, 1]}, {"from": "agent-1"},
+                    {"id": 3}, {"k": 4}, {"v": 2}, {"f": b"\0" * 8}):
+        bad = tamper(good_m, **changes)
+        assert codec.parse(bad, 3) is None, changes
+        with pytest.raises(WireError):
+            codec.decode(bad, 3)
+    nan = meas()
+    nan.rel_qd[1, 2] = np.nan
+    bad = wire.encode_measurement(nan, RUN)
+    assert codec.parse(bad, 3) is None
+    with pytest.raises(WireError, match="'rel_qd' holds a non-finite number"):
+        codec.decode(bad, 3)
+    for pos in range(len(good_m)):
+        bad = bytearray(good_m)
+        bad[pos] ^= 0x01
+        fast = codec.parse(bytes(bad), 3)
+        if fast is not None:
+            assert (3, *fast) == wire.decode_measurement_flat(bytes(bad), run=RUN, follower_id=2, dims=DIMS, round=3)
+    extra = tamper(good_m, note="a newer sender's field")
+    assert codec.parse(extra, 3) is None and codec.decode(extra, 3) == codec.decode(good_m, 3)
+    extra = tamper(good, note="a newer sender's field")
+    assert dec.decode_block(extra, 2, 3) == block

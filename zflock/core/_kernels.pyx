@@ -9,9 +9,9 @@ float implementation's results bit for bit.  No fast-math, no FMA contraction
 (``-ffp-contract=off``), IEEE division (``cdivision``: x/0 is ±inf, as numpy).
 """
 from libc.math cimport sqrt, tanh, cos, sin, log1p, expm1, fabs, floor, INFINITY, isfinite
-from libc.stdint cimport int64_t
+from libc.stdint cimport int64_t, uint64_t, uint8_t
 from libc.stdlib cimport calloc, malloc, realloc, free, qsort
-from libc.string cimport memcpy
+from libc.string cimport memcpy, memcmp
 from cpython.buffer cimport PyObject_GetBuffer, PyBuffer_Release, PyBUF_SIMPLE, PyBUF_C_CONTIGUOUS, PyBUF_FORMAT
 from cpython.bytes cimport PyBytes_FromStringAndSize, PyBytes_AS_STRING
 from cpython.float cimport PyFloat_AsDouble
@@ -840,3 +840,379 @@ cdef void _fill(const int64_t* src, Py_ssize_t E, Py_ssize_t n, Py_ssize_t p, co
                 for c in range(p):
                     rel_q[ee, c] = pts[(i + 1) * p + c] - pts[j * p + c]
                     rel_qd[ee, c] = vel[(i + 1) * p + c] - vel[j * p + c]
+
+
+# ----------------------------------------------------------------------------- the wire codec
+#
+# The compiled half of zflock/net/wire.py for the two per-round messages, ``meas`` and
+# ``ctrl`` (wire.py owns their layout and says it; this part knows msgpack's framing only as
+# far as those layouts use it).  wire.py hands in the header bytes it packs itself (map byte,
+# v, type, run, k, from and, in round 0, sc); the codec writes, and parses back, the rest:
+#
+#   meas   id <uint>, ids [<uint> ...], dims [p, k], f <bin: 2p + 2kp float64>
+#   ctrl   id <uint>, dims [p, pθ, n, m], aj [<uint> ...] (m), f <bin: 4p + pθ + 2 + m float64>
+#
+# A parser accepts exactly these layouts with every check of wire.py's decoders passed, and
+# returns None for anything else — another layout (a newer sender's extra field, another
+# integer width than this packer's) or a message to reject — so that wire.py's general
+# decoder, which names the reason, decides.  It never accepts what that decoder rejects.
+
+cdef extern from *:
+    """
+    #include <string.h>
+    static inline uint64_t zf_bits(double x) { uint64_t u; memcpy(&u, &x, 8); return u; }
+    """
+    uint64_t zf_bits(double x) nogil
+
+
+
+cdef inline Py_ssize_t _put_uint(uint8_t* b, uint64_t x) noexcept nogil:
+    """x as msgpack packs a non-negative int (the shortest form); bytes written."""
+    if x < 128:
+        b[0] = <uint8_t>x
+        return 1
+    if x < 256:
+        b[0] = 0xcc
+        b[1] = <uint8_t>x
+        return 2
+    if x < 65536:
+        b[0] = 0xcd
+        b[1] = <uint8_t>(x >> 8)
+        b[2] = <uint8_t>x
+        return 3
+    b[0] = 0xce
+    b[1] = <uint8_t>(x >> 24)
+    b[2] = <uint8_t>(x >> 16)
+    b[3] = <uint8_t>(x >> 8)
+    b[4] = <uint8_t>x
+    return 5
+
+
+cdef inline Py_ssize_t _put_array(uint8_t* b, Py_ssize_t n) noexcept nogil:
+    if n < 16:
+        b[0] = <uint8_t>(0x90 | n)
+        return 1
+    b[0] = 0xdc
+    b[1] = <uint8_t>(n >> 8)
+    b[2] = <uint8_t>n
+    return 3
+
+
+cdef inline Py_ssize_t _put_bin(uint8_t* b, Py_ssize_t n) noexcept nogil:
+    if n < 256:
+        b[0] = 0xc4
+        b[1] = <uint8_t>n
+        return 2
+    if n < 65536:
+        b[0] = 0xc5
+        b[1] = <uint8_t>(n >> 8)
+        b[2] = <uint8_t>n
+        return 3
+    b[0] = 0xc6
+    b[1] = <uint8_t>(n >> 24)
+    b[2] = <uint8_t>(n >> 16)
+    b[3] = <uint8_t>(n >> 8)
+    b[4] = <uint8_t>n
+    return 5
+
+
+cdef inline Py_ssize_t _put(uint8_t* b, const char* src, Py_ssize_t n) noexcept nogil:
+    memcpy(b, src, n)
+    return n
+
+
+cdef inline int _get_uint(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
+    """A non-negative msgpack int at b[pos] (fixint, uint 8/16/32); 0 if not one."""
+    cdef Py_ssize_t i = pos[0]
+    cdef uint8_t t
+    if i >= end:
+        return 0
+    t = b[i]
+    if t < 0x80:
+        out[0] = t
+        pos[0] = i + 1
+        return 1
+    if t == 0xcc and i + 2 <= end:
+        out[0] = b[i + 1]
+        pos[0] = i + 2
+        return 1
+    if t == 0xcd and i + 3 <= end:
+        out[0] = (<int64_t>b[i + 1] << 8) | b[i + 2]
+        pos[0] = i + 3
+        return 1
+    if t == 0xce and i + 5 <= end:
+        out[0] = (<int64_t>b[i + 1] << 24) | (<int64_t>b[i + 2] << 16) | (<int64_t>b[i + 3] << 8) | b[i + 4]
+        pos[0] = i + 5
+        return 1
+    return 0
+
+
+cdef inline int _get_array(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
+    cdef Py_ssize_t i = pos[0]
+    if i >= end:
+        return 0
+    if (b[i] & 0xf0) == 0x90:
+        out[0] = b[i] & 0x0f
+        pos[0] = i + 1
+        return 1
+    if b[i] == 0xdc and i + 3 <= end:
+        out[0] = (<int64_t>b[i + 1] << 8) | b[i + 2]
+        pos[0] = i + 3
+        return 1
+    return 0
+
+
+cdef inline int _get_bin(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
+    cdef Py_ssize_t i = pos[0]
+    if i >= end:
+        return 0
+    if b[i] == 0xc4 and i + 2 <= end:
+        out[0] = b[i + 1]
+        pos[0] = i + 2
+        return 1
+    if b[i] == 0xc5 and i + 3 <= end:
+        out[0] = (<int64_t>b[i + 1] << 8) | b[i + 2]
+        pos[0] = i + 3
+        return 1
+    if b[i] == 0xc6 and i + 5 <= end:
+        out[0] = (<int64_t>b[i + 1] << 24) | (<int64_t>b[i + 2] << 16) | (<int64_t>b[i + 3] << 8) | b[i + 4]
+        pos[0] = i + 5
+        return 1
+    return 0
+
+
+cdef inline int _expect(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, const char* s, Py_ssize_t n) noexcept nogil:
+    if pos[0] + n > end or memcmp(b + pos[0], s, n) != 0:
+        return 0
+    pos[0] += n
+    return 1
+
+
+cdef inline bint _all_finite(const uint8_t* src, Py_ssize_t n) noexcept nogil:
+    cdef Py_ssize_t i
+    cdef double x
+    for i in range(n):
+        memcpy(&x, src + 8 * i, 8)
+        if not isfinite(x):
+            return False
+    return True
+
+
+cdef class _Buf:
+    """A growing scratch buffer for the encoders (one per call)."""
+    cdef uint8_t* b
+    cdef Py_ssize_t cap
+
+    def __cinit__(self, Py_ssize_t cap):
+        self.cap = max(cap, 64)
+        self.b = <uint8_t*>malloc(self.cap)
+        if self.b == NULL:
+            raise MemoryError()
+
+    def __dealloc__(self):
+        free(self.b)
+
+    cdef int need(self, Py_ssize_t cap) except -1:
+        cdef uint8_t* nb
+        if cap > self.cap:
+            nb = <uint8_t*>realloc(self.b, cap)
+            if nb == NULL:
+                raise MemoryError()
+            self.b, self.cap = nb, cap
+        return 0
+
+
+def encode_meas_all(bytes head, const double[:, ::1] q, const double[:, ::1] qd, const int64_t[::1] offsets,
+                    const int64_t[::1] cols, const double[:, ::1] rel_q, const double[:, ::1] rel_qd,
+                    Py_ssize_t limit):
+    """Follower 1..n's ``meas`` messages of one round (wire.py's layout) after the common
+    ``head``, from the plant's stacked measurement (``types.Measurements``): a list of n
+    bytes.  A message longer than ``limit`` bytes is a ValueError."""
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], i, r, lo, hi, nk, w, nf
+    cdef Py_ssize_t E = cols.shape[0], hl = len(head)
+    if (qd.shape[0] != n or qd.shape[1] != p or offsets.shape[0] != n + 1 or offsets[0] != 0 or offsets[n] != E
+            or rel_q.shape[0] != E or rel_qd.shape[0] != E or (E and (rel_q.shape[1] != p or rel_qd.shape[1] != p))):
+        raise ValueError("encode_meas_all: buffers of inconsistent shapes")
+    for i in range(n):
+        if offsets[i + 1] < offsets[i]:
+            raise ValueError("encode_meas_all: offsets decrease")
+    for r in range(E):
+        if cols[r] < 0:
+            raise ValueError("encode_meas_all: a negative neighbour id")
+    cdef const char* hp = head
+    cdef _Buf buf = _Buf(hl + 64 + (8 * (2 + 2 * n) * p + 9 * n) if n else 64)
+    cdef uint8_t* b
+    out = []
+    for i in range(n):
+        lo, hi = offsets[i], offsets[i + 1]
+        nk = hi - lo
+        nf = 2 * p + 2 * nk * p
+        buf.need(hl + 48 + 5 * nk + 8 * nf)
+        b = buf.b
+        with nogil:
+            w = _put(b, hp, hl)
+            w += _put(b + w, b"\xa2id", 3)
+            w += _put_uint(b + w, i + 1)
+            w += _put(b + w, b"\xa3ids", 4)
+            w += _put_array(b + w, nk)
+            for r in range(lo, hi):
+                w += _put_uint(b + w, <uint64_t>cols[r])
+            w += _put(b + w, b"\xa4dims\x92", 6)
+            w += _put_uint(b + w, p)
+            w += _put_uint(b + w, nk)
+            w += _put(b + w, b"\xa1f", 2)
+            w += _put_bin(b + w, 8 * nf)
+            memcpy(b + w, &q[i, 0], 8 * p)
+            w += 8 * p
+            memcpy(b + w, &qd[i, 0], 8 * p)
+            w += 8 * p
+            if nk:
+                memcpy(b + w, &rel_q[lo, 0], 8 * nk * p)
+                w += 8 * nk * p
+                memcpy(b + w, &rel_qd[lo, 0], 8 * nk * p)
+                w += 8 * nk * p
+        if w > limit:
+            raise ValueError(f"a 'meas' message of {w} bytes exceeds the {limit}-byte frame limit")
+        out.append(PyBytes_FromStringAndSize(<char*>b, w))
+    return out
+
+
+def parse_meas(bytes data, bytes head, int64_t follower_id, int64_t n, int64_t p):
+    """(ids tuple, f bytes) of follower ``follower_id``'s ``meas`` message if ``data`` is
+    ``head`` followed by exactly this codec's layout and passes every check (id, ids sorted,
+    unique, in 0..n, not the follower itself, dims, the block's length, finite floats);
+    else None (wire.py's general decoder then accepts it or names the reason)."""
+    cdef const uint8_t* b = <const uint8_t*><const char*>data
+    cdef Py_ssize_t end = len(data), pos = len(head), r, f0
+    cdef int64_t v, nk, prev = -1, fid, dp, dk, flen
+    cdef int64_t ids[4097]
+    if pos > end or memcmp(b, <const char*>head, pos) != 0:
+        return None
+    if not (_expect(b, end, &pos, b"\xa2id", 3) and _get_uint(b, end, &pos, &fid) and fid == follower_id):
+        return None
+    if not (_expect(b, end, &pos, b"\xa3ids", 4) and _get_array(b, end, &pos, &nk)) or nk > n or nk > 4096:
+        return None
+    for r in range(nk):
+        if not _get_uint(b, end, &pos, &v) or v <= prev or v > n or v == follower_id:
+            return None
+        ids[r] = v
+        prev = v
+    if not (_expect(b, end, &pos, b"\xa4dims\x92", 6) and _get_uint(b, end, &pos, &dp) and dp == p
+            and _get_uint(b, end, &pos, &dk) and dk == nk):
+        return None
+    if not (_expect(b, end, &pos, b"\xa1f", 2) and _get_bin(b, end, &pos, &flen)) \
+            or flen != 8 * (2 * p + 2 * nk * p) or pos + flen != end:
+        return None
+    if not _all_finite(b + pos, flen // 8):
+        return None
+    return tuple([ids[r] for r in range(nk)]), data[pos:]
+
+
+def encode_ctrl(bytes head, int64_t follower_id, int64_t n, int64_t p, int64_t npar, out, Py_ssize_t limit):
+    """Follower ``follower_id``'s ``ctrl`` message after ``head``, from its answer ``out``
+    (``types.output_floats`` order: u, v, v̇, s, θ̂, α (n+1), β; bytes or a float64 buffer):
+    α sparse — its own entry α_ii (which no round changes) stands for every α_ij with the
+    same bits, the others are listed in ``aj`` with their values."""
+    cdef Py_ssize_t W = 4 * p + npar + n + 2, a0 = 4 * p + npar, j, m = 0, w, nf
+    if not 1 <= follower_id <= n:
+        raise ValueError(f"follower id {follower_id} outside 1..{n}")
+    cdef double* o = <double*>malloc(W * sizeof(double))
+    if o == NULL:
+        raise MemoryError()
+    cdef _Buf buf
+    cdef uint8_t* b
+    cdef uint64_t fill
+    cdef const char* hp = head
+    cdef Py_ssize_t hl = len(head)
+    try:
+        _read_f8(out, o, W, "answer")
+        fill = zf_bits(o[a0 + follower_id])
+        for j in range(n + 1):
+            if zf_bits(o[a0 + j]) != fill:
+                m += 1
+        nf = a0 + 2 + m
+        buf = _Buf(hl + 48 + 5 * m + 8 * nf)
+        b = buf.b
+        with nogil:
+            w = _put(b, hp, hl)
+            w += _put(b + w, b"\xa2id", 3)
+            w += _put_uint(b + w, follower_id)
+            w += _put(b + w, b"\xa4dims\x94", 6)
+            w += _put_uint(b + w, p)
+            w += _put_uint(b + w, npar)
+            w += _put_uint(b + w, n)
+            w += _put_uint(b + w, m)
+            w += _put(b + w, b"\xa2aj", 3)
+            w += _put_array(b + w, m)
+            for j in range(n + 1):
+                if zf_bits(o[a0 + j]) != fill:
+                    w += _put_uint(b + w, j)
+            w += _put(b + w, b"\xa1f", 2)
+            w += _put_bin(b + w, 8 * nf)
+            memcpy(b + w, o, 8 * a0)
+            w += 8 * a0
+            memcpy(b + w, &o[W - 1], 8)
+            w += 8
+            memcpy(b + w, &o[a0 + follower_id], 8)
+            w += 8
+            for j in range(n + 1):
+                if zf_bits(o[a0 + j]) != fill:
+                    memcpy(b + w, &o[a0 + j], 8)
+                    w += 8
+        if w > limit:
+            raise ValueError(f"a 'ctrl' message of {w} bytes exceeds the {limit}-byte frame limit")
+        return PyBytes_FromStringAndSize(<char*>b, w)
+    finally:
+        free(o)
+
+
+def parse_ctrl(bytes data, bytes head, bytes sender, int64_t follower_id, int64_t n, int64_t p, int64_t npar):
+    """Follower ``follower_id``'s answer as its dense block (``types.output_floats``
+    order, native float64 bytes) if ``data`` is ``head`` + ``sender`` (the header's
+    from and, in round 0, sc) followed by exactly ``encode_ctrl``'s layout and passes
+    every check (id, dims, aj ascending in 0..n without the follower itself, the block's
+    length, finite floats); else None (wire.py's general decoder decides)."""
+    cdef const uint8_t* b = <const uint8_t*><const char*>data
+    cdef Py_ssize_t end = len(data), pos = len(head), sl = len(sender), r, a0 = 4 * p + npar, W = 4 * p + npar + n + 2
+    cdef int64_t v, fid, dp, dnp, dn, m, m2, prev = -1, flen, j
+    cdef int64_t* aj
+    cdef double fill
+    cdef double* o
+    if pos + sl > end or memcmp(b, <const char*>head, pos) != 0 or memcmp(b + pos, <const char*>sender, sl) != 0:
+        return None
+    pos += sl
+    if not (_expect(b, end, &pos, b"\xa2id", 3) and _get_uint(b, end, &pos, &fid) and fid == follower_id):
+        return None
+    if not (_expect(b, end, &pos, b"\xa4dims\x94", 6) and _get_uint(b, end, &pos, &dp) and dp == p
+            and _get_uint(b, end, &pos, &dnp) and dnp == npar and _get_uint(b, end, &pos, &dn) and dn == n
+            and _get_uint(b, end, &pos, &m) and m <= n):
+        return None
+    if not (_expect(b, end, &pos, b"\xa2aj", 3) and _get_array(b, end, &pos, &m2) and m2 == m):
+        return None
+    aj = <int64_t*>malloc((m + 1) * sizeof(int64_t))
+    if aj == NULL:
+        raise MemoryError()
+    try:
+        for r in range(m):
+            if not _get_uint(b, end, &pos, &v) or v <= prev or v > n or v == follower_id:
+                return None
+            aj[r] = v
+            prev = v
+        if not (_expect(b, end, &pos, b"\xa1f", 2) and _get_bin(b, end, &pos, &flen)) \
+                or flen != 8 * (a0 + 2 + m) or pos + flen != end:
+            return None
+        if not _all_finite(b + pos, flen // 8):
+            return None
+        res = PyBytes_FromStringAndSize(NULL, W * 8)
+        o = <double*>PyBytes_AS_STRING(res)
+        with nogil:
+            memcpy(o, b + pos, 8 * a0)
+            memcpy(&o[W - 1], b + pos + 8 * a0, 8)
+            memcpy(&fill, b + pos + 8 * (a0 + 1), 8)
+            for j in range(n + 1):
+                o[a0 + j] = fill
+            for r in range(m):
+                memcpy(&o[a0 + aj[r]], b + pos + 8 * (a0 + 2 + r), 8)
+        return res
+    finally:
+        free(aj)

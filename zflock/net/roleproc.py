@@ -240,13 +240,17 @@ STOP_IN_FLIGHT_S = 0.25
 
 def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer, validate,
                  expected, request_type: str, max_bytes: int, startup_timeout_s: float | None = None,
-                 unit: str = "rounds") -> int:
+                 unit: str = "rounds", answer_fast=None) -> int:
     """The loop of a process that answers the plant, one message per request (the
     followers and the leader): ``answer(msg, k) -> bytes`` decodes the k-th request
     (raising ``wire.WireError`` for one to reject), calls the role's step function and
     encodes the reply, which is published on ``out_key``; ``validate(msg, header_k)``
     decodes a request without acting on it; ``expected(k)`` is the round (header ``k``) of
     the k-th request, of type ``request_type``, at most ``max_bytes`` long.
+    ``answer_fast(payload, header_k) -> bytes | None``, if given, is tried first on the raw
+    payload: the reply to the request expected next if it is in the canonical layout and
+    passes every check (the compiled codec), else None, and the general path below
+    (unpack, stop events, replays and conflicts, ``answer``) decides.
 
     The requests are answered in the Zenoh callback thread of the ``in_key`` subscription,
     as they pass its gate (zflock/net/inbox.py); the main thread waits for the end: a lost
@@ -301,8 +305,10 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 return
             k = st.k
             try:
-                msg = wire.unpack(payload)
-                if msg["type"] == "event":
+                hk = expected(k)
+                reply = answer_fast(payload, hk) if answer_fast is not None else None
+                msg = wire.unpack(payload) if reply is None else None
+                if msg is not None and msg["type"] == "event":
                     ev = wire.decode_event(msg, run=run_id, sender="plant")
                     if ev.kind != "stop":
                         raise wire.WireError(f"unexpected '{ev.kind}' event")
@@ -310,8 +316,8 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                         st.stop = (ev, time.monotonic() + stop_wait_s)
                     inbox.wake()
                     return
-                hk = msg["k"]
-                if hk in recent:
+                hk = msg["k"] if msg is not None else hk
+                if msg is not None and hk in recent:
                     if payload == recent[hk]:
                         raise wire.WireError("an exact copy of a message already taken (a replay)")
                     validate(msg, hk)
@@ -319,7 +325,8 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                                          "the plant publishes on this key (with --security off nothing authenticates "
                                          "the sender); stopping, since an answer may rest on the forged one")
                     return
-                reply = answer(msg, k)
+                if reply is None:
+                    reply = answer(msg, k)
             except wire.DigestMismatch as exc:
                 finish(EXIT_USAGE, f"cannot take part in this run: {exc}")
                 return

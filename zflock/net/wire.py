@@ -22,8 +22,12 @@ plain list of ints.  (Log records inside telemetry use the run log's array maps 
 
     meas          id, ids [k ints], dims [p, k], f = q ‖ qd ‖ rel_q (k,p) ‖ rel_qd (k,p)
                   plant → agent
-    ctrl          id, dims [p, pθ, n], f = u ‖ v ‖ v_dot ‖ s (p each) ‖ theta_hat (pθ)
-                  ‖ alpha (n+1) ‖ beta (1)                                      agent → plant
+    ctrl          id, dims [p, pθ, n, m], aj [m ints], f = u ‖ v ‖ v_dot ‖ s (p each)
+                  ‖ theta_hat (pθ) ‖ beta (1) ‖ α_ii (1) ‖ α_ij for j in aj (m)  agent → plant
+                  (v3: α sparse — follower i's own entry α_ii, which no round changes,
+                  stands for every α_ij with the same bits; ``aj`` lists, ascending and
+                  without i, the j whose α_ij differs, i.e. the neighbours follower i has
+                  had: O(neighbours), not O(n), and lossless for any law's α)
     leader_req    n: the plant wants rounds k .. k+n−1                           plant → leader
     leader_state  n, t [n floats], dims [p, n], f = q (n,p) ‖ qd (n,p) ‖ qdd (n,p)
                   the leader's states of rounds k .. k+n−1                       leader → plant
@@ -72,9 +76,10 @@ import numpy as np
 
 from zflock.core.faults import fault_key_shapes
 from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS
-from zflock.core.types import AgentOutput, LeaderState, Measurement, output_floats
+from zflock.core.types import AgentOutput, LeaderState, Measurement, Measurements, output_floats
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+"""v3: the ctrl message's α is sparse (see above); v2: leader states in batches."""
 SUPPORTED_VERSIONS = frozenset({SCHEMA_VERSION})
 PART_BYTES = 32 * 1024
 """Largest telemetry chunk: well under the ~49 KB a lowlatency Zenoh link carries."""
@@ -426,17 +431,6 @@ def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> 
     return out
 
 
-def _unblock_floats(msg: dict, dims_expected: list, names: Sequence[str], sizes: Sequence[int]) -> list[float]:
-    """Validate ``dims`` and the float block ``f`` (as ``_unblock``) and return its values
-    as one list of Python floats; ``names``/``sizes`` say which part is which."""
-    total = sum(sizes)
-    vals = list(struct.unpack(f"<{total}d", _checked_block(msg, dims_expected, total)))
-    if not all(map(math.isfinite, vals)):
-        bad = next(i for i, x in enumerate(vals) if not math.isfinite(x))
-        raise _nonfinite(names, sizes, bad, vals[bad])
-    return vals
-
-
 # ----------------------------------------------------------------------------- measurement
 
 
@@ -450,11 +444,12 @@ def encode_measurement(m: Measurement, run: str, digest: str | None = None) -> b
     return _pack(msg)
 
 
-def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
-                       round: int | None = None, digest: str | None = None) -> Measurement:
-    """Follower ``follower_id``'s measurement (it arrived on ``meas/<follower_id>``), as
-    tuples of floats (rows of tuples for rel_q, rel_qd) and a tuple of ids: a follower's
-    step runs on plain floats, so its process never builds a numpy array (agent/law.py)."""
+def decode_measurement_flat(data: "bytes | dict", *, run: str, follower_id: int, dims: Dims,
+                            round: int | None = None, digest: str | None = None) -> tuple[int, tuple, bytes]:
+    """Follower ``follower_id``'s measurement (it arrived on ``meas/<follower_id>``) as
+    (round, neighbour ids as a tuple of ints, the float block ``f`` as it came:
+    q ‖ q̇ ‖ rel_q ‖ rel_q̇, little-endian float64) — what a follower's step takes
+    (agent/law.py ``FollowerLaw.step_flat``), validated as every message is."""
     msg = _as_msg(data)
     _check(msg, "meas", run, "plant", None, digest)
     fid = _int(msg.get("id"), "id", 1, dims.n)
@@ -469,11 +464,26 @@ def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
     if ids_raw and (ids_raw[0] < 0 or ids_raw[-1] > dims.n or follower_id in ids_raw):
         raise WireError(f"field 'ids' = {ids_raw} names an agent outside 0..{dims.n} or itself")
     nk, p = len(ids_raw), dims.p
-    v = _unblock_floats(msg, [p, nk], _MEAS_NAMES, (p, p, nk * p, nk * p))
+    sizes = (p, p, nk * p, nk * p)
+    f = _checked_block(msg, [p, nk], sum(sizes))
+    bad = _first_nonfinite(f)
+    if bad is not None:
+        raise _nonfinite(_MEAS_NAMES, sizes, bad, struct.unpack_from("<d", f, 8 * bad)[0])
+    return msg["k"], tuple(ids_raw), f
+
+
+def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
+                       round: int | None = None, digest: str | None = None) -> Measurement:
+    """Follower ``follower_id``'s measurement as a ``Measurement`` of tuples of floats (rows
+    of tuples for rel_q, rel_qd) and a tuple of ids (``decode_measurement_flat``'s checks)."""
+    k, ids, f = decode_measurement_flat(data, run=run, follower_id=follower_id, dims=dims, round=round,
+                                        digest=digest)
+    nk, p = len(ids), dims.p
+    v = struct.unpack(f"<{len(f) // 8}d", f)
     rel_q = tuple(tuple(v[lo:lo + p]) for lo in range(2 * p, 2 * p + nk * p, p))
     rel_qd = tuple(tuple(v[lo:lo + p]) for lo in range(2 * p + nk * p, 2 * p + 2 * nk * p, p))
-    return Measurement(round=msg["k"], follower_id=fid, q=tuple(v[:p]), qd=tuple(v[p:2 * p]),
-                       neighbour_ids=tuple(ids_raw), rel_q=rel_q, rel_qd=rel_qd)
+    return Measurement(round=k, follower_id=follower_id, q=tuple(v[:p]), qd=tuple(v[p:2 * p]),
+                       neighbour_ids=ids, rel_q=rel_q, rel_qd=rel_qd)
 
 
 _MEAS_NAMES = ("q", "qd", "rel_q", "rel_qd")
@@ -482,14 +492,35 @@ _MEAS_NAMES = ("q", "qd", "rel_q", "rel_qd")
 # ----------------------------------------------------------------------------- agent output
 
 
-def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
-    msg = _header("ctrl", run, o.round, f"agent-{int(o.follower_id)}",
-                  {"sc": digest} if digest and o.round == 0 else None)
-    msg["id"] = int(o.follower_id)
-    msg["dims"] = [len(o.u), len(o.theta_hat), len(o.alpha) - 1]
-    floats = output_floats(o)
-    msg["f"] = struct.pack(f"<{len(floats)}d", *floats)
+def _encode_ctrl(k: int, follower_id: int, p: int, n_params: int, floats: Sequence[float], run: str,
+                 digest: str | None) -> bytes:
+    """A ctrl message from follower ``follower_id``'s answer as ``types.output_floats``
+    (u, v, v̇, s, θ̂, α (n+1), β), α made sparse (see the module docstring)."""
+    i = int(follower_id)
+    a0 = 4 * p + n_params
+    n = len(floats) - a0 - 2
+    if not 1 <= i <= n:
+        raise WireError(f"follower {i}'s answer holds α for agents 0..{n}: it has no α_ii")
+    dense = np.ascontiguousarray(floats, dtype=_F8)
+    alpha = dense[a0:a0 + n + 1]
+    aj = np.flatnonzero(alpha.view(_I8) != alpha.view(_I8)[i])
+    msg = _header("ctrl", run, k, f"agent-{i}", {"sc": digest} if digest and k == 0 else None)
+    msg["id"] = i
+    msg["dims"] = [p, n_params, n, len(aj)]
+    msg["aj"] = aj.tolist()
+    msg["f"] = _block((dense[:a0], dense[-1:], alpha[i:i + 1], alpha[aj]))
     return _pack(msg)
+
+
+def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
+    return _encode_ctrl(o.round, o.follower_id, len(o.u), len(o.theta_hat), output_floats(o), run, digest)
+
+
+def encode_output_block(k: int, follower_id: int, block, dims: Dims, run: str, digest: str | None = None) -> bytes:
+    """A ctrl message from the answer as one float block (``types.output_floats`` order,
+    little-endian float64 bytes or an array): what ``FollowerLaw.step_flat`` returns."""
+    floats = np.frombuffer(block, dtype=_F8) if isinstance(block, (bytes, bytearray, memoryview)) else block
+    return _encode_ctrl(k, follower_id, dims.p, dims.n_params, floats, run, digest)
 
 
 _OUTPUT_NAMES = CONTROL_KEYS  # an AgentOutput's fields, in its block order
@@ -513,17 +544,40 @@ def _output_msg(data: "bytes | dict", run: str, follower_id: int, dims: Dims, ro
 
 def decode_output_block(data: bytes, *, run: str, follower_id: int, dims: Dims,
                         round: int | None = None, digest: str | None = None) -> bytes:
-    """Follower ``follower_id``'s answer, validated exactly as ``decode_output`` does, as
-    its float block (``types.output_floats`` order) for ``types.Controls.from_blocks``:
-    the plant stacks the blocks of all followers instead of building N objects."""
+    """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``) as one dense
+    float block (``types.output_floats`` order, α over all n + 1 agents, little-endian
+    float64 bytes) for ``types.Controls.from_blocks``: the plant stacks the blocks of all
+    followers instead of building N objects."""
     msg = _output_msg(data, run, follower_id, dims, round, digest)
-    sizes = _output_sizes(dims)
-    total = sum(sizes)
-    f = _checked_block(msg, [dims.p, dims.n_params, dims.n], total)
+    p, npar, n = dims.p, dims.n_params, dims.n
+    got = msg.get("dims")
+    if not (type(got) is list and len(got) == 4 and got[:3] == [p, npar, n] and type(got[3]) is int
+            and 0 <= got[3] <= n):
+        raise WireError(f"field 'dims' = {got!r}, expected [{p}, {npar}, {n}, m] (0 <= m <= {n})")
+    m = got[3]
+    aj = msg.get("aj")
+    if type(aj) is not list or len(aj) != m or not all(type(j) is int for j in aj):
+        raise WireError(f"field 'aj' is not a list of {m} integers")
+    if aj != sorted(set(aj)) or (aj and (aj[0] < 0 or aj[-1] > n)) or follower_id in aj:
+        raise WireError(f"field 'aj' = {aj[:16]} is not ascending agent ids in 0..{n} without {follower_id}")
+    a0 = 4 * p + npar
+    f = _checked_block(msg, got, a0 + 2 + m)
     bad = _first_nonfinite(f)
     if bad is not None:
-        raise _nonfinite(_OUTPUT_NAMES, sizes, bad, struct.unpack_from("<d", f, 8 * bad)[0])
-    return f
+        value = struct.unpack_from("<d", f, 8 * bad)[0]
+        if bad < a0:
+            raise _nonfinite(_OUTPUT_NAMES[:5], (p, p, p, p, npar), bad, value)
+        if bad == a0:
+            raise WireError(f"'beta' holds a non-finite number ({value!r} at element 0)")
+        j = follower_id if bad == a0 + 1 else aj[bad - a0 - 2]
+        raise WireError(f"'alpha' holds a non-finite number ({value!r} at element {j})")
+    vals = np.frombuffer(f, dtype=_F8)
+    out = np.empty(a0 + n + 2, dtype=_F8)
+    out[:a0] = vals[:a0]
+    out[a0:a0 + n + 1] = vals[a0 + 1]
+    out[a0 + np.asarray(aj, dtype=np.int64)] = vals[a0 + 2:]
+    out[-1] = vals[a0]
+    return out.tobytes()
 
 
 def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
@@ -531,16 +585,131 @@ def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
     """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``), its
     vectors as tuples of floats, as the follower's step built them."""
     msg = _output_msg(data, run, follower_id, dims, round, digest)
-    sizes = _output_sizes(dims)
-    vals = _unblock_floats(msg, [dims.p, dims.n_params, dims.n], _OUTPUT_NAMES, sizes)
+    f = decode_output_block(msg, run=run, follower_id=follower_id, dims=dims, round=round, digest=digest)
+    vals = struct.unpack(f"<{len(f) // 8}d", f)
     cut = []
     lo = 0
-    for size in sizes:
+    for size in _output_sizes(dims):
         cut.append(tuple(vals[lo:lo + size]))
         lo += size
     u, v, v_dot, s, theta_hat, alpha, beta = cut
     return AgentOutput(round=msg["k"], follower_id=follower_id, u=u, v=v, v_dot=v_dot, s=s, theta_hat=theta_hat,
                        alpha=alpha, beta=beta[0])
+
+
+# ----------------------------------------------------------------------------- the per-round codecs
+
+
+class _Head:
+    """The bytes every message of one type, run and sender starts with, as ``_header`` and
+    msgpack pack them (map byte, v, type, run, k, from and, in round 0, sc): the compiled
+    codec writes and checks the rest (zflock/core/_kernels.pyx, "the wire codec")."""
+
+    def __init__(self, type_: str, run: str, sender: str | None, digest: str | None, fields: int):
+        self._base = header_prefix(type_, run) + b"\xa1k"
+        self.sender = b"" if sender is None else msgpack.packb("from") + msgpack.packb(sender)
+        self.sc = msgpack.packb("sc") + msgpack.packb(digest) if digest else b""
+        self._entries = 5 + fields
+        self._k = -1
+        self._common = b""
+
+    def common(self, k: int) -> bytes:
+        """Map byte, v, type, run, k (the sender's part is ``sender`` and, in round 0, ``sc``)."""
+        if k != self._k:
+            sc = k == 0 and bool(self.sc)
+            self._common = bytes((0x80 | (self._entries + sc),)) + self._base + msgpack.packb(int(k))
+            self._k = k
+        return self._common
+
+    def of(self, k: int) -> bytes:
+        return self.common(k) + self.sender + (self.sc if k == 0 else b"")
+
+
+def _codec():
+    from zflock.core import kernels
+
+    return kernels._ext if kernels.AVAILABLE else None
+
+
+class MeasEncoder:
+    """The plant's ``meas`` messages of a round, all at once: from the stacked
+    ``types.Measurements`` in one compiled call (the same bytes as ``encode_measurement``
+    of each follower's ``Measurement``, tests/test_wire.py), else one by one."""
+
+    def __init__(self, run: str, digest: str | None = None):
+        self.run, self.digest = run, digest
+        self._head = _Head("meas", run, "plant", digest, 4)
+        self._ext = _codec()
+
+    def encode_all(self, meas) -> list[bytes]:
+        if self._ext is not None and isinstance(meas, Measurements):
+            try:
+                return self._ext.encode_meas_all(self._head.of(meas.round), meas.q, meas.qd, meas.offsets, meas.cols,
+                                                 meas.rel_q, meas.rel_qd, MAX_MESSAGE_BYTES)
+            except ValueError as exc:
+                raise WireError(str(exc)) from None
+        return [encode_measurement(m, self.run, self.digest) for m in meas]
+
+
+class CtrlDecoder:
+    """The plant's decoder of the followers' answers: ``decode_block(payload, i, k)`` is
+    ``decode_output_block`` — the same checks, the same block — with the compiled codec's
+    parse first; anything it does not take (another layout, a message to reject) goes
+    through ``decode_output_block``, which accepts it or names the reason."""
+
+    def __init__(self, run: str, digest: str | None, dims: Dims):
+        self.run, self.digest, self.dims = run, digest, dims
+        self._head = _Head("ctrl", run, None, digest, 4)
+        self._senders = [b""] + [msgpack.packb("from") + msgpack.packb(f"agent-{i}") for i in range(1, dims.n + 1)]
+        self._ext = _codec()
+
+    def decode_block(self, payload: bytes, follower_id: int, k: int) -> bytes:
+        if self._ext is not None and type(payload) is bytes:
+            d = self.dims
+            sender = self._senders[follower_id] + (self._head.sc if k == 0 else b"")
+            block = self._ext.parse_ctrl(payload, self._head.common(k), sender, follower_id, d.n, d.p, d.n_params)
+            if block is not None:
+                return block
+        return decode_output_block(payload, run=self.run, follower_id=follower_id, dims=self.dims, round=k,
+                                   digest=self.digest)
+
+
+class FollowerCodec:
+    """Follower i's two per-round messages: ``decode(payload, k)`` is
+    ``decode_measurement_flat`` (compiled parse first, the general decoder for anything it
+    does not take) and ``encode(k, block)`` is ``encode_output_block`` (compiled)."""
+
+    def __init__(self, run: str, digest: str | None, dims: Dims, follower_id: int):
+        self.run, self.digest, self.dims, self.follower_id = run, digest, dims, int(follower_id)
+        self._meas = _Head("meas", run, "plant", digest, 4)
+        self._ctrl = _Head("ctrl", run, f"agent-{self.follower_id}", digest, 4)
+        self._ext = _codec()
+
+    def parse(self, payload: bytes, k: int) -> tuple[tuple, bytes] | None:
+        """(ids, f) of a measurement for round k in exactly the compiled codec's layout
+        that passes every check, else None (``decode`` then accepts it or says why not)."""
+        if self._ext is None or type(payload) is not bytes:
+            return None
+        d = self.dims
+        return self._ext.parse_meas(payload, self._meas.of(k), self.follower_id, d.n, d.p)
+
+    def decode(self, data: "bytes | dict", k: int) -> tuple[tuple, bytes]:
+        got = self.parse(data, k)
+        if got is not None:
+            return got
+        _, ids, f = decode_measurement_flat(data, run=self.run, follower_id=self.follower_id, dims=self.dims,
+                                            round=k, digest=self.digest)
+        return ids, f
+
+    def encode(self, k: int, block) -> bytes:
+        if self._ext is not None:
+            d = self.dims
+            try:
+                return self._ext.encode_ctrl(self._ctrl.of(k), self.follower_id, d.n, d.p, d.n_params, block,
+                                             MAX_MESSAGE_BYTES)
+            except ValueError as exc:
+                raise WireError(str(exc)) from None
+        return encode_output_block(k, self.follower_id, block, self.dims, self.run, self.digest)
 
 
 # ----------------------------------------------------------------------------- leader
@@ -927,7 +1096,7 @@ class Limits:
         meas = Measurement(round=0, follower_id=n, q=zeros, qd=zeros, neighbour_ids=tuple(range(n)),
                            rel_q=(zeros,) * n, rel_qd=(zeros,) * n)
         out = AgentOutput(round=0, follower_id=n, u=zeros, v=zeros, v_dot=zeros, s=zeros,
-                          theta_hat=(0.0,) * dims.n_params, alpha=(0.0,) * (n + 1), beta=0.0)
+                          theta_hat=(0.0,) * dims.n_params, alpha=(1.0,) * n + (0.0,), beta=0.0)  # every α_ij listed
         z = np.zeros(p)
         batch = [LeaderState(round=j, t=0.0, q=z, qd=z, qdd=z) for j in range(int(sc.runtime.leader_batch_rounds))]
         k_growth = 8  # round 0 packs k in 1 byte, the largest round in 9
