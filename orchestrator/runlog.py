@@ -669,6 +669,10 @@ def iter_legacy_records(log_path: Path) -> tuple[Iterator[dict], dict]:
     import msgpack
 
     def hook(obj):
+        if obj.get("sparse") == "rows-fill":  # α as zflock/net/wire.py pack_record packs it since wire v3
+            from zflock.net.wire import unpack_alpha
+
+            return unpack_alpha(obj, len(obj["fill"]) // 8)
         if obj.get("nd") == 1 and "data" in obj:
             return np.frombuffer(obj["data"], dtype=np.dtype(obj["dtype"])).reshape(obj["shape"])
         return obj

@@ -487,3 +487,38 @@ def test_the_compiled_parsers_take_nothing_the_general_decoders_reject():
     assert codec.parse(extra, 3) is None and codec.decode(extra, 3) == codec.decode(good_m, 3)
     extra = tamper(good, note="a newer sender's field")
     assert dec.decode_block(extra, 2, 3) == block
+
+
+def test_a_records_alpha_is_packed_sparse_and_read_back_dense_bit_for_bit():
+    """pack_record packs α by rows against each row's own α_ii (which no round changes):
+    its bytes grow with the entries that moved, not with n², and unpack_record gives the
+    dense α back bit for bit, whatever its values; a malformed sparse α is rejected."""
+    n = 40
+    dims = Dims(n=n, p=3, n_params=1)
+    alpha = np.full((n, n + 1), 0.25)
+    alpha[:, 0] = rand(n)  # every follower's α to the leader moved
+    alpha[3, 7], alpha[5, 9], alpha[6, 2] = -0.0, 5e-324, 0.0  # another bit pattern of the same values: listed
+    alpha[8, 9] = -0.0  # α_ii itself -0.0: the row's +0.25 entries are all listed against it
+    rec = {"k": 3, "t": 0.03, "final": False, "q": rand(n, 3), "qd": rand(n, 3), "q0": rand(3), "qd0": rand(3),
+           "qdd0": rand(3), "neighbours": [[0]] * n, "u": rand(n, 3), "v": rand(n, 3), "v_dot": rand(n, 3),
+           "s": rand(n, 3), "theta_hat": rand(n, 1), "alpha": alpha, "beta": rand(n)}
+    packed = wire.pack_record(rec)
+    back = wire.unpack_record(packed, dims)
+    assert same_bits(back["alpha"], alpha)
+    raw = msgpack.unpackb(packed, raw=False)["alpha"]
+    E = len(raw["cols"]) // 8
+    assert E == n + 3 + (n - 1)  # the leader column of every row, the three odd bits, row 8's other entries
+    dense = msgpack.packb(rec | {"alpha": {"nd": 1, "dtype": "<f8", "shape": [n, n + 1], "data": alpha.tobytes()}},
+                          default=wire._record_default, use_bin_type=True)
+    assert len(packed) < len(dense) - 8 * n * n // 2
+    # the reader rejects what is not a valid sparse α
+    i8 = lambda *x: np.array(x, dtype="<i8").tobytes()  # noqa: E731
+    for change, reason in (({"shape": [n, n]}, "shape"), ({"fill": raw["fill"][:-8]}, "inconsistent"),
+                           ({"offsets": i8(1, *range(n))}, "offsets"),
+                           ({"vals": np.full(E, np.nan).tobytes()}, "non-finite"),
+                           ({"cols": np.full(E, n + 1, dtype="<i8").tobytes()}, "ascending"),
+                           ({"cols": np.full(E, 1, dtype="<i8").tobytes()}, "ascending"),  # row 0's own column
+                           ({"fill": b"\0" * 7}, "'fill'")):
+        bad = msgpack.packb({**msgpack.unpackb(packed, raw=False), "alpha": {**raw, **change}}, use_bin_type=True)
+        with pytest.raises(WireError, match=reason):
+            wire.unpack_record(bad, dims)

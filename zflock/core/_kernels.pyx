@@ -1216,3 +1216,40 @@ def parse_ctrl(bytes data, bytes head, bytes sender, int64_t follower_id, int64_
         return res
     finally:
         free(aj)
+
+
+def alpha_sparse(const double[:, :] alpha):
+    """A round's α (n, n+1) by rows, each against its own entry α_i,i (column i of row
+    i−1, which no round changes): (fill (n,) float64, offsets (n+1,) int64, cols (E,)
+    int64, vals (E,) float64) — row i−1 lists, ascending, the columns whose bits differ
+    from its fill, with their values (zflock/core/record.py ``alpha_sparse``)."""
+    cdef Py_ssize_t n = alpha.shape[0], i, j, e = 0, E = 0
+    if alpha.shape[1] != n + 1:
+        raise ValueError(f"alpha has shape ({n}, {alpha.shape[1]}), expected ({n}, {n + 1})")
+    fill_a = np.empty(n)
+    offsets_a = np.empty(n + 1, dtype=np.int64)
+    cdef double[::1] fill = fill_a
+    cdef int64_t[::1] offsets = offsets_a
+    cdef uint64_t fb
+    with nogil:
+        for i in range(n):
+            fb = zf_bits(alpha[i, i + 1])
+            for j in range(n + 1):
+                if zf_bits(alpha[i, j]) != fb:
+                    E += 1
+    cols_a = np.empty(E, dtype=np.int64)
+    vals_a = np.empty(E)
+    cdef int64_t[::1] cols = cols_a
+    cdef double[::1] vals = vals_a
+    with nogil:
+        for i in range(n):
+            offsets[i] = e
+            fill[i] = alpha[i, i + 1]
+            fb = zf_bits(fill[i])
+            for j in range(n + 1):
+                if zf_bits(alpha[i, j]) != fb:
+                    cols[e] = j
+                    vals[e] = alpha[i, j]
+                    e += 1
+        offsets[n] = e
+    return fill_a, offsets_a, cols_a, vals_a

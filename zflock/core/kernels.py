@@ -175,6 +175,7 @@ def output_size(n: int, p: int, n_params: int) -> int:
 if AVAILABLE:
     FollowerKernel = _ext.FollowerKernel
     law_step_all = _ext.law_step_all
+    alpha_sparse = _ext.alpha_sparse
     plant_rk4 = _ext.plant_rk4
 
     def neighbour_csr(q: np.ndarray, qd: np.ndarray, q0: np.ndarray, qd0: np.ndarray, R: float):

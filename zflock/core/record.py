@@ -15,6 +15,13 @@ Keys and shapes (n followers, p = dof, pθ = parameters):
     u, v, v_dot, s (n, p)   (not in the final record)
     theta_hat (n, pθ), alpha (n, n+1), beta (n,)
 
+α travels sparse wherever it is packed (zflock/net/wire.py ``pack_record``: the telemetry,
+a legacy log): row i−1 against its own entry α_ii, which no round changes (α̇_ij is zero
+off the graph, and i is never its own neighbour), listing the other columns whose bits
+differ — the neighbours follower i has had — with their values (``alpha_sparse``,
+``alpha_dense``): O(edges), not O(n²), and lossless for any law's α.  Readers get the
+dense (n, n+1) α back (wire.unpack_record, the run store).
+
 Optional keys, only in rounds of a scenario with impairments (zflock/core/faults.py,
 ``FAULT_KEYS``; never in the final record), so a run without them logs today's bytes:
 
@@ -30,6 +37,9 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
+
+from zflock.core import kernels
 from zflock.core.faults import FAULT_KEYS, RoundFaults
 from zflock.core.graph import adjacency, neighbour_lists
 from zflock.core.types import Controls, LeaderState, Measurement, Measurements, PlantState
@@ -85,3 +95,34 @@ def make_final_record(plant: PlantState, leader: LeaderState, R: float) -> dict:
         "qdd0": leader.qdd,
         "neighbours": [[int(j) for j in ids] for ids in neighbour_lists(A)],
     }
+
+
+def alpha_sparse(alpha) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """α (n, n+1) by rows against each row's own entry α_ii (column i of row i−1):
+    (fill (n,) float64, offsets (n+1,) int64, cols (E,) int64, vals (E,) float64) —
+    row i−1's columns whose bits differ from its fill are cols[offsets[i−1]:offsets[i]]
+    (ascending), their values the same entries of vals.  ``alpha_dense`` inverts it bit
+    for bit, whatever the values."""
+    a = np.asarray(alpha, dtype=np.float64)
+    if kernels.AVAILABLE:
+        return kernels.alpha_sparse(a)
+    n = a.shape[0]
+    if a.shape != (n, n + 1):
+        raise ValueError(f"alpha has shape {a.shape}, expected ({n}, {n + 1})")
+    fill = a[np.arange(n), np.arange(1, n + 1)].copy()
+    moved = np.ascontiguousarray(a).view(np.int64) != fill.view(np.int64)[:, None]
+    rows, cols = np.nonzero(moved)
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=n), out=offsets[1:])
+    return fill, offsets, cols.astype(np.int64), a[rows, cols]
+
+
+def alpha_dense(fill, offsets, cols, vals) -> np.ndarray:
+    """The (n, n+1) α of ``alpha_sparse``'s four arrays (assumed checked: offsets from 0
+    to E non-decreasing, columns in 0..n)."""
+    n = len(fill)
+    out = np.empty((n, n + 1))
+    out[:] = np.asarray(fill, dtype=np.float64)[:, None]
+    if len(cols):
+        out[np.repeat(np.arange(n), np.diff(offsets)), cols] = vals
+    return out

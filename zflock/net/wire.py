@@ -75,7 +75,7 @@ import msgpack
 import numpy as np
 
 from zflock.core.faults import fault_key_shapes
-from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS
+from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS, alpha_dense, alpha_sparse
 from zflock.core.types import AgentOutput, LeaderState, Measurement, Measurements, output_floats
 
 SCHEMA_VERSION = 3
@@ -780,9 +780,59 @@ def _record_default(obj):
 
 
 def pack_record(record: dict) -> bytes:
-    """One log record (zflock/core/record.py) as msgpack, arrays as array maps — byte-compatible
-    with orchestrator/runlog.py's ``pack_record``, so the bytes can be logged as they are."""
+    """One log record (zflock/core/record.py) as msgpack, arrays as array maps, α sparse
+    (``_pack_alpha``); ``unpack_record`` gives the same record back, α dense."""
+    alpha = record.get("alpha")
+    if type(alpha) is np.ndarray and alpha.ndim == 2 and alpha.shape[1] == alpha.shape[0] + 1 and alpha.dtype == _F8:
+        record = dict(record, alpha=_pack_alpha(alpha))  # (another α is packed as it is: the reader rejects it)
     return msgpack.packb(record, default=_record_default, use_bin_type=True)
+
+
+def _pack_alpha(alpha) -> dict:
+    """A record's α (n, n+1) as the sparse array map
+
+        {"nd": 1, "dtype": "<f8", "shape": [n, n+1], "sparse": "rows-fill",
+         "fill": <n f8>, "offsets": <n+1 i8>, "cols": <E i8>, "vals": <E f8>}
+
+    (zflock/core/record.py ``alpha_sparse``: row i−1's own entry α_ii stands for every
+    entry with its bits, the others are listed): O(edges) bytes a round, not O(n²)."""
+    a = np.asarray(alpha)
+    fill, offsets, cols, vals = alpha_sparse(a)
+    return {"nd": 1, "dtype": "<f8", "shape": list(a.shape), "sparse": "rows-fill",
+            "fill": fill.astype(_F8, copy=False).tobytes(), "offsets": offsets.astype(_I8, copy=False).tobytes(),
+            "cols": cols.astype(_I8, copy=False).tobytes(), "vals": vals.astype(_F8, copy=False).tobytes()}
+
+
+def unpack_alpha(obj: Any, n: int) -> np.ndarray:
+    """The dense (n, n+1) α of a record's sparse array map (``_pack_alpha``), every part
+    checked at once (lengths, offsets from 0 non-decreasing to E, each row's columns
+    ascending in 0..n without the row's own, finite values)."""
+    if type(obj) is not dict or obj.get("sparse") != "rows-fill":
+        raise WireError("record field 'alpha' is not a sparse array map")
+    if obj.get("shape") != [n, n + 1] or obj.get("dtype") != "<f8":
+        raise WireError(f"record field 'alpha' has shape {obj.get('shape')!r}, expected [{n}, {n + 1}]")
+    parts = {}
+    for name, dt in (("fill", _F8), ("offsets", _I8), ("cols", _I8), ("vals", _F8)):
+        data = obj.get(name)
+        if type(data) is not bytes or len(data) % 8:
+            raise WireError(f"record field 'alpha' has no valid '{name}'")
+        parts[name] = np.frombuffer(data, dtype=dt)
+    fill, offsets, cols, vals = parts["fill"], parts["offsets"], parts["cols"], parts["vals"]
+    E = len(cols)
+    if len(fill) != n or len(offsets) != n + 1 or len(vals) != E:
+        raise WireError("record field 'alpha': parts of inconsistent lengths")
+    steps = np.diff(offsets)
+    if offsets[0] != 0 or offsets[-1] != E or (steps < 0).any():
+        raise WireError("record field 'alpha': offsets not rising from 0 to the entries")
+    if E:
+        rows = np.repeat(np.arange(n), steps)
+        first = np.zeros(E, dtype=bool)
+        first[offsets[:-1][steps > 0]] = True
+        if (cols < 0).any() or (cols > n).any() or (cols == rows + 1).any() or (~first[1:] & (cols[1:] <= cols[:-1])).any():
+            raise WireError("record field 'alpha': a row's columns are not ascending agent ids without its own")
+    if not (np.isfinite(fill).all() and np.isfinite(vals).all()):
+        raise WireError("field 'alpha' holds a non-finite number")
+    return alpha_dense(fill, offsets, cols, vals)
 
 
 _RECORD_SHAPES = {  # key -> shape given Dims
@@ -811,7 +861,11 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
         raise WireError("record field 'final' is not a bool")
     rec["final"] = final
     for key in STATE_KEYS + (() if final else CONTROL_KEYS):
-        rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), _RECORD_DTYPES)
+        value = raw.get(key)
+        if key == "alpha" and type(value) is dict and "sparse" in value:
+            rec[key] = unpack_alpha(value, dims.n)
+        else:
+            rec[key] = unpack_array(value, key, _RECORD_SHAPES[key](dims), _RECORD_DTYPES)
     nb = raw.get("neighbours")
     ok = type(nb) is list and len(nb) == dims.n and all(type(row) is list for row in nb)
     if ok:
@@ -1116,9 +1170,12 @@ class Limits:
 
 
 def _worst_record(dims: Dims) -> int:
-    """Packed size [bytes] of the largest log record of ``dims`` (every agent a neighbour)."""
+    """Packed size [bytes] of the largest log record of ``dims`` (every agent a neighbour,
+    every α_ij moved)."""
     rec: dict = {"k": _BIG_K, "t": 0.0, "final": False}
     for key in STATE_KEYS + CONTROL_KEYS:
         rec[key] = np.zeros(_RECORD_SHAPES[key](dims))
+    rec["alpha"] = np.ones(_RECORD_SHAPES["alpha"](dims))  # every α_ij listed but α_ii
+    rec["alpha"][np.arange(dims.n), np.arange(1, dims.n + 1)] = 0.0
     rec["neighbours"] = [list(range(dims.n)) for _ in range(dims.n)]
     return len(pack_record(rec))
