@@ -62,9 +62,9 @@ def _hub(ns, opts: ZenohOptions) -> int:
     with open_session(opts) as s:
         sub = s.declare_subscriber(keys.everything)
         ready = Readiness(s, keys)
-        pubs = [ready.watch(s.declare_publisher(keys.meas(i), congestion_control=BLOCK, express=ns.express,
+        pubs = [ready.watch(s.declare_publisher(s.declare_keyexpr(keys.meas(i)), congestion_control=BLOCK, express=ns.express,
                                                 allowed_destination=REMOTE)) for i in range(1, n + 1)]
-        req = ready.watch(s.declare_publisher(keys.leader_req, congestion_control=BLOCK, express=ns.express,
+        req = ready.watch(s.declare_publisher(s.declare_keyexpr(keys.leader_req), congestion_control=BLOCK, express=ns.express,
                                               allowed_destination=REMOTE))
         names = ["leader"] + [f"agent-{i}" for i in range(1, n + 1)]
         missing = ready.wait_for_names(names, 60.0, pubs + [req])
@@ -136,9 +136,9 @@ def _echo(ns, opts: ZenohOptions) -> int:
         in_key, out_key, role, ident = keys.meas(ns.id), keys.ctrl(ns.id), "agent", ns.id
         answer = b"c" * ns.ctrl_bytes
     with open_session(opts) as s:
-        sub = s.declare_subscriber(in_key)
+        sub = s.declare_subscriber(s.declare_keyexpr(in_key))  # declared, as the runtime's
         ready = Readiness(s, keys)
-        pub = ready.watch(s.declare_publisher(out_key, congestion_control=BLOCK, express=ns.express))
+        pub = ready.watch(s.declare_publisher(s.declare_keyexpr(out_key), congestion_control=BLOCK, express=ns.express))
         if ready.wait_for_names((), 60.0, [pub]):
             return 2
         token = s.liveliness().declare_token(keys.alive(role, ident))

@@ -503,13 +503,14 @@ class Plant:
             stop_gate = Gate("stop", key=keys.event("orchestrator"), max_bytes=lim.event, capacity=16,
                              prefixes=(wire.header_prefix("event", self.run_id),),
                              explain=lambda d: wire.explain_header(d, "event", self.run_id))
-            self.inbox.subscribe(session, keys.prefix + "/ctrl/*", self.ctrl_gate)
+            self.inbox.subscribe(session, session.declare_keyexpr(keys.prefix + "/ctrl/*"), self.ctrl_gate)
             self.inbox.subscribe(session, keys.leader_state, self.leader_gate)
             self.inbox.subscribe(session, keys.event("orchestrator"), stop_gate)
             self.watchdog = Watchdog(self)
             ready = Readiness(session, keys, on_leave=self._on_leave)
             pub = lambda key, s=session: ready.watch(s.declare_publisher(  # noqa: E731
-                key, congestion_control=BLOCK, express=True, allowed_destination=REMOTE))
+                s.declare_keyexpr(key), congestion_control=BLOCK, express=True, allowed_destination=REMOTE))
+            # (declared key expressions: both ends, and access control, look up a resource id, not the key text)
             meas_pubs = [pub(keys.meas(i)) for i in range(1, n + 1)]
             self.req_pub = req_pub = pub(keys.leader_req)
             self.tel_pub = pub(keys.telemetry, tel_session or session)

@@ -349,7 +349,7 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
 
         gate.handler = on_request
         open_window(0)
-        inbox.subscribe(session, in_key, gate)
+        inbox.subscribe(session, session.declare_keyexpr(in_key), gate)
         plant_gone = threading.Event()
 
         def on_leave(who: str) -> None:
@@ -358,7 +358,8 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 inbox.wake()
 
         ready = Readiness(session, keys, on_leave=on_leave)
-        pub = ready.watch(session.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True))
+        pub = ready.watch(session.declare_publisher(session.declare_keyexpr(out_key),
+                                                    congestion_control=zenoh.CongestionControl.BLOCK, express=True))
         token = None
 
         def stopping(ev: wire.Event) -> int:
