@@ -1253,3 +1253,40 @@ def alpha_sparse(const double[:, :] alpha):
                     e += 1
         offsets[n] = e
     return fill_a, offsets_a, cols_a, vals_a
+
+
+def alpha_dense(const double[::1] fill, const int64_t[::1] offsets, const int64_t[::1] cols,
+                const double[::1] vals, Py_ssize_t n):
+    """The dense (n, n+1) α of ``alpha_sparse``'s four arrays, each checked on the way
+    (lengths; offsets from 0 non-decreasing to E; each row's columns ascending in 0..n
+    without the row's own; every value finite): a ValueError names what is wrong."""
+    cdef Py_ssize_t E = cols.shape[0], i, j, e
+    cdef int64_t prev, c
+    if fill.shape[0] != n or offsets.shape[0] != n + 1 or vals.shape[0] != E:
+        raise ValueError("parts of inconsistent lengths")
+    if offsets[0] != 0 or offsets[n] != E:
+        raise ValueError("offsets not rising from 0 to the entries")
+    for i in range(n):
+        if offsets[i + 1] < offsets[i]:
+            raise ValueError("offsets not rising from 0 to the entries")
+        prev = -1
+        for e in range(offsets[i], offsets[i + 1]):
+            c = cols[e]
+            if c <= prev or c > n or c == i + 1:
+                raise ValueError("a row's columns are not ascending agent ids without its own")
+            prev = c
+    for i in range(n):
+        if not isfinite(fill[i]):
+            raise ValueError("non-finite")
+    for e in range(E):
+        if not isfinite(vals[e]):
+            raise ValueError("non-finite")
+    out_a = np.empty((n, n + 1))
+    cdef double[:, ::1] out = out_a
+    with nogil:
+        for i in range(n):
+            for j in range(n + 1):
+                out[i, j] = fill[i]
+            for e in range(offsets[i], offsets[i + 1]):
+                out[i, cols[e]] = vals[e]
+    return out_a

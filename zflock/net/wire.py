@@ -818,6 +818,15 @@ def unpack_alpha(obj: Any, n: int) -> np.ndarray:
             raise WireError(f"record field 'alpha' has no valid '{name}'")
         parts[name] = np.frombuffer(data, dtype=dt)
     fill, offsets, cols, vals = parts["fill"], parts["offsets"], parts["cols"], parts["vals"]
+    from zflock.core import kernels
+
+    if kernels.AVAILABLE:  # the same checks and the same α, in one compiled pass
+        try:
+            return kernels.alpha_dense_checked(fill, offsets, cols, vals, n)
+        except ValueError as exc:
+            text = str(exc)
+            raise WireError("field 'alpha' holds a non-finite number" if text == "non-finite"
+                            else f"record field 'alpha': {text}") from None
     E = len(cols)
     if len(fill) != n or len(offsets) != n + 1 or len(vals) != E:
         raise WireError("record field 'alpha': parts of inconsistent lengths")
