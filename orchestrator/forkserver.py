@@ -79,6 +79,17 @@ def _child(req: dict, started_w: int) -> None:
             os._exit(code)
 
 
+def _preload(req: dict) -> None:
+    """Before forking a role: its scenario and wire limits loaded once in the server
+    (zflock/net/roleproc.py ``preload_role_inputs``), inherited by every child."""
+    module = sys.modules.get(req["module"])
+    build = getattr(module, "build_parser", None)
+    if build is not None and req["module"] != "orchestrator.floor":
+        from zflock.net.roleproc import preload_role_inputs
+
+        preload_role_inputs(build, list(req.get("argv") or ()))
+
+
 def serve() -> int:
     for module in MODULES:
         importlib.import_module(module)
@@ -137,6 +148,7 @@ def serve() -> int:
                 if req.get("module") not in MODULES:
                     reply({"name": req.get("name"), "error": f"unknown module {req.get('module')!r}"})
                     continue
+                _preload(req)
                 started_r, started_w = os.pipe()
                 pid = os.fork()
                 if pid == 0:

@@ -59,3 +59,31 @@ def test_closing_the_server_kills_what_is_left(tmp_path):
     while psutil.pid_exists(plant.pid) and psutil.Process(plant.pid).status() != psutil.STATUS_ZOMBIE:
         assert time.monotonic() < deadline, "the plant outlived its fork server"
         time.sleep(0.05)
+
+
+def test_the_fork_servers_preloaded_scenario_serves_only_the_same_file_bytes(tmp_path):
+    """The fork server loads a run's scenario once before forking its roles
+    (roleproc.preload_role_inputs); a role takes it only while the file's bytes and the
+    overrides are the ones it was loaded from, and it equals a fresh load."""
+    from agent.process import build_parser
+    from orchestrator.bench import scaled_scenario
+    from zflock.core.scenario import load_scenario, write_scenario
+    from zflock.net import roleproc
+
+    path = tmp_path / "s.toml"
+    write_scenario(scaled_scenario(4, 10), path)
+    roleproc._PRELOADED.clear()
+    try:
+        roleproc.preload_role_inputs(build_parser, ["--run", "r-1", "--scenario", str(path), "--id", "2",
+                                                    "--connect", "tcp/127.0.0.1:7447"])
+        (sc,) = roleproc._PRELOADED.values()
+        assert roleproc._load_scenario(str(path), None) is sc
+        assert sc.digest == load_scenario(str(path)).digest
+        assert roleproc._load_scenario(str(path), ["scenario.dt_s=0.02"]) is not sc  # other overrides
+        path.write_text(path.read_text().replace("dt_s = 0.01", "dt_s = 0.005"))
+        fresh = roleproc._load_scenario(str(path), None)
+        assert fresh is not sc and fresh.dt_s == 0.005
+        roleproc.preload_role_inputs(build_parser, ["--run", "r-1", "--scenario", str(tmp_path / "missing.toml")])
+        assert len(roleproc._PRELOADED) == 1  # a path that is not there: left to the child to report
+    finally:
+        roleproc._PRELOADED.clear()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import hashlib
 import queue
 import resource
 import signal
@@ -21,6 +22,7 @@ import sys
 import threading
 import time
 import traceback
+from pathlib import Path
 
 import zenoh
 
@@ -132,13 +134,59 @@ class RoleSetupError(Exception):
     """Printed as one line; the process exits with status 2."""
 
 
+_PRELOADED: dict = {}
+"""(scenario path, its bytes' SHA-256, overrides) -> Scenario, filled by ``preload_role_inputs``
+in the fork server before it forks a role (orchestrator/forkserver.py)."""
+
+
+def _scenario_key(path, overrides) -> tuple | None:
+    try:
+        data = Path(path).read_bytes()
+    except (OSError, TypeError, ValueError):
+        return None  # a built-in scenario's name, or a path that is not there: load_scenario says
+    return (str(path), hashlib.sha256(data).hexdigest(), tuple(overrides or ()))
+
+
+def _load_scenario(path, overrides):
+    """``load_scenario(path, overrides)``, taken from what the fork server preloaded when
+    the file's bytes are still the same."""
+    from zflock.core.scenario import load_scenario
+
+    key = _scenario_key(path, overrides) if _PRELOADED else None
+    sc = _PRELOADED.get(key) if key is not None else None
+    return sc if sc is not None else load_scenario(path, overrides or ())
+
+
+def preload_role_inputs(build, argv: list[str]) -> None:
+    """In the fork server, before it forks a role whose flags are ``argv`` (its parser
+    built by ``build``): load its scenario and the wire limits once, so the children
+    inherit them instead of each parsing and validating the scenario file again (≈ 30 ms
+    of CPU each at 256 followers: 256 children spent ~8 s of CPU on it).  Best effort:
+    anything wrong is left for the child to report."""
+    from zflock.core.scenario import load_scenario
+
+    try:
+        ap = argparse.ArgumentParser(add_help=False)
+        build(ap)
+        ns, _ = ap.parse_known_args(argv)
+        key = _scenario_key(ns.scenario, ns.overrides)
+        if key is None or key in _PRELOADED:
+            return
+        sc = load_scenario(ns.scenario, ns.overrides)
+        _PRELOADED.clear()
+        _PRELOADED[key] = sc
+        wire.Limits.of(sc, ns.run_id)
+    except (Exception, SystemExit):  # noqa: BLE001 - the child reports it, in its own words
+        return
+
+
 def load_role_inputs(ns: argparse.Namespace):
     """(scenario, run keys, Zenoh options) from a role's parsed flags, or RoleSetupError."""
-    from zflock.core.scenario import ScenarioError, load_scenario
+    from zflock.core.scenario import ScenarioError
 
     try:
         check_run_id(ns.run_id)
-        sc = load_scenario(ns.scenario, ns.overrides)
+        sc = _load_scenario(ns.scenario, ns.overrides)
         opts = options_from_args(ns, role_identity(ns, sc.n_followers))
     except (ScenarioError, KeyExprError, TransportError) as exc:
         raise RoleSetupError(str(exc)) from None

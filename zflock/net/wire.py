@@ -1152,6 +1152,17 @@ class Limits:
 
     @classmethod
     def of(cls, sc, run: str) -> "Limits":
+        key = (sc.digest, run, int(sc.n_followers), int(sc.dof), int(sc.model.n_params),
+               int(sc.runtime.leader_batch_rounds), int(sc.runtime.telemetry_batch_rounds))
+        got = _LIMITS.get(key)
+        if got is None:
+            if len(_LIMITS) > 8:
+                _LIMITS.clear()
+            got = _LIMITS[key] = cls._of(sc, run)
+        return got
+
+    @classmethod
+    def _of(cls, sc, run: str) -> "Limits":
         dims = Dims.of(sc)
         n, p = dims.n, dims.p
         digest = sc.digest
@@ -1176,6 +1187,10 @@ class Limits:
             telemetry_records=records,
             telemetry_parts=parts,
         )
+
+
+_LIMITS: dict = {}
+"""Limits made, by scenario digest, run and sizes (the fork server makes a run's once)."""
 
 
 def _worst_record(dims: Dims) -> int:
