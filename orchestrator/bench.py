@@ -2,7 +2,7 @@
 bare Zenoh floor (orchestrator/floor.py: the same fan-out/fan-in between the same number
 of processes, no math) — measured in one invocation, on one machine state.
 
-    zflock bench [--followers 4 16 64] [--rounds R] [--repeat K] [--security on|off|both] [--json FILE]
+    zflock bench [--followers 4 16 64 256] [--rounds R] [--repeat K] [--security on|off|both] [--json FILE]
 
 The scenario for N followers is ``scaled_scenario(N)``: swarm-16's settings (law C, the
 paper's sinusoidal leader and gains) with the followers on a square grid 110 m apart
@@ -37,7 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
-DEFAULT_FOLLOWERS = (4, 16, 64)
+DEFAULT_FOLLOWERS = (4, 16, 64, 256)
+"""256: the flock the runtime is sized for on this kind of machine (issue #12); a row of its own."""
 SPACING_M = 110.0
 
 

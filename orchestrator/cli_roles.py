@@ -6,7 +6,7 @@
     zflock leader --run ID --scenario FILE --connect EP --tls-dir DIR ...
     zflock agent  --run ID --scenario FILE --id I --connect EP --tls-dir DIR ...
     zflock compare RUN_A RUN_B [--tol X]
-    zflock bench [--followers 4 16 64] [--rounds N] [--repeat K] [--security on|off|both] [--json FILE]
+    zflock bench [--followers 4 16 64 256] [--rounds N] [--repeat K] [--security on|off|both] [--json FILE]
 
 and the distributed flags of ``zflock run`` (``--listen``, ``--plant-listen``, ``--connect``,
 ``--external``, ``--zenoh-plain``, ``--security``, ``--tls-san``, ``--tls-bundles``);
