@@ -310,6 +310,20 @@ class CompiledLaw(FollowerLaw):
         new, out = self.kernel.step(k, self.params.follower_id, ids, meas_block, state.buf)
         return FlatAgentState(k + 1, new, self.p, self.n_params, self.n1), out
 
+    def step_wire(self, state: FlatAgentState, k: int, payload: bytes, meas_head: bytes, ctrl_head: bytes,
+                  limit: int) -> tuple[FlatAgentState, bytes] | None:
+        """``step_flat`` with the wire's decode and encode around it in one compiled call
+        (kernels ``follower_round``, given the messages' header bytes by zflock/net/wire.py
+        ``FollowerCodec.heads``): (the next state, the ctrl message) from the meas message,
+        or None when the compiled codec does not take it (the general path decides)."""
+        if k != state.round:
+            raise AgentError(f"follower {self.params.follower_id} expects round {state.round}, got {k}")
+        got = kernels.follower_round(self.kernel, payload, meas_head, ctrl_head, k, self.params.follower_id, state.buf,
+                                     limit)
+        if got is None:
+            return None
+        return FlatAgentState(k + 1, got[0], self.p, self.n_params, self.n1), got[1]
+
     def step(self, state: FlatAgentState, meas: Measurement) -> tuple[FlatAgentState, AgentOutput]:
         self._check(state.round, meas)
         k, fid = meas.round, self.params.follower_id

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import sys
 
-from agent.law import agent_init, agent_params_from_scenario, agent_step_flat
+from agent.law import AgentError, agent_init, agent_params_from_scenario, agent_step_flat
 from zflock.net import wire
 from zflock.net.cliargs import add_role_arguments
 from zflock.net.roleproc import RoleSetupError, answer_plant, load_role_inputs, role_main
@@ -49,8 +49,24 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
     def answer(msg: dict, k: int) -> bytes:
         return step(k, *codec.decode(msg, k))
 
+    fused = getattr(params.implementation, "step_wire", None) if codec.compiled else None
+
     def answer_fast(payload: bytes, k: int) -> bytes | None:
-        got = codec.parse(payload, k)  # None: not the compiled codec's layout, or to reject (answer() says why)
+        """None: not the compiled codec's layout, or to reject (``answer`` then says why)."""
+        nonlocal state
+        if fused is not None:  # the built-in compiled law: decode, step and encode in one compiled call
+            meas_head, ctrl_head = codec.heads(k)
+            try:
+                got = fused(state, k, payload, meas_head, ctrl_head, wire.MAX_MESSAGE_BYTES)
+            except AgentError:
+                raise
+            except ValueError as exc:  # the frame limit
+                raise wire.WireError(str(exc)) from None
+            if got is None:
+                return None
+            state, reply = got
+            return reply
+        got = codec.parse(payload, k)
         return None if got is None else step(k, *got)
 
     return answer_plant(sc, keys, opts, name=f"agent-{follower_id}", alive_key=keys.alive("agent", follower_id),

@@ -8,7 +8,9 @@ step, hot and cold, for this tree and — with ``--base DIR`` — another source
   - "general": ``wire.decode_measurement`` (tuples) + ``agent_step`` + ``wire.encode_output``,
     the API every tree has (phase A's path);
   - "flat": ``FollowerCodec.parse`` (the compiled codec) + ``agent_step_flat`` on the
-    float block + ``FollowerCodec.encode`` (this tree's path).
+    float block + ``FollowerCodec.encode`` (a plugged-in law's path in this tree);
+  - "one compiled call": ``CompiledLaw.step_wire`` — parse, the law and encode in one
+    compiled call (the built-in laws' path in this tree).
 * plant (``--followers``): the serial work of a round besides the physics: N measurement
   encodings ("general": ``encode_measurement`` one by one; "flat": ``MeasEncoder.encode_all``),
   N answer decodings ("general": ``decode_output_block``; "flat": ``CtrlDecoder``), the
@@ -87,6 +89,10 @@ def measure_case(role: str, n: int, repeat: int) -> dict:
                 ids, block = codec.parse(payload, 1)
                 codec.encode(1, agent_step_flat(state1, 1, ids, block, params)[1])
             cases["flat"] = flat
+            law = params.implementation
+            if hasattr(law, "step_wire"):
+                heads = codec.heads(1)
+                cases["one compiled call"] = lambda: law.step_wire(state1, 1, payload, *heads, wire.MAX_MESSAGE_BYTES)
         for label, f in cases.items():
             out[f"round ({label})"] = (hot_us(f, 2000, repeat), cold_us(f, 200))
         return out

@@ -522,3 +522,32 @@ def test_a_records_alpha_is_packed_sparse_and_read_back_dense_bit_for_bit():
         bad = msgpack.packb({**msgpack.unpackb(packed, raw=False), "alpha": {**raw, **change}}, use_bin_type=True)
         with pytest.raises(WireError, match=reason):
             wire.unpack_record(bad, dims)
+
+
+@needs_kernels
+def test_the_compiled_follower_round_is_parse_step_and_encode_bit_for_bit():
+    """A follower process's fused round (CompiledLaw.step_wire: decode, the law, encode in
+    one compiled call) gives the state and the ctrl message of the three calls one after
+    another, round after round, and leaves to the general path what parse leaves to it."""
+    from agent.law import CompiledLaw, agent_init, agent_params_from_scenario, agent_step_flat
+    from leader.trajectories import leader_params_from_scenario, leader_state
+    from orchestrator.bench import scaled_scenario
+    from plant.dynamics import measure, plant_init
+
+    sc = scaled_scenario(16, 10)
+    dims, i = Dims.of(sc), 6
+    params = agent_params_from_scenario(sc, i)
+    assert type(params.implementation) is CompiledLaw
+    codec = wire.FollowerCodec(RUN, sc.digest, dims, i)
+    m0 = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m)[i - 1]
+    a = b = agent_init(params)
+    for k in range(6):
+        m = m0._replace(round=k, q=m0.q + 0.01 * k, rel_qd=m0.rel_qd * (1.0 + 0.1 * k))
+        payload = wire.encode_measurement(m, RUN, sc.digest)
+        a, reply_a = params.implementation.step_wire(a, k, payload, *codec.heads(k), wire.MAX_MESSAGE_BYTES)
+        ids, block = codec.parse(payload, k)
+        b, out = agent_step_flat(b, k, ids, block, params)
+        assert a == b and reply_a == codec.encode(k, out) == wire.encode_output_block(k, i, out, dims, RUN, sc.digest)
+    nan = m0._replace(round=6, rel_q=np.where(np.arange(m0.rel_q.size).reshape(m0.rel_q.shape) == 4, np.nan, m0.rel_q))
+    for bad in (wire.encode_measurement(nan, RUN, sc.digest), tamper(payload, k=7), payload, tamper(payload, k=6, id=5)):
+        assert params.implementation.step_wire(a, 6, bad, *codec.heads(6), wire.MAX_MESSAGE_BYTES) is None

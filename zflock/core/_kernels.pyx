@@ -1077,35 +1077,87 @@ def encode_meas_all(bytes head, const double[:, ::1] q, const double[:, ::1] qd,
     return out
 
 
+cdef Py_ssize_t _parse_meas(const uint8_t* b, Py_ssize_t end, const char* head, Py_ssize_t hl, int64_t follower_id,
+                            int64_t n, int64_t p, int64_t* ids, Py_ssize_t cap, Py_ssize_t* f_at) noexcept nogil:
+    """``parse_meas`` on raw bytes: the number of neighbours (ids into ``ids``, the float
+    block at b[f_at]) or −1 for anything not taken."""
+    cdef Py_ssize_t pos = hl, r
+    cdef int64_t v, nk, prev = -1, fid, dp, dk, flen
+    if pos > end or memcmp(b, head, pos) != 0:
+        return -1
+    if not (_expect(b, end, &pos, b"\xa2id", 3) and _get_uint(b, end, &pos, &fid) and fid == follower_id):
+        return -1
+    if not (_expect(b, end, &pos, b"\xa3ids", 4) and _get_array(b, end, &pos, &nk)) or nk > n or nk > cap:
+        return -1
+    for r in range(nk):
+        if not _get_uint(b, end, &pos, &v) or v <= prev or v > n or v == follower_id:
+            return -1
+        ids[r] = v
+        prev = v
+    if not (_expect(b, end, &pos, b"\xa4dims\x92", 6) and _get_uint(b, end, &pos, &dp) and dp == p
+            and _get_uint(b, end, &pos, &dk) and dk == nk):
+        return -1
+    if not (_expect(b, end, &pos, b"\xa1f", 2) and _get_bin(b, end, &pos, &flen)) \
+            or flen != 8 * (2 * p + 2 * nk * p) or pos + flen != end:
+        return -1
+    if not _all_finite(b + pos, flen // 8):
+        return -1
+    f_at[0] = pos
+    return nk
+
+
 def parse_meas(bytes data, bytes head, int64_t follower_id, int64_t n, int64_t p):
     """(ids tuple, f bytes) of follower ``follower_id``'s ``meas`` message if ``data`` is
     ``head`` followed by exactly this codec's layout and passes every check (id, ids sorted,
     unique, in 0..n, not the follower itself, dims, the block's length, finite floats);
     else None (wire.py's general decoder then accepts it or names the reason)."""
-    cdef const uint8_t* b = <const uint8_t*><const char*>data
-    cdef Py_ssize_t end = len(data), pos = len(head), r, f0
-    cdef int64_t v, nk, prev = -1, fid, dp, dk, flen
     cdef int64_t ids[4097]
-    if pos > end or memcmp(b, <const char*>head, pos) != 0:
+    cdef Py_ssize_t f_at = 0, r
+    cdef Py_ssize_t nk = _parse_meas(<const uint8_t*><const char*>data, len(data), <const char*>head, len(head),
+                                     follower_id, n, p, ids, 4096, &f_at)
+    if nk < 0:
         return None
-    if not (_expect(b, end, &pos, b"\xa2id", 3) and _get_uint(b, end, &pos, &fid) and fid == follower_id):
-        return None
-    if not (_expect(b, end, &pos, b"\xa3ids", 4) and _get_array(b, end, &pos, &nk)) or nk > n or nk > 4096:
-        return None
-    for r in range(nk):
-        if not _get_uint(b, end, &pos, &v) or v <= prev or v > n or v == follower_id:
-            return None
-        ids[r] = v
-        prev = v
-    if not (_expect(b, end, &pos, b"\xa4dims\x92", 6) and _get_uint(b, end, &pos, &dp) and dp == p
-            and _get_uint(b, end, &pos, &dk) and dk == nk):
-        return None
-    if not (_expect(b, end, &pos, b"\xa1f", 2) and _get_bin(b, end, &pos, &flen)) \
-            or flen != 8 * (2 * p + 2 * nk * p) or pos + flen != end:
-        return None
-    if not _all_finite(b + pos, flen // 8):
-        return None
-    return tuple([ids[r] for r in range(nk)]), data[pos:]
+    return tuple([ids[r] for r in range(nk)]), data[f_at:]
+
+
+cdef Py_ssize_t _ctrl_bound(Py_ssize_t hl, int64_t n, int64_t p, int64_t npar) noexcept nogil:
+    return hl + 48 + 5 * (n + 1) + 8 * (4 * p + npar + 2 + n + 1)
+
+
+cdef Py_ssize_t _write_ctrl(uint8_t* b, const char* head, Py_ssize_t hl, int64_t follower_id, int64_t n, int64_t p,
+                            int64_t npar, const double* o) noexcept nogil:
+    """``encode_ctrl``'s message into b (at least ``_ctrl_bound`` bytes); bytes written."""
+    cdef Py_ssize_t a0 = 4 * p + npar, W = 4 * p + npar + n + 2, j, m = 0, w
+    cdef uint64_t fill = zf_bits(o[a0 + follower_id])
+    for j in range(n + 1):
+        if zf_bits(o[a0 + j]) != fill:
+            m += 1
+    w = _put(b, head, hl)
+    w += _put(b + w, b"\xa2id", 3)
+    w += _put_uint(b + w, follower_id)
+    w += _put(b + w, b"\xa4dims\x94", 6)
+    w += _put_uint(b + w, p)
+    w += _put_uint(b + w, npar)
+    w += _put_uint(b + w, n)
+    w += _put_uint(b + w, m)
+    w += _put(b + w, b"\xa2aj", 3)
+    w += _put_array(b + w, m)
+    for j in range(n + 1):
+        if zf_bits(o[a0 + j]) != fill:
+            w += _put_uint(b + w, j)
+    w += _put(b + w, b"\xa1f", 2)
+    w += _put_bin(b + w, 8 * (a0 + 2 + m))
+    memcpy(b + w, o, 8 * a0)
+    w += 8 * a0
+    memcpy(b + w, &o[W - 1], 8)
+    w += 8
+    memcpy(b + w, &o[a0 + follower_id], 8)
+    w += 8
+    for j in range(n + 1):
+        if zf_bits(o[a0 + j]) != fill:
+            memcpy(b + w, &o[a0 + j], 8)
+            w += 8
+    return w
 
 
 def encode_ctrl(bytes head, int64_t follower_id, int64_t n, int64_t p, int64_t npar, out, Py_ssize_t limit):
@@ -1113,57 +1165,45 @@ def encode_ctrl(bytes head, int64_t follower_id, int64_t n, int64_t p, int64_t n
     (``types.output_floats`` order: u, v, v̇, s, θ̂, α (n+1), β; bytes or a float64 buffer):
     α sparse — its own entry α_ii (which no round changes) stands for every α_ij with the
     same bits, the others are listed in ``aj`` with their values."""
-    cdef Py_ssize_t W = 4 * p + npar + n + 2, a0 = 4 * p + npar, j, m = 0, w, nf
+    cdef Py_ssize_t W = 4 * p + npar + n + 2, w
     if not 1 <= follower_id <= n:
         raise ValueError(f"follower id {follower_id} outside 1..{n}")
     cdef double* o = <double*>malloc(W * sizeof(double))
     if o == NULL:
         raise MemoryError()
-    cdef _Buf buf
-    cdef uint8_t* b
-    cdef uint64_t fill
-    cdef const char* hp = head
     cdef Py_ssize_t hl = len(head)
+    cdef _Buf buf = _Buf(_ctrl_bound(hl, n, p, npar))
     try:
         _read_f8(out, o, W, "answer")
-        fill = zf_bits(o[a0 + follower_id])
-        for j in range(n + 1):
-            if zf_bits(o[a0 + j]) != fill:
-                m += 1
-        nf = a0 + 2 + m
-        buf = _Buf(hl + 48 + 5 * m + 8 * nf)
-        b = buf.b
-        with nogil:
-            w = _put(b, hp, hl)
-            w += _put(b + w, b"\xa2id", 3)
-            w += _put_uint(b + w, follower_id)
-            w += _put(b + w, b"\xa4dims\x94", 6)
-            w += _put_uint(b + w, p)
-            w += _put_uint(b + w, npar)
-            w += _put_uint(b + w, n)
-            w += _put_uint(b + w, m)
-            w += _put(b + w, b"\xa2aj", 3)
-            w += _put_array(b + w, m)
-            for j in range(n + 1):
-                if zf_bits(o[a0 + j]) != fill:
-                    w += _put_uint(b + w, j)
-            w += _put(b + w, b"\xa1f", 2)
-            w += _put_bin(b + w, 8 * nf)
-            memcpy(b + w, o, 8 * a0)
-            w += 8 * a0
-            memcpy(b + w, &o[W - 1], 8)
-            w += 8
-            memcpy(b + w, &o[a0 + follower_id], 8)
-            w += 8
-            for j in range(n + 1):
-                if zf_bits(o[a0 + j]) != fill:
-                    memcpy(b + w, &o[a0 + j], 8)
-                    w += 8
+        w = _write_ctrl(buf.b, <const char*>head, hl, follower_id, n, p, npar, o)
         if w > limit:
             raise ValueError(f"a 'ctrl' message of {w} bytes exceeds the {limit}-byte frame limit")
-        return PyBytes_FromStringAndSize(<char*>b, w)
+        return PyBytes_FromStringAndSize(<char*>buf.b, w)
     finally:
         free(o)
+
+
+def follower_round(FollowerKernel kernel, bytes data, bytes meas_head, bytes ctrl_head, int64_t k,
+                   int64_t follower_id, state, Py_ssize_t limit):
+    """A follower's whole round in one call — ``parse_meas``, ``FollowerKernel.step``,
+    ``encode_ctrl`` — without a Python object per part: (state at t_{k+1}, the ctrl
+    message), or None when ``data`` is not taken by ``parse_meas`` (the general path then
+    decides).  The same bytes and state as the three calls one after another."""
+    cdef Py_ssize_t nk, f_at = 0, w, p = kernel.p
+    cdef const uint8_t* b = <const uint8_t*><const char*>data
+    nk = _parse_meas(b, len(data), <const char*>meas_head, len(meas_head), follower_id, kernel.n, p,
+                     kernel.ids, kernel.n, &f_at)
+    if nk < 0:
+        return None
+    memcpy(kernel.meas, b + f_at, 8 * (2 * p + 2 * nk * p))
+    new, out = kernel._run(k, follower_id, nk, state)
+    cdef Py_ssize_t hl = len(ctrl_head)
+    cdef _Buf buf = _Buf(_ctrl_bound(hl, kernel.n, p, kernel.n_params))
+    w = _write_ctrl(buf.b, <const char*>ctrl_head, hl, follower_id, kernel.n, p, kernel.n_params,
+                    <const double*>PyBytes_AS_STRING(out))
+    if w > limit:
+        raise ValueError(f"a 'ctrl' message of {w} bytes exceeds the {limit}-byte frame limit")
+    return new, PyBytes_FromStringAndSize(<char*>buf.b, w)
 
 
 def parse_ctrl(bytes data, bytes head, bytes sender, int64_t follower_id, int64_t n, int64_t p, int64_t npar):

@@ -176,6 +176,7 @@ if AVAILABLE:
     FollowerKernel = _ext.FollowerKernel
     law_step_all = _ext.law_step_all
     alpha_sparse = _ext.alpha_sparse
+    follower_round = _ext.follower_round
     alpha_dense_checked = _ext.alpha_dense
     plant_rk4 = _ext.plant_rk4
 

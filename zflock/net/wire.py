@@ -685,6 +685,16 @@ class FollowerCodec:
         self._ctrl = _Head("ctrl", run, f"agent-{self.follower_id}", digest, 4)
         self._ext = _codec()
 
+    @property
+    def compiled(self) -> bool:
+        return self._ext is not None
+
+    def heads(self, k: int) -> tuple[bytes, bytes]:
+        """(the meas header expected for round k, the ctrl header of the answer): what the
+        compiled follower round (agent/law.py ``CompiledLaw.step_wire``) parses and writes
+        after."""
+        return self._meas.of(k), self._ctrl.of(k)
+
     def parse(self, payload: bytes, k: int) -> tuple[tuple, bytes] | None:
         """(ids, f) of a measurement for round k in exactly the compiled codec's layout
         that passes every check, else None (``decode`` then accepts it or says why not)."""
