@@ -44,6 +44,14 @@ caller says which); ``dims`` and the block's length against ``Dims``; every floa
 Anything wrong raises ``WireError`` (a ``ValueError``) whose text is the reason, and the
 message never reaches the step functions.
 
+The per-round messages have a compiled codec (zflock/core/_kernels.pyx, "the wire codec"):
+``MeasEncoder`` (the plant's N measurements of a round in one call), ``FollowerCodec`` (a
+follower's parse and encode; agent/law.py ``CompiledLaw.step_wire`` fuses them with the
+law) and ``CtrlDecoder`` (the plant's parse of each answer).  They write the bytes the
+encoders below write, and their parsers accept exactly that layout with every check
+above passed; anything else (another layout, an extra field, a message to reject) goes
+to the decoders below, which accept it or name the reason.
+
 Before any decoding, a receiver checks two things on the raw bytes, in the Zenoh callback
 (zflock/net/inbox.py), so that junk never reaches its queue:
 
