@@ -70,8 +70,8 @@ def scaled_scenario(n: int, rounds: int, base: str = "swarm-16"):
 
 
 def message_sizes(sc) -> dict:
-    """Encoded sizes [bytes] of this scenario's messages: the mean round-0 measurement, a
-    control message, and a leader batch of ``runtime.leader_batch_rounds`` states."""
+    """Encoded sizes [bytes] of this scenario's messages: the mean round-0 measurement,
+    follower 1's control message of round 1, and a leader batch of ``runtime.leader_batch_rounds`` states."""
     from agent.law import agent_init, agent_params_from_scenario, agent_step
     from leader.trajectories import leader_params_from_scenario, leader_state
     from plant.dynamics import measure, plant_init
@@ -81,7 +81,8 @@ def message_sizes(sc) -> dict:
     meas = measure(plant_init(sc), leader_state(lp, 0), sc.sensing_radius_m)
     m_bytes = [len(wire.encode_measurement(m, "bench-run")) for m in meas]
     p1 = agent_params_from_scenario(sc, 1)
-    _, out = agent_step(agent_init(p1), meas[0], p1)
+    st, _ = agent_step(agent_init(p1), meas[0], p1)
+    _, out = agent_step(st, meas[0]._replace(round=1), p1)  # round 1: α of the neighbours moved (sparse α, wire v3)
     batch = sc.runtime.leader_batch_rounds
     leader_bytes = len(wire.encode_leader_states([leader_state(lp, k) for k in range(1, batch + 1)], "bench-run"))
     return {"meas_bytes": int(sum(m_bytes) / len(m_bytes)), "ctrl_bytes": len(wire.encode_output(out, "bench-run")),
