@@ -60,7 +60,7 @@ import zenoh
 
 from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
 from zflock.net import wire
-from zflock.core.record import make_final_record, make_record
+from zflock.core.record import make_final_record
 from zflock.core.types import Controls
 from zflock.net.inbox import CONTROL, WAKE, Gate, Inbox
 from zflock.net.roleproc import (
@@ -222,16 +222,20 @@ class Plant:
     # ------------------------------------------------------------------ telemetry
 
     def _log_record(self, record: dict) -> None:
+        self._log_packed(record["k"], wire.pack_record(record))
+
+    def _log_packed(self, k: int, packed: bytes) -> None:
         if not self._pending:
-            self._pending_first_k = record["k"]
-        self._pending.append(wire.pack_record(record))
-        self._pending_last_k = record["k"]
+            self._pending_first_k = k
+        self._pending.append(packed)
+        self._pending_last_k = k
         if len(self._pending) >= self.batch_rounds or time.monotonic() - self._last_flush >= TELEMETRY_MAX_AGE_S:
             self._flush()
 
     def _log_done(self) -> None:
         if self._done is not None:
-            self._log_record(make_record(*self._done))
+            # wire.pack_round = pack_record(make_record(...)), the same bytes, compiled
+            self._log_packed(int(self._done[0].round), wire.pack_round(*self._done))
             self._done = None
 
     def _flush(self) -> None:

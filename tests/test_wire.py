@@ -551,3 +551,29 @@ def test_the_compiled_follower_round_is_parse_step_and_encode_bit_for_bit():
     nan = m0._replace(round=6, rel_q=np.where(np.arange(m0.rel_q.size).reshape(m0.rel_q.shape) == 4, np.nan, m0.rel_q))
     for bad in (wire.encode_measurement(nan, RUN, sc.digest), tamper(payload, k=7), payload, tamper(payload, k=6, id=5)):
         assert params.implementation.step_wire(a, 6, bad, *codec.heads(6), wire.MAX_MESSAGE_BYTES) is None
+
+
+@needs_kernels
+@pytest.mark.parametrize("n, k", [(1, 0), (4, 3), (20, 127), (40, 70000), (300, 1 << 33)])
+def test_the_compiled_record_packer_writes_pack_record_s_bytes(n, k):
+    """wire.pack_round (the plant's record of a round, packed in one compiled call) gives
+    byte for byte pack_record(make_record(...)): over msgpack's int, array and bin widths,
+    non-contiguous control columns, awkward floats and α moved in some rows."""
+    from zflock.core.record import make_record
+    from zflock.core.types import Controls, LeaderState, PlantState
+
+    p, npar = 3, 2
+    rows = [[j for j in range(n + 1) if j != i + 1 and (j * 7 + i) % 5 == 0] for i in range(n)]
+    meas = _stacked(k, n, p, rows)
+    flat = rand(n, 4 * p + npar + n + 2)
+    alpha = flat[:, 4 * p + npar:-1]
+    alpha[:] = 0.5
+    for i, r in enumerate(rows):
+        alpha[i, r] = rand(len(r))
+    plant = PlantState(round=k, t=0.01 * k, q=rand(n, p), qd=rand(n, p))
+    leader = LeaderState(round=k, t=0.01 * k, q=rand(p), qd=rand(p), qdd=rand(p))
+    controls = Controls(flat, p, npar)
+    got = wire.pack_round(plant, leader, meas, controls)
+    assert got == wire.pack_record(make_record(plant, leader, meas, controls))
+    back = wire.unpack_record(got, Dims(n=n, p=p, n_params=npar))
+    assert same_bits(back["alpha"], alpha) and same_bits(back["u"], controls.u) and back["neighbours"] == rows

@@ -1330,3 +1330,144 @@ def alpha_dense(const double[::1] fill, const int64_t[::1] offsets, const int64_
             for e in range(offsets[i], offsets[i + 1]):
                 out[i, cols[e]] = vals[e]
     return out_a
+
+
+cdef inline Py_ssize_t _put_uint64(uint8_t* b, uint64_t x) noexcept nogil:
+    cdef int s
+    if x < <uint64_t>0xffffffffULL + <uint64_t>1:
+        return _put_uint(b, x)
+    b[0] = 0xcf
+    for s in range(8):
+        b[1 + s] = <uint8_t>(x >> (56 - 8 * s))
+    return 9
+
+
+cdef inline Py_ssize_t _put_str(uint8_t* b, const char* s, Py_ssize_t n) noexcept nogil:
+    b[0] = <uint8_t>(0xa0 | n)
+    memcpy(b + 1, s, n)
+    return 1 + n
+
+
+cdef inline Py_ssize_t _put_f64map_head(uint8_t* b, const char* key, Py_ssize_t kl, Py_ssize_t d0, Py_ssize_t d1,
+                                        int nd, Py_ssize_t nbytes) noexcept nogil:
+    """key, then {"nd": 1, "dtype": "<f8", "shape": [d0(, d1)], "data": <bin header>}."""
+    cdef Py_ssize_t w = _put_str(b, key, kl)
+    w += _put(b + w, b"\x84\xa2nd\x01\xa5dtype\xa3<f8\xa5shape", 21)
+    w += _put_array(b + w, nd)
+    w += _put_uint(b + w, d0)
+    if nd == 2:
+        w += _put_uint(b + w, d1)
+    w += _put(b + w, b"\xa4data", 5)
+    w += _put_bin(b + w, nbytes)
+    return w
+
+
+cdef inline Py_ssize_t _put_rows(uint8_t* b, const double[:, :] a, Py_ssize_t c0, Py_ssize_t width) noexcept nogil:
+    """Columns c0 .. c0+width of every row of ``a``, C order."""
+    cdef Py_ssize_t i, c, w = 0
+    cdef double x
+    for i in range(a.shape[0]):
+        for c in range(width):
+            x = a[i, c0 + c]
+            memcpy(b + w, &x, 8)
+            w += 8
+    return w
+
+
+def pack_round_record(int64_t k, double t, const double[:, :] q, const double[:, :] qd, const double[:] q0,
+                      const double[:] qd0, const double[:] qdd0, const int64_t[::1] offsets, const int64_t[::1] cols,
+                      const double[:, :] flat, Py_ssize_t p, Py_ssize_t npar, alpha_parts):
+    """Round k's log record packed as zflock/net/wire.py ``pack_record(make_record(...))``
+    packs it — the same bytes — straight from the plant's arrays: q, q̇ (n, p), the
+    leader's state, the graph (offsets, cols of ``types.Measurements``), the stacked
+    answers ``flat`` (n, 4p + pθ + n + 2: ``types.Controls``) and α's sparse parts
+    (``record.alpha_sparse``)."""
+    cdef Py_ssize_t n = q.shape[0], i, e, w = 0, a0 = 4 * p + npar, E = cols.shape[0]
+    if (qd.shape[0] != n or q.shape[1] != p or qd.shape[1] != p or q0.shape[0] != p or qd0.shape[0] != p
+            or qdd0.shape[0] != p or offsets.shape[0] != n + 1 or offsets[n] != E or flat.shape[0] != n
+            or flat.shape[1] != a0 + n + 2 or k < 0):
+        raise ValueError("pack_round_record: buffers of inconsistent shapes")
+    fill_b, offs_b, cols_b, vals_b = alpha_parts
+    cdef const char* fb = fill_b
+    cdef const char* ob = offs_b
+    cdef const char* cb = cols_b
+    cdef const char* vb = vals_b
+    cdef Py_ssize_t fl = len(fill_b), ol = len(offs_b), cl = len(cols_b), vl = len(vals_b)
+    cdef Py_ssize_t size = 512 + 16 * (5 * n * p + n * npar + n + 3 * p) + 10 * (n + E) + fl + ol + cl + vl
+    cdef _Buf buf = _Buf(size)
+    cdef uint8_t* b = buf.b
+    cdef uint64_t tb
+    cdef int s
+    cdef double x
+    with nogil:
+        w += _put(b + w, b"\xde\x00\x10", 3)
+        w += _put_str(b + w, "k", 1)
+        w += _put_uint64(b + w, <uint64_t>k)
+        w += _put_str(b + w, "t", 1)
+        b[w] = 0xcb
+        tb = zf_bits(t)
+        for s in range(8):
+            b[w + 1 + s] = <uint8_t>(tb >> (56 - 8 * s))
+        w += 9
+        w += _put_str(b + w, "final", 5)
+        b[w] = 0xc2
+        w += 1
+        w += _put_f64map_head(b + w, "q", 1, n, p, 2, 8 * n * p)
+        w += _put_rows(b + w, q, 0, p)
+        w += _put_f64map_head(b + w, "qd", 2, n, p, 2, 8 * n * p)
+        w += _put_rows(b + w, qd, 0, p)
+        w += _put_f64map_head(b + w, "q0", 2, p, 0, 1, 8 * p)
+        for i in range(p):
+            x = q0[i]
+            memcpy(b + w, &x, 8)
+            w += 8
+        w += _put_f64map_head(b + w, "qd0", 3, p, 0, 1, 8 * p)
+        for i in range(p):
+            x = qd0[i]
+            memcpy(b + w, &x, 8)
+            w += 8
+        w += _put_f64map_head(b + w, "qdd0", 4, p, 0, 1, 8 * p)
+        for i in range(p):
+            x = qdd0[i]
+            memcpy(b + w, &x, 8)
+            w += 8
+        w += _put_str(b + w, "neighbours", 10)
+        w += _put_array(b + w, n)
+        for i in range(n):
+            w += _put_array(b + w, offsets[i + 1] - offsets[i])
+            for e in range(offsets[i], offsets[i + 1]):
+                w += _put_uint(b + w, <uint64_t>cols[e])
+        w += _put_f64map_head(b + w, "u", 1, n, p, 2, 8 * n * p)
+        w += _put_rows(b + w, flat, 0, p)
+        w += _put_f64map_head(b + w, "v", 1, n, p, 2, 8 * n * p)
+        w += _put_rows(b + w, flat, p, p)
+        w += _put_f64map_head(b + w, "v_dot", 5, n, p, 2, 8 * n * p)
+        w += _put_rows(b + w, flat, 2 * p, p)
+        w += _put_f64map_head(b + w, "s", 1, n, p, 2, 8 * n * p)
+        w += _put_rows(b + w, flat, 3 * p, p)
+        w += _put_f64map_head(b + w, "theta_hat", 9, n, npar, 2, 8 * n * npar)
+        w += _put_rows(b + w, flat, 4 * p, npar)
+        w += _put_str(b + w, "alpha", 5)
+        w += _put(b + w, b"\x88\xa2nd\x01\xa5dtype\xa3<f8\xa5shape\x92", 22)
+        w += _put_uint(b + w, n)
+        w += _put_uint(b + w, n + 1)
+        w += _put(b + w, b"\xa6sparse\xa9rows-fill\xa4fill", 22)
+        w += _put_bin(b + w, fl)
+        w += _put(b + w, fb, fl)
+        w += _put_str(b + w, "offsets", 7)
+        w += _put_bin(b + w, ol)
+        w += _put(b + w, ob, ol)
+        w += _put_str(b + w, "cols", 4)
+        w += _put_bin(b + w, cl)
+        w += _put(b + w, cb, cl)
+        w += _put_str(b + w, "vals", 4)
+        w += _put_bin(b + w, vl)
+        w += _put(b + w, vb, vl)
+        w += _put_f64map_head(b + w, "beta", 4, n, 0, 1, 8 * n)
+        for i in range(n):
+            x = flat[i, a0 + n + 1]
+            memcpy(b + w, &x, 8)
+            w += 8
+    if w > size:
+        raise MemoryError("pack_round_record: buffer overrun")  # cannot happen: size bounds every part
+    return PyBytes_FromStringAndSize(<char*>b, w)

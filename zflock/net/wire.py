@@ -806,6 +806,24 @@ def pack_record(record: dict) -> bytes:
     return msgpack.packb(record, default=_record_default, use_bin_type=True)
 
 
+def pack_round(plant, leader, measurements, controls, faults=None) -> bytes:
+    """``pack_record(make_record(plant, leader, measurements, controls, faults))`` — the
+    same bytes — in one compiled call from the plant's arrays when the round has no fault
+    fields and the kernels are built (the plant packs a record every round); else exactly
+    that."""
+    ext = _codec()
+    if (ext is not None and faults is None and isinstance(measurements, Measurements)
+            and type(controls).__name__ == "Controls" and controls.flat.dtype == _F8):
+        fill, offsets, cols, vals = alpha_sparse(controls.alpha)
+        return ext.pack_round_record(int(plant.round), float(plant.t), plant.q, plant.qd, leader.q, leader.qd,
+                                     leader.qdd, measurements.offsets, measurements.cols, controls.flat,
+                                     controls.p, controls.n_params,
+                                     (fill.tobytes(), offsets.tobytes(), cols.tobytes(), vals.tobytes()))
+    from zflock.core.record import make_record
+
+    return pack_record(make_record(plant, leader, measurements, controls, faults))
+
+
 def _pack_alpha(alpha) -> dict:
     """A record's α (n, n+1) as the sparse array map
 
