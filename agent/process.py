@@ -5,8 +5,11 @@
 
 Loop (design.md "Round k", step 3): for k = 0, 1, ...
     meas/<i>  →  decode (run, sender "plant", follower i, round k, shapes, finite)
-              →  (state, out) = agent_step(state, meas, params)
+              →  (state, out) = agent_step_flat(state, k, ids, block, params)
               →  ctrl/<i>
+(the flat blocks of zflock/net/wire.py: the measurement's float block goes to the law as
+it came, the law's answer block to the encoder; the compiled codec parses and writes the
+canonical layout, anything else takes the general decoder, which accepts it or says why)
 A message that fails decoding is counted with the reason and dropped; the loop waits for
 the real one (zflock/net/roleproc.py ``answer_plant``: checks before queueing, replays,
 a second different measurement for a round).  The plant ends the run with a ``stop``
@@ -28,7 +31,7 @@ from __future__ import annotations
 
 import sys
 
-from agent.law import agent_init, agent_params_from_scenario, agent_step
+from agent.law import AgentError, agent_init, agent_params_from_scenario, agent_step_flat
 from zflock.net import wire
 from zflock.net.cliargs import add_rejoin_argument, add_role_arguments
 from zflock.net.roleproc import RoleSetupError, answer_plant, load_role_inputs, role_main
@@ -40,28 +43,49 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
     dims = wire.Dims.of(sc)
     params = agent_params_from_scenario(sc, follower_id)
     state = agent_init(params)
+    codec = wire.FollowerCodec(keys.run_id, sc.digest, dims, follower_id)
 
     def validate(msg: dict, k: int):
-        return wire.decode_measurement(msg, run=keys.run_id, follower_id=follower_id, dims=dims, round=k,
-                                       digest=sc.digest)
+        return codec.decode(msg, k)
 
     first = None  # the round this controller started at (0, or the round it rejoined at)
 
-    def answer(msg: dict, k: int) -> bytes:
+    def step(k: int, ids, block) -> bytes:
         nonlocal state, first
-        meas = validate(msg, k)
         if first is None:
             first = k
-        if first:  # a rejoined controller counts its own rounds (module docstring)
-            state, out = agent_step(state, meas._replace(round=k - first), params)
-            out = out._replace(round=k)
-        else:
-            state, out = agent_step(state, meas, params)
-        return wire.encode_output(out, keys.run_id, sc.digest)
+        # a rejoined controller counts its own rounds (module docstring); its answer keeps the run's round k
+        state, out = agent_step_flat(state, k - first, ids, block, params)
+        return codec.encode(k, out)
+
+    def answer(msg: dict, k: int) -> bytes:
+        return step(k, *codec.decode(msg, k))
+
+    fused = getattr(params.implementation, "step_wire", None) if codec.compiled else None
+
+    def answer_fast(payload: bytes, k: int) -> bytes | None:
+        """None: not the compiled codec's layout, or to reject (``answer`` then says why)."""
+        nonlocal state, first
+        if first is None and k == 0:
+            first = 0
+        if fused is not None and first == 0:  # the built-in compiled law: decode, step and encode in one compiled call
+            meas_head, ctrl_head = codec.heads(k)
+            try:
+                got = fused(state, k, payload, meas_head, ctrl_head, wire.MAX_MESSAGE_BYTES)
+            except AgentError:
+                raise
+            except ValueError as exc:  # the frame limit
+                raise wire.WireError(str(exc)) from None
+            if got is None:
+                return None
+            state, reply = got
+            return reply
+        got = codec.parse(payload, k)  # a rejoined controller (or a plugged-in law): its own round count in step
+        return None if got is None else step(k, *got)
 
     return answer_plant(sc, keys, opts, name=f"agent-{follower_id}", alive_key=keys.alive("agent", follower_id),
                         in_key=keys.meas(follower_id), out_key=keys.ctrl(follower_id), answer=answer,
-                        validate=validate, expected=lambda k: k, request_type="meas",
+                        validate=validate, answer_fast=answer_fast, expected=lambda k: k, request_type="meas",
                         max_bytes=wire.Limits.of(sc, keys.run_id).meas, startup_timeout_s=startup_timeout_s,
                         unit="rounds", rejoin=rejoin)
 

@@ -243,6 +243,7 @@ class Plant:
         self._round: _Round | None = None  # the round whose answers are being gathered (None before round 0)
         self._abort: Abort | None = None  # posted by the answer thread
         self._ctrl_prefixes = wire.HeaderPrefixes("ctrl", self.run_id)
+        self.ctrl_codec = wire.CtrlDecoder(self.run_id, self.digest, self.dims)
         self._leader_prefixes = wire.HeaderPrefixes("leader_state", self.run_id)
         # leader states, asked for in batches of B rounds, a batch ahead
         self.leader_batch = int(sc.runtime.leader_batch_rounds)
@@ -264,19 +265,24 @@ class Plant:
     # ------------------------------------------------------------------ telemetry
 
     def _log_record(self, record: dict) -> None:
+        self._log_packed(record["k"], wire.pack_record(record))
+
+    def _log_packed(self, k: int, packed: bytes) -> None:
         if not self._pending:
-            self._pending_first_k = record["k"]
-        self._pending.append(wire.pack_record(record))
-        self._pending_last_k = record["k"]
+            self._pending_first_k = k
+        self._pending.append(packed)
+        self._pending_last_k = k
         if len(self._pending) >= self.batch_rounds or time.monotonic() - self._last_flush >= TELEMETRY_MAX_AGE_S:
             self._flush()
 
     def _log_done(self) -> None:
         if self._done is not None:
-            rec = make_record(*self._done)
-            if self._done_answered is not None:
+            if self._done_answered is not None:  # a drift/restart run: the record carries who answered
+                rec = make_record(*self._done)
                 rec[ANSWERED_KEY] = self._done_answered
-            self._log_record(rec)
+                self._log_record(rec)
+            else:  # wire.pack_round = pack_record(make_record(...)), the same bytes, compiled
+                self._log_packed(int(self._done[0].round), wire.pack_round(*self._done))
             self._done = None
 
     def _flush(self) -> None:
@@ -489,8 +495,7 @@ class Plant:
             return
         k = r.k
         try:
-            block = wire.decode_output_block(payload, run=self.run_id, follower_id=i, dims=self.dims, round=k,
-                                             digest=self.digest)
+            block = self.ctrl_codec.decode_block(payload, i, k)  # wire.decode_output_block, compiled
         except wire.DigestMismatch as exc:
             self._post_abort(Abort(f"agent-{i} cannot take part in this run: {exc}", f"agent-{i}", k))
             return
@@ -640,13 +645,14 @@ class Plant:
             stop_gate = Gate("stop", key=keys.event("orchestrator"), max_bytes=lim.event, capacity=16,
                              prefixes=(wire.header_prefix("event", self.run_id),),
                              explain=lambda d: wire.explain_header(d, "event", self.run_id))
-            self.inbox.subscribe(session, keys.prefix + "/ctrl/*", self.ctrl_gate)
+            self.inbox.subscribe(session, session.declare_keyexpr(keys.prefix + "/ctrl/*"), self.ctrl_gate)
             self.inbox.subscribe(session, keys.leader_state, self.leader_gate)
             self.inbox.subscribe(session, keys.event("orchestrator"), stop_gate)
             self.watchdog = Watchdog(self)
             ready = Readiness(session, keys, on_leave=self._on_leave, on_join=self._on_join)
             pub = lambda key, s=session: ready.watch(s.declare_publisher(  # noqa: E731
-                key, congestion_control=BLOCK, express=True, allowed_destination=REMOTE))
+                s.declare_keyexpr(key), congestion_control=BLOCK, express=True, allowed_destination=REMOTE))
+            # (declared key expressions: both ends, and access control, look up a resource id, not the key text)
             self.meas_pubs = meas_pubs = [pub(keys.meas(i)) for i in range(1, n + 1)]
             self.dims_width = 4 * self.dims.p + self.dims.n_params + n + 2  # types.output_floats
             self.req_pub = req_pub = pub(keys.leader_req)
@@ -667,8 +673,8 @@ class Plant:
                 self.running = True
                 token = session.liveliness().declare_token(keys.alive("plant"))
                 log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds")
-                run_id, digest = self.run_id, self.digest
                 tolerant = self.tolerant
+                meas_codec = wire.MeasEncoder(self.run_id, self.digest)
                 watchdog, meas_key = self.watchdog, keys.prefix + "/meas"
                 watchdog.arm(self.timeout_s)
                 self._ask_leader(0)
@@ -689,12 +695,13 @@ class Plant:
                     if tolerant:
                         self._fill_lost(self._round)
                     meas, sensing, faults = sense(plant, leader, sensing, params)
+                    payloads = meas_codec.encode_all(meas)  # N wire.encode_measurement in one compiled call
                     self._putting = (time.monotonic(), meas_key)
                     out = self.out
-                    for i0, (p, m) in enumerate(zip(meas_pubs, meas)):
+                    for i0, (p, m) in enumerate(zip(meas_pubs, payloads)):
                         if out and i0 + 1 in out:
                             continue  # a lost follower: no measurement (its body is still sensed by the others)
-                        p.put(wire.encode_measurement(m, run_id, digest))
+                        p.put(m)
                     self._putting = None
                     self._ask_leader(k + self.leader_batch)
                     self._log_done()  # log round k−1 while the followers compute round k

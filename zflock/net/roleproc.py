@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import hashlib
 import queue
 import resource
 import signal
@@ -21,6 +22,7 @@ import sys
 import threading
 import time
 import traceback
+from pathlib import Path
 
 import zenoh
 
@@ -132,13 +134,59 @@ class RoleSetupError(Exception):
     """Printed as one line; the process exits with status 2."""
 
 
+_PRELOADED: dict = {}
+"""(scenario path, its bytes' SHA-256, overrides) -> Scenario, filled by ``preload_role_inputs``
+in the fork server before it forks a role (orchestrator/forkserver.py)."""
+
+
+def _scenario_key(path, overrides) -> tuple | None:
+    try:
+        data = Path(path).read_bytes()
+    except (OSError, TypeError, ValueError):
+        return None  # a built-in scenario's name, or a path that is not there: load_scenario says
+    return (str(path), hashlib.sha256(data).hexdigest(), tuple(overrides or ()))
+
+
+def _load_scenario(path, overrides):
+    """``load_scenario(path, overrides)``, taken from what the fork server preloaded when
+    the file's bytes are still the same."""
+    from zflock.core.scenario import load_scenario
+
+    key = _scenario_key(path, overrides) if _PRELOADED else None
+    sc = _PRELOADED.get(key) if key is not None else None
+    return sc if sc is not None else load_scenario(path, overrides or ())
+
+
+def preload_role_inputs(build, argv: list[str]) -> None:
+    """In the fork server, before it forks a role whose flags are ``argv`` (its parser
+    built by ``build``): load its scenario and the wire limits once, so the children
+    inherit them instead of each parsing and validating the scenario file again (≈ 30 ms
+    of CPU each at 256 followers: 256 children spent ~8 s of CPU on it).  Best effort:
+    anything wrong is left for the child to report."""
+    from zflock.core.scenario import load_scenario
+
+    try:
+        ap = argparse.ArgumentParser(add_help=False)
+        build(ap)
+        ns, _ = ap.parse_known_args(argv)
+        key = _scenario_key(ns.scenario, ns.overrides)
+        if key is None or key in _PRELOADED:
+            return
+        sc = load_scenario(ns.scenario, ns.overrides)
+        _PRELOADED.clear()
+        _PRELOADED[key] = sc
+        wire.Limits.of(sc, ns.run_id)
+    except (Exception, SystemExit):  # noqa: BLE001 - the child reports it, in its own words
+        return
+
+
 def load_role_inputs(ns: argparse.Namespace):
     """(scenario, run keys, Zenoh options) from a role's parsed flags, or RoleSetupError."""
-    from zflock.core.scenario import ScenarioError, load_scenario
+    from zflock.core.scenario import ScenarioError
 
     try:
         check_run_id(ns.run_id)
-        sc = load_scenario(ns.scenario, ns.overrides)
+        sc = _load_scenario(ns.scenario, ns.overrides)
         opts = options_from_args(ns, role_identity(ns, sc.n_followers))
     except (ScenarioError, KeyExprError, TransportError) as exc:
         raise RoleSetupError(str(exc)) from None
@@ -240,13 +288,17 @@ STOP_IN_FLIGHT_S = 0.25
 
 def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer, validate,
                  expected, request_type: str, max_bytes: int, startup_timeout_s: float | None = None,
-                 unit: str = "rounds", rejoin: bool = False) -> int:
+                 unit: str = "rounds", rejoin: bool = False, answer_fast=None) -> int:
     """The loop of a process that answers the plant, one message per request (the
     followers and the leader): ``answer(msg, k) -> bytes`` decodes the k-th request
     (raising ``wire.WireError`` for one to reject), calls the role's step function and
     encodes the reply, which is published on ``out_key``; ``validate(msg, header_k)``
     decodes a request without acting on it; ``expected(k)`` is the round (header ``k``) of
     the k-th request, of type ``request_type``, at most ``max_bytes`` long.
+    ``answer_fast(payload, header_k) -> bytes | None``, if given, is tried first on the raw
+    payload: the reply to the request expected next if it is in the canonical layout and
+    passes every check (the compiled codec), else None, and the general path below
+    (unpack, stop events, replays and conflicts, ``answer``) decides.
 
     The requests are answered in the Zenoh callback thread of the ``in_key`` subscription,
     as they pass its gate (zflock/net/inbox.py); the main thread waits for the end: a lost
@@ -310,8 +362,12 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 return
             k = st.k
             try:
-                msg = wire.unpack(payload)
-                if msg["type"] == "event":
+                hk = expected(k)
+                # a rejoiner learns its first round from the message itself: the slow path
+                fast = answer_fast is not None and (st.joined or not rejoin)
+                reply = answer_fast(payload, hk) if fast else None
+                msg = wire.unpack(payload) if reply is None else None
+                if msg is not None and msg["type"] == "event":
                     ev = wire.decode_event(msg, run=run_id, sender="plant")
                     if ev.kind != "stop":
                         raise wire.WireError(f"unexpected '{ev.kind}' event")
@@ -319,8 +375,8 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                         st.stop = (ev, time.monotonic() + stop_wait_s)
                     inbox.wake()
                     return
-                hk = msg["k"]
-                if hk in recent:
+                hk = msg["k"] if msg is not None else hk
+                if msg is not None and hk in recent:
                     if payload == recent[hk]:
                         raise wire.WireError("an exact copy of a message already taken (a replay)")
                     validate(msg, hk)
@@ -328,9 +384,10 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                                          "the plant publishes on this key (with --security off nothing authenticates "
                                          "the sender); stopping, since an answer may rest on the forged one")
                     return
-                if rejoin and not st.joined:
-                    k = hk if type(hk) is int and hk >= 0 else k
-                reply = answer(msg, k)
+                if reply is None:
+                    if rejoin and not st.joined:
+                        k = hk if type(hk) is int and hk >= 0 else k
+                    reply = answer(msg, k)
                 st.joined = True
             except wire.DigestMismatch as exc:
                 finish(EXIT_USAGE, f"cannot take part in this run: {exc}")
@@ -354,7 +411,7 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
 
         gate.handler = on_request
         open_window(0)
-        inbox.subscribe(session, in_key, gate)
+        inbox.subscribe(session, session.declare_keyexpr(in_key), gate)
         plant_gone = threading.Event()
 
         def on_leave(who: str) -> None:
@@ -363,7 +420,8 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 inbox.wake()
 
         ready = Readiness(session, keys, on_leave=on_leave)
-        pub = ready.watch(session.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK, express=True))
+        pub = ready.watch(session.declare_publisher(session.declare_keyexpr(out_key),
+                                                    congestion_control=zenoh.CongestionControl.BLOCK, express=True))
         token = None
 
         def stopping(ev: wire.Event) -> int:

@@ -22,8 +22,12 @@ plain list of ints.  (Log records inside telemetry use the run log's array maps 
 
     meas          id, ids [k ints], dims [p, k], f = q ‖ qd ‖ rel_q (k,p) ‖ rel_qd (k,p)
                   plant → agent
-    ctrl          id, dims [p, pθ, n], f = u ‖ v ‖ v_dot ‖ s (p each) ‖ theta_hat (pθ)
-                  ‖ alpha (n+1) ‖ beta (1)                                      agent → plant
+    ctrl          id, dims [p, pθ, n, m], aj [m ints], f = u ‖ v ‖ v_dot ‖ s (p each)
+                  ‖ theta_hat (pθ) ‖ beta (1) ‖ α_ii (1) ‖ α_ij for j in aj (m)  agent → plant
+                  (v3: α sparse — follower i's own entry α_ii, which no round changes,
+                  stands for every α_ij with the same bits; ``aj`` lists, ascending and
+                  without i, the j whose α_ij differs, i.e. the neighbours follower i has
+                  had: O(neighbours), not O(n), and lossless for any law's α)
     leader_req    n: the plant wants rounds k .. k+n−1                           plant → leader
     leader_state  n, t [n floats], dims [p, n], f = q (n,p) ‖ qd (n,p) ‖ qdd (n,p)
                   the leader's states of rounds k .. k+n−1                       leader → plant
@@ -39,6 +43,14 @@ against the key the message came on; the round (int ≥ 0, and the one expected 
 caller says which); ``dims`` and the block's length against ``Dims``; every float finite.
 Anything wrong raises ``WireError`` (a ``ValueError``) whose text is the reason, and the
 message never reaches the step functions.
+
+The per-round messages have a compiled codec (zflock/core/_kernels.pyx, "the wire codec"):
+``MeasEncoder`` (the plant's N measurements of a round in one call), ``FollowerCodec`` (a
+follower's parse and encode; agent/law.py ``CompiledLaw.step_wire`` fuses them with the
+law) and ``CtrlDecoder`` (the plant's parse of each answer).  They write the bytes the
+encoders below write, and their parsers accept exactly that layout with every check
+above passed; anything else (another layout, an extra field, a message to reject) goes
+to the decoders below, which accept it or name the reason.
 
 Before any decoding, a receiver checks two things on the raw bytes, in the Zenoh callback
 (zflock/net/inbox.py), so that junk never reaches its queue:
@@ -71,10 +83,11 @@ import msgpack
 import numpy as np
 
 from zflock.core.faults import fault_key_shapes
-from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS
-from zflock.core.types import AgentOutput, LeaderState, Measurement, output_floats
+from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS, alpha_dense, alpha_sparse
+from zflock.core.types import AgentOutput, LeaderState, Measurement, Measurements, output_floats
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+"""v3: the ctrl message's α is sparse (see above); v2: leader states in batches."""
 SUPPORTED_VERSIONS = frozenset({SCHEMA_VERSION})
 PART_BYTES = 32 * 1024
 """Largest telemetry chunk: well under the ~49 KB a lowlatency Zenoh link carries."""
@@ -426,17 +439,6 @@ def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> 
     return out
 
 
-def _unblock_floats(msg: dict, dims_expected: list, names: Sequence[str], sizes: Sequence[int]) -> list[float]:
-    """Validate ``dims`` and the float block ``f`` (as ``_unblock``) and return its values
-    as one list of Python floats; ``names``/``sizes`` say which part is which."""
-    total = sum(sizes)
-    vals = list(struct.unpack(f"<{total}d", _checked_block(msg, dims_expected, total)))
-    if not all(map(math.isfinite, vals)):
-        bad = next(i for i, x in enumerate(vals) if not math.isfinite(x))
-        raise _nonfinite(names, sizes, bad, vals[bad])
-    return vals
-
-
 # ----------------------------------------------------------------------------- measurement
 
 
@@ -450,11 +452,12 @@ def encode_measurement(m: Measurement, run: str, digest: str | None = None) -> b
     return _pack(msg)
 
 
-def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
-                       round: int | None = None, digest: str | None = None) -> Measurement:
-    """Follower ``follower_id``'s measurement (it arrived on ``meas/<follower_id>``), as
-    tuples of floats (rows of tuples for rel_q, rel_qd) and a tuple of ids: a follower's
-    step runs on plain floats, so its process never builds a numpy array (agent/law.py)."""
+def decode_measurement_flat(data: "bytes | dict", *, run: str, follower_id: int, dims: Dims,
+                            round: int | None = None, digest: str | None = None) -> tuple[int, tuple, bytes]:
+    """Follower ``follower_id``'s measurement (it arrived on ``meas/<follower_id>``) as
+    (round, neighbour ids as a tuple of ints, the float block ``f`` as it came:
+    q ‖ q̇ ‖ rel_q ‖ rel_q̇, little-endian float64) — what a follower's step takes
+    (agent/law.py ``FollowerLaw.step_flat``), validated as every message is."""
     msg = _as_msg(data)
     _check(msg, "meas", run, "plant", None, digest)
     fid = _int(msg.get("id"), "id", 1, dims.n)
@@ -469,11 +472,26 @@ def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
     if ids_raw and (ids_raw[0] < 0 or ids_raw[-1] > dims.n or follower_id in ids_raw):
         raise WireError(f"field 'ids' = {ids_raw} names an agent outside 0..{dims.n} or itself")
     nk, p = len(ids_raw), dims.p
-    v = _unblock_floats(msg, [p, nk], _MEAS_NAMES, (p, p, nk * p, nk * p))
+    sizes = (p, p, nk * p, nk * p)
+    f = _checked_block(msg, [p, nk], sum(sizes))
+    bad = _first_nonfinite(f)
+    if bad is not None:
+        raise _nonfinite(_MEAS_NAMES, sizes, bad, struct.unpack_from("<d", f, 8 * bad)[0])
+    return msg["k"], tuple(ids_raw), f
+
+
+def decode_measurement(data: bytes, *, run: str, follower_id: int, dims: Dims,
+                       round: int | None = None, digest: str | None = None) -> Measurement:
+    """Follower ``follower_id``'s measurement as a ``Measurement`` of tuples of floats (rows
+    of tuples for rel_q, rel_qd) and a tuple of ids (``decode_measurement_flat``'s checks)."""
+    k, ids, f = decode_measurement_flat(data, run=run, follower_id=follower_id, dims=dims, round=round,
+                                        digest=digest)
+    nk, p = len(ids), dims.p
+    v = struct.unpack(f"<{len(f) // 8}d", f)
     rel_q = tuple(tuple(v[lo:lo + p]) for lo in range(2 * p, 2 * p + nk * p, p))
     rel_qd = tuple(tuple(v[lo:lo + p]) for lo in range(2 * p + nk * p, 2 * p + 2 * nk * p, p))
-    return Measurement(round=msg["k"], follower_id=fid, q=tuple(v[:p]), qd=tuple(v[p:2 * p]),
-                       neighbour_ids=tuple(ids_raw), rel_q=rel_q, rel_qd=rel_qd)
+    return Measurement(round=k, follower_id=follower_id, q=tuple(v[:p]), qd=tuple(v[p:2 * p]),
+                       neighbour_ids=ids, rel_q=rel_q, rel_qd=rel_qd)
 
 
 _MEAS_NAMES = ("q", "qd", "rel_q", "rel_qd")
@@ -482,14 +500,35 @@ _MEAS_NAMES = ("q", "qd", "rel_q", "rel_qd")
 # ----------------------------------------------------------------------------- agent output
 
 
-def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
-    msg = _header("ctrl", run, o.round, f"agent-{int(o.follower_id)}",
-                  {"sc": digest} if digest and o.round == 0 else None)
-    msg["id"] = int(o.follower_id)
-    msg["dims"] = [len(o.u), len(o.theta_hat), len(o.alpha) - 1]
-    floats = output_floats(o)
-    msg["f"] = struct.pack(f"<{len(floats)}d", *floats)
+def _encode_ctrl(k: int, follower_id: int, p: int, n_params: int, floats: Sequence[float], run: str,
+                 digest: str | None) -> bytes:
+    """A ctrl message from follower ``follower_id``'s answer as ``types.output_floats``
+    (u, v, v̇, s, θ̂, α (n+1), β), α made sparse (see the module docstring)."""
+    i = int(follower_id)
+    a0 = 4 * p + n_params
+    n = len(floats) - a0 - 2
+    if not 1 <= i <= n:
+        raise WireError(f"follower {i}'s answer holds α for agents 0..{n}: it has no α_ii")
+    dense = np.ascontiguousarray(floats, dtype=_F8)
+    alpha = dense[a0:a0 + n + 1]
+    aj = np.flatnonzero(alpha.view(_I8) != alpha.view(_I8)[i])
+    msg = _header("ctrl", run, k, f"agent-{i}", {"sc": digest} if digest and k == 0 else None)
+    msg["id"] = i
+    msg["dims"] = [p, n_params, n, len(aj)]
+    msg["aj"] = aj.tolist()
+    msg["f"] = _block((dense[:a0], dense[-1:], alpha[i:i + 1], alpha[aj]))
     return _pack(msg)
+
+
+def encode_output(o: AgentOutput, run: str, digest: str | None = None) -> bytes:
+    return _encode_ctrl(o.round, o.follower_id, len(o.u), len(o.theta_hat), output_floats(o), run, digest)
+
+
+def encode_output_block(k: int, follower_id: int, block, dims: Dims, run: str, digest: str | None = None) -> bytes:
+    """A ctrl message from the answer as one float block (``types.output_floats`` order,
+    little-endian float64 bytes or an array): what ``FollowerLaw.step_flat`` returns."""
+    floats = np.frombuffer(block, dtype=_F8) if isinstance(block, (bytes, bytearray, memoryview)) else block
+    return _encode_ctrl(k, follower_id, dims.p, dims.n_params, floats, run, digest)
 
 
 _OUTPUT_NAMES = CONTROL_KEYS  # an AgentOutput's fields, in its block order
@@ -513,17 +552,40 @@ def _output_msg(data: "bytes | dict", run: str, follower_id: int, dims: Dims, ro
 
 def decode_output_block(data: bytes, *, run: str, follower_id: int, dims: Dims,
                         round: int | None = None, digest: str | None = None) -> bytes:
-    """Follower ``follower_id``'s answer, validated exactly as ``decode_output`` does, as
-    its float block (``types.output_floats`` order) for ``types.Controls.from_blocks``:
-    the plant stacks the blocks of all followers instead of building N objects."""
+    """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``) as one dense
+    float block (``types.output_floats`` order, α over all n + 1 agents, little-endian
+    float64 bytes) for ``types.Controls.from_blocks``: the plant stacks the blocks of all
+    followers instead of building N objects."""
     msg = _output_msg(data, run, follower_id, dims, round, digest)
-    sizes = _output_sizes(dims)
-    total = sum(sizes)
-    f = _checked_block(msg, [dims.p, dims.n_params, dims.n], total)
+    p, npar, n = dims.p, dims.n_params, dims.n
+    got = msg.get("dims")
+    if not (type(got) is list and len(got) == 4 and got[:3] == [p, npar, n] and type(got[3]) is int
+            and 0 <= got[3] <= n):
+        raise WireError(f"field 'dims' = {got!r}, expected [{p}, {npar}, {n}, m] (0 <= m <= {n})")
+    m = got[3]
+    aj = msg.get("aj")
+    if type(aj) is not list or len(aj) != m or not all(type(j) is int for j in aj):
+        raise WireError(f"field 'aj' is not a list of {m} integers")
+    if aj != sorted(set(aj)) or (aj and (aj[0] < 0 or aj[-1] > n)) or follower_id in aj:
+        raise WireError(f"field 'aj' = {aj[:16]} is not ascending agent ids in 0..{n} without {follower_id}")
+    a0 = 4 * p + npar
+    f = _checked_block(msg, got, a0 + 2 + m)
     bad = _first_nonfinite(f)
     if bad is not None:
-        raise _nonfinite(_OUTPUT_NAMES, sizes, bad, struct.unpack_from("<d", f, 8 * bad)[0])
-    return f
+        value = struct.unpack_from("<d", f, 8 * bad)[0]
+        if bad < a0:
+            raise _nonfinite(_OUTPUT_NAMES[:5], (p, p, p, p, npar), bad, value)
+        if bad == a0:
+            raise WireError(f"'beta' holds a non-finite number ({value!r} at element 0)")
+        j = follower_id if bad == a0 + 1 else aj[bad - a0 - 2]
+        raise WireError(f"'alpha' holds a non-finite number ({value!r} at element {j})")
+    vals = np.frombuffer(f, dtype=_F8)
+    out = np.empty(a0 + n + 2, dtype=_F8)
+    out[:a0] = vals[:a0]
+    out[a0:a0 + n + 1] = vals[a0 + 1]
+    out[a0 + np.asarray(aj, dtype=np.int64)] = vals[a0 + 2:]
+    out[-1] = vals[a0]
+    return out.tobytes()
 
 
 def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
@@ -531,16 +593,141 @@ def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
     """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``), its
     vectors as tuples of floats, as the follower's step built them."""
     msg = _output_msg(data, run, follower_id, dims, round, digest)
-    sizes = _output_sizes(dims)
-    vals = _unblock_floats(msg, [dims.p, dims.n_params, dims.n], _OUTPUT_NAMES, sizes)
+    f = decode_output_block(msg, run=run, follower_id=follower_id, dims=dims, round=round, digest=digest)
+    vals = struct.unpack(f"<{len(f) // 8}d", f)
     cut = []
     lo = 0
-    for size in sizes:
+    for size in _output_sizes(dims):
         cut.append(tuple(vals[lo:lo + size]))
         lo += size
     u, v, v_dot, s, theta_hat, alpha, beta = cut
     return AgentOutput(round=msg["k"], follower_id=follower_id, u=u, v=v, v_dot=v_dot, s=s, theta_hat=theta_hat,
                        alpha=alpha, beta=beta[0])
+
+
+# ----------------------------------------------------------------------------- the per-round codecs
+
+
+class _Head:
+    """The bytes every message of one type, run and sender starts with, as ``_header`` and
+    msgpack pack them (map byte, v, type, run, k, from and, in round 0, sc): the compiled
+    codec writes and checks the rest (zflock/core/_kernels.pyx, "the wire codec")."""
+
+    def __init__(self, type_: str, run: str, sender: str | None, digest: str | None, fields: int):
+        self._base = header_prefix(type_, run) + b"\xa1k"
+        self.sender = b"" if sender is None else msgpack.packb("from") + msgpack.packb(sender)
+        self.sc = msgpack.packb("sc") + msgpack.packb(digest) if digest else b""
+        self._entries = 5 + fields
+        self._k = -1
+        self._common = b""
+
+    def common(self, k: int) -> bytes:
+        """Map byte, v, type, run, k (the sender's part is ``sender`` and, in round 0, ``sc``)."""
+        if k != self._k:
+            sc = k == 0 and bool(self.sc)
+            self._common = bytes((0x80 | (self._entries + sc),)) + self._base + msgpack.packb(int(k))
+            self._k = k
+        return self._common
+
+    def of(self, k: int) -> bytes:
+        return self.common(k) + self.sender + (self.sc if k == 0 else b"")
+
+
+def _codec():
+    from zflock.core import kernels
+
+    return kernels._ext if kernels.AVAILABLE else None
+
+
+class MeasEncoder:
+    """The plant's ``meas`` messages of a round, all at once: from the stacked
+    ``types.Measurements`` in one compiled call (the same bytes as ``encode_measurement``
+    of each follower's ``Measurement``, tests/test_wire.py), else one by one."""
+
+    def __init__(self, run: str, digest: str | None = None):
+        self.run, self.digest = run, digest
+        self._head = _Head("meas", run, "plant", digest, 4)
+        self._ext = _codec()
+
+    def encode_all(self, meas) -> list[bytes]:
+        if self._ext is not None and isinstance(meas, Measurements):
+            try:
+                return self._ext.encode_meas_all(self._head.of(meas.round), meas.q, meas.qd, meas.offsets, meas.cols,
+                                                 meas.rel_q, meas.rel_qd, MAX_MESSAGE_BYTES)
+            except ValueError as exc:
+                raise WireError(str(exc)) from None
+        return [encode_measurement(m, self.run, self.digest) for m in meas]
+
+
+class CtrlDecoder:
+    """The plant's decoder of the followers' answers: ``decode_block(payload, i, k)`` is
+    ``decode_output_block`` — the same checks, the same block — with the compiled codec's
+    parse first; anything it does not take (another layout, a message to reject) goes
+    through ``decode_output_block``, which accepts it or names the reason."""
+
+    def __init__(self, run: str, digest: str | None, dims: Dims):
+        self.run, self.digest, self.dims = run, digest, dims
+        self._head = _Head("ctrl", run, None, digest, 4)
+        self._senders = [b""] + [msgpack.packb("from") + msgpack.packb(f"agent-{i}") for i in range(1, dims.n + 1)]
+        self._ext = _codec()
+
+    def decode_block(self, payload: bytes, follower_id: int, k: int) -> bytes:
+        if self._ext is not None and type(payload) is bytes:
+            d = self.dims
+            sender = self._senders[follower_id] + (self._head.sc if k == 0 else b"")
+            block = self._ext.parse_ctrl(payload, self._head.common(k), sender, follower_id, d.n, d.p, d.n_params)
+            if block is not None:
+                return block
+        return decode_output_block(payload, run=self.run, follower_id=follower_id, dims=self.dims, round=k,
+                                   digest=self.digest)
+
+
+class FollowerCodec:
+    """Follower i's two per-round messages: ``decode(payload, k)`` is
+    ``decode_measurement_flat`` (compiled parse first, the general decoder for anything it
+    does not take) and ``encode(k, block)`` is ``encode_output_block`` (compiled)."""
+
+    def __init__(self, run: str, digest: str | None, dims: Dims, follower_id: int):
+        self.run, self.digest, self.dims, self.follower_id = run, digest, dims, int(follower_id)
+        self._meas = _Head("meas", run, "plant", digest, 4)
+        self._ctrl = _Head("ctrl", run, f"agent-{self.follower_id}", digest, 4)
+        self._ext = _codec()
+
+    @property
+    def compiled(self) -> bool:
+        return self._ext is not None
+
+    def heads(self, k: int) -> tuple[bytes, bytes]:
+        """(the meas header expected for round k, the ctrl header of the answer): what the
+        compiled follower round (agent/law.py ``CompiledLaw.step_wire``) parses and writes
+        after."""
+        return self._meas.of(k), self._ctrl.of(k)
+
+    def parse(self, payload: bytes, k: int) -> tuple[tuple, bytes] | None:
+        """(ids, f) of a measurement for round k in exactly the compiled codec's layout
+        that passes every check, else None (``decode`` then accepts it or says why not)."""
+        if self._ext is None or type(payload) is not bytes:
+            return None
+        d = self.dims
+        return self._ext.parse_meas(payload, self._meas.of(k), self.follower_id, d.n, d.p)
+
+    def decode(self, data: "bytes | dict", k: int) -> tuple[tuple, bytes]:
+        got = self.parse(data, k)
+        if got is not None:
+            return got
+        _, ids, f = decode_measurement_flat(data, run=self.run, follower_id=self.follower_id, dims=self.dims,
+                                            round=k, digest=self.digest)
+        return ids, f
+
+    def encode(self, k: int, block) -> bytes:
+        if self._ext is not None:
+            d = self.dims
+            try:
+                return self._ext.encode_ctrl(self._ctrl.of(k), self.follower_id, d.n, d.p, d.n_params, block,
+                                             MAX_MESSAGE_BYTES)
+            except ValueError as exc:
+                raise WireError(str(exc)) from None
+        return encode_output_block(k, self.follower_id, block, self.dims, self.run, self.digest)
 
 
 # ----------------------------------------------------------------------------- leader
@@ -611,9 +798,86 @@ def _record_default(obj):
 
 
 def pack_record(record: dict) -> bytes:
-    """One log record (zflock/core/record.py) as msgpack, arrays as array maps — byte-compatible
-    with orchestrator/runlog.py's ``pack_record``, so the bytes can be logged as they are."""
+    """One log record (zflock/core/record.py) as msgpack, arrays as array maps, α sparse
+    (``_pack_alpha``); ``unpack_record`` gives the same record back, α dense."""
+    alpha = record.get("alpha")
+    if type(alpha) is np.ndarray and alpha.ndim == 2 and alpha.shape[1] == alpha.shape[0] + 1 and alpha.dtype == _F8:
+        record = dict(record, alpha=_pack_alpha(alpha))  # (another α is packed as it is: the reader rejects it)
     return msgpack.packb(record, default=_record_default, use_bin_type=True)
+
+
+def pack_round(plant, leader, measurements, controls, faults=None) -> bytes:
+    """``pack_record(make_record(plant, leader, measurements, controls, faults))`` — the
+    same bytes — in one compiled call from the plant's arrays when the round has no fault
+    fields and the kernels are built (the plant packs a record every round); else exactly
+    that."""
+    ext = _codec()
+    if (ext is not None and faults is None and isinstance(measurements, Measurements)
+            and type(controls).__name__ == "Controls" and controls.flat.dtype == _F8):
+        fill, offsets, cols, vals = alpha_sparse(controls.alpha)
+        return ext.pack_round_record(int(plant.round), float(plant.t), plant.q, plant.qd, leader.q, leader.qd,
+                                     leader.qdd, measurements.offsets, measurements.cols, controls.flat,
+                                     controls.p, controls.n_params,
+                                     (fill.tobytes(), offsets.tobytes(), cols.tobytes(), vals.tobytes()))
+    from zflock.core.record import make_record
+
+    return pack_record(make_record(plant, leader, measurements, controls, faults))
+
+
+def _pack_alpha(alpha) -> dict:
+    """A record's α (n, n+1) as the sparse array map
+
+        {"nd": 1, "dtype": "<f8", "shape": [n, n+1], "sparse": "rows-fill",
+         "fill": <n f8>, "offsets": <n+1 i8>, "cols": <E i8>, "vals": <E f8>}
+
+    (zflock/core/record.py ``alpha_sparse``: row i−1's own entry α_ii stands for every
+    entry with its bits, the others are listed): O(edges) bytes a round, not O(n²)."""
+    a = np.asarray(alpha)
+    fill, offsets, cols, vals = alpha_sparse(a)
+    return {"nd": 1, "dtype": "<f8", "shape": list(a.shape), "sparse": "rows-fill",
+            "fill": fill.astype(_F8, copy=False).tobytes(), "offsets": offsets.astype(_I8, copy=False).tobytes(),
+            "cols": cols.astype(_I8, copy=False).tobytes(), "vals": vals.astype(_F8, copy=False).tobytes()}
+
+
+def unpack_alpha(obj: Any, n: int) -> np.ndarray:
+    """The dense (n, n+1) α of a record's sparse array map (``_pack_alpha``), every part
+    checked at once (lengths, offsets from 0 non-decreasing to E, each row's columns
+    ascending in 0..n without the row's own, finite values)."""
+    if type(obj) is not dict or obj.get("sparse") != "rows-fill":
+        raise WireError("record field 'alpha' is not a sparse array map")
+    if obj.get("shape") != [n, n + 1] or obj.get("dtype") != "<f8":
+        raise WireError(f"record field 'alpha' has shape {obj.get('shape')!r}, expected [{n}, {n + 1}]")
+    parts = {}
+    for name, dt in (("fill", _F8), ("offsets", _I8), ("cols", _I8), ("vals", _F8)):
+        data = obj.get(name)
+        if type(data) is not bytes or len(data) % 8:
+            raise WireError(f"record field 'alpha' has no valid '{name}'")
+        parts[name] = np.frombuffer(data, dtype=dt)
+    fill, offsets, cols, vals = parts["fill"], parts["offsets"], parts["cols"], parts["vals"]
+    from zflock.core import kernels
+
+    if kernels.AVAILABLE:  # the same checks and the same α, in one compiled pass
+        try:
+            return kernels.alpha_dense_checked(fill, offsets, cols, vals, n)
+        except ValueError as exc:
+            text = str(exc)
+            raise WireError("field 'alpha' holds a non-finite number" if text == "non-finite"
+                            else f"record field 'alpha': {text}") from None
+    E = len(cols)
+    if len(fill) != n or len(offsets) != n + 1 or len(vals) != E:
+        raise WireError("record field 'alpha': parts of inconsistent lengths")
+    steps = np.diff(offsets)
+    if offsets[0] != 0 or offsets[-1] != E or (steps < 0).any():
+        raise WireError("record field 'alpha': offsets not rising from 0 to the entries")
+    if E:
+        rows = np.repeat(np.arange(n), steps)
+        first = np.zeros(E, dtype=bool)
+        first[offsets[:-1][steps > 0]] = True
+        if (cols < 0).any() or (cols > n).any() or (cols == rows + 1).any() or (~first[1:] & (cols[1:] <= cols[:-1])).any():
+            raise WireError("record field 'alpha': a row's columns are not ascending agent ids without its own")
+    if not (np.isfinite(fill).all() and np.isfinite(vals).all()):
+        raise WireError("field 'alpha' holds a non-finite number")
+    return alpha_dense(fill, offsets, cols, vals)
 
 
 _RECORD_SHAPES = {  # key -> shape given Dims
@@ -642,7 +906,11 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
         raise WireError("record field 'final' is not a bool")
     rec["final"] = final
     for key in STATE_KEYS + (() if final else CONTROL_KEYS):
-        rec[key] = unpack_array(raw.get(key), key, _RECORD_SHAPES[key](dims), _RECORD_DTYPES)
+        value = raw.get(key)
+        if key == "alpha" and type(value) is dict and "sparse" in value:
+            rec[key] = unpack_alpha(value, dims.n)
+        else:
+            rec[key] = unpack_array(value, key, _RECORD_SHAPES[key](dims), _RECORD_DTYPES)
     nb = raw.get("neighbours")
     ok = type(nb) is list and len(nb) == dims.n and all(type(row) is list for row in nb)
     if ok:
@@ -920,6 +1188,17 @@ class Limits:
 
     @classmethod
     def of(cls, sc, run: str) -> "Limits":
+        key = (sc.digest, run, int(sc.n_followers), int(sc.dof), int(sc.model.n_params),
+               int(sc.runtime.leader_batch_rounds), int(sc.runtime.telemetry_batch_rounds))
+        got = _LIMITS.get(key)
+        if got is None:
+            if len(_LIMITS) > 8:
+                _LIMITS.clear()
+            got = _LIMITS[key] = cls._of(sc, run)
+        return got
+
+    @classmethod
+    def _of(cls, sc, run: str) -> "Limits":
         dims = Dims.of(sc)
         n, p = dims.n, dims.p
         digest = sc.digest
@@ -927,7 +1206,7 @@ class Limits:
         meas = Measurement(round=0, follower_id=n, q=zeros, qd=zeros, neighbour_ids=tuple(range(n)),
                            rel_q=(zeros,) * n, rel_qd=(zeros,) * n)
         out = AgentOutput(round=0, follower_id=n, u=zeros, v=zeros, v_dot=zeros, s=zeros,
-                          theta_hat=(0.0,) * dims.n_params, alpha=(0.0,) * (n + 1), beta=0.0)
+                          theta_hat=(0.0,) * dims.n_params, alpha=(1.0,) * n + (0.0,), beta=0.0)  # every α_ij listed
         z = np.zeros(p)
         batch = [LeaderState(round=j, t=0.0, q=z, qd=z, qdd=z) for j in range(int(sc.runtime.leader_batch_rounds))]
         k_growth = 8  # round 0 packs k in 1 byte, the largest round in 9
@@ -946,10 +1225,17 @@ class Limits:
         )
 
 
+_LIMITS: dict = {}
+"""Limits made, by scenario digest, run and sizes (the fork server makes a run's once)."""
+
+
 def _worst_record(dims: Dims) -> int:
-    """Packed size [bytes] of the largest log record of ``dims`` (every agent a neighbour)."""
+    """Packed size [bytes] of the largest log record of ``dims`` (every agent a neighbour,
+    every α_ij moved)."""
     rec: dict = {"k": _BIG_K, "t": 0.0, "final": False}
     for key in STATE_KEYS + CONTROL_KEYS:
         rec[key] = np.zeros(_RECORD_SHAPES[key](dims))
+    rec["alpha"] = np.ones(_RECORD_SHAPES["alpha"](dims))  # every α_ij listed but α_ii
+    rec["alpha"][np.arange(dims.n), np.arange(1, dims.n + 1)] = 0.0
     rec["neighbours"] = [list(range(dims.n)) for _ in range(dims.n)]
     return len(pack_record(rec))
