@@ -639,7 +639,9 @@ class DistributedRun:
                     error = f"not ready after {sc.runtime.startup_timeout_s:g} s: missing {', '.join(missing[:8])}"
                 with ready.cond:
                     n_ready = len(ready.present & set(self.names))
-                display.update_startup(n_ready, len(self.names))
+                # the plant says ready once it sees every process: our own view of their
+                # liveliness tokens may lag it (fork-server children start in well under 0.5 s)
+                display.update_startup(len(self.names) if t_ready is not None else n_ready, len(self.names))
             self.result.startup_s = time.perf_counter() - t_start
 
             # the rounds: until an end claim is confirmed, the plant is gone, or an error

@@ -255,6 +255,7 @@ class Plant:
         self.out: set[int] = set()  # followers lost and not back
         self.outages: list[dict] = []  # {follower, from_round, to_round}, in the order they began
         self.late = [0] * self.n  # answers of lost followers, dropped
+        self._rejected: dict[int, tuple[int, str]] = {}  # follower -> (round, why) of the last answer on its key refused
         self._joins: list[int] = []  # lost followers whose liveliness token came back (Zenoh's thread)
         self._take_lock = threading.Lock()  # a loss and an answer of the same follower never cross
         self._answered = None  # this round's answered flags (n,) bool
@@ -569,6 +570,7 @@ class Plant:
             prev = taken[i - 1]
         except wire.WireError as why:
             self.log.reject(key, str(why), payload)
+            self._rejected[i] = (k, str(why))  # named if the round then times out waiting for agent-i
             return None
         return self._conflict_ctrl(i, key, payload, prev, kk, msg)
 
@@ -613,13 +615,25 @@ class Plant:
             if self.tolerant and late and leader is not None:
                 for who in late:
                     self._lose(int(who[6:]), k, f"it did not answer round {k} within {self.timeout_s:g} s "
-                                                "(runtime.round_timeout_s)")
+                                                f"(runtime.round_timeout_s){self._refused_note(who, k)}")
                 return
+            refused = self._refused_note(late[0], k) if late else ""
             if leader is None:
                 late.append("leader")
             names = _some(late)
             raise Abort(f"{names} did not answer round {k} within {self.timeout_s:g} s "
-                        f"(runtime.round_timeout_s)", late[0] if late else None, k)
+                        f"(runtime.round_timeout_s){refused}", late[0] if late else None, k)
+
+    def _refused_note(self, who: str, k: int) -> str:
+        """Why no answer of ``who`` was taken in round k, if one on its key was refused: a law
+        that diverged (a non-finite u) shows here, not only as a rejection in events.log."""
+        if not who.startswith("agent-"):
+            return ""
+        i = int(who[6:])
+        k_refused, why = self._rejected.get(i, (None, ""))
+        if k_refused != k:
+            return ""
+        return f"; an answer on its key for round {k} was refused: {why}"
 
     # ------------------------------------------------------------------ the run
 

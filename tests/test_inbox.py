@@ -132,7 +132,7 @@ def test_rejections_are_reported_a_count_per_reason_per_period_with_the_first_ex
     assert lines[0][0].startswith("rejected 4000 messages in") and "stale message: round 0, expected round 3" in lines[0][0]
     assert lines[1][0].startswith("rejected a message on k/x: not msgpack")
     for i in range(100):  # distinct reasons beyond max_reasons fall into one bucket
-        log.note("k", f"message of run 'r{chr(65 + i % 26)}{i}', this is run 'x'")
+        log.note("k", f"message of run 'r{chr(65 + i % 26)}{chr(65 + i // 26)}{i}', this is run 'x'")  # 100 kinds
     log.flush(force=True)
     assert len(lines) == 2 + log.max_reasons + 1 and "for still other reasons" in lines[-1][0]
 

@@ -38,3 +38,19 @@ def test_a_law_that_diverges_fails_the_inproc_run_instead_of_ending_ok():
     clean = zflock.load("paper-case-3", duration_s=0.5, overrides={"followers.1.q0_m": [-98.5, 90.0, 0.0]})
     with zflock.run(clean) as result:  # without the noise the same flock runs
         assert result.ok and np.isfinite(result.summary["final_velocity_error"])
+
+
+def test_a_law_that_diverges_is_named_when_the_distributed_round_times_out(tmp_path, run_ids):
+    """The distributed plant refuses the follower's non-finite answer (zflock/net/wire.py);
+    the round then times out waiting for it.  The run's error names the refusal, not only
+    'did not answer' (before, the cause was only a rate-limited line of events.log)."""
+    from conftest import zflock as zflock_cli
+
+    out = tmp_path / "run"
+    r = zflock_cli("run", "paper-case-3", "--duration", "0.5", "--run-id", run_ids("nonfinite"),
+                   "--set", "followers.1.q0_m=[-98.5, 90.0, 0.0]", "--set", "network.noise_position_m=1.0",
+                   "--set", "network.seed=0", "--set", "runtime.round_timeout_s=1.0", "--rerun", "off",
+                   "--out", str(out), timeout=120)
+    assert r.returncode == 1, r.stderr
+    assert "agent-1 did not answer round 0" in r.stderr
+    assert "an answer on its key for round 0 was refused: 'u' holds a non-finite number (inf at element 0)" in r.stderr

@@ -47,12 +47,15 @@ class RejectLog:
     per reason with the first ``examples`` kept: a flood costs a line per reason per
     period, not a line per message.  ``note`` may run on any thread (Zenoh callbacks);
     ``flush`` runs on the process's main thread and calls ``emit(text, total)`` once per
-    reason seen since the last flush (``total``: rejections so far)."""
+    reason seen since the last flush (``total``: rejections so far).  Reasons are the
+    wire's own texts with their numbers masked, so their kinds are few: ``max_reasons``
+    (32) a period bounds the lines, and a slow round that takes in every kind of bad
+    message at once (tests/test_failures.py) still names each (16 did not, under load)."""
 
     OTHER = "(other reasons)"
 
     def __init__(self, emit: Callable[[str, int], None], period_s: float = 1.0, examples: int = 2,
-                 max_reasons: int = 16):
+                 max_reasons: int = 32):
         self.emit = emit
         self.period_s = float(period_s)
         self.examples = int(examples)
