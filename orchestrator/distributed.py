@@ -925,6 +925,7 @@ class DistributedRun:
             "refuted_end_events": list(self.refuted), "forged_stops": list(self.forged_stops),
             "end_events": [f"{c.ev.kind}: {c.ev.text}" for c in self.claims][:32],
             "rejected_by_orchestrator": self.rejects.total,
+            "telemetry_batches": {"claimed": self._claimed_batches(ended), "received": self.assembler.next_seq},
         }
         if self.tolerant:
             self.result.integrity["outages"] = self.result.outages[:100]

@@ -766,7 +766,10 @@ class Plant:
                     except zenoh.ZError:
                         pass
                     self.telemetry.close(TELEMETRY_CLOSE_S / 2)
-                    stats.update(self.telemetry.stats())
+                    # counted after the flush above: the orchestrator drains as many batches as
+                    # this says, and a count taken before it let the last one (the rounds since the
+                    # last flush) arrive after the run was written, under load
+                    stats.update(self.telemetry.stats(), batches=self._seq)
                 log.event("abort", exc.text, level="error", who=exc.who, stats=stats)
                 self._stop_all(meas_pubs, req_pub, exc.text, "error")
                 status = EXIT_ABORTED

@@ -73,6 +73,10 @@ def test_killed_follower_fails_the_run_naming_it_and_the_round(tmp_path, run_ids
     report = json.loads((run_dir / "logs" / "distributed.json").read_text())
     assert report["failed_process"] == "agent-2" and report["exit_codes"]["agent-2"] == -signal.SIGKILL
     assert "[plant] error: agent-2 exited" in (run_dir / "logs" / "events.log").read_text()
+    # the abort names every batch it sent, the one flushed on the way out too (the
+    # orchestrator drains that many: counted before that flush, the last rounds could be lost)
+    batches = report["integrity"]["telemetry_batches"]
+    assert batches["claimed"] == batches["received"] > 0, batches
 
 
 def test_frozen_follower_times_out_after_the_round_bound(tmp_path, run_ids):
