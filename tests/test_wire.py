@@ -325,7 +325,22 @@ def test_bad_run_ids_fail_clearly(bad):
 def test_a_round_creates_no_reference_cycles():
     """RoundLoopGC (zflock/net/roleproc.py) holds the cyclic collector off during the rounds:
     that is only safe while a round leaves no cyclic garbage, on the in-process path and
-    on the messages' encode/decode path."""
+    on the messages' encode/decode path.  Counted in a fresh interpreter: the collector's
+    count is the whole process's, and threads that earlier tests leave (Dask's event loop,
+    Zenoh's callbacks) make garbage of their own inside the window."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    probe = "import sys; sys.path.insert(0, 'tests'); import test_wire; print(test_wire._cycles_of_30_rounds())"
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, cwd=str(root))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert int(r.stdout.split()[-1]) == 0
+
+
+def _cycles_of_30_rounds() -> int:
+    """The objects the cyclic collector finds after 30 rounds with it off (0: none)."""
     import gc
 
     from agent.law import agent_init, agent_params_from_scenario, agent_step
@@ -351,7 +366,7 @@ def test_a_round_creates_no_reference_cycles():
                                                                    digest=DIGEST), params)
             wire.decode_output(wire.encode_output(out, RUN, DIGEST), run=RUN, follower_id=1, dims=dims, round=k,
                                digest=DIGEST)
-        assert gc.collect() == 0
+        return gc.collect()
     finally:
         gc.enable()
 
