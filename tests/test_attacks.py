@@ -271,6 +271,17 @@ def test_a_forged_leader_batch_ends_the_run_naming_the_conflict(tmp_path, run_id
 # ----------------------------------------------------------------------------- floods
 
 
+def _capture(captured: list[bytes]):
+    """The first 200 messages of the run, for replays and flipped copies — not telemetry: a
+    copy of a telemetry part with one byte flipped is a well-formed forgery of a batch
+    already taken, which the orchestrator is meant to catch and fail the run on
+    (test_a_forged_telemetry_batch_is_detected_not_logged_as_the_run), not junk."""
+    def take(key: str, payload: bytes) -> None:
+        if len(captured) < 200 and not str(key).endswith("/telemetry"):
+            captured.append(payload)
+    return take
+
+
 def _flood(out, count: int, n: int, captured: list[bytes]) -> float:
     keys = out.every_key(n)
     payloads = junk(out.run_id, captured, 512)
@@ -298,7 +309,7 @@ def test_a_burst_of_junk_on_every_key_leaves_the_run_as_it_was(tmp_path, run_ids
 
     attack = once(burst)
     res, _ = attacked_run(tmp_path, run_ids, sc, attack, tuned=tuned,
-                          setup=lambda out: out.listen("**", lambda k, p: len(captured) < 200 and captured.append(p)))
+                          setup=lambda out: out.listen("**", _capture(captured)))
     assert attack.done and res.error is None, res.error
     assert res.rounds == sc.rounds and same_as_unattacked(tmp_path, sc)
     assert sum(res.rejected.values()) > 500, res.rejected  # they did arrive, and were counted
@@ -306,7 +317,7 @@ def test_a_burst_of_junk_on_every_key_leaves_the_run_as_it_was(tmp_path, run_ids
 
 
 def test_a_flood_of_100000_junk_messages_on_every_key_leaves_the_numbers_bit_for_bit(tmp_path, run_ids):
-    sc = scenario(3000, name="paper-case-1")
+    sc = scenario(12000, name="paper-case-1")  # long enough to outlast the flood (3–4 s) with the compiled path
     captured: list[bytes] = []
     state = {}
 
@@ -323,7 +334,7 @@ def test_a_flood_of_100000_junk_messages_on_every_key_leaves_the_numbers_bit_for
         state["thread"].start()
 
     res, out = attacked_run(tmp_path, run_ids, sc, flood,
-                            setup=lambda o: o.listen("**", lambda k, p: len(captured) < 200 and captured.append(p)))
+                            setup=lambda o: o.listen("**", _capture(captured)))
     state["thread"].join(60)
     assert res.error is None, res.error
     assert res.rounds == sc.rounds and same_as_unattacked(tmp_path, sc)
