@@ -42,6 +42,9 @@ timeline in seconds; every temporal row carries both):
     /series/lambda_min_H_delivered  Scalars λmin(H) of the graph the followers used (same)
     /series/faults/saturated     Scalars, n per row: 1 when follower i's u was beyond
                                  ``plant.u_max_N`` (runs with a limit)
+    /series/faults/lost          Scalars, n per row: 1 while follower i is lost (it drifts
+                                 with u = 0; runs with ``runtime.on_follower_loss`` drift or
+                                 restart)
     /events                      TextLog: graph at t = 0, edges added / lost, the run's
                                  end, a link's measurement lost or a follower's input
                                  saturated (the start of each run of such rounds, at most
@@ -169,6 +172,7 @@ class MonitorMeta:
     arrow_time_s: float | None  # velocity arrow length = q̇ · arrow_time_s [m]
     links_impaired: bool = False  # the scenario's [network] impairs the links
     saturation: bool = False  # the scenario sets plant.u_max_N
+    outages: bool = False  # runtime.on_follower_loss is drift or restart: records say who answered
 
     @classmethod
     def from_dict(cls, meta: dict) -> MonitorMeta:
@@ -213,6 +217,7 @@ class MonitorMeta:
             arrow_time_s=None if at is None else float(at),
             links_impaired=bool((meta.get("impairments") or {}).get("network", False)),
             saturation=(meta.get("impairments") or {}).get("u_max_N") is not None,
+            outages=(meta.get("impairments") or {}).get("on_follower_loss") in ("drift", "restart"),
         )
 
 
@@ -393,9 +398,12 @@ class _Batch:
     delivered: np.ndarray  # (Kf, n, n+1) bool
     s_rows: np.ndarray
     saturated: np.ndarray  # (Ks, n) bool
+    o_rows: np.ndarray  # rows carrying "answered" (runs with a drift/restart policy)
+    answered: np.ndarray  # (Ko, n) bool
 
 
-_FAULT_SHAPES = {"dropped": lambda n: (n, n + 1), "delivered": lambda n: (n, n + 1), "saturated": lambda n: (n,)}
+_FAULT_SHAPES = {"dropped": lambda n: (n, n + 1), "delivered": lambda n: (n, n + 1), "saturated": lambda n: (n,),
+                 "answered": lambda n: (n,)}
 
 
 def record_problem(r: dict, n: int) -> str | None:
@@ -447,6 +455,7 @@ def _stack(records: list[dict], n: int) -> _Batch:
             carried[key] = (np.asarray(idx, dtype=np.int64), vals)
     f_rows = np.asarray([i for i, r in enumerate(recs) if r.get("dropped") is not None], dtype=np.int64)
     s_rows = np.asarray([i for i, r in enumerate(recs) if r.get("saturated") is not None], dtype=np.int64)
+    o_rows = np.asarray([i for i, r in enumerate(recs) if r.get("answered") is not None], dtype=np.int64)
     bools = lambda key, rows, shape: (np.stack([np.asarray(recs[i][key], dtype=bool) for i in rows])  # noqa: E731
                                       if rows.size else np.zeros((0,) + shape, dtype=bool))
     return _Batch(k=k, t=t, q=q, qd=qd, q0=q0, qd0=qd0, nb_rows=nb_rows, A_nb=A_nb, final=final,
@@ -454,7 +463,8 @@ def _stack(records: list[dict], n: int) -> _Batch:
                   beta=beta, carried=carried,
                   f_rows=f_rows, dropped=bools("dropped", f_rows, (n, n + 1)),
                   delivered=bools("delivered", f_rows, (n, n + 1)),
-                  s_rows=s_rows, saturated=bools("saturated", s_rows, (n,)))
+                  s_rows=s_rows, saturated=bools("saturated", s_rows, (n,)),
+                  o_rows=o_rows, answered=bools("answered", o_rows, (n,)))
 
 
 # --------------------------------------------------------------------------- sinks helpers
@@ -727,6 +737,8 @@ class Monitor:
             series.append(TimeSeries(origin="/series/faults/dropped", name="measurements lost per round"))
         if self.meta.saturation:
             series.append(TimeSeries(origin="/series/faults/saturated", name="u saturated (1 = yes)"))
+        if self.meta.outages:
+            series.append(TimeSeries(origin="/series/faults/lost", name="follower lost: drifts with u = 0 (1 = yes)"))
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(
@@ -816,6 +828,8 @@ class Monitor:
                 colors=[[220, 120, 220]], names=["λmin(H) of the graph used"]), static=True)
         if m.saturation:
             rec.log("/series/faults/saturated", rr.SeriesLines(colors=self._colors, names=names), static=True)
+        if m.outages:
+            rec.log("/series/faults/lost", rr.SeriesLines(colors=self._colors, names=names), static=True)
 
     # ----------------------------------------------------------------- public API
 
@@ -1107,3 +1121,5 @@ class Monitor:
             hits[:, 0] = b.s_rows[hits[:, 0]]
             events(hits, lambda h: f"F{h[1] + 1}'s input saturated (plant.u_max_N)")
             self._last_saturated = b.saturated[-1].copy()
+        if b.o_rows.size:  # (the plant's own events say when a follower is lost and taken back)
+            self._scalars("/series/faults/lost", b.k[b.o_rows], b.t[b.o_rows], (~b.answered).astype(float))

@@ -397,3 +397,33 @@ def test_an_external_follower_rejoins_by_hand_with_its_certificate_bundle(tmp_pa
     (outage,) = res.outages
     assert outage["follower"] == 2 and outage["to_round"] is not None and res.restarts == {}
     assert not compare_runs(run_dir, _replay(sc, res.outages, tmp_path / "ref")).differs(0.0)
+
+
+def test_the_monitor_shows_who_is_lost(tmp_path):
+    """/series/faults/lost: 1 while a follower drifts, from the records' 'answered' flags
+    (the replayed schedule: follower 2 lost for rounds 10 to 24)."""
+    pytest.importorskip("pyarrow")
+    from conftest_viewer import rrd_rows
+    from test_monitor import _column
+
+    from orchestrator.inproc import iter_rounds
+    from orchestrator.monitor import Monitor
+    from orchestrator.runner import make_meta
+    from zflock.core.outages import OutageSchedule
+
+    sc = make_scenario("paper-case-3", ["scenario.duration_s=0.4", 'runtime.on_follower_loss="drift"'])
+    schedule = OutageSchedule([{"follower": 2, "from_round": 10, "to_round": 25}], sc.n_followers, sc.rounds)
+    recs = list(iter_rounds(sc, outages=schedule))
+    with Monitor("save", tmp_path, make_meta(sc, "inproc", "lost"), flush_interval_s=0) as mon:
+        for i in range(0, len(recs), 16):
+            mon.log_records(recs[i:i + 16])
+    assert rrd_rows(mon.rrd_path)["/series/faults/lost"] == sc.rounds
+    ks, vals = _column(mon.rrd_path, "/series/faults/lost", "Scalars:scalars")
+    want = [(~np.asarray(r["answered"], dtype=bool)).astype(float).tolist() for r in recs if "answered" in r]
+    assert ks == list(range(sc.rounds)) and [list(v) for v in vals] == want
+    lost_rounds = [k for k, v in zip(ks, vals) if v[1] == 1.0]
+    assert lost_rounds and lost_rounds[0] == 10 and all(v[0] == v[2] == v[3] == 0.0 for v in vals)
+    plain = make_scenario("paper-case-3", ["scenario.duration_s=0.1"])  # abort: no such series
+    with Monitor("save", tmp_path / "plain", make_meta(plain, "inproc", "p"), flush_interval_s=0) as mon:
+        mon.log_records(list(iter_rounds(plain)))
+    assert "/series/faults/lost" not in rrd_rows(mon.rrd_path)
