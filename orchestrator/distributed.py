@@ -88,7 +88,7 @@ from orchestrator.progress import RunProgress
 from orchestrator.runlog import RunLogWriter, StoreError
 from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
 from zflock.net import wire
-from zflock.net.inbox import CONTROL, Gate, Inbox, RejectLog
+from zflock.net.inbox import CONTROL, Backlog, Gate, Inbox, RejectLog
 
 if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
@@ -713,7 +713,7 @@ class DistributedRun:
                 self.feed.close()  # the run ends once the monitor's backlog is in
                 if self.feed.stuck:
                     self._log_line("orchestrator", "warning", f"the monitor took no telemetry for 30 s; "
-                                   f"{self.feed._waiting} batches not shown (the run's log has them all)")
+                                   f"{self.feed.backlog.items} batches not shown (the run's log has them all)")
                 if self.feed.dropped:
                     self._log_line("orchestrator", "warning", f"the monitor fell behind: {self.feed.dropped} "
                                    f"telemetry batches were not shown (the run's log has them all)")
@@ -1064,19 +1064,16 @@ class _MonitorFeed:
     """The live view's own queue and thread: the orchestrator hands each batch of records
     (and each events.log line) over and goes on, so a monitor slower than the run never
     holds up the collection of telemetry.  Up to MONITOR_BACKLOG batches and
-    MONITOR_BACKLOG_BYTES bytes of their arrays wait — the monitor then lags; beyond that it
-    skips batches (``dropped``; the run's log has them all).  ``close`` waits for the backlog.  A monitor that raises on records is disabled
+    MONITOR_BACKLOG_BYTES bytes of their arrays wait (zflock/net/inbox.py ``Backlog``) — the
+    monitor then lags; beyond that it skips batches (``dropped``; the run's log has them
+    all).  ``close`` waits for the backlog.  A monitor that raises on records is disabled
     (``failed``); one that cannot show events only loses the events."""
 
     def __init__(self, monitor, max_batches: int = MONITOR_BACKLOG, max_bytes: int = MONITOR_BACKLOG_BYTES):
         self.monitor = monitor
-        self.max_batches = int(max_batches)
-        self.max_bytes = int(max_bytes)
-        self._waiting_bytes = 0
+        self.backlog = Backlog(max_batches, max_bytes)
         self.dropped = 0
         self.failed: BaseException | None = None
-        self._waiting = 0
-        self._lock = threading.Lock()
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="zflock-monitor-feed", daemon=True)
         self._thread.start()
@@ -1087,18 +1084,16 @@ class _MonitorFeed:
         return sum(getattr(value, "nbytes", 64) for record in records for value in record.values())
 
     def records(self, records: list[dict]) -> None:
+        if self.failed is not None:
+            return
         size = self.batch_bytes(records)
-        with self._lock:
-            if self.failed is not None or self._waiting >= self.max_batches or (
-                    self._waiting and self._waiting_bytes + size > self.max_bytes):
-                self.dropped += self.failed is None
-                return
-            self._waiting += 1
-            self._waiting_bytes += size
+        if not self.backlog.admit(size):
+            self.dropped += 1
+            return
         self._q.put(("records", (records, size)))
 
     def event(self, text: str, level: str) -> None:
-        if self.failed is None and self._waiting < self.max_batches:
+        if self.failed is None and self.backlog.items < self.backlog.max_items:
             self._q.put(("event", (text, level)))
 
     def _run(self) -> None:
@@ -1109,9 +1104,7 @@ class _MonitorFeed:
             what, data = item
             if what == "records":
                 data, size = data
-                with self._lock:
-                    self._waiting -= 1
-                    self._waiting_bytes -= size
+                self.backlog.release(size)
                 if self.failed is None:
                     try:
                         self.monitor.log_records(data)
@@ -1128,9 +1121,9 @@ class _MonitorFeed:
         taken none for ``stuck_s`` is left behind (``stuck``)."""
         self._q.put(None)
         while self._thread.is_alive():
-            waiting = self._waiting
+            waiting = self.backlog.items
             self._thread.join(stuck_s)
-            if self._thread.is_alive() and self._waiting >= waiting:
+            if self._thread.is_alive() and self.backlog.items >= waiting:
                 self.stuck = True
                 return
 

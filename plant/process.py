@@ -78,7 +78,7 @@ from zflock.core.outages import ANSWERED_KEY, lost_row, records_answered
 from zflock.net import wire
 from zflock.core.record import make_final_record, make_record
 from zflock.core.types import Controls
-from zflock.net.inbox import CONTROL, WAKE, Gate, Inbox
+from zflock.net.inbox import CONTROL, WAKE, Backlog, Gate, Inbox
 from zflock.net.roleproc import (
     CONFLICT_WINDOW, EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals,
     load_role_inputs, peak_rss_mb, role_main,
@@ -137,11 +137,7 @@ class TelemetrySender:
     def __init__(self, publisher, max_batches: int = TELEMETRY_BACKLOG, max_bytes: int = TELEMETRY_BACKLOG_BYTES):
         self._pub = publisher
         self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._lock = threading.Lock()
-        self._waiting = 0
-        self._waiting_bytes = 0
-        self.max_batches = int(max_batches)
-        self.max_bytes = int(max_bytes)
+        self.backlog = Backlog(max_batches, max_bytes)
         self.sent = 0
         self.dropped = 0
         self.failed = 0
@@ -152,12 +148,9 @@ class TelemetrySender:
 
     def send(self, parts: list[bytes]) -> bool:
         size = sum(len(part) for part in parts)
-        with self._lock:
-            if self._waiting >= self.max_batches or (self._waiting and self._waiting_bytes + size > self.max_bytes):
-                self.dropped += 1
-                return False
-            self._waiting += 1
-            self._waiting_bytes += size
+        if not self.backlog.admit(size):
+            self.dropped += 1
+            return False
         self._q.put((parts, size))
         return True
 
@@ -175,18 +168,16 @@ class TelemetrySender:
                 self.failed += 1
             self.put_since = None
             self.blocked_max_s = max(self.blocked_max_s, time.monotonic() - t0)
-            with self._lock:
-                self._waiting -= 1
-                self._waiting_bytes -= size
-                self.sent += 1
+            self.sent += 1
+            self.backlog.release(size)
 
     @property
     def waiting(self) -> int:
-        return self._waiting
+        return self.backlog.items
 
     @property
     def waiting_bytes(self) -> int:
-        return self._waiting_bytes
+        return self.backlog.bytes
 
     def close(self, timeout_s: float) -> bool:
         """Let the backlog go out (up to ``timeout_s``); False if the thread is stuck."""
@@ -195,7 +186,7 @@ class TelemetrySender:
         return not self._thread.is_alive()
 
     def stats(self) -> dict:
-        return {"telemetry_sent": self.sent, "telemetry_dropped": self.dropped, "telemetry_unsent": self._waiting,
+        return {"telemetry_sent": self.sent, "telemetry_dropped": self.dropped, "telemetry_unsent": self.backlog.items,
                 "telemetry_failed": self.failed, "telemetry_blocked_max_s": round(self.blocked_max_s, 3)}
 
 

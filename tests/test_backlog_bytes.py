@@ -76,7 +76,7 @@ def test_monitor_backlog_is_bounded_in_bytes():
     assert 1.5e6 < size < 2e6
     for _ in range(30):
         feed.records(batch)
-    assert feed._waiting_bytes <= 4 * 2**20 + size
+    assert feed.backlog.bytes <= 4 * 2**20 + size
     assert feed.dropped >= 27
     monitor.release.set()
     feed.close(5.0)

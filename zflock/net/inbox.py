@@ -42,6 +42,33 @@ from typing import Callable, Iterable
 from zflock.net import wire
 
 
+class Backlog:
+    """What waits for a consumer thread, bounded in items and in bytes: ``admit(size)``
+    takes an item in or says to drop it (False); ``release(size)`` once the consumer has
+    taken it.  An item alone larger than ``max_bytes`` is taken when nothing waits, so a
+    bound in bytes never stops everything.  Safe from any thread."""
+
+    def __init__(self, max_items: int, max_bytes: int):
+        self.max_items = int(max_items)
+        self.max_bytes = int(max_bytes)
+        self.items = 0
+        self.bytes = 0
+        self._lock = threading.Lock()
+
+    def admit(self, size: int) -> bool:
+        with self._lock:
+            if self.items >= self.max_items or (self.items and self.bytes + size > self.max_bytes):
+                return False
+            self.items += 1
+            self.bytes += size
+            return True
+
+    def release(self, size: int) -> None:
+        with self._lock:
+            self.items -= 1
+            self.bytes -= size
+
+
 class RejectLog:
     """Rejected messages, counted per reason and reported at most once per ``period_s``
     per reason with the first ``examples`` kept: a flood costs a line per reason per
