@@ -40,6 +40,17 @@ a valid certificate of another role is refused by whichever honest process it ta
 A rule must *include* the key expression a subscriber declares, so the rules name each
 process's own declarations (``subscriptions``: the plant's one subscriber on the run's
 whole prefix, the orchestrator's ``event/*``).
+
+Each process builds its config from the flows it takes part in only (``flows_seen_by``:
+five for a follower or the leader whatever the flock's size, O(N) for the plant, the
+orchestrator and the monitor), and writes it compactly (``access_control``): a rule per
+(flow, message) listing its keys, and one policy for the rules a set of peers holds alike
+— what Zenoh grants (policies × subjects × rules × flows × messages × keys) is exactly
+``permissions(me)``, the table above (tests/test_access_control.py holds the exhaustive
+construction it replaced as its oracle).  At 256 followers a follower's config took
+≈ 1.5 ms of CPU to build and now ≈ 0.05 ms; the plant's is 1036 rules / 208 kB instead
+of 2068 / 478 kB, which it builds, Zenoh parses and installs in ≈ 44 instead of ≈ 104 ms
+per session (benchmarks/notes-startup.md).
 """
 from __future__ import annotations
 
@@ -383,6 +394,26 @@ def flows(keys: RunKeys, n: int) -> list[Flow]:
     return out
 
 
+def flows_seen_by(keys: RunKeys, n: int, name: str) -> list[Flow]:
+    """The flows of ``flows(keys, n)`` that process ``name`` takes part in, as it sees
+    them: those it sends, with all their receivers, and those it receives, with itself as
+    the only receiver (who else receives them is no business of its access control).
+    O(1) for a follower or the leader, O(n) for the plant, the orchestrator and the monitor."""
+    if name in ("plant", "orchestrator", MONITOR):
+        return [f if f.sender == name else Flow(f.sender, f.key, (name,), f.token)
+                for f in flows(keys, n) if f.sender == name or name in f.receivers]
+    role, i = parse_process_name(name)
+    if role == "agent":
+        if not 1 <= i <= n:
+            return []  # not a process of this run
+        out = [Flow("plant", keys.meas(i), (name,)), Flow(name, keys.ctrl(i), ("plant",))]
+    else:  # the leader
+        out = [Flow("plant", keys.leader_req, (name,)), Flow(name, keys.leader_state, ("plant",))]
+    return out + [Flow(name, keys.event(name), ("orchestrator", MONITOR)),
+                  Flow("plant", keys.alive("plant"), (name,), token=True),
+                  Flow(name, keys.alive_of(name), ("plant", "orchestrator", MONITOR), token=True)]
+
+
 def subscriptions(keys: RunKeys, name: str) -> tuple[list[str], list[str]]:
     """(data subscriptions, liveliness subscriptions) that process ``name`` declares."""
     role, ident = ("monitor", 0) if name == MONITOR else parse_process_name(name)
@@ -397,37 +428,75 @@ def _includes(expr: str, key: str) -> bool:
     return zenoh.KeyExpr(expr).includes(zenoh.KeyExpr(key))
 
 
-def access_control(me: Identity) -> dict:
-    """The ``access_control`` config of process ``me`` (see the module docstring): for
-    each process it may exchange anything with, what may cross the link in each
-    direction."""
+Permissions = dict[tuple[str, str, str], set[str]]
+"""(subject, flow, message) → the key expressions allowed."""
+
+
+def permissions(me: Identity) -> Permissions:
+    """What may cross a link between process ``me`` and each other process, in each
+    direction (the module docstring): from the flows ``me`` takes part in only."""
     keys = RunKeys(me.run_id)
-    # allowed[(subject, flow, message)] -> key expressions
-    allowed: dict[tuple[str, str, str], set[str]] = {}
+    allowed: Permissions = {}
+    subs: dict[str, tuple[list[str], list[str]]] = {}
+    included: dict[tuple[str, str], bool] = {}
+
+    def subs_of(name: str):
+        if name not in subs:
+            subs[name] = subscriptions(keys, name)
+        return subs[name]
+
+    def including(exprs: list[str], key: str) -> list[str]:
+        out = []
+        for e in exprs:
+            hit = included.get((e, key))
+            if hit is None:
+                hit = included[e, key] = _includes(e, key)
+            if hit:
+                out.append(e)
+        return out
 
     def allow(subject: str, flow: str, message: str, exprs: Iterable[str]) -> None:
         allowed.setdefault((subject, flow, message), set()).update(exprs)
 
-    for f in flows(keys, me.n_followers):
+    for f in flows_seen_by(keys, me.n_followers, me.name):
         put, declare = ("liveliness_token", "declare_liveliness_subscriber") if f.token else ("put", "declare_subscriber")
         pick = 1 if f.token else 0
         if f.sender == me.name:
             for r in f.receivers:
                 allow(r, "egress", put, [f.key])
-                allow(r, "ingress", declare, [s for s in subscriptions(keys, r)[pick] if _includes(s, f.key)])
-        elif me.name in f.receivers:
+                allow(r, "ingress", declare, including(subs_of(r)[pick], f.key))
+        else:
             allow(f.sender, "ingress", put, [f.key])
-            allow(f.sender, "egress", declare, [s for s in subscriptions(keys, me.name)[pick] if _includes(s, f.key)])
-    rules, policies = [], {}
-    for (subject, flow, message), exprs in sorted(allowed.items()):
-        rid = f"{subject}-{flow}-{message}"
-        rules.append({"id": rid, "messages": [message], "flows": [flow], "permission": "allow",
-                      "key_exprs": sorted(exprs)})
-        policies.setdefault(subject, []).append(rid)
+            allow(f.sender, "egress", declare, including(subs_of(me.name)[pick], f.key))
+    return allowed
+
+
+def access_control(me: Identity) -> dict:
+    """The ``access_control`` config of process ``me``: exactly ``permissions(me)``,
+    written compactly.  Zenoh grants a policy's every subject every (flow, message, key)
+    of each of its rules, so a rule is one (flow, message) and the keys allowed with it,
+    and a policy joins the rules that the same set of subjects hold: the keys a flow gives
+    every peer alike (the plant's subscription, its liveliness token, ...) are written
+    once for all of them instead of once per peer, and no subject gains anything."""
+    holders: dict[tuple[str, str, tuple[str, ...]], list[str]] = {}
+    for (subject, flow, message), exprs in permissions(me).items():
+        if exprs:  # (an empty set allows nothing)
+            holders.setdefault((flow, message, tuple(sorted(exprs))), []).append(subject)
+    by_subjects: dict[tuple[str, ...], list[dict]] = {}
+    for (flow, message, exprs), subjects in sorted(holders.items()):
+        by_subjects.setdefault(tuple(sorted(subjects)), []).append(
+            {"messages": [message], "flows": [flow], "permission": "allow", "key_exprs": list(exprs)})
+    rules, policies = [], []
+    for p, (subjects, group) in enumerate(sorted(by_subjects.items())):
+        pid = subjects[0] if len(subjects) == 1 else f"shared-{p}"
+        ids = [f"{pid}/{j}" for j in range(len(group))]  # (short: the plant's config has ~4N of them)
+        rules += [{"id": rid, **rule} for rid, rule in zip(ids, group)]
+        policies.append({"id": pid, "rules": ids, "subjects": list(subjects)})
+    named = sorted({s for p in policies for s in p["subjects"]})
     return {
         "enabled": True,
         "default_permission": "deny",
         "rules": rules,
-        "subjects": [{"id": s, "cert_common_names": [s]} for s in policies],
-        "policies": [{"id": s, "rules": r, "subjects": [s]} for s, r in policies.items()],
+        "subjects": [{"id": s, "cert_common_names": [s]} for s in named],
+        "policies": policies,
     }
