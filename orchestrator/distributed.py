@@ -273,27 +273,44 @@ class DistributedRun:
     # ------------------------------------------------------------------ launching
 
     def _launch(self, name: str, module: str, extra: list[str], endpoints: ZenohOptions) -> None:
+        self._launch_all([(name, module, extra, endpoints)])
+
+    def _launch_all(self, specs: list[tuple[str, str, list[str], ZenohOptions]], together: bool = False) -> None:
+        """Start each ``(name, module, extra flags, endpoints)``: forked by the fork server,
+        all asked for in one request (it forks them back to back; with ``together`` none
+        runs before all are forked), or — without it, or for any it could not start — as
+        fresh interpreters."""
         logs = self.run_dir / "logs"
-        out_path, err_path = logs / f"{name}.out", logs / f"{name}.err"
-        cmd = [self.python, "-m", module, "--run", self.run_id, "--scenario", str(self.scenario_path)] + extra
-        cmd += endpoints.cli_args()
-        p = None
+        planned = []
+        for name, module, extra, endpoints in specs:
+            cmd = [self.python, "-m", module, "--run", self.run_id, "--scenario", str(self.scenario_path)] + extra
+            cmd += endpoints.cli_args()
+            planned.append((name, module, extra, endpoints, cmd, logs / f"{name}.out", logs / f"{name}.err"))
+        forked = {}
         if self.use_forkserver:
             from orchestrator.forkserver import ForkServer, ForkServerError
 
             try:
                 if self.forkserver is None:
                     self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
-                p = self.forkserver.spawn(name, f"{module}.process", cmd[3:], out_path, err_path)
+                got = self.forkserver.spawn_many([(name, f"{module}.process", cmd[3:], out_path, err_path)
+                                                  for name, module, _, _, cmd, out_path, err_path in planned],
+                                                 together=together)
             except ForkServerError as exc:
-                self._log_line("orchestrator", "warning", f"{exc}; starting processes without it")
+                got = {name: exc for name, *_ in planned}
+            failed = [g for g in got.values() if isinstance(g, ForkServerError)]
+            if failed:
+                self._log_line("orchestrator", "warning", f"{failed[0]}; starting processes without it")
                 self.use_forkserver = False
-        if p is None:
-            with open(out_path, "wb") as out, open(err_path, "wb") as err:
-                p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self.env,
-                                     start_new_session=True, close_fds=True)
-        self.children[name] = Child(name, cmd, p, out_path, err_path)
-        self._launch_args[name] = (module, extra, endpoints)
+            forked = {name: g for name, g in got.items() if not isinstance(g, ForkServerError)}
+        for name, module, extra, endpoints, cmd, out_path, err_path in planned:
+            p = forked.get(name)
+            if p is None:
+                with open(out_path, "wb") as out, open(err_path, "wb") as err:
+                    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self.env,
+                                         start_new_session=True, close_fds=True)
+            self.children[name] = Child(name, cmd, p, out_path, err_path)
+            self._launch_args[name] = (module, extra, endpoints)
 
     # ------------------------------------------------------------------ lost followers
 
@@ -605,14 +622,16 @@ class DistributedRun:
                                 connect_timeout_ms=self.opts.connect_timeout_ms, tls_dir=self.opts.tls_dir)
             display.start(f"starting {len(self.names) - len(self.external)} processes")
             taps = list(self.also_connect)
-            if "plant" not in self.external:
-                self._launch("plant", "plant", [], base.with_endpoints(listen=plant_listen, connect=my_eps + taps))
             child_opts = base.with_endpoints(connect=plant_eps + my_eps + taps)
-            if "leader" not in self.external:
-                self._launch("leader", "leader", [], child_opts)
-            for i in range(1, sc.n_followers + 1):
-                if f"agent-{i}" not in self.external:
-                    self._launch(f"agent-{i}", "agent", ["--id", str(i)], child_opts)
+            # the plant first (its listener must be up before the followers connect), then
+            # the followers forked all before any runs: forking N children one after the
+            # other while the earlier ones start competes with them for the CPU (at 256
+            # followers the forks spread over seconds)
+            specs = [("plant", "plant", [], base.with_endpoints(listen=plant_listen, connect=my_eps + taps)),
+                     ("leader", "leader", [], child_opts)]
+            self._launch_all([spec for spec in specs if spec[0] not in self.external])
+            self._launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts) for i in range(1, sc.n_followers + 1)
+                              if f"agent-{i}" not in self.external], together=True)
             (self.run_dir / "logs" / "processes.json").write_text(json.dumps(
                 {name: {"pid": c.pid, "cmd": c.cmd} for name, c in self.children.items()}, indent=1) + "\n")
             if self.external:

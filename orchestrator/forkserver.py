@@ -15,13 +15,19 @@ get.  Each child is still its own OS process, with its own Zenoh session; only t
 start-up is shared.  The run id is in the server's command line, which the children
 inherit, so a process of the run is still found by its run id.
 
-Protocol (JSON lines).  Request: ``{"name", "module", "argv", "out", "err"}`` (``module``
-one of ``MODULES``; ``out``/``err`` paths, or null for /dev/null).  Replies:
-``{"name", "pid"}`` once forked and the child leads its own session, so its process group
-can be signalled from then on (or ``{"name", "error"}``), ``{"exit": pid, "code": c}``
-when a child ends (``c`` as ``subprocess.Popen.returncode``: −N for signal N).  When its
+Protocol (JSON lines).  Request: ``{"name", "module", "argv", "out", "err"[, "hold"]}``
+(``module`` one of ``MODULES``; ``out``/``err`` paths, or null for /dev/null); every
+request read is forked at once, without waiting for the children before it.  A child of a
+request with ``"hold": true`` leads its session, then waits until a ``{"release": true}``
+line: the orchestrator asks for a run's followers as one held batch, so that the server's
+forks (≈ 1–2 ms of CPU each, most of it copy-on-write faults) are not starved by the
+start-up of the children forked before them — at 256 followers on 2 cores they spread over
+4–6 s, the whole start-up, and now take ≈ 0.5–1 s.  Replies: ``{"name", "pid"}`` once
+forked and the child leads its own session, so its process group can be signalled from
+then on (or ``{"name", "error"}``), ``{"exit": pid, "code": c}`` when a child ends (``c``
+as ``subprocess.Popen.returncode``: −N for signal N; always after its pid).  When its
 stdin closes (the orchestrator is done, or gone), the server kills what is left of its
-children and exits, so nothing outlives the run.
+children, held or not, and exits, so nothing outlives the run.
 """
 from __future__ import annotations
 
@@ -33,6 +39,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -46,14 +53,19 @@ ENV = {"OPENBLAS_NUM_THREADS": "1"}
 # ----------------------------------------------------------------------------- the server
 
 
-def _child(req: dict, started_w: int) -> None:
+def _child(req: dict, started_w: int, gate: tuple[int, int] | None) -> None:
     """In the forked child: become the role; never returns.  ``started_w`` is written to
     once the child leads its own session, so its pid is reported only when its process
-    group can be signalled."""
+    group can be signalled; a child of a held batch then waits until the ``gate`` pipe's
+    write end is closed by the server (every child of the batch is forked)."""
     code = 1
     try:
+        if gate is not None:
+            os.close(gate[1])  # (only the server's copy may keep the gate shut)
         os.setsid()
         os.write(started_w, b"s")
+        if req.get("hold") and gate is not None:
+            os.read(gate[0], 1)  # EOF: released
         signal.set_wakeup_fd(-1)
         for sig in (signal.SIGCHLD, signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)
@@ -79,15 +91,47 @@ def _child(req: dict, started_w: int) -> None:
             os._exit(code)
 
 
+_SCENARIO_FLAGS = ("--run", "--run-id", "--scenario", "--set")
+"""The flags a role's preloaded inputs depend on (zflock/net/cliargs.py ``add_role_arguments``)."""
+_preloaded_for: list = [None]  # what the last preload was for (_preload_key)
+
+
+def _preload_key(req: dict):
+    """What ``_preload`` for ``req`` depends on: the module, the flags naming its run and
+    scenario, and the scenario file's identity on disk (a follower's flags differ from its
+    siblings' by ``--id`` alone: one preload serves the whole batch)."""
+    argv = [str(a) for a in req.get("argv") or ()]
+    flags = tuple((a, argv[i + 1] if i + 1 < len(argv) else None) for i, a in enumerate(argv)
+                  if a in _SCENARIO_FLAGS or a.startswith(tuple(f + "=" for f in _SCENARIO_FLAGS)))
+    files = []
+    for flag, value in flags:
+        path = value if flag == "--scenario" else (flag.split("=", 1)[1] if flag.startswith("--scenario=") else None)
+        if path is not None:
+            try:
+                st = os.stat(path)
+                files.append((st.st_ino, st.st_size, st.st_mtime_ns))
+            except OSError:
+                files.append(None)
+    return req["module"], flags, tuple(files)
+
+
 def _preload(req: dict) -> None:
     """Before forking a role: its scenario and wire limits loaded once in the server
-    (zflock/net/roleproc.py ``preload_role_inputs``), inherited by every child."""
+    (zflock/net/roleproc.py ``preload_role_inputs``), inherited by every child; skipped
+    when the last preload was for the same module, run and scenario file (the child still
+    takes the preloaded scenario only if the file's bytes are those it was loaded from).
+    Parsing a role's flags and hashing the file cost ≈ 2 ms of the server's CPU per child
+    (most of it copy-on-write faults on pages its earlier children share)."""
     module = sys.modules.get(req["module"])
     build = getattr(module, "build_parser", None)
     if build is not None and req["module"] != "orchestrator.floor":
+        key = _preload_key(req)
+        if key == _preloaded_for[0]:
+            return
         from zflock.net.roleproc import preload_role_inputs
 
         preload_role_inputs(build, list(req.get("argv") or ()))
+        _preloaded_for[0] = key
 
 
 def serve() -> int:
@@ -116,16 +160,36 @@ def serve() -> int:
     sel.register(wake_r, selectors.EVENT_READ)
     buf = b""
 
+    gate = None  # (read, write) ends of the pipe the children of a held batch wait on
+    starting: dict[int, tuple[str, int]] = {}  # started pipe's read end -> (name, pid), pid not reported yet
+    ended_early: dict[int, int] = {}  # pid not reported yet -> its exit code
+
     def reap() -> None:
-        while children:
+        while children or starting:
             try:
                 pid, status = os.waitpid(-1, os.WNOHANG)
             except ChildProcessError:
                 return
             if pid == 0:
                 return
-            children.discard(pid)
-            reply({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
+            code = os.waitstatus_to_exitcode(status)
+            if pid in children:
+                children.discard(pid)
+                reply({"exit": pid, "code": code})
+            else:  # its pid is not out yet: its exit follows it
+                ended_early[pid] = code
+
+    def started(fd: int) -> None:
+        """A child has called setsid (it wrote to its pipe) or died before (EOF): its pid
+        may be reported now."""
+        name, pid = starting.pop(fd)
+        sel.unregister(fd)
+        os.close(fd)
+        reply({"name": name, "pid": pid})
+        if pid in ended_early:
+            reply({"exit": pid, "code": ended_early.pop(pid)})
+        else:
+            children.add(pid)
 
     while True:
         for key, _ in sel.select():
@@ -133,31 +197,44 @@ def serve() -> int:
                 os.read(wake_r, 4096)
                 reap()
                 continue
+            if key.fd in starting:
+                started(key.fd)
+                continue
             data = os.read(stdin, 65536)
             if not data:  # the orchestrator is done or gone: nothing may outlive the run
-                for pid in list(children):
-                    try:
-                        os.killpg(pid, signal.SIGKILL)
-                    except (ProcessLookupError, PermissionError):
-                        pass
+                for pid in list(children) + [pid for _, pid in starting.values()]:
+                    for kill in (os.killpg, os.kill):  # (one still starting may not lead its group yet)
+                        try:
+                            kill(pid, signal.SIGKILL)
+                        except (ProcessLookupError, PermissionError):
+                            pass
                 return 0
             buf += data
+            # every request in the buffer is forked at once; each pid is reported when its
+            # child has its own session (its pipe is read above), so a batch of requests
+            # does not wait for each child in turn to be scheduled
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
                 req = json.loads(line)
+                if req.get("release"):  # the held batch is forked: let it run
+                    if gate is not None:
+                        os.close(gate[0])
+                        os.close(gate[1])
+                        gate = None
+                    continue
                 if req.get("module") not in MODULES:
                     reply({"name": req.get("name"), "error": f"unknown module {req.get('module')!r}"})
                     continue
                 _preload(req)
+                if req.get("hold") and gate is None:
+                    gate = os.pipe()
                 started_r, started_w = os.pipe()
                 pid = os.fork()
                 if pid == 0:
-                    _child(req, started_w)
+                    _child(req, started_w, gate)
                 os.close(started_w)
-                os.read(started_r, 1)  # the child has called setsid (or died: then b"")
-                os.close(started_r)
-                children.add(pid)
-                reply({"name": req["name"], "pid": pid})
+                starting[started_r] = (req["name"], pid)
+                sel.register(started_r, selectors.EVENT_READ)
         reap()
 
 
@@ -231,25 +308,47 @@ class ForkServer:
               err_path: Path | None) -> ForkedProcess:
         """Fork ``module``'s ``main(argv)`` as process ``name`` (output to the paths, or
         /dev/null for None)."""
-        req = {"name": name, "module": module, "argv": argv, "out": str(out_path) if out_path else None,
-               "err": str(err_path) if err_path else None}
+        got = self.spawn_many([(name, module, argv, out_path, err_path)])[name]
+        if isinstance(got, ForkServerError):
+            raise got
+        return got
+
+    def spawn_many(self, requests: list[tuple[str, str, list[str], Path | None, Path | None]],
+                   together: bool = False) -> dict[str, "ForkedProcess | ForkServerError"]:
+        """``spawn`` for each ``(name, module, argv, out_path, err_path)``, all asked for
+        at once (the server forks them back to back, without a round trip each): name →
+        its process, or the ForkServerError that says why it was not started.  With
+        ``together`` none of them runs its role before all are forked: the server's forks
+        then do not compete for the CPU with the start-up of the children forked before."""
+        hold = {"hold": True} if together else {}
+        lines = b"".join((json.dumps({"name": name, "module": module, "argv": argv,
+                                      "out": str(out) if out else None, "err": str(err) if err else None, **hold})
+                          + "\n").encode() for name, module, argv, out, err in requests)
+        if together:
+            lines += b'{"release": true}\n'
         try:
-            self.proc.stdin.write((json.dumps(req) + "\n").encode())
+            self.proc.stdin.write(lines)
             self.proc.stdin.flush()
         except (BrokenPipeError, OSError) as exc:
-            raise ForkServerError(f"the fork server is gone ({exc})") from None
+            gone = ForkServerError(f"the fork server is gone ({exc})")
+            return {name: gone for name, *_ in requests}
+        out: dict[str, ForkedProcess | ForkServerError] = {}
+        deadline = time.monotonic() + self.timeout_s
         with self._cond:
-            ok = self._cond.wait_for(lambda: name in self._replies or "\0eof" in self._replies, self.timeout_s)
-            msg = self._replies.pop(name, None)
-            if not ok or msg is None:
-                raise ForkServerError(f"the fork server did not start {name}: {self._last_log_line()}")
-            if "error" in msg:
-                raise ForkServerError(f"the fork server could not start {name}: {msg['error']}")
-            p = ForkedProcess(int(msg["pid"]), [f"python -m {module}"] + argv)
-            self._procs[p.pid] = p
-            if p.pid in self._early:
-                p._ended(self._early.pop(p.pid))
-        return p
+            for name, module, argv, *_ in requests:
+                ok = self._cond.wait_for(lambda: name in self._replies or "\0eof" in self._replies,
+                                         max(0.0, deadline - time.monotonic()))
+                msg = self._replies.pop(name, None)
+                if not ok or msg is None:
+                    out[name] = ForkServerError(f"the fork server did not start {name}: {self._last_log_line()}")
+                elif "error" in msg:
+                    out[name] = ForkServerError(f"the fork server could not start {name}: {msg['error']}")
+                else:
+                    p = out[name] = ForkedProcess(int(msg["pid"]), [f"python -m {module}"] + argv)
+                    self._procs[p.pid] = p
+                    if p.pid in self._early:
+                        p._ended(self._early.pop(p.pid))
+        return out
 
     def _last_log_line(self) -> str:
         try:

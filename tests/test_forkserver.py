@@ -87,3 +87,34 @@ def test_the_fork_servers_preloaded_scenario_serves_only_the_same_file_bytes(tmp
         assert len(roleproc._PRELOADED) == 1  # a path that is not there: left to the child to report
     finally:
         roleproc._PRELOADED.clear()
+
+
+def test_a_held_batch_runs_only_once_every_child_of_it_is_forked(server, tmp_path):
+    """``spawn_many(..., together=True)``: every child leads its own session and has its pid
+    reported at once, but none runs its role before the whole batch is forked and released
+    (their first act — opening the file its stderr goes to — happens after the release)."""
+    reqs = [(f"agent-{i}", "agent.process", ["--run", "fs-test-run", "--scenario", str(tmp_path / "none.toml"),
+                                            "--id", str(i)], None, tmp_path / f"a{i}.err") for i in (1, 2, 3)]
+    lines = []
+    real_write = server.proc.stdin.write
+
+    def split_write(data):  # hold back the release line: the batch must wait for it
+        head, _, tail = data.rpartition(b'{"release": true}\n')
+        lines.append(b'{"release": true}\n')
+        return real_write(head + tail)
+
+    server.proc.stdin.write = split_write
+    try:
+        got = server.spawn_many(reqs, together=True)
+    finally:
+        server.proc.stdin.write = real_write
+    assert set(got) == {"agent-1", "agent-2", "agent-3"}
+    for p in got.values():
+        assert os.getpgid(p.pid) == p.pid and p.poll() is None
+    time.sleep(0.5)
+    assert all(p.poll() is None for p in got.values())  # held: none has run into its usage error
+    assert not any((tmp_path / f"a{i}.err").exists() for i in (1, 2, 3))
+    server.proc.stdin.write(lines[0])
+    server.proc.stdin.flush()
+    assert [p.wait(timeout=20) for p in got.values()] == [2, 2, 2]  # released: each ran and reported
+    assert "python -m agent" in (tmp_path / "a1.err").read_text()
