@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import secrets
@@ -232,7 +233,14 @@ def _secure(cfg: zenoh.Config, default: zenoh.Config, opts: ZenohOptions) -> Non
                 raise TransportError(f"{what} endpoint {ep}: with security on (the default) every endpoint "
                                      f"is tls/HOST:PORT (or run every process with --security off)")
     if _get(cfg, "access_control") == _get(default, "access_control"):
-        _set(cfg, "access_control", access_control(opts.identity))
+        cfg.insert_json5("access_control", _access_control_json(opts.identity))
+
+
+@functools.lru_cache(maxsize=4)
+def _access_control_json(identity: Identity) -> str:
+    """``access_control(identity)`` as the JSON text Zenoh parses, made once per process
+    (the plant opens two sessions with it)."""
+    return json.dumps(access_control(identity), separators=(",", ":"))
 
 
 def apply_runtime_env(opts: ZenohOptions) -> None:
