@@ -96,7 +96,7 @@ from zflock.net.keys import RunKeys, check_run_id
 from zflock.net.roleproc import ignore_stop_signals, peak_rss_mb
 from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
 from zflock.net.transport import (
-    Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, name_order, open_session,
+    ACCEPT_MARGIN, Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, name_order, open_session,
 )
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -187,6 +187,8 @@ class DistributedRun:
         self.monitor = monitor
         self.progress = progress
         self.opts = opts or ZenohOptions()
+        if self.opts.accept_pending is None:  # every process of the run dials this one (transport.ACCEPT_MARGIN)
+            self.opts = dataclasses.replace(self.opts, accept_pending=sc.n_followers + ACCEPT_MARGIN)
         self.plant_listen = tuple(plant_listen)
         self.external = set(external)
         self.on_round = on_round

@@ -6,7 +6,8 @@ with ``exit_on_failure`` so a dead endpoint is an error rather than a silently
 unconnected session, and — unless ``tuned=False`` — the fastest settings measured on
 this machine (shared/notes/zenoh.md): ``transport.unicast.lowlatency = true``,
 ``transport.unicast.qos.enabled = false`` and the ``ZENOH_RUNTIME`` handover
-environment (``RUNTIME_ENV``).  Zenoh's lowlatency transport does not fragment: a message
+environment (``RUNTIME_ENV``).  A listening process of a run with N followers accepts up
+to N + ``ACCEPT_MARGIN`` links in handshake at once (``accept_pending``).  Zenoh's lowlatency transport does not fragment: a message
 larger than a batch is lost silently, so zflock's wire keeps every message under
 ``zflock.net.wire.MAX_MESSAGE_BYTES`` and splits telemetry into parts.
 
@@ -60,6 +61,11 @@ RUNTIME_ENV = {
 """Environment for every zflock process (set before its first session opens)."""
 
 CONNECT_TIMEOUT_MS = 10_000
+ACCEPT_MARGIN = 16
+"""A listener of a run with N followers handshakes up to N + ACCEPT_MARGIN links at once
+(``transport.unicast.accept_pending``; Zenoh's default, 100, closes any link beyond it
+without a word, and the peer retries a second or more later: 256 followers started
+together dial the plant and the orchestrator within the same second)."""
 
 
 class TransportError(RuntimeError):
@@ -78,6 +84,7 @@ class ZenohOptions:
     file_listen: bool = True  # use the config file's listen endpoints when --listen is absent
     tls_dir: Path | None = None  # the certificate bundle (security.py); None: --security off, plain tcp
     identity: Identity | None = None  # who this process is (its certificate files and its access control)
+    accept_pending: int | None = None  # links a listener handshakes at once (None: from identity, see session_config)
 
     @property
     def secure(self) -> bool:
@@ -201,6 +208,13 @@ def session_config(opts: ZenohOptions) -> zenoh.Config:
                 _set(cfg, "connect/exit_on_failure", True)
             if _get(cfg, "connect/timeout_ms") is None:
                 _set(cfg, "connect/timeout_ms", int(opts.connect_timeout_ms))
+        pending = opts.accept_pending
+        if pending is None and opts.identity is not None:
+            pending = opts.identity.n_followers + ACCEPT_MARGIN
+        default_pending = _get(default, "transport/unicast/accept_pending")
+        if (_get(cfg, "listen/endpoints") and pending is not None and pending > default_pending
+                and _get(cfg, "transport/unicast/accept_pending") == default_pending):
+            _set(cfg, "transport/unicast/accept_pending", int(pending))
         if opts.tuned:
             for key, value in (("transport/unicast/lowlatency", True), ("transport/unicast/qos/enabled", False)):
                 if _get(cfg, key) == _get(default, key):
