@@ -202,7 +202,7 @@ def serve() -> int:
                 continue
             data = os.read(stdin, 65536)
             if not data:  # the orchestrator is done or gone: nothing may outlive the run
-                for pid in list(children) + [pid for _, pid in starting.values()]:
+                for pid in list(children) + [pid for _, pid in starting.values() if pid not in ended_early]:
                     for kill in (os.killpg, os.kill):  # (one still starting may not lead its group yet)
                         try:
                             kill(pid, signal.SIGKILL)
