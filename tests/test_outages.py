@@ -340,16 +340,23 @@ def test_outages_option_errors_are_one_line(tmp_path, extra, says):
 
 def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
     """runtime.restart_attempts = 1: agent-2 killed, restarted, rejoins; killed again, it is
-    not restarted and drifts to the end (the run still completes)."""
+    not restarted and drifts to the end (the run still completes).  The second kill waits
+    for the telemetry to show the rejoin (a fixed number of rounds after the first kill
+    was sometimes shorter than the restart under load, which then killed the restarted
+    follower before it had rejoined)."""
     sc = _scenario("restart", 90.0, extra=["runtime.restart_attempts=1"])
     kills: list = []
+
+    def rejoined(run) -> bool:
+        seen = run.outage_tracker.outages
+        return bool(seen) and seen[0]["to_round"] is not None
 
     def on_round(run, rounds_logged):
         child = run.children["agent-2"]
         if not kills and rounds_logged >= 30:
             kills.append((child.pid, rounds_logged))
             os.kill(child.pid, signal.SIGKILL)
-        elif len(kills) == 1 and child.pid != kills[0][0] and rounds_logged >= kills[0][1] + 400:
+        elif len(kills) == 1 and child.pid != kills[0][0] and rejoined(run) and rounds_logged >= kills[0][1] + 100:
             kills.append((child.pid, rounds_logged))
             os.kill(child.pid, signal.SIGKILL)
 
