@@ -439,10 +439,6 @@ class DistributedRun:
                                          f"runtime.on_follower_loss is {self.sc.runtime.on_follower_loss!r})")
                     continue
                 self.outage_tracker.feed(k, answered)
-            try:
-                writer.write(rec)
-            except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
-                self.store_error = self.store_error or str(exc)
             records.append(rec)
             self.last_k = k
             if final:
@@ -450,6 +446,10 @@ class DistributedRun:
             else:
                 self.rounds_logged += 1
         if records:
+            try:
+                writer.write_many(records)  # the batch's rows in one copy per quantity
+            except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
+                self.store_error = self.store_error or str(exc)
             self._last_progress = time.monotonic()
             if self.feed is not None:
                 self.feed.records(records)

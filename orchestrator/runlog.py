@@ -164,13 +164,17 @@ def chunk_rows_for(row_bytes: int) -> int:
 
 
 class _Array:
-    """One stored quantity: its buffer of the current chunk and its Zarr metadata."""
+    """One stored quantity: its buffer of the current chunk and its Zarr metadata.  The
+    buffer is in Fortran order, the chunk's order on disk: its transpose is the
+    C-contiguous block the compressor takes, with no copy (a row written is a strided
+    store, once; before, every flush copied the whole chunk into that order)."""
 
     def __init__(self, name: str, dtype: np.dtype, shape: tuple, chunk_rows: int, n: int):
         self.name = name
         self.dtype = np.dtype(dtype)
         self.shape = tuple(shape)
-        self.buf = np.zeros((chunk_rows,) + self.shape, dtype=self.dtype)
+        self.row_bytes = self.dtype.itemsize * int(np.prod(self.shape, dtype=np.int64))
+        self.buf = np.zeros((chunk_rows,) + self.shape, dtype=self.dtype, order="F")
         dims = _DIMS.get(name)
         if dims is None or len(dims) != len(self.shape):
             dims = tuple("follower" if (ax == 0 and size == n) else f"{name}_{ax}" for ax, size in enumerate(self.shape))
@@ -186,11 +190,28 @@ class _Array:
                 "filters": None, "dimension_separator": "."}
 
     def encode(self) -> bytes:
+        # Fortran order: the transposed buffer is C-contiguous and has exactly those bytes.
+        # Blosc in this thread only: its worker threads would compete with the run's
+        # processes for the cores (the same bytes either way)
+        from numcodecs import blosc
+
+        threads, blosc.use_threads = blosc.use_threads, False
+        try:
+            return _codec().encode(self.buf.T)
+        finally:
+            blosc.use_threads = threads
+
+
+_CODEC = None
+
+
+def _codec():
+    global _CODEC
+    if _CODEC is None:
         import numcodecs
 
-        # Fortran order: the transposed C-contiguous array has exactly those bytes
-        data = np.ascontiguousarray(self.buf.transpose())
-        return numcodecs.get_codec(BLOSC).encode(data)
+        _CODEC = numcodecs.get_codec(BLOSC)
+    return _CODEC
 
 
 class RunLogWriter:
@@ -225,6 +246,9 @@ class RunLogWriter:
         self._last_flush = time.monotonic()
         self._closed = False
         self._final: dict | None = None
+        self._adj_neighbours: list | None = None  # the last record's neighbour lists and their a_ij row
+        self._adj_row: np.ndarray | None = None
+        self._meta_rows = -1  # rows named by the per-array .zarray files (written at creation and close)
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             _atomic_write(self.run_dir / META_NAME, json.dumps(self.meta, indent=2, default=_json_default).encode())
@@ -234,7 +258,7 @@ class RunLogWriter:
                 shutil.rmtree(self.path)
             self.path.mkdir()
             self._write_json(".zgroup", {"zarr_format": 2})
-            self._write_metadata()
+            self._write_metadata(every_file=True)
         except OSError as exc:
             raise self._fail(exc, "cannot create") from None
 
@@ -242,27 +266,34 @@ class RunLogWriter:
 
     def write(self, record: dict) -> None:
         """Take one record (zflock/core/record.py, plus any extra fixed-shape keys)."""
+        self.write_many((record,))
+
+    def write_many(self, records) -> None:
+        """Take records in round order (a telemetry batch): the same as ``write`` of each,
+        with every array's rows copied into the chunk in one step per array."""
         if self.failed is not None or self._closed:
             return
-        k = int(record["k"])
-        self.last_k = k
-        if record.get("final"):
-            self.final_logged = True
-            self._final = record
-            return
-        self.rounds_logged += 1
-        if k % self.log_every:
-            return
-        if self._arrays is None:
-            self._create(record)
-        i = self._fill
-        for name, arr in self._arrays.items():
-            arr.buf[i] = self._value(record, name, arr)
-        self._fill += 1
-        self.rows += 1
-        if self._fill == self.chunk_rows:
-            self._flush(full=True)
-        elif time.monotonic() - self._last_flush >= self.flush_s:
+        rows = []
+        for record in records:
+            k = int(record["k"])
+            self.last_k = k
+            if record.get("final"):
+                self.final_logged = True
+                self._final = record
+                continue
+            self.rounds_logged += 1
+            if k % self.log_every:
+                continue
+            rows.append(record)
+        while rows:
+            if self._arrays is None:
+                self._create(rows[0])
+            take = self.chunk_rows - self._fill
+            self._put(rows[:take] if take < len(rows) else rows)
+            rows = rows[take:]
+            if self._fill == self.chunk_rows:
+                self._flush(full=True)
+        if self._fill and time.monotonic() - self._last_flush >= self.flush_s:
             self._flush(full=False)
 
     def write_packed(self, data: bytes, record: dict) -> None:
@@ -317,13 +348,52 @@ class RunLogWriter:
             for name, arr in self._arrays.items():
                 (self.path / name).mkdir(exist_ok=True)
                 self._write_json(f"{name}/.zattrs", arr.attrs)
-            self._write_metadata()
+            self._write_metadata(every_file=True)
         except OSError as exc:
             raise self._fail(exc, "cannot write") from None
 
+    def _put(self, records: list) -> None:
+        """``records`` (at most the chunk's free rows) into the buffers at the fill."""
+        i, m = self._fill, len(records)
+        for name, arr in self._arrays.items():
+            if name == "adjacency":
+                self._put_adjacency(arr, records, i)
+            elif name == "k" or name == "t":
+                values = [r.get(name) for r in records]
+                if all(type(v) is int or type(v) is float for v in values):
+                    arr.buf[i:i + m] = values
+                else:
+                    for j, r in enumerate(records):
+                        arr.buf[i + j] = self._value(r, name, arr)
+            elif m == 1:
+                arr.buf[i] = self._value(records[0], name, arr)
+            else:
+                dt, shape = arr.dtype, arr.shape
+                values = [r.get(name) for r in records]
+                if all(type(v) is np.ndarray and v.shape == shape and v.dtype == dt and v.flags.c_contiguous
+                       for v in values):  # the usual case: one copy of the rows' bytes
+                    arr.buf[i:i + m] = np.frombuffer(b"".join(values), dtype=dt).reshape((m,) + shape)
+                else:
+                    for j, r in enumerate(records):
+                        arr.buf[i + j] = self._value(r, name, arr)
+        self._fill += m
+        self.rows += m
+
+    def _put_adjacency(self, arr: _Array, records: list, i: int) -> None:
+        """a_ij of each record from its neighbour lists; a round whose lists equal the
+        previous round's (most rounds: the graph changes seldom) copies that row."""
+        for j, r in enumerate(records):
+            nb = r["neighbours"]
+            try:
+                same = type(nb) is list and nb == self._adj_neighbours
+            except (TypeError, ValueError):  # rows that are not lists of ints
+                same = False
+            if not same:
+                self._adj_row = neighbours_to_adjacency(nb, self.n)
+                self._adj_neighbours = [list(ids) for ids in nb] if type(nb) is list else None  # a copy: a caller may reuse its lists
+            arr.buf[i + j] = self._adj_row
+
     def _value(self, record: dict, name: str, arr: _Array):
-        if name == "adjacency":
-            return neighbours_to_adjacency(record["neighbours"], self.n)
         v = record.get(name)
         if type(v) is np.ndarray and v.shape == arr.shape:  # the usual case, checked cheaply
             return v
@@ -382,13 +452,17 @@ class RunLogWriter:
                 "final_logged": complete and self._final is not None,
                 "chunk_rows": getattr(self, "chunk_rows", None), "run_id": self.meta.get("run_id")}
 
-    def _write_metadata(self, complete: bool = False) -> None:
-        """Every array's .zarray, the group's .zattrs, then .zmetadata (what readers use)."""
+    def _write_metadata(self, complete: bool = False, every_file: bool = False) -> None:
+        """.zmetadata, the consolidated metadata (what readers use, the one file a flush
+        rewrites); with ``complete`` or ``every_file`` (the store's creation) also every
+        array's .zarray and the group's .zattrs, written before it."""
         group_attrs = self._group_attrs(complete)
         consolidated = {".zgroup": {"zarr_format": 2}, ".zattrs": group_attrs}
+        every_file = every_file or complete
         for name, arr in (self._arrays or {}).items():
             za = arr.zarray(self._flushed_rows, self.chunk_rows)
-            self._write_json(f"{name}/.zarray", za)
+            if every_file:
+                self._write_json(f"{name}/.zarray", za)
             consolidated[f"{name}/.zarray"] = za
             consolidated[f"{name}/.zattrs"] = arr.attrs
         if complete and self._final is not None:
@@ -397,11 +471,14 @@ class RunLogWriter:
             for key, arr in self._final_arrays.items():
                 consolidated[f"final/{key}/.zarray"] = arr.zarray(1, 1)
                 consolidated[f"final/{key}/.zattrs"] = arr.attrs
-        self._write_json(".zattrs", group_attrs)
-        self._write_json(".zmetadata", {"zarr_consolidated_format": 1, "metadata": consolidated})
+        if every_file:
+            self._write_json(".zattrs", group_attrs)
+        self._write_json(".zmetadata", {"zarr_consolidated_format": 1, "metadata": consolidated}, compact=True)
 
-    def _write_json(self, rel: str, obj: dict) -> None:
-        _atomic_write(self.path / rel, json.dumps(obj, indent=1, default=_json_default).encode())
+    def _write_json(self, rel: str, obj: dict, compact: bool = False) -> None:
+        # compact: json's C encoder (with an indent json encodes in Python, ≈ 10× slower)
+        text = json.dumps(obj, default=_json_default) if compact else json.dumps(obj, indent=1, default=_json_default)
+        _atomic_write(self.path / rel, text.encode())
 
     def _remove_temporaries(self) -> None:
         for p in self.path.rglob(".*.tmp"):

@@ -889,9 +889,37 @@ _RECORD_SHAPES = {  # key -> shape given Dims
 }
 
 
+_RECORD_PLANS: dict = {}
+
+
+def _record_plan(dims: Dims) -> tuple:
+    """``(key, shape list, shape, bytes)`` of every float64 array a record of ``dims``
+    carries, in the record's key order (α separately: sparse on the wire)."""
+    plan = _RECORD_PLANS.get(dims)
+    if plan is None:
+        plan = []
+        for key in STATE_KEYS + CONTROL_KEYS:
+            shape = _RECORD_SHAPES[key](dims)
+            plan.append((key, list(shape), shape, 8 * math.prod(shape)))
+        plan = _RECORD_PLANS[dims] = tuple(plan)
+    return plan
+
+
+def _check_finite(keys: list, blocks: list) -> None:
+    """One finiteness check over the float64 blocks of fields ``keys`` (in order); the
+    first field holding a non-finite number is named."""
+    if keys and _first_nonfinite(b"".join(blocks)) is not None:
+        for key, data in zip(keys, blocks):
+            if _first_nonfinite(data) is not None:
+                raise WireError(f"field '{key}' holds a non-finite number")
+
+
 def unpack_record(data: bytes, dims: Dims) -> dict:
     """Decode and validate one packed log record (keys, types, shapes, finite floats).
-    Its arrays are read-only views of ``data`` (records are only read: logged, monitored)."""
+    Its arrays are read-only views of ``data`` (records are only read: logged, monitored).
+    The arrays of the usual form (float64 of the expected shape) are checked for
+    finiteness in one pass over all of them; the first problem in key order is the one
+    reported, as when each was checked in turn."""
     try:
         raw = msgpack.unpackb(data, raw=False)
     except Exception as exc:  # noqa: BLE001
@@ -905,12 +933,31 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
     if type(final) is not bool:
         raise WireError("record field 'final' is not a bool")
     rec["final"] = final
-    for key in STATE_KEYS + (() if final else CONTROL_KEYS):
+    keys: list = []  # fields taken on the fast path, not yet checked for finiteness
+    blocks: list = []
+    frombuffer = np.frombuffer
+    for key, shape_list, shape, nbytes in _record_plan(dims):
+        if final and key in CONTROL_KEYS:
+            break
         value = raw.get(key)
-        if key == "alpha" and type(value) is dict and "sparse" in value:
-            rec[key] = unpack_alpha(value, dims.n)
-        else:
-            rec[key] = unpack_array(value, key, _RECORD_SHAPES[key](dims), _RECORD_DTYPES)
+        if type(value) is dict:
+            blob = value.get("data")
+            if (type(blob) is bytes and len(blob) == nbytes and value.get("dtype") == "<f8"
+                    and value.get("shape") == shape_list and "sparse" not in value):
+                keys.append(key)
+                blocks.append(blob)
+                arr = frombuffer(blob, dtype=_F8)
+                rec[key] = arr.reshape(shape) if len(shape) != 1 else arr
+                continue
+        try:  # another form (α sparse, the usual case for α) or a malformed field
+            if key == "alpha" and type(value) is dict and "sparse" in value:
+                rec[key] = unpack_alpha(value, dims.n)
+            else:
+                rec[key] = unpack_array(value, key, shape, _RECORD_DTYPES)
+        except WireError:
+            _check_finite(keys, blocks)  # an earlier field's problem comes first
+            raise
+    _check_finite(keys, blocks)
     nb = raw.get("neighbours")
     ok = type(nb) is list and len(nb) == dims.n and all(type(row) is list for row in nb)
     if ok:
