@@ -35,13 +35,22 @@ Chunks: ``chunk_rows`` rounds per chunk (about 4 MiB of the widest array, a powe
 chunk holds every coordinate's time series contiguously: smooth series and constant ones
 (α_ij while a_ij = 0, adjacency) compress well (``benchmarks/store_formats.py``).
 
-Crash safety: the writer keeps at most one chunk of rows in memory; it writes the chunk
-when it is full, and the partly filled chunk at least every ``flush_s`` seconds, each file
-to a temporary name then renamed over the old one, then every array's metadata and the
-consolidated metadata (``.zmetadata``) the same way.  A run killed at any moment therefore
-leaves a store whose consolidated metadata names only rows that are on disk: every round
-up to the last flush reads back, with no repair step.  (Renames are atomic against a
-killed process, not against a power cut: no fsync.)
+Crash safety: the writer keeps at most one chunk of rows in memory.  A chunk that is full
+is written once, each of its files to a temporary name renamed into place, then the
+consolidated metadata (``.zmetadata``, the same way) naming its rows.  Before a chunk is
+full, at least every ``flush_s`` seconds the rows that came since the last flush are
+appended to the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames with their
+length and a CRC-32), which goes once the chunk is in chunk files.  A flush therefore
+rewrites no file: on ext4 a rename over an existing file or a truncation forces the new
+data out at once (``auto_da_alloc``), ≈ 0.2 ms of CPU a file, and a flush used to do that
+for every array's chunk and metadata (``benchmarks/notes-storeflush.md``).  Every array's
+``.zarray`` and the group's ``.zattrs`` are written when the store is created and when it
+is closed; readers in between use the consolidated metadata, as zarr-python 3 and xarray
+do by default.  A run killed at any moment leaves a store whose metadata names only rows
+in chunk files, and a tail file cut at worst inside its last frame: ``open_run`` reads
+every round up to the last flush (chunk files, then the tail's whole frames), with no
+repair step; other Zarr tools read the rounds of the complete chunks.  (Renames and
+appends are safe against a killed process, not against a power cut: no fsync.)
 
 Reading (``open_run``: our own chunk reader with numcodecs, see ``StoredArray``)::
 
@@ -59,9 +68,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import struct
 import sys
 import time
 import uuid
+import zlib
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -160,6 +171,23 @@ def chunk_rows_for(row_bytes: int) -> int:
     return int(min(CHUNK_ROWS_MAX, max(CHUNK_ROWS_MIN, rows)))
 
 
+def tail_name(chunk: int) -> str:
+    return f".tail.{chunk}"
+
+
+_TAIL_MAGIC = b"ZFT1"
+_TAIL_HEAD = struct.Struct("<4sI")  # magic, bytes of the JSON header that follows
+_TAIL_FRAME = struct.Struct("<4sQQQQI")  # magic, chunk, first row in the chunk, rows, payload bytes, CRC-32
+TAIL_FORMAT = """\
+A chunk's tail file ``store.zarr/.tail.<chunk>`` (present only while the chunk is being
+filled; a store not closed may have one): ``b"ZFT1"``, u32 length, a JSON header
+{"names": [...], "chunk", "chunk_rows"}, then frames, each ``b"ZFT1"``, u64 chunk, u64
+first row (within the chunk), u64 rows m, u64 payload bytes, u32 CRC-32 of the payload,
+and the payload: for each name in order, its m rows in C order, little-endian as in the
+array's .zarray.  Frames follow each other row for row; a frame cut short or with a
+wrong CRC (a writer killed inside its append) ends the file for a reader."""
+
+
 # --------------------------------------------------------------------------- the writer
 
 
@@ -242,13 +270,16 @@ class RunLogWriter:
         self._arrays: dict[str, _Array] | None = None
         self._fill = 0  # rows of the current chunk in the buffers
         self._chunk = 0  # index of the current chunk
-        self._flushed_rows = 0
+        self._flushed_rows = 0  # rows a reader gets back after a crash (chunk files and the tail file)
+        self._stored_rows = 0  # rows in chunk files, named by the metadata
         self._last_flush = time.monotonic()
         self._closed = False
         self._final: dict | None = None
         self._adj_neighbours: list | None = None  # the last record's neighbour lists and their a_ij row
         self._adj_row: np.ndarray | None = None
-        self._meta_rows = -1  # rows named by the per-array .zarray files (written at creation and close)
+        self._tail_fd: int | None = None  # the current chunk's tail file (rows flushed before it is full)
+        self._tail_rows = 0  # rows of the current chunk in it
+        self._tail_bytes = 0  # its length
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             _atomic_write(self.run_dir / META_NAME, json.dumps(self.meta, indent=2, default=_json_default).encode())
@@ -301,7 +332,7 @@ class RunLogWriter:
         self.write(record)
 
     def flush(self) -> None:
-        """Write what is buffered now (the partly filled chunk and the metadata)."""
+        """Write what is buffered now (the partly filled chunk's new rows, to its tail file)."""
         if self.failed is None and not self._closed and self._arrays is not None and self._fill:
             self._flush(full=False)
 
@@ -312,14 +343,16 @@ class RunLogWriter:
             return
         self._closed = True
         if self.failed is not None:
+            self._close_tail()
             return
         try:
             if self._arrays is not None and self._fill:
                 self._write_chunk()
-                self._flushed_rows = self.rows
+                self._flushed_rows = self._stored_rows = self.rows
             if self._final is not None:
                 self._write_final(self._final)
             self._write_metadata(complete=True)
+            self._drop_tail()
             self._remove_temporaries()
         except OSError as exc:
             raise self._fail(exc, "cannot write") from None
@@ -406,10 +439,18 @@ class RunLogWriter:
         return v
 
     def _flush(self, full: bool) -> None:
+        """A full chunk: its chunk files (new files: a chunk is written once), then the
+        consolidated metadata naming its rows, then its tail file goes.  A partly filled
+        one: the rows since the last flush appended to the chunk's tail file."""
         try:
-            self._write_chunk()
-            self._flushed_rows = self.rows
-            self._write_metadata()
+            if full:
+                self._write_chunk()
+                self._flushed_rows = self._stored_rows = self.rows
+                self._write_metadata()
+                self._drop_tail()
+            elif self._fill > self._tail_rows:
+                self._append_tail()
+                self._flushed_rows = self.rows
         except OSError as exc:
             raise self._fail(exc, "cannot write") from None
         self._last_flush = time.monotonic()
@@ -418,6 +459,44 @@ class RunLogWriter:
             self._fill = 0
             for arr in self._arrays.values():
                 arr.buf[...] = 0
+
+    def _append_tail(self) -> None:
+        """Rows ``_tail_rows .. _fill`` of the current chunk as one frame at the end of its
+        tail file (``TAIL_FORMAT``): one append, no file rewritten."""
+        lo, hi = self._tail_rows, self._fill
+        payload = b"".join(np.ascontiguousarray(arr.buf[lo:hi]).data for arr in self._arrays.values())
+        frame = _TAIL_FRAME.pack(_TAIL_MAGIC, self._chunk, lo, hi - lo, len(payload), zlib.crc32(payload)) + payload
+        if self._tail_fd is None:
+            path = self.path / tail_name(self._chunk)
+            self._tail_fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+            self._tail_bytes = 0
+            head = json.dumps({"names": list(self._arrays), "chunk": self._chunk,
+                               "chunk_rows": self.chunk_rows}).encode()
+            frame = _TAIL_HEAD.pack(_TAIL_MAGIC, len(head)) + head + frame
+        view = memoryview(frame)
+        try:
+            while view:
+                view = view[os.write(self._tail_fd, view):]
+        except OSError:  # a full disk: the frame cut back off (the file ends at its last whole frame)
+            try:
+                os.ftruncate(self._tail_fd, self._tail_bytes)
+            except OSError:
+                pass
+            raise
+        self._tail_bytes += len(frame)
+        self._tail_rows = hi
+
+    def _close_tail(self) -> None:
+        if self._tail_fd is not None:
+            os.close(self._tail_fd)
+            self._tail_fd = None
+
+    def _drop_tail(self) -> None:
+        """The current chunk's tail file, once its rows are in chunk files named by the metadata."""
+        if self._tail_fd is not None:
+            self._close_tail()
+            (self.path / tail_name(self._chunk)).unlink(missing_ok=True)
+        self._tail_rows = 0
 
     def _write_chunk(self) -> None:
         for name, arr in self._arrays.items():
@@ -447,7 +526,7 @@ class RunLogWriter:
             self._final_arrays[key] = arr
 
     def _group_attrs(self, complete: bool) -> dict:
-        return {"zflock_store": STORE_FORMAT, "complete": complete, "rounds": self._flushed_rows,
+        return {"zflock_store": STORE_FORMAT, "complete": complete, "rounds": self._stored_rows,
                 "rounds_received": self.rounds_logged, "log_every": self.log_every,
                 "final_logged": complete and self._final is not None,
                 "chunk_rows": getattr(self, "chunk_rows", None), "run_id": self.meta.get("run_id")}
@@ -460,7 +539,7 @@ class RunLogWriter:
         consolidated = {".zgroup": {"zarr_format": 2}, ".zattrs": group_attrs}
         every_file = every_file or complete
         for name, arr in (self._arrays or {}).items():
-            za = arr.zarray(self._flushed_rows, self.chunk_rows)
+            za = arr.zarray(self._stored_rows, self.chunk_rows)
             if every_file:
                 self._write_json(f"{name}/.zarray", za)
             consolidated[f"{name}/.zarray"] = za
@@ -485,6 +564,10 @@ class RunLogWriter:
             p.unlink(missing_ok=True)
 
     def _fail(self, exc: OSError, what: str) -> StoreError:
+        try:
+            self._close_tail()
+        except OSError:
+            pass
         where = exc.filename or self.path
         self.failed = f"{what} the run's store {self.path}: {_why(exc)}" + (
             f" ({where})" if str(where) != str(self.path) else "")
@@ -519,6 +602,13 @@ class StoredArray:
         fill = zarray.get("fill_value")
         self.fill = np.nan if fill == "NaN" else (0 if fill is None else fill)
         self._cached: tuple[int, np.ndarray] | None = None
+        self._tail: tuple[int, np.ndarray] | None = None  # (chunk, its rows from the tail file)
+
+    def add_tail(self, chunk: int, rows: np.ndarray) -> None:
+        """Rows of chunk ``chunk`` (the one after the last in chunk files) from its tail file."""
+        self._tail = (int(chunk), rows)
+        self.shape = (chunk * self.chunks[0] + len(rows),) + self.shape[1:]
+        self._cached = None
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -527,6 +617,11 @@ class StoredArray:
         """Chunk ``c`` (rows c·C .. (c+1)·C − 1) decoded, full size."""
         if self._cached is not None and self._cached[0] == c:
             return self._cached[1]
+        if self._tail is not None and self._tail[0] == c:
+            arr = np.full(self.chunks, self.fill, dtype=self.dtype)
+            arr[:len(self._tail[1])] = self._tail[1]
+            self._cached = (c, arr)
+            return arr
         key = self.sep.join([str(c)] + ["0"] * (len(self.shape) - 1))
         try:
             data = (self.path / key).read_bytes()
@@ -569,7 +664,8 @@ class RunReader:
     ``rounds`` is the number of rows stored, ``complete`` whether the writer closed the
     store (a killed run's store is readable up to its last flush, and says so here).
     What it reads is the consolidated metadata (``.zmetadata``), the snapshot the writer
-    updates last.  Raises StoreError (one line) when the directory holds no readable store."""
+    updates last, and for a store not closed the rows of the tail file after the last
+    chunk (``tail_rows`` of them).  Raises StoreError (one line) when the directory holds no readable store."""
 
     def __init__(self, run_dir: Path):
         self.run_dir = Path(run_dir)
@@ -599,6 +695,59 @@ class RunReader:
         self.complete = bool(self.attrs.get("complete"))
         self.log_every = int(self.attrs.get("log_every", 1))
         self.chunk_rows = int(self.attrs.get("chunk_rows") or CHUNK_ROWS_MAX)
+        self.tail_rows = 0  # rows read from the tail file of a store not closed
+        if not self.complete and "k" in self._arrays:
+            self._read_tail()
+
+    def _read_tail(self) -> None:
+        """A store not closed: the rows flushed to the tail file of the chunk after the last
+        one in chunk files (``TAIL_FORMAT``), up to the first frame cut short or damaged."""
+        C = self._arrays["k"].chunks[0]
+        if self.rounds % C:
+            return  # only a closed store ends inside a chunk
+        chunk = self.rounds // C
+        try:
+            data = (self.path / tail_name(chunk)).read_bytes()
+        except FileNotFoundError:
+            return
+        except OSError as exc:
+            raise StoreError(f"{self.path / tail_name(chunk)}: unreadable ({_why(exc)})") from None
+        try:
+            magic, n_head = _TAIL_HEAD.unpack_from(data, 0)
+            head = json.loads(data[_TAIL_HEAD.size:_TAIL_HEAD.size + n_head])
+            names = list(head["names"])
+            ok = magic == _TAIL_MAGIC and head.get("chunk") == chunk and set(names) == set(self._arrays)
+        except (struct.error, ValueError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            return  # a tail file cut inside its header holds no rows
+        arrays = [self._arrays[name] for name in names]
+        row_bytes = [a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64)) for a in arrays]
+        pos, rows, parts = _TAIL_HEAD.size + n_head, 0, []
+        while pos + _TAIL_FRAME.size <= len(data):
+            magic, c, first, m, size, crc = _TAIL_FRAME.unpack_from(data, pos)
+            payload = data[pos + _TAIL_FRAME.size:pos + _TAIL_FRAME.size + size]
+            if (magic != _TAIL_MAGIC or c != chunk or first != rows or rows + m > C or size != m * sum(row_bytes)
+                    or len(payload) != size or zlib.crc32(payload) != crc):
+                break
+            parts.append(payload)
+            rows += m
+            pos += _TAIL_FRAME.size + size
+        if not rows:
+            return
+        offset = 0
+        columns = {name: [] for name in names}
+        for payload in parts:  # each frame: every array's rows in turn
+            m = len(payload) // sum(row_bytes)
+            offset = 0
+            for name, a, rb in zip(names, arrays, row_bytes):
+                columns[name].append(np.frombuffer(payload, dtype=a.dtype, count=m * rb // a.dtype.itemsize,
+                                                   offset=offset).reshape((m,) + a.shape[1:]))
+                offset += m * rb
+        for name, a in zip(names, arrays):
+            a.add_tail(chunk, np.concatenate(columns[name]))
+        self.tail_rows = rows
+        self.rounds += rows
 
     # ----------------------------------------------------------------- run directory
 
