@@ -15,7 +15,9 @@ the plant's telemetry (``runtime.telemetry_batch_rounds`` records a batch), then
   distributed run of that size on 2 cores) so that the flush's share is as in a run;
 * ``total``: the three.
 
-Each tree given runs in its own interpreter (PYTHONPATH = that tree), in turn.
+Times are CPU time of the process (``time.process_time``: on a shared machine the wall
+clock counts the others' work too).  Each tree given runs in its own interpreter
+(PYTHONPATH = that tree), in turn.
 """
 from __future__ import annotations
 
@@ -53,19 +55,19 @@ def measure(n: int, rounds: int, rate: int, repeat: int) -> dict:
     meta = {"run_id": "bench", "n_followers": n, "log_every": 1}
     for _ in range(repeat):
         asm = wire.TelemetryAssembler()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         batches = []
         for p in parts:
             batches += asm.feed(wire.decode_telemetry_part(p, run="bench"))
-        t1 = time.perf_counter()
+        t1 = time.process_time()
         assert sum(len(b) for _s, b in batches) == len(packed)
         recs = [[wire.unpack_record(d, dims) for d in b] for _s, b in batches]
-        t2 = time.perf_counter()
+        t2 = time.process_time()
         with tempfile.TemporaryDirectory(prefix="zflock-telpath-") as tmp:
             w = RunLogWriter(Path(tmp), meta, flush_s=float("inf"))
             many = getattr(w, "write_many", None)  # a batch at once where the writer can
             done, next_flush = 0, rate
-            t3 = time.perf_counter()
+            t3 = time.process_time()
             for batch in recs:
                 if many is not None:
                     many(batch)
@@ -76,7 +78,7 @@ def measure(n: int, rounds: int, rate: int, repeat: int) -> dict:
                 if done >= next_flush:
                     w.flush()
                     next_flush += rate
-            t4 = time.perf_counter()
+            t4 = time.process_time()
             w.close()
         best["part"] = min(best["part"], (t1 - t0) / len(packed) * 1e6)
         best["unpack"] = min(best["unpack"], (t2 - t1) / len(packed) * 1e6)

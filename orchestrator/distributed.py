@@ -195,6 +195,7 @@ class DistributedRun:
         self.use_forkserver = bool(forkserver) and hasattr(os, "fork")  # orchestrator/forkserver.py
         self.forkserver = None
         self.dims = wire.Dims.of(sc)
+        self.rounds_planned = sc.rounds  # (a property computed on each use: read per record)
         self.limits = wire.Limits.of(sc, run_id)
         self.children: dict[str, Child] = {}
         self._launch_args: dict[str, tuple] = {}  # name -> _launch's (module, extra, endpoints), to start it again
@@ -414,6 +415,7 @@ class DistributedRun:
         """Log a released batch's records, in round order; a record out of order is kept out
         of the log and counted against the verdict."""
         records = []
+        rounds = self.rounds_planned
         for data in packed:
             try:
                 rec = wire.unpack_record(data, self.dims)
@@ -423,11 +425,11 @@ class DistributedRun:
                 continue
             k, final = rec["k"], rec["final"]
             want = self.last_k + 1 if not self.final_logged else None
-            if final and (want is None or k != want or k != self.sc.rounds):
+            if final and (want is None or k != want or k != rounds):
                 self._record_problem(f"a final record for round {k} where round {want} was next "
-                                     f"(the run has {self.sc.rounds} rounds)")
+                                     f"(the run has {rounds} rounds)")
                 continue
-            if not final and (want is None or k < want or k >= self.sc.rounds):
+            if not final and (want is None or k < want or k >= rounds):
                 self._record_problem(f"a record for round {k} where round {want} was next")
                 continue
             if not final and k > want:

@@ -183,8 +183,8 @@ A chunk's tail file ``store.zarr/.tail.<chunk>`` (present only while the chunk i
 filled; a store not closed may have one): ``b"ZFT1"``, u32 length, a JSON header
 {"names": [...], "chunk", "chunk_rows"}, then frames, each ``b"ZFT1"``, u64 chunk, u64
 first row (within the chunk), u64 rows m, u64 payload bytes, u32 CRC-32 of the payload,
-and the payload: for each name in order, its m rows in C order, little-endian as in the
-array's .zarray.  Frames follow each other row for row; a frame cut short or with a
+and the payload: for each name in order, its m rows in Fortran order (the rows of each
+element together, as in the chunk), of the dtype in the array's .zarray.  Frames follow each other row for row; a frame cut short or with a
 wrong CRC (a writer killed inside its append) ends the file for a reader."""
 
 
@@ -403,9 +403,14 @@ class RunLogWriter:
             else:
                 dt, shape = arr.dtype, arr.shape
                 values = [r.get(name) for r in records]
-                if all(type(v) is np.ndarray and v.shape == shape and v.dtype == dt and v.flags.c_contiguous
-                       for v in values):  # the usual case: one copy of the rows' bytes
-                    arr.buf[i:i + m] = np.frombuffer(b"".join(values), dtype=dt).reshape((m,) + shape)
+                block = None
+                if all(type(v) is np.ndarray and v.shape == shape and v.dtype is dt for v in values):
+                    try:  # the usual case: one copy of the rows' bytes (C-contiguous arrays only)
+                        block = np.frombuffer(b"".join(values), dtype=dt)
+                    except (TypeError, BufferError, ValueError):
+                        block = None
+                if block is not None:
+                    arr.buf[i:i + m] = block.reshape((m,) + shape)
                 else:
                     for j, r in enumerate(records):
                         arr.buf[i + j] = self._value(r, name, arr)
@@ -415,6 +420,7 @@ class RunLogWriter:
     def _put_adjacency(self, arr: _Array, records: list, i: int) -> None:
         """a_ij of each record from its neighbour lists; a round whose lists equal the
         previous round's (most rounds: the graph changes seldom) copies that row."""
+        start = i  # rows start .. i + j − 1 hold self._adj_row, not yet written
         for j, r in enumerate(records):
             nb = r["neighbours"]
             try:
@@ -422,9 +428,12 @@ class RunLogWriter:
             except (TypeError, ValueError):  # rows that are not lists of ints
                 same = False
             if not same:
+                if i + j > start:
+                    arr.buf[start:i + j] = self._adj_row
+                start = i + j
                 self._adj_row = neighbours_to_adjacency(nb, self.n)
                 self._adj_neighbours = [list(ids) for ids in nb] if type(nb) is list else None  # a copy: a caller may reuse its lists
-            arr.buf[i + j] = self._adj_row
+        arr.buf[start:i + len(records)] = self._adj_row
 
     def _value(self, record: dict, name: str, arr: _Array):
         v = record.get(name)
@@ -464,7 +473,8 @@ class RunLogWriter:
         """Rows ``_tail_rows .. _fill`` of the current chunk as one frame at the end of its
         tail file (``TAIL_FORMAT``): one append, no file rewritten."""
         lo, hi = self._tail_rows, self._fill
-        payload = b"".join(np.ascontiguousarray(arr.buf[lo:hi]).data for arr in self._arrays.values())
+        # Fortran order, as the buffers: each element's rows are one contiguous run to copy
+        payload = b"".join(np.ascontiguousarray(arr.buf[lo:hi].T).data for arr in self._arrays.values())
         frame = _TAIL_FRAME.pack(_TAIL_MAGIC, self._chunk, lo, hi - lo, len(payload), zlib.crc32(payload)) + payload
         if self._tail_fd is None:
             path = self.path / tail_name(self._chunk)
@@ -742,7 +752,7 @@ class RunReader:
             offset = 0
             for name, a, rb in zip(names, arrays, row_bytes):
                 columns[name].append(np.frombuffer(payload, dtype=a.dtype, count=m * rb // a.dtype.itemsize,
-                                                   offset=offset).reshape((m,) + a.shape[1:]))
+                                                   offset=offset).reshape(a.shape[1:][::-1] + (m,)).T)
                 offset += m * rb
         for name, a in zip(names, arrays):
             a.add_tail(chunk, np.concatenate(columns[name]))
