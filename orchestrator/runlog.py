@@ -183,8 +183,8 @@ A chunk's tail file ``store.zarr/.tail.<chunk>`` (present only while the chunk i
 filled; a store not closed may have one): ``b"ZFT1"``, u32 length, a JSON header
 {"names": [...], "chunk", "chunk_rows"}, then frames, each ``b"ZFT1"``, u64 chunk, u64
 first row (within the chunk), u64 rows m, u64 payload bytes, u32 CRC-32 of the payload,
-and the payload: for each name in order, its m rows in Fortran order (the rows of each
-element together, as in the chunk), of the dtype in the array's .zarray.  Frames follow each other row for row; a frame cut short or with a
+and the payload: for each name in order, its m rows in C order, of the dtype in the
+array's .zarray.  Frames follow each other row for row; a frame cut short or with a
 wrong CRC (a writer killed inside its append) ends the file for a reader."""
 
 
@@ -192,17 +192,16 @@ wrong CRC (a writer killed inside its append) ends the file for a reader."""
 
 
 class _Array:
-    """One stored quantity: its buffer of the current chunk and its Zarr metadata.  The
-    buffer is in Fortran order, the chunk's order on disk: its transpose is the
-    C-contiguous block the compressor takes, with no copy (a row written is a strided
-    store, once; before, every flush copied the whole chunk into that order)."""
+    """One stored quantity: its buffer of the current chunk (rows in C order: a row is
+    one contiguous copy in, the tail file's frames are slices of it) and its Zarr
+    metadata.  A chunk is encoded once, when it is full or the store closes."""
 
     def __init__(self, name: str, dtype: np.dtype, shape: tuple, chunk_rows: int, n: int):
         self.name = name
         self.dtype = np.dtype(dtype)
         self.shape = tuple(shape)
         self.row_bytes = self.dtype.itemsize * int(np.prod(self.shape, dtype=np.int64))
-        self.buf = np.zeros((chunk_rows,) + self.shape, dtype=self.dtype, order="F")
+        self.buf = np.zeros((chunk_rows,) + self.shape, dtype=self.dtype)
         dims = _DIMS.get(name)
         if dims is None or len(dims) != len(self.shape):
             dims = tuple("follower" if (ax == 0 and size == n) else f"{name}_{ax}" for ax, size in enumerate(self.shape))
@@ -218,14 +217,14 @@ class _Array:
                 "filters": None, "dimension_separator": "."}
 
     def encode(self) -> bytes:
-        # Fortran order: the transposed buffer is C-contiguous and has exactly those bytes.
-        # Blosc in this thread only: its worker threads would compete with the run's
-        # processes for the cores (the same bytes either way)
-        from numcodecs import blosc
-
+        # Fortran order: the transposed C-contiguous array has exactly those bytes.  Blosc
+        # in this thread only: its worker threads would compete with the run's processes
+        # for the cores (the same bytes either way)
+        codec, blosc = _codec()
+        data = np.ascontiguousarray(self.buf.transpose())
         threads, blosc.use_threads = blosc.use_threads, False
         try:
-            return _codec().encode(self.buf.T)
+            return codec.encode(data)
         finally:
             blosc.use_threads = threads
 
@@ -234,11 +233,13 @@ _CODEC = None
 
 
 def _codec():
+    """(the chunks' codec, numcodecs.blosc), imported on first use (≈ 40 ms of CPU)."""
     global _CODEC
     if _CODEC is None:
         import numcodecs
+        from numcodecs import blosc
 
-        _CODEC = numcodecs.get_codec(BLOSC)
+        _CODEC = (numcodecs.get_codec(BLOSC), blosc)
     return _CODEC
 
 
@@ -473,8 +474,7 @@ class RunLogWriter:
         """Rows ``_tail_rows .. _fill`` of the current chunk as one frame at the end of its
         tail file (``TAIL_FORMAT``): one append, no file rewritten."""
         lo, hi = self._tail_rows, self._fill
-        # Fortran order, as the buffers: each element's rows are one contiguous run to copy
-        payload = b"".join(np.ascontiguousarray(arr.buf[lo:hi].T).data for arr in self._arrays.values())
+        payload = b"".join(arr.buf[lo:hi].data for arr in self._arrays.values())  # contiguous slices
         frame = _TAIL_FRAME.pack(_TAIL_MAGIC, self._chunk, lo, hi - lo, len(payload), zlib.crc32(payload)) + payload
         if self._tail_fd is None:
             path = self.path / tail_name(self._chunk)
@@ -752,7 +752,7 @@ class RunReader:
             offset = 0
             for name, a, rb in zip(names, arrays, row_bytes):
                 columns[name].append(np.frombuffer(payload, dtype=a.dtype, count=m * rb // a.dtype.itemsize,
-                                                   offset=offset).reshape(a.shape[1:][::-1] + (m,)).T)
+                                                   offset=offset).reshape((m,) + a.shape[1:]))
                 offset += m * rb
         for name, a in zip(names, arrays):
             a.add_tail(chunk, np.concatenate(columns[name]))
