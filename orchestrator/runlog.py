@@ -36,8 +36,9 @@ chunk holds every coordinate's time series contiguously: smooth series and const
 (α_ij while a_ij = 0, adjacency) compress well (``benchmarks/store_formats.py``).
 
 Crash safety: the writer keeps at most one chunk of rows in memory.  A chunk that is full
-is written once, each of its files to a temporary name renamed into place, then the
-consolidated metadata (``.zmetadata``, the same way) naming its rows.  Before a chunk is
+is written once, straight to its files (no metadata names its rows yet), then the
+consolidated metadata (``.zmetadata``: to a temporary name renamed over the old one)
+naming its rows.  Before a chunk is
 full, at least every ``flush_s`` seconds the rows that came since the last flush are
 appended to the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames with their
 length and a CRC-32), which goes once the chunk is in chunk files.  A flush therefore
@@ -474,26 +475,33 @@ class RunLogWriter:
         """Rows ``_tail_rows .. _fill`` of the current chunk as one frame at the end of its
         tail file (``TAIL_FORMAT``): one append, no file rewritten."""
         lo, hi = self._tail_rows, self._fill
-        payload = b"".join(arr.buf[lo:hi].data for arr in self._arrays.values())  # contiguous slices
-        frame = _TAIL_FRAME.pack(_TAIL_MAGIC, self._chunk, lo, hi - lo, len(payload), zlib.crc32(payload)) + payload
+        slices = [arr.buf[lo:hi] for arr in self._arrays.values()]  # contiguous: written as they are
+        size, crc = 0, 0
+        for part in slices:
+            size += part.nbytes
+            crc = zlib.crc32(part, crc)
+        parts = [_TAIL_FRAME.pack(_TAIL_MAGIC, self._chunk, lo, hi - lo, size, crc)] + slices
         if self._tail_fd is None:
             path = self.path / tail_name(self._chunk)
             self._tail_fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
             self._tail_bytes = 0
             head = json.dumps({"names": list(self._arrays), "chunk": self._chunk,
                                "chunk_rows": self.chunk_rows}).encode()
-            frame = _TAIL_HEAD.pack(_TAIL_MAGIC, len(head)) + head + frame
-        view = memoryview(frame)
+            parts.insert(0, _TAIL_HEAD.pack(_TAIL_MAGIC, len(head)) + head)
+        total = sum(memoryview(p).nbytes for p in parts)
         try:
-            while view:
-                view = view[os.write(self._tail_fd, view):]
+            done = os.writev(self._tail_fd, parts)
+            if done < total:  # a short write (a disk about full): the rest in plain writes
+                rest = memoryview(b"".join(memoryview(p).cast("B") for p in parts))[done:]
+                while rest:
+                    rest = rest[os.write(self._tail_fd, rest):]
         except OSError:  # a full disk: the frame cut back off (the file ends at its last whole frame)
             try:
                 os.ftruncate(self._tail_fd, self._tail_bytes)
             except OSError:
                 pass
             raise
-        self._tail_bytes += len(frame)
+        self._tail_bytes += total
         self._tail_rows = hi
 
     def _close_tail(self) -> None:
@@ -509,9 +517,18 @@ class RunLogWriter:
         self._tail_rows = 0
 
     def _write_chunk(self) -> None:
+        """The current chunk's files, written straight to their names (no temporary file
+        renamed): a chunk is written once, and no metadata names its rows before all its
+        files are whole, so a writer killed in between leaves a part of a file that no
+        reader reads.  A failed write (a full disk) removes its part."""
         for name, arr in self._arrays.items():
-            key = ".".join([str(self._chunk)] + ["0"] * len(arr.shape))
-            _atomic_write(self.path / name / key, arr.encode())
+            path = self.path / name / ".".join([str(self._chunk)] + ["0"] * len(arr.shape))
+            try:
+                with open(path, "wb") as f:
+                    f.write(arr.encode())
+            except OSError:
+                path.unlink(missing_ok=True)
+                raise
 
     def _write_final(self, record: dict) -> None:
         (self.path / "final").mkdir(exist_ok=True)
