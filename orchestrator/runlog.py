@@ -35,13 +35,23 @@ Chunks: ``chunk_rows`` rounds per chunk (about 4 MiB of the widest array, a powe
 chunk holds every coordinate's time series contiguously: smooth series and constant ones
 (α_ij while a_ij = 0, adjacency) compress well (``benchmarks/store_formats.py``).
 
-Crash safety: the writer keeps at most one chunk of rows in memory; it writes the chunk
-when it is full, and the partly filled chunk at least every ``flush_s`` seconds, each file
-to a temporary name then renamed over the old one, then every array's metadata and the
-consolidated metadata (``.zmetadata``) the same way.  A run killed at any moment therefore
-leaves a store whose consolidated metadata names only rows that are on disk: every round
-up to the last flush reads back, with no repair step.  (Renames are atomic against a
-killed process, not against a power cut: no fsync.)
+Crash safety: the writer keeps at most one chunk of rows in memory.  A chunk that is full
+is written once, straight to its files (no metadata names its rows yet), then the
+consolidated metadata (``.zmetadata``: to a temporary name renamed over the old one)
+naming its rows.  Before a chunk is
+full, at least every ``flush_s`` seconds the rows that came since the last flush are
+appended to the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames with their
+length and a CRC-32), which goes once the chunk is in chunk files.  A flush therefore
+rewrites no file: on ext4 a rename over an existing file or a truncation forces the new
+data out at once (``auto_da_alloc``), ≈ 0.2 ms of CPU a file, and a flush used to do that
+for every array's chunk and metadata (``benchmarks/notes-storeflush.md``).  Every array's
+``.zarray`` and the group's ``.zattrs`` are written when the store is created and when it
+is closed; readers in between use the consolidated metadata, as zarr-python 3 and xarray
+do by default.  A run killed at any moment leaves a store whose metadata names only rows
+in chunk files, and a tail file cut at worst inside its last frame: ``open_run`` reads
+every round up to the last flush (chunk files, then the tail's whole frames), with no
+repair step; other Zarr tools read the rounds of the complete chunks.  (Renames and
+appends are safe against a killed process, not against a power cut: no fsync.)
 
 Reading (``open_run``: our own chunk reader with numcodecs, see ``StoredArray``)::
 
@@ -59,9 +69,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import struct
 import sys
 import time
 import uuid
+import zlib
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -160,16 +172,36 @@ def chunk_rows_for(row_bytes: int) -> int:
     return int(min(CHUNK_ROWS_MAX, max(CHUNK_ROWS_MIN, rows)))
 
 
+def tail_name(chunk: int) -> str:
+    return f".tail.{chunk}"
+
+
+_TAIL_MAGIC = b"ZFT1"
+_TAIL_HEAD = struct.Struct("<4sI")  # magic, bytes of the JSON header that follows
+_TAIL_FRAME = struct.Struct("<4sQQQQI")  # magic, chunk, first row in the chunk, rows, payload bytes, CRC-32
+TAIL_FORMAT = """\
+A chunk's tail file ``store.zarr/.tail.<chunk>`` (present only while the chunk is being
+filled; a store not closed may have one): ``b"ZFT1"``, u32 length, a JSON header
+{"names": [...], "chunk", "chunk_rows"}, then frames, each ``b"ZFT1"``, u64 chunk, u64
+first row (within the chunk), u64 rows m, u64 payload bytes, u32 CRC-32 of the payload,
+and the payload: for each name in order, its m rows in C order, of the dtype in the
+array's .zarray.  Frames follow each other row for row; a frame cut short or with a
+wrong CRC (a writer killed inside its append) ends the file for a reader."""
+
+
 # --------------------------------------------------------------------------- the writer
 
 
 class _Array:
-    """One stored quantity: its buffer of the current chunk and its Zarr metadata."""
+    """One stored quantity: its buffer of the current chunk (rows in C order: a row is
+    one contiguous copy in, the tail file's frames are slices of it) and its Zarr
+    metadata.  A chunk is encoded once, when it is full or the store closes."""
 
     def __init__(self, name: str, dtype: np.dtype, shape: tuple, chunk_rows: int, n: int):
         self.name = name
         self.dtype = np.dtype(dtype)
         self.shape = tuple(shape)
+        self.row_bytes = self.dtype.itemsize * int(np.prod(self.shape, dtype=np.int64))
         self.buf = np.zeros((chunk_rows,) + self.shape, dtype=self.dtype)
         dims = _DIMS.get(name)
         if dims is None or len(dims) != len(self.shape):
@@ -186,11 +218,30 @@ class _Array:
                 "filters": None, "dimension_separator": "."}
 
     def encode(self) -> bytes:
-        import numcodecs
-
-        # Fortran order: the transposed C-contiguous array has exactly those bytes
+        # Fortran order: the transposed C-contiguous array has exactly those bytes.  Blosc
+        # in this thread only: its worker threads would compete with the run's processes
+        # for the cores (the same bytes either way)
+        codec, blosc = _codec()
         data = np.ascontiguousarray(self.buf.transpose())
-        return numcodecs.get_codec(BLOSC).encode(data)
+        threads, blosc.use_threads = blosc.use_threads, False
+        try:
+            return codec.encode(data)
+        finally:
+            blosc.use_threads = threads
+
+
+_CODEC = None
+
+
+def _codec():
+    """(the chunks' codec, numcodecs.blosc), imported on first use (≈ 40 ms of CPU)."""
+    global _CODEC
+    if _CODEC is None:
+        import numcodecs
+        from numcodecs import blosc
+
+        _CODEC = (numcodecs.get_codec(BLOSC), blosc)
+    return _CODEC
 
 
 class RunLogWriter:
@@ -221,10 +272,16 @@ class RunLogWriter:
         self._arrays: dict[str, _Array] | None = None
         self._fill = 0  # rows of the current chunk in the buffers
         self._chunk = 0  # index of the current chunk
-        self._flushed_rows = 0
+        self._flushed_rows = 0  # rows a reader gets back after a crash (chunk files and the tail file)
+        self._stored_rows = 0  # rows in chunk files, named by the metadata
         self._last_flush = time.monotonic()
         self._closed = False
         self._final: dict | None = None
+        self._adj_neighbours: list | None = None  # the last record's neighbour lists and their a_ij row
+        self._adj_row: np.ndarray | None = None
+        self._tail_fd: int | None = None  # the current chunk's tail file (rows flushed before it is full)
+        self._tail_rows = 0  # rows of the current chunk in it
+        self._tail_bytes = 0  # its length
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             _atomic_write(self.run_dir / META_NAME, json.dumps(self.meta, indent=2, default=_json_default).encode())
@@ -234,7 +291,7 @@ class RunLogWriter:
                 shutil.rmtree(self.path)
             self.path.mkdir()
             self._write_json(".zgroup", {"zarr_format": 2})
-            self._write_metadata()
+            self._write_metadata(every_file=True)
         except OSError as exc:
             raise self._fail(exc, "cannot create") from None
 
@@ -242,27 +299,34 @@ class RunLogWriter:
 
     def write(self, record: dict) -> None:
         """Take one record (zflock/core/record.py, plus any extra fixed-shape keys)."""
+        self.write_many((record,))
+
+    def write_many(self, records) -> None:
+        """Take records in round order (a telemetry batch): the same as ``write`` of each,
+        with every array's rows copied into the chunk in one step per array."""
         if self.failed is not None or self._closed:
             return
-        k = int(record["k"])
-        self.last_k = k
-        if record.get("final"):
-            self.final_logged = True
-            self._final = record
-            return
-        self.rounds_logged += 1
-        if k % self.log_every:
-            return
-        if self._arrays is None:
-            self._create(record)
-        i = self._fill
-        for name, arr in self._arrays.items():
-            arr.buf[i] = self._value(record, name, arr)
-        self._fill += 1
-        self.rows += 1
-        if self._fill == self.chunk_rows:
-            self._flush(full=True)
-        elif time.monotonic() - self._last_flush >= self.flush_s:
+        rows = []
+        for record in records:
+            k = int(record["k"])
+            self.last_k = k
+            if record.get("final"):
+                self.final_logged = True
+                self._final = record
+                continue
+            self.rounds_logged += 1
+            if k % self.log_every:
+                continue
+            rows.append(record)
+        while rows:
+            if self._arrays is None:
+                self._create(rows[0])
+            take = self.chunk_rows - self._fill
+            self._put(rows[:take] if take < len(rows) else rows)
+            rows = rows[take:]
+            if self._fill == self.chunk_rows:
+                self._flush(full=True)
+        if self._fill and time.monotonic() - self._last_flush >= self.flush_s:
             self._flush(full=False)
 
     def write_packed(self, data: bytes, record: dict) -> None:
@@ -270,7 +334,7 @@ class RunLogWriter:
         self.write(record)
 
     def flush(self) -> None:
-        """Write what is buffered now (the partly filled chunk and the metadata)."""
+        """Write what is buffered now (the partly filled chunk's new rows, to its tail file)."""
         if self.failed is None and not self._closed and self._arrays is not None and self._fill:
             self._flush(full=False)
 
@@ -281,14 +345,16 @@ class RunLogWriter:
             return
         self._closed = True
         if self.failed is not None:
+            self._close_tail()
             return
         try:
             if self._arrays is not None and self._fill:
                 self._write_chunk()
-                self._flushed_rows = self.rows
+                self._flushed_rows = self._stored_rows = self.rows
             if self._final is not None:
                 self._write_final(self._final)
             self._write_metadata(complete=True)
+            self._drop_tail()
             self._remove_temporaries()
         except OSError as exc:
             raise self._fail(exc, "cannot write") from None
@@ -317,13 +383,61 @@ class RunLogWriter:
             for name, arr in self._arrays.items():
                 (self.path / name).mkdir(exist_ok=True)
                 self._write_json(f"{name}/.zattrs", arr.attrs)
-            self._write_metadata()
+            self._write_metadata(every_file=True)
         except OSError as exc:
             raise self._fail(exc, "cannot write") from None
 
+    def _put(self, records: list) -> None:
+        """``records`` (at most the chunk's free rows) into the buffers at the fill."""
+        i, m = self._fill, len(records)
+        for name, arr in self._arrays.items():
+            if name == "adjacency":
+                self._put_adjacency(arr, records, i)
+            elif name == "k" or name == "t":
+                values = [r.get(name) for r in records]
+                if all(type(v) is int or type(v) is float for v in values):
+                    arr.buf[i:i + m] = values
+                else:
+                    for j, r in enumerate(records):
+                        arr.buf[i + j] = self._value(r, name, arr)
+            elif m == 1:
+                arr.buf[i] = self._value(records[0], name, arr)
+            else:
+                dt, shape = arr.dtype, arr.shape
+                values = [r.get(name) for r in records]
+                block = None
+                if all(type(v) is np.ndarray and v.shape == shape and v.dtype is dt for v in values):
+                    try:  # the usual case: one copy of the rows' bytes (C-contiguous arrays only)
+                        block = np.frombuffer(b"".join(values), dtype=dt)
+                    except (TypeError, BufferError, ValueError):
+                        block = None
+                if block is not None:
+                    arr.buf[i:i + m] = block.reshape((m,) + shape)
+                else:
+                    for j, r in enumerate(records):
+                        arr.buf[i + j] = self._value(r, name, arr)
+        self._fill += m
+        self.rows += m
+
+    def _put_adjacency(self, arr: _Array, records: list, i: int) -> None:
+        """a_ij of each record from its neighbour lists; a round whose lists equal the
+        previous round's (most rounds: the graph changes seldom) copies that row."""
+        start = i  # rows start .. i + j − 1 hold self._adj_row, not yet written
+        for j, r in enumerate(records):
+            nb = r["neighbours"]
+            try:
+                same = type(nb) is list and nb == self._adj_neighbours
+            except (TypeError, ValueError):  # rows that are not lists of ints
+                same = False
+            if not same:
+                if i + j > start:
+                    arr.buf[start:i + j] = self._adj_row
+                start = i + j
+                self._adj_row = neighbours_to_adjacency(nb, self.n)
+                self._adj_neighbours = [list(ids) for ids in nb] if type(nb) is list else None  # a copy: a caller may reuse its lists
+        arr.buf[start:i + len(records)] = self._adj_row
+
     def _value(self, record: dict, name: str, arr: _Array):
-        if name == "adjacency":
-            return neighbours_to_adjacency(record["neighbours"], self.n)
         v = record.get(name)
         if type(v) is np.ndarray and v.shape == arr.shape:  # the usual case, checked cheaply
             return v
@@ -336,10 +450,18 @@ class RunLogWriter:
         return v
 
     def _flush(self, full: bool) -> None:
+        """A full chunk: its chunk files (new files: a chunk is written once), then the
+        consolidated metadata naming its rows, then its tail file goes.  A partly filled
+        one: the rows since the last flush appended to the chunk's tail file."""
         try:
-            self._write_chunk()
-            self._flushed_rows = self.rows
-            self._write_metadata()
+            if full:
+                self._write_chunk()
+                self._flushed_rows = self._stored_rows = self.rows
+                self._write_metadata()
+                self._drop_tail()
+            elif self._fill > self._tail_rows:
+                self._append_tail()
+                self._flushed_rows = self.rows
         except OSError as exc:
             raise self._fail(exc, "cannot write") from None
         self._last_flush = time.monotonic()
@@ -349,10 +471,64 @@ class RunLogWriter:
             for arr in self._arrays.values():
                 arr.buf[...] = 0
 
+    def _append_tail(self) -> None:
+        """Rows ``_tail_rows .. _fill`` of the current chunk as one frame at the end of its
+        tail file (``TAIL_FORMAT``): one append, no file rewritten."""
+        lo, hi = self._tail_rows, self._fill
+        slices = [arr.buf[lo:hi] for arr in self._arrays.values()]  # contiguous: written as they are
+        size, crc = 0, 0
+        for part in slices:
+            size += part.nbytes
+            crc = zlib.crc32(part, crc)
+        parts = [_TAIL_FRAME.pack(_TAIL_MAGIC, self._chunk, lo, hi - lo, size, crc)] + slices
+        if self._tail_fd is None:
+            path = self.path / tail_name(self._chunk)
+            self._tail_fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+            self._tail_bytes = 0
+            head = json.dumps({"names": list(self._arrays), "chunk": self._chunk,
+                               "chunk_rows": self.chunk_rows}).encode()
+            parts.insert(0, _TAIL_HEAD.pack(_TAIL_MAGIC, len(head)) + head)
+        total = sum(memoryview(p).nbytes for p in parts)
+        try:
+            done = os.writev(self._tail_fd, parts)
+            if done < total:  # a short write (a disk about full): the rest in plain writes
+                rest = memoryview(b"".join(memoryview(p).cast("B") for p in parts))[done:]
+                while rest:
+                    rest = rest[os.write(self._tail_fd, rest):]
+        except OSError:  # a full disk: the frame cut back off (the file ends at its last whole frame)
+            try:
+                os.ftruncate(self._tail_fd, self._tail_bytes)
+            except OSError:
+                pass
+            raise
+        self._tail_bytes += total
+        self._tail_rows = hi
+
+    def _close_tail(self) -> None:
+        if self._tail_fd is not None:
+            os.close(self._tail_fd)
+            self._tail_fd = None
+
+    def _drop_tail(self) -> None:
+        """The current chunk's tail file, once its rows are in chunk files named by the metadata."""
+        if self._tail_fd is not None:
+            self._close_tail()
+            (self.path / tail_name(self._chunk)).unlink(missing_ok=True)
+        self._tail_rows = 0
+
     def _write_chunk(self) -> None:
+        """The current chunk's files, written straight to their names (no temporary file
+        renamed): a chunk is written once, and no metadata names its rows before all its
+        files are whole, so a writer killed in between leaves a part of a file that no
+        reader reads.  A failed write (a full disk) removes its part."""
         for name, arr in self._arrays.items():
-            key = ".".join([str(self._chunk)] + ["0"] * len(arr.shape))
-            _atomic_write(self.path / name / key, arr.encode())
+            path = self.path / name / ".".join([str(self._chunk)] + ["0"] * len(arr.shape))
+            try:
+                with open(path, "wb") as f:
+                    f.write(arr.encode())
+            except OSError:
+                path.unlink(missing_ok=True)
+                raise
 
     def _write_final(self, record: dict) -> None:
         (self.path / "final").mkdir(exist_ok=True)
@@ -377,18 +553,22 @@ class RunLogWriter:
             self._final_arrays[key] = arr
 
     def _group_attrs(self, complete: bool) -> dict:
-        return {"zflock_store": STORE_FORMAT, "complete": complete, "rounds": self._flushed_rows,
+        return {"zflock_store": STORE_FORMAT, "complete": complete, "rounds": self._stored_rows,
                 "rounds_received": self.rounds_logged, "log_every": self.log_every,
                 "final_logged": complete and self._final is not None,
                 "chunk_rows": getattr(self, "chunk_rows", None), "run_id": self.meta.get("run_id")}
 
-    def _write_metadata(self, complete: bool = False) -> None:
-        """Every array's .zarray, the group's .zattrs, then .zmetadata (what readers use)."""
+    def _write_metadata(self, complete: bool = False, every_file: bool = False) -> None:
+        """.zmetadata, the consolidated metadata (what readers use, the one file a flush
+        rewrites); with ``complete`` or ``every_file`` (the store's creation) also every
+        array's .zarray and the group's .zattrs, written before it."""
         group_attrs = self._group_attrs(complete)
         consolidated = {".zgroup": {"zarr_format": 2}, ".zattrs": group_attrs}
+        every_file = every_file or complete
         for name, arr in (self._arrays or {}).items():
-            za = arr.zarray(self._flushed_rows, self.chunk_rows)
-            self._write_json(f"{name}/.zarray", za)
+            za = arr.zarray(self._stored_rows, self.chunk_rows)
+            if every_file:
+                self._write_json(f"{name}/.zarray", za)
             consolidated[f"{name}/.zarray"] = za
             consolidated[f"{name}/.zattrs"] = arr.attrs
         if complete and self._final is not None:
@@ -397,17 +577,24 @@ class RunLogWriter:
             for key, arr in self._final_arrays.items():
                 consolidated[f"final/{key}/.zarray"] = arr.zarray(1, 1)
                 consolidated[f"final/{key}/.zattrs"] = arr.attrs
-        self._write_json(".zattrs", group_attrs)
-        self._write_json(".zmetadata", {"zarr_consolidated_format": 1, "metadata": consolidated})
+        if every_file:
+            self._write_json(".zattrs", group_attrs)
+        self._write_json(".zmetadata", {"zarr_consolidated_format": 1, "metadata": consolidated}, compact=True)
 
-    def _write_json(self, rel: str, obj: dict) -> None:
-        _atomic_write(self.path / rel, json.dumps(obj, indent=1, default=_json_default).encode())
+    def _write_json(self, rel: str, obj: dict, compact: bool = False) -> None:
+        # compact: json's C encoder (with an indent json encodes in Python, ≈ 10× slower)
+        text = json.dumps(obj, default=_json_default) if compact else json.dumps(obj, indent=1, default=_json_default)
+        _atomic_write(self.path / rel, text.encode())
 
     def _remove_temporaries(self) -> None:
         for p in self.path.rglob(".*.tmp"):
             p.unlink(missing_ok=True)
 
     def _fail(self, exc: OSError, what: str) -> StoreError:
+        try:
+            self._close_tail()
+        except OSError:
+            pass
         where = exc.filename or self.path
         self.failed = f"{what} the run's store {self.path}: {_why(exc)}" + (
             f" ({where})" if str(where) != str(self.path) else "")
@@ -442,6 +629,13 @@ class StoredArray:
         fill = zarray.get("fill_value")
         self.fill = np.nan if fill == "NaN" else (0 if fill is None else fill)
         self._cached: tuple[int, np.ndarray] | None = None
+        self._tail: tuple[int, np.ndarray] | None = None  # (chunk, its rows from the tail file)
+
+    def add_tail(self, chunk: int, rows: np.ndarray) -> None:
+        """Rows of chunk ``chunk`` (the one after the last in chunk files) from its tail file."""
+        self._tail = (int(chunk), rows)
+        self.shape = (chunk * self.chunks[0] + len(rows),) + self.shape[1:]
+        self._cached = None
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -450,6 +644,11 @@ class StoredArray:
         """Chunk ``c`` (rows c·C .. (c+1)·C − 1) decoded, full size."""
         if self._cached is not None and self._cached[0] == c:
             return self._cached[1]
+        if self._tail is not None and self._tail[0] == c:
+            arr = np.full(self.chunks, self.fill, dtype=self.dtype)
+            arr[:len(self._tail[1])] = self._tail[1]
+            self._cached = (c, arr)
+            return arr
         key = self.sep.join([str(c)] + ["0"] * (len(self.shape) - 1))
         try:
             data = (self.path / key).read_bytes()
@@ -492,7 +691,8 @@ class RunReader:
     ``rounds`` is the number of rows stored, ``complete`` whether the writer closed the
     store (a killed run's store is readable up to its last flush, and says so here).
     What it reads is the consolidated metadata (``.zmetadata``), the snapshot the writer
-    updates last.  Raises StoreError (one line) when the directory holds no readable store."""
+    updates last, and for a store not closed the rows of the tail file after the last
+    chunk (``tail_rows`` of them).  Raises StoreError (one line) when the directory holds no readable store."""
 
     def __init__(self, run_dir: Path):
         self.run_dir = Path(run_dir)
@@ -522,6 +722,59 @@ class RunReader:
         self.complete = bool(self.attrs.get("complete"))
         self.log_every = int(self.attrs.get("log_every", 1))
         self.chunk_rows = int(self.attrs.get("chunk_rows") or CHUNK_ROWS_MAX)
+        self.tail_rows = 0  # rows read from the tail file of a store not closed
+        if not self.complete and "k" in self._arrays:
+            self._read_tail()
+
+    def _read_tail(self) -> None:
+        """A store not closed: the rows flushed to the tail file of the chunk after the last
+        one in chunk files (``TAIL_FORMAT``), up to the first frame cut short or damaged."""
+        C = self._arrays["k"].chunks[0]
+        if self.rounds % C:
+            return  # only a closed store ends inside a chunk
+        chunk = self.rounds // C
+        try:
+            data = (self.path / tail_name(chunk)).read_bytes()
+        except FileNotFoundError:
+            return
+        except OSError as exc:
+            raise StoreError(f"{self.path / tail_name(chunk)}: unreadable ({_why(exc)})") from None
+        try:
+            magic, n_head = _TAIL_HEAD.unpack_from(data, 0)
+            head = json.loads(data[_TAIL_HEAD.size:_TAIL_HEAD.size + n_head])
+            names = list(head["names"])
+            ok = magic == _TAIL_MAGIC and head.get("chunk") == chunk and set(names) == set(self._arrays)
+        except (struct.error, ValueError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            return  # a tail file cut inside its header holds no rows
+        arrays = [self._arrays[name] for name in names]
+        row_bytes = [a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64)) for a in arrays]
+        pos, rows, parts = _TAIL_HEAD.size + n_head, 0, []
+        while pos + _TAIL_FRAME.size <= len(data):
+            magic, c, first, m, size, crc = _TAIL_FRAME.unpack_from(data, pos)
+            payload = data[pos + _TAIL_FRAME.size:pos + _TAIL_FRAME.size + size]
+            if (magic != _TAIL_MAGIC or c != chunk or first != rows or rows + m > C or size != m * sum(row_bytes)
+                    or len(payload) != size or zlib.crc32(payload) != crc):
+                break
+            parts.append(payload)
+            rows += m
+            pos += _TAIL_FRAME.size + size
+        if not rows:
+            return
+        offset = 0
+        columns = {name: [] for name in names}
+        for payload in parts:  # each frame: every array's rows in turn
+            m = len(payload) // sum(row_bytes)
+            offset = 0
+            for name, a, rb in zip(names, arrays, row_bytes):
+                columns[name].append(np.frombuffer(payload, dtype=a.dtype, count=m * rb // a.dtype.itemsize,
+                                                   offset=offset).reshape((m,) + a.shape[1:]))
+                offset += m * rb
+        for name, a in zip(names, arrays):
+            a.add_tail(chunk, np.concatenate(columns[name]))
+        self.tail_rows = rows
+        self.rounds += rows
 
     # ----------------------------------------------------------------- run directory
 
