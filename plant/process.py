@@ -74,9 +74,9 @@ import numpy as np
 import zenoh
 
 from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
-from zflock.core.outages import ANSWERED_KEY, lost_row, records_answered
+from zflock.core.outages import lost_row, records_answered
 from zflock.net import wire
-from zflock.core.record import make_final_record, make_record
+from zflock.core.record import make_final_record
 from zflock.core.types import Controls
 from zflock.net.inbox import CONTROL, WAKE, Backlog, Gate, Inbox
 from zflock.net.roleproc import (
@@ -269,12 +269,8 @@ class Plant:
 
     def _log_done(self) -> None:
         if self._done is not None:
-            if self._done_answered is not None:  # a drift/restart run: the record carries who answered
-                rec = make_record(*self._done)
-                rec[ANSWERED_KEY] = self._done_answered
-                self._log_record(rec)
-            else:  # wire.pack_round = pack_record(make_record(...)), the same bytes, compiled
-                self._log_packed(int(self._done[0].round), wire.pack_round(*self._done))
+            # wire.pack_round = pack_record(make_record(...)) (+ who answered, in a drift/restart run), compiled
+            self._log_packed(int(self._done[0].round), wire.pack_round(*self._done, answered=self._done_answered))
             self._done = None
 
     def _flush(self) -> None:

@@ -592,3 +592,33 @@ def test_the_compiled_record_packer_writes_pack_record_s_bytes(n, k):
     assert got == wire.pack_record(make_record(plant, leader, meas, controls))
     back = wire.unpack_record(got, Dims(n=n, p=p, n_params=npar))
     assert same_bits(back["alpha"], alpha) and same_bits(back["u"], controls.u) and back["neighbours"] == rows
+
+
+@needs_kernels
+@pytest.mark.parametrize("n, k", [(1, 0), (4, 3), (20, 127), (300, 1 << 33)])
+def test_the_compiled_record_packer_writes_the_answered_flags_as_pack_record(n, k, monkeypatch):
+    """A drift/restart run's record carries who answered (outages.ANSWERED_KEY, last): the
+    compiled packer writes pack_record's bytes for it too, over msgpack's int and bin widths
+    — so those runs stay on the compiled path (it is taken, not the dict fallback)."""
+    from zflock.core.outages import ANSWERED_KEY
+    from zflock.core.record import make_record
+    from zflock.core.types import Controls, LeaderState, PlantState
+
+    p, npar = 3, 2
+    rows = [[j for j in range(n + 1) if j != i + 1 and (j * 3 + i) % 4 == 0] for i in range(n)]
+    meas = _stacked(k, n, p, rows)
+    flat = rand(n, 4 * p + npar + n + 2)
+    flat[:, 4 * p + npar:-1] = 0.25
+    plant = PlantState(round=k, t=0.01 * k, q=rand(n, p), qd=rand(n, p))
+    leader = LeaderState(round=k, t=0.01 * k, q=rand(p), qd=rand(p), qdd=rand(p))
+    controls = Controls(flat, p, npar)
+    answered = np.arange(n) % 3 != 1
+    rec = make_record(plant, leader, meas, controls)
+    rec[ANSWERED_KEY] = answered
+    want = wire.pack_record(rec)
+    monkeypatch.setattr(wire, "pack_record", None)  # the compiled call alone: no dict fallback behind it
+    got = wire.pack_round(plant, leader, meas, controls, answered=answered)
+    assert got == want
+    back = wire.unpack_record(got, Dims(n=n, p=p, n_params=npar))
+    assert back[ANSWERED_KEY].dtype == bool and (back[ANSWERED_KEY] == answered).all()
+    assert got != wire.pack_round(plant, leader, meas, controls, answered=~answered)

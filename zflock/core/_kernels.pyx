@@ -1376,17 +1376,25 @@ cdef inline Py_ssize_t _put_rows(uint8_t* b, const double[:, :] a, Py_ssize_t c0
 
 def pack_round_record(int64_t k, double t, const double[:, :] q, const double[:, :] qd, const double[:] q0,
                       const double[:] qd0, const double[:] qdd0, const int64_t[::1] offsets, const int64_t[::1] cols,
-                      const double[:, :] flat, Py_ssize_t p, Py_ssize_t npar, alpha_parts):
+                      const double[:, :] flat, Py_ssize_t p, Py_ssize_t npar, alpha_parts, bytes answered=None):
     """Round k's log record packed as zflock/net/wire.py ``pack_record(make_record(...))``
     packs it — the same bytes — straight from the plant's arrays: q, q̇ (n, p), the
     leader's state, the graph (offsets, cols of ``types.Measurements``), the stacked
     answers ``flat`` (n, 4p + pθ + n + 2: ``types.Controls``) and α's sparse parts
-    (``record.alpha_sparse``)."""
+    (``record.alpha_sparse``); ``answered``, if given (n bytes 0/1: a (n,) bool array's
+    ``tobytes()``), is the optional last key of a drift/restart run's record
+    (zflock/core/outages.py ``ANSWERED_KEY``)."""
     cdef Py_ssize_t n = q.shape[0], i, e, w = 0, a0 = 4 * p + npar, E = cols.shape[0]
     if (qd.shape[0] != n or q.shape[1] != p or qd.shape[1] != p or q0.shape[0] != p or qd0.shape[0] != p
             or qdd0.shape[0] != p or offsets.shape[0] != n + 1 or offsets[n] != E or flat.shape[0] != n
             or flat.shape[1] != a0 + n + 2 or k < 0):
         raise ValueError("pack_round_record: buffers of inconsistent shapes")
+    cdef bint has_answered = answered is not None
+    cdef const char* ab = NULL
+    if has_answered:
+        if len(answered) != n:
+            raise ValueError("pack_round_record: buffers of inconsistent shapes")
+        ab = answered
     fill_b, offs_b, cols_b, vals_b = alpha_parts
     cdef const char* fb = fill_b
     cdef const char* ob = offs_b
@@ -1394,13 +1402,17 @@ def pack_round_record(int64_t k, double t, const double[:, :] q, const double[:,
     cdef const char* vb = vals_b
     cdef Py_ssize_t fl = len(fill_b), ol = len(offs_b), cl = len(cols_b), vl = len(vals_b)
     cdef Py_ssize_t size = 512 + 16 * (5 * n * p + n * npar + n + 3 * p) + 10 * (n + E) + fl + ol + cl + vl
+    if has_answered:
+        size += 64 + n
     cdef _Buf buf = _Buf(size)
     cdef uint8_t* b = buf.b
     cdef uint64_t tb
     cdef int s
     cdef double x
     with nogil:
-        w += _put(b + w, b"\xde\x00\x10", 3)
+        w += _put(b + w, b"\xde\x00\x10", 3)  # a map of 16 keys (17 with "answered")
+        if has_answered:
+            b[2] = 0x11
         w += _put_str(b + w, "k", 1)
         w += _put_uint64(b + w, <uint64_t>k)
         w += _put_str(b + w, "t", 1)
@@ -1468,6 +1480,14 @@ def pack_round_record(int64_t k, double t, const double[:, :] q, const double[:,
             x = flat[i, a0 + n + 1]
             memcpy(b + w, &x, 8)
             w += 8
+        if has_answered:  # {"nd": 1, "dtype": "|b1", "shape": [n], "data": n bytes}, as _record_default packs it
+            w += _put_str(b + w, "answered", 8)
+            w += _put(b + w, b"\x84\xa2nd\x01\xa5dtype\xa3|b1\xa5shape", 21)
+            w += _put_array(b + w, 1)
+            w += _put_uint(b + w, n)
+            w += _put(b + w, b"\xa4data", 5)
+            w += _put_bin(b + w, n)
+            w += _put(b + w, ab, n)
     if w > size:
         raise MemoryError("pack_round_record: buffer overrun")  # cannot happen: size bounds every part
     return PyBytes_FromStringAndSize(<char*>b, w)

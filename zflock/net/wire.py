@@ -806,22 +806,31 @@ def pack_record(record: dict) -> bytes:
     return msgpack.packb(record, default=_record_default, use_bin_type=True)
 
 
-def pack_round(plant, leader, measurements, controls, faults=None) -> bytes:
+def pack_round(plant, leader, measurements, controls, faults=None, answered=None) -> bytes:
     """``pack_record(make_record(plant, leader, measurements, controls, faults))`` — the
     same bytes — in one compiled call from the plant's arrays when the round has no fault
     fields and the kernels are built (the plant packs a record every round); else exactly
-    that."""
+    that.  ``answered`` ((n,) bool, runs under ``runtime.on_follower_loss`` "drift" or
+    "restart") is the record's optional last key ``ANSWERED_KEY`` (zflock/core/outages.py),
+    packed by the same call."""
     ext = _codec()
     if (ext is not None and faults is None and isinstance(measurements, Measurements)
-            and type(controls).__name__ == "Controls" and controls.flat.dtype == _F8):
+            and type(controls).__name__ == "Controls" and controls.flat.dtype == _F8
+            and (answered is None or (type(answered) is np.ndarray and answered.dtype == _B1
+                                      and answered.shape == (controls.flat.shape[0],)))):
         fill, offsets, cols, vals = alpha_sparse(controls.alpha)
         return ext.pack_round_record(int(plant.round), float(plant.t), plant.q, plant.qd, leader.q, leader.qd,
                                      leader.qdd, measurements.offsets, measurements.cols, controls.flat,
                                      controls.p, controls.n_params,
-                                     (fill.tobytes(), offsets.tobytes(), cols.tobytes(), vals.tobytes()))
+                                     (fill.tobytes(), offsets.tobytes(), cols.tobytes(), vals.tobytes()),
+                                     None if answered is None else np.ascontiguousarray(answered).tobytes())
+    from zflock.core.outages import ANSWERED_KEY
     from zflock.core.record import make_record
 
-    return pack_record(make_record(plant, leader, measurements, controls, faults))
+    record = make_record(plant, leader, measurements, controls, faults)
+    if answered is not None:
+        record[ANSWERED_KEY] = answered
+    return pack_record(record)
 
 
 def _pack_alpha(alpha) -> dict:
