@@ -27,6 +27,19 @@ of a follower for a round (this one or the last ``CONFLICT_WINDOW``), or a secon
 batch for rounds already taken, aborts the run naming it: without authentication nothing
 says which one is genuine, and the round may already rest on the forged one.
 
+Who runs a round: the followers' answers are validated where Zenoh delivers them (the
+callback thread of the ``ctrl/*`` subscription, ``_on_ctrl``), and the thread that takes a
+round's last answer applies the controls and starts the next round itself (``_advance``:
+``plant_step``, sensing, the N measurements out, the leader asked ahead, the last round
+logged) — at N = 4 the main thread's wake-up for every round (a condition variable, the
+GIL handed over) was a sizeable share of a 0.3 ms round.  It does so only when the round
+can simply go on: every answer in, the next leader state at hand, no lost process, no
+abort posted, not the last round.  Everything else — leader batches, events, lost
+processes, the round's deadline, the end of the run — stays with the main thread
+(``_drive``/``_step``/``_check``), which then runs the round itself; the two take turns
+under one lock, so the round state has one writer at a time and every policy below acts
+as it did when the main thread ran every round.
+
 Telemetry goes out from a thread of its own (``TelemetrySender``) on a session of its own
 that connects only where the plant connects (the orchestrator) and listens nowhere, so
 no one who connects to the plant's endpoint receives it, and no reader, however slow,
@@ -49,9 +62,9 @@ outage goes on).  The plant and the leader stay fail-fast.
 
 Failures (``Abort``): a follower or the leader that does not answer within
 ``runtime.round_timeout_s`` of the round's start (a watchdog thread wakes the receive
-loop; if the loop is itself stuck in a put — Zenoh's lowlatency transport writes to a
-subscriber's socket with no timeout, so one that stopped reading blocks the sender — the
-watchdog says so on stderr, where the orchestrator's own watchdog reads it), a process whose liveliness token vanishes (reported by Zenoh in milliseconds for a
+loop; if a round is stuck in a put — Zenoh's lowlatency transport writes to a subscriber's
+socket with no timeout, so one that stopped reading blocks the sender — the watchdog says
+so on stderr, where the orchestrator's own watchdog reads it), a process whose liveliness token vanishes (reported by Zenoh in milliseconds for a
 killed process), a ``stop`` event from the orchestrator, or SIGINT/SIGTERM.  The plant then
 publishes every record it has, an ``abort`` event naming the process and the round, and
 ``stop`` to the others, and exits with status 1.
@@ -98,6 +111,9 @@ MAX_OUTAGES_SENT = 64
 """Most outages the plant's end event lists (with their total: an event stays small)."""
 TELEMETRY_CLOSE_S = 5.0
 """How long the plant waits, at the end, for its telemetry backlog to go out."""
+CLOSE_LOCK_S = 2.0
+"""How long a failing plant waits for a round the answer thread is running (a few hundred
+µs normally) before it ends the run anyway (that thread is then stuck in a put)."""
 
 
 def _some(names: list[str], shown: int = 8) -> str:
@@ -114,7 +130,8 @@ class Abort(Exception):
 
 
 class _Round:
-    """The answers of one round, filled in by the answer thread (``Plant._on_ctrl``)."""
+    """The answers of one round, filled in by the answer thread (``Plant._on_ctrl``), whose
+    last one moves the round loop on (``Plant._round_complete``)."""
 
     __slots__ = ("k", "blocks", "missing", "taken")
 
@@ -253,6 +270,11 @@ class Plant:
         self._done_answered = None  # ... of the round in ``_done``
         self._rows = None  # the last round's control rows (for ``lost_row``)
         self._late_prefixes: tuple[bytes, ...] = ()  # ctrl headers of the rounds lost followers were lost in
+        # the round loop (``_head``/``_tail``): run under ``_lock`` by whichever thread completes a round
+        self._lock = threading.Lock()
+        self._closing = False  # the main thread is ending the run: the answer thread starts no round
+        self._finished = False  # the last round's controls are applied
+        self._plant = self._leader_now = self._sensing = self._meas = self._faults = None
 
     # ------------------------------------------------------------------ telemetry
 
@@ -507,7 +529,117 @@ class Plant:
             r.blocks[i - 1] = block
             r.missing -= 1
         if not r.missing:
-            self.inbox.wake()
+            self._round_complete(r)
+
+    # ------------------------------------------------------------------ the round loop
+
+    def _round_complete(self, r: "_Round") -> None:
+        """Round r's last answer, in the answer thread: apply the controls and start the
+        next round right here — no hand-off to the main thread, whose wake-up (a condition
+        variable, the GIL handed over) sat on every round's serial path.  Only a round that
+        can simply go on is run here (every answer in, the next leader state at hand, no lost
+        process, no abort pending, not the last round, the lock free); anything else wakes
+        the main thread, which decides as it always did (``_step``)."""
+        lock = self._lock
+        if not self._closing and lock.acquire(blocking=False):
+            try:
+                if self._round is r and r.k + 1 < self.sc.rounds and self._can_go_on(r):
+                    self._advance()
+                    return
+            except Exception as exc:  # noqa: BLE001 - the main thread ends the run with it
+                self.inbox.put("error", exc)
+                return
+            finally:
+                lock.release()
+        self.inbox.wake()
+
+    def _can_go_on(self, r: "_Round") -> bool:
+        return not r.missing and r.k + 1 in self._leader and self._abort is None and not self.lost
+
+    def _drive(self) -> None:
+        """The main thread during the rounds: take leader batches, events and wake-ups from
+        the inbox and, under ``_lock``, act on the round under way (``_step``) — which
+        usually the answer thread has already moved on (``_round_complete``)."""
+        get, log, leader_gate, lock = self.inbox.get, self.log, self.leader_gate, self._lock
+        while not self._finished:
+            try:
+                gate, what, payload = get(timeout=1.0)
+            except queue.Empty:
+                gate = what = payload = None
+            with lock:
+                if gate is None:
+                    log.tick()
+                elif gate is leader_gate:
+                    self._take_leader(payload)
+                elif gate is CONTROL:
+                    if what == "error":
+                        raise payload
+                elif gate is not WAKE:
+                    self._on_event(payload, self.k)
+                if not self._finished:
+                    self._step()
+
+    def _step(self) -> None:
+        """Round k's state seen from the main thread: an abort posted, a lost process, the
+        round's deadline passed (``_check``), or the round complete and the next leader
+        state in — then the main thread runs the round on itself."""
+        r = self._round
+        k, have = r.k, self._leader
+        if self._abort is not None:
+            raise self._abort
+        if self.lost or r.missing or k + 1 not in have:
+            self._check(k, r.blocks, have.get(k + 1))  # a lost process, or the round's deadline passed
+            if r.missing or k + 1 not in have:
+                return
+        self._advance()
+
+    def _advance(self) -> None:
+        """Round k's controls applied; round k + 1 started (or the loop ends).  Under ``_lock``."""
+        r = self._round
+        self._tail(r)
+        if r.k + 1 < self.sc.rounds:
+            self._head(r.k + 1)
+        else:
+            self._finished = True
+            self.watchdog.disarm()
+
+    def _head(self, k: int) -> None:
+        """The start of round k (design.md "Round k"): sense, the N measurements out, the
+        leader asked ahead, round k − 1 logged while the followers compute."""
+        log = self.log
+        self.k = log.k = k
+        self._loop_gc.tick(k)
+        log.tick()
+        self.watchdog.arm(self.timeout_s)  # the round's bound covers its puts too
+        if self._joins:
+            self._take_back(k)
+        self._open_round(k)  # before the measurements: the answers may come right after them
+        if self.tolerant:
+            self._fill_lost(self._round)
+        meas, self._sensing, faults = sense(self._plant, self._leader_now, self._sensing, self._params)
+        payloads = self._meas_codec.encode_all(meas)  # N wire.encode_measurement in one compiled call
+        self._meas, self._faults = meas, faults
+        self._putting = (time.monotonic(), self._meas_key)
+        out = self.out
+        for i0, (p, m) in enumerate(zip(self.meas_pubs, payloads)):
+            if out and i0 + 1 in out:
+                continue  # a lost follower: no measurement (its body is still sensed by the others)
+            p.put(m)
+        self._putting = None
+        self._ask_leader(k + self.leader_batch)
+        self._log_done()  # log round k−1 while the followers compute round k
+
+    def _tail(self, r: "_Round") -> None:
+        """The end of round k: the answers stacked, the round kept for the log, the plant stepped."""
+        k, have = r.k, self._leader
+        leader_next = have[k + 1]
+        have.pop(k - 1, None)  # rounds arrive in order and each round drops the one before
+        controls = Controls.from_blocks(r.blocks, self.dims.p, self.dims.n_params)
+        if self.tolerant:
+            self._rows, self._done_answered = controls.flat, self._answered
+        self._done = (self._plant, self._leader_now, self._meas, controls, self._faults)
+        self._plant = plant_step(self._plant, controls.u, self._params)
+        self._leader_now = leader_next
 
     def _wait(self, k: int, want_ctrl: bool, leader_round: int):
         """Wait for round k's answers (if ``want_ctrl``: each follower's validated float
@@ -661,6 +793,7 @@ class Plant:
             self.telemetry = TelemetrySender(self.tel_pub)
             token = None
             k = 0
+            locked = False
             status = EXIT_OK
             loop_gc = RoundLoopGC()
             loop_s = 0.0
@@ -674,46 +807,24 @@ class Plant:
                 self.running = True
                 token = session.liveliness().declare_token(keys.alive("plant"))
                 log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds")
-                tolerant = self.tolerant
-                meas_codec = wire.MeasEncoder(self.run_id, self.digest)
-                watchdog, meas_key = self.watchdog, keys.prefix + "/meas"
-                watchdog.arm(self.timeout_s)
+                self._meas_codec = wire.MeasEncoder(self.run_id, self.digest)
+                self._meas_key = keys.prefix + "/meas"
+                self._params, self._loop_gc = params, loop_gc
+                self.watchdog.arm(self.timeout_s)
                 self._ask_leader(0)
-                _, leader = self._wait(0, False, 0)
-                plant = plant_init(sc)
-                sensing = sensing_init(params)
+                _, self._leader_now = self._wait(0, False, 0)
+                self._plant = plant_init(sc)
+                self._sensing = sensing_init(params)
                 loop_gc.start()
                 t0 = time.perf_counter()
                 cpu0 = cpu_s()
-                for k in range(sc.rounds):
-                    self.k = log.k = k
-                    loop_gc.tick(k)
-                    log.tick()
-                    watchdog.arm(self.timeout_s)  # the round's bound covers its puts too
-                    if self._joins:
-                        self._take_back(k)
-                    self._open_round(k)  # before the measurements: the answers may come right after them
-                    if tolerant:
-                        self._fill_lost(self._round)
-                    meas, sensing, faults = sense(plant, leader, sensing, params)
-                    payloads = meas_codec.encode_all(meas)  # N wire.encode_measurement in one compiled call
-                    self._putting = (time.monotonic(), meas_key)
-                    out = self.out
-                    for i0, (p, m) in enumerate(zip(meas_pubs, payloads)):
-                        if out and i0 + 1 in out:
-                            continue  # a lost follower: no measurement (its body is still sensed by the others)
-                        p.put(m)
-                    self._putting = None
-                    self._ask_leader(k + self.leader_batch)
-                    self._log_done()  # log round k−1 while the followers compute round k
-                    blocks, leader_next = self._wait(k, True, k + 1)
-                    controls = Controls.from_blocks(blocks, self.dims.p, self.dims.n_params)
-                    if tolerant:
-                        self._rows, self._done_answered = controls.flat, self._answered
-                    self._done = (plant, leader, meas, controls, faults)
-                    plant = plant_step(plant, controls.u, params)
-                    leader = leader_next
+                if sc.rounds:
+                    with self._lock:
+                        self._head(0)
+                    self._drive()  # the rounds: run by the answer thread, or by this one when it cannot  # the rounds: run by the answer thread, or by this one when it cannot
+                plant, leader = self._plant, self._leader_now
                 loop_s = time.perf_counter() - t0
+                self._closing = True
                 k = sc.rounds
                 self.k = log.k = k
                 self._log_done()
@@ -724,7 +835,7 @@ class Plant:
                 stats = {"rounds": sc.rounds, "loop_s": loop_s, "batches": self._seq,
                          "rejected": log.rejected, "peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(),
                          "loop_cpu_s": cpu_s() - cpu0, **self.telemetry.stats()}
-                if tolerant:
+                if self.tolerant:
                     stats.update(outages=self.outages[:MAX_OUTAGES_SENT], outages_total=len(self.outages),
                                  late_answers=self.late)
                 if not tel_done:
@@ -733,8 +844,13 @@ class Plant:
                 log.event("finished", f"{sc.rounds} rounds in {loop_s:.3f} s", stats=stats)
                 self._stop_all(meas_pubs, req_pub, "run finished", "info")
             except Exception as exc:  # noqa: BLE001 - every failure ends the run the same clean way
+                self._closing = True  # the answer thread starts no round from here on
                 ignore_stop_signals()
                 self.running = False
+                # the round state is the answer thread's while it runs a round; one stuck in a
+                # put (a subscriber that stopped reading) is not waited for
+                locked = self._lock.acquire(timeout=CLOSE_LOCK_S)
+                k = self.k
                 if isinstance(exc, Stopped):
                     exc = Abort(f"plant stopped by {exc} during round {k}", None, k)
                 elif not isinstance(exc, Abort):
@@ -761,6 +877,8 @@ class Plant:
                 self._stop_all(meas_pubs, req_pub, exc.text, "error")
                 status = EXIT_ABORTED
             finally:
+                if locked:
+                    self._lock.release()
                 loop_gc.stop()
                 self.running = False
                 self.watchdog.close()
