@@ -274,6 +274,7 @@ class Plant:
         self._lock = threading.Lock()
         self._closing = False  # the main thread is ending the run: the answer thread starts no round
         self._finished = False  # the last round's controls are applied
+        self.rounds_from_answer_thread = 0  # rounds started by ``_round_complete`` (the rest: by the main thread)
         self._plant = self._leader_now = self._sensing = self._meas = self._faults = None
 
     # ------------------------------------------------------------------ telemetry
@@ -544,6 +545,7 @@ class Plant:
         if not self._closing and lock.acquire(blocking=False):
             try:
                 if self._round is r and r.k + 1 < self.sc.rounds and self._can_go_on(r):
+                    self.rounds_from_answer_thread += 1
                     self._advance()
                     return
             except Exception as exc:  # noqa: BLE001 - the main thread ends the run with it
@@ -841,7 +843,9 @@ class Plant:
                 if not tel_done:
                     log.error(f"{self.telemetry.waiting} telemetry batches not sent after {TELEMETRY_CLOSE_S:g} s: "
                               f"the telemetry sender is blocked in a put (a reader that stopped reading)")
-                log.event("finished", f"{sc.rounds} rounds in {loop_s:.3f} s", stats=stats)
+                stats["rounds_from_answer_thread"] = self.rounds_from_answer_thread
+                log.event("finished", f"{sc.rounds} rounds in {loop_s:.3f} s ({self.rounds_from_answer_thread} "
+                                      "started from the answer thread)", stats=stats)
                 self._stop_all(meas_pubs, req_pub, "run finished", "info")
             except Exception as exc:  # noqa: BLE001 - every failure ends the run the same clean way
                 self._closing = True  # the answer thread starts no round from here on

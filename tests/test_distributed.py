@@ -73,6 +73,23 @@ def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_p
     assert all(dist.final[name].tobytes() == ref.final[name].tobytes() for name in ref.final)
 
 
+def test_rounds_run_by_the_answer_thread_or_the_main_thread_give_the_in_process_numbers(tmp_path, run_ids):
+    """The plant's round is started by the thread that takes the last answer when the next
+    leader state is at hand, else by the main thread once it is (plant/process.py "Who
+    runs a round"); with one leader state per batch, asked a round ahead, both happen in
+    one run.  Where a round ran must not change a bit."""
+    sc = short("paper-case-3", 300, "runtime.leader_batch_rounds=1")
+    res = distributed_run(sc, tmp_path / "dist", run_ids("turns"))
+    assert res.error is None and res.rounds == sc.rounds, res.error
+    events = (tmp_path / "dist" / "logs" / "events.log").read_text()
+    line = next(x for x in events.splitlines() if "[plant] info: 300 rounds in" in x)
+    from_answer_thread = int(line.split("(")[1].split()[0])
+    assert 0 < from_answer_thread < sc.rounds, line  # the last round always ends on the main thread
+    cmp = compare_runs(tmp_path / "dist", inproc_run(sc, tmp_path / "ref"))
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+    assert cmp.rounds_a == cmp.rounds_b == sc.rounds
+
+
 def test_zflock_run_is_distributed_and_compare_reports_differences(tmp_path, run_ids):
     rid = run_ids("cli")
     d, i, j = tmp_path / "d", tmp_path / "i", tmp_path / "j"
