@@ -349,7 +349,10 @@ def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
         if not kills and rounds_logged >= 30:
             kills.append((child.pid, rounds_logged))
             os.kill(child.pid, signal.SIGKILL)
-        elif len(kills) == 1 and child.pid != kills[0][0] and rounds_logged >= kills[0][1] + 400:
+        elif (len(kills) == 1 and child.pid != kills[0][0] and rounds_logged >= kills[0][1] + 400
+              and run.outage_tracker.outages and run.outage_tracker.outages[0]["to_round"] is not None):
+            # killed again only once it has rejoined (the logged rounds show it answering):
+            # 400 rounds alone were 0.3 s at 0.7 ms a round, sometimes less than its restart took
             kills.append((child.pid, rounds_logged))
             os.kill(child.pid, signal.SIGKILL)
 
