@@ -841,14 +841,21 @@ class DistributedRun:
     def _await_end_event(self, writer, wait_s: float = 1.0) -> wire.Event | None:
         """The plant's finished/abort event, if it arrives within ``wait_s`` of the last
         message taken in: a backlog of telemetry queued ahead of it (a monitor slower than
-        the run) is worked through first, however long that takes."""
+        the run) is worked through first, however long that takes.  A claim that stands —
+        a 'finished' with the final record logged, an 'abort' no logged round has gone
+        past — ends the wait at once; one that does not yet (a forged 'finished' read
+        before the plant's own, which is still queued behind its last telemetry) is
+        returned only when nothing more comes within ``wait_s``."""
         deadline = time.monotonic() + wait_s
         while True:
-            if self.claims:
-                fin = [c.ev for c in self.claims if c.ev.kind == "finished"]
-                return (fin or [self.claims[-1].ev])[-1]
+            fin = [c.ev for c in self.claims if c.ev.kind == "finished"]
+            standing = [c.ev for c in self.claims
+                        if (c.ev.kind == "finished" and self.final_logged)
+                        or (c.ev.kind == "abort" and self.last_k < c.ev.k)]
+            if standing:
+                return ([e for e in standing if e.kind == "finished"] or standing)[-1]
             if time.monotonic() >= deadline:
-                return None
+                return (fin or [self.claims[-1].ev])[-1] if self.claims else None
             kind, _, _ = self._pump(writer, 0.05)
             if kind == "tel":
                 deadline = time.monotonic() + wait_s

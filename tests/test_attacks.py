@@ -95,6 +95,50 @@ def test_a_forged_finished_neither_ends_the_run_nor_makes_it_ok(tmp_path, run_id
     assert "a 'finished' on event/plant at round" in events_log(tmp_path)
 
 
+def test_the_end_awaited_after_the_plant_left_is_its_own_finished_not_a_forged_one_read_first(tmp_path):
+    """The plant's token can leave before its last telemetry and its own 'finished' are
+    read; a forged 'finished' already claimed must not end the run then, before the final
+    record is in (it did: the full suite under load failed the forged-finished run as
+    "reported 'finished' after 30 of 300 rounds").
+    A claim that stands (a real abort) still ends the wait at once, and a lone forged
+    claim is what is returned when nothing more comes."""
+    from orchestrator.distributed import DistributedRun, _Claim
+
+    sc = scenario(300)
+    planned = sc.rounds
+    forged = wire.Event("finished", "info", "30 rounds", "plant", 30, stats={"rounds": 30})
+    real = wire.Event("finished", "info", f"{planned} rounds", "plant", planned, stats={"rounds": planned})
+
+    run = DistributedRun(sc, tmp_path, "zt-endwait", {})
+    run.claims.append(_Claim(forged, time.monotonic(), 30))
+    queued = [("tel", None), ("ev", real)]
+
+    def pump(writer, timeout_s):  # the final record, then the plant's own end event
+        kind, ev = queued.pop(0) if queued else (None, None)
+        if kind == "tel":
+            run.final_logged, run.rounds_logged, run.last_k = True, planned, planned - 1
+        elif ev is not None:
+            run.claims.append(_Claim(ev, time.monotonic(), planned))
+        return kind, None, ev
+
+    run._pump = pump
+    ended = run._await_end_event(None, 1.0)
+    assert run.final_logged and ended is not None and run._verdict(None, ended) is None
+
+    lone = DistributedRun(sc, tmp_path, "zt-endwait2", {})
+    lone.claims.append(_Claim(forged, time.monotonic(), 30))
+    lone._pump = lambda writer, timeout_s: (time.sleep(timeout_s), (None, None, None))[1]
+    t0 = time.monotonic()
+    assert lone._await_end_event(None, 0.2) is forged and time.monotonic() - t0 >= 0.2
+
+    abort = wire.Event("abort", "error", "agent-2 is gone", "plant", 40, who="agent-2")
+    aborted = DistributedRun(sc, tmp_path, "zt-endwait3", {})
+    aborted.last_k = 39
+    aborted.claims.append(_Claim(abort, time.monotonic(), 40))
+    aborted._pump = lambda writer, timeout_s: pytest.fail("a standing abort needs no more messages")
+    assert aborted._await_end_event(None, 5.0) is abort
+
+
 def test_a_forged_finished_then_a_lost_plant_names_what_is_missing(tmp_path, run_ids):
     """The issue's run: 'finished' after 301 of 6000 rounds, status ok.  Here the plant is
     killed right after the forged end: the run fails naming the rounds that are missing."""
