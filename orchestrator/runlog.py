@@ -44,7 +44,7 @@ appended to the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames wit
 length and a CRC-32), which goes once the chunk is in chunk files.  A flush therefore
 rewrites no file: on ext4 a rename over an existing file or a truncation forces the new
 data out at once (``auto_da_alloc``), ≈ 0.2 ms of CPU a file, and a flush used to do that
-for every array's chunk and metadata (``benchmarks/notes-storeflush.md``).  Every array's
+for every array's chunk and metadata (``benchmarks/README.md, "Phase C"``).  Every array's
 ``.zarray`` and the group's ``.zattrs`` are written when the store is created and when it
 is closed; readers in between use the consolidated metadata, as zarr-python 3 and xarray
 do by default.  A run killed at any moment leaves a store whose metadata names only rows

@@ -1,5 +1,5 @@
 """Start-up of a large run (issue #12: 256 followers under 5 s): what a listener of the
-run accepts at once (benchmarks/notes-startup.md has the figures)."""
+run accepts at once (benchmarks/README.md, "Phase C" has the figures)."""
 import json
 import tempfile
 from pathlib import Path

@@ -50,7 +50,7 @@ orchestrator and the monitor), and writes it compactly (``access_control``): a r
 construction it replaced as its oracle).  At 256 followers a follower's config took
 ≈ 1.5 ms of CPU to build and now ≈ 0.05 ms; the plant's is 1036 rules / 208 kB instead
 of 2068 / 478 kB, which it builds, Zenoh parses and installs in ≈ 44 instead of ≈ 104 ms
-per session (benchmarks/notes-startup.md).
+per session (benchmarks/README.md, "Phase C").
 """
 from __future__ import annotations
 
