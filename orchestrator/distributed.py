@@ -296,6 +296,8 @@ class DistributedRun:
             try:
                 if self.forkserver is None:
                     self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
+                    if self.credentials is not None:
+                        self.forkserver.remove_at_exit(self.credentials.private_paths)
                 got = self.forkserver.spawn_many([(name, f"{module}.process", cmd[3:], out_path, err_path)
                                                   for name, module, _, _, cmd, out_path, err_path in planned],
                                                  together=together)
@@ -605,6 +607,8 @@ class DistributedRun:
                 self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
             if self.security:
                 self._issue_credentials()
+                if self.forkserver is not None:  # the keys go with the server even if we are killed
+                    self.forkserver.remove_at_exit(self.credentials.private_paths)
             session = self._open_session()
             self.inbox.subscribe(session, self.keys.telemetry, self.tel_gate)
             self.inbox.subscribe(session, self.keys.event_all, self.ev_gate)

@@ -27,7 +27,10 @@ forked and the child leads its own session, so its process group can be signalle
 then on (or ``{"name", "error"}``), ``{"exit": pid, "code": c}`` when a child ends (``c``
 as ``subprocess.Popen.returncode``: −N for signal N; always after its pid).  When its
 stdin closes (the orchestrator is done, or gone), the server kills what is left of its
-children, held or not, and exits, so nothing outlives the run.
+children, held or not, removes the paths a ``{"remove_at_exit": [path, ...]}`` line named
+(a secured run's key directory and bundles: the private keys do not outlive an
+orchestrator killed with SIGKILL, which cannot remove them itself), and exits, so nothing
+outlives the run.
 """
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ import importlib
 import json
 import os
 import selectors
+import shutil
 import signal
 import subprocess
 import sys
@@ -160,6 +164,7 @@ def serve() -> int:
     sel.register(wake_r, selectors.EVENT_READ)
     buf = b""
 
+    leftovers: list[str] = []  # removed at exit (remove_at_exit)
     gate = None  # (read, write) ends of the pipe the children of a held batch wait on
     starting: dict[int, tuple[str, int]] = {}  # started pipe's read end -> (name, pid), pid not reported yet
     ended_early: dict[int, int] = {}  # pid not reported yet -> its exit code
@@ -208,6 +213,8 @@ def serve() -> int:
                             kill(pid, signal.SIGKILL)
                         except (ProcessLookupError, PermissionError):
                             pass
+                for path in leftovers:
+                    shutil.rmtree(path, ignore_errors=True)
                 return 0
             buf += data
             # every request in the buffer is forked at once; each pid is reported when its
@@ -216,6 +223,9 @@ def serve() -> int:
             while b"\n" in buf:
                 line, buf = buf.split(b"\n", 1)
                 req = json.loads(line)
+                if isinstance(req.get("remove_at_exit"), list):
+                    leftovers += [str(p) for p in req["remove_at_exit"]]
+                    continue
                 if req.get("release"):  # the held batch is forked: let it run
                     if gate is not None:
                         os.close(gate[0])
@@ -349,6 +359,15 @@ class ForkServer:
                     if p.pid in self._early:
                         p._ended(self._early.pop(p.pid))
         return out
+
+    def remove_at_exit(self, paths) -> None:
+        """Have the server remove ``paths`` (directories) when its stdin closes — also when
+        this process is killed and cannot remove them itself."""
+        try:
+            self.proc.stdin.write((json.dumps({"remove_at_exit": [str(p) for p in paths]}) + "\n").encode())
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass
 
     def _last_log_line(self) -> str:
         try:

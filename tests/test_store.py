@@ -284,12 +284,20 @@ def test_kill_9_of_an_inprocess_run_keeps_every_flushed_round(tmp_path):
 
 
 def test_kill_9_of_a_distributed_orchestrator_keeps_every_flushed_round(tmp_path, run_ids):
+    """... and leaves no private key behind: the fork server removes the secured run's key
+    directory when the orchestrator is gone (it was left, 0700, in the temp dir)."""
     rid, run_dir = run_ids("kill9"), tmp_path / "run"
+    keys_base = tmp_path / "tmp"  # where the run's key directory goes (TMPDIR, no XDG_RUNTIME_DIR)
+    keys_base.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "XDG_RUNTIME_DIR"} | {"TMPDIR": str(keys_base)}
     proc = subprocess.Popen([sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--quiet", "--rerun", "off",
                              "--no-figures", "--out", str(run_dir), "--run-id", rid],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+                            env=env)
     try:
         _wait_for_store(run_dir, 300, proc)
+        key_dirs = list(keys_base.glob("zflock-*"))
+        assert len(key_dirs) == 1 and any(key_dirs[0].glob("*.key")), key_dirs
         time.sleep(0.3)
         os.kill(proc.pid, signal.SIGKILL)  # the orchestrator alone: its children see it gone and stop
         proc.wait()
@@ -298,6 +306,10 @@ def test_kill_9_of_a_distributed_orchestrator_keeps_every_flushed_round(tmp_path
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert _assert_prefix_of_reference(run_dir, make_scenario("paper-case-1")) >= 300
+    deadline = time.monotonic() + 10
+    while key_dirs[0].exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not key_dirs[0].exists(), sorted(p.name for p in key_dirs[0].iterdir())
 
 
 def test_compare_of_runs_of_different_length_says_so_plainly(tmp_path):

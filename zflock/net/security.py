@@ -23,7 +23,8 @@ Files (``RunCredentials``):
 KEY_DIR is a fresh 0700 directory outside the run directory (under ``$XDG_RUNTIME_DIR``
 when it is a private directory, else the system temp dir); every key file is created
 0600 with ``O_EXCL``; KEY_DIR and the bundles are removed when the run ends
-(``RunCredentials.close``).  Processes get paths on their command line, never key
+(``RunCredentials.close``), and by the run's fork server when the orchestrator is killed
+(``ForkServer.remove_at_exit``: the server sees its stdin close).  Processes get paths on their command line, never key
 material.
 
 Least privilege (``access_control``).  Each process builds its own Zenoh
@@ -311,6 +312,11 @@ class RunCredentials:
         except BaseException:
             self.close()
             raise
+
+    @property
+    def private_paths(self) -> list[Path]:
+        """What ``close`` removes: the key directory and the bundles."""
+        return list(self._made)
 
     def close(self) -> None:
         """Remove every private key this run wrote (the key directory and the bundles)."""
