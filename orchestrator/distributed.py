@@ -88,7 +88,7 @@ from orchestrator.progress import RunProgress
 from orchestrator.runlog import RunLogWriter, StoreError
 from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
 from zflock.net import wire
-from zflock.net.inbox import CONTROL, Backlog, Gate, Inbox, RejectLog
+from zflock.net.inbox import Backlog, Gate, Inbox, RejectLog
 
 if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
@@ -993,7 +993,7 @@ class DistributedRun:
                 others.append((name, f"{name}'s process is stopped (SIGSTOP or a debugger)"))
             elif name not in present:
                 (causes.append if name == "plant" else others.append)(
-                    f"the plant's liveliness token is gone" if name == "plant"
+                    "the plant's liveliness token is gone" if name == "plant"
                     else (name, f"{name}'s liveliness token is gone"))
         if not causes and not others:
             causes.append("the plant is alive (liveliness token present) but neither advances nor reports")
