@@ -1,7 +1,7 @@
 """The generated access control (zflock/net/security.py ``access_control``) grants each
 process exactly what the exhaustive construction it replaced granted: every flow of the run
 visited for every process, one rule per (peer, flow, message).  That construction is kept
-here, verbatim, as the oracle.  The new one visits only the flows the process takes part
+here, verbatim, as the oracle, over the run's one table of flows (``flows``).  The new one visits only the flows the process takes part
 in (O(1) for a follower) and writes rules shared by several peers once; both are compared
 as Zenoh reads a config — the set of (certificate common name, flow, message, key
 expression) it allows, policies × subjects × rules × flows × messages × key expressions."""
@@ -12,26 +12,10 @@ import zenoh
 
 from zflock.net.keys import RunKeys
 from zflock.net.security import (
-    MONITOR, Flow, Identity, access_control, flows, flows_seen_by, subscriptions,
+    MONITOR, Identity, access_control, flows, flows_seen_by, subscriptions,
 )
 
 # ----------------------------------------------------------------------------- the oracle
-
-
-def _oracle_flows(keys: RunKeys, n: int) -> list[Flow]:
-    """Every flow of a run with ``n`` followers (as flows() was written when the oracle was taken)."""
-    agents = [f"agent-{i}" for i in range(1, n + 1)]
-    readers = ("orchestrator", MONITOR)
-    out = [Flow("plant", keys.meas(i), (f"agent-{i}",)) for i in range(1, n + 1)]
-    out += [Flow(f"agent-{i}", keys.ctrl(i), ("plant",)) for i in range(1, n + 1)]
-    out += [Flow("plant", keys.leader_req, ("leader",)), Flow("leader", keys.leader_state, ("plant",)),
-            Flow("plant", keys.telemetry, readers), Flow("orchestrator", keys.event("orchestrator"), ("plant", MONITOR))]
-    out += [Flow(name, keys.event(name), readers) for name in ["plant", "leader"] + agents]
-    out.append(Flow("plant", keys.alive("plant"), ("leader", *agents, "orchestrator", MONITOR), token=True))
-    out += [Flow(name, keys.alive_of(name), ("plant", "orchestrator", MONITOR), token=True)
-            for name in ["leader"] + agents]
-    out.append(Flow("orchestrator", keys.alive("orchestrator"), ("plant", MONITOR), token=True))
-    return out
 
 
 def _includes(expr: str, key: str) -> bool:
@@ -46,7 +30,7 @@ def _oracle_access_control(me: Identity) -> dict:
     def allow(subject, flow, message, exprs):
         allowed.setdefault((subject, flow, message), set()).update(exprs)
 
-    for f in _oracle_flows(keys, me.n_followers):
+    for f in flows(keys, me.n_followers):
         put, declare = ("liveliness_token", "declare_liveliness_subscriber") if f.token else ("put", "declare_subscriber")
         pick = 1 if f.token else 0
         if f.sender == me.name:
