@@ -643,22 +643,17 @@ class Plant:
         self._plant = plant_step(self._plant, controls.u, self._params)
         self._leader_now = leader_next
 
-    def _wait(self, k: int, want_ctrl: bool, leader_round: int):
-        """Wait for round k's answers (if ``want_ctrl``: each follower's validated float
-        block, gathered by ``_on_ctrl``) and the leader state of ``leader_round``; returns
-        (blocks, that state).  Raises Abort on timeout, a lost process, a stop request or a
-        conflict."""
-        r = self._round if want_ctrl else None
-        have = self._leader
-        get, log = self.inbox.get, self.log
-        leader_gate = self.leader_gate
+    def _wait_first_leader_state(self):
+        """Wait for the leader's state of round 0 (before any measurement goes out; every
+        later round is moved on by ``_round_complete`` or ``_drive``) and return it.
+        Raises Abort on timeout, a lost process, a stop request or an error."""
+        have, get, log, leader_gate = self._leader, self.inbox.get, self.log, self.leader_gate
         while True:
             if self._abort is not None:
                 raise self._abort
             if self.lost:
-                self._check(k, r.blocks if r is not None else None, have.get(leader_round))
-            complete = r is None or not r.missing
-            if complete and leader_round in have:
+                self._check(0, None, have.get(0))
+            if 0 in have:
                 break
             try:
                 gate, what, payload = get(timeout=1.0)
@@ -667,17 +662,15 @@ class Plant:
                 continue
             if gate is leader_gate:
                 self._take_leader(payload)
-            elif gate is WAKE:  # a lost process, the watchdog, or the round's last answer
-                if self.lost or not (r is None or not r.missing) or leader_round not in have:
-                    self._check(k, r.blocks if r is not None else None, have.get(leader_round))
+            elif gate is WAKE:  # a lost process or the watchdog: the state is not in yet
+                self._check(0, None, None)
             elif gate is CONTROL:
                 if what == "error":
                     raise payload
             else:
-                self._on_event(payload, k)
+                self._on_event(payload, 0)
         self.watchdog.disarm()
-        have.pop(leader_round - 2, None)  # rounds arrive in order and each round drops the one before
-        return (r.blocks if r is not None else [None] * self.n), have[leader_round]
+        return have[0]
 
     def _second_ctrl(self, i: int, key: str, payload: bytes, exc: wire.WireError, k: int) -> "Abort | None":
         """An answer of agent-i that is not one for round k: a conflict if it is a valid,
@@ -814,7 +807,7 @@ class Plant:
                 self._params, self._loop_gc = params, loop_gc
                 self.watchdog.arm(self.timeout_s)
                 self._ask_leader(0)
-                _, self._leader_now = self._wait(0, False, 0)
+                self._leader_now = self._wait_first_leader_state()
                 self._plant = plant_init(sc)
                 self._sensing = sensing_init(params)
                 loop_gc.start()
