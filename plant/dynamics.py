@@ -26,6 +26,7 @@ reads the measurement.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -46,6 +47,11 @@ class PlantParams:
     sensing_radius_m: float
     links: LinkModel | None = None  # [network] impairments, None for perfect links
     actuator: PlantSpec | None = None  # [plant] with u_max_N set, None for no limit
+
+    @cached_property
+    def compiled_form(self) -> tuple[int, np.ndarray] | None:
+        """``kernels.model_form`` of the model, made once (None: no compiled RK4)."""
+        return kernels.model_form(self.model) if kernels.AVAILABLE else None
 
 
 def plant_params_from_scenario(sc: Scenario) -> PlantParams:
@@ -83,7 +89,8 @@ def measure(state: PlantState, leader: LeaderState, R: float) -> Measurements:
         q, qd = np.ascontiguousarray(state.q, dtype=float), np.ascontiguousarray(state.qd, dtype=float)
         offsets, cols, rel_q, rel_qd = kernels.neighbour_csr(q, qd, np.ascontiguousarray(leader.q, dtype=float),
                                                              np.ascontiguousarray(leader.qd, dtype=float), R)
-        return Measurements(state.round, state.q.copy(), state.qd.copy(), offsets, cols, rel_q, rel_qd)
+        # the kernel's arrays are new, C-contiguous float64 / int64, and so are the copies
+        return Measurements.of_fresh(int(state.round), q.copy(), qd.copy(), offsets, cols, rel_q, rel_qd)
     return measure_numpy(state, leader, R)
 
 
@@ -227,15 +234,24 @@ def plant_step(state: PlantState, u: np.ndarray, params: PlantParams) -> PlantSt
     commanded ones, limited first when the scenario sets ``plant.u_max_N``.  A non-finite
     u raises ``NonFiniteInput`` (a law that diverged, e.g. a barrier potential evaluated
     at a noisy distance beyond R), rather than integrating it into a NaN state."""
+    h = params.dt_s / params.substeps
+    form = params.compiled_form
+    if form is not None and params.actuator is None and type(u) is np.ndarray and u.dtype == np.float64 \
+            and u.shape == state.q.shape:
+        # the usual case in one compiled call: u checked finite, the same RK4 (kernels plant_rk4) into new arrays
+        try:
+            got = kernels.plant_step_rk4(form[0], form[1], state.q, state.qd, u, params.theta, h, params.substeps)
+        except (ValueError, TypeError):  # a state of another dtype or shape: the general path converts or says why
+            got = None
+        if got is not None:
+            return PlantState(round=state.round + 1, t=(state.round + 1) * params.dt_s, q=got[0], qd=got[1])
     u = np.asarray(u, dtype=float)
     if u.shape != state.q.shape:
         raise ValueError(f"controls have shape {u.shape}, expected {state.q.shape}")
     _check_finite(u, state.round)
     if params.actuator is not None:
         u = faults.saturate(u, params.actuator)[0]
-    h = params.dt_s / params.substeps
     q, qd = state.q, state.qd
-    form = kernels.model_form(params.model) if kernels.AVAILABLE else None
     if form is not None:  # the same RK4, compiled (zflock/core/kernels.py plant_rk4)
         q, qd = np.ascontiguousarray(q, dtype=float), np.ascontiguousarray(qd, dtype=float)
         q_next, qd_next = np.empty_like(q), np.empty_like(qd)

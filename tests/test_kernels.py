@@ -174,6 +174,36 @@ def test_compiled_rk4_is_numpys_to_a_few_ulp(model_kind):
         assert not np.array_equal(qn, q)
 
 
+@pytest.mark.parametrize("model_kind", list(MODELS))
+def test_the_plants_one_call_step_is_plant_rk4_bit_for_bit(model_kind):
+    """``plant_step_rk4`` (plant_step's compiled path: u checked finite, RK4 into new
+    arrays) gives plant_rk4's floats exactly, on a strided u as the plant's Controls.u is;
+    a non-finite u anywhere gives None (plant_step then names it); bad shapes are refused."""
+    model = make_model(model_kind, **MODELS[model_kind])
+    n, p = 9, model.dof
+    rng = np.random.default_rng(11)
+    theta = rng.uniform(1.0, 3.0, size=(n, model.n_params))
+    q, qd = rng.normal(size=(n, p)) * 50, rng.normal(size=(n, p))
+    wide = rng.normal(size=(n, p + 5))
+    u = wide[:, 2:2 + p]  # a view with row stride p + 5, not C-contiguous
+    assert not u.flags.c_contiguous
+    code, mp = kernels.model_form(model)
+    for substeps in (1, 4):
+        qn, qdn = np.empty_like(q), np.empty_like(qd)
+        kernels.plant_rk4(code, mp, q, qd, np.ascontiguousarray(u), theta, 0.01 / substeps, substeps, qn, qdn)
+        got = kernels.plant_step_rk4(code, mp, q, qd, u, theta, 0.01 / substeps, substeps)
+        assert got[0].tobytes() == qn.tobytes() and got[1].tobytes() == qdn.tobytes()
+    for bad in (np.nan, np.inf, -np.inf):
+        for i, c in ((0, 0), (n - 1, p - 1), (n // 2, 1)):
+            ub = u.copy()
+            ub[i, c] = bad
+            assert kernels.plant_step_rk4(code, mp, q, qd, ub, theta, 0.01, 1) is None
+    with pytest.raises(ValueError):
+        kernels.plant_step_rk4(code, mp, q, qd, u[:-1], theta, 0.01, 1)
+    with pytest.raises(ValueError):
+        kernels.plant_step_rk4(code, mp, q, qd[:, :-1], u, theta, 0.01, 1)
+
+
 def _flock(n, spread, rng, p=3):
     q = rng.uniform(-spread, spread, size=(n, p))
     q[: n // 4] = q[0] + rng.normal(size=(n // 4, p)) * 30  # a dense cluster too
@@ -190,8 +220,11 @@ def test_neighbour_search_is_numpys_edge_for_edge(n, spread):
     state = PlantState(4, 0.04, q, qd)
     leader = LeaderState(4, 0.04, rng.normal(size=3) * 100, rng.normal(size=3), np.zeros(3))
     a, b = measure(state, leader, 200.0), measure_numpy(state, leader, 200.0)
-    for x, y in zip((a.offsets, a.cols, a.rel_q, a.rel_qd), (b.offsets, b.cols, b.rel_q, b.rel_qd)):
+    for x, y in zip((a.q, a.qd, a.offsets, a.cols, a.rel_q, a.rel_qd), (b.q, b.qd, b.offsets, b.cols, b.rel_q, b.rel_qd)):
         assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
+        assert x.flags.c_contiguous and not x.flags.writeable and not y.flags.writeable  # both read-only
+    assert a.round == b.round == 4 and type(a.round) is int
+    assert state.q.flags.writeable and not np.shares_memory(a.q, state.q)  # the plant's own state is not frozen
     assert np.array_equal(adjacency(q, leader.q, 200.0), adjacency_numpy(q, leader.q, 200.0))
     for grid in (False, True):  # and the two compiled searches against each other
         got = kernels._ext.neighbour_csr(q, qd, leader.q, leader.qd, 200.0, grid)

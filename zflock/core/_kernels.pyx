@@ -509,22 +509,12 @@ def law_step_all(const int64_t[:, ::1] icfg, const double[:, ::1] fcfg, int64_t 
 
 # ----------------------------------------------------------------------------- the plant
 
-def plant_rk4(int code, const double[::1] mp, const double[:, ::1] q, const double[:, ::1] qd,
-              const double[:, :] u, const double[:, :] theta, double h, int substeps,
-              double[:, ::1] q_out, double[:, ::1] qd_out):
-    """``substeps`` classical RK4 steps of size h for every follower under held u
-    (plant/dynamics.py ``_rk4``; the followers' dynamics are independent given u, so
-    row by row)."""
+cdef void _rk4_rows(int code, const double* mpp, const double[:, :] q, const double[:, :] qd,
+                    const double[:, :] u, const double[:, :] theta, double h, int substeps,
+                    double[:, ::1] q_out, double[:, ::1] qd_out) noexcept nogil:
+    """The loop of ``plant_rk4`` on buffers whose shapes are checked."""
     cdef Py_ssize_t n = q.shape[0], p = q.shape[1], i, c
     cdef int s
-    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or q_out.shape[0] != n or qd_out.shape[0] != n
-            or qd.shape[1] != p or u.shape[1] != p or q_out.shape[1] != p or qd_out.shape[1] != p
-            or p > MAX_P or theta.shape[1] > MAX_NPAR):
-        raise ValueError("plant_rk4: buffers of inconsistent shapes")
-    if (code == MODEL_LVLH and (p != 3 or theta.shape[1] != 1) or code == MODEL_ARM and (p != 2 or theta.shape[1] != 5)
-            or code == MODEL_DAMPED and theta.shape[1] != 2 or code == MODEL_DOUBLE_INTEGRATOR and theta.shape[1] != 1
-            or not (MODEL_LVLH <= code <= MODEL_ARM)):
-        raise ValueError(f"plant_rk4: model code {code} does not fit p = {p}, pθ = {theta.shape[1]}")
     cdef double ui[MAX_P]
     cdef double th[MAX_NPAR]
     cdef double k1v[MAX_P]
@@ -539,36 +529,81 @@ def plant_rk4(int code, const double[::1] mp, const double[:, ::1] q, const doub
     cdef double cv[MAX_P]
     cdef double hh = 0.5 * h
     cdef double h6 = h / 6.0
+    for i in range(n):
+        for c in range(p):
+            ui[c] = u[i, c]
+            cq[c] = q[i, c]
+            cv[c] = qd[i, c]
+        for c in range(theta.shape[1]):
+            th[c] = theta[i, c]
+        for s in range(substeps):
+            # k1 = (q̇, f(q, q̇)); the stage's position rate is the velocity it is evaluated at
+            _accel(code, mpp, <int>p, cq, cv, ui, th, k1v)
+            for c in range(p):
+                xq[c] = cq[c] + hh * cv[c]
+                k2q[c] = cv[c] + hh * k1v[c]
+            _accel(code, mpp, <int>p, xq, k2q, ui, th, k2v)
+            for c in range(p):
+                xq[c] = cq[c] + hh * k2q[c]
+                k3q[c] = cv[c] + hh * k2v[c]
+            _accel(code, mpp, <int>p, xq, k3q, ui, th, k3v)
+            for c in range(p):
+                xq[c] = cq[c] + h * k3q[c]
+                k4q[c] = cv[c] + h * k3v[c]
+            _accel(code, mpp, <int>p, xq, k4q, ui, th, k4v)
+            for c in range(p):
+                cq[c] = cq[c] + h6 * (cv[c] + 2.0 * k2q[c] + 2.0 * k3q[c] + k4q[c])
+                cv[c] = cv[c] + h6 * (k1v[c] + 2.0 * k2v[c] + 2.0 * k3v[c] + k4v[c])
+        for c in range(p):
+            q_out[i, c] = cq[c]
+            qd_out[i, c] = cv[c]
+
+
+def plant_rk4(int code, const double[::1] mp, const double[:, ::1] q, const double[:, ::1] qd,
+              const double[:, :] u, const double[:, :] theta, double h, int substeps,
+              double[:, ::1] q_out, double[:, ::1] qd_out):
+    """``substeps`` classical RK4 steps of size h for every follower under held u
+    (plant/dynamics.py ``_rk4``; the followers' dynamics are independent given u, so
+    row by row)."""
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1]
+    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or q_out.shape[0] != n or qd_out.shape[0] != n
+            or qd.shape[1] != p or u.shape[1] != p or q_out.shape[1] != p or qd_out.shape[1] != p
+            or p > MAX_P or theta.shape[1] > MAX_NPAR):
+        raise ValueError("plant_rk4: buffers of inconsistent shapes")
+    if (code == MODEL_LVLH and (p != 3 or theta.shape[1] != 1) or code == MODEL_ARM and (p != 2 or theta.shape[1] != 5)
+            or code == MODEL_DAMPED and theta.shape[1] != 2 or code == MODEL_DOUBLE_INTEGRATOR and theta.shape[1] != 1
+            or not (MODEL_LVLH <= code <= MODEL_ARM)):
+        raise ValueError(f"plant_rk4: model code {code} does not fit p = {p}, pθ = {theta.shape[1]}")
     cdef const double* mpp = &mp[0] if mp.shape[0] else NULL
     with nogil:
-        for i in range(n):
-            for c in range(p):
-                ui[c] = u[i, c]
-                cq[c] = q[i, c]
-                cv[c] = qd[i, c]
-            for c in range(theta.shape[1]):
-                th[c] = theta[i, c]
-            for s in range(substeps):
-                # k1 = (q̇, f(q, q̇)); the stage's position rate is the velocity it is evaluated at
-                _accel(code, mpp, <int>p, cq, cv, ui, th, k1v)
-                for c in range(p):
-                    xq[c] = cq[c] + hh * cv[c]
-                    k2q[c] = cv[c] + hh * k1v[c]
-                _accel(code, mpp, <int>p, xq, k2q, ui, th, k2v)
-                for c in range(p):
-                    xq[c] = cq[c] + hh * k2q[c]
-                    k3q[c] = cv[c] + hh * k2v[c]
-                _accel(code, mpp, <int>p, xq, k3q, ui, th, k3v)
-                for c in range(p):
-                    xq[c] = cq[c] + h * k3q[c]
-                    k4q[c] = cv[c] + h * k3v[c]
-                _accel(code, mpp, <int>p, xq, k4q, ui, th, k4v)
-                for c in range(p):
-                    cq[c] = cq[c] + h6 * (cv[c] + 2.0 * k2q[c] + 2.0 * k3q[c] + k4q[c])
-                    cv[c] = cv[c] + h6 * (k1v[c] + 2.0 * k2v[c] + 2.0 * k3v[c] + k4v[c])
-            for c in range(p):
-                q_out[i, c] = cq[c]
-                qd_out[i, c] = cv[c]
+        _rk4_rows(code, mpp, q, qd, u, theta, h, substeps, q_out, qd_out)
+
+
+def plant_step_rk4(int code, const double[::1] mp, const double[:, :] q, const double[:, :] qd,
+                   const double[:, :] u, const double[:, :] theta, double h, int substeps):
+    """``plant_rk4`` into new arrays, with u's finiteness checked first: (q_next, q̇_next),
+    or None when u holds a NaN or an infinity (plant/dynamics.py ``plant_step`` then says
+    where).  One call for the plant's whole step (its Python form made five)."""
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], i, c
+    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
+            or p > MAX_P or theta.shape[1] > MAX_NPAR):
+        raise ValueError("plant_step_rk4: buffers of inconsistent shapes")
+    if (code == MODEL_LVLH and (p != 3 or theta.shape[1] != 1) or code == MODEL_ARM and (p != 2 or theta.shape[1] != 5)
+            or code == MODEL_DAMPED and theta.shape[1] != 2 or code == MODEL_DOUBLE_INTEGRATOR and theta.shape[1] != 1
+            or not (MODEL_LVLH <= code <= MODEL_ARM)):
+        raise ValueError(f"plant_step_rk4: model code {code} does not fit p = {p}, pθ = {theta.shape[1]}")
+    for i in range(n):
+        for c in range(p):
+            if not isfinite(u[i, c]):
+                return None
+    q_next = np.empty((n, p))
+    qd_next = np.empty((n, p))
+    cdef double[:, ::1] qo = q_next
+    cdef double[:, ::1] qdo = qd_next
+    cdef const double* mpp = &mp[0] if mp.shape[0] else NULL
+    with nogil:
+        _rk4_rows(code, mpp, q, qd, u, theta, h, substeps, qo, qdo)
+    return q_next, qd_next
 
 
 # ----------------------------------------------------------------------------- the graph

@@ -179,6 +179,7 @@ if AVAILABLE:
     follower_round = _ext.follower_round
     alpha_dense_checked = _ext.alpha_dense
     plant_rk4 = _ext.plant_rk4
+    plant_step_rk4 = _ext.plant_step_rk4
 
     def neighbour_csr(q: np.ndarray, qd: np.ndarray, q0: np.ndarray, qd0: np.ndarray, R: float):
         """(offsets (n+1,), cols (E,), rel_q (E, p), rel_qd (E, p)) of Ḡ(t_k): follower i's

@@ -71,6 +71,19 @@ class Measurements(Sequence):
         self.q, self.qd, self.offsets, self.cols, self.rel_q, self.rel_qd = arrays
 
     @classmethod
+    def of_fresh(cls, round: int, q: np.ndarray, qd: np.ndarray, offsets: np.ndarray, cols: np.ndarray,
+                 rel_q: np.ndarray, rel_qd: np.ndarray) -> "Measurements":
+        """The same object from arrays already C-contiguous of the right dtypes (float64;
+        int64 for offsets and cols) and owned by no one else — what the compiled sensing
+        returns (plant/dynamics.py ``measure``): made read-only, not converted."""
+        self = cls.__new__(cls)
+        self.round = round
+        for a in (q, qd, offsets, cols, rel_q, rel_qd):
+            a.setflags(write=False)
+        self.q, self.qd, self.offsets, self.cols, self.rel_q, self.rel_qd = q, qd, offsets, cols, rel_q, rel_qd
+        return self
+
+    @classmethod
     def from_list(cls, measurements: "Sequence[Measurement]") -> "Measurements":
         """Stack follower 1..n's measurements (element i−1 is follower i's)."""
         ms = list(measurements)
