@@ -6,7 +6,7 @@
 Loop (design.md "Round k", steps 1 and 4): ``leader/req`` for rounds k .. k+n−1 →
 decode (run, sender "plant", and k the first round not sent yet: the plant asks for
 consecutive batches in order, ``runtime.leader_batch_rounds`` at a time, one batch ahead)
-→ ``leader_state(params, j)`` for each j → one ``leader/state`` message.  Rejected messages are counted and
+→ ``leader_states(params, k, n)`` (``leader_state`` of each round, at once) → one ``leader/state`` message.  Rejected messages are counted and
 dropped; a ``stop`` event on ``leader/req`` ends the process once the plant has left; a
 vanished plant ends it with status 3 (zflock/net/roleproc.py ``answer_plant``).  The liveliness token ``alive/leader/0`` is declared once the ``leader/state``
 publisher is matched by the plant.
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 
-from leader.trajectories import leader_params_from_scenario, leader_state
+from leader.trajectories import leader_params_from_scenario, leader_states
 from zflock.net import wire
 from zflock.net.cliargs import add_role_arguments
 from zflock.net.roleproc import answer_plant, load_role_inputs, role_main
@@ -35,8 +35,7 @@ def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:
     def answer(msg: dict, _requests: int) -> bytes:
         nonlocal next_round
         first, count = validate(msg, next_round)
-        reply = wire.encode_leader_states([leader_state(params, j) for j in range(first, first + count)],
-                                          keys.run_id, sc.digest)
+        reply = wire.encode_leader_states(leader_states(params, first, count), keys.run_id, sc.digest)
         next_round = first + count
         return reply
 

@@ -69,6 +69,33 @@ def leader_state(params: LeaderParams, k: int) -> LeaderState:
     return LeaderState(round=k, t=t, q=q, qd=qd, qdd=qdd)
 
 
+def leader_states(params: LeaderParams, first: int, count: int) -> list[LeaderState]:
+    """``[leader_state(params, k) for k in first .. first + count − 1]`` — the same floats,
+    bit for bit (each element is the same IEEE operations on the same t = k · dt;
+    tests/test_leader.py holds them together) — computed for the whole batch at once: the
+    leader process answers the plant's requests a batch at a time, and one call per round
+    cost more than the formulas."""
+    ks = range(first, first + count)
+    ts = [k * params.dt_s for k in ks]  # as leader_state: a Python int times a float
+    sp = params.spec
+    if sp.kind == "waypoints" or count == 0:
+        return [leader_state(params, k) for k in ks]
+    t = np.array(ts)[:, None]
+    if sp.kind == "constant":
+        q = sp.q0_m + sp.velocity_m_s * t
+        qd = np.broadcast_to(sp.velocity_m_s, q.shape).copy()
+        qdd = np.zeros_like(q)
+    elif sp.kind == "sinusoid":
+        w = 2.0 * np.pi / sp.period_s
+        ph = w * t + sp.phase_rad
+        q = sp.q0_m + sp.offset_m_s * t + (sp.amplitude_m_s / w) * (np.cos(sp.phase_rad) - np.cos(ph))
+        qd = sp.offset_m_s + sp.amplitude_m_s * np.sin(ph)
+        qdd = sp.amplitude_m_s * w * np.cos(ph)
+    else:
+        raise ValueError(f"leader.kind = {sp.kind!r}: unknown leader motion")
+    return [LeaderState(round=k, t=tk, q=q[j], qd=qd[j], qdd=qdd[j]) for j, (k, tk) in enumerate(zip(ks, ts))]
+
+
 def max_accel_norm(params: LeaderParams, horizon_s: float) -> float:
     """sup ||q̈_0(t)|| over [0, horizon] (closed form where there is one, else sampled)."""
     sp = params.spec

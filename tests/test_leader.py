@@ -49,3 +49,25 @@ def test_paper_sinusoid_velocity_and_bound():
         w = 2 * np.pi / 60
         np.testing.assert_allclose(qd, [0.1 * np.sin(w * t), 0.1 * np.cos(w * t), 0.2], atol=1e-15)
     assert max_accel_norm(lp, 600) == pytest.approx(0.1 * 2 * np.pi / 60, rel=1e-6)
+
+
+@pytest.mark.parametrize("make", [lambda: load_scenario("paper-case-1"), lambda: load_scenario("paper-case-2"),
+                                  _waypoint_scenario], ids=["constant", "sinusoid", "waypoints"])
+def test_a_batch_of_states_is_each_rounds_state_bit_for_bit(make):
+    """``leader_states`` (the leader process's batch) against ``leader_state`` per round (the
+    in-process run's): the same floats to the last bit, at rounds early, late and across the
+    waypoints' end, and read as the wire sends them."""
+    from leader.trajectories import leader_states
+    from zflock.net import wire
+
+    sc = make()
+    lp = leader_params_from_scenario(sc)
+    for first, count in [(0, 16), (1, 1), (4093, 64), (24990, 37), (int(250.0 / sc.dt_s) - 5, 11)]:
+        got = leader_states(lp, first, count)
+        want = [leader_state(lp, k) for k in range(first, first + count)]
+        assert [s.round for s in got] == list(range(first, first + count))
+        for a, b in zip(got, want):
+            assert a.t == b.t and type(a.t) is float
+            for x, y in ((a.q, b.q), (a.qd, b.qd), (a.qdd, b.qdd)):
+                assert x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes()
+        assert wire.encode_leader_states(got, "r", "d") == wire.encode_leader_states(want, "r", "d")
