@@ -237,7 +237,7 @@ class Plant:
         self.lost: list[str] = []
         self.k = 0
         # telemetry
-        self._pending: list[bytes] = []
+        self._pending: list = []  # the batch's records: bytes, or a round's values packed at the flush (_log_packed)
         self._pending_first_k = 0
         self._pending_last_k = 0
         self._last_flush = time.monotonic()
@@ -282,25 +282,34 @@ class Plant:
     def _log_record(self, record: dict) -> None:
         self._log_packed(record["k"], wire.pack_record(record))
 
-    def _log_packed(self, k: int, packed: bytes) -> None:
+    def _log_packed(self, k: int, item) -> None:
+        """Round k's record into the telemetry batch: its bytes, or the round's values
+        ``(plant_k, leader_k, meas, controls, faults, answered)``, packed at the flush."""
         if not self._pending:
             self._pending_first_k = k
-        self._pending.append(packed)
+        self._pending.append(item)
         self._pending_last_k = k
         if len(self._pending) >= self.batch_rounds or time.monotonic() - self._last_flush >= TELEMETRY_MAX_AGE_S:
             self._flush()
 
     def _log_done(self) -> None:
         if self._done is not None:
-            # wire.pack_round = pack_record(make_record(...)) (+ who answered, in a drift/restart run), compiled
-            self._log_packed(int(self._done[0].round), wire.pack_round(*self._done, answered=self._done_answered))
+            self._log_packed(int(self._done[0].round), (*self._done, self._done_answered))
             self._done = None
 
     def _flush(self) -> None:
+        """The batch out: its rounds packed here, one after the other — wire.pack_round =
+        pack_record(make_record(...)) (+ who answered, in a drift/restart run), compiled —
+        rather than one in each round, where a process woken once per round runs it with
+        cold caches at several times the cost (benchmarks/README.md, phase D).  What waits
+        is immutable (new arrays each round, read-only views) and bounded by the batch's
+        size and age."""
         self._last_flush = time.monotonic()
         if not self._pending:
             return
-        self.telemetry.send(wire.encode_telemetry(self._pending, self._pending_first_k, self._pending_last_k,
+        pack = wire.pack_round
+        records = [item if type(item) is bytes else pack(*item[:5], answered=item[5]) for item in self._pending]
+        self.telemetry.send(wire.encode_telemetry(records, self._pending_first_k, self._pending_last_k,
                                                   self._seq, self.run_id))
         self._seq += 1
         self._pending = []
@@ -521,11 +530,33 @@ class Plant:
             if abort is not None:
                 self._post_abort(abort)
             return
+        self._take_ctrl(r, i, key, payload, block)
+
+    def _ctrl_expected(self, key: str, payload: bytes) -> bool:
+        """The ``ctrl/*`` gate's fast path (zflock/net/inbox.py ``Gate.fast``): a follower's
+        first answer for the open round, in the compiled codec's layout and passing its every
+        check (``CtrlDecoder.parse_block``: the whole header of round k from that follower),
+        taken as ``_on_ctrl`` takes it; anything else — another layout, a second message, a
+        lost follower's, one to reject — is left to the gate's checks and ``_on_ctrl``."""
+        r = self._round
+        if r is None or self._abort is not None:
+            return False
+        i = self.ctrl_index.get(key)
+        if i is None or i in self.out or r.taken[i - 1] is not None:
+            return False
+        block = self.ctrl_codec.parse_block(payload, i, r.k)
+        if block is None:
+            return False
+        self._take_ctrl(r, i, key, payload, block)
+        return True
+
+    def _take_ctrl(self, r: "_Round", i: int, key: str, payload: bytes, block: bytes) -> None:
+        """Agent-i's valid answer for round r.k, taken; the round's last one moves it on."""
         with self._take_lock:
             if i in self.out:  # lost while this answer was being checked
                 self.late[i - 1] += 1
                 return
-            taken[i - 1] = payload
+            r.taken[i - 1] = payload
             self.ctrl_gate.seen.add((key, payload))
             r.blocks[i - 1] = block
             r.missing -= 1
@@ -764,7 +795,8 @@ class Plant:
             self.inbox = Inbox(log.rejects)
             self.ctrl_index = {keys.ctrl(i): i for i in range(1, n + 1)}
             self.ctrl_window: list[int] = []
-            self.ctrl_gate = Gate("ctrl", max_bytes=lim.ctrl, explain=self._explain_ctrl, handler=self._on_ctrl)
+            self.ctrl_gate = Gate("ctrl", max_bytes=lim.ctrl, explain=self._explain_ctrl, handler=self._on_ctrl,
+                                  fast=self._ctrl_expected)
             self.leader_gate = Gate("leader", key=keys.leader_state, max_bytes=lim.leader_state, capacity=16,
                                     explain=lambda d: wire.explain_header(
                                         d, "leader_state", self.run_id,
@@ -816,7 +848,7 @@ class Plant:
                 if sc.rounds:
                     with self._lock:
                         self._head(0)
-                    self._drive()  # the rounds: run by the answer thread, or by this one when it cannot  # the rounds: run by the answer thread, or by this one when it cannot
+                    self._drive()  # the rounds: run by the answer thread, or by this one when it cannot
                 plant, leader = self._plant, self._leader_now
                 loop_s = time.perf_counter() - t0
                 self._closing = True

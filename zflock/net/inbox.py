@@ -152,11 +152,13 @@ class Gate:
     main thread may replace ``prefixes`` and mutate ``seen`` at any time (the callback
     reads each once per message)."""
 
-    __slots__ = ("name", "key", "max_bytes", "prefixes", "seen", "explain", "capacity", "queued", "handler")
+    __slots__ = ("name", "key", "max_bytes", "prefixes", "seen", "explain", "capacity", "queued", "handler", "fast",
+                 "refresh")
 
     def __init__(self, name: str, *, max_bytes: int, prefixes: tuple[bytes, ...] = (),
                  explain: Callable[[bytes], str] | None = None, capacity: int = 256, key: str | None = None,
-                 handler: Callable[[str, bytes], None] | None = None):
+                 handler: Callable[[str, bytes], None] | None = None,
+                 fast: Callable[[str, bytes], bool] | None = None, refresh: Callable[[], None] | None = None):
         self.name = name
         self.key = key  # the one key of a single-key subscription (saves formatting it per message)
         self.max_bytes = int(max_bytes)
@@ -166,6 +168,8 @@ class Gate:
         self.capacity = int(capacity)
         self.queued = 0
         self.handler = handler  # called in the callback thread instead of queueing (see Inbox.subscribe)
+        self.fast = fast  # tried first in the callback thread: True if it took the message (see Inbox.subscribe)
+        self.refresh = refresh  # brings prefixes and seen up to date before the checks (see Inbox.subscribe)
 
     def __repr__(self) -> str:
         return f"Gate({self.name!r})"
@@ -195,7 +199,18 @@ class Inbox:
         one thread hop from Zenoh as with a channel read in the main thread (a hop more per
         message costs 5–15 µs of CPU, measured).  Zenoh calls one subscription's callback
         from one thread, one sample at a time.  A handler that raises posts
-        ``(CONTROL, "error", exc)``."""
+        ``(CONTROL, "error", exc)``.
+
+        A gate's ``fast(key, payload) -> bool``, if set, is tried right after the size
+        check: the receiver's compiled parse of *the one message it waits for next* (the
+        round it expects, in the canonical layout, every field checked), which takes the
+        message (True) or leaves it (False) to the checks below and the handler.  It admits
+        only what those would admit — its parse matches the expected round's whole header,
+        a narrower test than ``prefixes``, and a message it waits for has not been taken, so
+        it is no replay — and it saves the per-round cost of the general path (at N = 4 a
+        sizeable share of a follower's CPU).  ``refresh()``, if set, runs before the checks
+        of a message ``fast`` left: a receiver whose fast path moves its round on without
+        rebuilding ``prefixes`` and ``seen`` every time rebuilds them there."""
         q_put, lock, note = self._q.put, self._lock, self.rejects.note
         has_header = wire.has_header
 
@@ -209,6 +224,17 @@ class Inbox:
                               "this key can have in this run (dropped before decoding)")
                     return
                 data = payload.to_bytes()
+                fast = gate.fast
+                if fast is not None:
+                    try:
+                        if fast(key, data):
+                            return
+                    except Exception as exc:  # noqa: BLE001 - a bug: the main thread ends the process with it
+                        traceback.print_exc()
+                        q_put((CONTROL, "error", exc))
+                        return
+                if gate.refresh is not None:
+                    gate.refresh()
                 if not has_header(data, gate.prefixes):
                     note(key, gate.explain(data), data)
                     return

@@ -343,6 +343,7 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
         prefixes = wire.HeaderPrefixes(request_type, run_id)
 
         def open_window(k: int) -> None:
+            st.stale = False
             if rejoin and not st.joined:  # any round: the plant is where it is
                 window[:] = []
                 gate.prefixes = (wire.header_prefix(request_type, run_id), event_prefix)
@@ -409,7 +410,41 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
             loop_gc.tick(k + 1)
             log.tick()
 
+        def on_expected(key: str, payload: bytes) -> bool:
+            """The gate's fast path (zflock/net/inbox.py ``Gate.fast``): the request waited
+            for next, in the compiled codec's layout and passing its every check, answered as
+            ``on_request`` answers it; anything else (another layout, an event, a replay, a
+            request to reject, a stop pending, a rejoiner's first request) is left to the
+            gate's checks and ``on_request``.  The gate's window is rebuilt only when the
+            general path next needs it (``refresh``), not every round."""
+            if st.done is not None or not st.started or st.stop is not None or (rejoin and not st.joined):
+                return False
+            k = st.k
+            hk = expected(k)
+            try:
+                reply = answer_fast(payload, hk)
+            except wire.WireError:  # (the frame limit) on_request rejects it, saying why
+                return False
+            if reply is None:
+                return False
+            recent[hk] = payload
+            if len(recent) > CONFLICT_WINDOW:
+                del recent[next(iter(recent))]
+            st.k = k + 1
+            log.k = k + 1
+            st.stale = True  # the gate's prefixes and seen are of round k: refresh() rebuilds them if asked
+            pub.put(reply)
+            loop_gc.tick(k + 1)
+            log.tick()
+            return True
+
+        def refresh() -> None:
+            if st.stale:
+                open_window(st.k)
+
         gate.handler = on_request
+        if answer_fast is not None:
+            gate.fast, gate.refresh = on_expected, refresh
         open_window(0)
         inbox.subscribe(session, session.declare_keyexpr(in_key), gate)
         plant_gone = threading.Event()
@@ -490,7 +525,7 @@ class _Answering:
     """What the answering thread and the main thread of ``answer_plant`` share (each field
     is written by one of them, read by the other)."""
 
-    __slots__ = ("k", "stop", "done", "started", "joined")
+    __slots__ = ("k", "stop", "done", "started", "joined", "stale")
 
     def __init__(self):
         self.k = 0  # requests answered
@@ -498,3 +533,4 @@ class _Answering:
         self.done: tuple[int, str] | None = None  # (exit status, error line) posted by the answering thread
         self.started = False  # the liveliness token is declared: requests may come
         self.joined = False  # a request answered (``rejoin``: the round it counts from is known)
+        self.stale = False  # the gate's window is behind ``k`` (the fast path moved on): rebuilt when needed

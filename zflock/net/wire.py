@@ -671,13 +671,20 @@ class CtrlDecoder:
         self._senders = [b""] + [msgpack.packb("from") + msgpack.packb(f"agent-{i}") for i in range(1, dims.n + 1)]
         self._ext = _codec()
 
+    def parse_block(self, payload: bytes, follower_id: int, k: int) -> bytes | None:
+        """The block of agent-``follower_id``'s answer for round k if it is in exactly the
+        compiled codec's layout (the whole header of round k from that sender) and passes
+        every check; else None (``decode_block`` then accepts it or says why)."""
+        if self._ext is None or type(payload) is not bytes:
+            return None
+        d = self.dims
+        sender = self._senders[follower_id] + (self._head.sc if k == 0 else b"")
+        return self._ext.parse_ctrl(payload, self._head.common(k), sender, follower_id, d.n, d.p, d.n_params)
+
     def decode_block(self, payload: bytes, follower_id: int, k: int) -> bytes:
-        if self._ext is not None and type(payload) is bytes:
-            d = self.dims
-            sender = self._senders[follower_id] + (self._head.sc if k == 0 else b"")
-            block = self._ext.parse_ctrl(payload, self._head.common(k), sender, follower_id, d.n, d.p, d.n_params)
-            if block is not None:
-                return block
+        block = self.parse_block(payload, follower_id, k)
+        if block is not None:
+            return block
         return decode_output_block(payload, run=self.run, follower_id=follower_id, dims=self.dims, round=k,
                                    digest=self.digest)
 
