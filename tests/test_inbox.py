@@ -99,6 +99,47 @@ def test_only_headers_of_the_rounds_admitted_are_queued_and_the_reason_is_kept()
         assert reason in text, reason
 
 
+def test_a_gates_fast_hook_runs_first_after_the_size_check_and_what_it_leaves_gets_every_check():
+    """``Gate.fast`` (the receiver's compiled parse of the one message it waits for) takes
+    a message before the header and replay checks, which it makes unnecessary; a message
+    it leaves goes through ``refresh`` and then every check as before; a payload over the
+    size limit never reaches it (nor is it copied); a hook that raises ends the process
+    through a CONTROL error, as a handler does."""
+    expected = wire.encode_event("log", "the one waited for", run=RUN, sender="plant")
+    admitted = wire.encode_event("log", "another, admitted", run=RUN, sender="plant")
+    taken, handled, refreshed = [], [], []
+
+    def fast(key, data):
+        if data == b"boom":
+            raise RuntimeError("a bug in the fast path")
+        if data == expected:
+            taken.append((key, data))
+            return True
+        return False
+
+    gate = Gate("meas", max_bytes=600, prefixes=(), fast=fast, refresh=lambda: refreshed.append(1),
+                explain=lambda d: "header not admitted", handler=lambda key, data: handled.append(data))
+    inbox, cb, rejects, lines = inbox_with(gate)
+    cb(FakeSample("k/1", FakePayload(expected)))  # no prefix admits it: only the hook can take it
+    assert taken == [("k/1", expected)] and not handled and not refreshed and rejects.total == 0
+    cb(FakeSample("k/1", FakePayload(admitted)))  # left by the hook, refused by the (stale) checks
+    assert len(refreshed) == 1 and not handled and rejects.total == 1
+    gate.refresh = lambda: setattr(gate, "prefixes", (wire.header_prefix("event", RUN),))  # brings the window up to date
+    cb(FakeSample("k/1", FakePayload(admitted)))
+    assert handled == [admitted]
+    gate.seen.add(("k/1", admitted))
+    cb(FakeSample("k/1", FakePayload(admitted)))  # a replay the hook leaves is still dropped as one
+    assert handled == [admitted] and rejects.total == 2
+    huge = FakePayload(None, size=50 * 1024 * 1024)
+    cb(FakeSample("k/1", huge))  # the size check comes first: never copied, never parsed
+    assert not huge.copied and len(taken) == 1 and rejects.total == 3
+    cb(FakeSample("k/1", FakePayload(b"boom")))
+    kind, what, exc = inbox.get(timeout=0.1)
+    assert kind is CONTROL and what == "error" and isinstance(exc, RuntimeError)
+    rejects.flush(force=True)
+    assert "header not admitted" in lines[0] and "an exact copy of a message already taken" in "\n".join(lines)
+
+
 def test_a_gate_holds_at_most_its_capacity_and_counts_the_rest_and_wakes_are_never_dropped():
     prefix = wire.header_prefix("event", RUN)
     gate = Gate("events", max_bytes=wire.MAX_EVENT_BYTES, prefixes=(prefix,), capacity=3)
