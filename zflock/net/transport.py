@@ -439,15 +439,19 @@ class Waker:
 class Watchdog:
     """Fires ``waker`` once when the current deadline passes without being moved.
 
-    The receive loop calls ``arm(seconds)`` at the start of each wait (an attribute write
-    and a set Event) and ``disarm()`` when done; a daemon thread sleeps until the deadline
-    and wakes the loop if the deadline is still the same when it expires.  The loop then
-    asks ``expired()``.
+    The receive loop calls ``arm(seconds)`` at the start of each wait (an attribute write)
+    and ``disarm()`` when done; a daemon thread sleeps until the deadline and wakes the
+    loop if the deadline is still the same when it expires.  The loop then asks
+    ``expired()``.  ``arm`` sets the thread's kick only when the thread is parked with no
+    deadline to sleep to (at the start, after ``disarm`` or a deadline that fired): while
+    it sleeps to an earlier deadline it reads the moved one when it wakes, so a round
+    costs no Event (a Python-level lock and condition, several µs per round at N = 4).
     """
 
     def __init__(self, waker: Waker):
         self._waker = waker
         self._deadline: float | None = None
+        self._parked = False  # the thread waits for a kick (no deadline, or the one it fired)
         self._stop = threading.Event()
         self._kick = threading.Event()
         self._thread = threading.Thread(target=self._run, name="zflock-watchdog", daemon=True)
@@ -455,7 +459,8 @@ class Watchdog:
 
     def arm(self, seconds: float) -> None:
         self._deadline = time.monotonic() + seconds
-        self._kick.set()
+        if self._parked:  # (read after the write: a thread parking now re-reads the deadline)
+            self._kick.set()
 
     def disarm(self) -> None:
         self._deadline = None
@@ -469,7 +474,11 @@ class Watchdog:
         while not self._stop.is_set():
             d = self._deadline
             if d is None or d == fired:
-                self._kick.wait()
+                self._parked = True
+                d = self._deadline  # re-read once parked: an arm() before it saw no one to kick
+                if d is None or d == fired:
+                    self._kick.wait()
+                self._parked = False
                 self._kick.clear()
                 continue
             now = time.monotonic()
