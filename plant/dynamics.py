@@ -261,6 +261,33 @@ def plant_step(state: PlantState, u: np.ndarray, params: PlantParams) -> PlantSt
     return PlantState(round=state.round + 1, t=(state.round + 1) * params.dt_s, q=q, qd=qd)
 
 
+def plant_step_and_measure(state: PlantState, u: np.ndarray, leader_next: LeaderState,
+                           params: PlantParams) -> tuple[PlantState, Measurements] | None:
+    """``(plant_step(state, u, params), measure(next, leader_next, R))`` — the same
+    values, bit for bit — in one compiled call (kernels ``plant_step_sense``), for the
+    plant process, which steps round k and senses round k + 1 back to back on its serial
+    path; None where that call does not apply (no compiled form, an actuator limit or
+    impaired links, u not plain float64 or not finite): the caller then takes
+    ``plant_step`` and ``sense``, which also say what is wrong."""
+    form = params.compiled_form
+    if (form is None or params.actuator is not None or params.links is not None or type(u) is not np.ndarray
+            or u.dtype != np.float64 or u.shape != state.q.shape or leader_next.round != state.round + 1):
+        return None
+    n = state.q.shape[0]
+    try:
+        got = kernels.plant_step_sense(form[0], form[1], state.q, state.qd, u, params.theta,
+                                       params.dt_s / params.substeps, params.substeps, leader_next.q, leader_next.qd,
+                                       float(params.sensing_radius_m), n + 1 >= kernels.GRID_MIN_AGENTS)
+    except (ValueError, TypeError):  # a state or leader of another dtype or shape: the general path
+        return None
+    if got is None:
+        return None
+    q, qd, offsets, cols, rel_q, rel_qd = got
+    k = state.round + 1
+    nxt = PlantState(round=k, t=k * params.dt_s, q=q, qd=qd)
+    return nxt, Measurements.of_fresh(int(k), q.copy(), qd.copy(), offsets, cols, rel_q, rel_qd)
+
+
 def integrate_numpy(model: LagrangeModel, q, qd, u, theta, h: float, substeps: int):
     """``substeps`` RK4 steps of size h on numpy (the compiled ``plant_rk4``'s oracle, and
     the path of a model without a compiled form)."""

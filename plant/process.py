@@ -86,7 +86,9 @@ from collections import deque
 import numpy as np
 import zenoh
 
-from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
+from plant.dynamics import (
+    plant_init, plant_params_from_scenario, plant_step, plant_step_and_measure, sense, sensing_init,
+)
 from zflock.core.outages import lost_row, records_answered
 from zflock.net import wire
 from zflock.core.record import make_final_record
@@ -276,6 +278,7 @@ class Plant:
         self._finished = False  # the last round's controls are applied
         self.rounds_from_answer_thread = 0  # rounds started by ``_round_complete`` (the rest: by the main thread)
         self._plant = self._leader_now = self._sensing = self._meas = self._faults = None
+        self._next_meas = None  # round k + 1's measurements, sensed with the step when that applies (_tail)
 
     # ------------------------------------------------------------------ telemetry
 
@@ -649,7 +652,11 @@ class Plant:
         self._open_round(k)  # before the measurements: the answers may come right after them
         if self.tolerant:
             self._fill_lost(self._round)
-        meas, self._sensing, faults = sense(self._plant, self._leader_now, self._sensing, self._params)
+        meas = self._next_meas
+        if meas is not None and meas.round == k:  # sensed with the step (``_tail``): perfect links, no limit
+            self._next_meas, faults = None, None
+        else:
+            meas, self._sensing, faults = sense(self._plant, self._leader_now, self._sensing, self._params)
         payloads = self._meas_codec.encode_all(meas)  # N wire.encode_measurement in one compiled call
         self._meas, self._faults = meas, faults
         self._putting = (time.monotonic(), self._meas_key)
@@ -671,7 +678,11 @@ class Plant:
         if self.tolerant:
             self._rows, self._done_answered = controls.flat, self._answered
         self._done = (self._plant, self._leader_now, self._meas, controls, self._faults)
-        self._plant = plant_step(self._plant, controls.u, self._params)
+        both = plant_step_and_measure(self._plant, controls.u, leader_next, self._params)
+        if both is not None:  # the step and round k + 1's sensing in one compiled call (the same values)
+            self._plant, self._next_meas = both
+        else:
+            self._plant = plant_step(self._plant, controls.u, self._params)
         self._leader_now = leader_next
 
     def _wait_first_leader_state(self):

@@ -204,6 +204,42 @@ def test_the_plants_one_call_step_is_plant_rk4_bit_for_bit(model_kind):
         kernels.plant_step_rk4(code, mp, q, qd[:, :-1], u, theta, 0.01, 1)
 
 
+@pytest.mark.parametrize("n", [4, 64])  # 64: the cell search (GRID_MIN_AGENTS)
+def test_the_plants_step_and_next_measurement_in_one_call_are_the_two_calls_bit_for_bit(n):
+    """plant/dynamics.py ``plant_step_and_measure`` (the plant process's serial path)
+    against ``plant_step`` then ``measure``: the same state and measurements, array for
+    array; None (so the plant takes the two calls, which name the problem) for a
+    non-finite u, an actuator limit or impaired links."""
+    from orchestrator.bench import scaled_scenario
+    from plant.dynamics import plant_params_from_scenario, plant_step, plant_step_and_measure
+
+    sc = scaled_scenario(n, 10)
+    params, state = plant_params_from_scenario(sc), plant_init(sc)
+    lp = leader_params_from_scenario(sc)
+    rng = np.random.default_rng(n)
+    for k in range(3):
+        u = rng.normal(size=state.q.shape) * 0.5
+        got = plant_step_and_measure(state, u, leader_state(lp, k + 1), params)
+        nxt = plant_step(state, u, params)
+        meas = measure(nxt, leader_state(lp, k + 1), params.sensing_radius_m)
+        assert got is not None and got[0].round == nxt.round == k + 1 and got[0].t == nxt.t
+        assert got[0].q.tobytes() == nxt.q.tobytes() and got[0].qd.tobytes() == nxt.qd.tobytes()
+        for f in ("q", "qd", "offsets", "cols", "rel_q", "rel_qd"):
+            a, b = getattr(got[1], f), getattr(meas, f)
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes() and not a.flags.writeable
+        assert got[1].round == meas.round and got[1].cols.size > 0
+        state = got[0]
+    bad = u.copy()
+    bad[n // 2, 1] = np.nan
+    assert plant_step_and_measure(state, bad, leader_state(lp, 4), params) is None
+    assert plant_step_and_measure(state, u, leader_state(lp, 5), params) is None  # not the next round's leader
+    for extra in (["plant.u_max_N=0.1"], ["network.drop_probability=0.2", "network.seed=3"]):  # the two calls apply these
+        sc2 = make_scenario("paper-case-3", extra)
+        st2, lp2 = plant_init(sc2), leader_params_from_scenario(sc2)
+        assert plant_step_and_measure(st2, np.zeros(st2.q.shape), leader_state(lp2, 1),
+                                      plant_params_from_scenario(sc2)) is None
+
+
 def _flock(n, spread, rng, p=3):
     q = rng.uniform(-spread, spread, size=(n, p))
     q[: n // 4] = q[0] + rng.normal(size=(n // 4, p)) * 30  # a dense cluster too

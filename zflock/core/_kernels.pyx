@@ -863,6 +863,63 @@ def neighbour_csr(const double[:, ::1] q, const double[:, ::1] qd, const double[
     return offsets_a, cols_a, rel_q_a, rel_qd_a
 
 
+def plant_step_sense(int code, const double[::1] mp, const double[:, :] q, const double[:, :] qd,
+                     const double[:, :] u, const double[:, :] theta, double h, int substeps,
+                     const double[::1] q0, const double[::1] qd0, double R, bint use_grid):
+    """``plant_step_rk4`` and then ``neighbour_csr`` on the state it gives with the leader
+    at (q0, q̇0) — the same floats, edges and order as the two calls — in one call:
+    (q_next, q̇_next, offsets, cols, rel_q, rel_qd), or None when u holds a NaN or an
+    infinity.  q_next and q̇_next are rows 1.. of the search's own point buffers (the RK4
+    writes there), so the plant's step and its next measurement cost one call."""
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], m = n + 1, a, c, i
+    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
+            or q0.shape[0] != p or qd0.shape[0] != p or p > MAX_P or theta.shape[1] > MAX_NPAR):
+        raise ValueError("plant_step_sense: buffers of inconsistent shapes")
+    if (code == MODEL_LVLH and (p != 3 or theta.shape[1] != 1) or code == MODEL_ARM and (p != 2 or theta.shape[1] != 5)
+            or code == MODEL_DAMPED and theta.shape[1] != 2 or code == MODEL_DOUBLE_INTEGRATOR and theta.shape[1] != 1
+            or not (MODEL_LVLH <= code <= MODEL_ARM)):
+        raise ValueError(f"plant_step_sense: model code {code} does not fit p = {p}, pθ = {theta.shape[1]}")
+    for i in range(n):
+        for c in range(p):
+            if not isfinite(u[i, c]):
+                return None
+    pts_a = np.empty((m, p))
+    vel_a = np.empty((m, p))
+    offsets_a = np.zeros(m, dtype=np.int64)
+    cdef double[:, ::1] pts = pts_a
+    cdef double[:, ::1] vel = vel_a
+    cdef int64_t[::1] offsets = offsets_a
+    cdef const double* mpp = &mp[0] if mp.shape[0] else NULL
+    cdef double lo[3]
+    cdef int64_t span[3]
+    cdef _Edges e
+    for c in range(p):
+        pts[0, c] = q0[c]
+        vel[0, c] = qd0[c]
+    with nogil:
+        _rk4_rows(code, mpp, q, qd, u, theta, h, substeps, pts[1:, :], vel[1:, :])
+    e.size = 0
+    e.cap = 8 * m + 64
+    e.cols = <int64_t*>malloc(e.cap * sizeof(int64_t))
+    if e.cols == NULL:
+        raise MemoryError()
+    try:
+        with nogil:
+            if use_grid and _grid_fits(&pts[0, 0], m, p, R, lo, span):
+                _grid(&pts[0, 0], m, p, R, lo, span, &offsets[0], &e)
+            else:
+                _dense(&pts[0, 0], m, p, R, &offsets[0], &e)
+        E = e.size
+        cols_a = np.empty(E, dtype=np.int64)
+        rel_q_a = np.empty((E, p))
+        rel_qd_a = np.empty((E, p))
+        if E:
+            _fill(e.cols, E, n, p, &pts[0, 0], &vel[0, 0], &offsets[0], cols_a, rel_q_a, rel_qd_a)
+    finally:
+        free(e.cols)
+    return pts_a[1:], vel_a[1:], offsets_a, cols_a, rel_q_a, rel_qd_a
+
+
 cdef void _fill(const int64_t* src, Py_ssize_t E, Py_ssize_t n, Py_ssize_t p, const double* pts, const double* vel,
                 const int64_t* offsets, int64_t[::1] cols, double[:, ::1] rel_q, double[:, ::1] rel_qd):
     cdef Py_ssize_t i, ee, c

@@ -16,6 +16,9 @@ stay as the tested oracles and as the fallback when the extension is not built:
                         CPUs, the kernel's are the C library's)
     neighbour_csr       graph.adjacency (numpy/cKDTree) and the gathers of
                         plant/dynamics.measure: the same edges, the same floats
+    plant_step_rk4,     plant_rk4 with u's finiteness check in one call, and then
+    plant_step_sense    neighbour_csr of the state it gives (the plant process's step and
+                        next measurement): the same floats as the calls one by one
 
 (tests/test_kernels.py holds each pair together.)  Floating point is exact IEEE: no
 fast-math, no FMA contraction, so a kernel inlined into the in-process run's loop
@@ -180,6 +183,7 @@ if AVAILABLE:
     alpha_dense_checked = _ext.alpha_dense
     plant_rk4 = _ext.plant_rk4
     plant_step_rk4 = _ext.plant_step_rk4
+    plant_step_sense = _ext.plant_step_sense
 
     def neighbour_csr(q: np.ndarray, qd: np.ndarray, q0: np.ndarray, qd0: np.ndarray, R: float):
         """(offsets (n+1,), cols (E,), rel_q (E, p), rel_qd (E, p)) of Ḡ(t_k): follower i's
