@@ -512,7 +512,7 @@ def scenario_from_dict(raw: dict) -> Scenario:
         round_timeout_s=_num("runtime.round_timeout_s", rtab.get("round_timeout_s", 10.0), positive=True),
         startup_timeout_s=_num("runtime.startup_timeout_s", rtab.get("startup_timeout_s", 60.0), positive=True),
         telemetry_batch_rounds=_int("runtime.telemetry_batch_rounds", rtab.get("telemetry_batch_rounds", 50), minimum=1),
-        leader_batch_rounds=_int("runtime.leader_batch_rounds", rtab.get("leader_batch_rounds", 16), minimum=1),
+        leader_batch_rounds=_int("runtime.leader_batch_rounds", rtab.get("leader_batch_rounds", 64), minimum=1),
         on_follower_loss=_choice("runtime.on_follower_loss", rtab.get("on_follower_loss", "abort"),
                                  FOLLOWER_LOSS_POLICIES),
         restart_attempts=_int("runtime.restart_attempts", rtab.get("restart_attempts", 3), minimum=0),
