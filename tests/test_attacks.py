@@ -361,7 +361,7 @@ def test_a_burst_of_junk_on_every_key_leaves_the_run_as_it_was(tmp_path, run_ids
 
 
 def test_a_flood_of_100000_junk_messages_on_every_key_leaves_the_numbers_bit_for_bit(tmp_path, run_ids):
-    sc = scenario(12000, name="paper-case-1")  # long enough to outlast the flood (3–4 s) with the compiled path
+    sc = scenario(24000, name="paper-case-1")  # long enough to outlast the flood (3–4 s) at up to 5000 rounds/s
     captured: list[bytes] = []
     state = {}
 
