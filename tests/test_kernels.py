@@ -202,6 +202,11 @@ def test_the_plants_one_call_step_is_plant_rk4_bit_for_bit(model_kind):
         kernels.plant_step_rk4(code, mp, q, qd, u[:-1], theta, 0.01, 1)
     with pytest.raises(ValueError):
         kernels.plant_step_rk4(code, mp, q, qd[:, :-1], u, theta, 0.01, 1)
+    for wrong in (0, 99, kernels.MODEL_ARM if model_kind != "two_link_arm" else kernels.MODEL_LVLH):
+        with pytest.raises(ValueError, match="does not fit"):
+            kernels.plant_step_rk4(wrong, mp, q, qd, u, theta, 0.01, 1)
+        with pytest.raises(ValueError, match="does not fit"):
+            kernels.plant_step_sense(wrong, mp, q, qd, u, theta, 0.01, 1, q[0], qd[0], 200.0, False)
 
 
 @pytest.mark.parametrize("n", [4, 64])  # 64: the cell search (GRID_MIN_AGENTS)

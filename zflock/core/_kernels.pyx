@@ -559,6 +559,15 @@ cdef void _rk4_rows(int code, const double* mpp, const double[:, :] q, const dou
             qd_out[i, c] = cv[c]
 
 
+cdef int _check_model(int code, Py_ssize_t p, Py_ssize_t npar, str who) except -1:
+    """A model code that fits p and pθ (the RK4's callers check it before any loop)."""
+    if (code == MODEL_LVLH and (p != 3 or npar != 1) or code == MODEL_ARM and (p != 2 or npar != 5)
+            or code == MODEL_DAMPED and npar != 2 or code == MODEL_DOUBLE_INTEGRATOR and npar != 1
+            or not (MODEL_LVLH <= code <= MODEL_ARM)):
+        raise ValueError(f"{who}: model code {code} does not fit p = {p}, pθ = {npar}")
+    return 0
+
+
 def plant_rk4(int code, const double[::1] mp, const double[:, ::1] q, const double[:, ::1] qd,
               const double[:, :] u, const double[:, :] theta, double h, int substeps,
               double[:, ::1] q_out, double[:, ::1] qd_out):
@@ -570,10 +579,7 @@ def plant_rk4(int code, const double[::1] mp, const double[:, ::1] q, const doub
             or qd.shape[1] != p or u.shape[1] != p or q_out.shape[1] != p or qd_out.shape[1] != p
             or p > MAX_P or theta.shape[1] > MAX_NPAR):
         raise ValueError("plant_rk4: buffers of inconsistent shapes")
-    if (code == MODEL_LVLH and (p != 3 or theta.shape[1] != 1) or code == MODEL_ARM and (p != 2 or theta.shape[1] != 5)
-            or code == MODEL_DAMPED and theta.shape[1] != 2 or code == MODEL_DOUBLE_INTEGRATOR and theta.shape[1] != 1
-            or not (MODEL_LVLH <= code <= MODEL_ARM)):
-        raise ValueError(f"plant_rk4: model code {code} does not fit p = {p}, pθ = {theta.shape[1]}")
+    _check_model(code, p, theta.shape[1], "plant_rk4")
     cdef const double* mpp = &mp[0] if mp.shape[0] else NULL
     with nogil:
         _rk4_rows(code, mpp, q, qd, u, theta, h, substeps, q_out, qd_out)
@@ -588,10 +594,7 @@ def plant_step_rk4(int code, const double[::1] mp, const double[:, :] q, const d
     if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
             or p > MAX_P or theta.shape[1] > MAX_NPAR):
         raise ValueError("plant_step_rk4: buffers of inconsistent shapes")
-    if (code == MODEL_LVLH and (p != 3 or theta.shape[1] != 1) or code == MODEL_ARM and (p != 2 or theta.shape[1] != 5)
-            or code == MODEL_DAMPED and theta.shape[1] != 2 or code == MODEL_DOUBLE_INTEGRATOR and theta.shape[1] != 1
-            or not (MODEL_LVLH <= code <= MODEL_ARM)):
-        raise ValueError(f"plant_step_rk4: model code {code} does not fit p = {p}, pθ = {theta.shape[1]}")
+    _check_model(code, p, theta.shape[1], "plant_step_rk4")
     for i in range(n):
         for c in range(p):
             if not isfinite(u[i, c]):
@@ -875,10 +878,7 @@ def plant_step_sense(int code, const double[::1] mp, const double[:, :] q, const
     if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
             or q0.shape[0] != p or qd0.shape[0] != p or p > MAX_P or theta.shape[1] > MAX_NPAR):
         raise ValueError("plant_step_sense: buffers of inconsistent shapes")
-    if (code == MODEL_LVLH and (p != 3 or theta.shape[1] != 1) or code == MODEL_ARM and (p != 2 or theta.shape[1] != 5)
-            or code == MODEL_DAMPED and theta.shape[1] != 2 or code == MODEL_DOUBLE_INTEGRATOR and theta.shape[1] != 1
-            or not (MODEL_LVLH <= code <= MODEL_ARM)):
-        raise ValueError(f"plant_step_sense: model code {code} does not fit p = {p}, pθ = {theta.shape[1]}")
+    _check_model(code, p, theta.shape[1], "plant_step_sense")
     for i in range(n):
         for c in range(p):
             if not isfinite(u[i, c]):
