@@ -1491,3 +1491,377 @@ def pack_round_record(int64_t k, double t, const double[:, :] q, const double[:,
     if w > size:
         raise MemoryError("pack_round_record: buffer overrun")  # cannot happen: size bounds every part
     return PyBytes_FromStringAndSize(<char*>b, w)
+
+
+# ============================================================================= record batch decoder
+# (orch, phase D) — the compiled half of zflock/net/wire.py ``unpack_records``: the records
+# of a telemetry batch, each parsed by hand in the canonical layout the plant's packer
+# writes (``pack_round_record`` above, or wire.py ``pack_record`` of make_record's dict
+# plus the optional fault keys), every check of wire.py ``unpack_record`` passed:
+#
+#   map(16 + optional | 9 when final) k <uint ≤ 2**62>, t <float64, finite>, final <bool>,
+#   q, qd (n, p), q0, qd0, qdd0 (p,), neighbours [n × [<uint ≤ n> ...]],
+#   (not final) u, v, v_dot, s (n, p), theta_hat (n, pθ),
+#   alpha {nd, dtype <f8, shape [n, n+1], sparse rows-fill, fill, offsets, cols, vals},
+#   beta (n,), then any of the optional keys (zflock/core/faults.py fault_key_shapes), once
+#   each, every array map {"nd": 1, "dtype", "shape", "data"} of its fixed dtype and
+#   shape, every float64 finite, α's parts consistent (``alpha_dense``'s checks)
+#
+# and nothing after.  Anything else — another layout, an extra key, a record to reject —
+# is None in the answer, and wire.py's ``unpack_record`` (the oracle) decides and names
+# the reason.  The arrays of the accepted records of a batch are copied into one block
+# per quantity (rows in batch order); each record's values are read-only row views of
+# those blocks, α dense (n, n+1).  This section touches nothing above it but the msgpack
+# read helpers (_get_uint, _get_array, _get_bin, _expect) and zf_bits.
+
+from libc.stdint cimport uint32_t
+
+cdef enum:
+    RB_Q = 0
+    RB_QD = 1
+    RB_Q0 = 2
+    RB_QD0 = 3
+    RB_QDD0 = 4
+    RB_U = 5
+    RB_V = 6
+    RB_VDOT = 7
+    RB_S = 8
+    RB_TH = 9
+    RB_ALPHA = 10
+    RB_BETA = 11
+    RB_DELIVERED = 12
+    RB_DROPPED = 13
+    RB_DELAYED = 14
+    RB_NOISY = 15
+    RB_SATURATED = 16
+    RB_UAPPLIED = 17
+    RB_ANSWERED = 18
+    RB_FIELDS = 19
+    RB_FIRST_OPT = 12
+
+
+cdef struct _RecPos:
+    int64_t k
+    double t
+    int final
+    int ok
+    uint32_t has  # bit f: field f present
+    Py_ssize_t off[RB_FIELDS]  # where field f's data starts (α: its 'fill')
+    Py_ssize_t a_offs  # α's offsets, cols, vals and E
+    Py_ssize_t a_cols
+    Py_ssize_t a_vals
+    int64_t a_E
+    Py_ssize_t nb  # the neighbours' outer array header
+    int64_t nb_total  # ids in all
+
+
+_RB_NAMES = ("q", "qd", "q0", "qd0", "qdd0", "u", "v", "v_dot", "s", "theta_hat", "alpha", "beta",
+             "delivered", "dropped", "delayed", "noisy", "saturated", "u_applied", "answered")
+cdef tuple _RB_KEYS = tuple(_RB_NAMES)
+cdef tuple _RB_WIRE = tuple(bytes([0xa0 | len(s)]) + s.encode() for s in _RB_NAMES)
+cdef tuple _RB_DTYPE = (b"<f8",) * 12 + (b"|b1", b"|b1", b"<i8", b"|b1", b"|b1", b"<f8", b"|b1")
+
+
+cdef inline int _rb_uint(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
+    """A non-negative msgpack int up to uint64 (≤ 2**62 for uint64: the oracle's bound)."""
+    cdef Py_ssize_t i = pos[0]
+    cdef uint64_t x = 0
+    cdef int s
+    if i < end and b[i] == 0xcf:
+        if i + 9 > end:
+            return 0
+        for s in range(8):
+            x = (x << 8) | b[i + 1 + s]
+        if x > (<uint64_t>1 << 62):
+            return 0
+        out[0] = <int64_t>x
+        pos[0] = i + 9
+        return 1
+    return _get_uint(b, end, pos, out)
+
+
+cdef inline int _rb_map(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
+    cdef Py_ssize_t i = pos[0]
+    if i >= end:
+        return 0
+    if (b[i] & 0xf0) == 0x80:
+        out[0] = b[i] & 0x0f
+        pos[0] = i + 1
+        return 1
+    if b[i] == 0xde and i + 3 <= end:
+        out[0] = (<int64_t>b[i + 1] << 8) | b[i + 2]
+        pos[0] = i + 3
+        return 1
+    return 0
+
+
+cdef inline int _rb_array_map(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, const char* dtype, int nd,
+                              int64_t d0, int64_t d1, Py_ssize_t nbytes, Py_ssize_t* off) noexcept nogil:
+    """{"nd": 1, "dtype": dtype (3 characters), "shape": [d0(, d1)], "data": <bin of nbytes>}
+    at b[pos]; the data's start in ``off``."""
+    cdef int64_t v, cnt
+    if not (_expect(b, end, pos, b"\x84\xa2nd\x01\xa5dtype\xa3", 12) and _expect(b, end, pos, dtype, 3)
+            and _expect(b, end, pos, b"\xa5shape", 6) and _get_array(b, end, pos, &cnt) and cnt == nd
+            and _get_uint(b, end, pos, &v) and v == d0):
+        return 0
+    if nd == 2 and not (_get_uint(b, end, pos, &v) and v == d1):
+        return 0
+    if not (_expect(b, end, pos, b"\xa4data", 5) and _get_bin(b, end, pos, &v)) or v != nbytes or pos[0] + v > end:
+        return 0
+    off[0] = pos[0]
+    pos[0] += v
+    return 1
+
+
+cdef inline bint _rb_finite(const uint8_t* b, Py_ssize_t off, Py_ssize_t count) noexcept nogil:
+    return _all_finite(b + off, count)
+
+
+cdef inline int64_t _rb_i8(const uint8_t* b, Py_ssize_t off, Py_ssize_t i) noexcept nogil:
+    cdef int64_t x
+    memcpy(&x, b + off + 8 * i, 8)
+    return x
+
+
+cdef int _rb_parse(const uint8_t* b, Py_ssize_t end, int64_t n, int64_t p, int64_t npar, const Py_ssize_t* nbytes,
+                   const int* nds, const int64_t* d0s, const int64_t* d1s, const char** wire_keys,
+                   const Py_ssize_t* wire_lens, const char** dtypes, _RecPos* r) noexcept nogil:
+    """1 if b[0:end] is a canonical record that passes every check (positions in ``r``), else 0."""
+    cdef Py_ssize_t pos = 0, rpos
+    cdef int64_t count, v, rows, c, j, i, prev, e, lo, hi
+    cdef int f, parsed
+    cdef uint64_t tb = 0
+    cdef int s
+    r.has = 0
+    if not _rb_map(b, end, &pos, &count):
+        return 0
+    if not (_expect(b, end, &pos, b"\xa1k", 2) and _rb_uint(b, end, &pos, &r.k)):
+        return 0
+    if not (_expect(b, end, &pos, b"\xa1t\xcb", 3) and pos + 8 <= end):
+        return 0
+    for s in range(8):
+        tb = (tb << 8) | b[pos + s]
+    memcpy(&r.t, &tb, 8)
+    pos += 8
+    if not isfinite(r.t):
+        return 0
+    if not (_expect(b, end, &pos, b"\xa5final", 6) and pos < end and (b[pos] == 0xc2 or b[pos] == 0xc3)):
+        return 0
+    r.final = b[pos] == 0xc3
+    pos += 1
+    if count != (9 if r.final else 16) and (r.final or count < 16 or count > 16 + RB_FIELDS - RB_FIRST_OPT):
+        return 0
+    for f in range(RB_QDD0 + 1):  # q, qd, q0, qd0, qdd0
+        if not (_expect(b, end, &pos, wire_keys[f], wire_lens[f])
+                and _rb_array_map(b, end, &pos, dtypes[f], nds[f], d0s[f], d1s[f], nbytes[f], &r.off[f])):
+            return 0
+        r.has |= (<uint32_t>1) << f
+    if not (_expect(b, end, &pos, b"\xaaneighbours", 11) and _get_array(b, end, &pos, &rows) and rows == n):
+        return 0
+    r.nb = pos - (1 if n < 16 else 3)
+    r.nb_total = 0
+    for i in range(n):
+        if not _get_array(b, end, &pos, &c):
+            return 0
+        for j in range(c):
+            if not (_get_uint(b, end, &pos, &v) and v <= n):
+                return 0
+        r.nb_total += c
+    parsed = 9
+    if not r.final:
+        for f in range(RB_U, RB_BETA + 1):
+            if not _expect(b, end, &pos, wire_keys[f], wire_lens[f]):
+                return 0
+            if f == RB_ALPHA:
+                if not (_expect(b, end, &pos, b"\x88\xa2nd\x01\xa5dtype\xa3<f8\xa5shape\x92", 22)
+                        and _get_uint(b, end, &pos, &v) and v == n and _get_uint(b, end, &pos, &v) and v == n + 1
+                        and _expect(b, end, &pos, b"\xa6sparse\xa9rows-fill\xa4fill", 22)
+                        and _get_bin(b, end, &pos, &v) and v == 8 * n and pos + v <= end):
+                    return 0
+                r.off[f] = pos
+                pos += v
+                if not (_expect(b, end, &pos, b"\xa7offsets", 8) and _get_bin(b, end, &pos, &v)
+                        and v == 8 * (n + 1) and pos + v <= end):
+                    return 0
+                r.a_offs = pos
+                pos += v
+                if not (_expect(b, end, &pos, b"\xa4cols", 5) and _get_bin(b, end, &pos, &v)
+                        and v % 8 == 0 and pos + v <= end):
+                    return 0
+                r.a_cols = pos
+                r.a_E = v // 8
+                pos += v
+                if not (_expect(b, end, &pos, b"\xa4vals", 5) and _get_bin(b, end, &pos, &v)
+                        and v == 8 * r.a_E and pos + v <= end):
+                    return 0
+                r.a_vals = pos
+                pos += v
+            elif not _rb_array_map(b, end, &pos, dtypes[f], nds[f], d0s[f], d1s[f], nbytes[f], &r.off[f]):
+                return 0
+            r.has |= (<uint32_t>1) << f
+        parsed = 16
+        while parsed < count:  # the optional keys, any order, once each
+            for f in range(RB_FIRST_OPT, RB_FIELDS):
+                if not (r.has >> f) & 1 and _expect(b, end, &pos, wire_keys[f], wire_lens[f]):
+                    break
+            else:
+                return 0
+            if not _rb_array_map(b, end, &pos, dtypes[f], nds[f], d0s[f], d1s[f], nbytes[f], &r.off[f]):
+                return 0
+            r.has |= (<uint32_t>1) << f
+            parsed += 1
+    if parsed != count or pos != end:
+        return 0
+    # the values: every float64 finite, α's parts consistent (``alpha_dense``'s checks)
+    for f in range(RB_FIELDS):
+        if (r.has >> f) & 1 and f != RB_ALPHA and dtypes[f][0] == 60 and dtypes[f][1] == 102:  # "<f"
+            if not _rb_finite(b, r.off[f], nbytes[f] // 8):
+                return 0
+    if not r.final:
+        if _rb_i8(b, r.a_offs, 0) != 0 or _rb_i8(b, r.a_offs, n) != r.a_E:
+            return 0
+        for i in range(n):
+            lo = _rb_i8(b, r.a_offs, i)
+            hi = _rb_i8(b, r.a_offs, i + 1)
+            if hi < lo:
+                return 0
+            prev = -1
+            for e in range(lo, hi):
+                c = _rb_i8(b, r.a_cols, e)
+                if c <= prev or c > n or c == i + 1:
+                    return 0
+                prev = c
+        if not (_rb_finite(b, r.off[RB_ALPHA], n) and _rb_finite(b, r.a_vals, r.a_E)):
+            return 0
+    return 1
+
+
+def decode_records(list packed, int64_t n, int64_t p, int64_t npar):
+    """The records of a telemetry batch (``packed``: their msgpack bytes), each as the dict
+    zflock/net/wire.py ``unpack_record`` gives — the same keys in the same order, arrays
+    equal bit for bit (read-only row views of one block per quantity; α dense) — if it is
+    in the canonical layout and passes every check (see above), else None: wire.py's
+    ``unpack_record`` decides it."""
+    cdef Py_ssize_t m = len(packed), j, f, i, e, cnt, nb_pos
+    cdef Py_ssize_t nbytes[RB_FIELDS]
+    cdef int nds[RB_FIELDS]
+    cdef int64_t d0s[RB_FIELDS]
+    cdef int64_t d1s[RB_FIELDS]
+    cdef const char* wire_keys[RB_FIELDS]
+    cdef Py_ssize_t wire_lens[RB_FIELDS]
+    cdef const char* dtypes[RB_FIELDS]
+    cdef Py_ssize_t rows[RB_FIELDS]
+    cdef Py_ssize_t filled[RB_FIELDS]
+    cdef uint8_t* dst[RB_FIELDS]
+    cdef const uint8_t* b
+    cdef _RecPos* rp
+    cdef _RecPos* pos_all
+    cdef int64_t c, v, lo, hi
+    cdef double fill
+    cdef double* arow
+    cdef uint8_t[::1] mv
+    if n < 0 or p < 0 or npar < 0:
+        raise ValueError("decode_records: negative sizes")
+    shapes = ((n, p), (n, p), (p,), (p,), (p,), (n, p), (n, p), (n, p), (n, p), (n, npar), (n, n + 1), (n,),
+              (n, n + 1), (n, n + 1), (n,), (n,), (n,), (n, p), (n,))
+    np_dtypes = (np.float64,) * 12 + (np.bool_, np.bool_, np.int64, np.bool_, np.bool_, np.float64, np.bool_)
+    for f in range(RB_FIELDS):
+        shp = shapes[f]
+        nds[f] = len(shp)
+        d0s[f] = shp[0]
+        d1s[f] = shp[1] if len(shp) == 2 else 0
+        nbytes[f] = (1 if _RB_DTYPE[f] == b"|b1" else 8) * d0s[f] * (d1s[f] if nds[f] == 2 else 1)
+        wire_keys[f] = <const char*>_RB_WIRE[f]
+        wire_lens[f] = len(_RB_WIRE[f])
+        dtypes[f] = <const char*>_RB_DTYPE[f]
+        rows[f] = 0
+        filled[f] = 0
+    out = [None] * m
+    if m == 0:
+        return out
+    pos_all = <_RecPos*>calloc(m, sizeof(_RecPos))
+    if pos_all == NULL:
+        raise MemoryError()
+    try:
+        for j in range(m):
+            data = packed[j]
+            rp = &pos_all[j]
+            if type(data) is not bytes:
+                rp.ok = 0
+                continue
+            b = <const uint8_t*><const char*>data
+            cnt = len(data)
+            with nogil:
+                rp.ok = _rb_parse(b, cnt, n, p, npar, nbytes, nds, d0s, d1s, wire_keys, wire_lens, dtypes, rp)
+            if rp.ok:
+                for f in range(RB_FIELDS):
+                    if (rp.has >> f) & 1:
+                        rows[f] += 1
+        blocks = [None] * RB_FIELDS
+        for f in range(RB_FIELDS):
+            if rows[f] == 0:
+                continue
+            raw = np.empty(rows[f] * nbytes[f], dtype=np.uint8)
+            blocks[f] = raw.view(np_dtypes[f]).reshape((rows[f],) + shapes[f])
+            dst[f] = NULL
+            if rows[f] * nbytes[f]:
+                mv = raw
+                dst[f] = &mv[0]
+        for j in range(m):
+            rp = &pos_all[j]
+            if not rp.ok:
+                continue
+            data = packed[j]
+            b = <const uint8_t*><const char*>data
+            with nogil:
+                for f in range(RB_FIELDS):
+                    if not (rp.has >> f) & 1:
+                        continue
+                    if f == RB_ALPHA:  # dense: each row its fill, then its listed entries
+                        arow = <double*>(dst[f] + filled[f] * nbytes[f])
+                        for i in range(n):
+                            memcpy(&fill, b + rp.off[f] + 8 * i, 8)
+                            for e in range(n + 1):
+                                arow[i * (n + 1) + e] = fill
+                            lo = _rb_i8(b, rp.a_offs, i)
+                            hi = _rb_i8(b, rp.a_offs, i + 1)
+                            for e in range(lo, hi):
+                                c = _rb_i8(b, rp.a_cols, e)
+                                memcpy(&arow[i * (n + 1) + c], b + rp.a_vals + 8 * e, 8)
+                    elif nbytes[f]:
+                        memcpy(dst[f] + filled[f] * nbytes[f], b + rp.off[f], nbytes[f])
+                    filled[f] += 1
+        for f in range(RB_FIELDS):
+            filled[f] = 0
+            if blocks[f] is not None:
+                blocks[f].flags.writeable = False
+        for j in range(m):
+            rp = &pos_all[j]
+            if not rp.ok:
+                continue
+            data = packed[j]
+            b = <const uint8_t*><const char*>data
+            rec = {"k": rp.k, "t": rp.t, "final": bool(rp.final)}
+            for f in range(RB_BETA + 1):
+                if (rp.has >> f) & 1:
+                    rec[_RB_KEYS[f]] = blocks[f][filled[f]]
+                    filled[f] += 1
+            nb = [None] * n
+            nb_pos = rp.nb
+            _get_array(b, len(data), &nb_pos, &c)
+            for i in range(n):
+                _get_array(b, len(data), &nb_pos, &c)
+                row = [None] * c
+                for e in range(c):
+                    _get_uint(b, len(data), &nb_pos, &v)
+                    row[e] = v
+                nb[i] = row
+            rec["neighbours"] = nb
+            for f in range(RB_FIRST_OPT, RB_FIELDS):
+                if (rp.has >> f) & 1:
+                    rec[_RB_KEYS[f]] = blocks[f][filled[f]]
+                    filled[f] += 1
+            out[j] = rec
+    finally:
+        free(pos_all)
+    return out

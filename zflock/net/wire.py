@@ -985,6 +985,26 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
     return rec
 
 
+def unpack_records(packed: Sequence[bytes], dims: Dims) -> list:
+    """``unpack_record`` of each record of a telemetry batch: the decoded dict, or the
+    ``WireError`` it raises (the instance, in the batch's place).  With the kernels built,
+    the records in the layout the plant's packer writes are decoded in one compiled pass
+    (zflock/core/_kernels.pyx ``decode_records``: the same checks, the same dicts, their
+    arrays read-only rows of one block per quantity of the batch); any other record — one
+    to reject among them — goes through ``unpack_record``, which names the reason."""
+    ext = _codec()
+    decode = getattr(ext, "decode_records", None) if ext is not None else None
+    packed = list(packed)
+    out = decode(packed, dims.n, dims.p, dims.n_params) if decode is not None else [None] * len(packed)
+    for j, rec in enumerate(out):
+        if rec is None:
+            try:
+                out[j] = unpack_record(packed[j], dims)
+            except WireError as exc:
+                out[j] = exc
+    return out
+
+
 # ----------------------------------------------------------------------------- telemetry
 
 
