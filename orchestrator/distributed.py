@@ -437,12 +437,10 @@ class DistributedRun:
         of the log and counted against the verdict."""
         records = []
         rounds = self.rounds_planned
-        for data in packed:
-            try:
-                rec = wire.unpack_record(data, self.dims)
-            except wire.WireError as exc:
-                self.rejects.note(self.keys.telemetry, f"a record of a telemetry batch: {exc}")
-                self._record_problem(f"a telemetry record did not decode ({exc})")
+        for rec in wire.unpack_records(packed, self.dims):  # each a dict, or the WireError it raised
+            if type(rec) is not dict:
+                self.rejects.note(self.keys.telemetry, f"a record of a telemetry batch: {rec}")
+                self._record_problem(f"a telemetry record did not decode ({rec})")
                 continue
             k, final = rec["k"], rec["final"]
             want = self.last_k + 1 if not self.final_logged else None
