@@ -437,7 +437,9 @@ class DistributedRun:
         of the log and counted against the verdict."""
         records = []
         rounds = self.rounds_planned
-        for rec in wire.unpack_records(packed, self.dims):  # each a dict, or the WireError it raised
+        columns: dict = {}  # the batch's arrays, one block per quantity (when each record decoded compiled)
+        decoded = wire.unpack_records(packed, self.dims, columns)
+        for rec in decoded:  # each a dict, or the WireError it raised
             if type(rec) is not dict:
                 self.rejects.note(self.keys.telemetry, f"a record of a telemetry batch: {rec}")
                 self._record_problem(f"a telemetry record did not decode ({rec})")
@@ -468,7 +470,8 @@ class DistributedRun:
                 self.rounds_logged += 1
         if records:
             try:
-                writer.write_many(records)  # the batch's rows in one copy per quantity
+                # the batch's rows in one copy per quantity (from the decoder's blocks if every record was taken)
+                writer.write_many(records, columns if len(records) == len(decoded) else None)
             except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
                 self.store_error = self.store_error or str(exc)
             self._last_progress = time.monotonic()

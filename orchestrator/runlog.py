@@ -301,13 +301,16 @@ class RunLogWriter:
         """Take one record (zflock/core/record.py, plus any extra fixed-shape keys)."""
         self.write_many((record,))
 
-    def write_many(self, records) -> None:
+    def write_many(self, records, columns: dict | None = None) -> None:
         """Take records in round order (a telemetry batch): the same as ``write`` of each,
-        with every array's rows copied into the chunk in one step per array."""
+        with every array's rows copied into the chunk in one step per array.  ``columns``
+        (zflock/net/wire.py ``unpack_records``): key → array whose row j is
+        ``records[j][key]``, for some keys; those are copied from it, not gathered."""
         if self.failed is not None or self._closed:
             return
         rows = []
-        for record in records:
+        kept = []
+        for j, record in enumerate(records):
             k = int(record["k"])
             self.last_k = k
             if record.get("final"):
@@ -318,12 +321,21 @@ class RunLogWriter:
             if k % self.log_every:
                 continue
             rows.append(record)
+            kept.append(j)
+        if columns and len(kept) != len(records):
+            keep = np.array(kept, dtype=np.intp)
+            columns = {key: col[keep] for key, col in columns.items()}
         while rows:
             if self._arrays is None:
                 self._create(rows[0])
             take = self.chunk_rows - self._fill
-            self._put(rows[:take] if take < len(rows) else rows)
-            rows = rows[take:]
+            if take < len(rows):
+                self._put(rows[:take], {key: col[:take] for key, col in columns.items()} if columns else None)
+                rows = rows[take:]
+                columns = {key: col[take:] for key, col in columns.items()} if columns else None
+            else:
+                self._put(rows, columns)
+                rows = []
             if self._fill == self.chunk_rows:
                 self._flush(full=True)
         if self._fill and time.monotonic() - self._last_flush >= self.flush_s:
@@ -387,11 +399,15 @@ class RunLogWriter:
         except OSError as exc:
             raise self._fail(exc, "cannot write") from None
 
-    def _put(self, records: list) -> None:
-        """``records`` (at most the chunk's free rows) into the buffers at the fill."""
+    def _put(self, records: list, columns: dict | None = None) -> None:
+        """``records`` (at most the chunk's free rows) into the buffers at the fill
+        (``columns``: see ``write_many``)."""
         i, m = self._fill, len(records)
         for name, arr in self._arrays.items():
-            if name == "adjacency":
+            col = columns.get(name) if columns else None
+            if col is not None and col.shape[1:] == arr.shape and col.dtype == arr.dtype and len(col) == m:
+                arr.buf[i:i + m] = col  # the batch's rows of this quantity, one copy
+            elif name == "adjacency":
                 self._put_adjacency(arr, records, i)
             elif name == "k" or name == "t":
                 values = [r.get(name) for r in records]

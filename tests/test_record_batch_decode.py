@@ -387,3 +387,56 @@ def test_a_duplicated_or_unknown_optional_key():
     # the oracle keeps an unknown key as it is; the compiled pass leaves it to the oracle
     check_batch([_with(raw, noisier=_arr(np.zeros(4, dtype=bool)))], dims, all_compiled=False)
     assert compiled([_with(raw, noisier=_arr(np.zeros(4, dtype=bool)))], dims) == [None]
+
+
+# ----------------------------------------------------------------------------- the store from the blocks
+
+
+@pytest.mark.parametrize("log_every,chunk_rows", [(1, 1 << 12), (1, 7), (3, 5)])
+def test_the_store_from_the_batch_blocks_is_the_store_from_the_records(tmp_path, log_every, chunk_rows):
+    """``write_many(records, columns)`` (the blocks ``unpack_records`` hands out) stores
+    what ``write_many(records)`` stores, byte for byte, across chunk boundaries and with
+    rounds skipped (``log_every``)."""
+    from orchestrator.runlog import RunLogWriter, open_run
+
+    sc = scenario(4, 60, FAULTS + ["runtime.on_follower_loss='drift'"])
+    dims = wire.Dims.of(sc)
+    packed = packed_run(sc)
+    meta = {"n_followers": 4, "log_every": log_every}
+    stores = []
+    for use in (False, True):
+        w = RunLogWriter(tmp_path / f"run-{use}", meta, chunk_rows=chunk_rows)
+        seen = 0
+        for lo in range(0, len(packed), 25):
+            columns: dict = {}
+            records = wire.unpack_records(packed[lo:lo + 25], dims, columns)
+            final = any(r["final"] for r in records)
+            assert bool(columns) == (not final)  # every record compiled: the blocks, unless the batch ends the run
+            if columns:
+                assert set(columns) == set(records[0]) - {"k", "t", "final", "neighbours"}
+                seen += 1
+            w.write_many(records, columns if use else None)
+        assert seen == 2
+        w.close()
+        stores.append(open_run(tmp_path / f"run-{use}"))
+    a, b = stores
+    assert a.quantities() == b.quantities() and "u_applied" in a.quantities()
+    for name in a.quantities():
+        x, y = a.array(name), b.array(name)
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    assert len(a.array("k")) == len(range(0, sc.rounds, log_every))
+
+
+def test_columns_only_for_a_batch_decoded_whole():
+    sc = scenario(4, 6)
+    dims = wire.Dims.of(sc)
+    packed = packed_run(sc)
+    for batch in (packed[:3] + [b"\x00"], packed[:3] + [wire.pack_record(dict(msgpack.unpackb(packed[3]), x=1))],
+                  packed[-3:]):
+        columns: dict = {}
+        wire.unpack_records(batch, dims, columns)
+        assert columns == {}
+    columns = {}
+    records = wire.unpack_records(packed[:4], dims, columns)
+    for key, col in columns.items():
+        assert len(col) == 4 and all(col[j].tobytes() == records[j][key].tobytes() for j in range(4))

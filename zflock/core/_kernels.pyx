@@ -1736,12 +1736,13 @@ cdef int _rb_parse(const uint8_t* b, Py_ssize_t end, int64_t n, int64_t p, int64
     return 1
 
 
-def decode_records(list packed, int64_t n, int64_t p, int64_t npar):
+def decode_records(list packed, int64_t n, int64_t p, int64_t npar, dict columns=None):
     """The records of a telemetry batch (``packed``: their msgpack bytes), each as the dict
     zflock/net/wire.py ``unpack_record`` gives — the same keys in the same order, arrays
     equal bit for bit (read-only row views of one block per quantity; α dense) — if it is
     in the canonical layout and passes every check (see above), else None: wire.py's
-    ``unpack_record`` decides it."""
+    ``unpack_record`` decides it.  ``columns``, if given, gets those blocks: key → array
+    whose rows are that key's values in the accepted records carrying it, in order."""
     cdef Py_ssize_t m = len(packed), j, f, i, e, cnt, nb_pos
     cdef Py_ssize_t nbytes[RB_FIELDS]
     cdef int nds[RB_FIELDS]
@@ -1835,6 +1836,8 @@ def decode_records(list packed, int64_t n, int64_t p, int64_t npar):
             filled[f] = 0
             if blocks[f] is not None:
                 blocks[f].flags.writeable = False
+                if columns is not None:
+                    columns[_RB_KEYS[f]] = blocks[f]
         for j in range(m):
             rp = &pos_all[j]
             if not rp.ok:

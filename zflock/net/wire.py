@@ -985,23 +985,33 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
     return rec
 
 
-def unpack_records(packed: Sequence[bytes], dims: Dims) -> list:
+def unpack_records(packed: Sequence[bytes], dims: Dims, columns: dict | None = None) -> list:
     """``unpack_record`` of each record of a telemetry batch: the decoded dict, or the
     ``WireError`` it raises (the instance, in the batch's place).  With the kernels built,
     the records in the layout the plant's packer writes are decoded in one compiled pass
     (zflock/core/_kernels.pyx ``decode_records``: the same checks, the same dicts, their
     arrays read-only rows of one block per quantity of the batch); any other record — one
-    to reject among them — goes through ``unpack_record``, which names the reason."""
+    to reject among them — goes through ``unpack_record``, which names the reason.
+
+    ``columns``, if given, gets those blocks when every record of the batch was decoded
+    so and none is final: key → array whose row j is record j's value, for each key all
+    the records carry (orchestrator/runlog.py ``write_many`` stores them in one copy)."""
     ext = _codec()
     decode = getattr(ext, "decode_records", None) if ext is not None else None
     packed = list(packed)
-    out = decode(packed, dims.n, dims.p, dims.n_params) if decode is not None else [None] * len(packed)
+    blocks: dict | None = {} if columns is not None else None
+    out = decode(packed, dims.n, dims.p, dims.n_params, blocks) if decode is not None else [None] * len(packed)
+    compiled = True
     for j, rec in enumerate(out):
         if rec is None:
+            compiled = False
             try:
                 out[j] = unpack_record(packed[j], dims)
             except WireError as exc:
                 out[j] = exc
+    if blocks and compiled and not any(rec["final"] for rec in out):
+        m = len(out)
+        columns.update((key, block) for key, block in blocks.items() if len(block) == m)
     return out
 
 
