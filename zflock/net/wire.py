@@ -50,7 +50,10 @@ follower's parse and encode; agent/law.py ``CompiledLaw.step_wire`` fuses them w
 law) and ``CtrlDecoder`` (the plant's parse of each answer).  They write the bytes the
 encoders below write, and their parsers accept exactly that layout with every check
 above passed; anything else (another layout, an extra field, a message to reject) goes
-to the decoders below, which accept it or name the reason.
+to the decoders below, which accept it or name the reason.  Likewise the records of a
+telemetry batch (``unpack_records``: ``_kernels.decode_records`` parses the layout the
+plant's packer writes, every check of ``unpack_record`` passed, into one block per
+quantity of the batch; any other record goes to ``unpack_record``, the oracle).
 
 Before any decoding, a receiver checks two things on the raw bytes, in the Zenoh callback
 (zflock/net/inbox.py), so that junk never reaches its queue:
