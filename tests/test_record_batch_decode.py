@@ -440,3 +440,26 @@ def test_columns_only_for_a_batch_decoded_whole():
     records = wire.unpack_records(packed[:4], dims, columns)
     for key, col in columns.items():
         assert len(col) == 4 and all(col[j].tobytes() == records[j][key].tobytes() for j in range(4))
+
+
+def test_longer_msgpack_forms_decode_as_the_oracle_does():
+    """msgpack allows longer headers than the packers write (an array16 of 4 rows, a uint64
+    round, a map16 of 9 keys, a bin32 of a few bytes): what the compiled pass takes, it
+    takes right."""
+    dims, data, raw = _plain()
+    i = data.index(b"\xaaneighbours") + 11
+    assert data[i] == 0x90 | dims.n and 0x90 <= data[i + 1] < 0xa0
+    cases = [data[:i] + b"\xdc\x00" + bytes([dims.n]) + data[i + 1:],  # the neighbours' header
+             data[:i + 1] + b"\xdc\x00" + bytes([data[i + 1] & 0x0f]) + data[i + 2:]]  # its first row's
+    j = data.index(b"\xa1k") + 2
+    assert data[j] == raw["k"] < 128
+    cases.append(data[:j] + b"\xcf" + raw["k"].to_bytes(8, "big") + data[j + 1:])
+    b = data.index(b"\xa4beta") + 5
+    b = data.index(b"\xa4data", b) + 5
+    assert data[b] == 0xc4
+    cases.append(data[:b] + b"\xc6\x00\x00\x00" + data[b + 1:])  # beta's bin as bin32
+    final = packed_run(scenario(4, 3))[-1]
+    assert final[0] == 0x89
+    cases.append(b"\xde\x00\x09" + final[1:])
+    check_batch(cases, dims, all_compiled=False)
+    assert sum(r is not None for r in compiled(cases, dims)) >= 4

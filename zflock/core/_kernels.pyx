@@ -1656,9 +1656,11 @@ cdef int _rb_parse(const uint8_t* b, Py_ssize_t end, int64_t n, int64_t p, int64
                 and _rb_array_map(b, end, &pos, dtypes[f], nds[f], d0s[f], d1s[f], nbytes[f], &r.off[f])):
             return 0
         r.has |= (<uint32_t>1) << f
-    if not (_expect(b, end, &pos, b"\xaaneighbours", 11) and _get_array(b, end, &pos, &rows) and rows == n):
+    if not _expect(b, end, &pos, b"\xaaneighbours", 11):
         return 0
-    r.nb = pos - (1 if n < 16 else 3)
+    r.nb = pos  # the outer header, whatever its form
+    if not (_get_array(b, end, &pos, &rows) and rows == n):
+        return 0
     r.nb_total = 0
     for i in range(n):
         if not _get_array(b, end, &pos, &c):
