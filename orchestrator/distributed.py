@@ -437,12 +437,12 @@ class DistributedRun:
         of the log and counted against the verdict."""
         records = []
         rounds = self.rounds_planned
-        for data in packed:
-            try:
-                rec = wire.unpack_record(data, self.dims)
-            except wire.WireError as exc:
-                self.rejects.note(self.keys.telemetry, f"a record of a telemetry batch: {exc}")
-                self._record_problem(f"a telemetry record did not decode ({exc})")
+        columns: dict = {}  # the batch's arrays, one block per quantity (when each record decoded compiled)
+        decoded = wire.unpack_records(packed, self.dims, columns)
+        for rec in decoded:  # each a dict, or the WireError it raised
+            if type(rec) is not dict:
+                self.rejects.note(self.keys.telemetry, f"a record of a telemetry batch: {rec}")
+                self._record_problem(f"a telemetry record did not decode ({rec})")
                 continue
             k, final = rec["k"], rec["final"]
             want = self.last_k + 1 if not self.final_logged else None
@@ -470,7 +470,8 @@ class DistributedRun:
                 self.rounds_logged += 1
         if records:
             try:
-                writer.write_many(records)  # the batch's rows in one copy per quantity
+                # the batch's rows in one copy per quantity (from the decoder's blocks if every record was taken)
+                writer.write_many(records, columns if len(records) == len(decoded) else None)
             except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
                 self.store_error = self.store_error or str(exc)
             self._last_progress = time.monotonic()

@@ -50,7 +50,10 @@ follower's parse and encode; agent/law.py ``CompiledLaw.step_wire`` fuses them w
 law) and ``CtrlDecoder`` (the plant's parse of each answer).  They write the bytes the
 encoders below write, and their parsers accept exactly that layout with every check
 above passed; anything else (another layout, an extra field, a message to reject) goes
-to the decoders below, which accept it or name the reason.
+to the decoders below, which accept it or name the reason.  Likewise the records of a
+telemetry batch (``unpack_records``: ``_kernels.decode_records`` parses the layout the
+plant's packer writes, every check of ``unpack_record`` passed, into one block per
+quantity of the batch; any other record goes to ``unpack_record``, the oracle).
 
 Before any decoding, a receiver checks two things on the raw bytes, in the Zenoh callback
 (zflock/net/inbox.py), so that junk never reaches its queue:
@@ -990,6 +993,36 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
         if key not in rec:
             rec[key] = value
     return rec
+
+
+def unpack_records(packed: Sequence[bytes], dims: Dims, columns: dict | None = None) -> list:
+    """``unpack_record`` of each record of a telemetry batch: the decoded dict, or the
+    ``WireError`` it raises (the instance, in the batch's place).  With the kernels built,
+    the records in the layout the plant's packer writes are decoded in one compiled pass
+    (zflock/core/_kernels.pyx ``decode_records``: the same checks, the same dicts, their
+    arrays read-only rows of one block per quantity of the batch); any other record — one
+    to reject among them — goes through ``unpack_record``, which names the reason.
+
+    ``columns``, if given, gets those blocks when every record of the batch was decoded
+    so and none is final: key → array whose row j is record j's value, for each key all
+    the records carry (orchestrator/runlog.py ``write_many`` stores them in one copy)."""
+    ext = _codec()
+    decode = getattr(ext, "decode_records", None) if ext is not None else None
+    packed = list(packed)
+    blocks: dict | None = {} if columns is not None else None
+    out = decode(packed, dims.n, dims.p, dims.n_params, blocks) if decode is not None else [None] * len(packed)
+    compiled = True
+    for j, rec in enumerate(out):
+        if rec is None:
+            compiled = False
+            try:
+                out[j] = unpack_record(packed[j], dims)
+            except WireError as exc:
+                out[j] = exc
+    if blocks and compiled and not any(rec["final"] for rec in out):
+        m = len(out)
+        columns.update((key, block) for key, block in blocks.items() if len(block) == m)
+    return out
 
 
 # ----------------------------------------------------------------------------- telemetry
