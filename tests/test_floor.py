@@ -10,13 +10,14 @@ from orchestrator.floor import run_floor
 
 def test_synthetic_work_is_spent_in_the_hub_and_every_follower_echo():
     rounds, warmup = 20, 5
+    echo_s, hub_s = 5e-3, 6e-3  # large against the noise of a process's CPU on a busy machine (≈ 10 ms)
     plain = run_floor(2, rounds, warmup=warmup)
-    busy = run_floor(2, rounds, warmup=warmup, echo_work_us=2000.0, hub_work_us=3000.0)
-    # CPU seconds: each follower echo spins 2 ms in each of its rounds + warm-up rounds
+    busy = run_floor(2, rounds, warmup=warmup, echo_work_us=echo_s * 1e6, hub_work_us=hub_s * 1e6)
+    # CPU seconds: each follower echo spins echo_s in each of its rounds + warm-up rounds
     extra = {i: busy["echo_cpu_s"][i] - plain["echo_cpu_s"][i] for i in (0, 1, 2)}
-    assert extra[1] >= 0.9 * (rounds + warmup) * 2e-3 and extra[2] >= 0.9 * (rounds + warmup) * 2e-3
-    assert extra[0] < 0.5 * (rounds + warmup) * 2e-3  # the leader echo does not spin
-    assert busy["hub_loop_cpu_s"] >= rounds * 3e-3  # the hub's measured loop spins 3 ms a round
+    assert extra[1] >= 0.9 * (rounds + warmup) * echo_s and extra[2] >= 0.9 * (rounds + warmup) * echo_s, extra
+    assert extra[0] < 0.5 * (rounds + warmup) * echo_s, extra  # the leader echo does not spin
+    assert busy["hub_loop_cpu_s"] >= rounds * hub_s  # the hub's measured loop spins hub_s a round
 
 
 def _budget():
