@@ -10,7 +10,7 @@ import shutil
 import time
 from pathlib import Path
 
-from orchestrator import figures, metrics
+from orchestrator import metrics
 from orchestrator.cli import CliError
 from orchestrator.runlog import StoreError, open_run
 from zflock.core.faults import FAULT_KEYS, FaultTally
@@ -194,6 +194,8 @@ def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str |
         summary["store_incomplete"] = run.describe()
     if make_figures and run is not None:
         try:
+            from orchestrator import figures  # matplotlib (≈ 0.4–0.8 s to import): only when figures are made
+
             summary["figures"] = figures.write_all(run, sc, run_dir)
         except Exception as exc:  # a figure must never cost the run its summary
             summary["figures_error"] = f"{type(exc).__name__}: {exc}"

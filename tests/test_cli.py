@@ -66,3 +66,18 @@ def test_bad_input_is_one_line_without_traceback(args, needle, tmp_path):
     assert r.returncode == 2
     assert needle in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_run_path_imports_no_matplotlib_until_figures_are_made():
+    """matplotlib costs ≈ 0.4–0.8 s to import on the 2-core VM: ``zflock run --no-figures``,
+    the bench and every role process start without it (figures.py is imported when a run
+    writes its figures)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, orchestrator.cli, orchestrator.runner, orchestrator.distributed, orchestrator.inproc, "
+            "orchestrator.bench, plant.process, agent.process, leader.process; "
+            "print('matplotlib' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
