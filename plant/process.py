@@ -644,8 +644,6 @@ class Plant:
         leader asked ahead, round k − 1 logged while the followers compute."""
         log = self.log
         self.k = log.k = k
-        self._loop_gc.tick(k)
-        log.tick()
         self.watchdog.arm(self.timeout_s)  # the round's bound covers its puts too
         if self._joins:
             self._take_back(k)
@@ -668,6 +666,8 @@ class Plant:
         self._putting = None
         self._ask_leader(k + self.leader_batch)
         self._log_done()  # log round k−1 while the followers compute round k
+        self._loop_gc.tick(k)
+        log.tick()
 
     def _tail(self, r: "_Round") -> None:
         """The end of round k: the answers stacked, the round kept for the log, the plant stepped."""

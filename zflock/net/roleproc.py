@@ -427,13 +427,15 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 return False
             if reply is None:
                 return False
+            # the reply first: the next request is taken by this thread only after this returns,
+            # so the bookkeeping below need not come before it
+            pub.put(reply)
             recent[hk] = payload
             if len(recent) > CONFLICT_WINDOW:
                 del recent[next(iter(recent))]
             st.k = k + 1
             log.k = k + 1
             st.stale = True  # the gate's prefixes and seen are of round k: refresh() rebuilds them if asked
-            pub.put(reply)
             loop_gc.tick(k + 1)
             log.tick()
             return True
