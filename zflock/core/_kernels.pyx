@@ -825,14 +825,27 @@ def neighbour_csr(const double[:, ::1] q, const double[:, ::1] qd, const double[
     cols[offsets[i−1]:offsets[i]] (agent ids ascending, 0 = leader) and edge e = (i, j)
     has rel_q[e] = q_i − q_j, rel_qd[e] = q̇_i − q̇_j.  ``use_grid``: search cells of
     side R where that applies (p ≤ 3), else check every pair."""
-    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], m = n + 1, a, c, i, j, ee
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], m = n + 1, a, c
     if qd.shape[0] != n or qd.shape[1] != p or q0.shape[0] != p or qd0.shape[0] != p:
         raise ValueError("neighbour_csr: buffers of inconsistent shapes")
     pts_a = np.empty((m, p))
     vel_a = np.empty((m, p))
-    offsets_a = np.zeros(m, dtype=np.int64)
     cdef double[:, ::1] pts = pts_a
     cdef double[:, ::1] vel = vel_a
+    for c in range(p):
+        pts[0, c] = q0[c]
+        vel[0, c] = qd0[c]
+    for a in range(n):
+        for c in range(p):
+            pts[a + 1, c] = q[a, c]
+            vel[a + 1, c] = qd[a, c]
+    return _search(pts, vel, R, use_grid)
+
+
+cdef tuple _search(double[:, ::1] pts, double[:, ::1] vel, double R, bint use_grid):
+    """``neighbour_csr`` on the agents' points and velocities, row = agent id (0 = leader)."""
+    cdef Py_ssize_t m = pts.shape[0], p = pts.shape[1], n = m - 1
+    offsets_a = np.zeros(m, dtype=np.int64)
     cdef int64_t[::1] offsets = offsets_a
     cdef double lo[3]
     cdef int64_t span[3]
@@ -843,13 +856,6 @@ def neighbour_csr(const double[:, ::1] q, const double[:, ::1] qd, const double[
     if e.cols == NULL:
         raise MemoryError()
     try:
-        for c in range(p):
-            pts[0, c] = q0[c]
-            vel[0, c] = qd0[c]
-        for a in range(n):
-            for c in range(p):
-                pts[a + 1, c] = q[a, c]
-                vel[a + 1, c] = qd[a, c]
         with nogil:
             if use_grid and _grid_fits(&pts[0, 0], m, p, R, lo, span):
                 _grid(&pts[0, 0], m, p, R, lo, span, &offsets[0], &e)
@@ -874,7 +880,7 @@ def plant_step_sense(int code, const double[::1] mp, const double[:, :] q, const
     (q_next, q̇_next, offsets, cols, rel_q, rel_qd), or None when u holds a NaN or an
     infinity.  q_next and q̇_next are rows 1.. of the search's own point buffers (the RK4
     writes there), so the plant's step and its next measurement cost one call."""
-    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], m = n + 1, a, c, i
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], m = n + 1, c, i
     if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
             or q0.shape[0] != p or qd0.shape[0] != p or p > MAX_P or theta.shape[1] > MAX_NPAR):
         raise ValueError("plant_step_sense: buffers of inconsistent shapes")
@@ -885,39 +891,15 @@ def plant_step_sense(int code, const double[::1] mp, const double[:, :] q, const
                 return None
     pts_a = np.empty((m, p))
     vel_a = np.empty((m, p))
-    offsets_a = np.zeros(m, dtype=np.int64)
     cdef double[:, ::1] pts = pts_a
     cdef double[:, ::1] vel = vel_a
-    cdef int64_t[::1] offsets = offsets_a
     cdef const double* mpp = &mp[0] if mp.shape[0] else NULL
-    cdef double lo[3]
-    cdef int64_t span[3]
-    cdef _Edges e
     for c in range(p):
         pts[0, c] = q0[c]
         vel[0, c] = qd0[c]
     with nogil:
         _rk4_rows(code, mpp, q, qd, u, theta, h, substeps, pts[1:, :], vel[1:, :])
-    e.size = 0
-    e.cap = 8 * m + 64
-    e.cols = <int64_t*>malloc(e.cap * sizeof(int64_t))
-    if e.cols == NULL:
-        raise MemoryError()
-    try:
-        with nogil:
-            if use_grid and _grid_fits(&pts[0, 0], m, p, R, lo, span):
-                _grid(&pts[0, 0], m, p, R, lo, span, &offsets[0], &e)
-            else:
-                _dense(&pts[0, 0], m, p, R, &offsets[0], &e)
-        E = e.size
-        cols_a = np.empty(E, dtype=np.int64)
-        rel_q_a = np.empty((E, p))
-        rel_qd_a = np.empty((E, p))
-        if E:
-            _fill(e.cols, E, n, p, &pts[0, 0], &vel[0, 0], &offsets[0], cols_a, rel_q_a, rel_qd_a)
-    finally:
-        free(e.cols)
-    return pts_a[1:], vel_a[1:], offsets_a, cols_a, rel_q_a, rel_qd_a
+    return (pts_a[1:], vel_a[1:]) + _search(pts, vel, R, use_grid)
 
 
 cdef void _fill(const int64_t* src, Py_ssize_t E, Py_ssize_t n, Py_ssize_t p, const double* pts, const double* vel,
