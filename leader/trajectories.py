@@ -41,11 +41,13 @@ def leader_params_from_scenario(sc: Scenario) -> LeaderParams:
     return LeaderParams(spec=sc.leader, dt_s=sc.dt_s)
 
 
-def kinematics(params: LeaderParams, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(q_0, q̇_0, q̈_0) at time t [s]."""
+def kinematics(params: LeaderParams, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q_0, q̇_0, q̈_0) at time t [s]; for ``constant`` and ``sinusoid`` t may also be a
+    column of times (m, 1), giving rows (m, p) of the same floats (``leader_states``)."""
     sp = params.spec
     if sp.kind == "constant":
-        return sp.q0_m + sp.velocity_m_s * t, sp.velocity_m_s.copy(), np.zeros_like(sp.q0_m)
+        q = sp.q0_m + sp.velocity_m_s * t
+        return q, np.broadcast_to(sp.velocity_m_s, q.shape).copy(), np.zeros_like(q)
     if sp.kind == "sinusoid":
         w = 2.0 * np.pi / sp.period_s
         ph = w * t + sp.phase_rad
@@ -80,19 +82,7 @@ def leader_states(params: LeaderParams, first: int, count: int) -> list[LeaderSt
     sp = params.spec
     if sp.kind == "waypoints" or count == 0:
         return [leader_state(params, k) for k in ks]
-    t = np.array(ts)[:, None]
-    if sp.kind == "constant":
-        q = sp.q0_m + sp.velocity_m_s * t
-        qd = np.broadcast_to(sp.velocity_m_s, q.shape).copy()
-        qdd = np.zeros_like(q)
-    elif sp.kind == "sinusoid":
-        w = 2.0 * np.pi / sp.period_s
-        ph = w * t + sp.phase_rad
-        q = sp.q0_m + sp.offset_m_s * t + (sp.amplitude_m_s / w) * (np.cos(sp.phase_rad) - np.cos(ph))
-        qd = sp.offset_m_s + sp.amplitude_m_s * np.sin(ph)
-        qdd = sp.amplitude_m_s * w * np.cos(ph)
-    else:
-        raise ValueError(f"leader.kind = {sp.kind!r}: unknown leader motion")
+    q, qd, qdd = kinematics(params, np.array(ts)[:, None])
     return [LeaderState(round=k, t=tk, q=q[j], qd=qd[j], qdd=qdd[j]) for j, (k, tk) in enumerate(zip(ks, ts))]
 
 
