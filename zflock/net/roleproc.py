@@ -400,15 +400,19 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
                 log.warning(f"ignored a 'stop' on {in_key} that claimed to be the plant's ({st.stop[0].text!r}): "
                             f"the plant went on with {unit[:-1]} {k} (forged?)")
                 st.stop = None
+            answered(hk, payload, k)
+            open_window(k + 1)  # before the reply: the plant's next request may come right after it
+            pub.put(reply)
+            loop_gc.tick(k + 1)
+            log.tick()
+
+        def answered(hk: int, payload: bytes, k: int) -> None:
+            """The k-th request (header round hk) answered: kept for replays and conflicts."""
             recent[hk] = payload
             if len(recent) > CONFLICT_WINDOW:
                 del recent[next(iter(recent))]
             st.k = k + 1
             log.k = k + 1
-            open_window(k + 1)  # before the reply: the plant's next request may come right after it
-            pub.put(reply)
-            loop_gc.tick(k + 1)
-            log.tick()
 
         def on_expected(key: str, payload: bytes) -> bool:
             """The gate's fast path (zflock/net/inbox.py ``Gate.fast``): the request waited
@@ -430,11 +434,7 @@ def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_
             # the reply first: the next request is taken by this thread only after this returns,
             # so the bookkeeping below need not come before it
             pub.put(reply)
-            recent[hk] = payload
-            if len(recent) > CONFLICT_WINDOW:
-                del recent[next(iter(recent))]
-            st.k = k + 1
-            log.k = k + 1
+            answered(hk, payload, k)
             st.stale = True  # the gate's prefixes and seen are of round k: refresh() rebuilds them if asked
             loop_gc.tick(k + 1)
             log.tick()
