@@ -119,13 +119,16 @@ def bench_inproc(n: int, rounds: int) -> dict:
 
 def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, security: bool = True) -> dict:
     """``zflock run`` of the scaled scenario in a fresh orchestrator process (so its memory
-    is the orchestrator's own), timed by the plant's round loop; secured (``--security
-    on``: its own CA, mutual TLS, access control) unless ``security`` is False."""
+    is the orchestrator's own), timed by the plant's round loop over ``rounds`` rounds after
+    ``plant.process.WARMUP_ROUNDS`` first ones (run too, not timed: the floor is timed after
+    the same warm-up); secured (``--security on``: its own CA, mutual TLS, access control)
+    unless ``security`` is False."""
+    from plant.process import WARMUP_ROUNDS
     from zflock.core.scenario import write_scenario
     from zflock.net.transport import ZenohOptions, child_env
 
     opts = opts or ZenohOptions()
-    sc = scaled_scenario(n, rounds)
+    sc = scaled_scenario(n, rounds + WARMUP_ROUNDS)
     run_id = f"bench-{n}-{int(time.time() * 1000) % 10**9}"
     with tempfile.TemporaryDirectory(prefix="zflock-bench-") as tmp:
         path = Path(tmp) / f"bench-{n}.toml"
@@ -140,7 +143,9 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, s
         if out.returncode != 0:
             raise RuntimeError(f"distributed bench with {n} followers failed: {out.stderr.strip()[-400:]}")
         report = json.loads((run_dir / "logs" / "distributed.json").read_text())
-    loop = report["loop_s"] or report["wall_s"]
+    loop = report.get("warm_loop_s")
+    if not loop:  # (a plant that does not report it: the whole loop, warm-up included)
+        loop = (report["loop_s"] or report["wall_s"]) * rounds / (rounds + WARMUP_ROUNDS)
     return {"rounds_per_s": rounds / loop, "peak_rss_mb": max(report["peak_rss_mb"].values()),
             "startup_s": report["startup_s"], "loop_s": loop, "cpu_s": report["cpu_s"],
             "credentials_s": report["security"]["credentials_s"]}

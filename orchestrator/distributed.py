@@ -145,6 +145,7 @@ class DistributedResult:
     error: str | None
     rounds: int = 0  # rounds logged (records with controls)
     loop_s: float | None = None  # the plant's own timing of the round loop
+    warm_loop_s: float | None = None  # ... from the start of round plant.process.WARMUP_ROUNDS on (None if fewer)
     startup_s: float | None = None
     failed_process: str | None = None
     exit_codes: dict = field(default_factory=dict)
@@ -717,6 +718,7 @@ class DistributedRun:
             if ended is not None:
                 if ended.kind == "finished":
                     self.result.loop_s = ended.stats.get("loop_s")
+                    self.result.warm_loop_s = ended.stats.get("warm_loop_s")
                 self._drain(ended, writer)
             for _seq, packed in self.assembler.finish(self._claimed_batches(ended)):
                 self._take_batch(packed, writer)
@@ -1048,7 +1050,7 @@ class DistributedRun:
         report = {
             "run_id": self.run_id, "error": r.error, "failed_process": r.failed_process,
             "rounds_logged": r.rounds, "final_logged": self.final_logged,
-            "wall_s": r.wall_s, "loop_s": r.loop_s, "startup_s": r.startup_s,
+            "wall_s": r.wall_s, "loop_s": r.loop_s, "warm_loop_s": r.warm_loop_s, "startup_s": r.startup_s,
             "exit_codes": r.exit_codes, "peak_rss_mb": r.peak_rss_mb, "rejected": r.rejected, "cpu_s": r.cpu_s,
             "integrity": r.integrity,
             "outages": r.outages, "late_answers": r.late_answers, "restarts": r.restarts,

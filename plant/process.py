@@ -113,6 +113,10 @@ MAX_OUTAGES_SENT = 64
 """Most outages the plant's end event lists (with their total: an event stays small)."""
 TELEMETRY_CLOSE_S = 5.0
 """How long the plant waits, at the end, for its telemetry backlog to go out."""
+WARMUP_ROUNDS = 50
+"""The plant also times its loop from the start of this round on (``warm_loop_s`` in its
+``finished`` stats): the bare floor's warm-up (orchestrator/floor.py ``--warmup``), so
+``zflock bench`` times both after the same first rounds, which run on cold paths."""
 CLOSE_LOCK_S = 2.0
 """How long a failing plant waits for a round the answer thread is running (a few hundred
 µs normally) before it ends the run anyway (that thread is then stuck in a put)."""
@@ -279,6 +283,7 @@ class Plant:
         self.rounds_from_answer_thread = 0  # rounds started by ``_round_complete`` (the rest: by the main thread)
         self._plant = self._leader_now = self._sensing = self._meas = self._faults = None
         self._next_meas = None  # round k + 1's measurements, sensed with the step when that applies (_tail)
+        self._t_warm: float | None = None  # when round WARMUP_ROUNDS started
 
     # ------------------------------------------------------------------ telemetry
 
@@ -644,6 +649,8 @@ class Plant:
         leader asked ahead, round k − 1 logged while the followers compute."""
         log = self.log
         self.k = log.k = k
+        if k == WARMUP_ROUNDS:
+            self._t_warm = time.perf_counter()
         self.watchdog.arm(self.timeout_s)  # the round's bound covers its puts too
         if self._joins:
             self._take_back(k)
@@ -861,7 +868,9 @@ class Plant:
                         self._head(0)
                     self._drive()  # the rounds: run by the answer thread, or by this one when it cannot
                 plant, leader = self._plant, self._leader_now
-                loop_s = time.perf_counter() - t0
+                t_end = time.perf_counter()
+                loop_s = t_end - t0
+                warm_loop_s = None if self._t_warm is None else t_end - self._t_warm
                 self._closing = True
                 k = sc.rounds
                 self.k = log.k = k
@@ -870,7 +879,8 @@ class Plant:
                 self._flush()
                 self.running = False
                 tel_done = self.telemetry.close(TELEMETRY_CLOSE_S)
-                stats = {"rounds": sc.rounds, "loop_s": loop_s, "batches": self._seq,
+                stats = {"rounds": sc.rounds, "loop_s": loop_s, "warm_loop_s": warm_loop_s,
+                         "warmup_rounds": WARMUP_ROUNDS, "batches": self._seq,
                          "rejected": log.rejected, "peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(),
                          "loop_cpu_s": cpu_s() - cpu0, **self.telemetry.stats()}
                 if self.tolerant:

@@ -87,6 +87,7 @@ def test_distributed_run_reports_the_loop_rate_progress_and_every_leave(tmp_path
     s = json.loads((out / "summary.json").read_text())
     report = json.loads((out / "logs" / "distributed.json").read_text())
     assert s["loop_s"] == report["loop_s"]  # the plant's own timing of its rounds loop
+    assert 0 < report["warm_loop_s"] < report["loop_s"]  # ... and of it after the floor's warm-up (zflock bench)
     assert s["rounds_per_s"] == s["rounds"] / report["loop_s"]
     assert s["startup_s"] >= report["startup_s"] and s["wall_s"] > s["startup_s"] + s["loop_s"]
 
