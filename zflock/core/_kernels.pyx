@@ -1021,19 +1021,25 @@ cdef inline int _get_uint(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int
     return 0
 
 
-cdef inline int _get_array(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
+cdef inline int _get_len(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out, uint8_t fix,
+                         uint8_t tag16) noexcept nogil:
+    """A msgpack container's length, in its fix form (``fix`` | n < 16) or its 16-bit one."""
     cdef Py_ssize_t i = pos[0]
     if i >= end:
         return 0
-    if (b[i] & 0xf0) == 0x90:
+    if (b[i] & 0xf0) == fix:
         out[0] = b[i] & 0x0f
         pos[0] = i + 1
         return 1
-    if b[i] == 0xdc and i + 3 <= end:
+    if b[i] == tag16 and i + 3 <= end:
         out[0] = (<int64_t>b[i + 1] << 8) | b[i + 2]
         pos[0] = i + 3
         return 1
     return 0
+
+
+cdef inline int _get_array(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
+    return _get_len(b, end, pos, out, 0x90, 0xdc)
 
 
 cdef inline int _get_bin(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
@@ -1655,18 +1661,7 @@ cdef inline int _rb_uint(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int6
 
 
 cdef inline int _rb_map(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, int64_t* out) noexcept nogil:
-    cdef Py_ssize_t i = pos[0]
-    if i >= end:
-        return 0
-    if (b[i] & 0xf0) == 0x80:
-        out[0] = b[i] & 0x0f
-        pos[0] = i + 1
-        return 1
-    if b[i] == 0xde and i + 3 <= end:
-        out[0] = (<int64_t>b[i + 1] << 8) | b[i + 2]
-        pos[0] = i + 3
-        return 1
-    return 0
+    return _get_len(b, end, pos, out, 0x80, 0xde)
 
 
 cdef inline int _rb_array_map(const uint8_t* b, Py_ssize_t end, Py_ssize_t* pos, const char* dtype, int nd,
