@@ -568,18 +568,37 @@ cdef int _check_model(int code, Py_ssize_t p, Py_ssize_t npar, str who) except -
     return 0
 
 
+cdef int _check_step(int code, const double[:, :] q, const double[:, :] qd, const double[:, :] u,
+                     const double[:, :] theta, str who) except -1:
+    """The RK4's inputs: q, q̇, u of one shape (n, p), θ with a row per follower, p and
+    pθ within the kernels' bounds, a model code that fits them."""
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1]
+    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
+            or p > MAX_P or theta.shape[1] > MAX_NPAR):
+        raise ValueError(f"{who}: buffers of inconsistent shapes")
+    _check_model(code, p, theta.shape[1], who)
+    return 0
+
+
+cdef bint _finite_2d(const double[:, :] a) noexcept:
+    cdef Py_ssize_t i, c
+    for i in range(a.shape[0]):
+        for c in range(a.shape[1]):
+            if not isfinite(a[i, c]):
+                return False
+    return True
+
+
 def plant_rk4(int code, const double[::1] mp, const double[:, ::1] q, const double[:, ::1] qd,
               const double[:, :] u, const double[:, :] theta, double h, int substeps,
               double[:, ::1] q_out, double[:, ::1] qd_out):
     """``substeps`` classical RK4 steps of size h for every follower under held u
     (plant/dynamics.py ``_rk4``; the followers' dynamics are independent given u, so
     row by row)."""
-    cdef Py_ssize_t n = q.shape[0], p = q.shape[1]
-    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or q_out.shape[0] != n or qd_out.shape[0] != n
-            or qd.shape[1] != p or u.shape[1] != p or q_out.shape[1] != p or qd_out.shape[1] != p
-            or p > MAX_P or theta.shape[1] > MAX_NPAR):
+    _check_step(code, q, qd, u, theta, "plant_rk4")
+    if q_out.shape[0] != q.shape[0] or qd_out.shape[0] != q.shape[0] or q_out.shape[1] != q.shape[1] \
+            or qd_out.shape[1] != q.shape[1]:
         raise ValueError("plant_rk4: buffers of inconsistent shapes")
-    _check_model(code, p, theta.shape[1], "plant_rk4")
     cdef const double* mpp = &mp[0] if mp.shape[0] else NULL
     with nogil:
         _rk4_rows(code, mpp, q, qd, u, theta, h, substeps, q_out, qd_out)
@@ -590,15 +609,10 @@ def plant_step_rk4(int code, const double[::1] mp, const double[:, :] q, const d
     """``plant_rk4`` into new arrays, with u's finiteness checked first: (q_next, q̇_next),
     or None when u holds a NaN or an infinity (plant/dynamics.py ``plant_step`` then says
     where).  One call for the plant's whole step (its Python form made five)."""
-    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], i, c
-    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
-            or p > MAX_P or theta.shape[1] > MAX_NPAR):
-        raise ValueError("plant_step_rk4: buffers of inconsistent shapes")
-    _check_model(code, p, theta.shape[1], "plant_step_rk4")
-    for i in range(n):
-        for c in range(p):
-            if not isfinite(u[i, c]):
-                return None
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1]
+    _check_step(code, q, qd, u, theta, "plant_step_rk4")
+    if not _finite_2d(u):
+        return None
     q_next = np.empty((n, p))
     qd_next = np.empty((n, p))
     cdef double[:, ::1] qo = q_next
@@ -880,15 +894,12 @@ def plant_step_sense(int code, const double[::1] mp, const double[:, :] q, const
     (q_next, q̇_next, offsets, cols, rel_q, rel_qd), or None when u holds a NaN or an
     infinity.  q_next and q̇_next are rows 1.. of the search's own point buffers (the RK4
     writes there), so the plant's step and its next measurement cost one call."""
-    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], m = n + 1, c, i
-    if (qd.shape[0] != n or u.shape[0] != n or theta.shape[0] != n or qd.shape[1] != p or u.shape[1] != p
-            or q0.shape[0] != p or qd0.shape[0] != p or p > MAX_P or theta.shape[1] > MAX_NPAR):
+    cdef Py_ssize_t n = q.shape[0], p = q.shape[1], m = n + 1, c
+    _check_step(code, q, qd, u, theta, "plant_step_sense")
+    if q0.shape[0] != p or qd0.shape[0] != p:
         raise ValueError("plant_step_sense: buffers of inconsistent shapes")
-    _check_model(code, p, theta.shape[1], "plant_step_sense")
-    for i in range(n):
-        for c in range(p):
-            if not isfinite(u[i, c]):
-                return None
+    if not _finite_2d(u):
+        return None
     pts_a = np.empty((m, p))
     vel_a = np.empty((m, p))
     cdef double[:, ::1] pts = pts_a
