@@ -8,9 +8,10 @@ import time
 
 import psutil
 import pytest
+import zenoh
 
 from orchestrator.forkserver import ForkServer, ForkServerError
-from zflock.net.transport import ZenohOptions, child_env
+from zflock.net.transport import ZenohOptions, child_env, free_port, loopback, session_config
 
 
 @pytest.fixture
@@ -89,12 +90,8 @@ def test_the_fork_servers_preloaded_scenario_serves_only_the_same_file_bytes(tmp
         roleproc._PRELOADED.clear()
 
 
-def test_a_held_batch_runs_only_once_every_child_of_it_is_forked(server, tmp_path):
-    """``spawn_many(..., together=True)``: every child leads its own session and has its pid
-    reported at once, but none runs its role before the whole batch is forked and released
-    (their first act — opening the file its stderr goes to — happens after the release)."""
-    reqs = [(f"agent-{i}", "agent.process", ["--run", "fs-test-run", "--scenario", str(tmp_path / "none.toml"),
-                                            "--id", str(i)], None, tmp_path / f"a{i}.err") for i in (1, 2, 3)]
+def _held_batch(server, reqs):
+    """``spawn_many(reqs, together=True)`` with the release line held back: (processes, release())."""
     lines = []
     real_write = server.proc.stdin.write
 
@@ -108,13 +105,49 @@ def test_a_held_batch_runs_only_once_every_child_of_it_is_forked(server, tmp_pat
         got = server.spawn_many(reqs, together=True)
     finally:
         server.proc.stdin.write = real_write
-    assert set(got) == {"agent-1", "agent-2", "agent-3"}
-    for p in got.values():
-        assert os.getpgid(p.pid) == p.pid and p.poll() is None
-    time.sleep(0.5)
-    assert all(p.poll() is None for p in got.values())  # held: none has run into its usage error
-    assert not any((tmp_path / f"a{i}.err").exists() for i in (1, 2, 3))
-    server.proc.stdin.write(lines[0])
-    server.proc.stdin.flush()
-    assert [p.wait(timeout=20) for p in got.values()] == [2, 2, 2]  # released: each ran and reported
+
+    def release():
+        server.proc.stdin.write(lines[0])
+        server.proc.stdin.flush()
+
+    return got, release
+
+
+def test_a_held_batch_opens_no_session_before_every_child_of_it_is_forked(server, tmp_path):
+    """``spawn_many(..., together=True)``: every child leads its own session and has its pid
+    reported at once, and runs its role up to its first Zenoh session (its flags, scenario
+    and session config, while the server forks the rest), but opens no session before the
+    whole batch is forked and released: the listener they dial sees none of them until then."""
+    port = free_port()
+    listener = zenoh.open(session_config(ZenohOptions(listen=(loopback(port),))))
+    try:
+        reqs = [(f"agent-{i}", "agent.process", ["--run", "fs-test-run", "--scenario", "swarm-16", "--id", str(i),
+                                                "--security", "off", "--connect", loopback(port)],
+                 None, tmp_path / f"a{i}.err") for i in (1, 2, 3)]
+        got, release = _held_batch(server, reqs)
+        assert set(got) == {"agent-1", "agent-2", "agent-3"}
+        for p in got.values():
+            assert os.getpgid(p.pid) == p.pid and p.poll() is None
+        time.sleep(1.0)
+        assert all(p.poll() is None for p in got.values())  # held, not failed
+        assert list(listener.info.peers_zid()) == []  # and not one of them has dialled
+        assert all((tmp_path / f"a{i}.err").exists() for i in (1, 2, 3))  # (their role has started)
+        release()
+        deadline = time.monotonic() + 20
+        while len(list(listener.info.peers_zid())) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(list(listener.info.peers_zid())) == 3  # released: each opened its session
+        assert all(p.poll() is None for p in got.values())
+    finally:
+        listener.close()
+
+
+def test_a_held_child_that_cannot_start_ends_before_the_release(server, tmp_path):
+    """A held child whose flags or scenario are wrong says so and exits at once (its exit
+    is reported while the batch is still held); one released later runs as usual."""
+    reqs = [(f"agent-{i}", "agent.process", ["--run", "fs-test-run", "--scenario", str(tmp_path / "none.toml"),
+                                            "--id", str(i)], None, tmp_path / f"a{i}.err") for i in (1, 2, 3)]
+    got, release = _held_batch(server, reqs)
+    assert [p.wait(timeout=20) for p in got.values()] == [2, 2, 2]  # before any release
     assert "python -m agent" in (tmp_path / "a1.err").read_text()
+    release()

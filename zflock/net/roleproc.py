@@ -13,6 +13,7 @@ Exit statuses of a role process:
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import hashlib
 import queue
@@ -29,7 +30,8 @@ import zenoh
 from zflock.net import wire
 from zflock.net.inbox import CONTROL, Gate, Inbox, RejectLog
 from zflock.net.keys import KeyExprError, RunKeys, check_run_id
-from zflock.net.transport import Readiness, TransportError, open_session, options_from_args, role_identity
+from zflock.net.transport import (Readiness, TransportError, open_session, options_from_args, role_identity,
+                                  zenoh_defaults)
 
 EXIT_OK = 0
 EXIT_ABORTED = 1
@@ -161,11 +163,15 @@ def preload_role_inputs(build, argv: list[str]) -> None:
     """In the fork server, before it forks a role whose flags are ``argv`` (its parser
     built by ``build``): load its scenario and the wire limits once, so the children
     inherit them instead of each parsing and validating the scenario file again (≈ 30 ms
-    of CPU each at 256 followers: 256 children spent ~8 s of CPU on it).  Best effort:
+    of CPU each at 256 followers: 256 children spent ~8 s of CPU on it); build the role's
+    flag parser (``role_parser``) and read the Zenoh defaults its session config needs
+    (transport ``zenoh_defaults``) once, ≈ 3 ms of a child's CPU together.  Best effort:
     anything wrong is left for the child to report."""
     from zflock.core.scenario import load_scenario
 
     try:
+        role_parser(build, default_prog(build))
+        zenoh_defaults()
         ap = argparse.ArgumentParser(add_help=False)
         build(ap)
         ns, _ = ap.parse_known_args(argv)
@@ -178,6 +184,23 @@ def preload_role_inputs(build, argv: list[str]) -> None:
         wire.Limits.of(sc, ns.run_id)
     except (Exception, SystemExit):  # noqa: BLE001 - the child reports it, in its own words
         return
+
+
+def default_prog(build) -> str:
+    """The ``prog`` of the role whose parser ``build`` makes, as ``python -m <role>``
+    names it (``agent.process.build_parser`` → ``python -m agent``)."""
+    return "python -m " + build.__module__.removesuffix(".process")
+
+
+@functools.lru_cache(maxsize=16)
+def role_parser(build, prog: str) -> argparse.ArgumentParser:
+    """The flag parser of a role (``build(parser)`` adds its flags), made once per process
+    and reused: parsing does not change it.  The fork server makes it before it forks, so
+    a child parses its flags with the parser it inherits (building one cost a follower
+    ≈ 2–3 ms of CPU on this VM, most of it copy-on-write faults of argparse's objects)."""
+    ap = argparse.ArgumentParser(prog=prog)
+    build(ap)
+    return ap
 
 
 def load_role_inputs(ns: argparse.Namespace):
@@ -261,10 +284,9 @@ class ProcessLog:
 
 
 def role_main(build: callable, run: callable, argv: list[str] | None, prog: str) -> int:
-    """Parse flags with ``build(parser)``, then ``run(ns)``; one-line errors, no traceback."""
-    ap = argparse.ArgumentParser(prog=prog)
-    build(ap)
-    return role_run(run, ap.parse_args(argv), prog)
+    """Parse flags with ``build(parser)`` (``role_parser``), then ``run(ns)``; one-line
+    errors, no traceback."""
+    return role_run(run, role_parser(build, prog).parse_args(argv), prog)
 
 
 def role_run(run: callable, ns: argparse.Namespace, prog: str) -> int:

@@ -176,14 +176,67 @@ def _set(cfg: zenoh.Config, key: str, value) -> None:
 
 
 def session_config(opts: ZenohOptions) -> zenoh.Config:
-    """The ``zenoh.Config`` for ``opts`` (see the module docstring for the rules)."""
-    if opts.config_file is not None:
-        try:
-            cfg = zenoh.Config.from_file(str(opts.config_file))
-        except zenoh.ZError as exc:
-            raise TransportError(f"Zenoh config {opts.config_file}: {_first_line(exc)}") from None
-    else:
-        cfg = zenoh.Config()
+    """The ``zenoh.Config`` for ``opts`` (see the module docstring for the rules).
+
+    Without a user's file every setting is Zenoh's default but ours, so the config is
+    written as one JSON text and parsed once (``_own_config``); with a file, each of our
+    settings is applied where the file leaves Zenoh's default (``_onto_file``).  The two
+    give the same config for the same options (tests/test_transport_config.py)."""
+    if opts.config_file is None:
+        return _own_config(opts)
+    try:
+        cfg = zenoh.Config.from_file(str(opts.config_file))
+    except zenoh.ZError as exc:
+        raise TransportError(f"Zenoh config {opts.config_file}: {_first_line(exc)}") from None
+    return _onto_file(cfg, opts)
+
+
+@functools.lru_cache(maxsize=1)
+def zenoh_defaults() -> dict:
+    """The Zenoh defaults ``_own_config`` needs, read once per process (the fork server
+    reads them before it forks: zflock/net/roleproc.py ``preload_role_inputs``)."""
+    default = zenoh.Config()
+    return {"accept_pending": _get(default, "transport/unicast/accept_pending")}
+
+
+def _own_config(opts: ZenohOptions) -> zenoh.Config:
+    """``_onto_file(zenoh.Config(), opts)``, as one JSON text parsed once: a follower's
+    config took ≈ 50 reads and writes of single keys (≈ 2 ms of CPU, most of it a fresh
+    process's first touches), its access control's parse apart."""
+    listen, connect = list(opts.listen), list(opts.connect)
+    files = _tls_files(opts) if opts.secure else None
+    _check_endpoints(opts, listen, connect)
+    transport: dict = {}
+    settings: dict = {"mode": "peer", "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                      "listen": {"endpoints": listen}, "connect": {"endpoints": connect}, "transport": transport}
+    if connect:
+        settings["connect"].update(exit_on_failure=True, timeout_ms=int(opts.connect_timeout_ms))
+    unicast = transport.setdefault("unicast", {})
+    pending = _accept_pending(opts)
+    if listen and pending is not None and pending > zenoh_defaults()["accept_pending"]:
+        unicast["accept_pending"] = int(pending)
+    if opts.tuned:
+        unicast.update(lowlatency=True, qos={"enabled": False})
+    if opts.secure:
+        transport["link"] = {"protocols": ["tls"], "tls": tls_config(files)}
+    try:
+        cfg = zenoh.Config.from_json5(json.dumps(settings, separators=(",", ":")))
+        if opts.secure:
+            cfg.insert_json5("access_control", _access_control_json(opts.identity))
+    except zenoh.ZError as exc:
+        raise TransportError(f"Zenoh configuration: {_first_line(exc)}") from None
+    return cfg
+
+
+def _accept_pending(opts: ZenohOptions) -> int | None:
+    """Links a listener of these options handshakes at once (``ACCEPT_MARGIN``)."""
+    if opts.accept_pending is None and opts.identity is not None:
+        return opts.identity.n_followers + ACCEPT_MARGIN
+    return opts.accept_pending
+
+
+def _onto_file(cfg: zenoh.Config, opts: ZenohOptions) -> zenoh.Config:
+    """Our settings onto a user's file ``cfg``, each where the file has Zenoh's default."""
     default = zenoh.Config()
     try:
         if _get(cfg, "mode") is None:
@@ -208,9 +261,7 @@ def session_config(opts: ZenohOptions) -> zenoh.Config:
                 _set(cfg, "connect/exit_on_failure", True)
             if _get(cfg, "connect/timeout_ms") is None:
                 _set(cfg, "connect/timeout_ms", int(opts.connect_timeout_ms))
-        pending = opts.accept_pending
-        if pending is None and opts.identity is not None:
-            pending = opts.identity.n_followers + ACCEPT_MARGIN
+        pending = _accept_pending(opts)
         default_pending = _get(default, "transport/unicast/accept_pending")
         if (_get(cfg, "listen/endpoints") and pending is not None and pending > default_pending
                 and _get(cfg, "transport/unicast/accept_pending") == default_pending):
@@ -226,26 +277,36 @@ def session_config(opts: ZenohOptions) -> zenoh.Config:
     return cfg
 
 
-def _secure(cfg: zenoh.Config, default: zenoh.Config, opts: ZenohOptions) -> None:
-    """Mutual TLS with the bundle's files, TLS links only, and this process's access
-    control — each where the user's file has not set it (module docstring)."""
+def _tls_files(opts: ZenohOptions):
     if opts.identity is None:
         raise TransportError("a secured session needs the identity of its process")
     try:
-        files = tls_files(opts.tls_dir, opts.identity.name)
+        return tls_files(opts.tls_dir, opts.identity.name)
     except SecurityError as exc:
         raise TransportError(str(exc)) from None
+
+
+def _check_endpoints(opts: ZenohOptions, listen, connect) -> None:
+    """With security on, every endpoint is TLS."""
+    if not opts.secure:
+        return
+    for what, eps in (("listen", listen), ("connect", connect)):
+        for ep in (eps if isinstance(eps, list) else []):
+            if not str(ep).startswith("tls/"):
+                raise TransportError(f"{what} endpoint {ep}: with security on (the default) every endpoint "
+                                     f"is tls/HOST:PORT (or run every process with --security off)")
+
+
+def _secure(cfg: zenoh.Config, default: zenoh.Config, opts: ZenohOptions) -> None:
+    """Mutual TLS with the bundle's files, TLS links only, and this process's access
+    control — each where the user's file has not set it (module docstring)."""
+    files = _tls_files(opts)
     for key, value in tls_config(files).items():
         if _get(cfg, f"transport/link/tls/{key}") == _get(default, f"transport/link/tls/{key}"):
             _set(cfg, f"transport/link/tls/{key}", value)
     if _get(cfg, "transport/link/protocols") is None:
         _set(cfg, "transport/link/protocols", ["tls"])
-    for what in ("listen", "connect"):
-        eps = _get(cfg, f"{what}/endpoints")
-        for ep in (eps if isinstance(eps, list) else []):
-            if not str(ep).startswith("tls/"):
-                raise TransportError(f"{what} endpoint {ep}: with security on (the default) every endpoint "
-                                     f"is tls/HOST:PORT (or run every process with --security off)")
+    _check_endpoints(opts, _get(cfg, "listen/endpoints"), _get(cfg, "connect/endpoints"))
     if _get(cfg, "access_control") == _get(default, "access_control"):
         cfg.insert_json5("access_control", _access_control_json(opts.identity))
 
@@ -279,10 +340,34 @@ def child_env(opts: ZenohOptions, base: dict | None = None) -> dict:
     return env
 
 
+_held: list[int] = []
+"""The read end of the fork server's gate, in a child of a held batch (``hold_first_session``)."""
+
+
+def hold_first_session(gate_fd: int) -> None:
+    """In a child of the fork server's held batch (orchestrator/forkserver.py): this
+    process's first session opens only once the batch is released (EOF on ``gate_fd``).
+    Everything before — its flags, scenario, controller, session config and access
+    control, ≈ 9 ms of CPU a follower — runs while the server is still forking, on the
+    core the forks leave free; the Zenoh links, which need the others, wait."""
+    _held[:] = [gate_fd]
+
+
+def _released() -> None:
+    """Wait at the gate, once (``hold_first_session``)."""
+    while _held:
+        fd = _held.pop()
+        try:
+            os.read(fd, 1)  # EOF: released (or the server is gone: then the session fails to connect)
+        finally:
+            os.close(fd)
+
+
 def open_session(opts: ZenohOptions) -> zenoh.Session:
     """Open the session, turning Zenoh's errors into one-line ``TransportError``s."""
     apply_runtime_env(opts)
     cfg = session_config(opts)
+    _released()
     try:
         return zenoh.open(cfg)
     except (KeyboardInterrupt, SystemExit):
