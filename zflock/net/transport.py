@@ -460,7 +460,13 @@ class Readiness:
             out += [f"a subscriber for {p.key_expr}" for p in pubs if not p.matching_status.matching]
             return out
 
-        self.wait(lambda: not missing(), timeout_s)
+        def ready() -> bool:
+            # (the names first: asking Zenoh for a publisher's matching status costs ≈ 10 µs,
+            # and the plant, woken twice per process that starts, has N + 2 publishers: a
+            # full ``missing()`` at every wake cost it O(N²), ≈ 1 s of CPU at 256 followers)
+            return names <= self.present and all(p.matching_status.matching for p in pubs)
+
+        self.wait(ready, timeout_s)
         with self.cond:
             return missing()
 
