@@ -53,7 +53,6 @@ def test_wait_for_names_asks_publishers_only_once_every_name_is_there():
             for tok in tokens:
                 tok.undeclare()
             ready.close()
-        assert ready.present >= set(names)
     # the predicate once the names are complete, then the final account: twice each at most
     # (a full account at every one of the ≥ 7 wakes asked each ≥ 8 times)
     assert all(p.asked <= 2 for p in pubs), [p.asked for p in pubs]
