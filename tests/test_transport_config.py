@@ -89,3 +89,20 @@ def test_own_config_refuses_what_the_general_path_refuses(creds, tmp_path):
         with pytest.raises(TransportError) as general:
             _general(opts)
         assert str(own.value) == str(general.value), opts
+
+
+def test_a_role_waits_for_its_links_as_long_as_for_its_start_up():
+    """A role process (load_role_inputs) gives Zenoh its start-up timeout to connect in,
+    never less than the usual 10 s: 256 followers started at once on 2 loaded cores took
+    more than 10 s to connect, and failed the run."""
+    import agent.process
+    from zflock.net.roleproc import load_role_inputs, role_parser
+
+    parser = role_parser(agent.process.build_parser, "python -m agent")
+    base = ["--run", "r-own", "--scenario", "swarm-16", "--id", "1", "--security", "off",
+            "--connect", "tcp/127.0.0.1:7001"]
+    for extra, want_ms in (([], 60_000), (["--startup-timeout", "30"], 30_000), (["--startup-timeout", "2"], 10_000),
+                           (["--set", "runtime.startup_timeout_s=45"], 45_000)):
+        sc, _, opts = load_role_inputs(parser.parse_args(base + extra))
+        assert opts.connect_timeout_ms == want_ms, extra
+        assert json.loads(session_config(opts).get_json("connect/timeout_ms")) == want_ms

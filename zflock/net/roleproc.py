@@ -13,6 +13,7 @@ Exit statuses of a role process:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import gc
 import hashlib
@@ -213,7 +214,11 @@ def load_role_inputs(ns: argparse.Namespace):
         opts = options_from_args(ns, role_identity(ns, sc.n_followers))
     except (ScenarioError, KeyExprError, TransportError) as exc:
         raise RoleSetupError(str(exc)) from None
-    return sc, RunKeys(ns.run_id), opts
+    # a role waits as long for its links as for the others to be ready (≥ the usual 10 s):
+    # 256 followers started at once on 2 loaded cores took more than 10 s to connect
+    startup = ns.startup_timeout if getattr(ns, "startup_timeout", None) is not None else sc.runtime.startup_timeout_s
+    wait_ms = max(opts.connect_timeout_ms, int(float(startup) * 1000))
+    return sc, RunKeys(ns.run_id), dataclasses.replace(opts, connect_timeout_ms=wait_ms)
 
 
 class ProcessLog:
