@@ -18,11 +18,15 @@ inherit, so a process of the run is still found by its run id.
 Protocol (JSON lines).  Request: ``{"name", "module", "argv", "out", "err"[, "hold"]}``
 (``module`` one of ``MODULES``; ``out``/``err`` paths, or null for /dev/null); every
 request read is forked at once, without waiting for the children before it.  A child of a
-request with ``"hold": true`` leads its session, then waits until a ``{"release": true}``
-line: the orchestrator asks for a run's followers as one held batch, so that the server's
-forks (≈ 1–2 ms of CPU each, most of it copy-on-write faults) are not starved by the
-start-up of the children forked before them — at 256 followers on 2 cores they spread over
-4–6 s, the whole start-up, and now take ≈ 0.5–1 s.  Replies: ``{"name", "pid"}`` once
+request with ``"hold": true`` leads its session and runs its role up to its first Zenoh
+session (its flags, scenario, controller, session config and access control: ≈ 9 ms of
+CPU a follower, on the core the forks leave free), then waits there until a
+``{"release": true}`` line (zflock/net/transport.py ``hold_first_session``): the
+orchestrator asks for a run's followers as one held batch, so that the server's forks
+(≈ 1–4 ms of CPU each on this VM, most of it copying page tables) are not starved by the
+Zenoh links of the children forked before them — at 256 followers on 2 cores they spread
+over 4–6 s, the whole start-up, and now take ≈ 1–2 s.  A held child whose flags or
+scenario are wrong ends before the release, and its exit is reported at once.  Replies: ``{"name", "pid"}`` once
 forked and the child leads its own session, so its process group can be signalled from
 then on (or ``{"name", "error"}``), ``{"exit": pid, "code": c}`` when a child ends (``c``
 as ``subprocess.Popen.returncode``: −N for signal N; always after its pid).  When its
