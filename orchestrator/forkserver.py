@@ -64,8 +64,9 @@ ENV = {"OPENBLAS_NUM_THREADS": "1"}
 def _child(req: dict, started_w: int, gate: tuple[int, int] | None) -> None:
     """In the forked child: become the role; never returns.  ``started_w`` is written to
     once the child leads its own session, so its pid is reported only when its process
-    group can be signalled; a child of a held batch then waits until the ``gate`` pipe's
-    write end is closed by the server (every child of the batch is forked)."""
+    group can be signalled; a child of a held batch keeps the ``gate`` pipe's read end and
+    waits, before its first Zenoh session opens, until the server closes the write end
+    (every child of the batch is forked)."""
     code = 1
     try:
         if gate is not None:
