@@ -3,7 +3,8 @@
 Configuration (``session_config``): a peer session on the given endpoints with multicast
 and gossip scouting off (no router, no discovery beyond the endpoints named), connecting
 with ``exit_on_failure`` so a dead endpoint is an error rather than a silently
-unconnected session, and — unless ``tuned=False`` — the fastest settings measured on
+unconnected session (within ``connect_timeout_ms``: 10 s, and for a role process its
+start-up timeout if longer, zflock/net/roleproc.py ``load_role_inputs``), and — unless ``tuned=False`` — the fastest settings measured on
 this machine (shared/notes/zenoh.md): ``transport.unicast.lowlatency = true``,
 ``transport.unicast.qos.enabled = false`` and the ``ZENOH_RUNTIME`` handover
 environment (``RUNTIME_ENV``).  A listening process of a run with N followers accepts up
