@@ -26,10 +26,11 @@ orchestrator asks for a run's followers as one held batch, so that the server's 
 (≈ 1–4 ms of CPU each on this VM, most of it copying page tables) are not starved by the
 Zenoh links of the children forked before them — at 256 followers on 2 cores they spread
 over 4–6 s, the whole start-up, and now take ≈ 1–2 s.  A held child whose flags or
-scenario are wrong ends before the release, and its exit is reported at once.  Replies: ``{"name", "pid"}`` once
-forked and the child leads its own session, so its process group can be signalled from
-then on (or ``{"name", "error"}``), ``{"exit": pid, "code": c}`` when a child ends (``c``
-as ``subprocess.Popen.returncode``: −N for signal N; always after its pid).  When its
+scenario are wrong ends before the release, and its exit is reported at once.  Replies:
+``{"name", "pid"}`` once forked and the child leads its own session, so its process
+group can be signalled from then on (or ``{"name", "error"}``), ``{"exit": pid, "code":
+c}`` when a child ends (``c`` as ``subprocess.Popen.returncode``: −N for signal N; always
+after its pid).  When its
 stdin closes (the orchestrator is done, or gone), the server kills what is left of its
 children, held or not, removes the paths a ``{"remove_at_exit": [path, ...]}`` line named
 (a secured run's key directory and bundles: the private keys do not outlive an

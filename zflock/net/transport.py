@@ -4,8 +4,9 @@ Configuration (``session_config``): a peer session on the given endpoints with m
 and gossip scouting off (no router, no discovery beyond the endpoints named), connecting
 with ``exit_on_failure`` so a dead endpoint is an error rather than a silently
 unconnected session (within ``connect_timeout_ms``: 10 s, and for a role process its
-start-up timeout if longer, zflock/net/roleproc.py ``load_role_inputs``), and — unless ``tuned=False`` — the fastest settings measured on
-this machine (shared/notes/zenoh.md): ``transport.unicast.lowlatency = true``,
+start-up timeout if longer, zflock/net/roleproc.py ``load_role_inputs``), and — unless
+``tuned=False`` — the fastest settings measured on this machine (shared/notes/zenoh.md):
+``transport.unicast.lowlatency = true``,
 ``transport.unicast.qos.enabled = false`` and the ``ZENOH_RUNTIME`` handover
 environment (``RUNTIME_ENV``).  A listening process of a run with N followers accepts up
 to N + ``ACCEPT_MARGIN`` links in handshake at once (``accept_pending``).  Zenoh's lowlatency transport does not fragment: a message
@@ -202,8 +203,8 @@ def zenoh_defaults() -> dict:
 
 def _own_config(opts: ZenohOptions) -> zenoh.Config:
     """``_onto_file(zenoh.Config(), opts)``, as one JSON text parsed once: a follower's
-    config took ≈ 50 reads and writes of single keys (≈ 2 ms of CPU, most of it a fresh
-    process's first touches), its access control's parse apart."""
+    config took ≈ 50 reads and writes of single keys on two fresh ``zenoh.Config()``
+    objects (≈ 0.5–1 ms of a fresh process's CPU), its access control's parse apart."""
     listen, connect = list(opts.listen), list(opts.connect)
     files = _tls_files(opts) if opts.secure else None
     _check_endpoints(opts, listen, connect)
@@ -341,7 +342,7 @@ def child_env(opts: ZenohOptions, base: dict | None = None) -> dict:
     return env
 
 
-_held: list[int] = []
+_gate_fd: int | None = None
 """The read end of the fork server's gate, in a child of a held batch (``hold_first_session``)."""
 
 
@@ -351,13 +352,15 @@ def hold_first_session(gate_fd: int) -> None:
     Everything before — its flags, scenario, controller, session config and access
     control, ≈ 9 ms of CPU a follower — runs while the server is still forking, on the
     core the forks leave free; the Zenoh links, which need the others, wait."""
-    _held[:] = [gate_fd]
+    global _gate_fd
+    _gate_fd = gate_fd
 
 
 def _released() -> None:
     """Wait at the gate, once (``hold_first_session``)."""
-    while _held:
-        fd = _held.pop()
+    global _gate_fd
+    fd, _gate_fd = _gate_fd, None
+    if fd is not None:
         try:
             os.read(fd, 1)  # EOF: released (or the server is gone: then the session fails to connect)
         finally:
