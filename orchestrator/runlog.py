@@ -39,8 +39,8 @@ Crash safety: the writer keeps at most one chunk of rows in memory.  A chunk tha
 is written once, straight to its files (no metadata names its rows yet), then the
 consolidated metadata (``.zmetadata``: to a temporary name renamed over the old one)
 naming its rows.  Before a chunk is
-full, at least every ``flush_s`` seconds the rows that came since the last flush are
-appended to the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames with their
+full, at least every ``flush_s`` seconds, and as soon as ``FLUSH_BYTES`` of them wait, the
+rows that came since the last flush are appended to the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames with their
 length and a CRC-32), which goes once the chunk is in chunk files.  A flush therefore
 rewrites no file: on ext4 a rename over an existing file or a truncation forces the new
 data out at once (``auto_da_alloc``), ≈ 0.2 ms of CPU a file, and a flush used to do that
@@ -88,6 +88,7 @@ LEGACY_LOG_NAME = "log.msgpack"
 STORE_FORMAT = 1  # zflock's layout version inside the Zarr group
 
 FLUSH_S = 1.0  # the partly filled chunk reaches the disk at least this often
+FLUSH_BYTES = 256 << 10  # ... and once this many bytes of its rows wait (a crash or a full disk loses no more)
 BLOCK_BYTES = 4 << 20  # readers go through a store in blocks of about this size (at least one chunk)
 CHUNK_TARGET_BYTES = 4 << 20
 CHUNK_ROWS_MIN, CHUNK_ROWS_MAX = 64, 4096
@@ -282,6 +283,7 @@ class RunLogWriter:
         self._tail_fd: int | None = None  # the current chunk's tail file (rows flushed before it is full)
         self._tail_rows = 0  # rows of the current chunk in it
         self._tail_bytes = 0  # its length
+        self._row_bytes = 0  # bytes of one row, every quantity (known once the first record came)
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             _atomic_write(self.run_dir / META_NAME, json.dumps(self.meta, indent=2, default=_json_default).encode())
@@ -338,7 +340,8 @@ class RunLogWriter:
                 rows = []
             if self._fill == self.chunk_rows:
                 self._flush(full=True)
-        if self._fill and time.monotonic() - self._last_flush >= self.flush_s:
+        if self._fill and (time.monotonic() - self._last_flush >= self.flush_s
+                           or (self._fill - self._tail_rows) * self._row_bytes >= FLUSH_BYTES):
             self._flush(full=False)
 
     def write_packed(self, data: bytes, record: dict) -> None:
@@ -391,6 +394,7 @@ class RunLogWriter:
         rows = self._chunk_rows_fixed or chunk_rows_for(row_bytes)
         self.chunk_rows = int(rows)
         self._arrays = {name: _Array(name, dt, sh, self.chunk_rows, self.n) for name, (dt, sh) in specs.items()}
+        self._row_bytes = sum(arr.buf[0].nbytes for arr in self._arrays.values())
         try:
             for name, arr in self._arrays.items():
                 (self.path / name).mkdir(exist_ok=True)

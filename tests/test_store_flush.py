@@ -10,7 +10,7 @@ import numpy as np
 
 from conftest import make_scenario
 from orchestrator.inproc import iter_rounds
-from orchestrator.runlog import RunLogWriter, open_run, read_records, tail_name
+from orchestrator.runlog import FLUSH_BYTES, RunLogWriter, open_run, read_records, tail_name
 from orchestrator.runner import make_meta
 
 SHORT = ["scenario.duration_s=6", "scenario.dt_s=0.02"]  # 300 rounds of paper-case-3
@@ -65,6 +65,30 @@ def test_a_flush_appends_to_the_tail_and_rewrites_no_file(tmp_path):
     assert not list(store.glob(".tail.*"))
     run = open_run(tmp_path)
     assert run.complete and run.rounds == 300 - 100 and run.tail_rows == 0
+
+
+def test_rows_reach_the_tail_once_flush_bytes_of_them_wait(tmp_path):
+    """Not only every ``flush_s``: as soon as ``FLUSH_BYTES`` of rows wait they are appended
+    to the tail, so a crash or a full disk loses no more than that (a distributed run's
+    first second of rows was more than a small disk held, and none of it was kept)."""
+    sc = make_scenario("swarm-16", SHORT)  # (≈ 5 kB a row)
+    recs = list(iter_rounds(sc))[:-1]
+    w = RunLogWriter(tmp_path, make_meta(sc, "inproc", "t"), chunk_rows=512, flush_s=float("inf"))
+    tail = tmp_path / "store.zarr" / tail_name(0)
+    w.write_many(recs[:1])
+    per_flush = -(-FLUSH_BYTES // w._row_bytes)  # rows that make FLUSH_BYTES
+    assert 2 < per_flush < 140, per_flush  # (the test's premise: two flushes in 299 rows)
+    got = 1
+    while got < per_flush - 1:  # below the bound: nothing flushed yet
+        w.write_many(recs[got:got + 7][:per_flush - 1 - got])
+        got = min(got + 7, per_flush - 1)
+    assert not tail.exists()
+    w.write_many(recs[got:got + 1])  # the bound reached: appended, with no flush() and no time passed
+    assert tail.exists()
+    _assert_rows(tmp_path, recs, per_flush)
+    w.write_many(recs[per_flush:2 * per_flush + 3])  # a batch past the bound: all of it
+    _assert_rows(tmp_path, recs, 2 * per_flush + 3)
+    w.close()
 
 
 def test_a_tail_cut_inside_a_frame_reads_back_to_its_last_whole_frame(tmp_path):
