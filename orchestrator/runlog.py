@@ -38,10 +38,10 @@ chunk holds every coordinate's time series contiguously: smooth series and const
 Crash safety: the writer keeps at most one chunk of rows in memory.  A chunk that is full
 is written once, straight to its files (no metadata names its rows yet), then the
 consolidated metadata (``.zmetadata``: to a temporary name renamed over the old one)
-naming its rows.  Before a chunk is
-full, at least every ``flush_s`` seconds, and as soon as ``FLUSH_BYTES`` of them wait, the
-rows that came since the last flush are appended to the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames with their
-length and a CRC-32), which goes once the chunk is in chunk files.  A flush therefore
+naming its rows.  Before a chunk is full, at least every ``flush_s`` seconds, and as soon
+as ``FLUSH_BYTES`` of them wait, the rows that came since the last flush are appended to
+the chunk's tail file ``.tail.<chunk>`` (``TAIL_FORMAT``: frames with their length and a
+CRC-32), which goes once the chunk is in chunk files.  A flush therefore
 rewrites no file: on ext4 a rename over an existing file or a truncation forces the new
 data out at once (``auto_da_alloc``), ≈ 0.2 ms of CPU a file, and a flush used to do that
 for every array's chunk and metadata (``benchmarks/README.md, "Phase C"``).  Every array's
@@ -88,7 +88,7 @@ LEGACY_LOG_NAME = "log.msgpack"
 STORE_FORMAT = 1  # zflock's layout version inside the Zarr group
 
 FLUSH_S = 1.0  # the partly filled chunk reaches the disk at least this often
-FLUSH_BYTES = 256 << 10  # ... and once this many bytes of its rows wait (a crash or a full disk loses no more)
+FLUSH_BYTES = 256 << 10  # ... and once this many bytes of its rows wait (checked after each batch written)
 BLOCK_BYTES = 4 << 20  # readers go through a store in blocks of about this size (at least one chunk)
 CHUNK_TARGET_BYTES = 4 << 20
 CHUNK_ROWS_MIN, CHUNK_ROWS_MAX = 64, 4096

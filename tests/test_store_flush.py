@@ -78,12 +78,10 @@ def test_rows_reach_the_tail_once_flush_bytes_of_them_wait(tmp_path):
     w.write_many(recs[:1])
     per_flush = -(-FLUSH_BYTES // w._row_bytes)  # rows that make FLUSH_BYTES
     assert 2 < per_flush < 140, per_flush  # (the test's premise: two flushes in 299 rows)
-    got = 1
-    while got < per_flush - 1:  # below the bound: nothing flushed yet
-        w.write_many(recs[got:got + 7][:per_flush - 1 - got])
-        got = min(got + 7, per_flush - 1)
+    for lo in range(1, per_flush - 1, 7):  # below the bound: nothing flushed yet
+        w.write_many(recs[lo:min(lo + 7, per_flush - 1)])
     assert not tail.exists()
-    w.write_many(recs[got:got + 1])  # the bound reached: appended, with no flush() and no time passed
+    w.write_many(recs[per_flush - 1:per_flush])  # the bound reached: appended, with no flush() and no time passed
     assert tail.exists()
     _assert_rows(tmp_path, recs, per_flush)
     w.write_many(recs[per_flush:2 * per_flush + 3])  # a batch past the bound: all of it
