@@ -482,16 +482,30 @@ class Plant:
 
     def _open_round(self, k: int) -> None:
         """Admit answers of round k (and of the last CONFLICT_WINDOW rounds, to spot a
-        second, different one); forget what was taken before."""
+        second, different one: the gate's window follows, ``_refresh_ctrl``); forget what
+        was taken before."""
         old = self._ctrl_taken.pop(k - CONFLICT_WINDOW - 1, None)
         if old is not None:
             seen = self.ctrl_gate.seen
             for key, payload in zip(self.ctrl_index, old):
                 seen.discard((key, payload))
         self._ctrl_taken[k] = taken = [None] * self.n
-        self.ctrl_window = [j for j in range(k, k - CONFLICT_WINDOW - 1, -1) if j >= 0]  # waited for first
-        self.ctrl_gate.prefixes = self._ctrl_prefixes.of(self.ctrl_window) + self._late_prefixes
         self._round = _Round(k, self.n, taken)  # last: from here on the answer thread fills it in
+
+    def _refresh_ctrl(self) -> None:
+        """The ctrl gate's window (``ctrl_window``, ``prefixes``) brought up to the open round
+        and the lost followers' rounds, before the gate's checks of an answer its fast hook
+        left (``Gate.refresh``): rebuilt only when one comes, not every round — the expected
+        answers are taken without them.  Either thread may run it (the last one wins; the
+        next answer rebuilds a window left behind)."""
+        r, late = self._round, self._late_prefixes
+        k = None if r is None else r.k
+        if k == self._window_k and late is self._window_late:
+            return
+        window = [] if k is None else [j for j in range(k, k - CONFLICT_WINDOW - 1, -1) if j >= 0]  # waited for first
+        self.ctrl_window = window
+        self.ctrl_gate.prefixes = self._ctrl_prefixes.of(window) + late if window else ()
+        self._window_k, self._window_late = k, late
 
     def _explain_ctrl(self, data: bytes) -> str:
         return wire.explain_header(data, "ctrl", self.run_id, self.ctrl_window,
@@ -813,8 +827,9 @@ class Plant:
             self.inbox = Inbox(log.rejects)
             self.ctrl_index = {keys.ctrl(i): i for i in range(1, n + 1)}
             self.ctrl_window: list[int] = []
+            self._window_k = self._window_late = None  # what ctrl_window is of (``_refresh_ctrl``)
             self.ctrl_gate = Gate("ctrl", max_bytes=lim.ctrl, explain=self._explain_ctrl, handler=self._on_ctrl,
-                                  fast=self._ctrl_expected)
+                                  fast=self._ctrl_expected, refresh=self._refresh_ctrl)
             self.leader_gate = Gate("leader", key=keys.leader_state, max_bytes=lim.leader_state, capacity=16,
                                     explain=lambda d: wire.explain_header(
                                         d, "leader_state", self.run_id,

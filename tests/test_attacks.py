@@ -259,16 +259,21 @@ def test_a_forged_telemetry_batch_is_detected_not_logged_as_the_run(tmp_path, ru
     assert res.integrity["telemetry_conflicts"]
 
 
-def test_a_forged_answer_racing_the_real_one_ends_the_run_naming_the_conflict(tmp_path, run_ids):
+@pytest.mark.parametrize("junk_first", [False, True], ids=["forged", "junk-then-forged"])
+def test_a_forged_answer_racing_the_real_one_ends_the_run_naming_the_conflict(tmp_path, run_ids, junk_first):
     """A forged ctrl/4 that passes every check: without authentication it cannot be told
     from agent-4's own, so whichever comes first, the second, different one for that round
-    ends the run (access control keeps such a process off ctrl/4 altogether)."""
+    ends the run (access control keeps such a process off ctrl/4 altogether).  With
+    ``junk_first`` a junk answer in round 2 has the plant's gate build its window of rounds
+    then: the conflict rounds later is still seen (the window follows the open round)."""
     sc = scenario(400)
     dims = wire.Dims.of(sc)
     state = {"sent": 0}
 
     def on_meas(_key, payload):
         msg = msgpack.unpackb(payload, raw=False)
+        if junk_first and msg.get("type") == "meas" and msg["k"] == 2:
+            state["out"].put(state["out"].keys.ctrl(4), b"\x80")  # an empty map: no header, rejected
         if msg.get("type") != "meas" or msg["k"] < 5:
             return
         p = dims.p
