@@ -414,7 +414,8 @@ def test_compiled_codec_writes_the_bytes_of_the_general_encoders(k, digest):
     """MeasEncoder / FollowerCodec.encode (compiled) give byte for byte what
     encode_measurement / encode_output give, over msgpack's integer, array and bin widths
     (ids past 127 and 255, more than 15 of them, blocks past 255 bytes), and their parsers
-    give back what the general decoders give."""
+    give back what the general decoders give; ``FollowerCodec.heads(k)`` are those
+    messages' first bytes."""
     n, p = 300, 3
     rows = [[0, 2], [], list(range(4, 40)), list(range(100, 300)), [1, 2, 3, 299]] + [[0]] * (n - 5)
     meas = _stacked(k, n, p, rows)
@@ -439,6 +440,9 @@ def test_compiled_codec_writes_the_bytes_of_the_general_encoders(k, digest):
         block = np.array(output_floats(o)).tobytes()
         ctrl = codec.encode(k, block)
         assert ctrl == wire.encode_output(o, RUN, digest)
+        meas_head, ctrl_head = codec.heads(k)  # what the compiled follower round parses, and writes first
+        assert got[i - 1].startswith(meas_head) and ctrl.startswith(ctrl_head)
+        assert (meas_head, ctrl_head) == (codec._meas.of(k), codec._ctrl.of(k))
         aj = msgpack.unpackb(ctrl)["aj"]
         assert aj == [j for j in range(n + 1) if alpha[j].tobytes() != alpha[i].tobytes()]  # sparse: only the moved α_ij
         back = wire.CtrlDecoder(RUN, digest, dims).decode_block(ctrl, i, k)

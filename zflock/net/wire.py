@@ -624,6 +624,12 @@ class _Head:
         self._k = -1
         self._common = b""
 
+    @property
+    def opening(self) -> bytes:
+        """The map byte, v, type, run and "k" of every round but 0: ``common(k)`` is this and
+        k packed (``FollowerCodec.heads``)."""
+        return bytes((0x80 | self._entries,)) + self._base
+
     def common(self, k: int) -> bytes:
         """Map byte, v, type, run, k (the sender's part is ``sender`` and, in round 0, ``sc``)."""
         if k != self._k:
@@ -701,6 +707,7 @@ class FollowerCodec:
         self.run, self.digest, self.dims, self.follower_id = run, digest, dims, int(follower_id)
         self._meas = _Head("meas", run, "plant", digest, 4)
         self._ctrl = _Head("ctrl", run, f"agent-{self.follower_id}", digest, 4)
+        self._opened = (self._meas.opening, self._meas.sender, self._ctrl.opening, self._ctrl.sender)
         self._ext = _codec()
 
     @property
@@ -710,8 +717,12 @@ class FollowerCodec:
     def heads(self, k: int) -> tuple[bytes, bytes]:
         """(the meas header expected for round k, the ctrl header of the answer): what the
         compiled follower round (agent/law.py ``CompiledLaw.step_wire``) parses and writes
-        after."""
-        return self._meas.of(k), self._ctrl.of(k)
+        after.  ``_Head.of`` of both, with k packed once: every round of a follower calls it."""
+        if k == 0:
+            return self._meas.of(0), self._ctrl.of(0)
+        kb = msgpack.packb(int(k))
+        meas_open, meas_sender, ctrl_open, ctrl_sender = self._opened
+        return meas_open + kb + meas_sender, ctrl_open + kb + ctrl_sender
 
     def parse(self, payload: bytes, k: int) -> tuple[tuple, bytes] | None:
         """(ids, f) of a measurement for round k in exactly the compiled codec's layout
