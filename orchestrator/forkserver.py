@@ -28,7 +28,9 @@ Zenoh links of the children forked before them — at 256 followers on 2 cores t
 over 4–6 s, the whole start-up, and now take ≈ 1–2 s.  A held child whose flags or
 scenario are wrong ends before the release, and its exit is reported at once.  Replies:
 ``{"name", "pid"}`` once forked and the child leads its own session, so its process
-group can be signalled from then on (or ``{"name", "error"}``), ``{"exit": pid, "code":
+group can be signalled from then on (or ``{"name", "error"}``: an unknown module, or the
+fork itself failed — a process limit, no memory — which ends neither the server nor the
+other requests), ``{"exit": pid, "code":
 c}`` when a child ends (``c`` as ``subprocess.Popen.returncode``: −N for signal N; always
 after its pid).  When its
 stdin closes (the orchestrator is done, or gone), the server kills what is left of its
@@ -249,10 +251,20 @@ def serve() -> int:
                     reply({"name": req.get("name"), "error": f"unknown module {req.get('module')!r}"})
                     continue
                 _preload(req)
-                if req.get("hold") and gate is None:
-                    gate = os.pipe()
-                started_r, started_w = os.pipe()
-                pid = os.fork()
+                try:
+                    if req.get("hold") and gate is None:
+                        gate = os.pipe()
+                    started_r, started_w = os.pipe()
+                except OSError as exc:  # out of file descriptors: this child cannot start, the server goes on
+                    reply({"name": req["name"], "error": f"no pipe for it ({exc})"})
+                    continue
+                try:
+                    pid = os.fork()
+                except OSError as exc:  # a process limit or no memory: this child is not started, the others are
+                    os.close(started_r)
+                    os.close(started_w)
+                    reply({"name": req["name"], "error": f"fork failed ({exc})"})
+                    continue
                 if pid == 0:
                     _child(req, started_w, gate)
                 os.close(started_w)

@@ -43,6 +43,43 @@ def test_unknown_module_is_refused(server, tmp_path):
         server.spawn("x", "os", [], None, None)
 
 
+_FAILING_FORK = """
+import errno, os
+_real, _count = os.fork, [0]
+def _fork():
+    _count[0] += 1
+    if _count[0] % 2 == 0:  # every second fork: as at a process limit (RLIMIT_NPROC)
+        raise OSError(errno.EAGAIN, os.strerror(errno.EAGAIN))
+    return _real()
+os.fork = _fork
+"""
+
+
+def test_a_fork_that_fails_is_that_childs_error_and_the_server_goes_on(tmp_path):
+    """A failed fork (EAGAIN at a process limit) is the error of that request alone: the
+    children before and after it start, report their exits, and the server serves later
+    requests (it used to die, taking the run's every process with it)."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(_FAILING_FORK)
+    env = {**child_env(ZenohOptions()), "PYTHONPATH": os.pathsep.join([str(site), *sys.path])}
+    s = ForkServer("fs-test-fork", env, sys.executable, tmp_path / "forkserver.err")
+    try:
+        bad_flags = ["--run", "fs-test-fork", "--scenario", str(tmp_path / "none.toml"), "--id", "1"]
+        got = s.spawn_many([(f"agent-{i}", "agent.process", bad_flags, None, tmp_path / f"a{i}.err")
+                            for i in range(1, 5)])
+        failed = sorted(name for name, p in got.items() if isinstance(p, ForkServerError))
+        assert failed == ["agent-2", "agent-4"], got
+        assert "fork failed" in str(got["agent-2"]) and "Resource temporarily unavailable" in str(got["agent-2"])
+        assert [got[name].wait(timeout=20) for name in ("agent-1", "agent-3")] == [2, 2]  # started, ran, ended
+        later = s.spawn_many([("agent-5", "agent.process", bad_flags, None, None),
+                              ("agent-6", "agent.process", bad_flags, None, None)])
+        assert isinstance(later["agent-6"], ForkServerError) and later["agent-5"].wait(timeout=20) == 2
+        assert s.proc.poll() is None  # the server is still there
+    finally:
+        s.close()
+
+
 def test_closing_the_server_kills_what_is_left(tmp_path):
     s = ForkServer("fs-test-run-2", child_env(ZenohOptions()), sys.executable, tmp_path / "forkserver.err")
     # a plant waiting for processes that never come (startup timeout far away)
