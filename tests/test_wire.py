@@ -156,6 +156,10 @@ def test_record_bytes_match_the_run_log_format(tmp_path):
         wire.unpack_record(wire.pack_record(rec | {"u": np.full((4, 3), np.inf)}), DIMS)
     with pytest.raises(WireError, match="neighbours"):
         wire.unpack_record(wire.pack_record(rec | {"neighbours": [[9]] * 4}), DIMS)
+    for key, wrong in (("q", np.ones((4, 3), dtype=np.int64)), ("beta", np.ones(4, dtype=bool))):  # not float64
+        with pytest.raises(WireError, match=f"field '{key}' has dtype '.(i8|b1)', expected '<f8'"):
+            wire.unpack_record(wire.pack_record(rec | {key: wrong}), DIMS)
+        assert [type(r) for r in wire.unpack_records([wire.pack_record(rec | {key: wrong})], DIMS)] == [WireError]
 
 
 def test_telemetry_is_split_below_the_lowlatency_frame_and_reassembled():

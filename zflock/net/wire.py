@@ -109,6 +109,7 @@ _F8 = np.dtype("<f8")
 _I8 = np.dtype("<i8")
 _B1 = np.dtype("|b1")
 _RECORD_DTYPES = {"<f8": _F8, "<i8": _I8, "|b1": _B1}
+_FLOAT_DTYPES = {"<f8": _F8}
 _LITTLE = sys.byteorder == "little"
 
 
@@ -982,8 +983,8 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
         try:  # another form (α sparse, the usual case for α) or a malformed field
             if key == "alpha" and type(value) is dict and "sparse" in value:
                 rec[key] = unpack_alpha(value, dims.n)
-            else:
-                rec[key] = unpack_array(value, key, shape, _RECORD_DTYPES)
+            else:  # (float64 only: these are the record's float quantities)
+                rec[key] = unpack_array(value, key, shape, _FLOAT_DTYPES)
         except WireError:
             _check_finite(keys, blocks)  # an earlier field's problem comes first
             raise
