@@ -148,6 +148,9 @@ def test_record_bytes_match_the_run_log_format(tmp_path):
     assert logged["neighbours"] == rec["neighbours"] and all(same_bits(logged[k], rec[k]) for k in ("q", "alpha", "beta"))
     for key in ("q", "u", "alpha", "beta", "theta_hat"):
         assert same_bits(back[key], rec[key])
+    batch = wire.unpack_records([packed], DIMS)[0]  # the compiled batch decoder, where built
+    for key in ("q", "u", "alpha", "beta", "theta_hat"):
+        assert not back[key].flags.writeable and not batch[key].flags.writeable and same_bits(batch[key], rec[key])
     final = {k: rec[k] for k in ("k", "t", "q", "qd", "q0", "qd0", "qdd0", "neighbours")} | {"final": True}
     assert wire.unpack_record(wire.pack_record(final), DIMS)["final"] is True
     with pytest.raises(WireError, match="shape"):

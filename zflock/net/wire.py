@@ -982,7 +982,8 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
                 continue
         try:  # another form (α sparse, the usual case for α) or a malformed field
             if key == "alpha" and type(value) is dict and "sparse" in value:
-                rec[key] = unpack_alpha(value, dims.n)
+                rec[key] = alpha = unpack_alpha(value, dims.n)
+                alpha.setflags(write=False)  # read-only as the record's other arrays (and the batch decoder's α)
             else:  # (float64 only: these are the record's float quantities)
                 rec[key] = unpack_array(value, key, shape, _FLOAT_DTYPES)
         except WireError:
