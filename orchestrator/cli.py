@@ -155,9 +155,13 @@ def cmd_run(args) -> int:
             print(f"zflock: note: {note}", file=sys.stderr)
         _warn_assumptions(sc)
 
+    from orchestrator.runner import default_run_dir, new_run_id
+
+    run_id = args.run_id or new_run_id(sc)
+    out = args.out if args.out is not None else default_run_dir(run_id)  # kept (zflock.run's own default is temporary)
     try:
-        result = api.run(sc, "inproc" if args.inproc else "distributed", args.out, overwrite=args.overwrite,
-                         run_id=args.run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
+        result = api.run(sc, "inproc" if args.inproc else "distributed", out, overwrite=args.overwrite,
+                         run_id=run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
                          keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started,
                          outages=args.outages, **options)
     except api.RunInterrupted as exc:

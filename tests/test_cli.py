@@ -52,6 +52,23 @@ def test_run_inproc_writes_run_directory_and_records_overrides(tmp_path):
     assert not (out / "log.msgpack").exists() and not (out / "arrays.npz").exists()  # one copy of the numbers
 
 
+@pytest.mark.parametrize("mode", [["--inproc"], []], ids=["inproc", "distributed"])
+def test_a_run_without_out_is_kept_in_runs_run_id(tmp_path, mode):
+    """The README's quick start, ``zflock run paper-case-3``, without ``--out``: the run
+    stays in ./runs/<run id>/ (it used to go to a temporary directory that was removed when
+    the command ended, the summary naming a directory that no longer existed)."""
+    r = zflock("run", "paper-case-3", *mode, "--quiet", "--rerun", "off", "--no-figures", "--duration", "1",
+               "--dt", "0.02", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert run_dir.name.startswith("paper-case-3-") and run_dir.name in r.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["rounds"] == 50 and summary["mode"] == ("inproc" if mode else "distributed")
+    run = open_run(run_dir)
+    assert run.complete and run.rounds == 50
+    assert json.loads((run_dir / "meta.json").read_text())["run_id"] == run_dir.name
+
+
 @pytest.mark.parametrize(
     "args,needle",
     [
