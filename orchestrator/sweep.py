@@ -384,9 +384,30 @@ def _make_client(workers: int, scheduler: str | None):
     # only clients and workers that hold this cluster's certificate, so another user of the
     # host cannot connect to the loopback port and have code run as ours (a tcp:// scheduler
     # runs whatever a client sends)
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                           host="127.0.0.1", security=True, silence_logs=logging.ERROR)
+    try:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
+                               host="127.0.0.1", security=True, silence_logs=logging.ERROR)
+    except Exception as exc:  # noqa: BLE001 - Dask's workers did not start: say why if we can
+        script = getattr(sys.modules.get("__main__"), "__file__", None)
+        hint = (f"; if {script} calls zflock.sweep at its top level, put the call under "
+                f"{GUARD!r}: Dask starts each worker process by importing the script again") if script else ""
+        raise CliError(f"could not start {workers} local Dask worker process(es) ({type(exc).__name__}: {exc}){hint}") \
+            from None
     return Client(cluster), cluster
+
+
+GUARD = 'if __name__ == "__main__":'
+
+
+def _refuse_while_a_worker_starts() -> None:
+    """A script that calls ``sweep`` at its top level, run again by a Dask worker process
+    as it starts (multiprocessing's spawn imports the parent's main module): refused in one
+    line naming the cure, instead of multiprocessing's bootstrapping error from every worker."""
+    import multiprocessing
+
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise CliError(f"zflock.sweep was called while a worker process was starting (it imports the script that "
+                       f"started it): put the call under {GUARD!r}")
 
 
 def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[str], *, out: str | os.PathLike,
@@ -405,6 +426,7 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
     point; ``echo(text)``: where those lines go (default: stdout)."""
     from orchestrator.api import _override_list
 
+    _refuse_while_a_worker_starts()
     echo = echo or (lambda text: print(text, flush=True))
     if mode not in MODES:
         raise CliError(f"--mode {mode!r}: expected 'inproc' or 'distributed'")

@@ -223,3 +223,37 @@ def test_the_local_cluster_takes_no_client_without_its_credentials():
     r = subprocess.run([sys.executable, "-c", _CREDENTIALS_PROBE], capture_output=True, text=True, timeout=120,
                        cwd=str(Path(__file__).resolve().parents[1]))
     assert r.returncode == 0 and "refused" in r.stdout, r.stderr[-2000:]
+
+
+_UNGUARDED = """
+import zflock
+zflock.sweep("paper-case-3", {"law.gamma1": [0.001, 0.002]}, out=%(out)r, workers=1, duration_s=0.5)
+"""
+_GUARDED = """
+import zflock
+if __name__ == "__main__":
+    zflock.sweep("paper-case-3", {"law.gamma1": [0.001, 0.002]}, out=%(out)r, workers=1, duration_s=0.5)
+"""
+
+
+def test_a_script_that_sweeps_without_a_main_guard_is_told_the_cure(tmp_path):
+    """The README's sweep call pasted into a script at its top level: Dask's workers start
+    by importing the script again, which used to end in a wall of multiprocessing's
+    bootstrapping errors; now the script fails at once, its last line naming the guard —
+    and the guarded script runs the sweep."""
+    import subprocess
+    import sys
+    import time
+
+    for name, text, ok in (("unguarded", _UNGUARDED, False), ("guarded", _GUARDED, True)):
+        script, out = tmp_path / f"{name}.py", tmp_path / name
+        script.write_text(text % {"out": str(out)})
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+        if ok:
+            assert r.returncode == 0, r.stderr
+            assert len(read_table(out / "results.parquet")) == 2
+        else:
+            last = r.stderr.strip().splitlines()[-1]
+            assert r.returncode != 0 and 'if __name__ == "__main__":' in last and str(script) in last, r.stderr[-2000:]
+            assert time.monotonic() - t0 < 60
