@@ -185,8 +185,11 @@ def main(argv: list[str] | None = None) -> int:
     if done.returncode != 0:
         sys.stderr.write(done.stdout + done.stderr)
         return done.returncode
-    modes = {"zenoh-floor": segments(load(out, "hub")[0], load(out, "echo")),
-             "distributed": segments(load(out, "plant")[0], load(out, "agent"))}
+    hub, plant, echoes, agents = (load(out, tag) for tag in ("hub", "plant", "echo", "agent"))
+    if len(hub) != 1 or len(plant) != 1 or len(echoes) != ns.followers or len(agents) != ns.followers:
+        sys.exit(f"round_timeline: stamps of {len(hub)} hub, {len(plant)} plant, {len(echoes)} echo and "
+                 f"{len(agents)} follower processes in {out}, expected 1, 1, {ns.followers}, {ns.followers}")
+    modes = {"zenoh-floor": segments(hub[0], echoes), "distributed": segments(plant[0], agents)}
     table = Table(title=f"round timeline, {ns.followers} followers: median µs (p25–p75), rounds after the first 600")
     table.add_column("segment")
     for mode, rows in modes.items():

@@ -139,6 +139,7 @@ def _rerun_mode(values: list[str]) -> tuple[str, str | None]:
 def cmd_run(args) -> int:
     """``zflock run``: ``zflock.load`` and ``zflock.run`` (orchestrator/api.py), printed."""
     from orchestrator import api
+    from orchestrator.runner import default_run_dir, new_run_id
 
     sc = _load(args)
     rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
@@ -154,8 +155,6 @@ def cmd_run(args) -> int:
         if note:
             print(f"zflock: note: {note}", file=sys.stderr)
         _warn_assumptions(sc)
-
-    from orchestrator.runner import default_run_dir, new_run_id
 
     run_id = args.run_id or new_run_id(sc)
     out = args.out if args.out is not None else default_run_dir(run_id)  # kept (zflock.run's own default is temporary)

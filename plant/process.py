@@ -496,8 +496,9 @@ class Plant:
         """The ctrl gate's window (``ctrl_window``, ``prefixes``) brought up to the open round
         and the lost followers' rounds, before the gate's checks of an answer its fast hook
         left (``Gate.refresh``): rebuilt only when one comes, not every round — the expected
-        answers are taken without them.  Either thread may run it (the last one wins; the
-        next answer rebuilds a window left behind)."""
+        answers are taken without them.  Run in the ctrl subscription's callback thread; the
+        round it reads is opened by whichever thread runs the round, before that round's
+        measurements go out, so before any of its answers can come."""
         r, late = self._round, self._late_prefixes
         k = None if r is None else r.k
         if k == self._window_k and late is self._window_late:

@@ -622,20 +622,17 @@ class _Head:
         self.sender = b"" if sender is None else msgpack.packb("from") + msgpack.packb(sender)
         self.sc = msgpack.packb("sc") + msgpack.packb(digest) if digest else b""
         self._entries = 5 + fields
+        self.opening = bytes((0x80 | self._entries,)) + self._base
+        """The map byte, v, type, run and "k" of a message without ``sc`` (every round but 0):
+        ``common(k)`` is this and k packed (``FollowerCodec.heads`` packs k once for two)."""
         self._k = -1
         self._common = b""
-
-    @property
-    def opening(self) -> bytes:
-        """The map byte, v, type, run and "k" of every round but 0: ``common(k)`` is this and
-        k packed (``FollowerCodec.heads``)."""
-        return bytes((0x80 | self._entries,)) + self._base
 
     def common(self, k: int) -> bytes:
         """Map byte, v, type, run, k (the sender's part is ``sender`` and, in round 0, ``sc``)."""
         if k != self._k:
-            sc = k == 0 and bool(self.sc)
-            self._common = bytes((0x80 | (self._entries + sc),)) + self._base + msgpack.packb(int(k))
+            opening = bytes((0x80 | (self._entries + 1),)) + self._base if k == 0 and self.sc else self.opening
+            self._common = opening + msgpack.packb(int(k))
             self._k = k
         return self._common
 
