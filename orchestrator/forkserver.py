@@ -76,7 +76,7 @@ def _child(req: dict, started_w: int, gate: tuple[int, int] | None) -> None:
             os.close(gate[1])  # (only the server's copy may keep the gate shut)
         os.setsid()
         os.write(started_w, b"s")
-        held = req.get("hold") and gate is not None
+        keep = gate[0] if req.get("hold") and gate is not None else None  # a held child's gate
         signal.set_wakeup_fd(-1)
         for sig in (signal.SIGCHLD, signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)
@@ -85,7 +85,6 @@ def _child(req: dict, started_w: int, gate: tuple[int, int] | None) -> None:
         for target, path in ((1, req["out"]), (2, req["err"])):
             fd = os.open(path or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
             os.dup2(fd, target)
-        keep = gate[0] if held else None
         if keep is not None:  # the gate's read end stays open until the child's first session
             os.closerange(3, keep)
             os.closerange(keep + 1, 1 << 16)
