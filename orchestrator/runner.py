@@ -26,6 +26,14 @@ def default_run_dir(run_id: str) -> Path:
     return Path("runs") / run_id
 
 
+def kernels_in_use() -> str:
+    """"compiled" or "python": which forms of the per-round kernels this interpreter runs
+    (zflock/core/kernels.py); a run's processes are forked from it or run the same code."""
+    from zflock.core import kernels
+
+    return "compiled" if kernels.AVAILABLE else "python"
+
+
 def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = (), log_every: int = 1) -> dict:
     """The run's meta.json; ``log_every`` = m stores every m-th round only (the writer
     reads it from here)."""
@@ -50,6 +58,8 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
         "impairments": {"network": sc.network.impaired, "u_max_N": sc.plant.u_max_N,
                         "on_follower_loss": sc.runtime.on_follower_loss},
         "log_every": int(log_every),
+        "initial_positions_m": [sc.leader.q0_m.tolist()] + [f.q0_m.tolist() for f in sc.followers],
+        "kernels": kernels_in_use(),
         "started_unix": time.time(),
         "pid": os.getpid(),
     }

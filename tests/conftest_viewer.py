@@ -38,6 +38,12 @@ def synthetic_meta(run_id: str = "test-run") -> dict:
         "theta_true": THETA_TRUE.tolist(),
         "param_names": ["m"],
         "dt_s": DT_S,
+        "law": "C",
+        "d_bar_m": 80.0,
+        "rounds_planned": ROUNDS,
+        "duration_s": ROUNDS * DT_S,
+        "mode": "inproc",
+        "initial_positions_m": [_Q0_0.tolist()] + _Q_0.tolist(),
     }
 
 

@@ -488,14 +488,21 @@ def test_monitor_shows_the_faults(tmp_path):
         for i in range(0, len(recs), 20):
             mon.log_records(recs[i:i + 20])
     rows = rrd_rows(mon.rrd_path)
-    for path in ("/series/faults/dropped", "/series/faults/saturated", "/series/lambda_min_H_delivered"):
+    for path in ("/faults/lost", "/series/graph/lambda_min_H_delivered"):
         assert rows[path] == sc.rounds, path
-    ks, vals = _column(mon.rrd_path, "/series/faults/dropped", "Scalars:scalars")
-    want = [np.asarray(r["dropped"]).sum(axis=1).tolist() for r in recs[:-1]]
-    assert ks == list(range(sc.rounds)) and [list(v) for v in vals] == want
+    ks, vals = _column(mon.rrd_path, "/faults/lost", "Scalars:scalars")
+    want = [float(np.asarray(r["dropped"]).sum()) for r in recs[:-1]]  # every follower's, per round
+    assert ks == list(range(sc.rounds)) and [v[0] for v in vals] == want
+    _, bars = _column(mon.rrd_path, "/faults/lost_by_follower", "BarChart:values")
+    assert bars and sum(bars[-1][0]["buffer"]) == sum(want)  # what was lost so far, by follower
+    saturated = [k for k, r in enumerate(recs[:-1]) if np.asarray(r["saturated"])[0]]
+    ks, states = _column(mon.rrd_path, "/faults/state/F1", "StateChange:state")
+    assert saturated and ("saturated" in [s[0] for s in states]) and ks[[s[0] for s in states].index("saturated")] \
+        == saturated[0]
     _, texts = _column(mon.rrd_path, "/events", "TextLog:text")
     texts = [t[0] for t in texts]
-    assert any(" lost its measurement of " in t for t in texts) and any("saturated" in t for t in texts)
+    assert any(t.startswith(f"{int(sum(want))} measurements lost in t = 0") for t in texts), texts
+    assert any("saturated" in t for t in texts)
     plain = short(rounds=10)
     with Monitor("save", tmp_path / "plain", make_meta(plain, "inproc", "p"), flush_interval_s=0) as mon:
         mon.log_records(list(iter_rounds(plain)))

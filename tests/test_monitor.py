@@ -1,9 +1,11 @@
-"""orchestrator/monitor.py and orchestrator/replay.py without a viewer.
+"""orchestrator/monitor/ and orchestrator/replay.py without a viewer.
 
-The derived series are checked against plain loops; a short synthetic run's .rrd is
-read back with Rerun's own reader (rerun.chunk.RrdReader) for its entity paths, its row
-counts (one per round per follower where that is what was logged) and a few values; the
-modes' errors must be one clear line and quick.
+The derived series are checked against plain loops; the layout's plan per flock size
+against its rules (no time-series view with more than 16 series, bands beyond 8
+followers); a short synthetic run's .rrd is read back with Rerun's own reader
+(rerun.chunk.RrdReader) for its entity paths, its row counts and a few values; the
+modes' errors must be one clear line and quick.  tests/test_viewer.py looks at the
+same layouts in a real viewer.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import pytest
 
 from orchestrator import metrics
 from orchestrator import monitor as mon_mod
-from orchestrator.monitor import Monitor, MonitorError
+from orchestrator.monitor import Monitor, MonitorError, MonitorMeta, derive, layout
 from orchestrator.replay import replay_records, replay_run
 
 from conftest_viewer import N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows, synthetic_meta, synthetic_records
@@ -30,20 +32,23 @@ from conftest_viewer import N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows, sy
 pytest.importorskip("pyarrow")
 
 N = N_FOLLOWERS
+PAGE = "/series/{}/followers"  # N = 4: one line per follower, one page
 
-PER_ROUND = (  # entities with one row per record carrying the true state (rounds + final)
-    ["/world/leader", "/world/followers", "/world/velocities", "/world/sensing", "/world/edges/leader",
-     "/world/edges/follower", "/world/edges/added", "/series/min_distance", "/series/lambda_min_H",
-     "/series/velocity_error"])
+PER_ROUND = (  # one row per record carrying the true state (rounds + final)
+    ["/world/leader", "/world/followers", "/world/velocities", "/world/sensing/focus", "/world/sensing/all",
+     "/world/edges/leader", "/world/edges/follower", "/world/edges/added", "/series/distances/min_pair",
+     "/series/distances/nn_max", "/series/distances/nn_median", "/series/graph/lambda_min_H",
+     PAGE.format("velocity_error")])
 PER_AGENT_ROUND = (  # one row per record carrying the followers' telemetry (rounds only)
-    ["/series/lyapunov", "/series/alpha", "/series/beta", "/series/theta_hat"])
-CONSTANT = {  # constants: a row every CONSTANT_EVERY rounds (and the final one, for the bound)
-    "/series/collision_bound": len([k for k in range(ROUNDS) if k % mon_mod.CONSTANT_EVERY == 0]) + 1,
-    "/series/theta_true": len([k for k in range(ROUNDS) if k % mon_mod.CONSTANT_EVERY == 0])}
+    ["/series/lyapunov", PAGE.format("u_norm"), PAGE.format("theta_error"), PAGE.format("theta_drift"),
+     PAGE.format("gains"), "/series/gains/alpha", "/series/alpha_focus"])
+CONSTANT = {  # reference lines: a row every CONSTANT_EVERY rounds and the final one
+    path: len([k for k in range(ROUNDS + 1) if k % mon_mod.CONSTANT_EVERY == 0 or k == ROUNDS])
+    for path in ("/series/distances/R", "/series/distances/d_bar", "/series/distances/collision", "/series/graph/zero")}
 
 
-def _save(tmp_path: Path, records, batch: int = 7, **kw) -> Path:
-    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0, **kw) as mon:
+def _save(tmp_path: Path, records, batch: int = 7, meta=None, **kw) -> Path:
+    with Monitor("save", tmp_path, meta or synthetic_meta(), flush_interval_s=0, **kw) as mon:
         for i in range(0, len(records), batch):
             mon.log_records(records[i:i + batch])
     return mon.rrd_path
@@ -64,6 +69,12 @@ def _column(path: Path, entity: str, component: str) -> tuple[list[int], list]:
         out.extend(zip(rb.column("round").to_pylist(), rb.column(name).to_pylist()))
     out.sort(key=lambda x: x[0])
     return [k for k, _ in out], [v for _, v in out]
+
+
+def _meta(n: int, **kw) -> MonitorMeta:
+    base = {"run_id": "m", "n_followers": n, "sensing_radius_m": 200.0, "dt_s": 0.01, "duration_s": 60.0,
+            "theta_true": [[1.0]] * n, "param_names": ["mass_kg"], "law": "C"}
+    return MonitorMeta.from_dict(base | kw)
 
 
 # --------------------------------------------------------------------------- derived series
@@ -89,6 +100,8 @@ def _loops(rec: dict) -> dict:
     return {"min_distance": d, "A": A, "lambda_min": min(np.linalg.eigvalsh(H)), "verr": verr}
 
 
+
+
 def test_derived_series_match_plain_loops():
     recs = synthetic_records(final=False)
     q = np.stack([r["q"] for r in recs])
@@ -101,6 +114,7 @@ def test_derived_series_match_plain_loops():
     dmin = metrics.min_pair_distance(D)
     lam = mon_mod.lambda_min_h(A)
     verr = metrics.velocity_errors(qd, qd0)
+    nearest = derive.nearest_distances(D)
     for k, rec in enumerate(recs):
         ref = _loops(rec)
         np.testing.assert_array_equal(A[k], ref["A"])
@@ -108,6 +122,10 @@ def test_derived_series_match_plain_loops():
         assert dmin[k] == pytest.approx(ref["min_distance"], rel=1e-12)
         assert lam[k] == pytest.approx(ref["lambda_min"], abs=1e-12)
         np.testing.assert_allclose(verr[k], ref["verr"], rtol=1e-12)
+        P = [np.asarray(rec["q0"])] + list(np.asarray(rec["q"]))
+        for i in range(1, N + 1):
+            want = min(np.linalg.norm(P[i] - P[j]) for j in range(N + 1) if j != i)
+            assert nearest[k, i - 1] == pytest.approx(want, rel=1e-12)
 
 
 def test_lambda_min_of_a_chain():
@@ -117,6 +135,36 @@ def test_lambda_min_of_a_chain():
     assert mon_mod.lambda_min_h(A)[0] == pytest.approx((3 - 5 ** 0.5) / 2)
     A[0, 0, 0] = False  # no path from the leader: H singular
     assert mon_mod.lambda_min_h(A)[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_lambda_min_cache_holds_graphs_that_change_every_round():
+    """λmin(H) once per distinct graph, cached across batches; a graph of lost measurements
+    changes every round, and the cache, pruned, still gives every round's own value."""
+    rng = np.random.default_rng(3)
+    cache: dict = {}
+    for _ in range(4):
+        A = rng.random((300, 6, 7)) < 0.4
+        got = mon_mod.lambda_min_h(A, cache)
+        np.testing.assert_allclose(got, np.linalg.eigvalsh(
+            np.stack([np.asarray(_h(a)) for a in A]))[:, 0], atol=1e-12)
+        assert len(cache) <= 512 + 300
+    same = np.repeat(A[:1], 50, axis=0)  # one graph: one eigenvalue problem
+    before = dict(cache)
+    np.testing.assert_allclose(mon_mod.lambda_min_h(same, cache), np.full(50, before.get(
+        np.packbits(A[0].reshape(1, -1), axis=1)[0].tobytes(), mon_mod.lambda_min_h(A[:1])[0])))
+
+
+def _h(a: np.ndarray) -> np.ndarray:
+    """H of one (n, n+1) graph by loops, the follower block made undirected."""
+    n = a.shape[0]
+    H = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            if i != j and (a[i, j + 1] or a[j, i + 1]):
+                H[i, j] -= 1
+                H[i, i] += 1
+        H[i, i] += a[i, 0]
+    return H
 
 
 def test_edge_mask_is_undirected_and_enumerates_every_pair():
@@ -129,19 +177,57 @@ def test_edge_mask_is_undirected_and_enumerates_every_pair():
     assert mon_mod.edge_mask(A)[0].tolist() == [False, True, False, False, True, False]
 
 
-def test_track_ticks_thin_out_geometrically():
-    k = np.arange(20000)
-    tick = mon_mod.is_track_tick(k)
-    assert tick[:128].all()
-    per_doubling = [int(tick[2 ** e:2 ** (e + 1)].sum()) for e in range(7, 14)]
-    assert per_doubling == [64] * 7
-    assert tick.sum() < 128 + 64 * 8
-
-
 def test_planar_coordinates_draw_in_z0():
     x = np.ones((2, 3, 2))
     y = mon_mod.to_3d(x)
     assert y.shape == (2, 3, 3) and (y[..., 2] == 0).all()
+
+
+def test_band_pages_and_errors():
+    x = np.array([[1.0, 5.0, 3.0], [np.nan, np.nan, np.nan]])
+    np.testing.assert_array_equal(derive.band(x)[0], [5.0, 3.0, 1.0])
+    assert np.isnan(derive.band(x)[1]).all()
+    assert derive.pages(64, 16) == [(1, 16), (17, 32), (33, 48), (49, 64)]
+    assert derive.pages(5, 16) == [(1, 5)] and derive.pages(7, 3) == [(1, 3), (4, 6), (7, 7)]
+    err, rel = derive.theta_errors(np.array([[[30.0, 1.0]]]), np.array([[40.0, 0.0]]))
+    np.testing.assert_allclose(err[0, 0], [-25.0, 1.0])  # per cent of θ; θ = 0: the plain difference
+    assert rel.tolist() == [[True, False]]
+    M = derive.alpha_heat(np.arange(6.0).reshape(2, 3))
+    assert np.isnan(M[0]).all() and np.isnan(M[1, 1]) and np.isnan(M[2, 2]) and M[1, 0] == 0 and M[2, 1] == 4
+
+
+# --------------------------------------------------------------------------- the layout's plan
+
+
+@pytest.mark.parametrize("n", [1, 4, 8, 9, 16, 64, 100])
+def test_no_time_series_view_holds_more_than_16_series(n):
+    p = layout.plan(_meta(n))
+    assert p.aggregate == (n > mon_mod.LINES_MAX)
+    views = p.timeseries_views()
+    assert views and max(views.values()) <= mon_mod.PAGE_SERIES, views
+    for key in p.quantities:  # every follower is on exactly one page
+        covered = [i for a, b in p.follower_pages[key] for i in range(a, b + 1)]
+        assert covered == list(range(1, n + 1))
+
+
+def test_many_parameters_page_by_follower():
+    p = layout.plan(_meta(8, theta_true=[[1.0] * 5] * 8, param_names=[f"c{j}" for j in range(5)]))
+    assert p.follower_pages["theta_error"] == [(1, 3), (4, 6), (7, 8)]
+    assert max(p.timeseries_views().values()) <= 16
+
+
+def test_the_plan_follows_the_flock_size():
+    small, large = layout.plan(_meta(4)), layout.plan(_meta(64))
+    assert small.labels_all and not large.labels_all and large.point_radius_ui < small.point_radius_ui
+    assert small.page_path("u_norm", 1, 4) == "/series/u_norm/followers"
+    assert large.page_path("u_norm", 17, 32) == "/series/u_norm/F17-F32"
+    assert large.page_every > 1 == small.page_every  # the lines beside a band: fewer rows
+    assert "gains" in small.quantities and "gains" not in layout.plan(_meta(4, law="A")).quantities
+    assert 5.0 <= small.trail_s <= 60.0 * 0.25 + 1e-9
+    eye, target = layout.plan(_meta(2, initial_positions_m=[[0, 0, 0], [100, 0, 0], [0, 100, 0]])).eye
+    assert np.linalg.norm(np.subtract(eye, target)) > 100.0
+    ids = {layout.plan(_meta(4)).app_id, large.app_id, layout.plan(_meta(4, impairments={"network": True})).app_id}
+    assert len(ids) == 3 and all(i.replace(" ", "").replace("-", "").isalnum() for i in ids)
 
 
 # --------------------------------------------------------------------------- the recording
@@ -153,8 +239,9 @@ def test_saved_recording_has_the_expected_entities_and_rows(tmp_path):
     elapsed = time.perf_counter() - t0
     assert path == tmp_path / "monitor.rrd"
     rows = rrd_rows(path)
-    expected = set(PER_ROUND) | set(PER_AGENT_ROUND) | set(CONSTANT) | {"/world/tracks", "/events"}
-    assert set(rows) == expected
+    expected = (set(PER_ROUND) | set(PER_AGENT_ROUND) | set(CONSTANT)
+                | {"/world/trails", "/world/edges/new", "/world/edges/lost", "/gains/alpha", "/events", "/status"})
+    assert set(rows) == expected, set(rows) ^ expected
     assert expected <= rrd_entities(path)
     for e in PER_ROUND:
         assert rows[e] == ROUNDS + 1, e  # the final record carries the state too
@@ -162,7 +249,7 @@ def test_saved_recording_has_the_expected_entities_and_rows(tmp_path):
         assert rows[e] == ROUNDS, e
     for e, n_rows in CONSTANT.items():
         assert rows[e] == n_rows, e
-    assert rows["/world/tracks"] == ROUNDS + 1  # every round is a track tick below 128
+    assert rows["/world/trails"] == ROUNDS + 1  # every round here (trail_every = 1 at dt = 2 s)
     assert elapsed < 5.0
 
 
@@ -170,6 +257,7 @@ def test_rows_do_not_depend_on_batching(tmp_path):
     recs = synthetic_records()
     one = rrd_rows(_save(tmp_path / "a", recs, batch=1))
     many = rrd_rows(_save(tmp_path / "b", recs, batch=len(recs)))
+    one.pop("/status"), many.pop("/status")  # the status line: one row per batch
     assert one == many
 
 
@@ -187,24 +275,33 @@ def test_values_read_back(tmp_path):
     recs = synthetic_records()
     recs[5]["min_distance"] = 12.5  # a value carried by the record wins
     path = _save(tmp_path, recs)
-    ks, dmin = _column(path, "/series/min_distance", "Scalars:scalars")
+    ks, dmin = _column(path, "/series/distances/min_pair", "Scalars:scalars")
     assert ks == list(range(ROUNDS + 1))
     ref = [_loops(r)["min_distance"] for r in recs]
     ref[5] = 12.5
     np.testing.assert_allclose([v[0] for v in dmin], ref, rtol=1e-12)
 
-    ks, th = _column(path, "/series/theta_hat", "Scalars:scalars")
-    np.testing.assert_allclose([v[2] for v in th], [r["theta_hat"][2, 0] for r in recs[:ROUNDS]])  # θ̂_3
-    ks, al = _column(path, "/series/alpha", "Scalars:scalars")
-    assert all(len(v) == N * N for v in al)  # α_ij, j ≠ i, follower by follower
-    np.testing.assert_allclose(al[-1][N:2 * N], recs[ROUNDS - 1]["alpha"][1, [0, 1, 3, 4]])  # α_2j, j = 0, 1, 3, 4
-    ks, tt = _column(path, "/series/theta_true", "Scalars:scalars")
-    assert ks == [k for k in range(ROUNDS) if k % mon_mod.CONSTANT_EVERY == 0]
-    np.testing.assert_allclose(tt[0], np.asarray(synthetic_meta()["theta_true"], dtype=float).reshape(-1))
+    theta = np.asarray(synthetic_meta()["theta_true"], dtype=float)
+    ks, err = _column(path, PAGE.format("theta_error"), "Scalars:scalars")
+    np.testing.assert_allclose([v[2] for v in err],
+                               [100 * (r["theta_hat"][2, 0] - theta[2, 0]) / theta[2, 0] for r in recs[:ROUNDS]])
+    _, drift = _column(path, PAGE.format("theta_drift"), "Scalars:scalars")
+    np.testing.assert_allclose([v[1] for v in drift],
+                               [r["theta_hat"][1, 0] - recs[0]["theta_hat"][1, 0] for r in recs[:ROUNDS]])
+    _, u = _column(path, PAGE.format("u_norm"), "Scalars:scalars")
+    np.testing.assert_allclose([v[3] for v in u], [np.linalg.norm(r["u"][3]) for r in recs[:ROUNDS]])
+    _, beta = _column(path, PAGE.format("gains"), "Scalars:scalars")
+    np.testing.assert_allclose(beta[-1], recs[ROUNDS - 1]["beta"])
+    _, alpha = _column(path, "/series/gains/alpha", "Scalars:scalars")
+    assert alpha[-1][0] == pytest.approx(recs[ROUNDS - 1]["alpha"].max())
+    _, ve = _column(path, PAGE.format("velocity_error"), "Scalars:scalars")
+    np.testing.assert_allclose(ve[17], _loops(recs[17])["verr"], rtol=1e-12)
 
     ks, pos = _column(path, "/world/followers", "Points3D:positions")
     assert all(len(p) == N for p in pos)
     np.testing.assert_allclose(pos[17][1], recs[17]["q"][1], rtol=1e-6)  # follower 2, stored as f32
+    _, heat = _column(path, "/gains/alpha", "Tensor:data")
+    assert heat, "the α heat map has rows"
 
 
 def test_edges_are_split_by_class_and_changes_become_events(tmp_path):
@@ -229,6 +326,11 @@ def test_edges_are_split_by_class_and_changes_become_events(tmp_path):
         assert len(leader[k]) == len({e for e in now & e0 if e[0] == 0})
         assert len(follower[k]) == len({e for e in now & e0 if e[0] > 0})
     assert len(added[-1]) > 0, "the synthetic run should add edges"
+    ks_new, new = _column(path, "/world/edges/new", "LineStrips3D:strips")
+    ks_lost, lost = _column(path, "/world/edges/lost", "LineStrips3D:strips")
+    assert ks_new == [k for k in range(1, len(recs)) if edges(k) - edges(k - 1)]  # rows only where it happened
+    assert ks_lost == [k for k in range(1, len(recs)) if edges(k - 1) - edges(k)]
+    assert [len(x) for x in new] == [len(edges(k) - edges(k - 1)) for k in ks_new]
 
     ks, texts = _column(path, "/events", "TextLog:text")
     texts = [t[0] for t in texts]
@@ -252,6 +354,45 @@ def test_event_lands_at_the_last_round_with_its_level(tmp_path):
     assert got["at a chosen round"] == (3, "INFO")
 
 
+def test_events_that_differ_only_in_their_sender_are_one_line(tmp_path):
+    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=3600) as mon:
+        mon.log_records(synthetic_records(5, final=False))
+        for i in range(1, 17):
+            mon.event(f"[agent-{i}] left the run (liveliness token gone)")
+        mon.event("[plant] left the run (liveliness token gone)", "warn")  # another level: its own line
+        mon.event("[leader] stopping after 5 requests: run finished")
+    _, texts = _column(mon.rrd_path, "/events", "TextLog:text")
+    texts = [t[0] for t in texts]
+    assert "[16 processes: agent-1, agent-2, agent-3 … agent-16] left the run (liveliness token gone)" in texts
+    assert "[plant] left the run (liveliness token gone)" in texts
+    assert "[leader] stopping after 5 requests: run finished" in texts
+    assert not any(t.startswith("[agent-") for t in texts)
+
+
+def test_health_samples_and_the_status_line(tmp_path):
+    sample = {"k": 20, "t": 40.0, "wall_s": 1.0, "rounds_per_s": 2000.0, "round_ms_p50": 0.41,
+              "round_ms_p99": 0.9, "paused": False, "pace": None, "telemetry_waiting": 2, "monitor_waiting": 10,
+              "rejected": {"plant": 3}, "kernels": "compiled",
+              "processes": {"plant": {"cpu_pct": 60.0, "rss_mb": 70.0}, "leader": {"cpu_pct": 5.0, "rss_mb": 30.0},
+                            "orchestrator": {"cpu_pct": 30.0, "rss_mb": 200.0},
+                            **{f"agent-{i}": {"cpu_pct": 10.0 * i, "rss_mb": 39.0} for i in range(1, 5)}}}
+    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0) as mon:
+        mon.log_records(synthetic_records(21, final=False))
+        mon.health({"k": 19, "processes": [1, 2], "rejected": None})  # junk fields: drawn as NaN
+        mon.health(sample)
+        mon.health(dict(sample, k=21, t=42.0, wall_s=2.0, rejected={"plant": 13}, paused=True))
+        mon.health({"k": "junk", "processes": [1, 2]})  # no round to place it at: skipped, not an error
+        text = mon.status_text()
+    assert "**paused** at round **20** of 50" in text and "2,000 rounds/s (round 0.41 ms, p99 0.90 ms)" in text
+    assert "kernels: compiled" in text and "on follower loss: abort" in text and "ETA" not in text
+    ks, cpu = _column(mon.rrd_path, "/health/cpu", "Scalars:scalars")
+    assert ks == [19, 20, 21] and cpu[1] == [60.0, 5.0, 30.0, 40.0, 25.0]  # plant, leader, orchestrator, max, median
+    _, queues = _column(mon.rrd_path, "/health/queues", "Scalars:scalars")
+    assert queues[2] == [2.0, 10.0, 10.0]  # 10 more rejected in one second
+    ks, status = _column(mon.rrd_path, "/status", "TextDocument:text")
+    assert status and "round" in status[-1][0]
+
+
 def test_buffered_records_are_all_sent_by_close(tmp_path):
     recs = synthetic_records()
     with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=3600) as mon:
@@ -262,7 +403,7 @@ def test_buffered_records_are_all_sent_by_close(tmp_path):
         for th in threads:
             th.join()
     rows = rrd_rows(mon.rrd_path)
-    assert rows["/world/leader"] == ROUNDS + 1 and rows["/series/beta"] == ROUNDS
+    assert rows["/world/leader"] == ROUNDS + 1 and rows[PAGE.format("gains")] == ROUNDS
 
 
 def test_worker_sends_in_the_background_and_survives_a_bad_batch(tmp_path, caplog):
@@ -288,19 +429,20 @@ def test_worker_sends_in_the_background_and_survives_a_bad_batch(tmp_path, caplo
 
 
 def test_planar_model_with_two_parameters(tmp_path):
-    meta = synthetic_meta() | {"dof": 2, "theta_true": [[1.0, 2.0]] * N, "param_names": ["m1", "l1"]}
+    meta = synthetic_meta() | {"dof": 2, "theta_true": [[1.0, 2.0]] * N, "param_names": ["m1", "l1"],
+                               "initial_positions_m": [[0.0, 0.0]] * (N + 1)}
     recs = []
     for r in synthetic_records(10, final=False):
         r = dict(r, q=r["q"][:, :2], qd=r["qd"][:, :2], q0=r["q0"][:2], qd0=r["qd0"][:2],
-                 theta_hat=np.ones((N, 2)))
+                 u=r["u"][:, :2], theta_hat=np.ones((N, 2)))
         del r["neighbours"]  # the monitor derives them from positions
         recs.append(r)
     with Monitor("save", tmp_path, meta, flush_interval_s=0) as mon:
         mon.log_records(recs)
     rows = rrd_rows(mon.rrd_path)
-    assert rows["/series/theta_hat"] == 10 and rows["/series/theta_true"] == 1  # θ_i: a constant, at k = 0
-    _, th = _column(mon.rrd_path, "/series/theta_hat", "Scalars:scalars")
-    assert len(th[0]) == 2 * N
+    assert rows[PAGE.format("theta_error")] == 10
+    _, err = _column(mon.rrd_path, PAGE.format("theta_error"), "Scalars:scalars")
+    assert len(err[0]) == 2 * N and err[0][:2] == [0.0, -50.0]  # θ̂ = 1 against θ = (1, 2)
     _, pos = _column(mon.rrd_path, "/world/leader", "Points3D:positions")
     assert pos[0][0][2] == 0.0
 
@@ -384,7 +526,9 @@ def test_replay_matches_the_live_recording(tmp_path):
     live = rrd_rows(_save(tmp_path / "live", recs))
     out = replay_records(iter(recs), synthetic_meta(), tmp_path / "live", batch_rounds=16)
     assert out == tmp_path / "live" / "replay.rrd"
-    assert rrd_rows(out) == live
+    replayed = rrd_rows(out)
+    live.pop("/status"), replayed.pop("/status")
+    assert replayed == live
     from rerun.chunk import RrdReader
 
     (store,) = RrdReader(out).recordings()
@@ -422,7 +566,6 @@ def test_replay_of_a_long_run_is_batched(tmp_path):
     elapsed = time.perf_counter() - t0
     rows = rrd_rows(out)
     assert rows["/world/followers"] == 2000
-    assert rows["/world/tracks"] == int(mon_mod.is_track_tick(np.arange(2000)).sum())
     assert elapsed < 10.0, elapsed
 
 
@@ -441,8 +584,9 @@ def test_a_real_short_run_records_and_replays(tmp_path):
     rounds = 100
     every = round(1.0 / (mon_mod.SAVE_WORLD_HZ * 0.02))
     assert every == 2
-    assert live["/world/leader"] == rounds // every + 1 and live["/series/beta"] == rounds  # no edge changes here
-    assert live["/series/lyapunov"] == rounds  # V is attached live (cli.LiveMonitor), one row per round
+    assert live["/world/leader"] == rounds // every + 1 and live[PAGE.format("u_norm")] == rounds
+    assert live["/series/lyapunov"] == rounds  # V is attached live (api.LiveMonitor), one row per round
+    assert "/series/gains/alpha" not in live  # law A: no adaptive gains
     replayed = rrd_rows(replay_run(run_dir))
     assert replayed["/series/lyapunov"] == rounds
     assert replayed["/world/leader"] == replayed["/world/followers"] == rounds + 1

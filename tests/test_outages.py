@@ -407,8 +407,9 @@ def test_an_external_follower_rejoins_by_hand_with_its_certificate_bundle(tmp_pa
 
 
 def test_the_monitor_shows_who_is_lost(tmp_path):
-    """/series/faults/lost: 1 while a follower drifts, from the records' 'answered' flags
-    (the replayed schedule: follower 2 lost for rounds 10 to 24)."""
+    """The followers × time strip: follower 2's lane says "lost" from round 10 and "ok"
+    again from round 25 (the replayed schedule, from the records' 'answered' flags); a run
+    that aborts on a loss has no strip."""
     pytest.importorskip("pyarrow")
     from conftest_viewer import rrd_rows
     from test_monitor import _column
@@ -424,13 +425,12 @@ def test_the_monitor_shows_who_is_lost(tmp_path):
     with Monitor("save", tmp_path, make_meta(sc, "inproc", "lost"), flush_interval_s=0) as mon:
         for i in range(0, len(recs), 16):
             mon.log_records(recs[i:i + 16])
-    assert rrd_rows(mon.rrd_path)["/series/faults/lost"] == sc.rounds
-    ks, vals = _column(mon.rrd_path, "/series/faults/lost", "Scalars:scalars")
-    want = [(~np.asarray(r["answered"], dtype=bool)).astype(float).tolist() for r in recs if "answered" in r]
-    assert ks == list(range(sc.rounds)) and [list(v) for v in vals] == want
-    lost_rounds = [k for k, v in zip(ks, vals) if v[1] == 1.0]
-    assert lost_rounds and lost_rounds[0] == 10 and all(v[0] == v[2] == v[3] == 0.0 for v in vals)
-    plain = make_scenario("paper-case-3", ["scenario.duration_s=0.1"])  # abort: no such series
+    ks, states = _column(mon.rrd_path, "/faults/state/F2", "StateChange:state")
+    assert list(zip(ks, [s[0] for s in states])) == [(0, "ok"), (10, "lost"), (25, "ok")]
+    ks, states = _column(mon.rrd_path, "/faults/state/F1", "StateChange:state")
+    assert list(zip(ks, [s[0] for s in states])) == [(0, "ok")]  # a state is logged where it changes only
+    assert "lost" in mon.status_text() and "15 follower-rounds lost" in mon.status_text()
+    plain = make_scenario("paper-case-3", ["scenario.duration_s=0.1"])  # abort: no strip
     with Monitor("save", tmp_path / "plain", make_meta(plain, "inproc", "p"), flush_interval_s=0) as mon:
         mon.log_records(list(iter_rounds(plain)))
-    assert "/series/faults/lost" not in rrd_rows(mon.rrd_path)
+    assert not any(path.startswith("/faults") for path in rrd_rows(mon.rrd_path))

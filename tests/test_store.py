@@ -224,18 +224,6 @@ def test_retained_memory_does_not_depend_on_the_number_of_rounds(tmp_path):
     assert long_ - short < 600_000, (short, long_)
 
 
-def test_track_history_is_bounded():
-    from orchestrator.monitor import TrackHistory
-
-    h = TrackHistory(3, max_points=50)
-    for s in range(0, 100_000, 1000):
-        k = np.arange(s, s + 1000)
-        h.add(k, np.ones((1000, 3, 3)) * k[:, None, None])
-        assert len(h.k) <= 100
-    pts = h.points(99_999, np.zeros((3, 3)))
-    assert 25 <= len(pts) <= 51 and pts[0, 0, 0] == 0.0  # the track starts at round 0, ends at the tick
-
-
 # --------------------------------------------------------------------------- kill -9, truncated stores
 
 

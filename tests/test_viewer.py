@@ -14,19 +14,14 @@ the machine; it listens on 127.0.0.1 only.
 """
 from __future__ import annotations
 
-import ctypes.util
-import glob
 import io
 import os
-import subprocess
 import time
 
 import numpy as np
 import pytest
 
 from conftest_viewer import ROUNDS, synthetic_meta, synthetic_records
-from orchestrator.monitor import VIEWER_STOP, _free_port, _port_open
-from orchestrator.procgroup import stop_groups
 
 pytestmark = pytest.mark.viewer
 
@@ -39,88 +34,36 @@ def _unavailable(reason: str):
     pytest.skip(reason)
 
 
-def _machine_problem() -> str | None:
-    from orchestrator.monitor import rerun_executable
+@pytest.fixture(scope="module")
+def headless():
+    """A headless native viewer on a free loopback port (orchestrator/monitor/viewers.py)."""
+    from orchestrator.monitor import HeadlessViewer, MonitorError, headless_problem
 
-    if rerun_executable() is None:
-        return "no `rerun` executable (pip install rerun-sdk)"
-    if ctypes.util.find_library("vulkan") is None:
-        return "no Vulkan loader (libvulkan1); run .ci/install-viewer-deps.sh"
-    icds = glob.glob("/usr/share/vulkan/icd.d/*.json") + glob.glob("/etc/vulkan/icd.d/*.json")
-    if not icds:
-        return "no Vulkan driver (mesa-vulkan-drivers); run .ci/install-viewer-deps.sh"
+    why = headless_problem()
+    if why is None:
+        try:
+            from PIL import Image  # noqa: F401  (matplotlib's dependency)
+        except ImportError:
+            why = "no PIL to decode the screenshot"
+    if why:
+        _unavailable(why)
+    v = HeadlessViewer(startup_timeout_s=STARTUP_TIMEOUT_S)
     try:
-        from PIL import Image  # noqa: F401  (matplotlib's dependency)
-    except ImportError:
-        return "no PIL to decode the screenshot"
-    return None
-
-
+        v.start()
+    except MonitorError as exc:
+        if "graphics adapter" in str(exc):
+            _unavailable(str(exc))
+        pytest.fail(str(exc))
+    try:
+        yield v
+    finally:
+        v.stop()
 
 
 @pytest.fixture(scope="module")
-def viewer(tmp_path_factory):
-    """A headless native viewer on a free loopback port; yields (client, url, log path)."""
-    why = _machine_problem()
-    if why:
-        _unavailable(why)
-    from rerun.experimental import ViewerClient
-
-    home = tmp_path_factory.mktemp("viewer-home")
-    run = home / "run"
-    run.mkdir(mode=0o700)
-    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    env.update(HOME=str(home), XDG_RUNTIME_DIR=str(run), XDG_CONFIG_HOME=str(home / ".config"),
-               XDG_DATA_HOME=str(home / ".local/share"), XDG_CACHE_HOME=str(home / ".cache"),
-               WGPU_BACKEND="vulkan", RERUN_APP_ONLY="true")
-    # the viewer asks api.github.com for a newer release: send any outgoing HTTP(S) to a
-    # dead loopback port, so it fails at once and no DNS query leaves the machine
-    dead = f"http://127.0.0.1:{_free_port()}"
-    env.update({k: dead for k in ("HTTPS_PROXY", "https_proxy", "HTTP_PROXY", "http_proxy", "ALL_PROXY")})
-    env.update(NO_PROXY="127.0.0.1,localhost", no_proxy="127.0.0.1,localhost")
-    from orchestrator.monitor import rerun_executable
-
-    exe = rerun_executable()
-    subprocess.run([exe, "analytics", "disable"], env=env, capture_output=True, timeout=30, check=False)
-    port = _free_port()
-    log_path = home / "viewer.log"
-    with open(log_path, "wb") as logf:
-        proc = subprocess.Popen(
-            [exe, "--headless", "--bind", "127.0.0.1", "--port", str(port), "--hide-welcome-screen",
-             "--memory-limit", "2GB"],
-            env=env, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
-            start_new_session=True)
-    try:
-        url = f"rerun+http://127.0.0.1:{port}/proxy"
-        client = None
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while client is None:
-            # the gRPC server listens before the renderer is up; the viewer has started
-            # when it answers, and it may still die of "no graphics adapter" in between
-            if proc.poll() is not None:
-                text = log_path.read_text(errors="replace")
-                if "No graphics adapter" in text:
-                    _unavailable("headless viewer found no graphics adapter (Vulkan); "
-                                 "run .ci/install-viewer-deps.sh")
-                pytest.fail(f"headless viewer exited ({proc.returncode}): {text[-800:]}")
-            if time.monotonic() > deadline:
-                pytest.fail(f"headless viewer not answering after {STARTUP_TIMEOUT_S} s")
-            if _port_open("127.0.0.1", port, timeout=0.2):
-                try:
-                    candidate = ViewerClient.connect(url)
-                    candidate.get_state()
-                    client = candidate
-                    time.sleep(0.3)  # and is still alive a moment later
-                    if proc.poll() is not None:
-                        client = None
-                        continue
-                except ConnectionError:
-                    pass
-            time.sleep(0.1)
-        yield client, url, log_path
-    finally:
-        # SIGINT first: on it the viewer removes its /tmp/rerun-data-<pid> (not on SIGTERM)
-        stop_groups([proc], VIEWER_STOP)
+def viewer(headless):
+    """(client, url, log path) of the headless viewer."""
+    return headless.client, headless.url, headless.log_path
 
 
 def flock_pixels(png: bytes) -> tuple[float, int]:
@@ -193,12 +136,12 @@ def test_saved_recording_opens_and_shows_the_flock(viewer, tmp_path):
     assert len(opened.store_ids) == 1, opened
     state = _show(client, opened.store_ids[0])
 
-    # the blueprint was applied: our 3D view, seven time series, the event log, no errors
+    # the blueprint was applied: the 3-D view, the time series, the status, the event log, no errors
     classes = sorted(v.view_class for v in state.views)
-    assert classes.count("TimeSeries") == 7 and "3D" in classes and "TextLog" in classes, classes
+    assert classes.count("TimeSeries") >= 12 and {"3D", "TextLog", "TextDocument", "Tensor"} <= set(classes), classes
     assert all(not v.reports for v in state.views), [(v.name, v.reports) for v in state.views if v.reports]
     flock = _view(state, "3D")
-    assert flock.name == "flock" and flock.origin == "/world"
+    assert flock.name.startswith("the flock") and flock.origin == "/world"
 
     png = _screenshot(client, opened.store_ids[0])
     (tmp_path / "flock.png").write_bytes(png)
@@ -273,3 +216,137 @@ def test_spawn_reuses_a_viewer_already_on_the_port(viewer, tmp_path, monkeypatch
     while not any(r.store_id.endswith(":viewer-spawn") for r in client.get_state().recordings):
         assert time.monotonic() < end, "the spawn-mode recording never reached the viewer"
         time.sleep(0.2)
+
+
+# --------------------------------------------------------------------------- the layout, per flock size
+
+
+def _size_run(n: int, out):
+    """A short in-process run with the monitor saving: paper-case-3 (N = 4), swarm-16 with
+    10 % of the measurements lost (N = 16), the bench's 8 × 8 grid (N = 64)."""
+    import zflock
+    from orchestrator.bench import scaled_scenario
+
+    if n == 4:
+        sc = zflock.load("paper-case-3", duration_s=4.0)
+    elif n == 16:
+        sc = zflock.load("swarm-16", duration_s=3.0, overrides={"network.drop_probability": 0.1, "network.seed": 1})
+    else:
+        sc = scaled_scenario(n, 200)
+    with zflock.run(sc, mode="inproc", out=out, rerun="save") as result:
+        assert result.ok, result.error
+    return sc
+
+
+def _series_per_entity(rrd) -> dict[str, int]:
+    """How many series each time-series entity of the recording draws (its static SeriesLines names)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(rrd)
+    (store,) = reader.recordings()
+    out = {}
+    for ch in reader.stream(store=store).to_chunks():
+        if not ch.is_static:
+            continue
+        rb = ch.to_record_batch()
+        names = [c for c in rb.schema.names if c.endswith("SeriesLines:names")]
+        if names:
+            out[ch.entity_path] = len(rb.column(names[0]).to_pylist()[0])
+    return out
+
+
+def _contents(blueprint: dict, view) -> list[str]:
+    q = blueprint.get(f"/view/{view.view_id}/ViewContents", {}).get("ViewContents", {}).get("query", [])
+    q = [q] if isinstance(q, str) else list(q)
+    return [e.replace("$origin", view.origin.rstrip("/")) for e in q]
+
+
+def _matches(expr: str, path: str) -> bool:
+    return path == expr or (expr.endswith("/**") and (path + "/").startswith(expr[:-2]))
+
+
+@pytest.mark.parametrize("n", [4, 16, 64])
+def test_the_layout_read_back_from_the_viewer(headless, tmp_path, n):
+    """Per flock size, as a person would open it: the layout the viewer holds (read back
+    from it) has a 3-D flock, a control view and a health view; no time-series view draws
+    more than 16 series; the estimator's adaptation view draws θ̂ on a scale where it
+    moves; the default timeline is simulated time; no view reports an error; and the
+    whole window, saved, shows the flock's colours."""
+    t0 = time.perf_counter()
+    sc = _size_run(n, tmp_path / "run")
+    rrd = tmp_path / "run" / "monitor.rrd"
+    c = headless.client
+    sid = c.open(str(rrd)).store_ids[0]
+    end = time.monotonic() + 30
+    while not any(r.store_id == sid and r.timelines for r in c.get_state().recordings):
+        assert time.monotonic() < end, "the recording did not load"
+        time.sleep(0.2)
+    c.set_location({r.store_id: r for r in c.get_state().recordings}[sid].location)
+    while True:
+        bp = c.get_blueprint(store_id=sid).blueprint
+        if any(k.startswith("/view/") for k in bp):
+            break
+        assert time.monotonic() < end, "no layout for the recording"
+        time.sleep(0.2)
+    assert bp["/time_panel"]["TimePanelBlueprint"]["timeline"] == "sim_time"  # before anyone moves the cursor
+    sid2, state = headless.show(rrd)
+    views = state.views
+    assert all(not v.reports for v in views), [(v.name, v.reports) for v in views if v.reports]
+    by_class: dict[str, list] = {}
+    for v in views:
+        by_class.setdefault(v.view_class, []).append(v)
+    assert len(by_class["3D"]) == 1 and by_class["3D"][0].origin == "/world"
+    names = [v.name for v in views]
+    assert any(nm.startswith("‖u_i‖ [N]") for nm in names), names  # control
+    assert any(nm.startswith("rounds/s") for nm in names) and any(nm.startswith("CPU") for nm in names), names  # health
+
+    schema = {e.entity_path for e in c.get_recording_schema(sid, paths_only=True).entities}
+    series = _series_per_entity(rrd)
+    counts = {}
+    for v in by_class["TimeSeries"]:
+        exprs = _contents(bp, v)
+        counts[v.name] = sum(series.get(path, 1) for path in schema if any(_matches(e, path) for e in exprs))
+    assert counts and max(counts.values()) <= 16, {k: v for k, v in counts.items() if v > 16}
+    if n > 8:
+        assert any("band over followers" in nm for nm in names) and any("F1–F16" in nm for nm in names), names
+
+    # the adaptation view: θ̂_i − θ̂_i(0) from 0, each follower's line spanning a good part
+    # of the view's own range (the old view drew θ̂ on the true masses' axis, flat)
+    from test_monitor import _column
+
+    path = "/series/theta_drift/followers" if n <= 8 else "/series/theta_drift/band"
+    _, vals = _column(rrd, path, "Scalars:scalars")
+    vals = np.asarray(vals, dtype=float)
+    assert np.allclose(vals[0], 0.0)
+    lo, hi = np.nanmin(vals), np.nanmax(vals)
+    assert hi > lo
+    spans = np.nanmax(vals, axis=0) - np.nanmin(vals, axis=0)
+    assert (spans >= 0.1 * (hi - lo)).sum() >= (min(2, vals.shape[1]) if n <= 8 else 1), spans  # band: its max
+
+    shot = tmp_path / f"window-{n}.png"
+    headless.screenshot(shot, settle_s=2.0)
+    frac, hues = flock_pixels(shot.read_bytes())
+    assert frac > 0.005 and hues >= 4, f"the window looks blank: {frac:.4f} saturated, {hues} hue bins"
+    print(f"viewer: N = {n} run, opened, read back and shot in {time.perf_counter() - t0:.1f} s")
+
+
+def test_two_layouts_in_one_viewer_each_keep_their_own(headless, tmp_path):
+    """A viewer keeps one layout per application id: a 16-follower run opened after a
+    4-follower one must get its own (bands), not the first one's (it did, with one app id
+    shared by every run)."""
+    import zflock
+
+    for name, out in (("paper-case-3", "a"), ("swarm-16", "b")):
+        with zflock.run(zflock.load(name, duration_s=0.5), mode="inproc", out=tmp_path / out, rerun="save") as r:
+            assert r.ok, r.error
+    _, state_a = headless.show(tmp_path / "a" / "monitor.rrd")
+    names_a = {v.name for v in state_a.views}
+    headless.show(tmp_path / "b" / "monitor.rrd")
+    end = time.monotonic() + 15
+    while True:
+        names_b = {v.name for v in headless.client.get_state().views}
+        if any("band over followers" in nm for nm in names_b):
+            break
+        assert time.monotonic() < end, f"the second run shows the first one's layout: {sorted(names_b)}"
+        time.sleep(0.2)
+    assert not any("band over followers" in nm for nm in names_a)

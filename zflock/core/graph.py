@@ -80,15 +80,33 @@ def edge_set(A: np.ndarray) -> set[tuple[int, int]]:
     return edges
 
 
+def topology_matrices(A: np.ndarray) -> np.ndarray:
+    """H = L_F + Λ for each of K graphs: (K, n, n+1) adjacency -> (K, n, n).  The follower
+    block is taken as undirected (a pair is an edge when either side lists the other), as
+    Ḡ is; a graph whose measurements were lost one way (impaired links) is read the same."""
+    A = np.asarray(A, dtype=bool)
+    AF = A[:, :, 1:].astype(float)
+    AF = np.maximum(AF, np.swapaxes(AF, 1, 2))
+    n = AF.shape[1]
+    diag = np.arange(n)
+    AF[:, diag, diag] = 0.0  # no follower is its own neighbour
+    H = -AF
+    H[:, diag, diag] = AF.sum(axis=2) + A[:, :, 0]
+    return H
+
+
+def lambda_min_H_rows(A: np.ndarray) -> np.ndarray:
+    """λmin(H(t_k)) for each of K graphs: (K, n, n+1) -> (K,)."""
+    return np.linalg.eigvalsh(topology_matrices(A))[:, 0]
+
+
 def topology_matrix(A: np.ndarray) -> np.ndarray:
-    """H = L_F + Λ (n × n)."""
-    AF = A[:, 1:].astype(float)
-    L = np.diag(AF.sum(axis=1)) - AF
-    return L + np.diag(A[:, 0].astype(float))
+    """H = L_F + Λ (n × n) of one graph (``topology_matrices`` of one)."""
+    return topology_matrices(np.asarray(A)[None])[0]
 
 
 def lambda_min_H(A: np.ndarray) -> float:
-    return float(np.linalg.eigvalsh(topology_matrix(A)).min())
+    return float(lambda_min_H_rows(np.asarray(A)[None])[0])
 
 
 def unreached_followers(A: np.ndarray) -> list[int]:
