@@ -24,6 +24,7 @@ import dataclasses
 import math
 import os
 import shutil
+import sys
 import signal as _signal
 import tempfile
 import time
@@ -451,7 +452,9 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     round it logged; Ctrl-C or SIGTERM raises ``RunInterrupted`` (a ``KeyboardInterrupt``)
     once the summary is written.  A run that cannot start raises ``CliError`` or
     ``ScenarioError`` and leaves no run directory behind."""
-    from orchestrator.runner import default_run_dir, finalize, make_meta, new_run_id, prepare_run_dir
+    from orchestrator.runner import (
+        check_disk, default_run_dir, finalize, make_meta, new_run_id, prepare_run_dir,
+    )
 
     if mode not in MODES:
         raise CliError(f"mode {mode!r}: expected 'inproc' or 'distributed'")
@@ -480,6 +483,9 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         except KeyExprError as exc:
             raise CliError(f"--run-id: {exc}") from None
     run_id = run_id or new_run_id(sc)
+    note = check_disk(Path(out) if out is not None else Path(tempfile.gettempdir()), sc, rerun_kind, log_every)
+    if note:
+        print(f"zflock: note: {note}", file=sys.stderr)
     temporary = out is None
     if temporary:
         run_dir = Path(tempfile.mkdtemp(prefix=f"zflock-{run_id}-"))

@@ -171,6 +171,7 @@ def cmd_run(args) -> int:
     with result:
         _print_summary(result.summary, result.run_dir)
         _print_store_errors(result.summary)
+        _print_recording(result.run_dir / "monitor.rrd")
         if result.monitor is not None and result.ok:
             print(f"the run is over; the web viewer stays up at {result.monitor.address} — Ctrl-C to stop it", flush=True)
             result.monitor.serve_until_interrupted()
@@ -390,8 +391,14 @@ def cmd_view(args) -> int:
     print(f"{run_dir}: {reader.describe()}")
     out = replay_run(run_dir, mode=mode, url=url)
     if out:
-        print(f"recording written to {out}")
+        _print_recording(out)
     return 0
+
+
+def _print_recording(path: Path) -> None:
+    """Where the live view's recording is, and how to look at it (docs/monitor.md)."""
+    if path.is_file():
+        print(f"live view recording: {path} — open it with `rerun {path}` (docs/monitor.md: what each view shows)")
 
 
 USER_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOENT, errno.ENOTDIR,

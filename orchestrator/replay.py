@@ -33,11 +33,13 @@ def replay_records(
     rrd_name: str = REPLAY_RRD,
     notes: Iterable[str] = (),
     annotate: Callable[[list[dict]], list[dict]] | None = None,
+    health: Iterable[dict] = (),
 ) -> Path | None:
     """Feed ``records`` (any iterable, consumed ``batch_rounds`` at a time) to a Monitor,
     each batch first through ``annotate`` if given (a failing ``annotate`` is noted and
-    dropped); ``notes`` become warning events at the end.  Returns the .rrd written
-    (every mode but ``off`` writes one), or None for ``off``."""
+    dropped), the ``health`` samples (in round order) beside the batches they belong to;
+    ``notes`` become warning events at the end.  Returns the .rrd written (every mode but
+    ``off`` writes one), or None for ``off``."""
     if batch_rounds < 1:
         raise ValueError(f"batch_rounds = {batch_rounds}, need >= 1")
     run_dir = Path(run_dir)
@@ -47,7 +49,11 @@ def replay_records(
         it = iter(records)
         count = 0
         notes = list(notes)
+        samples = list(health)
         while batch := list(itertools.islice(it, batch_rounds)):
+            last_k = max(int(r["k"]) for r in batch)
+            while samples and isinstance(samples[0].get("k"), int) and samples[0]["k"] <= last_k:
+                mon.health(samples.pop(0))
             if annotate is not None:
                 try:
                     batch = annotate(batch)
@@ -56,6 +62,8 @@ def replay_records(
                     annotate = None
             mon.log_records(batch)
             count += len(batch)
+        for sample in samples:
+            mon.health(sample)
         if count == 0:
             mon.event(f"replay of {run_dir}: the log holds no records", "warn")
         for note in notes:
@@ -84,7 +92,38 @@ def replay_run(run_dir: Path, mode: str = "save", url: str | None = None) -> Pat
     record_bytes = 8 * (n * (n + 1) + 24 * n + 16)  # α and the (n, p) blocks dominate
     batch = int(max(50, min(BATCH_ROUNDS, BATCH_BYTES // record_bytes)))
     return replay_records(reader.iter_records(), meta, run_dir, mode, url, notes=notes, batch_rounds=batch,
-                          annotate=tracker.annotate if tracker is not None else None)
+                          annotate=tracker.annotate if tracker is not None else None,
+                          health=read_health(run_dir, notes))
+
+
+def read_health(run_dir: Path, notes: list[str]) -> list[dict]:
+    """The run's health samples (``logs/health.jsonl``, one JSON object a line, written once
+    a second of the run), in round order; a line that does not parse is skipped and counted
+    in ``notes``; none for a run that has no file."""
+    import json
+
+    path = Path(run_dir) / "logs" / "health.jsonl"
+    out, bad = [], 0
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    sample = json.loads(line)
+                except ValueError:
+                    bad += 1
+                    continue
+                if isinstance(sample, dict) and isinstance(sample.get("k"), int):
+                    out.append(sample)
+                else:
+                    bad += 1
+    except FileNotFoundError:
+        return []
+    except OSError as exc:
+        notes.append(f"health not shown: cannot read {path}: {exc.strerror}")
+        return []
+    if bad:
+        notes.append(f"{bad} lines of {path} were not health samples: skipped")
+    return sorted(out, key=lambda s: s["k"])
 
 
 def _lyapunov_tracker(run_dir: Path, notes: list[str]):

@@ -117,6 +117,57 @@ def prepare_run_dir(run_dir: Path, sc: Scenario, overwrite: bool = False) -> Pat
     return run_dir
 
 
+STORE_BYTES_PER_FOLLOWER = 160
+"""store.zarr per round and follower, compressed (measured: 480 B a round at N = 4, 2.3 kB at
+16, 9.8 kB at 64: benchmarks/memory.py); impaired links add their fault arrays."""
+RRD_BYTES = (1200, 60)
+"""monitor.rrd per round, ``save`` mode: a constant and a part per follower (measured:
+1.7 / 2.4 / 4.7 kB a round at N = 4 / 16 / 64, benchmarks/monitor_cost.py); with a viewer
+attached the 3-D scene is sent every round, about three times as much."""
+DISK_MARGIN = 0.9  # a run planned to write more than this share of the free space is refused
+
+
+def planned_bytes(sc: Scenario, rerun: str, log_every: int = 1) -> dict[str, float]:
+    """About how many bytes a run will write: ``store`` (store.zarr), ``recording``
+    (monitor.rrd, 0 with ``rerun`` "off"), ``total``."""
+    n, rounds = sc.n_followers, sc.rounds
+    store = rounds / max(1, int(log_every)) * (STORE_BYTES_PER_FOLLOWER * n * (1.5 if sc.network.impaired else 1.0) + 200)
+    rrd = 0.0 if rerun == "off" else rounds * (RRD_BYTES[0] + RRD_BYTES[1] * n) * (1 if rerun == "save" else 3)
+    return {"store": store, "recording": rrd, "total": store + rrd}
+
+
+def _size(b: float) -> str:
+    for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if b >= scale:
+            return f"{b / scale:.3g} {unit}"
+    return f"{b:.0f} B"
+
+
+def check_disk(run_dir: Path, sc: Scenario, rerun: str, log_every: int = 1) -> str | None:
+    """Refuse (``RunDirError``, with the figures) a run whose planned store and recording
+    would not fit in the free space where ``run_dir`` goes; a note (returned) when they
+    would take more than half of it; None otherwise."""
+    where = Path(run_dir).resolve()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        free = shutil.disk_usage(where).free
+    except OSError:
+        return None
+    plan = planned_bytes(sc, rerun, log_every)
+    what = (f"about {_size(plan['total'])} ({sc.rounds:,} rounds of {sc.n_followers} followers: store.zarr "
+            f"≈ {_size(plan['store'])}" + (f", monitor.rrd ≈ {_size(plan['recording'])}" if plan["recording"] else "")
+            + f") against {_size(free)} free on {where}")
+    if plan["total"] > DISK_MARGIN * free:
+        cures = ["a shorter --duration", "--log-every M to store every M-th round"]
+        if plan["recording"]:
+            cures.append("--rerun off")
+        raise RunDirError(f"this run would write {what}: it does not fit; try {', '.join(cures)}")
+    if plan["total"] > 0.5 * free:
+        return f"this run will write {what}"
+    return None
+
+
 _WALL = object()
 
 

@@ -142,3 +142,31 @@ def test_distributed_through_the_api_equals_inproc(run_ids):
         assert dist.mode == "distributed" and dist.summary["rounds"] == 30
         _same_arrays(dist.arrays, ref.arrays)
         assert (dist.run_dir / "logs" / "events.log").is_file()
+
+
+def test_a_run_that_would_not_fit_on_the_disk_is_refused_before_it_starts(tmp_path):
+    """``--duration 1e9`` would write tens of terabytes: refused with the figures, nothing
+    created (it used to start, and fill the disk for as long as it was let run)."""
+    from orchestrator.runner import planned_bytes
+
+    sc = zflock.load("paper-case-3", duration_s=1e9)
+    with pytest.raises(zflock.CliError, match=r"does not fit.*--log-every.*--rerun off") as err:
+        zflock.run(sc, out=tmp_path / "huge", rerun="save")
+    assert "TB" in str(err.value) and "free on" in str(err.value)
+    assert not (tmp_path / "huge").exists()
+    out = zflock_cli("run", "paper-case-3", "--duration", "1e9", "--out", str(tmp_path / "cli"))
+    assert out.returncode == 2 and "does not fit" in out.stderr and not (tmp_path / "cli").exists()
+    assert planned_bytes(sc, "off")["recording"] == 0 < planned_bytes(sc, "save")["recording"]
+
+
+def test_the_planned_bytes_are_of_the_size_a_run_writes(tmp_path):
+    from orchestrator.runner import planned_bytes
+
+    sc = zflock.load("swarm-16", duration_s=5.0)
+    with zflock.run(sc, out=tmp_path / "r", rerun="save", figures=False) as result:
+        assert result.ok
+    store = sum(p.stat().st_size for p in (tmp_path / "r" / "store.zarr").rglob("*") if p.is_file())
+    rrd = (tmp_path / "r" / "monitor.rrd").stat().st_size
+    plan = planned_bytes(sc, "save")
+    assert plan["store"] / 3 < store < plan["store"] * 3, (store, plan)
+    assert plan["recording"] / 3 < rrd < plan["recording"] * 3, (rrd, plan)

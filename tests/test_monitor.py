@@ -592,3 +592,23 @@ def test_a_real_short_run_records_and_replays(tmp_path):
     assert replayed["/world/leader"] == replayed["/world/followers"] == rounds + 1
     series = lambda rows: {k: v for k, v in rows.items() if k.startswith("/series")}  # noqa: E731
     assert series(replayed) == series(live)
+
+
+def test_replay_shows_the_runs_health(tmp_path):
+    """``zflock view`` gives the live layout's health views from logs/health.jsonl (a line
+    that is not a sample is skipped and said)."""
+    import json
+
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    samples = [{"k": k, "t": 2.0 * k, "wall_s": k / 10, "rounds_per_s": 100.0, "round_ms_p50": 1.0,
+                "round_ms_p99": 2.0, "processes": {"plant": {"cpu_pct": 50.0, "rss_mb": 70.0}}} for k in (5, 15, 40)]
+    (logs / "health.jsonl").write_text("\n".join(json.dumps(s) for s in samples) + "\nnot json\n")
+    notes: list[str] = []
+    from orchestrator.replay import read_health
+
+    assert [s["k"] for s in read_health(tmp_path, notes)] == [5, 15, 40] and "1 lines" in notes[0]
+    out = replay_records(synthetic_records(), synthetic_meta(), tmp_path, batch_rounds=10,
+                         health=read_health(tmp_path, []))
+    ks, _ = _column(out, "/health/round_ms", "Scalars:scalars")
+    assert ks == [5, 15, 40]
