@@ -151,9 +151,12 @@ def check_disk(run_dir: Path, sc: Scenario, rerun: str, log_every: int = 1) -> s
     while not where.exists() and where != where.parent:
         where = where.parent
     try:
-        free = shutil.disk_usage(where).free
+        usage = shutil.disk_usage(where)
     except OSError:
         return None
+    if usage.total == 0:  # a pseudo file system (/proc): creating the directory says why not
+        return None
+    free = usage.free
     plan = planned_bytes(sc, rerun, log_every)
     what = (f"about {_size(plan['total'])} ({sc.rounds:,} rounds of {sc.n_followers} followers: store.zarr "
             f"≈ {_size(plan['store'])}" + (f", monitor.rrd ≈ {_size(plan['recording'])}" if plan["recording"] else "")
@@ -162,7 +165,7 @@ def check_disk(run_dir: Path, sc: Scenario, rerun: str, log_every: int = 1) -> s
         cures = ["a shorter --duration", "--log-every M to store every M-th round"]
         if plan["recording"]:
             cures.append("--rerun off")
-        raise RunDirError(f"this run would write {what}: it does not fit; try {', '.join(cures)}")
+        raise RunDirError(f"--out {run_dir}: this run would write {what}: it does not fit; try {', '.join(cures)}")
     if plan["total"] > 0.5 * free:
         return f"this run will write {what}"
     return None
