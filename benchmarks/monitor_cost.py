@@ -2,7 +2,7 @@
 thread and Rerun's encoder threads, as process CPU time) and the bytes of ``monitor.rrd``.
 
     python benchmarks/monitor_cost.py [--followers 4 16 64] [--rounds 1000] [--batch 50]
-                                      [--module orchestrator.monitor]
+                                      [--module orchestrator.monitor] [--world-every 1]
 
 The records are those of ``zflock bench``'s scenario for N followers (law C on a 110 m
 grid, orchestrator/bench.py), made in-process first (with V attached, as the live run
@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def measure(n: int, rounds: int, batch: int, module: str) -> dict:
+def measure(n: int, rounds: int, batch: int, module: str, world_every: int | None = None) -> dict:
     from orchestrator.bench import scaled_scenario
     from orchestrator.inproc import iter_rounds
     from orchestrator.metrics import LyapunovTracker
@@ -37,7 +37,8 @@ def measure(n: int, rounds: int, batch: int, module: str) -> dict:
     recs = LyapunovTracker(sc).annotate(list(iter_rounds(sc)))
     out = Path(tempfile.mkdtemp(prefix="zflock-monitor-cost-"))
     try:
-        mon = Monitor("save", out, make_meta(sc, "inproc", f"cost-{n}"), flush_interval_s=0)
+        kw = {} if world_every is None else {"world_every": world_every}
+        mon = Monitor("save", out, make_meta(sc, "inproc", f"cost-{n}"), flush_interval_s=0, **kw)
         cpu0, wall0 = time.process_time(), time.perf_counter()
         for i in range(0, len(recs), batch):
             mon.log_records(recs[i:i + batch])
@@ -56,10 +57,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=50, help="records per log_records call (a telemetry batch)")
     ap.add_argument("--module", default="orchestrator.monitor")
+    ap.add_argument("--world-every", type=int, default=None,
+                    help="the 3-D scene every this many rounds (1: as with a viewer attached; default: save mode's)")
     args = ap.parse_args(argv)
     print(f"{'followers':>9} {'CPU ms/round':>13} {'wall ms/round':>14} {'monitor.rrd kB/round':>21}")
     for n in args.followers:
-        r = measure(n, args.rounds, args.batch, args.module)
+        r = measure(n, args.rounds, args.batch, args.module, args.world_every)
         print(f"{n:>9} {r['cpu_ms_per_round']:>13.3f} {r['wall_ms_per_round']:>14.3f} {r['rrd_kB_per_round']:>21.2f}")
     return 0
 

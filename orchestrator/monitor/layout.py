@@ -143,10 +143,15 @@ def _unit(name: str) -> str:
     return tail if head and tail.isalpha() and len(tail) <= 6 else ""
 
 
+TRAIL_POINTS = 200  # points of each agent's trail
+
+
 def trail_seconds(meta: MonitorMeta) -> float:
-    """The trails' length: a quarter of the horizon, at least 5 simulated seconds."""
+    """The trails' length: the last half of the horizon (at least 10 simulated seconds).
+    The flock moves slowly against its size (0.2 m/s against hundreds of metres in the
+    paper's cases): a trail of a few seconds would not show."""
     T = meta.duration_s or (meta.rounds_planned or 0) * (meta.dt_s or 0.0) or 60.0
-    return float(max(5.0, 0.25 * T))
+    return float(max(10.0, 0.5 * T))
 
 
 def camera(meta: MonitorMeta) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
@@ -189,8 +194,8 @@ def plan(meta: MonitorMeta) -> Plan:
     T = meta.duration_s or trail_s
     return Plan(
         meta=meta, aggregate=aggregate, quantities=quantities, follower_pages=follower_pages, focus=1,
-        labels_all=n <= 16, point_radius_ui=6.0 if n <= 16 else (4.5 if n <= 64 else 3.0),
-        trail_s=trail_s, trail_every=max(1, int(round(trail_s / 100.0 / dt))),
+        labels_all=n <= 16, point_radius_ui=8.0 if n <= 8 else (6.0 if n <= 16 else (4.5 if n <= 64 else 3.0)),
+        trail_s=trail_s, trail_every=max(1, int(round(trail_s / TRAIL_POINTS / dt))),
         heat_every=max(1, int(round(max(1.0, T / 600.0) / dt))), flash_s=max(2.0, trail_s / 10.0),
         page_every=max(1, int(round(1.0 / (PAGE_HZ * dt)))) if aggregate else 1,  # (banded by size)
         eye=camera(meta), fault_lanes=meta.outages or meta.saturation,

@@ -285,18 +285,18 @@ class Monitor:
         rec.log("/world/followers", rr.Points3D.from_fields(colors=self._colors, radii=ui([p.point_radius_ui]),
                                                              labels=labels, show_labels=True), static=True)
         rec.log("/world/velocities", rr.Arrows3D.from_fields(colors=self._agent_colors, radii=ui([1.0])), static=True)
-        focus_color = np.append(self._colors[p.focus - 1], 110).astype(np.uint8)
+        focus_color = np.append(self._colors[p.focus - 1], 70).astype(np.uint8)
         rec.log("/world/sensing/focus", rr.Ellipsoids3D.from_fields(
             half_sizes=[[R, R, R]], colors=[focus_color], fill_mode=rr.components.FillMode.MajorWireframe,
-            line_radii=ui([0.6])), static=True)
+            line_radii=ui([0.4])), static=True)
         all_colors = np.hstack([self._agent_colors, np.full((n + 1, 1), 60, dtype=np.uint8)])
         rec.log("/world/sensing/all", rr.Ellipsoids3D.from_fields(
             half_sizes=[[R, R, R]], colors=all_colors, fill_mode=rr.components.FillMode.MajorWireframe,
             line_radii=ui([0.4])), static=True)
         for kind, (col, w) in EDGE_STYLE.items():
             rec.log(f"/world/edges/{kind}", rr.LineStrips3D.from_fields(colors=[col], radii=ui([w])), static=True)
-        trail_colors = np.hstack([self._agent_colors, np.full((n + 1, 1), 170, dtype=np.uint8)])
-        rec.log("/world/trails", rr.LineStrips3D.from_fields(colors=trail_colors, radii=ui([1.1])), static=True)
+        trail_colors = np.hstack([self._agent_colors, np.full((n + 1, 1), 200, dtype=np.uint8)])
+        rec.log("/world/trails", rr.LineStrips3D.from_fields(colors=trail_colors, radii=ui([1.5])), static=True)
 
         for key in p.quantities:
             self._quantity_style(key)
