@@ -425,7 +425,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         overwrite: bool = False, run_id: str | None = None, figures: bool | None = None,
         rerun: str | Sequence[str] = "off", progress: bool = False, keep_monitor: bool = False,
         log_every: int = 1, on_start: Callable[[Path], None] | None = None, outages=None,
-        **distributed: Any) -> RunResult:
+        disk_check: bool = True, **distributed: Any) -> RunResult:
     """Run ``sc`` and return its ``RunResult``.
 
     ``mode``: ``"inproc"`` (every role's step function in this process) or
@@ -440,6 +440,9 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     ``log_every`` = m > 1 stores every m-th round only (``--log-every``; the summary's
     metrics then come from those rounds).
     ``on_start(run_dir)`` is called once the directory is ready, before round 0.
+    ``disk_check``: refuse a run whose planned store and recording would not fit in the
+    free space (``orchestrator.runner.check_disk``; False: start anyway, and stop when the
+    disk is full with every round stored so far).
     ``outages`` (in-process only): replay a distributed run's lost followers — a finished
     run's directory or summary.json, or its ``faults.outages`` list (``zflock run --inproc
     --outages RUN``; zflock/core/outages.py); the run then gives that run's numbers bit for
@@ -483,7 +486,8 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         except KeyExprError as exc:
             raise CliError(f"--run-id: {exc}") from None
     run_id = run_id or new_run_id(sc)
-    note = check_disk(Path(out) if out is not None else Path(tempfile.gettempdir()), sc, rerun_kind, log_every)
+    note = check_disk(Path(out) if out is not None else Path(tempfile.gettempdir()), sc, rerun_kind,
+                      log_every) if disk_check else None
     if note:
         print(f"zflock: note: {note}", file=sys.stderr)
     temporary = out is None

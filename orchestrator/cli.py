@@ -74,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-every", type=int, default=1, metavar="M",
                    help="store every M-th round only (long runs; the summary's metrics then come from those rounds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--no-disk-check", action="store_true",
+                   help="start even if the planned store and recording would not fit on the disk (the run then stops "
+                        "when the disk is full, keeping every round it stored)")
     p.add_argument("--zenoh-config", type=Path, metavar="FILE",
                    help="a JSON5 Zenoh config file, the base of every process's Zenoh configuration "
                         "(its settings win; zflock fills in only what it leaves unset, and the endpoints)")
@@ -162,6 +165,7 @@ def cmd_run(args) -> int:
         result = api.run(sc, "inproc" if args.inproc else "distributed", out, overwrite=args.overwrite,
                          run_id=run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
                          keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started,
+                         disk_check=not args.no_disk_check,
                          outages=args.outages, **options)
     except api.RunInterrupted as exc:
         _print_summary(exc.result.summary, exc.result.run_dir)

@@ -213,7 +213,9 @@ class _Array:
 
     def zarray(self, rows: int, chunk_rows: int) -> dict:
         kind = self.dtype.kind
-        fill = False if kind == "b" else (0 if kind in "iu" else "NaN")
+        # integers and booleans get no fill value: readers that mask the fill value (xarray's
+        # decoding does) would turn every round 0 and every absent edge into NaN
+        fill = None if kind in "biu" else "NaN"
         return {"zarr_format": 2, "shape": [rows, *self.shape], "chunks": [chunk_rows, *self.shape],
                 "dtype": self.dtype.str, "compressor": dict(BLOSC), "fill_value": fill, "order": "F",
                 "filters": None, "dimension_separator": "."}

@@ -165,6 +165,7 @@ def check_disk(run_dir: Path, sc: Scenario, rerun: str, log_every: int = 1) -> s
         cures = ["a shorter --duration", "--log-every M to store every M-th round"]
         if plan["recording"]:
             cures.append("--rerun off")
+        cures.append("--no-disk-check to start anyway")
         raise RunDirError(f"--out {run_dir}: this run would write {what}: it does not fit; try {', '.join(cures)}")
     if plan["total"] > 0.5 * free:
         return f"this run will write {what}"

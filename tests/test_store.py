@@ -75,6 +75,13 @@ def test_xarray_opens_the_store_as_one_dataset(tmp_path):
     assert _same(ds["t"].values, np.array([r["t"] for r in recs[:-1]]))
     fin = xr.open_zarr(tmp_path / "store.zarr", group="final", chunks=None)
     assert _same(fin["q0"].values[0], recs[-1]["q0"])
+    # integers and booleans as they are: round 0 is 0, not NaN, an absent edge False, not NaN
+    # (a fill value of 0 / False made xarray mask them: k[0] NaN, adjacency an object array)
+    assert ds["k"].dtype == np.int64 and ds["k"].values.tolist() == list(range(300))
+    assert ds["adjacency"].dtype == bool
+    from orchestrator.runlog import open_run as zflock_open
+
+    assert _same(ds["adjacency"].values, zflock_open(tmp_path).array("adjacency"))
 
 
 def test_extra_fixed_shape_record_keys_are_stored_and_compared(tmp_path):
@@ -389,14 +396,15 @@ def _assert_full_disk_failure(r, run_dir: Path, sc) -> None:
 
 def test_a_full_disk_in_process_is_one_line_and_keeps_what_was_flushed(small_disk):
     run_dir = small_disk("4m") / "run"  # room for the first flushes (a second of rounds each), not for the run
-    r = zflock("run", "paper-case-1", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--out", str(run_dir))
+    r = zflock("run", "paper-case-1", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--out", str(run_dir),
+               "--no-disk-check")  # (the check would refuse it: the run is planned to need 42 MB)
     _assert_full_disk_failure(r, run_dir, make_scenario("paper-case-1"))
 
 
 def test_a_full_disk_distributed_stops_every_process(small_disk, run_ids):
     rid, run_dir = run_ids("disk"), small_disk("1m") / "run"
     r = zflock("run", "paper-case-1", "--quiet", "--rerun", "off", "--no-figures", "--out", str(run_dir),
-               "--run-id", rid)
+               "--run-id", rid, "--no-disk-check")
     _assert_full_disk_failure(r, run_dir, make_scenario("paper-case-1"))
     report = json.loads((run_dir / "logs" / "distributed.json").read_text())
     assert report["exit_codes"] and all(code is not None for code in report["exit_codes"].values())
