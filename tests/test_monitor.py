@@ -612,3 +612,24 @@ def test_replay_shows_the_runs_health(tmp_path):
                          health=read_health(tmp_path, []))
     ks, _ = _column(out, "/health/round_ms", "Scalars:scalars")
     assert ks == [5, 15, 40]
+
+
+def test_the_viewers_zflock_starts_have_a_memory_limit(tmp_path, monkeypatch):
+    """A long live run must not take the machine's memory: ``--rerun spawn`` starts the
+    native viewer with ``--memory-limit``, ``--rerun serve`` the web viewer's server with
+    ``--server-memory-limit``."""
+    from orchestrator.monitor import viewers
+
+    got = {}
+    calls = iter([False, True])  # no viewer on the port yet; then it listens
+    monkeypatch.setattr(viewers, "display_problem", lambda: None)
+    monkeypatch.setattr(viewers, "port_open", lambda *a, **k: next(calls))
+    monkeypatch.setattr("rerun.spawn", lambda **kw: got.update(kw))
+    assert viewers.spawn_native(None) == "rerun+http://127.0.0.1:9876/proxy"
+    assert got["memory_limit"] == viewers.VIEWER_MEMORY_LIMIT and got["connect"] is False
+    monkeypatch.undo()
+    if mon_mod.rerun_executable() is None:
+        pytest.skip("no rerun executable")
+    with Monitor("serve", tmp_path, synthetic_meta(), flush_interval_s=0) as mon:
+        args = list(mon._server.args)
+        assert args[args.index("--server-memory-limit") + 1] == viewers.SERVER_MEMORY_LIMIT
