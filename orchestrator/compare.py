@@ -38,6 +38,7 @@ class Comparison:
     notes: list[str] = field(default_factory=list)  # what each store holds, when worth saying
     neighbour_rounds_differ: int = 0
     common_rounds: int = 0
+    other_shape: set[str] = field(default_factory=set)  # quantities whose rows differ in shape
 
     def differs(self, tol: float = 0.0) -> bool:
         if self.problems or self.neighbour_rounds_differ:
@@ -106,6 +107,18 @@ def compare_readers(A: RunReader, B: RunReader, block_rows: int | None = None) -
             cmp.problems.append(f"'{q}' only in {'A' if q in qa else 'B'}")
             cmp.max_abs[q] = math.inf
     both = [q for q in names if q in qa and q in qb]
+    unlike = _unlike(A, B)
+    if unlike:  # runs of other scenarios: their numbers are not comparable round by round
+        cmp.problems.append(f"the runs are not alike: {'; '.join(unlike)}")
+    for q in list(both) + (["adjacency"] if "adjacency" in qa and "adjacency" in qb else []):
+        sa, sb = A.stored(q).shape[1:], B.stored(q).shape[1:]
+        if sa != sb:
+            cmp.problems.append(f"'{q}' has rows of shape {sa} in A and {sb} in B")
+            cmp.max_abs[q] = math.inf
+            cmp.other_shape.add(q)
+            if q in both:
+                both.remove(q)
+            qa.discard(q)
     adj = "adjacency" in qa and "adjacency" in qb
     if len(common):
         rows = block_rows or min(A.block_rows(both + ["adjacency"]), B.block_rows(both + ["adjacency"]))
@@ -125,11 +138,24 @@ def compare_readers(A: RunReader, B: RunReader, block_rows: int | None = None) -
     elif fa is not None:
         if int(fa["k"]) != int(fb["k"]):
             cmp.problems.append(f"final records at k = {int(fa['k'])} and {int(fb['k'])}")
-        for q in sorted(set(fa) & set(fb) - {"k", "adjacency"}):
+        for q in sorted(set(fa) & set(fb) - {"k", "adjacency"} - cmp.other_shape):
             cmp.max_abs[q] = max(cmp.max_abs.get(q, 0.0), _absdiff(fa[q], fb[q]))
-        if not np.array_equal(fa.get("adjacency"), fb.get("adjacency")):
+        if "adjacency" not in cmp.other_shape and not np.array_equal(fa.get("adjacency"), fb.get("adjacency")):
             cmp.neighbour_rounds_differ += 1
     return cmp
+
+
+def _unlike(A: RunReader, B: RunReader) -> list[str]:
+    """How two runs' set-ups differ in what makes their rounds comparable (flock size,
+    coordinates, parameters, time step, stored rounds): none for two runs of one scenario."""
+    out = []
+    for key, what, unit in (("n_followers", "followers", ""), ("dof", "coordinates", ""),
+                            ("n_params", "parameters", ""), ("dt_s", "dt", " s"), ("log_every", "log every", "")):
+        va, vb = A.meta.get(key), B.meta.get(key)
+        if va is not None and vb is not None and va != vb:
+            out.append(f"{what} {va:g}{unit} in A, {vb:g}{unit} in B" if isinstance(va, float) or isinstance(vb, float)
+                       else f"{what} {va}{unit} in A, {vb}{unit} in B")
+    return out
 
 
 def compare_runs(run_a: Path, run_b: Path) -> Comparison:
@@ -151,6 +177,9 @@ def print_comparison(cmp: Comparison, tol: float, name_a: str = "A", name_b: str
     t.add_column("max |A − B|", justify="right")
     t.add_column("", justify="left")
     for q, d in cmp.max_abs.items():
+        if q in cmp.other_shape:
+            t.add_row(q, "rows of another shape", "[red]differs")
+            continue
         t.add_row(q, "0" if d == 0 else f"{d:.3e}", "ok" if d <= tol else "[red]differs")
     t.add_row("neighbours", f"{cmp.neighbour_rounds_differ} round(s) differ",
               "ok" if not cmp.neighbour_rounds_differ else "[red]differs")

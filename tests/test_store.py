@@ -324,6 +324,26 @@ def test_compare_of_runs_of_different_length_says_so_plainly(tmp_path):
     assert r.returncode == 1 and "compared over the 120 they share" in r.stdout.replace("\n", " ")
 
 
+def test_compare_of_runs_of_other_scenarios_says_why_they_differ(tmp_path):
+    """4 followers against 16 (or another dt): the reason, not a column of inf."""
+    a, b = make_scenario("paper-case-3", SHORT), make_scenario("swarm-16", SHORT)
+    _write(tmp_path / "a", list(iter_rounds(a)), a)
+    _write(tmp_path / "b", list(iter_rounds(b)), b)
+    cmp = compare_runs(tmp_path / "a", tmp_path / "b")
+    text = " ".join(cmp.problems)
+    assert "the runs are not alike: followers 4 in A, 16 in B" in text
+    assert "'q' has rows of shape (4, 3) in A and (16, 3) in B" in text and cmp.differs(0.0)
+    assert "q" in cmp.other_shape and "t" not in cmp.other_shape
+    for d in ("a", "b"):
+        (tmp_path / d / "scenario.toml").write_text("")
+    r = zflock("compare", str(tmp_path / "a"), str(tmp_path / "b"))
+    out = r.stdout.replace("\n", " ")
+    assert r.returncode == 1 and "rows of another shape" in out and "inf" not in out
+    c = make_scenario("paper-case-3", ["scenario.duration_s=3", "scenario.dt_s=0.01"])  # 300 rounds too
+    _write(tmp_path / "c", list(iter_rounds(c)), c)
+    assert "dt 0.02 s in A, 0.01 s in B" in " ".join(compare_runs(tmp_path / "a", tmp_path / "c").problems)
+
+
 def test_a_store_with_no_rounds_or_no_store_is_a_clear_statement(tmp_path):
     sc = make_scenario("paper-case-3", SHORT)
     w = RunLogWriter(tmp_path / "empty", make_meta(sc, "inproc", "t"))  # killed before its first record
