@@ -55,16 +55,19 @@ def follower_colours(n: int) -> np.ndarray:
 
 
 def _colour_key(fig, ax, n: int, colours, pad: float = 0.02) -> None:
-    """A legend of followers (n <= LEGEND_MAX) or a colour bar of follower ids."""
+    """A legend of followers (n <= LEGEND_MAX) or a colour bar of follower ids; ``ax`` an
+    axes or a list of them (stacked panels: the colour bar takes its room from every
+    one alike, so their time axes stay aligned; the legend goes beside the first)."""
     if n <= LEGEND_MAX:
+        first = ax[0] if isinstance(ax, (list, tuple, np.ndarray)) else ax
         handles = [Line2D([], [], color=colours[i], lw=1.5, label=f"follower {i + 1}") for i in range(n)]
-        ax.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+        first.legend(handles=handles, fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     else:
         from matplotlib.colors import BoundaryNorm, ListedColormap
 
         cmap = ListedColormap(colours)
         sm = plt.cm.ScalarMappable(norm=BoundaryNorm(np.arange(0.5, n + 1.5), n), cmap=cmap)
-        cb = fig.colorbar(sm, ax=ax, fraction=0.04, pad=pad)
+        cb = fig.colorbar(sm, ax=list(ax) if isinstance(ax, (list, tuple, np.ndarray)) else ax, fraction=0.04, pad=pad)
         cb.set_ticks(sorted(set(np.linspace(1, n, min(n, 9)).round().astype(int).tolist())))
         cb.set_label("follower i", fontsize=8)
         cb.ax.tick_params(labelsize=7)
@@ -334,7 +337,7 @@ def velocity_errors(run, sc: Scenario, path: Path) -> None:
     axes[p].set_xlabel("t [s]")
     axes[p].grid(alpha=0.3, which="both")
     axes[0].set_title(f"{sc.name}: velocity errors (law {sc.law.kind})")
-    _colour_key(fig, axes[0], n, colours)
+    _colour_key(fig, list(axes), n, colours)
     fig.savefig(path, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
 
@@ -504,9 +507,17 @@ def adaptation(run, sc: Scenario, path: Path) -> None:
         ax.set_ylabel("α_ij, β_i [units of v̇_i: m/s²]" if sc.model.name != "two_link_arm"
                       else "α_ij, β_i [units of v̇_i: rad/s²]", fontsize=8)
         ax.set_title(f"{a_label}; β_i (dashed)", fontsize=10)
-    else:
-        ax.text(0.5, 0.5, f"law {sc.law.kind}: fixed gains", ha="center", va="center", transform=ax.transAxes)
-        ax.set_title("adaptive gains", fontsize=10)
+    else:  # no gain adapts: the panel shows the estimation error instead (θ̂ beside is on the masses' scale)
+        x, y = theta.lines()
+        y = y.reshape(len(x), n, n_par)
+        rel = true != 0
+        for i in range(n):
+            for c in range(n_par):
+                err = (y[:, i, c] - true[i, c]) / (abs(true[i, c]) / 100.0) if rel[i, c] else y[:, i, c] - true[i, c]
+                ax.plot(x, err, color=colours[i], lw=lw)
+        ax.set_ylabel("θ̂_i − θ_i [% of θ_i]", fontsize=8)
+        fixed = "γ" if sc.law.kind == "A" else "α"
+        ax.set_title(f"estimation error (law {sc.law.kind} adapts no gain: its {fixed} is fixed)", fontsize=10)
     ax = axes[1, 0]
     x, y = lam.lines()
     ax.plot(x, y[:, 0], "k-", lw=1)

@@ -585,6 +585,29 @@ def _theorem2_bound(raw: dict, base_set: list[str], tail: list[str], values: dic
     return graph_check(sc).get("theorem2_alpha_bound") if sc.law.kind == "B" else None
 
 
+SUMMARY_LABELS = {
+    "final_velocity_error": "max_i ‖q̇_i − q̇_0‖ at the end [m/s]",
+    "min_distance": "closest pair over the run [m]",
+    "lambda_min_H0": "λmin(H(0)) [–]",
+    "lambda_min_H_min": "min over the run of λmin(H) [–]",
+    "lyapunov_initial": "V(0) [–]",
+    "lyapunov_final": "V at the end [–]",
+    "lyapunov_max_increase": "largest increase of V [–]",
+    "alpha_max_final": "max α_ij at the end [m/s²]",
+    "rounds_per_s": "rounds per second [1/s]",
+    "wall_s": "wall time [s]",
+    "loop_s": "rounds loop [s]",
+    "startup_s": "start-up [s]",
+    "edge_events_total": "edges added and lost [count]",
+    "min_distance_round": "round of the closest approach [round]",
+}
+"""Axis labels (with units) of the summary fields a sweep plots; any other field is shown by its name."""
+
+
+def summary_label(field_name: str) -> str:
+    return SUMMARY_LABELS.get(field_name, field_name)
+
+
 def plot_sweep(rows: list[dict], axes: list[Axis], y_field: str, out: Path, raw: dict, base_set: list[str],
                tail: list[str]) -> Path | None:
     """``y_field`` against the first grid field, one line per combination of the others
@@ -635,7 +658,7 @@ def plot_sweep(rows: list[dict], axes: list[Axis], y_field: str, out: Path, raw:
     seeds = max(len([r for r in rows if all(r.get(f) == g.get(f) for f in [x_field, *others])]) for g in rows)
     name = raw.get("scenario", {}).get("name", "")
     ax.set_xlabel(x_field)
-    ax.set_ylabel(y_field)
+    ax.set_ylabel(summary_label(y_field))
     ax.set_title(f"{name}: {y_field} against {x_field}" + (f" (mean of {seeds} seeds, range shaded)" if seeds > 1 else ""),
                  fontsize=10)
     ax.grid(True, which="both", alpha=0.3)

@@ -440,3 +440,24 @@ def test_a_store_that_cannot_be_created_is_one_line(tmp_path):
         RunLogWriter(tmp_path, make_meta(sc, "inproc", "t"))
     assert "\n" not in str(info.value)
     os.chmod(tmp_path / "store.zarr", 0o755)
+
+
+def test_figures_keep_stacked_time_axes_aligned_and_fill_every_panel(tmp_path, monkeypatch):
+    """swarm-16's colour bar took its room from the top panel only (its time axis no longer
+    lined up with the others'); law A's gains panel was an empty 0–1 axis."""
+    shown = []
+    close = figures.plt.close
+    monkeypatch.setattr(figures.plt, "close", lambda fig: shown.append(fig))
+    sc = make_scenario("swarm-16", SHORT)
+    _write(tmp_path / "s", list(iter_rounds(sc)), sc)
+    figures.velocity_errors(open_run(tmp_path / "s"), sc, tmp_path / "v.png")
+    panels = [ax for ax in shown[-1].axes if ax.get_label() != "<colorbar>"]
+    boxes = [ax.get_position() for ax in panels]
+    assert len(boxes) == sc.dof + 1 and len({(round(b.x0, 4), round(b.width, 4)) for b in boxes}) == 1
+    a = make_scenario("paper-case-1", SHORT)
+    _write(tmp_path / "a", list(iter_rounds(a)), a)
+    figures.adaptation(open_run(tmp_path / "a"), a, tmp_path / "ad.png")
+    gains = shown[-1].axes[1]
+    assert gains.lines and "estimation error" in gains.get_title()
+    for fig in shown:
+        close(fig)

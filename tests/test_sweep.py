@@ -257,3 +257,19 @@ def test_a_script_that_sweeps_without_a_main_guard_is_told_the_cure(tmp_path):
             last = r.stderr.strip().splitlines()[-1]
             assert r.returncode != 0 and 'if __name__ == "__main__":' in last and str(script) in last, r.stderr[-2000:]
             assert time.monotonic() - t0 < 60
+
+
+def test_the_sweep_figure_names_its_y_axis_with_its_unit(tmp_path, monkeypatch):
+    from orchestrator import sweep as sweep_mod
+
+    labels = []
+    import matplotlib.axes
+
+    real = matplotlib.axes.Axes.set_ylabel
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_ylabel", lambda self, text, *a, **k: (labels.append(text),
+                                                                                          real(self, text, *a, **k))[1])
+    rows = [{"status": "ok", "law.gamma": g, "final_velocity_error": 0.1 / (1 + i)} for i, g in enumerate((0.02, 0.04))]
+    out = sweep_mod.plot_sweep(rows, [sweep_mod.Axis("law.gamma", (0.02, 0.04))], "final_velocity_error", tmp_path,
+                               {"scenario": {"name": "x"}}, [], [])
+    assert out is not None and out.exists()
+    assert labels[-1] == "max_i ‖q̇_i − q̇_0‖ at the end [m/s]"
