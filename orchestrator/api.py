@@ -271,11 +271,14 @@ class LiveMonitor:
     """The Rerun monitor fed with telemetry batches, each record annotated with the
     Lyapunov function V (metrics.LyapunovTracker) so that V is watched live too."""
 
+    LYAPUNOV_HZ = 25.0  # beyond 16 followers V is evaluated this often per simulated second (it is O(n²))
+
     def __init__(self, monitor, sc):
         from orchestrator.metrics import LyapunovTracker
 
         self._monitor = monitor
-        self._tracker = LyapunovTracker(sc)
+        every = 1 if sc.n_followers <= 16 else max(1, int(round(1.0 / (self.LYAPUNOV_HZ * sc.dt_s))))
+        self._tracker = LyapunovTracker(sc, every=every)
         self.address = getattr(monitor, "address", None)
 
     def log_records(self, records: list[dict]) -> None:

@@ -153,13 +153,15 @@ class LyapunovTracker:
     """V for records as they stream in (the live monitor): the pair families come from
     the scenario's initial positions, so any batch can be evaluated on its own."""
 
-    def __init__(self, sc: Scenario):
+    def __init__(self, sc: Scenario, every: int = 1):
         self.sc = sc
+        self.every = max(1, int(every))
         self.initial = initial_pairs(np.vstack([f.q0_m for f in sc.followers]), sc.leader.q0_m, sc.sensing_radius_m)
 
     def annotate(self, records: list[dict]) -> list[dict]:
-        """Add ``lyapunov`` to every record that carries controller states."""
-        rows = [r for r in records if not r.get("final")]
+        """Add ``lyapunov`` to every record that carries controller states (to every
+        ``every``-th round's: V costs O(n²) a round)."""
+        rows = [r for r in records if not r.get("final") and int(r["k"]) % self.every == 0]
         if rows:
             st = lambda key: np.stack([np.asarray(r[key]) for r in rows])  # noqa: E731
             V = lyapunov(st("q"), st("qd"), st("qd0"), st("q0"), st("v"), st("theta_hat"), self.sc, self.initial)

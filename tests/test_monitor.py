@@ -223,7 +223,7 @@ def test_the_plan_follows_the_flock_size():
     assert large.page_path("u_norm", 17, 32) == "/series/u_norm/F17-F32"
     assert large.page_every > 1 == small.page_every  # the lines beside a band: fewer rows
     assert "gains" in small.quantities and "gains" not in layout.plan(_meta(4, law="A")).quantities
-    assert 5.0 <= small.trail_s <= 60.0 * 0.25 + 1e-9
+    assert small.trail_s == 30.0  # the last half of the 60 s horizon
     eye, target = layout.plan(_meta(2, initial_positions_m=[[0, 0, 0], [100, 0, 0], [0, 100, 0]])).eye
     assert np.linalg.norm(np.subtract(eye, target)) > 100.0
     ids = {layout.plan(_meta(4)).app_id, large.app_id, layout.plan(_meta(4, impairments={"network": True})).app_id}
