@@ -6,7 +6,8 @@ import sys
 from conftest import ROOT
 
 PURE = ["zflock.core.types", "zflock.core.models", "zflock.core.potentials", "zflock.core.graph",
-        "zflock.core.scenario", "zflock.core.record", "zflock.core.faults", "zflock.core.kernels", "agent.law",
+        "zflock.core.scenario", "zflock.core.record", "zflock.core.faults", "zflock.core.kernels", "zflock.core.pacing",
+        "agent.law",
         "plant.dynamics", "leader.trajectories", "orchestrator.inproc"]
 
 
