@@ -183,3 +183,92 @@ def test_round_times_give_the_rate_and_the_busy_spans_of_the_rounds_since_the_la
     assert quantile([1.0], 0.99) == 1.0
     with pytest.raises(ValueError):
         RoundTimes(size=6)
+
+
+# ----------------------------------------------------------------------------- the wire
+
+
+def test_controls_round_trip():
+    run = "r-ctl"
+    for cmd, kw, want in [("pause", {}, {}), ("resume", {}, {}), ("step", {"rounds": 100}, {"rounds": 100}),
+                          ("pace", {"pace": 0.25}, {"pace": 0.25}), ("pace", {"pace": None}, {"pace": None})]:
+        c = wire.decode_control(wire.encode_control(cmd, run=run, seq=7, k=42, **kw), run=run)
+        assert (c.cmd, c.seq, c.k) == (cmd, 7, 42) and all(getattr(c, f) == v for f, v in want.items()), c
+    assert wire.has_header(wire.encode_control("pause", run=run, seq=1), (wire.header_prefix("control", run),))
+    lim = wire.Limits.of(make_scenario("paper-case-3"), run)
+    assert len(wire.encode_control("step", run=run, seq=(1 << 62), k=(1 << 62), rounds=1 << 40)) < lim.control
+
+
+def _control(**fields) -> bytes:
+    import msgpack
+
+    msg = {"v": wire.SCHEMA_VERSION, "type": "control", "run": "r-ctl", "k": 0, "from": "orchestrator",
+           "cmd": "pause", "seq": 1}
+    msg.update(fields)
+    return msgpack.packb({k: v for k, v in msg.items() if v is not ...}, use_bin_type=True)
+
+
+@pytest.mark.parametrize("fields,why", [
+    ({"cmd": "faster"}, "unknown control 'faster'"),
+    ({"cmd": 3}, "field 'cmd' is int"),
+    ({"seq": 0}, "field 'seq' = 0 is outside"),
+    ({"seq": ...}, "field 'seq' is NoneType"),
+    ({"seq": True}, "field 'seq' is bool"),
+    ({"cmd": "step"}, "field 'rounds' is NoneType"),
+    ({"cmd": "step", "rounds": 0}, "field 'rounds' = 0 is outside"),
+    ({"cmd": "step", "rounds": 2.0}, "field 'rounds' is float"),
+    ({"cmd": "pace"}, "without the field 'pace'"),
+    ({"cmd": "pace", "pace": 0.0}, "field 'pace' = 0.0 is outside"),
+    ({"cmd": "pace", "pace": -2.0}, "field 'pace' = -2.0 is outside"),
+    ({"cmd": "pace", "pace": float("nan")}, "not finite"),
+    ({"cmd": "pace", "pace": float("inf")}, "not finite"),
+    ({"cmd": "pace", "pace": "2"}, "field 'pace' is str"),
+    ({"from": "agent-2"}, "sender 'agent-2' may not send on this key"),
+    ({"type": "event"}, "a 'event' message where a 'control' message belongs"),
+    ({"run": "other"}, "message of run 'other'"),
+    ({"v": 2}, "schema version 2"),
+])
+def test_bad_controls_are_refused_naming_the_reason(fields, why):
+    with pytest.raises(wire.WireError, match=re.escape(why)):
+        wire.decode_control(_control(**fields), run="r-ctl")
+
+
+def _health(**over) -> dict:
+    st = {"k": 10, "t": 0.1, "rounds_per_s": 900.5, "round_ms_p50": 0.4, "round_ms_p99": 1.2, "paused": False,
+          "pace": None, "telemetry_waiting": 0, "rejected": 0, "cpu_s": 1.5, "rss_mb": 80.0}
+    st.update(over)
+    return st
+
+
+def test_health_events_are_checked_field_by_field():
+    run = "r-h"
+    ev = wire.decode_event(wire.encode_event("health", "h", run=run, sender="plant", stats=_health(extra=1)), run=run)
+    assert ev.kind == "health" and ev.stats == _health() and "extra" not in ev.stats
+    ok = wire.decode_event(wire.encode_event("health", "h", run=run, sender="plant",
+                                             stats=_health(rounds_per_s=None, round_ms_p50=None, round_ms_p99=None,
+                                                           pace=2, cpu_s=3)), run=run)
+    assert ok.stats["pace"] == 2.0 and type(ok.stats["pace"]) is float and type(ok.stats["cpu_s"]) is float
+    for bad, why in [({"k": -1}, "'k' = -1"), ({"k": True}, "'k' is bool"), ({"t": float("nan")}, "not finite"),
+                     ({"rounds_per_s": float("inf")}, "not finite"), ({"round_ms_p99": -1.0}, "out of range"),
+                     ({"paused": 1}, "'paused' is int"), ({"pace": 0.0}, "out of range"), ({"pace": -1.0}, "out of range"),
+                     ({"telemetry_waiting": 0.5}, "is float"), ({"rss_mb": 1e300}, "out of range"),
+                     ({"cpu_s": "1"}, "is str")]:
+        payload = wire.encode_event("health", "h", run=run, sender="plant", stats=_health(**bad))
+        with pytest.raises(wire.WireError, match=re.escape(why)):
+            wire.decode_event(payload, run=run)
+    st = _health()
+    del st["rss_mb"]
+    with pytest.raises(wire.WireError, match="'rss_mb' missing"):
+        wire.decode_event(wire.encode_event("health", "h", run=run, sender="plant", stats=st), run=run)
+
+
+def test_only_the_orchestrator_may_send_controls_and_only_the_plant_receives_them():
+    from zflock.net.keys import RunKeys
+    from zflock.net.security import Identity, access_control, flows
+
+    k = RunKeys("r-acl-ctl")
+    (flow,) = [f for f in flows(k, 3) if f.key == k.control]
+    assert flow.sender == "orchestrator" and flow.receivers == ("plant",)
+    for name in ("leader", "agent-1", "monitor"):
+        acl = json.dumps(access_control(Identity(name, k.run_id, 3)))
+        assert k.control not in acl, name  # no one else may send or read it

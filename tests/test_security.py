@@ -144,14 +144,17 @@ def test_access_control_allows_exactly_the_flows_of_the_design():
         assert plant[f"agent-{i}", "ingress", "declare_subscriber"] == {k.meas(i)}
         assert plant[f"agent-{i}", "ingress", "liveliness_token"] == {k.alive("agent", i)}
     assert plant["leader", "ingress", "put"] == {k.leader_state} and plant["leader", "egress", "put"] == {k.leader_req}
-    assert plant["orchestrator", "ingress", "put"] == {k.event("orchestrator")}  # only the orchestrator stops a run
+    # only the orchestrator stops a run, and pauses, steps or paces it
+    assert plant["orchestrator", "ingress", "put"] == {k.event("orchestrator"), k.control}
+    assert orch["plant", "egress", "put"] == {k.event("orchestrator"), k.control}
+    for who in ("leader", "agent-1", "agent-2", "agent-3", "monitor"):
+        assert k.control not in json.dumps(acl[who])
     assert plant["orchestrator", "egress", "put"] == {k.telemetry, k.event("plant")}
     assert plant["monitor", "egress", "put"] == {k.telemetry, k.event("plant")}
     # the orchestrator believes telemetry and the plant's events from the plant alone
     assert orch["plant", "ingress", "put"] == {k.telemetry, k.event("plant")}
     for who in ("leader", "agent-1", "agent-2", "agent-3"):
         assert orch[who, "ingress", "put"] == {k.event(who)}
-    assert orch["plant", "egress", "put"] == {k.event("orchestrator")}
     # a follower takes its measurement from the plant only, and sends only its own keys
     assert a2["plant", "ingress", "put"] == {k.meas(2)} and a2["plant", "egress", "put"] == {k.ctrl(2)}
     assert a2["orchestrator", "egress", "put"] == {k.event("agent-2")}

@@ -13,6 +13,7 @@ never see each other's traffic:
                                                   lets <name> alone publish there, so the
                                                   receiver takes the sender from the key)
     event/orchestrator  orchestrator → plant      "stop"
+    control/plant       orchestrator → plant      pause, resume, step, pace (wire "control")
     alive/<role>/<id>   liveliness tokens          readiness (declared once ready) and death
     wake/<role>/<id>    never crosses the wire    a process waking its own receive loop
 
@@ -92,6 +93,11 @@ class RunKeys:
     @property
     def telemetry(self) -> str:
         return f"{self.prefix}/telemetry"
+
+    @property
+    def control(self) -> str:
+        """The orchestrator's pause / resume / step / pace controls to the plant."""
+        return f"{self.prefix}/control/plant"
 
     def event(self, name: str) -> str:
         """Where process ``name`` (``plant``, ``agent-3``, ...) publishes its events."""

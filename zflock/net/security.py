@@ -390,7 +390,8 @@ def flows(keys: RunKeys, n: int) -> list[Flow]:
     out = [Flow("plant", keys.meas(i), (f"agent-{i}",)) for i in range(1, n + 1)]
     out += [Flow(f"agent-{i}", keys.ctrl(i), ("plant",)) for i in range(1, n + 1)]
     out += [Flow("plant", keys.leader_req, ("leader",)), Flow("leader", keys.leader_state, ("plant",)),
-            Flow("plant", keys.telemetry, readers), Flow("orchestrator", keys.event("orchestrator"), ("plant", MONITOR))]
+            Flow("plant", keys.telemetry, readers), Flow("orchestrator", keys.event("orchestrator"), ("plant", MONITOR)),
+            Flow("orchestrator", keys.control, ("plant",))]  # pause, resume, step, pace: the run's own orchestrator only
     out += [Flow(name, keys.event(name), readers) for name in ["plant", "leader"] + agents]
     # liveliness: the plant watches everyone it waits for; the others watch the plant
     out.append(Flow("plant", keys.alive("plant"), ("leader", *agents, "orchestrator", MONITOR), token=True))

@@ -3,7 +3,7 @@
 Every message is a msgpack map with the header
 
     v     int   schema version (``SCHEMA_VERSION``; another version is rejected)
-    type  str   "meas" | "ctrl" | "leader_req" | "leader_state" | "telemetry" | "event"
+    type  str   "meas" | "ctrl" | "leader_req" | "leader_state" | "telemetry" | "event" | "control"
     run   str   run id (zflock/net/keys.py); must be the receiver's
     k     int   round number (≥ 0)
     from  str   sender: "plant", "leader", "agent-<i>", "orchestrator"
@@ -37,6 +37,13 @@ plain list of ints.  (Log records inside telemetry use the run log's array maps 
                   (one batch of packed log records, split in parts of ≤ PART_BYTES: Zenoh's
                   lowlatency transport does not fragment; see ``TelemetryAssembler``)
     event         kind, level, text, optional who, stats                         any → orch.
+                  (kind "health": the plant's once-a-second stats, ``HEALTH_FIELDS``,
+                  every number checked finite and bounded on decoding)
+    control       cmd ("pause" | "resume" | "step" | "pace"), seq, rounds (step:
+                  ≥ 1), pace (pace: > 0, or nil for as fast as it goes)          orch. → plant
+                  (k: the orchestrator's last logged round, for the log only; ``seq``
+                  counts up from 1 in each run, and the plant takes a control only if
+                  its seq is above the last one taken: a replayed old one is refused)
 
 Decoding checks, in order: a msgpack map; the version; the type; the run id; the sender
 against the key the message came on; the round (int ≥ 0, and the one expected when the
@@ -86,6 +93,7 @@ import msgpack
 import numpy as np
 
 from zflock.core.faults import fault_key_shapes
+from zflock.core.pacing import MAX_STEP_ROUNDS
 from zflock.core.record import CONTROL_KEYS, OPTIONAL_KEYS, STATE_KEYS, alpha_dense, alpha_sparse
 from zflock.core.types import AgentOutput, LeaderState, Measurement, Measurements, output_floats
 
@@ -102,7 +110,7 @@ MAX_TEXT = 2000
 """Longest event text [characters]; longer texts are cut (also to fit ``MAX_EVENT_BYTES``)."""
 MAX_EVENT_BYTES = 12_000
 """Largest encoded event: its text, a few header fields and a small ``stats`` map."""
-EVENT_KINDS = ("log", "ready", "finished", "abort", "stop", "rejected")
+EVENT_KINDS = ("log", "ready", "finished", "abort", "stop", "rejected", "health")
 LEVELS = ("debug", "info", "warning", "error")
 
 _F8 = np.dtype("<f8")
@@ -1258,9 +1266,107 @@ def decode_event(data: bytes, *, run: str, sender: str | None = None) -> Event:
     stats = msg.get("stats", {})
     if type(stats) is not dict:
         raise WireError("field 'stats' is not a map")
+    if kind == "health":
+        stats = check_health(stats)
     return Event(kind=kind, level=level, text=printable(_str(msg.get("text"), "text", MAX_TEXT)),
                  sender=_str(msg["from"], "from", 64), k=msg["k"], who=None if who is None else printable(who),
                  stats=stats)
+
+
+# ----------------------------------------------------------------------------- health
+
+
+_BIG = 1e15  # the largest time, rate or size a health field may carry
+HEALTH_FIELDS = {
+    # name: (types allowed, least value, largest value); None allowed where listed
+    "k": ((int,), 0, 1 << 62),  # the last round started
+    "t": ((float, int), -_BIG, _BIG),  # its simulated time [s]
+    "rounds_per_s": ((float, int, type(None)), 0.0, _BIG),  # rounds ended over the last second
+    "round_ms_p50": ((float, int, type(None)), 0.0, _BIG),  # busy span of a round (start to controls applied)
+    "round_ms_p99": ((float, int, type(None)), 0.0, _BIG),
+    "paused": ((bool,), None, None),
+    "pace": ((float, int, type(None)), 0.0, _BIG),  # × real time; None: as fast as it goes
+    "telemetry_waiting": ((int,), 0, 1 << 40),  # batches in the plant's telemetry sender
+    "rejected": ((int,), 0, 1 << 62),  # messages the plant rejected so far
+    "cpu_s": ((float, int), 0.0, _BIG),  # the plant's CPU so far
+    "rss_mb": ((float, int), 0.0, _BIG),  # its resident memory now
+}
+"""The stats of a "health" event (the plant's, once a second): every field required, of
+these types and within these bounds; further fields are dropped."""
+
+
+def check_health(stats: dict) -> dict:
+    """A "health" event's stats, checked field by field (``HEALTH_FIELDS``), as a new map
+    of exactly those fields; WireError names the first that fails."""
+    out = {}
+    for name, (types, lo, hi) in HEALTH_FIELDS.items():
+        if name not in stats:
+            raise WireError(f"health field '{name}' missing")
+        x = stats[name]
+        if type(x) not in types:
+            raise WireError(f"health field '{name}' is {type(x).__name__}")
+        if x is not None and lo is not None:
+            if type(x) is float and not math.isfinite(x):
+                raise WireError(f"health field '{name}' = {x!r} is not finite")
+            if not lo <= x <= hi or (name == "pace" and x <= 0):
+                raise WireError(f"health field '{name}' = {x!r} is out of range")
+        out[name] = float(x) if float in types and type(x) is int else x
+    return out
+
+
+# ----------------------------------------------------------------------------- control
+
+
+CONTROL_CMDS = ("pause", "resume", "step", "pace")
+MAX_PACE = 1e9
+
+
+@dataclass(frozen=True)
+class Control:
+    """A control the orchestrator sends the plant (``encode_control``)."""
+
+    cmd: str  # one of CONTROL_CMDS
+    seq: int  # ≥ 1, counting up in each run
+    k: int  # the orchestrator's last logged round when it sent it (for the log only)
+    rounds: int | None = None  # step: how many rounds
+    pace: float | None = None  # pace: × real time, None = as fast as it goes
+
+
+def encode_control(cmd: str, *, run: str, seq: int, k: int = 0, rounds: int | None = None,
+                   pace: float | None = None) -> bytes:
+    """A pause / resume / step (``rounds``) / pace (``pace``, None: as fast as it goes)."""
+    if cmd not in CONTROL_CMDS:
+        raise WireError(f"unknown control {cmd!r} (controls: {', '.join(CONTROL_CMDS)})")
+    msg = _header("control", run, max(int(k), 0), "orchestrator", None)
+    msg["cmd"] = cmd
+    msg["seq"] = int(seq)
+    if cmd == "step":
+        msg["rounds"] = int(rounds)
+    elif cmd == "pace":
+        msg["pace"] = None if pace is None else float(pace)
+    return _pack(msg)
+
+
+def decode_control(data: "bytes | dict", *, run: str) -> Control:
+    """A control from the orchestrator, every field checked (a step's ``rounds`` a whole
+    number ≥ 1, a pace finite and > 0 or nil); WireError names what is wrong."""
+    msg = _as_msg(data)
+    _check(msg, "control", run, "orchestrator", None)
+    cmd = _str(msg.get("cmd"), "cmd", 16)
+    if cmd not in CONTROL_CMDS:
+        raise WireError(f"unknown control {cmd!r} (controls: {', '.join(CONTROL_CMDS)})")
+    seq = _int(msg.get("seq"), "seq", 1, _BIG_K)
+    rounds = pace = None
+    if cmd == "step":
+        rounds = _int(msg.get("rounds"), "rounds", 1, MAX_STEP_ROUNDS)
+    elif cmd == "pace":
+        if "pace" not in msg:
+            raise WireError("a 'pace' control without the field 'pace' (nil: as fast as it goes)")
+        if msg["pace"] is not None:
+            pace = _float(msg["pace"], "pace")
+            if not 0.0 < pace <= MAX_PACE:
+                raise WireError(f"field 'pace' = {pace!r} is outside (0, {MAX_PACE:g}]")
+    return Control(cmd=cmd, seq=seq, k=msg["k"], rounds=rounds, pace=pace)
 
 
 # ----------------------------------------------------------------------------- size limits
@@ -1291,6 +1397,7 @@ class Limits:
     telemetry_records: int  # records in one batch
     telemetry_parts: int  # parts of one batch
     event: int = MAX_EVENT_BYTES
+    control: int = 0  # a pause / resume / step / pace control
 
     @classmethod
     def of(cls, sc, run: str) -> "Limits":
@@ -1328,6 +1435,8 @@ class Limits:
             telemetry=len(part) + 16 + _EXTRA_BYTES,
             telemetry_records=records,
             telemetry_parts=parts,
+            control=max(len(encode_control("step", run=run, seq=_BIG_K, k=_BIG_K, rounds=MAX_STEP_ROUNDS)),
+                        len(encode_control("pace", run=run, seq=_BIG_K, k=_BIG_K, pace=1.0 / 3.0))) + _EXTRA_BYTES,
         )
 
 
