@@ -69,6 +69,27 @@ killed process), a ``stop`` event from the orchestrator, or SIGINT/SIGTERM.  The
 publishes every record it has, an ``abort`` event naming the process and the round, and
 ``stop`` to the others, and exits with status 1.
 
+Pace and pause (``--pace X``, ``--start-paused``, and the orchestrator's controls on
+``control/plant``, zflock/net/wire.py "control"): a ``Pacer`` (zflock/core/pacing.py) says
+when the next round may start.  While it says not yet — paced and not due, or paused —
+``_can_go_on`` says no, so the thread that takes a round's last answer leaves it to the
+main thread, which applies the round's controls and waits (``_wait_at``): no round in
+flight, the round watchdog disarmed (armed again by the next round's start), so a pause
+of any length loses no follower and aborts nothing; its inbox wait is shortened to the
+next round's due time (never a busy loop) and it starts that round itself.  On a pause
+it logs and flushes the telemetry it holds (the last completed round's record and the
+pending batch: the live view shows the paused state) and says "paused at round k"
+(stats ``{"paused": true, "k": k, "control": ...}``), and "resumed" when it goes on.  A
+control is taken in the main thread, and only if its sequence number is above the last
+one taken (a replayed old control is rejected and counted).  The numbers are those of an
+unpaced run bit for bit: the pacer only says when.
+
+Health: once a second of wall time the main thread (under ``_lock``) sends a "health"
+event (wire.HEALTH_FIELDS: the last round started, rounds per second and the p50 / p99 of
+the rounds' busy spans over the last second, pause and pace, the telemetry backlog,
+rejections, CPU and memory).  The round path pays for it one ``perf_counter`` and two
+stores into preallocated arrays per round (``RoundTimes``).
+
 Readiness: the plant waits until every follower, the leader and (unless
 ``--no-collector``) the orchestrator have declared their liveliness tokens and every
 one of its publishers is matched, then declares ``alive/plant/0`` and starts round 0.
@@ -82,6 +103,7 @@ import threading
 import time
 import traceback
 from collections import deque
+from time import perf_counter
 
 import numpy as np
 import zenoh
@@ -90,15 +112,16 @@ from plant.dynamics import (
     plant_init, plant_params_from_scenario, plant_step, plant_step_and_measure, sense, sensing_init,
 )
 from zflock.core.outages import lost_row, records_answered
+from zflock.core.pacing import Pacer, PacingError, RoundTimes, pace_text
 from zflock.net import wire
 from zflock.core.record import make_final_record
 from zflock.core.types import Controls
 from zflock.net.inbox import CONTROL, WAKE, Backlog, Gate, Inbox
 from zflock.net.roleproc import (
-    CONFLICT_WINDOW, EXIT_ABORTED, EXIT_OK, ProcessLog, RoundLoopGC, Stopped, cpu_s, ignore_stop_signals,
-    load_role_inputs, peak_rss_mb, role_main,
+    CONFLICT_WINDOW, EXIT_ABORTED, EXIT_OK, ProcessLog, RoleSetupError, RoundLoopGC, Stopped, cpu_s,
+    ignore_stop_signals, load_role_inputs, peak_rss_mb, role_main, rss_mb,
 )
-from zflock.net.cliargs import add_role_arguments
+from zflock.net.cliargs import add_role_arguments, parse_pace
 from zflock.net.transport import Readiness, Watchdog, open_session
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -120,6 +143,8 @@ WARMUP_ROUNDS = 50
 CLOSE_LOCK_S = 2.0
 """How long a failing plant waits for a round the answer thread is running (a few hundred
 µs normally) before it ends the run anyway (that thread is then stuck in a put)."""
+HEALTH_S = 1.0
+"""Wall time between two "health" events."""
 
 
 def _some(names: list[str], shown: int = 8) -> str:
@@ -224,7 +249,8 @@ def collector_options(opts):
 
 
 class Plant:
-    def __init__(self, sc, keys, opts, *, collector: bool = True, startup_timeout_s: float | None = None):
+    def __init__(self, sc, keys, opts, *, collector: bool = True, startup_timeout_s: float | None = None,
+                 pace: float | None = None, start_paused: bool = False):
         self.sc = sc
         self.keys = keys
         self.opts = opts
@@ -284,6 +310,16 @@ class Plant:
         self._plant = self._leader_now = self._sensing = self._meas = self._faults = None
         self._next_meas = None  # round k + 1's measurements, sensed with the step when that applies (_tail)
         self._t_warm: float | None = None  # when round WARMUP_ROUNDS started
+        # pace and pause (module docstring): under ``_lock``
+        self.pacer = Pacer(sc.dt_s, pace, paused=start_paused)
+        self._held = not self.pacer.free  # the answer thread asks the pacer before it starts a round
+        self._waiting: int | None = None  # the round the plant waits to start (pace or pause); None: one is under way
+        self._announced: int | None = None  # the round the plant said it paused at (None: running, or said so)
+        self._control_seq = 0  # the last control taken
+        self._paused_by = {"cmd": "start", "seq": 0} if start_paused else None  # the control the pause came from
+        self._times = RoundTimes()  # the rounds' start and end stamps, for the health events
+        self._starts, self._ends, self._tmask = self._times.starts, self._times.ends, self._times.mask
+        self._health_due = 0.0
 
     # ------------------------------------------------------------------ telemetry
 
@@ -610,16 +646,19 @@ class Plant:
         self.inbox.wake()
 
     def _can_go_on(self, r: "_Round") -> bool:
-        return not r.missing and r.k + 1 in self._leader and self._abort is None and not self.lost
+        return (not r.missing and r.k + 1 in self._leader and self._abort is None and not self.lost
+                and (not self._held or self.pacer.due(r.k + 1)))
 
     def _drive(self) -> None:
         """The main thread during the rounds: take leader batches, events and wake-ups from
         the inbox and, under ``_lock``, act on the round under way (``_step``) — which
         usually the answer thread has already moved on (``_round_complete``)."""
-        get, log, leader_gate, lock = self.inbox.get, self.log, self.leader_gate, self._lock
+        get, log, leader_gate, control_gate, lock = self.inbox.get, self.log, self.leader_gate, self.control_gate, \
+            self._lock
+        timeout = HEALTH_S
         while not self._finished:
             try:
-                gate, what, payload = get(timeout=1.0)
+                gate, what, payload = get(timeout=timeout)
             except queue.Empty:
                 gate = what = payload = None
             with lock:
@@ -627,6 +666,8 @@ class Plant:
                     log.tick()
                 elif gate is leader_gate:
                     self._take_leader(payload)
+                elif gate is control_gate:
+                    self._on_control(payload)
                 elif gate is CONTROL:
                     if what == "error":
                         raise payload
@@ -634,15 +675,33 @@ class Plant:
                     self._on_event(payload, self.k)
                 if not self._finished:
                     self._step()
+                now = time.monotonic()
+                if now >= self._health_due:
+                    self._health(now)
+                # until the next health event, or the round waited for is due (never a busy loop:
+                # a wait of 0 is a round that starts right after the next wake-up's _step)
+                timeout = self._health_due - now
+                w = self._waiting
+                if w is not None:
+                    due_in = self.pacer.wait_s(w)
+                    if due_in is not None and due_in < timeout:
+                        timeout = due_in
 
     def _step(self) -> None:
         """Round k's state seen from the main thread: an abort posted, a lost process, the
         round's deadline passed (``_check``), or the round complete and the next leader
         state in — then the main thread runs the round on itself."""
-        r = self._round
-        k, have = r.k, self._leader
         if self._abort is not None:
             raise self._abort
+        w = self._waiting
+        if w is not None:  # no round in flight: the pace or a pause holds the next one
+            if self.lost:
+                self._check(w, None, self._leader.get(w))  # a lost process still ends the run (or is lost)
+            if self.pacer.due(w):
+                self._go(w)
+            return
+        r = self._round
+        k, have = r.k, self._leader
         if self.lost or r.missing or k + 1 not in have:
             self._check(k, r.blocks, have.get(k + 1))  # a lost process, or the round's deadline passed
             if r.missing or k + 1 not in have:
@@ -650,18 +709,38 @@ class Plant:
         self._advance()
 
     def _advance(self) -> None:
-        """Round k's controls applied; round k + 1 started (or the loop ends).  Under ``_lock``."""
+        """Round k's controls applied; round k + 1 started — or, when the pacer says not yet,
+        waited for (``_wait_at``) — or the loop ends.  Under ``_lock``."""
         r = self._round
         self._tail(r)
-        if r.k + 1 < self.sc.rounds:
-            self._head(r.k + 1)
+        t = perf_counter()
+        k = r.k
+        self._ends[k & self._tmask] = t
+        k += 1
+        if self._held and not self.pacer.due(k):
+            self._wait_at(k)
+        elif k < self.sc.rounds:
+            self._head(k, t)
         else:
             self._finished = True
             self.watchdog.disarm()
 
-    def _head(self, k: int) -> None:
+    def _go(self, k: int) -> None:
+        """Round k is due: start it (k = rounds: the end of the run)."""
+        self._waiting = None
+        if k < self.sc.rounds:
+            self._head(k)
+        else:
+            self._finished = True
+            self.watchdog.disarm()
+
+    def _head(self, k: int, t: float | None = None) -> None:
         """The start of round k (design.md "Round k"): sense, the N measurements out, the
-        leader asked ahead, round k − 1 logged while the followers compute."""
+        leader asked ahead, round k − 1 logged while the followers compute.  ``t``: its
+        start stamp, if the caller has taken one."""
+        self._starts[k & self._tmask] = perf_counter() if t is None else t
+        if self._held:
+            self.pacer.started(k)
         log = self.log
         self.k = log.k = k
         if k == WARMUP_ROUNDS:
@@ -690,6 +769,99 @@ class Plant:
         self._log_done()  # log round k−1 while the followers compute round k
         self._loop_gc.tick(k)
         log.tick()
+
+    # ------------------------------------------------------------------ pace, pause, health
+
+    def _wait_at(self, k: int) -> None:
+        """Round k is not due yet (the pace) or the plant is paused: no round in flight until
+        it is, the watchdog disarmed (``_head`` arms it again), so no pause loses anyone."""
+        self._waiting = k
+        self.watchdog.disarm()
+        if self.pacer.halted:
+            self._halt(k)
+        else:
+            due_in = self.pacer.wait_s(k)
+            if due_in is not None and due_in > TELEMETRY_MAX_AGE_S:  # a slow pace: the record out now, not later
+                self._log_done()
+                self._flush()
+
+    def _halt(self, k: int) -> None:
+        """Paused before round k: what the plant holds of the telemetry goes out (the live
+        view shows the paused state), and it says so (once per pause)."""
+        if self._announced == k:
+            return
+        self._log_done()
+        self._flush()
+        self._announced = k
+        by = self._paused_by
+        how = ("started paused (--start-paused)" if by is not None and by["cmd"] == "start"
+               else f"control {by['seq']} ({by['cmd']})" if by is not None else "paused")
+        self.log.info(f"paused at round {k} of {self.sc.rounds} (t = {k * self.sc.dt_s:g} s; {how}): no round in "
+                      "flight, the round timeout does not run", stats={"paused": True, "k": k, "control": by})
+
+    def _next_round(self) -> int:
+        """The round a control acts from: the one waited for, or the one after the round
+        under way (0 before round 0)."""
+        if self._waiting is not None:
+            return self._waiting
+        return 0 if self._round is None else self.k + 1
+
+    def _on_control(self, payload: bytes) -> None:
+        """A control from the orchestrator (zflock/net/wire.py "control"): pause, resume,
+        step or pace; one not newer than the last taken (a replay) is rejected and counted."""
+        key = self.keys.control
+        try:
+            c = wire.decode_control(payload, run=self.run_id)
+        except wire.WireError as exc:
+            self.log.reject(key, str(exc), payload)
+            return
+        if c.seq <= self._control_seq:
+            self.log.reject(key, f"control {c.seq} ({c.cmd}) is not newer than the last one taken ({self._control_seq}):"
+                                 " a replayed or reordered control", payload)
+            return
+        self._control_seq = c.seq
+        by = {"cmd": c.cmd, "seq": c.seq}
+        pacer, at, w = self.pacer, self._next_round(), self._waiting
+        if c.cmd == "pause":
+            if pacer.pause():
+                self._paused_by = by
+            if w is not None:  # waiting for the pace: paused now (else at the end of the round under way)
+                self._halt(w)
+        elif c.cmd == "resume":
+            if pacer.resume(at) and self._announced is not None:
+                self._announced = None
+                self.log.info(f"resumed at round {at} (control {c.seq}), {pace_text(pacer.pace)}",
+                              stats={"paused": False, "k": at, "control": by})
+        elif c.cmd == "step":
+            halted = pacer.halted
+            pacer.step(c.rounds, at)
+            self._paused_by = by
+            if halted:
+                self.log.info(f"{c.rounds} round{'s' if c.rounds > 1 else ''} from round {at} (control {c.seq}), "
+                              "then paused again", stats={"paused": True, "k": at, "step": c.rounds, "control": by})
+        else:
+            pacer.set_pace(c.pace, at)
+            self.log.info(f"pace {pace_text(c.pace)} from round {at} (control {c.seq})",
+                          stats={"pace": c.pace, "k": at, "control": by})
+        self._held = not pacer.free
+
+    def _health(self, now: float) -> None:
+        """The once-a-second "health" event (wire.HEALTH_FIELDS).  Main thread, under ``_lock``."""
+        self._health_due = now + HEALTH_S
+        w = self._waiting
+        if w is not None:
+            last_ended = last_started = w - 1
+        elif self._finished:
+            last_ended = last_started = self.sc.rounds - 1
+        else:
+            last_started = self.k
+            last_ended = self.k - 1
+        rate, p50, p99 = self._times.read(last_ended, perf_counter())
+        k = max(last_started, 0)
+        self.log.health({"k": k, "t": k * self.sc.dt_s, "rounds_per_s": rate, "round_ms_p50": p50,
+                         "round_ms_p99": p99, "paused": self.pacer.paused, "pace": self.pacer.pace,
+                         "telemetry_waiting": self.telemetry.waiting, "rejected": self.log.rejected,
+                         "cpu_s": cpu_s(), "rss_mb": rss_mb()})
 
     def _tail(self, r: "_Round") -> None:
         """The end of round k: the answers stacked, the round kept for the log, the plant stepped."""
@@ -726,6 +898,8 @@ class Plant:
                 continue
             if gate is leader_gate:
                 self._take_leader(payload)
+            elif gate is self.control_gate:
+                self._on_control(payload)
             elif gate is WAKE:  # a lost process or the watchdog: the state is not in yet
                 self._check(0, None, None)
             elif gate is CONTROL:
@@ -839,9 +1013,13 @@ class Plant:
             stop_gate = Gate("stop", key=keys.event("orchestrator"), max_bytes=lim.event, capacity=16,
                              prefixes=(wire.header_prefix("event", self.run_id),),
                              explain=lambda d: wire.explain_header(d, "event", self.run_id))
+            self.control_gate = Gate("control", key=keys.control, max_bytes=lim.control, capacity=16,
+                                     prefixes=(wire.header_prefix("control", self.run_id),),
+                                     explain=lambda d: wire.explain_header(d, "control", self.run_id))
             self.inbox.subscribe(session, session.declare_keyexpr(keys.prefix + "/ctrl/*"), self.ctrl_gate)
             self.inbox.subscribe(session, keys.leader_state, self.leader_gate)
             self.inbox.subscribe(session, keys.event("orchestrator"), stop_gate)
+            self.inbox.subscribe(session, keys.control, self.control_gate)
             self.watchdog = Watchdog(self)
             ready = Readiness(session, keys, on_leave=self._on_leave, on_join=self._on_join)
             pub = lambda key, s=session: ready.watch(s.declare_publisher(  # noqa: E731
@@ -867,7 +1045,10 @@ class Plant:
                                 f"missing {shown}", None, 0)
                 self.running = True
                 token = session.liveliness().declare_token(keys.alive("plant"))
-                log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds")
+                log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds"
+                          + (f" at {self.pacer.pace:g} × real time" if self.pacer.pace is not None else "")
+                          + (", paused at round 0" if self.pacer.paused else ""),
+                          stats={"pace": self.pacer.pace, "paused": self.pacer.paused})
                 self._meas_codec = wire.MeasEncoder(self.run_id, self.digest)
                 self._meas_key = keys.prefix + "/meas"
                 self._params, self._loop_gc = params, loop_gc
@@ -881,8 +1062,16 @@ class Plant:
                 cpu0 = cpu_s()
                 if sc.rounds:
                     with self._lock:
-                        self._head(0)
+                        self._times = RoundTimes()  # (its first second counts from here)
+                        self._starts, self._ends = self._times.starts, self._times.ends
+                        self._health_due = time.monotonic() + HEALTH_S
+                        self.pacer.reanchor(0)  # round 0 is due now, the rounds after it at the pace
+                        if self._held and not self.pacer.due(0):
+                            self._wait_at(0)  # --start-paused
+                        else:
+                            self._head(0)
                     self._drive()  # the rounds: run by the answer thread, or by this one when it cannot
+                    self._health(time.monotonic())  # the last one: how the rounds ended
                 plant, leader = self._plant, self._leader_now
                 t_end = time.perf_counter()
                 loop_s = t_end - t0
@@ -966,8 +1155,10 @@ class Plant:
                 pass
 
 
-def run_plant(sc, keys, opts, *, collector: bool = True, startup_timeout_s: float | None = None) -> int:
-    return Plant(sc, keys, opts, collector=collector, startup_timeout_s=startup_timeout_s).run()
+def run_plant(sc, keys, opts, *, collector: bool = True, startup_timeout_s: float | None = None,
+              pace: float | None = None, start_paused: bool = False) -> int:
+    return Plant(sc, keys, opts, collector=collector, startup_timeout_s=startup_timeout_s, pace=pace,
+                 start_paused=start_paused).run()
 
 
 def build_parser(ap) -> None:
@@ -975,8 +1166,16 @@ def build_parser(ap) -> None:
 
 
 def _run(ns) -> int:
+    try:
+        pace = parse_pace(ns.pace)
+    except ValueError as exc:
+        raise RoleSetupError(str(exc)) from None
     sc, keys, opts = load_role_inputs(ns)
-    return run_plant(sc, keys, opts, collector=ns.collector, startup_timeout_s=ns.startup_timeout)
+    try:
+        return run_plant(sc, keys, opts, collector=ns.collector, startup_timeout_s=ns.startup_timeout, pace=pace,
+                         start_paused=ns.start_paused)
+    except PacingError as exc:
+        raise RoleSetupError(str(exc)) from None
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant") -> int:

@@ -262,6 +262,35 @@ def test_health_events_are_checked_field_by_field():
         wire.decode_event(wire.encode_event("health", "h", run=run, sender="plant", stats=st), run=run)
 
 
+def test_the_plant_takes_a_control_once_and_refuses_replayed_and_bad_ones(capsys):
+    from plant.process import Plant
+    from zflock.net.keys import RunKeys
+    from zflock.net.roleproc import ProcessLog
+    from zflock.net.transport import ZenohOptions
+
+    sc = make_scenario("paper-case-3", ["scenario.duration_s=1"])
+    rid = "r-plant-ctl"
+    plant = Plant(sc, RunKeys(rid), ZenohOptions())
+    plant.log = ProcessLog("plant", rid)
+    pause = wire.encode_control("pause", run=rid, seq=1)
+    plant._on_control(pause)
+    assert plant.pacer.halted and plant._held and plant.log.rejected == 0
+    plant._on_control(pause)  # the same bytes again
+    plant._on_control(wire.encode_control("resume", run=rid, seq=1))  # an old seq, another command
+    assert plant.pacer.halted and plant.log.rejected == 2
+    plant._on_control(b"\x80")
+    plant._on_control(wire.encode_control("step", run=rid, seq=5, rounds=3))
+    assert plant.pacer.stepping == 3 and plant.log.rejected == 3
+    plant._on_control(wire.encode_control("pace", run=rid, seq=6, pace=0.5))
+    plant._on_control(wire.encode_control("resume", run=rid, seq=7))
+    assert not plant.pacer.paused and plant.pacer.pace == 0.5 and plant._held
+    plant._on_control(wire.encode_control("pace", run=rid, seq=8, pace=None))
+    assert plant.pacer.free and not plant._held
+    plant.log.close()
+    err = capsys.readouterr().err
+    assert "not newer than the last one taken (1): a replayed or reordered control" in err
+
+
 def test_only_the_orchestrator_may_send_controls_and_only_the_plant_receives_them():
     from zflock.net.keys import RunKeys
     from zflock.net.security import Identity, access_control, flows

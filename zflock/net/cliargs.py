@@ -51,10 +51,37 @@ def add_role_arguments(parser: argparse.ArgumentParser, role: str) -> None:
     if role == "plant":
         parser.add_argument("--no-collector", dest="collector", action="store_false",
                             help="start without an orchestrator collecting telemetry (records are then not kept)")
+        add_pace_arguments(parser)
     parser.add_argument("--startup-timeout", type=float, default=None, metavar="S",
                         help="give up when the others are not ready after S seconds "
                              "(default: scenario runtime.startup_timeout_s)")
     add_zenoh_arguments(parser)
+
+
+def add_pace_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--pace X`` and ``--start-paused``: of ``zflock run`` and of the plant, which the
+    orchestrator passes them to (zflock/core/pacing.py; checked where they are used, so a
+    bad value is one line naming the flag)."""
+    parser.add_argument("--pace", default=None, metavar="X",
+                        help="run at X times real time (1 = real time, 0.5 = half speed; default: as fast as it "
+                             "goes); the numbers are the same")
+    parser.add_argument("--start-paused", action="store_true",
+                        help="start paused at round 0 (on a terminal: space resumes, n steps one round)")
+
+
+def parse_pace(text) -> float | None:
+    """``--pace``'s value: None, or a finite number > 0; ValueError naming the flag and the value."""
+    import math
+
+    if text is None:
+        return None
+    try:
+        x = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"--pace {text}: expected a number > 0 (1 = real time, 2 = twice as fast)") from None
+    if not math.isfinite(x) or x <= 0.0:
+        raise ValueError(f"--pace {text}: must be a finite number > 0 (1 = real time, 2 = twice as fast)")
+    return x
 
 
 def add_rejoin_argument(ap) -> None:

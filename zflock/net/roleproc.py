@@ -93,6 +93,18 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+_PAGE_MB = resource.getpagesize() / 2**20
+
+
+def rss_mb() -> float:
+    """This process's resident memory now [MiB] (/proc/self/statm; the peak where /proc is absent)."""
+    try:
+        with open("/proc/self/statm", "rb") as f:
+            return int(f.read().split()[1]) * _PAGE_MB
+    except (OSError, ValueError, IndexError):
+        return peak_rss_mb()
+
+
 def cpu_s() -> float:
     """CPU seconds used by this process so far (all threads, user + system)."""
     ru = resource.getrusage(resource.RUSAGE_SELF)
@@ -244,9 +256,10 @@ class ProcessLog:
         return self.rejects.total
 
     def _emit(self, kind: str, level: str, text: str, who: str | None = None, stats: dict | None = None,
-              publish: bool = True) -> None:
-        stamp = time.strftime("%H:%M:%S")
-        print(f"{stamp} [{self.name}] {level}: {wire.printable(text)}", file=sys.stderr, flush=True)
+              publish: bool = True, quiet: bool = False) -> None:
+        if not quiet:
+            stamp = time.strftime("%H:%M:%S")
+            print(f"{stamp} [{self.name}] {level}: {wire.printable(text)}", file=sys.stderr, flush=True)
         if publish and self._pub is not None:
             try:
                 self._pub.put(wire.encode_event(kind, text, run=self.run_id, sender=self.name, k=self.k,
@@ -265,6 +278,11 @@ class ProcessLog:
 
     def event(self, kind: str, text: str, level: str = "info", **kw) -> None:
         self._emit(kind, level, text, **kw)
+
+    def health(self, stats: dict) -> None:
+        """A "health" event (wire.HEALTH_FIELDS) to the orchestrator; not printed: it comes
+        once a second and is for the live view, not the process's log."""
+        self._emit("health", "debug", "health", stats=stats, quiet=True)
 
     def reject(self, key: str, reason: str, payload: bytes | None = None) -> None:
         """A message that failed validation: counted with the reason, never acted on."""
