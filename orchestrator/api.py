@@ -283,6 +283,12 @@ class LiveMonitor:
     def event(self, text: str, level: str = "info") -> None:
         self._monitor.event(text, level)
 
+    def health(self, sample: dict) -> None:
+        """A health sample (orchestrator/health.py), for a wrapped monitor that shows them."""
+        fn = getattr(self._monitor, "health", None)
+        if fn is not None:
+            fn(sample)
+
     def serve_until_interrupted(self) -> None:
         self._monitor.flush()
         self._monitor.serve_until_interrupted()
@@ -325,11 +331,22 @@ def make_monitor(values: str | Sequence[str], run_dir: Path, meta: dict, sc):
     return LiveMonitor(mon, sc)
 
 
+MONITOR_BATCH_AGE_S = 0.2
+"""A paced in-process run hands the monitor the rounds it holds once they are this old (as
+the plant sends its telemetry), so the live view follows a slow pace."""
+
+
 def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: bool = False,
-                      outages=None) -> RunOutcome:
-    """Run in-process into ``run_dir``; ``outages``: an ``OutageSchedule`` to replay."""
+                      outages=None, pace: float | None = None, start_paused: bool = False,
+                      control=None) -> RunOutcome:
+    """Run in-process into ``run_dir``; ``outages``: an ``OutageSchedule`` to replay;
+    ``pace``, ``start_paused``: as ``run``'s; ``control``: the keys
+    (orchestrator/console.py ``RunControl``), bound to the run's pacer."""
+    from orchestrator.console import SharedPacer
+    from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, call_health, make_sample
     from orchestrator.inproc import run_inproc
     from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
+    from zflock.core.pacing import RoundTimes
     from orchestrator.progress import RunProgress
     from plant.dynamics import NonFiniteInput
     from orchestrator.runlog import RunLogWriter, StoreError
@@ -342,29 +359,100 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     batch: list[dict] = []
     batch_rounds = sc.runtime.telemetry_batch_rounds
     error = interrupted = None
-    display = RunProgress(sc.rounds, sc.dt_s, progress)
+    display = RunProgress(sc.rounds, sc.dt_s, progress, hint=control.hint if control is not None else None)
+    display.set_pace(pace)
     done = 0
     tracker = OutageTracker(sc.n_followers) if (outages or records_answered(sc.runtime.on_follower_loss)) else None
+    # pace, pause, health (orchestrator/health.py): the loop's own timing, the keys acting on its pacer
+    pacing = SharedPacer(sc.dt_s, pace, paused=start_paused) if (
+        pace is not None or start_paused or control is not None) else None
+    if control is not None:
+        control.bind(pacing)
+    health = HealthLog(run_dir / "logs" / "health.jsonl")
+    procs = ProcessSampler()
+    times = RoundTimes()
+    mask, starts, ends = times.mask, times.starts, times.ends
+    me = {"zflock": os.getpid()}
+    st = {"due": time.monotonic() + HEALTH_S, "start": 0.0, "paused_at": None, "monitor_health": True,
+          "batch_t": 0.0, "stepping": None}
+
+    def send_batch() -> None:
+        if monitor is not None and batch:
+            monitor.log_records(batch)
+            batch.clear()
 
     def sink(rec: dict) -> None:
         if tracker is not None and not rec["final"]:
             tracker.feed(rec["k"], rec[ANSWERED_KEY])
         writer.write(rec)
         if monitor is not None:
+            if not batch:
+                st["batch_t"] = time.monotonic()
             batch.append(rec)
             if len(batch) >= batch_rounds or rec["final"]:
-                monitor.log_records(batch)
-                batch.clear()
+                send_batch()
+
+    def emit_health(last_started: int, last_ended: int) -> None:
+        st["due"] = time.monotonic() + HEALTH_S
+        now = time.perf_counter()
+        rate, p50, p99 = times.read(last_ended, now)
+        if pacing is not None and rate:
+            pacing.rate = rate * sc.dt_s
+        k = max(last_started, 0)
+        sample = make_sample(k=k, t=k * sc.dt_s, wall_s=now - t_loop, rounds_per_s=rate, round_ms_p50=p50,
+                             round_ms_p99=p99, paused=pacing.paused if pacing is not None else False,
+                             pace=pacing.pace if pacing is not None else None, telemetry_waiting=None,
+                             monitor_waiting=None, rejected={}, processes=procs.sample(me))
+        health.write(sample)
+        if monitor is not None and st["monitor_health"]:
+            st["monitor_health"] = call_health(monitor, sample)
 
     def on_round(k: int) -> None:
         nonlocal done
         done = k
+        t = time.perf_counter()
+        j = (k - 1) & mask
+        starts[j], ends[j] = st["start"], t  # the round's busy span: its start to its record taken
+        st["start"] = t
         display.update_rounds(k, t_loop)
+        if time.monotonic() >= st["due"]:
+            emit_health(k - 1, k - 1)
+
+    def before_round(k: int) -> None:
+        """Round k (k = rounds: the final record) waits for its time, or for a resume."""
+        if pacing.free:
+            pacing.k_next = k
+            return
+        while True:
+            if st["paused_at"] != k and pacing.halted():
+                st["paused_at"] = k
+                send_batch()  # the live view shows the paused state
+                writer.flush()
+                display.paused(k)
+            if pacing.wait(k, until=st["due"]):
+                break
+            if time.monotonic() >= st["due"]:
+                emit_health(k - 1, k - 1)
+            if batch and time.monotonic() - st["batch_t"] >= MONITOR_BATCH_AGE_S:
+                send_batch()
+        if st["paused_at"] is not None and not pacing.halted():
+            stepping = pacing.pacer.stepping
+            if stepping:  # a step: its first round starts now
+                if st["stepping"] != st["paused_at"]:
+                    st["stepping"] = st["paused_at"]
+                    display.paused(st["paused_at"], stepping + 1)
+            else:
+                st["paused_at"] = None
+                display.paused(None)
+        display.set_pace(pacing.pace)
+        st["start"] = time.perf_counter()
 
     display.start("in-process run")
-    t_loop = time.perf_counter()
+    display.show_hint()
+    t_loop = st["start"] = time.perf_counter()
     try:
-        run_inproc(sc, sink, on_round=on_round, **({"outages": outages} if outages else {}))
+        run_inproc(sc, sink, on_round=on_round, **({"outages": outages} if outages else {}),
+                   **({"before_round": before_round} if pacing is not None else {}))
     except KeyboardInterrupt:
         error, interrupted = f"interrupted by SIGINT after {done} rounds", _signal.SIGINT
     except StoreError as exc:  # a full disk, an unwritable directory: the rounds flushed stay readable
@@ -373,6 +461,13 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
         error = str(exc)
     finally:
         t_end = time.perf_counter()
+        if control is not None:
+            control.unbind()
+        try:
+            emit_health(done - 1, done - 1)  # the last sample: how the run ended
+        except Exception:  # noqa: BLE001 - health is for watching, never the run's outcome
+            pass
+        health.close()
         display.update_rounds(done, t_loop, final=True)
         display.stop()
         try:
@@ -424,6 +519,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         overwrite: bool = False, run_id: str | None = None, figures: bool | None = None,
         rerun: str | Sequence[str] = "off", progress: bool = False, keep_monitor: bool = False,
         log_every: int = 1, on_start: Callable[[Path], None] | None = None, outages=None,
+        pace: float | None = None, start_paused: bool = False, control=None,
         **distributed: Any) -> RunResult:
     """Run ``sc`` and return its ``RunResult``.
 
@@ -439,6 +535,11 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     ``log_every`` = m > 1 stores every m-th round only (``--log-every``; the summary's
     metrics then come from those rounds).
     ``on_start(run_dir)`` is called once the directory is ready, before round 0.
+    ``pace``: run at ``pace`` × real time (1 = real time; None, the default: as fast as it
+    goes), in either mode, with the same numbers bit for bit (``--pace``; recorded in
+    meta.json).  ``control``: an ``orchestrator.console.RunControl`` whose keys pause, step
+    and pace the run as it goes (``zflock run`` on a terminal); ``start_paused`` starts the
+    run paused at round 0 and needs one that reads keys (``control.active``).
     ``outages`` (in-process only): replay a distributed run's lost followers — a finished
     run's directory or summary.json, or its ``faults.outages`` list (``zflock run --inproc
     --outages RUN``; zflock/core/outages.py); the run then gives that run's numbers bit for
@@ -472,6 +573,15 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     rerun_kind, _ = rerun_mode(rerun)  # validate before starting anything
     if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 1:
         raise CliError(f"--log-every {log_every}: need a whole number >= 1")
+    from zflock.core.pacing import PacingError, check_pace
+
+    try:
+        pace = check_pace(pace, "--pace")
+    except PacingError as exc:
+        raise CliError(str(exc)) from None
+    if start_paused and (control is None or not getattr(control, "active", False)):
+        raise CliError("--start-paused: nothing could resume the run — keys are read only when stdin and stdout "
+                       "are a terminal (and the run is in its foreground)")
     if run_id is not None:  # a run id names a directory and a key prefix, in either mode
         from zflock.net.keys import KeyExprError, check_run_id
 
@@ -497,7 +607,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         raise
     if on_start is not None:
         on_start(run_dir)
-    meta = make_meta(sc, mode, run_id, sc.overrides, log_every=log_every)
+    meta = make_meta(sc, mode, run_id, sc.overrides, log_every=log_every, pace=pace, start_paused=start_paused)
     t0 = time.perf_counter()
     monitor = None
     outcome = None
@@ -506,9 +616,11 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         monitor = make_monitor(rerun, run_dir, meta, sc)
         t_monitor = time.perf_counter()
         if mode == "inproc":
-            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=progress, outages=schedule)
+            outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=progress, outages=schedule, pace=pace,
+                                        start_paused=start_paused, control=control)
         else:
-            outcome = run_distributed_to_dir(sc, run_dir, run_id, meta, monitor, progress=progress, **distributed)
+            outcome = run_distributed_to_dir(sc, run_dir, run_id, meta, monitor, progress=progress, pace=pace,
+                                             start_paused=start_paused, control=control, **distributed)
     except CliError:
         not_started = True  # a user error before round 0 (no viewer, a busy port): nothing was run
         raise

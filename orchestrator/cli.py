@@ -1,7 +1,9 @@
 """``zflock``: the command line (also ``python -m orchestrator``).
 
     zflock run SCENARIO [--inproc] [--out DIR [--overwrite]] [--duration S] [--dt S] [--set F=V ...]
-                        [--rerun save|spawn|serve|off|connect URL]
+                        [--rerun save|spawn|serve|off|connect URL] [--pace X] [--start-paused]
+                      (on a terminal: space pauses and resumes, n steps a round, s a simulated
+                      second, + and - double and halve the pace: orchestrator/console.py)
     zflock scenarios                  list the shipped scenarios
     zflock sweep SCENARIO --grid F=V1,V2 [--grid ...] [--seeds K] [--workers W] --out DIR
                                       a grid of runs on Dask into one table (results.parquet)
@@ -78,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a JSON5 Zenoh config file, the base of every process's Zenoh configuration "
                         "(its settings win; zflock fills in only what it leaves unset, and the endpoints)")
     p.add_argument("--run-id", help="the run id (default: scenario name, time and a random suffix)")
+    from zflock.net.cliargs import add_pace_arguments
+
+    add_pace_arguments(p)
     p.add_argument("--outages", metavar="RUN|FILE",
                    help="with --inproc: replay the lost followers of a finished run (its directory or summary.json, "
                         "or a JSON list of {follower, from_round, to_round}); with that run's scenario.toml it gives "
@@ -141,6 +146,13 @@ def cmd_run(args) -> int:
     from orchestrator import api
     from orchestrator.runner import default_run_dir, new_run_id
 
+    from orchestrator.console import KeyReader, RunControl
+    from zflock.net.cliargs import parse_pace
+
+    try:
+        pace = parse_pace(args.pace)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
     sc = _load(args)
     rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
     options = {}
@@ -158,11 +170,15 @@ def cmd_run(args) -> int:
 
     run_id = args.run_id or new_run_id(sc)
     out = args.out if args.out is not None else default_run_dir(run_id)  # kept (zflock.run's own default is temporary)
+    control = RunControl()
     try:
-        result = api.run(sc, "inproc" if args.inproc else "distributed", out, overwrite=args.overwrite,
-                         run_id=run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
-                         keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started,
-                         outages=args.outages, **options)
+        with KeyReader(control.key) as keys:  # on a terminal: single keys pause, step, pace (console.py)
+            control.active = keys.active
+            result = api.run(sc, "inproc" if args.inproc else "distributed", out, overwrite=args.overwrite,
+                             run_id=run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
+                             keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started,
+                             outages=args.outages, pace=pace, start_paused=args.start_paused,
+                             control=control if keys.active else None, **options)
     except api.RunInterrupted as exc:
         _print_summary(exc.result.summary, exc.result.run_dir)
         _print_store_errors(exc.result.summary)

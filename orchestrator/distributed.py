@@ -58,6 +58,21 @@ that reaches a listener can publish on any key, so an end event on ``event/plant
   naming what it knows — the plant's process state, its last line on stderr (it reports
   a put it is stuck in), who has lost its liveliness token.
 
+Pace, pause, step (``pace``, ``start_paused``; keys on a terminal, orchestrator/console.py):
+the plant is given ``--pace`` / ``--start-paused`` and is steered with controls on
+``control/plant`` (zflock/net/wire.py "control"; access control lets only this
+orchestrator send them, only the plant receive them), each with the next sequence number.
+The orchestrator keeps what it asked for: while it asked for a pause the watchdog gives
+no stall verdict (a process that exits or loses its token still ends the run); paced, it
+allows the paced round time too.  The plant says when it paused and resumed and which
+control did it; a pause this orchestrator did not ask for (a forged control with
+``--security off``) is named by the watchdog once the quiet time passes its limit.
+
+Health: once a second (``_tick``) a sample (orchestrator/health.py) — the plant's latest
+"health" event, which is not written to events.log, with the CPU and memory of every local
+process, the monitor's backlog and every process's rejections — goes to
+``logs/health.jsonl`` and to the monitor (``monitor.health(sample)``, in its feed's thread).
+
 Inbound messages go through an ``Inbox`` (zflock/net/inbox.py): size and header checked in
 the Zenoh callback, bounded per key, rejections counted per reason and written to
 events.log at most once per reason per second; a process's own events are limited to
@@ -69,6 +84,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import queue
 import signal
@@ -83,6 +99,7 @@ from typing import TYPE_CHECKING, Callable, Iterable
 
 import zenoh
 
+from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, call_health, kernels_in_use, make_sample
 from orchestrator.procgroup import signal_groups, stop_groups
 from orchestrator.progress import RunProgress
 from orchestrator.runlog import RunLogWriter, StoreError
@@ -179,7 +196,8 @@ class DistributedRun:
                  external: Iterable[str] = (), on_round: Callable[["DistributedRun", int], None] | None = None,
                  also_connect: Iterable[str] = (),
                  forkserver: bool = True, security: bool = True, tls_sans: Iterable[str] = (),
-                 bundles: Path | None = None):
+                 bundles: Path | None = None, pace: float | None = None, start_paused: bool = False,
+                 control=None):
         self.sc = sc
         self.run_dir = Path(run_dir)
         self.run_id = check_run_id(run_id)
@@ -239,6 +257,25 @@ class DistributedRun:
         self.retired: list[Child] = []  # processes of followers that were started again
         self._restart_due: dict[int, float] = {}  # follower -> when to start it again
         self._restarts: dict[int, int] = {}  # follower -> restarts so far
+        # pace and pause (module docstring): what this orchestrator asked for, and what the plant says
+        from zflock.core.pacing import check_pace
+
+        self.pace = check_pace(pace, "--pace")
+        self.paused_asked = bool(start_paused)  # this orchestrator wants the plant paused
+        self.key_control = control  # orchestrator/console.py RunControl: the keys, bound once the rounds begin
+        self._control_pub = None
+        self._control_seq = 0
+        self._controls_sent: dict[int, str] = {}  # seq -> cmd of every control sent
+        self.plant_paused: dict | None = None  # the plant's last "paused" stats while it says it is paused
+        self.plant_health: dict | None = None  # the plant's last "health" stats
+        self.foreign_controls: list[str] = []  # what the plant says controls this orchestrator did not send did
+        self.display: RunProgress | None = None
+        self._t_ready: float | None = None
+        self._health_due = 0.0
+        self.health_log: HealthLog | None = None
+        self._procs = ProcessSampler()
+        self._kernels = kernels_in_use()
+        self.health_samples = 0
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
         unknown = self.external - set(names) - {MONITOR}
         if unknown:
@@ -530,7 +567,18 @@ class DistributedRun:
                                "process publishes as the orchestrator (nothing authenticates senders with "
                                "--security off)")
             return None
+        if ev.kind == "health":  # once a second, for the health samples; not for events.log
+            if sender == "plant":
+                self.plant_health = ev.stats
+            else:
+                self.rejects.note(key, f"a 'health' event from {sender} (only the plant's are taken)", payload)
+            return None
         if sender == "plant" and ev.kind == "ready":
+            pace = (ev.stats or {}).get("pace")
+            if pace is None or (type(pace) is float and math.isfinite(pace) and pace > 0):
+                self.pace = pace  # the plant's own (one started by hand may have been given another --pace)
+                if self.display is not None:
+                    self.display.set_pace(pace)
             # the plant declares its token before it sends "ready", but the token's news
             # travels another way and can come second: the join goes first in events.log
             self._log_presence("joined", "plant")
@@ -543,6 +591,8 @@ class DistributedRun:
         st = ev.stats or {}
         if sender == "plant" and ev.kind == "log" and "outage" in st:
             self._on_outage(st["outage"])
+        if sender == "plant" and ev.kind == "log" and ("paused" in st or "pace" in st):
+            self._on_plant_control(st)
         if isinstance(st.get("peak_rss_mb"), (int, float)):
             self.result.peak_rss_mb[sender] = float(st["peak_rss_mb"])
         if isinstance(st.get("cpu_s"), (int, float)):
@@ -560,10 +610,140 @@ class DistributedRun:
         self._ev_suppressed[sender] = self._ev_suppressed.get(sender, 0) + 1
         return False
 
+    # ------------------------------------------------------------------ pace, pause, health
+
+    def key(self, ch: str) -> None:
+        """A key pressed on the terminal (orchestrator/console.py; any thread): acted on by
+        the run's main thread."""
+        self.inbox.put("key", ch)
+
+    def control(self, cmd: str, value=None) -> None:
+        """Send the plant a control (any thread; the run's main thread sends it): "pause",
+        "resume", "step" (``value`` rounds), "pace" (``value`` × real time, or None)."""
+        self.inbox.put("control", (cmd, value))
+
+    def _rate(self) -> float | None:
+        """How fast the run goes now, × real time (from the plant's health)."""
+        h = self.plant_health
+        rate = h.get("rounds_per_s") if h else None
+        return None if not rate else rate * self.sc.dt_s
+
+    def _on_key(self, ch: str) -> None:
+        from orchestrator.console import actions_for_key
+
+        for cmd, value in actions_for_key(ch, paused=self.paused_asked, pace=self.pace, rate=self._rate(),
+                                          dt_s=self.sc.dt_s):
+            self.send_control(cmd, value)
+
+    def send_control(self, cmd: str, value=None) -> None:
+        """A control to the plant, with the next sequence number; what it asks for is what
+        the watchdog then expects (``_stalled``)."""
+        if self._control_pub is None:
+            return
+        rounds = value if cmd == "step" else None
+        pace = value if cmd == "pace" else None
+        try:
+            payload = wire.encode_control(cmd, run=self.run_id, seq=self._control_seq + 1, k=max(self.last_k, 0),
+                                          rounds=rounds, pace=pace)
+        except (wire.WireError, TypeError, ValueError) as exc:
+            self._log_line("orchestrator", "warning", f"control {cmd} {value!r} not sent: {exc}")
+            return
+        self._control_seq += 1
+        self._controls_sent[self._control_seq] = cmd
+        try:
+            self._control_pub.put(payload)
+        except zenoh.ZError as exc:
+            self._log_line("orchestrator", "warning", f"control {cmd} not sent: {exc}")
+            return
+        if cmd == "pause" or cmd == "step":
+            self.paused_asked = True
+        elif cmd == "resume":
+            self.paused_asked = False
+        else:
+            self.pace = pace
+            if self.display is not None:
+                self.display.set_pace(pace)
+        self._last_progress = time.monotonic()  # the quiet time counts from what was asked last
+        what = {"step": f"step {value} round{'s' if value != 1 else ''}", "pace": f"pace {_pace_text(pace)}"}.get(cmd, cmd)
+        self._log_line("orchestrator", "info", f"asked the plant to {what} (control {self._control_seq})")
+
+    def _on_plant_control(self, st: dict) -> None:
+        """The plant says it paused, resumed or changed its pace, and which control did it."""
+        by = st.get("control")
+        seq = by.get("seq") if isinstance(by, dict) else None
+        cmd = by.get("cmd") if isinstance(by, dict) else None
+        k = st.get("k") if type(st.get("k")) is int else None
+        ours = (type(seq) is int and self._controls_sent.get(seq) == cmd) or (cmd == "start" and seq == 0)
+        if cmd == "start" and (self.key_control is None or not self.key_control.active) and not self.paused_asked:
+            ours = False  # started paused by hand, and this orchestrator reads no keys that could resume it
+        if "paused" in st:
+            paused = st.get("paused") is True
+            if paused:
+                self.plant_paused = {"k": k, "control": by, "ours": ours}
+                if ours and cmd == "start":
+                    self.paused_asked = True  # a plant started paused by hand: the keys resume it
+            else:
+                self.plant_paused = None
+            self._last_progress = time.monotonic()
+            if self.display is not None:
+                step = st.get("step")
+                self.display.paused(k if paused else None, step if type(step) is int and step > 0 else 0)
+        if "pace" in st and isinstance(st.get("pace"), (int, float, type(None))) and self.display is not None:
+            self.display.set_pace(st.get("pace"))
+        if not ours and by is not None:
+            what = (f"paused at round {k}" if st.get("paused") is True else f"resumed at round {k}" if "paused" in st
+                    else f"set to pace {_pace_text(st.get('pace'))} from round {k}")
+            how = ("started paused (--start-paused by hand) and this orchestrator reads no keys to resume it "
+                   "(stdin/stdout not a terminal)" if cmd == "start" else
+                   f"by a control this orchestrator did not send (control {str(seq)[:20]}, {str(cmd)[:16]!r})")
+            text = f"the plant says it was {what} {how}"
+            if len(self.foreign_controls) < 20:
+                self.foreign_controls.append(text)
+            self._log_line("orchestrator", "warning", text + (" — another process publishes as the orchestrator "
+                                                                "(nothing authenticates senders with --security off)"
+                                                                if cmd != "start" else ""))
+
+    def _health_sample(self) -> dict | None:
+        """One health sample (orchestrator/health.py), or None before the rounds began."""
+        if self._t_ready is None:
+            return None
+        h = self.plant_health or {}
+        k = h.get("k", max(self.last_k, 0))
+        pids = {name: c.pid for name, c in self.children.items() if c.popen.poll() is None}
+        pids["orchestrator"] = os.getpid()
+        rejected = dict(self.result.rejected)
+        if "rejected" in h:
+            rejected["plant"] = h["rejected"]
+        rejected["orchestrator"] = self.rejects.total
+        return make_sample(
+            k=k, t=h.get("t", k * self.sc.dt_s), wall_s=time.perf_counter() - self._t_ready,
+            rounds_per_s=h.get("rounds_per_s"), round_ms_p50=h.get("round_ms_p50"), round_ms_p99=h.get("round_ms_p99"),
+            paused=h.get("paused", self.paused_asked), pace=h.get("pace", self.pace),
+            telemetry_waiting=h.get("telemetry_waiting"),
+            monitor_waiting=self.feed.backlog.items if self.feed is not None else None,
+            rejected=rejected, processes=self._procs.sample(pids), kernels=self._kernels)
+
+    def _health_tick(self) -> None:
+        self._health_due = time.monotonic() + HEALTH_S
+        sample = self._health_sample()
+        if sample is None:
+            return
+        self.health_samples += 1
+        log = self.health_log
+        if log is not None:
+            log.write(sample)
+            if log.error is not None and log.samples >= 0:
+                self._log_line("orchestrator", "warning", f"{log.error}: no more health samples are written")
+                log.samples = -1 << 62  # (said once)
+        if self.feed is not None:
+            self.feed.health(sample)
+
     def _tick(self) -> None:
-        """Once a second: the rejections and the events not shown."""
+        """Once a second: the rejections and the events not shown; a health sample."""
         self.rejects.flush()
         now = time.monotonic()
+        if self._t_ready is not None and now >= self._health_due:
+            self._health_tick()
         if now - self._ev_window_t0 >= 1.0:
             for sender, count in self._ev_suppressed.items():
                 self._log_line("orchestrator", "warning",
@@ -599,7 +779,10 @@ class DistributedRun:
         session = None
         ready = None
         token = None
-        display = RunProgress(sc.rounds, sc.dt_s, self.progress)
+        display = self.display = RunProgress(sc.rounds, sc.dt_s, self.progress,
+                                             hint=self.key_control.hint if self.key_control is not None else None)
+        display.set_pace(self.pace)
+        self.health_log = HealthLog(logs / "health.jsonl")
         if self.monitor is not None:
             self.feed = _MonitorFeed(self.monitor)
         try:
@@ -618,6 +801,8 @@ class DistributedRun:
             # remote-only: a stop on event/orchestrator that this orchestrator hears is someone else's
             stop_pub = session.declare_publisher(self.keys.event("orchestrator"), congestion_control=BLOCK,
                                                  allowed_destination=zenoh.Locality.REMOTE)
+            self._control_pub = session.declare_publisher(self.keys.control, congestion_control=BLOCK,
+                                                          allowed_destination=zenoh.Locality.REMOTE)
             token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
             self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
 
@@ -637,7 +822,9 @@ class DistributedRun:
             # the followers forked all before any runs: forking N children one after the
             # other while the earlier ones start competes with them for the CPU (at 256
             # followers the forks spread over seconds)
-            specs = [("plant", "plant", [], base.with_endpoints(listen=plant_listen, connect=my_eps + taps)),
+            plant_flags = (["--pace", repr(self.pace)] if self.pace is not None else []) + \
+                (["--start-paused"] if self.paused_asked else [])
+            specs = [("plant", "plant", plant_flags, base.with_endpoints(listen=plant_listen, connect=my_eps + taps)),
                      ("leader", "leader", [], child_opts)]
             self._launch_all([spec for spec in specs if spec[0] not in self.external])
             self._launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts) for i in range(1, sc.n_followers + 1)
@@ -657,7 +844,8 @@ class DistributedRun:
                 kind, item, ev = self._pump(writer, 0.1)
                 if ev is not None and ev.sender == "plant":
                     if ev.kind == "ready":
-                        t_ready = time.perf_counter()
+                        t_ready = self._t_ready = time.perf_counter()
+                        self._health_due = time.monotonic() + HEALTH_S
                     elif ev.kind == "abort":
                         error, ended = ev.text, ev
                 elif kind == "sig":
@@ -676,6 +864,11 @@ class DistributedRun:
             # the rounds: until an end claim is confirmed, the plant is gone, or an error
             stop_deadline = 0.0
             self._last_progress = time.monotonic()
+            if t_ready is not None:
+                display.update_rounds(self.rounds_logged, t_ready)  # the rounds' bar (paused at round 0, maybe)
+                if self.key_control is not None:
+                    self.key_control.bind(self)  # the keys steer the run from here on
+                    display.show_hint()
             while ended is None and t_ready is not None:  # a failed startup ends with SIGTERM
                 if error is not None and not self.stop_sent:
                     # ask the plant to end the run: its abort event comes after the telemetry it has
@@ -694,8 +887,12 @@ class DistributedRun:
                     self._restart_due_followers()
                 if self.store_error is not None and error is None:
                     error = self.store_error
-                if kind == "tel":
+                if kind == "tel" or kind is None:  # (idle: the last batch's count shows, e.g. when paused)
                     display.update_rounds(self.rounds_logged, t_ready)
+                elif kind == "key" and not self.stop_sent:
+                    self._on_key(item)
+                elif kind == "control" and not self.stop_sent:
+                    self.send_control(*item)
                 elif kind == "sig" and error is None:
                     error = f"interrupted by {signal.Signals(item).name} after {self.rounds_logged} logged rounds"
                 if self.stop_sent:
@@ -715,6 +912,8 @@ class DistributedRun:
                     break
                 if ended is None:
                     error = self._stalled(ready)
+            if t_ready is not None:
+                self._health_tick()  # the last sample: how the rounds ended
             if ended is not None:
                 if ended.kind == "finished":
                     self.result.loop_s = ended.stats.get("loop_s")
@@ -729,6 +928,8 @@ class DistributedRun:
             raise DistributedError(str(exc)) from None
         finally:
             t_end = time.perf_counter()
+            if self.key_control is not None:
+                self.key_control.unbind()
             display.stop()
             ignore_stop_signals()
             self._stop_children()
@@ -765,6 +966,8 @@ class DistributedRun:
             self._write_report()
             if self._events_file is not None:
                 self._events_file.close()
+            if self.health_log is not None:
+                self.health_log.close()
             self._restore_signals(old_handlers)
         return self.result
 
@@ -890,7 +1093,7 @@ class DistributedRun:
         else:
             kind = key
             self._log_presence(kind, item)
-        if self.rejects.due():
+        if self.rejects.due() or (self._t_ready is not None and time.monotonic() >= self._health_due):
             self._tick()
         return kind, item, ev
 
@@ -976,12 +1179,32 @@ class DistributedRun:
         have reported by then), what is known of the cause."""
         quiet = time.monotonic() - self._last_progress
         timeout = float(self.sc.runtime.round_timeout_s)
-        if quiet <= timeout + WATCHDOG_MARGIN_S:
+        if self.paused_asked:
+            return None  # paused as asked: no round is due (a process that leaves still ends the run)
+        paced = self.sc.dt_s / self.pace if self.pace is not None else 0.0  # a paced round's own time
+        if quiet <= timeout + WATCHDOG_MARGIN_S + paced:
             return None
         head = (f"no round logged for {quiet:.1f} s (" + (f"the last was round {self.last_k}" if self.last_k >= 0
                                                           else "none yet")
-                + f"; runtime.round_timeout_s = {timeout:g} s) and no timeout reported by the plant")
+                + f"; runtime.round_timeout_s = {timeout:g} s" + (f", pace {_pace_text(self.pace)}" if paced else "")
+                + ") and no timeout reported by the plant")
         causes, others = [], []
+        held = self.plant_paused
+        if held is not None:  # the plant says it is paused, and not as this orchestrator asked
+            by = held.get("control") or {}
+            if by.get("cmd") == "start" and not held["ours"]:
+                cause = (f"the plant says it was started paused at round {held['k']} (--start-paused by hand) and "
+                         "this orchestrator reads no keys to resume it (stdin/stdout not a terminal)")
+            elif not held["ours"]:
+                cause = (f"the plant says it was paused at round {held['k']} by a control this orchestrator did not "
+                         f"send (control {str(by.get('seq'))[:20]}, {str(by.get('cmd'))[:16]!r}: with --security off "
+                         "anyone may publish as the orchestrator)")
+            else:
+                cause = (f"the plant says it is paused at round {held['k']}, and the resume this orchestrator sent "
+                         "was not taken" + (f" ({self.foreign_controls[-1]})" if self.foreign_controls else ""))
+            self.result.failed_process = None
+            return f"{head}: {cause}"
+        causes += self.foreign_controls[-2:]  # e.g. a forged pace that holds every round back
         plant = self.children.get("plant")
         if plant is not None and _process_state(plant.pid) in ("T", "t"):
             causes.append("the plant's process is stopped (SIGSTOP or a debugger)")
@@ -1088,6 +1311,12 @@ class _Claim:
     rounds_logged: int
 
 
+def _pace_text(pace) -> str:
+    from zflock.core.pacing import pace_text
+
+    return pace_text(pace)
+
+
 def _process_state(pid: int) -> str | None:
     """The state letter of process ``pid`` in /proc (R, S, T stopped, Z, ...), or None."""
     try:
@@ -1133,6 +1362,15 @@ class _MonitorFeed:
         if self.failed is None and self.backlog.items < self.backlog.max_items:
             self._q.put(("event", (text, level)))
 
+    def health(self, sample: dict) -> None:
+        """A health sample (orchestrator/health.py) for ``monitor.health``: skipped if the
+        monitor has no such method or it once raised (``health_failed``)."""
+        if (self.failed is None and self.health_failed is None and getattr(self.monitor, "health", None) is not None
+                and self.backlog.items < self.backlog.max_items):
+            self._q.put(("health", sample))
+
+    health_failed: BaseException | None = None
+
     def _run(self) -> None:
         while True:
             item = self._q.get()
@@ -1147,6 +1385,12 @@ class _MonitorFeed:
                         self.monitor.log_records(data)
                     except Exception as exc:  # noqa: BLE001 - a viewer problem must not cost the run
                         self.failed = exc
+            elif what == "health":
+                if self.failed is None and self.health_failed is None:
+                    try:
+                        self.monitor.health(data)
+                    except Exception as exc:  # noqa: BLE001 - a viewer problem must not cost the run
+                        self.health_failed = exc
             elif self.failed is None:
                 try:
                     self.monitor.event(*data)

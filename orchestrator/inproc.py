@@ -106,14 +106,27 @@ def _iter_rounds_with_outages(sc: Scenario, rounds: int, outages: OutageSchedule
 
 
 def run_inproc(sc: Scenario, sink: Callable[[dict], None], rounds: int | None = None,
-               on_round: Callable[[int], None] | None = None, outages: OutageSchedule | None = None) -> int:
+               on_round: Callable[[int], None] | None = None, outages: OutageSchedule | None = None,
+               before_round: Callable[[int], None] | None = None) -> int:
     """Run the scenario in-process, handing every record to ``sink``; returns rounds run;
-    ``outages``: a schedule of lost followers to replay."""
+    ``outages``: a schedule of lost followers to replay; ``before_round(k)``, if given, is
+    called before round k is run (k = rounds: before the final record) — the pace and the
+    pause wait there (orchestrator/api.py), which changes no number."""
     done = 0
-    for rec in iter_rounds(sc, rounds, outages):
+    records = iter_rounds(sc, rounds, outages)
+    if before_round is not None:
+        records = _waiting(records, before_round, sc.rounds if rounds is None else rounds)
+    for rec in records:
         sink(rec)
         if not rec["final"]:
             done += 1
             if on_round is not None:
                 on_round(done)
     return done
+
+
+def _waiting(records: Iterator[dict], before_round: Callable[[int], None], rounds: int) -> Iterator[dict]:
+    """``records`` with ``before_round(k)`` called before each is made (k = 0 .. rounds)."""
+    for k in range(rounds + 1):
+        before_round(k)
+        yield next(records)

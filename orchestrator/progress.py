@@ -10,6 +10,10 @@ one every ``PLAIN_INTERVAL_S`` (10 s), and one each time another tenth of the ro
 done (``PLAIN_STEPS``) unless the last line is less than ``PLAIN_MIN_GAP_S`` (5 s) old: a
 slow run prints every 10 s, a fast one at most every 5 s, never two lines at once.  The
 last line, at the end of the run, is always printed.
+
+A paused run shows "paused at round k" (on the bar; as a line elsewhere), a paced one its
+pace ("×2"); with keys read on the terminal (orchestrator/console.py) a one-line key hint
+is printed above the bar once the rounds begin (``show_hint``).
 """
 from __future__ import annotations
 
@@ -39,7 +43,8 @@ class RunProgress:
     plain lines; ``clock`` is ``time.perf_counter`` (a parameter for the tests)."""
 
     def __init__(self, total_rounds: int, dt_s: float, enabled: bool, *, stream: TextIO | None = None,
-                 terminal: bool | None = None, clock: Callable[[], float] = time.perf_counter):
+                 terminal: bool | None = None, clock: Callable[[], float] = time.perf_counter,
+                 hint: str | None = None):
         self.total = int(total_rounds)
         self.dt = float(dt_s)
         self.enabled = enabled
@@ -52,6 +57,49 @@ class RunProgress:
         self._last_step = 0  # plain: the last tenth printed (0: none yet)
         self._startup_done = False
         self._last_done = -1  # plain: the round count of the last line printed
+        self.hint = hint  # the keys' one-line hint (shown on a terminal only)
+        self._paused_at: int | None = None  # the round the run is paused at (None: running)
+        self._stepping = 0  # rounds of a step under way from there
+        self._pace: float | None = None
+        self._done = 0
+        self._t_loop: float | None = None
+
+    # ------------------------------------------------------------------ pace and pause
+
+    def show_hint(self) -> None:
+        """The keys' hint, once, above the bar (a terminal only)."""
+        if self.enabled and self._bar is not None and self.hint:
+            self._bar.console.print(self.hint, markup=False, highlight=False)
+
+    def set_pace(self, pace: float | None) -> None:
+        self._pace = pace
+        self._refresh()
+
+    def paused(self, k: int | None, stepping: int = 0) -> None:
+        """Paused at round k (None: running again); ``stepping``: that many rounds from k
+        are under way (a step, after which it is paused again)."""
+        if k == self._paused_at and stepping == self._stepping:
+            return
+        was, self._paused_at, self._stepping = self._paused_at, k, stepping if k is not None else 0
+        if not self.enabled or (stepping and self._bar is None):
+            return
+        if self._bar is None:
+            self._line(f"paused at round {k}/{self.total}" if k is not None else f"resumed at round {was}/{self.total}")
+        else:
+            self._refresh()
+
+    def _refresh(self) -> None:
+        if self.enabled and self._bar is not None and self._t_loop is not None:
+            self._last = -1e18
+            self.update_rounds(self._done, self._t_loop)
+
+    def _info(self, done: int, rate: float) -> str:
+        pace = "" if self._pace is None else f"   ×{self._pace:g}"
+        if self._paused_at is not None and self._stepping:
+            return f"{self._stepping} round{'s' if self._stepping > 1 else ''} from round {self._paused_at}{pace}"
+        if self._paused_at is not None:
+            return f"paused at round {self._paused_at}   t = {self._paused_at * self.dt:.2f} s{pace}"
+        return f"t = {done * self.dt:.2f} s   {rate:.0f} rounds/s{pace}"
 
     # ------------------------------------------------------------------ phases
 
@@ -90,13 +138,15 @@ class RunProgress:
         if not self.enabled:
             return
         now = self.clock()
+        self._done, self._t_loop = done, t_loop_start
         rate = done / (now - t_loop_start) if t_loop_start is not None and now > t_loop_start else 0.0
         if self._bar is not None:
             if not final and now - self._last < LIVE_REFRESH_S:
                 return
             self._last = now
-            self._bar.update(self._task, description="round", completed=done, total=self.total,
-                             info=f"t = {done * self.dt:.2f} s   {rate:.0f} rounds/s")
+            what = "round" if self._paused_at is None else "stepping" if self._stepping else "paused"
+            self._bar.update(self._task, description=what,
+                             completed=done, total=self.total, info=self._info(done, rate))
             return
         step = done * PLAIN_STEPS // self.total if self.total else 0
         since = now - self._last

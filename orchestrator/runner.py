@@ -26,9 +26,11 @@ def default_run_dir(run_id: str) -> Path:
     return Path("runs") / run_id
 
 
-def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = (), log_every: int = 1) -> dict:
+def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = (), log_every: int = 1,
+              pace: float | None = None, start_paused: bool = False) -> dict:
     """The run's meta.json; ``log_every`` = m stores every m-th round only (the writer
-    reads it from here)."""
+    reads it from here); ``pace`` the run's pace at its start (× real time; None: as fast
+    as it goes; keys may change it as it runs, which changes no number)."""
     return {
         "run_id": run_id,
         "mode": mode,
@@ -50,6 +52,8 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
         "impairments": {"network": sc.network.impaired, "u_max_N": sc.plant.u_max_N,
                         "on_follower_loss": sc.runtime.on_follower_loss},
         "log_every": int(log_every),
+        "pace": pace,
+        "start_paused": bool(start_paused),
         "started_unix": time.time(),
         "pid": os.getpid(),
     }

@@ -59,7 +59,9 @@ def test_overwrite_replaces_the_earlier_run_whole(tmp_path):
     assert not (out / "replay.rrd").exists() and not (out / "logs" / "events.log").exists()
     assert json.loads((out / "meta.json").read_text())["run_id"] == "second"
     assert json.loads((out / "summary.json").read_text())["scenario"] == "paper-case-1"
-    assert sorted(p.name for p in out.iterdir()) == sorted(["store.zarr", "meta.json", "scenario.toml", "summary.json"])
+    assert sorted(p.name for p in out.iterdir()) == sorted(["store.zarr", "meta.json", "scenario.toml", "summary.json",
+                                                            "logs"])
+    assert [p.name for p in (out / "logs").iterdir()] == ["health.jsonl"]  # the new run's own, nothing else
 
 
 def test_a_non_empty_directory_that_holds_no_run_is_never_emptied(tmp_path):

@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, make_scenario, zflock
+from orchestrator.console import MAX_PACE, MIN_PACE, actions_for_key
 from zflock.core.pacing import Pacer, PacingError, RoundTimes, check_pace, quantile
 from zflock.net import wire
 
@@ -185,6 +186,28 @@ def test_round_times_give_the_rate_and_the_busy_spans_of_the_rounds_since_the_la
         RoundTimes(size=6)
 
 
+# ----------------------------------------------------------------------------- the keys
+
+
+def test_what_each_key_does():
+    def act(ch, paused=False, pace=None, rate=None, dt=0.01):
+        return actions_for_key(ch, paused=paused, pace=pace, rate=rate, dt_s=dt)
+
+    assert act(" ") == [("pause", None)] and act(" ", paused=True) == [("resume", None)]
+    assert act("n") == [] and act("n", paused=True) == [("step", 1)] == act(".", paused=True)
+    assert act("s", paused=True) == [("step", 100)] and act("s", paused=True, dt=0.3) == [("step", 3)]
+    assert act("s", paused=True, dt=5.0) == [("step", 1)] and act("s") == []
+    assert act("+") == [] and act("+", pace=2.0) == [("pace", 4.0)] == act("=", pace=2.0)
+    assert act("+", pace=MAX_PACE) == [("pace", MAX_PACE)]
+    assert act("-", pace=2.0) == [("pace", 1.0)] and act("-", pace=MIN_PACE) == [("pace", MIN_PACE)]
+    # from "as fast as it goes": the largest power of two below the rate now, or × 1 before one is known
+    assert act("-", rate=23.0) == [("pace", 16.0)] and act("-", rate=16.0) == [("pace", 8.0)]
+    assert act("-", rate=0.7) == [("pace", 0.5)] and act("-") == [("pace", 1.0)] == act("_", rate=float("nan"))
+    assert act("1", pace=4.0) == [("pace", 1.0)] and act("1", pace=1.0) == []
+    assert act("0", pace=4.0) == [("pace", None)] and act("0") == []
+    assert act("x") == [] and act("\n") == []
+
+
 # ----------------------------------------------------------------------------- the wire
 
 
@@ -301,3 +324,469 @@ def test_only_the_orchestrator_may_send_controls_and_only_the_plant_receives_the
     for name in ("leader", "agent-1", "monitor"):
         acl = json.dumps(access_control(Identity(name, k.run_id, 3)))
         assert k.control not in acl, name  # no one else may send or read it
+
+
+# ----------------------------------------------------------------------------- runs
+
+
+def _scenario(duration_s: float, *extra: str):
+    return make_scenario("paper-case-3", [f"scenario.duration_s={duration_s}", "scenario.dt_s=0.01", *extra])
+
+
+def _samples(run_dir: Path) -> list[dict]:
+    lines = (run_dir / "logs" / "health.jsonl").read_text().splitlines()
+    return [json.loads(line) for line in lines]
+
+
+def _check_samples(samples: list[dict], sc, *, process: str, pace=None) -> None:
+    from orchestrator.health import SAMPLE_KEYS
+
+    assert samples
+    for s in samples:
+        assert tuple(s) == SAMPLE_KEYS, s
+        assert 0 <= s["k"] <= sc.rounds and s["t"] == pytest.approx(s["k"] * sc.dt_s) and s["wall_s"] >= 0
+        assert s["kernels"] in ("compiled", "python") and s["pace"] == pace and s["paused"] in (True, False)
+        assert process in s["processes"] and s["processes"][process]["rss_mb"] > 10
+        assert all(p["cpu_pct"] >= 0 for p in s["processes"].values())
+        for f in ("rounds_per_s", "round_ms_p50", "round_ms_p99"):
+            assert s[f] is None or (math.isfinite(s[f]) and s[f] >= 0), (f, s)
+    assert samples[-1]["k"] == sc.rounds - 1
+
+
+@pytest.fixture(scope="module")
+def unpaced(tmp_path_factory):
+    """The unpaced in-process run of the paced runs' scenario."""
+    import zflock
+
+    sc = _scenario(1.5)
+    out = tmp_path_factory.mktemp("unpaced") / "run"
+    zflock.run(sc, "inproc", out, figures=False).close()
+    return out
+
+
+@pytest.mark.parametrize("mode", ["inproc", "distributed"])
+def test_a_paced_run_takes_its_simulated_time_over_the_pace_and_gives_the_same_numbers(tmp_path, mode, unpaced,
+                                                                                      run_ids):
+    import zflock
+    from orchestrator.compare import compare_runs
+
+    sc = _scenario(1.5)
+    pace = 2.0
+    kw = {"run_id": run_ids("pace")} if mode == "distributed" else {}
+    with zflock.run(sc, mode, tmp_path / "run", figures=False, pace=pace, **kw) as res:
+        assert res.ok, res.error
+        loop_s = res.summary["loop_s"]
+        assert res.meta["pace"] == pace
+    simulated = sc.rounds * sc.dt_s
+    assert loop_s >= simulated / pace - 0.02, (loop_s, simulated)
+    assert loop_s < simulated / pace + 30  # (a loaded machine may be slower, never faster)
+    cmp = compare_runs(tmp_path / "run", unpaced)
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+    samples = _samples(tmp_path / "run")
+    _check_samples(samples, sc, process="zflock" if mode == "inproc" else "plant", pace=pace)
+    if mode == "distributed":
+        s = samples[0]
+        assert {"plant", "leader", "agent-1", "orchestrator"} <= set(s["processes"])
+        assert s["telemetry_waiting"] is not None and s["rejected"]["plant"] == 0
+        assert not any("health" in line for line in (tmp_path / "run" / "logs" / "events.log").read_text().splitlines())
+    # every sample of the rounds: at pace 2 a second of wall time is 200 rounds of 0.01 s
+    full = [s for s in samples if s["rounds_per_s"] and s["wall_s"] < loop_s - 0.2]
+    assert all(s["rounds_per_s"] <= 200 * 1.25 for s in full), [s["rounds_per_s"] for s in full]
+
+
+def test_a_pause_longer_than_the_round_timeout_loses_no_one_and_a_step_runs_one_round(tmp_path, run_ids):
+    """A distributed run paused for several round timeouts (and the orchestrator's own
+    watchdog limit), stepped while paused, then resumed: it ends ok with every round, its
+    numbers the unpaused run's; the plant said where it paused, stepped and resumed."""
+    from distributed_helpers import distributed_run, inproc_run
+    from orchestrator.compare import compare_runs
+
+    sc = _scenario(20.0, "runtime.round_timeout_s=0.5")  # orchestrator's limit: 0.5 + 2 s
+    plan = []
+
+    def on_round(run, rounds):
+        if not plan and rounds >= 50:
+            plan.append(rounds)
+            run.control("pause")
+            threading.Timer(1.5, run.control, ("step", 1)).start()
+            threading.Timer(4.0, run.control, ("resume",)).start()
+
+    rid = run_ids("pause")
+    res = distributed_run(sc, tmp_path / "run", rid, on_round=on_round)
+    assert res.error is None, res.error
+    assert res.rounds == sc.rounds and not res.outages
+    assert not compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref")).differs(0.0)
+    log = (tmp_path / "run" / "logs" / "events.log").read_text()
+    paused = [int(k) for k in re.findall(r"\[plant\] info: paused at round (\d+)", log)]
+    assert len(paused) == 2 and paused[1] == paused[0] + 1, log[-3000:]
+    assert f"1 round from round {paused[0]}" in log and f"resumed at round {paused[1]}" in log
+    assert "asked the plant to pause (control 1)" in log and "did not answer" not in log
+    samples = _samples(tmp_path / "run")
+    held = [s for s in samples if s["paused"]]
+    assert len(held) >= 2 and {s["k"] for s in held} <= {paused[0] - 1, paused[1] - 1}, held
+    # (the first may hold rounds from before the pause, one the stepped round)
+    assert all(s["rounds_per_s"] <= 1.5 for s in held[1:]) and sum(s["rounds_per_s"] == 0.0 for s in held) >= 1, held
+
+
+def test_a_forged_pause_with_security_off_is_named_by_the_orchestrator(tmp_path, run_ids):
+    from attack_helpers import Outsider
+    from distributed_helpers import distributed_run
+
+    sc = _scenario(30.0, "runtime.round_timeout_s=0.5")
+    rid = run_ids("forged-pause")
+    out = Outsider(rid)
+    sent = []
+
+    def on_round(run, rounds):
+        if not sent and rounds >= 50:
+            out.wait_linked()
+            out.put(out.keys.control, wire.encode_control("pause", run=rid, seq=1000, k=rounds))
+            sent.append(rounds)
+
+    t0 = time.monotonic()
+    try:
+        res = distributed_run(sc, tmp_path / "run", rid, on_round=on_round, **out.run_kw())
+    finally:
+        out.close()
+    assert sent and res.error is not None and res.rounds < sc.rounds
+    assert re.search(r"the plant says it was paused at round \d+ by a control this orchestrator did not send",
+                     res.error), res.error
+    assert res.failed_process is None and time.monotonic() - t0 < 60
+    assert "by a control this orchestrator did not send" in (tmp_path / "run" / "logs" / "events.log").read_text()
+
+
+def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_path, run_ids):
+    """agent-2's certificate (and the read-only monitor's) publishing pauses on the control
+    key: access control drops them before the plant sees them — no pause, nothing rejected."""
+    import zenoh
+
+    from distributed_helpers import distributed_run
+    from zflock.net.keys import RunKeys
+    from zflock.net.security import tls_config, tls_files
+    from zflock.net.transport import ZenohOptions, free_port, loopback
+
+    sc = _scenario(8.0)
+    rid = run_ids("insider-pause")
+    keys = RunKeys(rid)
+    p_port, o_port = free_port(), free_port()
+    eps = [loopback(p_port, "tls"), loopback(o_port, "tls")]
+    stolen = tmp_path / "stolen"
+    done = {}
+
+    def attacker(tls):
+        c = zenoh.Config()
+        for key, value in (("mode", "peer"), ("scouting/multicast/enabled", False),
+                           ("scouting/gossip/enabled", False), ("listen/endpoints", []), ("connect/endpoints", eps),
+                           ("connect/exit_on_failure", False), ("scouting/delay", 0)):
+            c.insert_json5(key, json.dumps(value))
+        c.insert_json5("transport/link/tls", json.dumps(tls))
+        return zenoh.open(c)
+
+    def body(run):
+        stolen.mkdir(mode=0o700)
+        for f in ("ca.pem", "agent-2.pem", "agent-2.key"):
+            shutil.copy2(run.credentials.key_dir / f, stolen / f)
+        sessions = [attacker(tls_config(tls_files(stolen, "agent-2"))),
+                    attacker(tls_config(tls_files(run.credentials.bundle_dirs["monitor"], "monitor")))]
+        try:
+            time.sleep(0.3)
+            done["peers"] = [len(s.info.peers_zid()) for s in sessions]
+            for seq in range(1, 200):
+                for s in sessions:
+                    s.put(keys.control, wire.encode_control("pause", run=rid, seq=10 ** 6 + seq, k=0))
+                time.sleep(0.005)
+            done["sent"] = True
+        finally:
+            for s in sessions:
+                s.close()
+
+    threads = []
+
+    def on_round(run, rounds):
+        if not threads and rounds >= 20:
+            threads.append(threading.Thread(target=body, args=(run,), daemon=True))
+            threads[0].start()
+
+    # paced (×4: 2 s), so that the attack runs while the rounds do
+    res = distributed_run(sc, tmp_path / "run", rid, plant_listen=[eps[0]], opts=ZenohOptions(listen=(eps[1],)),
+                          external=["monitor"], on_round=on_round, pace=4.0)
+    threads[0].join(30)
+    assert done.get("sent") and done["peers"] == [2, 2], done
+    assert res.error is None, res.error
+    assert res.rounds == sc.rounds and res.rejected.get("plant", 0) == 0
+    log = (tmp_path / "run" / "logs" / "events.log").read_text()
+    assert "paused" not in log and "rejected" not in log
+    assert not any(s["paused"] for s in _samples(tmp_path / "run"))
+
+
+# ----------------------------------------------------------------------------- the monitor's health hook
+
+
+def test_the_monitor_feed_hands_health_to_a_monitor_that_has_it_and_survives_one_that_fails():
+    from orchestrator.api import LiveMonitor
+    from orchestrator.distributed import _MonitorFeed
+
+    class Shows:
+        def __init__(self):
+            self.got = []
+
+        def log_records(self, records):
+            pass
+
+        def event(self, text, level):
+            pass
+
+        def health(self, sample):
+            self.got.append(sample)
+
+    class Fails(Shows):
+        def health(self, sample):
+            raise RuntimeError("no")
+
+    class Old:  # a monitor from before health samples
+        def log_records(self, records):
+            pass
+
+        def event(self, text, level):
+            pass
+
+    shows, fails = Shows(), Fails()
+    for mon in (shows, fails, Old()):
+        feed = _MonitorFeed(mon)
+        for j in range(3):
+            feed.health({"k": j})
+        feed.records([{"k": 0}])
+        feed.close()
+        assert feed.failed is None  # its records still go
+    assert shows.got == [{"k": 0}, {"k": 1}, {"k": 2}]
+    got = []
+    live = LiveMonitor.__new__(LiveMonitor)
+    live._monitor = type("M", (), {"health": lambda self, s: got.append(s)})()
+    live.health({"k": 5})
+    live._monitor = Old()
+    live.health({"k": 6})  # no health on the wrapped monitor: nothing
+    assert got == [{"k": 5}]
+
+
+def test_the_in_process_run_gives_the_monitor_its_health_samples(tmp_path):
+    from orchestrator.api import run_inproc_to_dir
+    from orchestrator.runner import make_meta
+
+    class Mon:
+        def __init__(self):
+            self.samples, self.records = [], 0
+
+        def log_records(self, records):
+            self.records += len(records)
+
+        def event(self, text, level="info"):
+            pass
+
+        def health(self, sample):
+            self.samples.append(sample)
+
+    sc = _scenario(1.5)
+    mon = Mon()
+    out = run_inproc_to_dir(sc, tmp_path, make_meta(sc, "inproc", "h"), monitor=mon, pace=1.5)
+    assert out.error is None and mon.records == sc.rounds + 1
+    assert len(mon.samples) >= 1 and mon.samples == _samples(tmp_path)
+    _check_samples(mon.samples, sc, process="zflock", pace=1.5)
+
+
+# ----------------------------------------------------------------------------- the orchestrator's watchdog
+
+
+def test_the_watchdog_knows_the_pause_it_asked_for_and_the_pace(tmp_path):
+    from orchestrator.distributed import DistributedRun
+
+    sc = _scenario(10.0, "runtime.round_timeout_s=1")
+
+    class Ready:
+        cond = threading.Lock()
+        present = {"plant", "leader", "agent-1", "agent-2", "agent-3", "agent-4"}
+
+    run = DistributedRun(sc, tmp_path, "zt-stall", {}, pace=0.01)  # a round every second of wall time
+    run._last_progress = time.monotonic() - 3.5  # 1 + 2 s margin + 1 s paced round: not yet
+    assert run._stalled(Ready()) is None
+    run._last_progress = time.monotonic() - 4.5
+    assert "pace ×0.01" in run._stalled(Ready())
+    run.paused_asked = True  # paused as asked: never a stall
+    run._last_progress = time.monotonic() - 1e6
+    assert run._stalled(Ready()) is None
+    run._on_plant_control({"paused": True, "k": 7, "control": {"cmd": "pause", "seq": 55}})  # not ours
+    run._last_progress = time.monotonic() - 1e6
+    assert run._stalled(Ready()) is None  # (paused as asked, whoever else asked too)
+    run.paused_asked = False
+    assert "the plant says it was paused at round 7 by a control this orchestrator did not send" in \
+        run._stalled(Ready())
+    run._controls_sent[3] = "resume"
+    run.paused_asked = False
+    run._on_plant_control({"paused": True, "k": 9, "control": {"cmd": "pause", "seq": 3}})  # a resume's seq: not ours
+    run._last_progress = time.monotonic() - 10
+    assert "paused at round 9 by a control this orchestrator did not send" in run._stalled(Ready())
+    run._controls_sent[4] = "pause"
+    run._on_plant_control({"paused": True, "k": 11, "control": {"cmd": "pause", "seq": 4}})  # ours, resume not taken
+    run._last_progress = time.monotonic() - 10
+    assert "paused at round 11, and the resume this orchestrator sent was not taken" in run._stalled(Ready())
+    started = DistributedRun(sc, tmp_path, "zt-stall2", {})  # a plant started paused by hand, no keys here
+    started._on_plant_control({"paused": True, "k": 0, "control": {"cmd": "start", "seq": 0}})
+    started._last_progress = time.monotonic() - 10
+    assert "started paused at round 0 (--start-paused by hand)" in started._stalled(Ready())
+
+
+# ----------------------------------------------------------------------------- the command line
+
+
+@pytest.mark.parametrize("value", ["0", "nan", "-1", "inf", "fast"])
+def test_a_bad_pace_is_one_line_naming_the_flag(tmp_path, value):
+    r = zflock("run", "paper-case-3", "--inproc", "--pace", value, "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and f"--pace {value}" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists()
+    r = zflock("plant", "--run", "r1", "--scenario", "paper-case-3", "--pace", value, "--security", "off")
+    assert r.returncode == 2 and f"--pace {value}" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_start_paused_off_a_terminal_is_refused(tmp_path):
+    for mode in (["--inproc"], []):
+        r = zflock("run", "paper-case-3", *mode, "--start-paused", "--out", str(tmp_path / "x"))
+        assert r.returncode == 2 and "--start-paused" in r.stderr and "terminal" in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "x").exists()
+
+
+# ----------------------------------------------------------------------------- keys on a real terminal
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;?]*[ -/]*[@-~]|\x1b[()][0-9A-Za-z]|\x1b[=>]")
+
+
+class Terminal:
+    """``zflock ARGS`` in a pseudo-terminal of its own (its controlling terminal, in its
+    foreground): what it prints, and keys typed into it."""
+
+    def __init__(self, *args: str, cols: int = 220):
+        import fcntl
+        import pty
+        import struct
+        import termios
+
+        env = dict(os.environ, TERM="xterm-256color", COLUMNS=str(cols), PYTHONPATH=str(ROOT))
+        env.pop("NO_COLOR", None)
+        self.pid, self.fd = pty.fork()
+        if self.pid == 0:  # the child: on the terminal
+            os.chdir(ROOT)
+            os.execvpe(sys.executable, [sys.executable, "-m", "orchestrator", *args], env)
+        fcntl.ioctl(self.fd, termios.TIOCSWINSZ, struct.pack("HHHH", 50, cols, 0, 0))
+        self.out = b""
+        self.status = None
+
+    def text(self) -> str:
+        """What it printed, without the terminal's control sequences (colours, cursor moves)."""
+        return _ANSI.sub("", self.out.decode("utf-8", errors="replace"))
+
+    def read(self, timeout: float) -> None:
+        ready, _, _ = select.select([self.fd], [], [], timeout)
+        if ready:
+            try:
+                data = os.read(self.fd, 65536)
+            except OSError:  # the child is gone (EIO)
+                data = b""
+            self.out += data
+
+    def expect(self, pattern: str, timeout: float = 60.0, since: int = 0) -> re.Match:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = re.search(pattern, self.text()[since:])
+            if m:
+                return m
+            if self.poll() is not None:
+                self.read(0.2)
+                m = re.search(pattern, self.text()[since:])
+                if m:
+                    return m
+                raise AssertionError(f"exited {self.status} before {pattern!r}:\n{self.text()[-3000:]}")
+            self.read(0.1)
+        raise AssertionError(f"no {pattern!r} within {timeout} s:\n{self.text()[-3000:]}")
+
+    def send(self, keys: str) -> int:
+        """Type ``keys``; returns where the output stood (for ``expect(since=...)``)."""
+        here = len(self.text())
+        os.write(self.fd, keys.encode())
+        return here
+
+    def poll(self):
+        if self.status is None:
+            pid, st = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.status = os.waitstatus_to_exitcode(st)
+        return self.status
+
+    def wait(self, timeout: float = 120.0) -> int:
+        deadline = time.monotonic() + timeout
+        while self.poll() is None and time.monotonic() < deadline:
+            self.read(0.1)
+        if self.status is None:
+            self.kill()
+            raise AssertionError(f"still running after {timeout} s:\n{self.text()[-3000:]}")
+        for _ in range(20):  # what is left in the terminal
+            self.read(0.05)
+        return self.status
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            try:
+                os.killpg(self.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            time.sleep(1.0)
+            if self.poll() is None:
+                os.killpg(self.pid, signal.SIGKILL)
+                os.waitpid(self.pid, 0)
+
+    def close(self) -> None:
+        self.kill()
+        os.close(self.fd)
+
+
+def _paused_at(term: Terminal, since: int, timeout: float = 60.0) -> int:
+    return int(term.expect(r"paused at round (\d+)", timeout, since).group(1))
+
+
+@pytest.mark.parametrize("mode", ["inproc", "distributed"])
+def test_keys_on_a_terminal_pause_step_and_resume_the_run(tmp_path, mode, run_ids):
+    """Space pauses (the progress line says where, the live view's logs too), n runs one
+    round, space resumes, and the run ends ok with the unpaused run's numbers."""
+    from distributed_helpers import inproc_run
+    from orchestrator.compare import compare_runs
+
+    out = tmp_path / "run"
+    extra = ["--inproc"] if mode == "inproc" else ["--run-id", run_ids("keys")]
+    term = Terminal("run", "paper-case-3", "--duration", "6", "--pace", "2", "--rerun", "off", "--no-figures",
+                    "--out", str(out), *extra)
+    try:
+        term.expect(r"keys: space pause/resume", 60)
+        term.expect(r"round\s+\d+/600", 60)
+        time.sleep(0.3)
+        first = _paused_at(term, term.send(" "))
+        time.sleep(1.3)  # a health sample while paused
+        here = term.send("n")
+        second = first + 1
+        term.expect(rf"paused at round {second}\b", 30, since=here)
+        time.sleep(1.0)  # one round only: still paused there
+        assert not re.search(rf"paused at round {second + 1}\b|round\s+\d+/600", term.text()[here:]), \
+            term.text()[-2000:]
+        here = term.send(" ")
+        term.expect(r"round\s+\d+/600", 30, since=here)
+        assert term.wait(120) == 0, term.text()[-3000:]
+    finally:
+        term.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["rounds"] == 600
+    assert summary["loop_s"] >= 3.0 + 1.3  # 6 s at ×2, and the pause
+    held = [s for s in _samples(out) if s["paused"]]
+    assert held and all(s["k"] in (first - 1, second - 1) for s in held), held
+    if mode == "distributed":
+        log = (out / "logs" / "events.log").read_text()
+        assert f"paused at round {first}" in log and f"1 round from round {first}" in log
+        assert f"paused at round {second}" in log and f"resumed at round {second}" in log
+    sc = make_scenario("paper-case-3", ["scenario.duration_s=6.0"])
+    assert not compare_runs(out, inproc_run(sc, tmp_path / "ref")).differs(0.0)
