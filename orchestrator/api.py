@@ -364,7 +364,8 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     done = 0
     tracker = OutageTracker(sc.n_followers) if (outages or records_answered(sc.runtime.on_follower_loss)) else None
     # pace, pause, health (orchestrator/health.py): the loop's own timing, the keys acting on its pacer
-    pacing = SharedPacer(sc.dt_s, pace, paused=start_paused) if (
+    perf = time.perf_counter  # the loop's one clock (the pacer's too)
+    pacing = SharedPacer(sc.dt_s, pace, paused=start_paused, clock=perf) if (
         pace is not None or start_paused or control is not None) else None
     if control is not None:
         control.bind(pacing)
@@ -373,8 +374,9 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     times = RoundTimes()
     mask, starts, ends = times.mask, times.starts, times.ends
     me = {"zflock": os.getpid()}
-    st = {"due": time.monotonic() + HEALTH_S, "start": 0.0, "paused_at": None, "monitor_health": True,
-          "batch_t": 0.0, "stepping": None}
+    st = {"paused_at": None, "monitor_health": True, "batch_t": 0.0, "stepping": None}
+    due = perf() + HEALTH_S  # the next health sample
+    t_start = 0.0  # when the round under way started
 
     def send_batch() -> None:
         if monitor is not None and batch:
@@ -387,14 +389,15 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
         writer.write(rec)
         if monitor is not None:
             if not batch:
-                st["batch_t"] = time.monotonic()
+                st["batch_t"] = perf()
             batch.append(rec)
             if len(batch) >= batch_rounds or rec["final"]:
                 send_batch()
 
     def emit_health(last_started: int, last_ended: int) -> None:
-        st["due"] = time.monotonic() + HEALTH_S
-        now = time.perf_counter()
+        nonlocal due
+        now = perf()
+        due = now + HEALTH_S
         rate, p50, p99 = times.read(last_ended, now)
         if pacing is not None and rate:
             pacing.rate = rate * sc.dt_s
@@ -408,18 +411,19 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
             st["monitor_health"] = call_health(monitor, sample)
 
     def on_round(k: int) -> None:
-        nonlocal done
+        nonlocal done, t_start
         done = k
-        t = time.perf_counter()
+        t = perf()
         j = (k - 1) & mask
-        starts[j], ends[j] = st["start"], t  # the round's busy span: its start to its record taken
-        st["start"] = t
+        starts[j] = t_start  # the round's busy span: its start to its record taken
+        ends[j] = t_start = t
         display.update_rounds(k, t_loop)
-        if time.monotonic() >= st["due"]:
+        if t >= due:
             emit_health(k - 1, k - 1)
 
     def before_round(k: int) -> None:
         """Round k (k = rounds: the final record) waits for its time, or for a resume."""
+        nonlocal t_start
         if pacing.free:
             pacing.k_next = k
             return
@@ -429,11 +433,11 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
                 send_batch()  # the live view shows the paused state
                 writer.flush()
                 display.paused(k)
-            if pacing.wait(k, until=st["due"]):
+            if pacing.wait(k, until=due):
                 break
-            if time.monotonic() >= st["due"]:
+            if perf() >= due:
                 emit_health(k - 1, k - 1)
-            if batch and time.monotonic() - st["batch_t"] >= MONITOR_BATCH_AGE_S:
+            if batch and perf() - st["batch_t"] >= MONITOR_BATCH_AGE_S:
                 send_batch()
         if st["paused_at"] is not None and not pacing.halted():
             stepping = pacing.pacer.stepping
@@ -445,11 +449,11 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
                 st["paused_at"] = None
                 display.paused(None)
         display.set_pace(pacing.pace)
-        st["start"] = time.perf_counter()
+        t_start = perf()
 
     display.start("in-process run")
     display.show_hint()
-    t_loop = st["start"] = time.perf_counter()
+    t_loop = t_start = perf()
     try:
         run_inproc(sc, sink, on_round=on_round, **({"outages": outages} if outages else {}),
                    **({"before_round": before_round} if pacing is not None else {}))
