@@ -454,6 +454,7 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     display.start("in-process run")
     display.show_hint()
     t_loop = t_start = perf()
+    display.update_rounds(0, t_loop)  # the rounds' bar from the start (paused at round 0, maybe)
     try:
         run_inproc(sc, sink, on_round=on_round, **({"outages": outages} if outages else {}),
                    **({"before_round": before_round} if pacing is not None else {}))

@@ -713,6 +713,13 @@ class Terminal:
         os.write(self.fd, keys.encode())
         return here
 
+    def restored(self) -> bool:
+        """The terminal's line mode and echo are on again (as before the run)."""
+        import termios
+
+        lflag = termios.tcgetattr(self.fd)[3]
+        return bool(lflag & termios.ECHO) and bool(lflag & termios.ICANON)
+
     def poll(self):
         if self.status is None:
             pid, st = os.waitpid(self.pid, os.WNOHANG)
@@ -777,6 +784,7 @@ def test_keys_on_a_terminal_pause_step_and_resume_the_run(tmp_path, mode, run_id
         here = term.send(" ")
         term.expect(r"round\s+\d+/600", 30, since=here)
         assert term.wait(120) == 0, term.text()[-3000:]
+        assert term.restored()
     finally:
         term.close()
     summary = json.loads((out / "summary.json").read_text())
@@ -790,3 +798,22 @@ def test_keys_on_a_terminal_pause_step_and_resume_the_run(tmp_path, mode, run_id
         assert f"paused at round {second}" in log and f"resumed at round {second}" in log
     sc = make_scenario("paper-case-3", ["scenario.duration_s=6.0"])
     assert not compare_runs(out, inproc_run(sc, tmp_path / "ref")).differs(0.0)
+
+
+@pytest.mark.parametrize("mode", ["inproc", "distributed"])
+def test_ctrl_c_while_paused_interrupts_the_run_and_gives_the_terminal_back(tmp_path, mode, run_ids):
+    out = tmp_path / "run"
+    extra = ["--inproc"] if mode == "inproc" else ["--run-id", run_ids("ctrl-c")]
+    term = Terminal("run", "paper-case-3", "--duration", "5", "--start-paused", "--rerun", "off", "--no-figures",
+                    "--out", str(out), *extra)
+    try:
+        term.expect(r"paused at round 0\b", 60)
+        assert not term.restored()  # cbreak: keys one by one, no echo
+        time.sleep(0.3)
+        term.send("\x03")  # Ctrl-C: the terminal's own SIGINT, as before
+        assert term.wait(60) == 130, term.text()[-2000:]
+        assert term.restored()
+    finally:
+        term.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["rounds"] == 0 and "interrupted by SIGINT" in summary["error"]
