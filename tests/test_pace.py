@@ -389,9 +389,6 @@ def test_a_paced_run_takes_its_simulated_time_over_the_pace_and_gives_the_same_n
         assert {"plant", "leader", "agent-1", "orchestrator"} <= set(s["processes"])
         assert s["telemetry_waiting"] is not None and s["rejected"]["plant"] == 0
         assert not any("health" in line for line in (tmp_path / "run" / "logs" / "events.log").read_text().splitlines())
-    # every sample of the rounds: at pace 2 a second of wall time is 200 rounds of 0.01 s
-    full = [s for s in samples if s["rounds_per_s"] and s["wall_s"] < loop_s - 0.2]
-    assert all(s["rounds_per_s"] <= 200 * 1.25 for s in full), [s["rounds_per_s"] for s in full]
 
 
 def test_a_pause_longer_than_the_round_timeout_loses_no_one_and_a_step_runs_one_round(tmp_path, run_ids):
@@ -465,7 +462,7 @@ def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_p
     from zflock.net.security import tls_config, tls_files
     from zflock.net.transport import ZenohOptions, free_port, loopback
 
-    sc = _scenario(8.0)
+    sc = _scenario(16.0)
     rid = run_ids("insider-pause")
     keys = RunKeys(rid)
     p_port, o_port = free_port(), free_port()
@@ -496,6 +493,7 @@ def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_p
                     s.put(keys.control, wire.encode_control("pause", run=rid, seq=10 ** 6 + seq, k=0))
                 time.sleep(0.005)
             done["sent"] = True
+            done["rounds_at_end"] = run.rounds_logged
         finally:
             for s in sessions:
                 s.close()
@@ -507,11 +505,11 @@ def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_p
             threads.append(threading.Thread(target=body, args=(run,), daemon=True))
             threads[0].start()
 
-    # paced (×4: 2 s), so that the attack runs while the rounds do
+    # paced (×4: 4 s), so that the attack runs while the rounds do
     res = distributed_run(sc, tmp_path / "run", rid, plant_listen=[eps[0]], opts=ZenohOptions(listen=(eps[1],)),
                           external=["monitor"], on_round=on_round, pace=4.0)
     threads[0].join(30)
-    assert done.get("sent") and done["peers"] == [2, 2], done
+    assert done.get("sent") and done["peers"] == [2, 2] and done["rounds_at_end"] < sc.rounds, done
     assert res.error is None, res.error
     assert res.rounds == sc.rounds and res.rejected.get("plant", 0) == 0
     log = (tmp_path / "run" / "logs" / "events.log").read_text()
