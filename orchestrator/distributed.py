@@ -650,6 +650,8 @@ class DistributedRun:
             return
         self._control_seq += 1
         self._controls_sent[self._control_seq] = cmd
+        if len(self._controls_sent) > 4096:  # (keys held down): the plant names the last few only
+            del self._controls_sent[next(iter(self._controls_sent))]
         try:
             self._control_pub.put(payload)
         except zenoh.ZError as exc:

@@ -112,7 +112,7 @@ from plant.dynamics import (
     plant_init, plant_params_from_scenario, plant_step, plant_step_and_measure, sense, sensing_init,
 )
 from zflock.core.outages import lost_row, records_answered
-from zflock.core.pacing import Pacer, PacingError, RoundTimes, pace_text
+from zflock.core.pacing import Pacer, RoundTimes, pace_text
 from zflock.net import wire
 from zflock.core.record import make_final_record
 from zflock.core.types import Controls
@@ -1171,11 +1171,8 @@ def _run(ns) -> int:
     except ValueError as exc:
         raise RoleSetupError(str(exc)) from None
     sc, keys, opts = load_role_inputs(ns)
-    try:
-        return run_plant(sc, keys, opts, collector=ns.collector, startup_timeout_s=ns.startup_timeout, pace=pace,
-                         start_paused=ns.start_paused)
-    except PacingError as exc:
-        raise RoleSetupError(str(exc)) from None
+    return run_plant(sc, keys, opts, collector=ns.collector, startup_timeout_s=ns.startup_timeout, pace=pace,
+                     start_paused=ns.start_paused)
 
 
 def main(argv: list[str] | None = None, prog: str = "python -m plant") -> int:
