@@ -10,8 +10,8 @@ nothing changes.
     space     pause / resume
     n  or  .  one round (while paused)
     s         one simulated second: round(1 / dt) rounds (while paused)
-    +  or  =  pace × 2
-    -  or  _  pace ÷ 2; from "as fast as it goes": the largest power of two below the
+    +  or  =  pace × 2 (up to × 2^20)
+    -  or  _  pace ÷ 2 (down to × 2^-10); from "as fast as it goes": the largest power of two below the
               rate the run goes at now (× real time), or × 1 before any rate is known
     1         real time (pace × 1)
     0         as fast as it goes (no pace)
@@ -50,10 +50,10 @@ def actions_for_key(ch: str, *, paused: bool, pace: float | None, rate: float | 
     if ch == "s":
         return [("step", max(1, round(1.0 / dt_s)))] if paused else []
     if ch in "+=":
-        return [] if pace is None else [("pace", min(pace * 2.0, MAX_PACE))]
+        return [] if pace is None or pace >= MAX_PACE else [("pace", min(pace * 2.0, MAX_PACE))]
     if ch in "-_":
         if pace is not None:
-            return [("pace", max(pace / 2.0, MIN_PACE))]
+            return [] if pace <= MIN_PACE else [("pace", max(pace / 2.0, MIN_PACE))]
         if rate is None or not math.isfinite(rate) or rate <= 0:
             return [("pace", 1.0)]
         return [("pace", min(max(2.0 ** math.ceil(math.log2(rate) - 1), MIN_PACE), MAX_PACE))]

@@ -198,8 +198,9 @@ def test_what_each_key_does():
     assert act("s", paused=True) == [("step", 100)] and act("s", paused=True, dt=0.3) == [("step", 3)]
     assert act("s", paused=True, dt=5.0) == [("step", 1)] and act("s") == []
     assert act("+") == [] and act("+", pace=2.0) == [("pace", 4.0)] == act("=", pace=2.0)
-    assert act("+", pace=MAX_PACE) == [("pace", MAX_PACE)]
-    assert act("-", pace=2.0) == [("pace", 1.0)] and act("-", pace=MIN_PACE) == [("pace", MIN_PACE)]
+    assert act("+", pace=MAX_PACE) == [] and act("+", pace=1e300) == [] and act("+", pace=0.75 * MAX_PACE) == [
+        ("pace", MAX_PACE)]
+    assert act("-", pace=2.0) == [("pace", 1.0)] and act("-", pace=MIN_PACE) == [] and act("-", pace=1e-300) == []
     # from "as fast as it goes": the largest power of two below the rate now, or × 1 before one is known
     assert act("-", rate=23.0) == [("pace", 16.0)] and act("-", rate=16.0) == [("pace", 8.0)]
     assert act("-", rate=0.7) == [("pace", 0.5)] and act("-") == [("pace", 1.0)] == act("_", rate=float("nan"))
