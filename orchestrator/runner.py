@@ -34,9 +34,11 @@ def kernels_in_use() -> str:
     return "compiled" if kernels.AVAILABLE else "python"
 
 
-def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = (), log_every: int = 1) -> dict:
+def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = (), log_every: int = 1,
+              pace: float | None = None, start_paused: bool = False) -> dict:
     """The run's meta.json; ``log_every`` = m stores every m-th round only (the writer
-    reads it from here)."""
+    reads it from here); ``pace`` the run's pace at its start (× real time; None: as fast
+    as it goes; keys may change it as it runs, which changes no number)."""
     return {
         "run_id": run_id,
         "mode": mode,
@@ -60,6 +62,8 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
         "log_every": int(log_every),
         "initial_positions_m": [sc.leader.q0_m.tolist()] + [f.q0_m.tolist() for f in sc.followers],
         "kernels": kernels_in_use(),
+        "pace": pace,
+        "start_paused": bool(start_paused),
         "started_unix": time.time(),
         "pid": os.getpid(),
     }
