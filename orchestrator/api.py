@@ -318,15 +318,16 @@ def rerun_mode(values: str | Sequence[str]) -> tuple[str, str | None]:
     return mode, None
 
 
-def make_monitor(values: str | Sequence[str], run_dir: Path, meta: dict, sc):
-    """The live monitor ``--rerun`` asks for (None for ``off``)."""
+def make_monitor(values: str | Sequence[str], run_dir: Path, meta: dict, sc, focus: int | None = None):
+    """The live monitor ``--rerun`` asks for (None for ``off``); ``focus``: the follower
+    whose sensing sphere and gains it draws (``--focus``, default 1)."""
     mode, url = rerun_mode(values)
     if mode == "off":
         return None
     from orchestrator.monitor import Monitor, MonitorError
 
     try:
-        mon = Monitor(mode, run_dir, meta, url=url)
+        mon = Monitor(mode, run_dir, meta, url=url, focus=focus)
     except MonitorError as exc:
         text = str(exc)
         raise CliError(text if text.startswith("--rerun") else f"--rerun {mode}: {text}") from None
@@ -529,7 +530,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         rerun: str | Sequence[str] = "off", progress: bool = False, keep_monitor: bool = False,
         log_every: int = 1, on_start: Callable[[Path], None] | None = None, outages=None,
         pace: float | None = None, start_paused: bool = False, control=None,
-        disk_check: bool = True, **distributed: Any) -> RunResult:
+        disk_check: bool = True, focus: int | None = None, **distributed: Any) -> RunResult:
     """Run ``sc`` and return its ``RunResult``.
 
     ``mode``: ``"inproc"`` (every role's step function in this process) or
@@ -549,6 +550,8 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     meta.json).  ``control``: an ``orchestrator.console.RunControl`` whose keys pause, step
     and pace the run as it goes (``zflock run`` on a terminal); ``start_paused`` starts the
     run paused at round 0 and needs one that reads keys (``control.active``).
+    ``focus``: the follower whose sensing sphere and α_ij lines the live view draws
+    (``--focus``; default 1).
     ``disk_check``: refuse a run whose planned store and recording would not fit in the
     free space (``orchestrator.runner.check_disk``; False: start anyway, and stop when the
     disk is full with every round stored so far).
@@ -585,6 +588,9 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     if not isinstance(sc, Scenario):
         raise CliError(f"zflock.run needs a Scenario (zflock.load(...)), got {type(sc).__name__}")
     rerun_kind, _ = rerun_mode(rerun)  # validate before starting anything
+    if focus is not None and (isinstance(focus, bool) or not isinstance(focus, int)
+                              or not 1 <= focus <= sc.n_followers):
+        raise CliError(f"--focus {focus!r}: the run has followers 1..{sc.n_followers}")
     if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 1:
         raise CliError(f"--log-every {log_every}: need a whole number >= 1")
     from zflock.core.pacing import PacingError, check_pace
@@ -631,7 +637,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     outcome = None
     not_started = False
     try:
-        monitor = make_monitor(rerun, run_dir, meta, sc)
+        monitor = make_monitor(rerun, run_dir, meta, sc, focus)
         t_monitor = time.perf_counter()
         if mode == "inproc":
             outcome = run_inproc_to_dir(sc, run_dir, meta, monitor, progress=progress, outages=schedule, pace=pace,

@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="let --out replace a directory that holds an earlier run (all of it is deleted first)")
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: monitor.rrd in the run directory), spawn, serve, off, or connect URL")
+    p.add_argument("--focus", type=int, metavar="I",
+                   help="the follower whose sensing sphere and α_ij the live view draws (default 1)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--log-every", type=int, default=1, metavar="M",
                    help="store every M-th round only (long runs; the summary's metrics then come from those rounds)")
@@ -127,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run_dir", type=Path, help="a run directory written by `zflock run` (holds meta.json and store.zarr)")
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: replay.rrd in the run directory), spawn, serve or connect URL")
+    p.add_argument("--focus", type=int, metavar="I",
+                   help="the follower whose sensing sphere and α_ij the view draws (default 1)")
     p.set_defaults(func=cmd_view)
 
     try:
@@ -181,7 +185,7 @@ def cmd_run(args) -> int:
                              run_id=run_id, figures=not args.no_figures, rerun=args.rerun, progress=not args.quiet,
                              keep_monitor=rerun_mode == "serve", log_every=args.log_every, on_start=started,
                              outages=args.outages, pace=pace, start_paused=args.start_paused,
-                             disk_check=not args.no_disk_check,
+                             disk_check=not args.no_disk_check, focus=args.focus,
                              control=control if keys.active else None, **options)
     except api.RunInterrupted as exc:
         _print_summary(exc.result.summary, exc.result.run_dir)
@@ -408,8 +412,11 @@ def cmd_view(args) -> int:
         raise CliError(str(exc)) from None
     if reader.rounds == 0 and reader.final is None:
         raise CliError(f"{run_dir}: the store holds no rounds: nothing to replay")
+    n = int(reader.meta.get("n_followers", 0))
+    if args.focus is not None and not 1 <= args.focus <= n:
+        raise CliError(f"--focus {args.focus}: the run has followers 1..{n}")
     print(f"{run_dir}: {reader.describe()}")
-    out = replay_run(run_dir, mode=mode, url=url)
+    out = replay_run(run_dir, mode=mode, url=url, focus=args.focus)
     if out:
         _print_recording(out)
     return 0

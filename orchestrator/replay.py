@@ -34,6 +34,7 @@ def replay_records(
     notes: Iterable[str] = (),
     annotate: Callable[[list[dict]], list[dict]] | None = None,
     health: Iterable[dict] = (),
+    focus: int | None = None,
 ) -> Path | None:
     """Feed ``records`` (any iterable, consumed ``batch_rounds`` at a time) to a Monitor,
     each batch first through ``annotate`` if given (a failing ``annotate`` is noted and
@@ -45,7 +46,7 @@ def replay_records(
     run_dir = Path(run_dir)
     rid = f"{meta.get('run_id', run_dir.name)}-replay"
     with Monitor(mode, run_dir, meta, url=url, rrd_name=rrd_name, recording_id=rid,
-                 flush_interval_s=0.0, world_every=1) as mon:  # a replay shows every round
+                 flush_interval_s=0.0, world_every=1, focus=focus) as mon:  # a replay shows every round
         it = iter(records)
         count = 0
         notes = list(notes)
@@ -71,7 +72,7 @@ def replay_records(
     return mon.rrd_path
 
 
-def replay_run(run_dir: Path, mode: str = "save", url: str | None = None) -> Path | None:
+def replay_run(run_dir: Path, mode: str = "save", url: str | None = None, focus: int | None = None) -> Path | None:
     """Replay ``run_dir``: its records and meta (``orchestrator.runlog``), and, when the
     resolved ``scenario.toml`` is there, the Lyapunov function V attached to each record
     as ``lyapunov`` by the same ``metrics.LyapunovTracker`` the live view uses."""
@@ -93,7 +94,7 @@ def replay_run(run_dir: Path, mode: str = "save", url: str | None = None) -> Pat
     batch = int(max(50, min(BATCH_ROUNDS, BATCH_BYTES // record_bytes)))
     return replay_records(reader.iter_records(), meta, run_dir, mode, url, notes=notes, batch_rounds=batch,
                           annotate=tracker.annotate if tracker is not None else None,
-                          health=read_health(run_dir, notes))
+                          health=read_health(run_dir, notes), focus=focus)
 
 
 def read_health(run_dir: Path, notes: list[str]) -> list[dict]:

@@ -501,7 +501,7 @@ def test_monitor_shows_the_faults(tmp_path):
         == saturated[0]
     _, texts = _column(mon.rrd_path, "/events", "TextLog:text")
     texts = [t[0] for t in texts]
-    assert any(t.startswith(f"{int(sum(want))} measurements lost in t = 0") for t in texts), texts
+    assert any(t.startswith(f"{int(sum(want)):,} measurements lost in t = 0") for t in texts), texts
     assert any("saturated" in t for t in texts)
     plain = short(rounds=10)
     with Monitor("save", tmp_path / "plain", make_meta(plain, "inproc", "p"), flush_interval_s=0) as mon:

@@ -633,3 +633,20 @@ def test_the_viewers_zflock_starts_have_a_memory_limit(tmp_path, monkeypatch):
     with Monitor("serve", tmp_path, synthetic_meta(), flush_interval_s=0) as mon:
         args = list(mon._server.args)
         assert args[args.index("--server-memory-limit") + 1] == viewers.SERVER_MEMORY_LIMIT
+
+
+def test_the_focus_follower_is_the_one_drawn(tmp_path):
+    """``--focus 3``: the sensing sphere follows F3, the α lines are α_3j; a follower the
+    run does not have is refused by name."""
+    recs = synthetic_records()
+    path = _save(tmp_path, recs, focus=3)
+    _, centers = _column(path, "/world/sensing/focus", "Ellipsoids3D:centers")
+    np.testing.assert_allclose(centers[0][0], recs[0]["q"][2], rtol=1e-6)
+    _, alpha = _column(path, "/series/alpha_focus", "Scalars:scalars")
+    assert alpha[-1] == pytest.approx(recs[ROUNDS - 1]["alpha"][2, [j for j in range(N + 1) if j != 3]].tolist())
+    with pytest.raises(MonitorError, match=r"--focus 5: the run has followers 1..4"):
+        Monitor("save", tmp_path / "x", synthetic_meta(), focus=5)
+    import zflock
+
+    with pytest.raises(zflock.CliError, match="--focus 0"):
+        zflock.run(zflock.load("paper-case-3", duration_s=0.1), rerun="save", focus=0)

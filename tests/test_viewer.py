@@ -308,7 +308,7 @@ def test_the_layout_read_back_from_the_viewer(headless, tmp_path, n):
         counts[v.name] = sum(series.get(path, 1) for path in schema if any(_matches(e, path) for e in exprs))
     assert counts and max(counts.values()) <= 16, {k: v for k, v in counts.items() if v > 16}
     if n > 8:
-        assert any("band over followers" in nm for nm in names) and any("F1–F16" in nm for nm in names), names
+        assert any("(band)" in nm for nm in names) and any("F1–F16" in nm for nm in names), names
 
     # the adaptation view: θ̂_i − θ̂_i(0) from 0, each follower's line spanning a good part
     # of the view's own range (the old view drew θ̂ on the true masses' axis, flat)
@@ -345,8 +345,8 @@ def test_two_layouts_in_one_viewer_each_keep_their_own(headless, tmp_path):
     end = time.monotonic() + 15
     while True:
         names_b = {v.name for v in headless.client.get_state().views}
-        if any("band over followers" in nm for nm in names_b):
+        if any("(band)" in nm for nm in names_b):
             break
         assert time.monotonic() < end, f"the second run shows the first one's layout: {sorted(names_b)}"
         time.sleep(0.2)
-    assert not any("band over followers" in nm for nm in names_a)
+    assert not any("(band)" in nm for nm in names_a)

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from orchestrator.monitor.derive import LINES_MAX, PAGE_SERIES, MonitorMeta, pages
+from orchestrator.monitor.derive import LINES_MAX, PAGE_SERIES, MonitorError, MonitorMeta, pages
 
 PAGE_HZ = 25.0
 """Rows per simulated second of the per-follower lines beside a band (large flocks): a
@@ -118,7 +118,7 @@ class Plan:
         return f"{self.quantities[key].folder()}/band"
 
     def band_title(self, key: str) -> str:
-        return f"{self.quantities[key].title} · band over followers"
+        return f"{self.quantities[key].title} (band)"
 
     def page_title(self, key: str, first: int, last: int) -> str:
         return f"{self.quantities[key].short}: F{first}–F{last}"
@@ -169,8 +169,13 @@ def camera(meta: MonitorMeta) -> tuple[tuple[float, float, float], tuple[float, 
     return tuple(float(x) for x in eye), tuple(float(x) for x in center)
 
 
-def plan(meta: MonitorMeta) -> Plan:
+def plan(meta: MonitorMeta, focus: int | None = None) -> Plan:
+    """What the live view of a run with ``meta`` shows; ``focus``: the follower whose
+    sensing sphere and α_ij lines are drawn (default 1)."""
     n = meta.n_followers
+    focus = 1 if focus is None else focus
+    if isinstance(focus, bool) or not isinstance(focus, int) or not 1 <= focus <= n:
+        raise MonitorError(f"--focus {focus!r}: the run has followers 1..{n}")
     aggregate = n > LINES_MAX
     pnames = meta.param_names
     theta_tail = tuple(pnames) if len(pnames) > 1 else ("",)
@@ -193,7 +198,7 @@ def plan(meta: MonitorMeta) -> Plan:
     trail_s = trail_seconds(meta)
     T = meta.duration_s or trail_s
     return Plan(
-        meta=meta, aggregate=aggregate, quantities=quantities, follower_pages=follower_pages, focus=1,
+        meta=meta, aggregate=aggregate, quantities=quantities, follower_pages=follower_pages, focus=focus,
         labels_all=n <= 16, point_radius_ui=8.0 if n <= 8 else (6.0 if n <= 16 else (4.5 if n <= 64 else 3.0)),
         trail_s=trail_s, trail_every=max(1, int(round(trail_s / TRAIL_POINTS / dt))),
         heat_every=max(1, int(round(max(1.0, T / 600.0) / dt))), flash_s=max(2.0, trail_s / 10.0),
@@ -264,14 +269,12 @@ def blueprint(p: Plan):
             timeline_columns=[rre_b.TimelineColumn(TIMELINE_TIME), rre_b.TimelineColumn(TIMELINE_ROUND, visible=False)],
             text_log_columns=[rre_b.TextLogColumn("LogLevel"), rre_b.TextLogColumn("Body"),
                               rre_b.TextLogColumn("EntityPath", visible=False)]))
-    left = rrb.Vertical(flock, status, events, row_shares=[7, 1, 2.2])
-
     graph = ["/series/graph/lambda_min_H", "/series/graph/zero"] + (
         ["/series/graph/lambda_min_H_delivered"] if m.links_impaired else [])
     flocking = [
         quantity_view("velocity_error"),
         ts("distances [m] against d̄, R and collision", ["/series/distances/**"],
-           legend="RightBottom", series=3 + 3),
+           legend="RightTop", series=3 + 3),
         ts("λmin(H) > 0: the leader reaches every follower", graph, legend="RightBottom", series=len(graph)),
         ts("V (Lyapunov function): must not grow", ["/series/lyapunov"], series=1),
         quantity_view("u_norm"),
@@ -290,22 +293,23 @@ def blueprint(p: Plan):
         ts("memory [MB]", ["/health/memory"], series=5),
         ts("queues and rejected messages", ["/health/queues"], series=3),
     ]
-    columns = [rrb.Vertical(*flocking), rrb.Vertical(*estimator)]
-    shares = [36, 22, 22]
-    if m.faults:
+    left = [flock, status, events]
+    left_shares = [7, 1, 2.2]
+    if m.faults:  # what failed, where: under the flock it is about
         faults = []
         if m.links_impaired:
             faults += [ts("measurements lost per round", ["/faults/lost"], series=1),
-                       rrb.BarChartView(origin="/faults/lost_by_follower",
-                                        name="lost so far, by follower i",
+                       rrb.BarChartView(origin="/faults/lost_by_follower", name="lost so far, by follower i",
                                         plot_legend=rrb.PlotLegend(visible=False))]
         if p.fault_lanes:
             faults.append(rrb.StateTimelineView(origin="/faults/state", name="followers: answering, lost, saturated"))
-        health = health[:3] + faults + health[3:4]
-    columns.append(rrb.Vertical(*health))
-    shares.append(20)
+        left.insert(1, rrb.Horizontal(*faults))
+        left_shares = [5.5, 2.2, 1, 2.2]
+    columns = [rrb.Vertical(*left, row_shares=left_shares), rrb.Vertical(*flocking), rrb.Vertical(*estimator),
+               rrb.Vertical(*health)]
+    shares = [36, 22, 22, 20]
     return rrb.Blueprint(
-        rrb.Horizontal(left, *columns, column_shares=shares),
+        rrb.Horizontal(*columns, column_shares=shares),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline=TIMELINE_TIME, state="collapsed"),

@@ -92,6 +92,13 @@ def _rr():
     return rr
 
 
+def _sender_order(name: str) -> tuple:
+    """plant, leader, orchestrator, then agent-1, agent-2, ... in number order."""
+    if name.startswith("agent-") and name[6:].isdigit():
+        return (1, int(name[6:]), "")
+    return (0, 0, name)
+
+
 class Monitor:
     """Feeds one run's telemetry into Rerun.
 
@@ -117,7 +124,8 @@ class Monitor:
 
     def __init__(self, mode: str, run_dir: Path, meta: dict, url: str | None = None, *,
                  rrd_name: str = "monitor.rrd", recording_id: str | None = None,
-                 flush_interval_s: float | None = None, world_every: int | None = None) -> None:
+                 flush_interval_s: float | None = None, world_every: int | None = None,
+                 focus: int | None = None) -> None:
         if mode not in MODES:
             raise MonitorError(f"unknown --rerun mode {mode!r}; one of {', '.join(MODES)}")
         self.mode = mode
@@ -130,6 +138,8 @@ class Monitor:
         self._lock = threading.Lock()  # guards _pending, _events, _health and _closed
         self._send_lock = threading.RLock()  # serialises everything sent to rerun
         self._pending: list[dict] = []
+        self._queued_k: int | None = None  # the last round handed to log_records (events default to it)
+        self._queued_t = None
         self._events: list[tuple[int | None, float | None, str, str]] = []
         self._health: list[dict] = []
         if flush_interval_s is None:
@@ -141,7 +151,7 @@ class Monitor:
         if mode == "off":
             return
         self.meta = MonitorMeta.from_dict(meta)
-        self.plan = lay.plan(self.meta)
+        self.plan = lay.plan(self.meta, focus)
         self._init_state(world_every)
         live = self._open_live(mode, url)  # fails fast, before rerun is imported
         try:
@@ -323,7 +333,7 @@ class Monitor:
         self._lines_style("/health/rate/rounds_per_s", ["rounds/s"], [(120, 220, 255)], [2.0])
         self._lines_style("/health/rate/pace", ["paced: pace / dt"], [(255, 200, 80)], [1.0])
         self._lines_style("/health/round_ms", ["median", "p99"], [(120, 220, 255), (255, 140, 60)], [2.0, 1.2])
-        procs = ["plant", "leader", "orchestrator", "followers: max", "followers: median"]
+        procs = ["plant", "leader", "orchestrator", "followers max", "followers median"]
         pcols = [(255, 120, 60), (255, 200, 0), (200, 200, 200), (120, 170, 255), (120, 220, 255)]
         self._lines_style("/health/cpu", procs, pcols, [1.5] * 5)
         self._lines_style("/health/memory", procs, pcols, [1.5] * 5)
@@ -346,10 +356,15 @@ class Monitor:
         ``flush_interval_s`` is 0)."""
         if self._rec is None:
             return
+        records = list(records)
         with self._lock:
             if self._closed:
                 return
             self._pending.extend(records)
+            for r in records:
+                k = r.get("k")
+                if isinstance(k, int) and (self._queued_k is None or k > self._queued_k):
+                    self._queued_k, self._queued_t = k, r.get("t")
             backlog = len(self._pending) > self._max_pending
         if self._worker is None or backlog:
             self.flush()
@@ -362,6 +377,8 @@ class Monitor:
         if self._rec is None or self._closed:
             return
         with self._lock:
+            if k is None and self._queued_k is not None:  # the last round handed over before it
+                k, t = self._queued_k, (self._queued_t if t is None else t)
             self._events.append((k, t, str(text), _LEVELS.get(str(level).lower(), "INFO")))
         if self._worker is None:
             self.flush()
@@ -500,7 +517,7 @@ class Monitor:
                 k, t = (self._last_k or 0), (self._t_of_last if t is None else float(t))
             elif t is None:
                 t = int(k) * (self.meta.dt_s or 0.0)
-            senders = [s for *_, s, _ in items if s]
+            senders = sorted((s for *_, s, _ in items if s), key=_sender_order)
             if len(items) == 1 or len(senders) != len(items):
                 for _, _, _, text in items:
                     ks.append(int(k)), ts.append(float(t)), texts.append(text), levels.append(key[0])
@@ -702,9 +719,9 @@ class Monitor:
         self._per_follower("gains", ka, ta, b.beta)
         self._scalars("/series/gains/alpha", ka, ta, alpha_summary(b.alpha, self._alpha_ever))
         f = p.focus
-        if self._focus_cols is None:
-            ever = np.flatnonzero(self._alpha_ever[f - 1])
-            cols = [j for j in ever if j != f] or [j for j in range(n + 1) if j != f]
+        if self._focus_cols is None:  # every other agent up to 16 followers; beyond, its neighbours so far
+            ever = [j for j in np.flatnonzero(self._alpha_ever[f - 1]) if j != f]
+            cols = [j for j in range(n + 1) if j != f] if n <= lay.PAGE_SERIES or not ever else ever
             self._focus_cols = np.asarray(cols[:lay.PAGE_SERIES], dtype=np.int64)
             names = [f"α_{f}{agent_label(int(j)).replace('F', '') if j else '0'} ({agent_label(int(j))})"
                      for j in self._focus_cols]
@@ -770,10 +787,10 @@ class Monitor:
         total = int(w.sum())
         if total and self._lost_window_idx is not None:
             top = np.argsort(-w, kind="stable")[:3]
-            most = ", ".join(f"F{i + 1} {int(w[i])}" for i in top if w[i] > 0)
+            most = ", ".join(f"F{i + 1} {int(w[i]):,}" for i in top if w[i] > 0)
             t0 = self._lost_window_idx * FAULT_SUMMARY_S
-            self._send_events([k], [t], [f"{total} measurements lost in t = {t0:g}–{t0 + FAULT_SUMMARY_S:g} s "
-                                         f"(most: {most}; the scenario's [network] model)"], ["INFO"])
+            self._send_events([k], [t], [f"{total:,} measurements lost in t = {t0:g}–{t0 + FAULT_SUMMARY_S:g} s "
+                                         f"(most: {most})"], ["INFO"])
         self._lost_window = np.zeros_like(w)
 
     def _log_lanes(self, b) -> None:
@@ -879,11 +896,11 @@ class Monitor:
         parts.append(f"on follower loss: {m.loss_policy}")
         faults = []
         if m.links_impaired:
-            faults.append(f"{int(self._lost_by_follower.sum())} measurements lost")
+            faults.append(f"{int(self._lost_by_follower.sum()):,} measurements lost")
         if m.saturation:
-            faults.append(f"{self._saturated_rounds} saturated inputs")
+            faults.append(f"{self._saturated_rounds:,} saturated inputs")
         if m.outages:
-            faults.append(f"{self._outage_rounds} follower-rounds lost")
+            faults.append(f"{self._outage_rounds:,} follower-rounds lost")
         faults.append(f"{self._edges_added} edges added, {self._edges_lost} lost")
         parts.append("faults: " + ", ".join(faults) if len(faults) > 1 else faults[0])
         kern = h.get("kernels") or m.kernels
