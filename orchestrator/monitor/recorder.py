@@ -868,7 +868,7 @@ class Monitor:
         self._last_health = s
 
     def status_text(self) -> str:
-        """The one-line status: round k of K, time, rate and round time, ETA, pace, the
+        """The one-line status: rounds done of K, time, rate and round time, ETA, pace, the
         loss policy, faults so far, the kernels (markdown)."""
         m = self.meta
         k = self._last_k
@@ -877,11 +877,13 @@ class Monitor:
         parts = []
         if k is None:
             parts.append("waiting for the first round")
-        else:
-            done = "**finished**: " if self._ended else ("**paused** at " if h.get("paused") else "")
-            of = f" of {K}" if K is not None else ""
+        else:  # rounds done, as the progress line counts them: the last record logged is round done − 1
+            done = k if self._ended else k + 1
+            t_done = self._t_of_last + (0.0 if self._ended else (m.dt_s or 0.0))
+            how = "**finished**: " if self._ended else ("**paused** after " if h.get("paused") else "")
+            of = f" of {K:,}" if K is not None else ""
             T = f" of {m.duration_s:g}" if m.duration_s else ""
-            parts.append(f"{done}round **{k}**{of} · t = {self._t_of_last:.2f}{T} s")
+            parts.append(f"{how}**{done:,}**{of} rounds · t = {t_done:.2f}{T} s")
         rate = h.get("rounds_per_s") if isinstance(h.get("rounds_per_s"), (int, float)) else self._rate_est
         if rate:
             text = f"{rate:,.0f} rounds/s"
@@ -890,7 +892,7 @@ class Monitor:
                 text += f" (round {p50:.2f} ms, p99 {p99:.2f} ms)"
             parts.append(text)
             if k is not None and K is not None and not self._ended and not h.get("paused") and rate > 0:
-                parts.append(f"ETA {max(0, K - k) / rate:,.0f} s")
+                parts.append(f"ETA {max(0, K - k - 1) / rate:,.0f} s")
         pace = h.get("pace", m.pace)
         parts.append("as fast as it goes" if not pace else f"pace ×{pace:g}")
         parts.append(f"on follower loss: {m.loss_policy}")
