@@ -100,7 +100,7 @@ from typing import TYPE_CHECKING, Callable, Iterable
 import zenoh
 
 from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, call_health, kernels_in_use, make_sample
-from orchestrator.procgroup import signal_groups, stop_groups
+from orchestrator.procgroup import lower_this_thread, signal_groups, stop_groups
 from orchestrator.progress import RunProgress
 from orchestrator.runlog import RunLogWriter, StoreError
 from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
@@ -1374,6 +1374,7 @@ class _MonitorFeed:
     health_failed: BaseException | None = None
 
     def _run(self) -> None:
+        lower_this_thread()  # V and the view's records: after the rounds (procgroup.BACKGROUND_NICE)
         while True:
             item = self._q.get()
             if item is None:

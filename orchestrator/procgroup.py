@@ -9,6 +9,21 @@ import time
 from typing import Iterable, Sequence
 
 TERM_THEN_KILL = ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0))
+BACKGROUND_NICE = 10
+"""The nice value of the threads that only watch a run (the live view's): on 2 cores
+shared with the plant and every follower, the rounds get the CPU first."""
+
+
+def lower_this_thread(nice: int = BACKGROUND_NICE) -> bool:
+    """Give the calling thread (not its process) a lower CPU priority, on Linux, where a
+    thread's nice value is its own (setpriority on its thread id); True if it took.  What
+    it does then only waits for the CPU the rounds leave: the live view lags, never the run."""
+    try:
+        tid = __import__("threading").get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, max(os.getpriority(os.PRIO_PROCESS, tid), nice))
+        return True
+    except (AttributeError, OSError):
+        return False
 
 
 def signal_groups(procs: Iterable, sig: int, wait_s: float) -> list:

@@ -650,3 +650,18 @@ def test_the_focus_follower_is_the_one_drawn(tmp_path):
 
     with pytest.raises(zflock.CliError, match="--focus 0"):
         zflock.run(zflock.load("paper-case-3", duration_s=0.1), rerun="save", focus=0)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a thread's own nice value is Linux's")
+def test_the_monitors_thread_yields_the_cpu_to_the_rounds(tmp_path):
+    """The live view's worker runs at nice 10 (the rounds first, on 2 cores shared with
+    every follower); the thread that made the Monitor keeps its priority."""
+    from orchestrator.procgroup import BACKGROUND_NICE
+
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0.05) as mon:
+        end = time.monotonic() + 5
+        while os.getpriority(os.PRIO_PROCESS, mon._worker.native_id) < BACKGROUND_NICE:
+            assert time.monotonic() < end, "the worker's priority was not lowered"
+            time.sleep(0.01)
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine

@@ -49,6 +49,7 @@ from orchestrator.monitor.derive import (
     edge_pairs, follower_colors, record_problem, run_starts, stack, theta_errors,
 )
 from orchestrator.monitor.viewers import normalise_url, port_open, spawn_native, start_web_server, stop_viewer
+from orchestrator.procgroup import lower_this_thread
 
 log = logging.getLogger(__name__)
 
@@ -423,6 +424,7 @@ class Monitor:
                 self._log_status()
 
     def _run_worker(self) -> None:
+        lower_this_thread()  # the view waits for the CPU the rounds leave (procgroup.BACKGROUND_NICE)
         while not self._stop.wait(self._flush_interval):
             try:
                 self.flush()
