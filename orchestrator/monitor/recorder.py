@@ -46,7 +46,7 @@ import numpy as np
 from orchestrator.monitor import layout as lay
 from orchestrator.monitor.derive import (
     MonitorError, MonitorMeta, agent_label, alpha_heat, alpha_summary, band, derive, edge_label, edge_mask,
-    edge_pairs, follower_colors, record_problem, run_starts, stack, theta_errors,
+    edge_pairs, follower_colors, lambda_min_h, record_problem, run_starts, stack, theta_errors,
 )
 from orchestrator.monitor.viewers import normalise_url, port_open, spawn_native, start_web_server, stop_viewer
 from orchestrator.procgroup import lower_this_thread
@@ -221,7 +221,7 @@ class Monitor:
     # ----------------------------------------------------------------- state
 
     def _init_state(self, world_every: int | None) -> None:
-        m, p = self.meta, self.plan
+        m = self.meta
         n = m.n_followers
         self._colors = follower_colors(n)
         self._agent_colors = np.vstack([np.asarray(LEADER_COLOR, dtype=np.uint8)[None], self._colors])
@@ -312,7 +312,7 @@ class Monitor:
         for key in p.quantities:
             self._quantity_style(key)
         if m.saturation:
-            self._lines_style("/series/u_norm/limit", ["u_max_N (plant.u_max_N)"], [(255, 60, 60)], [1.5])
+            self._lines_style("/series/u_norm/limit", ["u_max_N (plant.u_max_N)"], [(255, 255, 255)], [2.0])
         self._lines_style("/series/distances/min_pair", ["closest pair"], [(255, 255, 255)], [2.5])
         self._lines_style("/series/distances/nn_max", ["nearest: max"],
                           [(120, 170, 255)], [1.2])
@@ -555,7 +555,6 @@ class Monitor:
         n, R = m.n_followers, m.sensing_radius_m
         b = stack(records, n)
         d = derive(b, R, self._lam_cache)
-        idx = self._index(b.k, b.t)
         ev: list[tuple[int, float, str, str]] = []
 
         # --- the 3-D scene's rows: every round, or every world_every-th (and every change of
@@ -686,7 +685,6 @@ class Monitor:
             self._rate_ref = (now, int(b.k[-1]))
         self._last_k = int(b.k[-1])
         self._t_of_last = float(b.t[-1])
-        del idx
 
     def _edges(self, kind: str, mask: np.ndarray, P: np.ndarray, index: list) -> None:
         rr = _rr()
@@ -780,8 +778,6 @@ class Monitor:
             self._log_lanes(b)
 
     def _lam_delivered(self, delivered: np.ndarray) -> np.ndarray:
-        from orchestrator.monitor.derive import lambda_min_h
-
         return lambda_min_h(delivered, self._lam_cache_delivered)
 
     def _summarise_lost(self, k: int, t: float) -> None:
