@@ -101,6 +101,8 @@ import zenoh
 
 from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, call_health, kernels_in_use, make_sample
 from orchestrator.procgroup import lower_this_thread, signal_groups, stop_groups
+from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventLog  # noqa: F401
+from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed
 from orchestrator.progress import RunProgress
 from orchestrator.runlog import RunLogWriter, StoreError
 from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
@@ -122,9 +124,6 @@ GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by 
 DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces (from the last batch taken in)
 CLAIM_CONFIRM_S = 2.0  # an abort claim stands once the plant is gone, or this long after it with no round logged
 WATCHDOG_MARGIN_S = 2.0  # beyond runtime.round_timeout_s: no round logged for that long and the run is stuck
-EVENT_LINES_PER_S = 100  # events.log lines per sender per second; beyond, counted
-MONITOR_BACKLOG = 2048  # telemetry batches waiting for the monitor; beyond, the monitor skips (and counts) them
-MONITOR_BACKLOG_BYTES = 128 * 2**20  # and the most bytes of their arrays (a batch at N = 64 is megabytes)
 
 
 class DistributedError(RuntimeError):
@@ -235,7 +234,6 @@ class DistributedRun:
         self.last_error: dict[str, str] = {}  # process name -> its last error event
         self.final_logged = False
         self.signal_received: int | None = None
-        self._joined: set[str] = set()  # processes whose join is in events.log
         self.claims: list[_Claim] = []  # end events on event/plant, not yet confirmed or refuted
         self.refuted: list[str] = []  # end events on event/plant that the run went on after (forged)
         self.forged_stops: list[str] = []  # texts of stops on event/orchestrator (never this orchestrator's)
@@ -245,11 +243,8 @@ class DistributedRun:
         self._last_progress = time.monotonic()
         self._events_seen: deque[bytes] = deque(maxlen=4096)  # digests of the events taken, to drop replays
         self._events_seen_set: set[bytes] = set()
-        self._ev_lines: dict[str, int] = {}  # sender -> lines this second
-        self._ev_suppressed: dict[str, int] = {}
-        self._ev_window_t0 = time.monotonic()
-        self.feed: _MonitorFeed | None = None
-        self._events_file = None
+        self.feed: MonitorFeed | None = None
+        self.events: EventLog | None = None  # logs/events.log, once the run has begun
         self.store_error: str | None = None  # the first disk error (store or events.log): it ends the run
         self.result = DistributedResult(wall_s=0.0, error=None)
         self.tolerant = records_answered(sc.runtime.on_follower_loss)
@@ -524,17 +519,14 @@ class DistributedRun:
             self._log_line("orchestrator", "error", f"telemetry: {text}")
 
     def _log_line(self, sender: str, level: str, text: str) -> None:
-        text = wire.printable(text)
-        line = f"{time.strftime('%H:%M:%S')} [{wire.printable(sender)}] {level}: {text}\n"
-        if self._events_file is not None:
-            try:
-                self._events_file.write(line)
-                self._events_file.flush()
-            except OSError as exc:  # a full disk: no more events.log, and the run stops
-                self._events_file = None
-                self.store_error = self.store_error or f"cannot write {self.run_dir / 'logs' / 'events.log'}: {exc.strerror}"
-        if self.feed is not None:  # events are few (joins, leaves, rejections, the end): rate-limited below
-            self.feed.event(f"[{sender}] {text}", level)
+        if self.events is not None:
+            self.events.line(sender, level, text)
+        elif self.feed is not None:
+            self.feed.event(f"[{sender}] {wire.printable(text)}", level)
+
+    def _disk_error(self, text: str) -> None:
+        """A write to the run directory failed (a full disk): the run stops with the first."""
+        self.store_error = self.store_error or text
 
     def _report_rejects(self, text: str, total: int) -> None:
         self._log_line("orchestrator", "warning", text)
@@ -582,7 +574,7 @@ class DistributedRun:
             # the plant declares its token before it sends "ready", but the token's news
             # travels another way and can come second: the join goes first in events.log
             self._log_presence("joined", "plant")
-        if ev.kind in ("log", "rejected") and not self._may_log(sender):
+        if ev.kind in ("log", "rejected") and self.events is not None and not self.events.may_log(sender):
             pass
         else:
             self._log_line(sender, ev.level, ev.text)
@@ -600,15 +592,6 @@ class DistributedRun:
         if isinstance(st.get("rejected"), int):
             self.result.rejected[sender] = st["rejected"]
         return ev
-
-    def _may_log(self, sender: str) -> bool:
-        """At most EVENT_LINES_PER_S log lines a second from one sender in events.log."""
-        n = self._ev_lines.get(sender, 0) + 1
-        self._ev_lines[sender] = n
-        if n <= EVENT_LINES_PER_S:
-            return True
-        self._ev_suppressed[sender] = self._ev_suppressed.get(sender, 0) + 1
-        return False
 
     # ------------------------------------------------------------------ pace, pause, health
 
@@ -746,14 +729,8 @@ class DistributedRun:
         now = time.monotonic()
         if self._t_ready is not None and now >= self._health_due:
             self._health_tick()
-        if now - self._ev_window_t0 >= 1.0:
-            for sender, count in self._ev_suppressed.items():
-                self._log_line("orchestrator", "warning",
-                               f"{count} more events from {sender} in the last {now - self._ev_window_t0:.1f} s "
-                               f"not shown (more than {EVENT_LINES_PER_S} a second)")
-            self._ev_lines.clear()
-            self._ev_suppressed.clear()
-            self._ev_window_t0 = now
+        if self.events is not None:
+            self.events.tick()
         if self.feed is not None and self.feed.failed is not None:
             exc, self.feed = self.feed.failed, None
             self._log_line("orchestrator", "warning", f"monitor failed, disabled: {type(exc).__name__}: {exc}")
@@ -771,7 +748,7 @@ class DistributedRun:
             write_scenario(sc, self.scenario_path)
         self.env = child_env(self.opts)
         try:
-            self._events_file = open(logs / "events.log", "a", encoding="utf-8")
+            self.events = EventLog(logs / "events.log", on_disk_error=self._disk_error)
             writer = RunLogWriter(self.run_dir, self.meta)
         except (OSError, StoreError) as exc:
             raise DistributedError(f"cannot write the run directory: {exc}") from None
@@ -786,7 +763,7 @@ class DistributedRun:
         display.set_pace(self.pace)
         self.health_log = HealthLog(logs / "health.jsonl")
         if self.monitor is not None:
-            self.feed = _MonitorFeed(self.monitor)
+            self.feed = self.events.feed = MonitorFeed(self.monitor)
         try:
             if self.use_forkserver:  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
                 from orchestrator.forkserver import ForkServer
@@ -966,8 +943,8 @@ class DistributedRun:
             self.result.signal = self.signal_received
             self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
             self._write_report()
-            if self._events_file is not None:
-                self._events_file.close()
+            if self.events is not None:
+                self.events.close()
             if self.health_log is not None:
                 self.health_log.close()
             self._restore_signals(old_handlers)
@@ -1100,14 +1077,8 @@ class DistributedRun:
         return kind, item, ev
 
     def _log_presence(self, kind: str, name) -> None:
-        """A join (once per process) or a leave, to events.log.  A leave is news, not a
-        failure: every process leaves at the end, and a loss mid-run is reported as an
-        error by whoever notices it (the plant's abort, the orchestrator's end)."""
-        if kind == "joined" and name not in self._joined:
-            self._joined.add(name)
-            self._log_line(name, "info", "joined the run (liveliness token declared)")
-        elif kind == "left":
-            self._log_line(name, "info", "left the run (liveliness token gone)")
+        if self.events is not None:
+            self.events.presence(kind, name)
 
     # ------------------------------------------------------------------ the verdict
 
@@ -1328,92 +1299,9 @@ def _process_state(pid: int) -> str | None:
         return None
 
 
-class _MonitorFeed:
-    """The live view's own queue and thread: the orchestrator hands each batch of records
-    (and each events.log line) over and goes on, so a monitor slower than the run never
-    holds up the collection of telemetry.  Up to MONITOR_BACKLOG batches and
-    MONITOR_BACKLOG_BYTES bytes of their arrays wait (zflock/net/inbox.py ``Backlog``) — the
-    monitor then lags; beyond that it skips batches (``dropped``; the run's log has them
-    all).  ``close`` waits for the backlog.  A monitor that raises on records is disabled
-    (``failed``); one that cannot show events only loses the events."""
-
-    def __init__(self, monitor, max_batches: int = MONITOR_BACKLOG, max_bytes: int = MONITOR_BACKLOG_BYTES):
-        self.monitor = monitor
-        self.backlog = Backlog(max_batches, max_bytes)
-        self.dropped = 0
-        self.failed: BaseException | None = None
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._run, name="zflock-monitor-feed", daemon=True)
-        self._thread.start()
-
-    @staticmethod
-    def batch_bytes(records: list[dict]) -> int:
-        """The bytes a batch holds: its arrays' buffers, plus a little per other value."""
-        return sum(getattr(value, "nbytes", 64) for record in records for value in record.values())
-
-    def records(self, records: list[dict]) -> None:
-        if self.failed is not None:
-            return
-        size = self.batch_bytes(records)
-        if not self.backlog.admit(size):
-            self.dropped += 1
-            return
-        self._q.put(("records", (records, size)))
-
-    def event(self, text: str, level: str) -> None:
-        if self.failed is None and self.backlog.items < self.backlog.max_items:
-            self._q.put(("event", (text, level)))
-
-    def health(self, sample: dict) -> None:
-        """A health sample (orchestrator/health.py) for ``monitor.health``: skipped if the
-        monitor has no such method or it once raised (``health_failed``)."""
-        if (self.failed is None and self.health_failed is None and getattr(self.monitor, "health", None) is not None
-                and self.backlog.items < self.backlog.max_items):
-            self._q.put(("health", sample))
-
-    health_failed: BaseException | None = None
-
-    def _run(self) -> None:
-        lower_this_thread()  # V and the view's records: after the rounds (procgroup.BACKGROUND_NICE)
-        while True:
-            item = self._q.get()
-            if item is None:
-                return
-            what, data = item
-            if what == "records":
-                data, size = data
-                self.backlog.release(size)
-                if self.failed is None:
-                    try:
-                        self.monitor.log_records(data)
-                    except Exception as exc:  # noqa: BLE001 - a viewer problem must not cost the run
-                        self.failed = exc
-            elif what == "health":
-                if self.failed is None and self.health_failed is None:
-                    try:
-                        self.monitor.health(data)
-                    except Exception as exc:  # noqa: BLE001 - a viewer problem must not cost the run
-                        self.health_failed = exc
-            elif self.failed is None:
-                try:
-                    self.monitor.event(*data)
-                except Exception:  # noqa: BLE001
-                    pass
-
-    def close(self, stuck_s: float = 30.0) -> None:
-        """Wait for the backlog — as long as the monitor takes batches in; one that has
-        taken none for ``stuck_s`` is left behind (``stuck``)."""
-        self._q.put(None)
-        while self._thread.is_alive():
-            waiting = self.backlog.items
-            self._thread.join(stuck_s)
-            if self._thread.is_alive() and self.backlog.items >= waiting:
-                self.stuck = True
-                return
-
-    stuck = False
-
-
 def run_distributed(sc, run_dir: Path, run_id: str, meta: dict, **kw) -> DistributedResult:
     """Run ``sc`` as separate processes into ``run_dir`` (see ``DistributedRun``)."""
     return DistributedRun(sc, run_dir, run_id, meta, **kw).run()
+
+
+_MonitorFeed = MonitorFeed  # the name tests and older code use
