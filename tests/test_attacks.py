@@ -113,30 +113,30 @@ def test_the_end_awaited_after_the_plant_left_is_its_own_finished_not_a_forged_o
     run.claims.append(_Claim(forged, time.monotonic(), 30))
     queued = [("tel", None), ("ev", real)]
 
-    def pump(writer, timeout_s):  # the final record, then the plant's own end event
+    def pump(timeout_s):  # the final record, then the plant's own end event
         kind, ev = queued.pop(0) if queued else (None, None)
         if kind == "tel":
-            run.final_logged, run.rounds_logged, run.last_k = True, planned, planned - 1
+            run.telemetry.final_logged, run.telemetry.rounds_logged, run.telemetry.last_k = True, planned, planned - 1
         elif ev is not None:
             run.claims.append(_Claim(ev, time.monotonic(), planned))
         return kind, None, ev
 
     run._pump = pump
-    ended = run._await_end_event(None, 1.0)
-    assert run.final_logged and ended is not None and run._verdict(None, ended) is None
+    ended = run._await_end_event(1.0)
+    assert run.telemetry.final_logged and ended is not None and run._verdict(None, ended) is None
 
     lone = DistributedRun(sc, tmp_path, "zt-endwait2", {})
     lone.claims.append(_Claim(forged, time.monotonic(), 30))
-    lone._pump = lambda writer, timeout_s: (time.sleep(timeout_s), (None, None, None))[1]
+    lone._pump = lambda timeout_s: (time.sleep(timeout_s), (None, None, None))[1]
     t0 = time.monotonic()
-    assert lone._await_end_event(None, 0.2) is forged and time.monotonic() - t0 >= 0.2
+    assert lone._await_end_event(0.2) is forged and time.monotonic() - t0 >= 0.2
 
     abort = wire.Event("abort", "error", "agent-2 is gone", "plant", 40, who="agent-2")
     aborted = DistributedRun(sc, tmp_path, "zt-endwait3", {})
-    aborted.last_k = 39
+    aborted.telemetry.last_k = 39
     aborted.claims.append(_Claim(abort, time.monotonic(), 40))
-    aborted._pump = lambda writer, timeout_s: pytest.fail("a standing abort needs no more messages")
-    assert aborted._await_end_event(None, 5.0) is abort
+    aborted._pump = lambda timeout_s: pytest.fail("a standing abort needs no more messages")
+    assert aborted._await_end_event(5.0) is abort
 
 
 def test_a_forged_finished_then_a_lost_plant_names_what_is_missing(tmp_path, run_ids):
@@ -353,7 +353,7 @@ def test_a_burst_of_junk_on_every_key_leaves_the_run_as_it_was(tmp_path, run_ids
             return False
         out.wait_linked()
         state["s"] = _flood(out, 1000, sc.n_followers, captured)
-        state["rounds"] = run.rounds_logged
+        state["rounds"] = run.telemetry.rounds_logged
         return True
 
     attack = once(burst)
@@ -377,7 +377,7 @@ def test_a_flood_of_100000_junk_messages_on_every_key_leaves_the_numbers_bit_for
 
         def go():
             state["s"] = _flood(out, 100_000, sc.n_followers, captured)
-            state["rounds_after"] = run.rounds_logged
+            state["rounds_after"] = run.telemetry.rounds_logged
 
         state["thread"] = threading.Thread(target=go, daemon=True)
         state["thread"].start()

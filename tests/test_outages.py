@@ -313,9 +313,9 @@ def test_the_verdict_takes_the_outages_from_the_telemetry_and_rejects_a_differen
 
     def verdict(claimed, total, final=True):
         run = DistributedRun(sc, tmp_path, "zt-verdict", {})
-        run.rounds_logged, run.final_logged = sc.rounds, final
+        run.telemetry.rounds_logged, run.telemetry.final_logged = sc.rounds, final
         for k in range(sc.rounds):
-            run.outage_tracker.feed(k, np.array([True, k < 4, True, True]))
+            run.telemetry.outage_tracker.feed(k, np.array([True, k < 4, True, True]))
         ended = wire.Event("finished", "info", "done", "plant", sc.rounds,
                            stats={"rounds": sc.rounds, "outages": claimed, "outages_total": total})
         return run._verdict(None, ended), run.result.outages
@@ -348,7 +348,7 @@ def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
     kills: list = []
 
     def rejoined(run) -> bool:
-        seen = run.outage_tracker.outages
+        seen = run.telemetry.outage_tracker.outages
         return bool(seen) and seen[0]["to_round"] is not None
 
     def on_round(run, rounds_logged):

@@ -494,7 +494,7 @@ def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_p
                     s.put(keys.control, wire.encode_control("pause", run=rid, seq=10 ** 6 + seq, k=0))
                 time.sleep(0.005)
             done["sent"] = True
-            done["rounds_at_end"] = run.rounds_logged
+            done["rounds_at_end"] = run.telemetry.rounds_logged
         finally:
             for s in sessions:
                 s.close()

@@ -251,7 +251,7 @@ class _Attack:
                     self.body(run)
                 except BaseException as exc:  # noqa: BLE001 - reported by the test
                     self.error = exc
-                self.rounds_at_end = run.rounds_logged
+                self.rounds_at_end = run.telemetry.rounds_logged
 
             self.thread = threading.Thread(target=go, daemon=True)
             self.thread.start()

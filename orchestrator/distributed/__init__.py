@@ -99,15 +99,16 @@ from typing import TYPE_CHECKING, Callable, Iterable
 
 import zenoh
 
-from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, call_health, kernels_in_use, make_sample
-from orchestrator.procgroup import lower_this_thread, signal_groups, stop_groups
+from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, kernels_in_use, make_sample
+from orchestrator.procgroup import signal_groups, stop_groups
 from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventLog  # noqa: F401
-from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed
+from orchestrator.distributed.telemetry import TelemetryIntake
+from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed  # noqa: F401
 from orchestrator.progress import RunProgress
 from orchestrator.runlog import RunLogWriter, StoreError
-from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
+from zflock.core.outages import records_answered
 from zflock.net import wire
-from zflock.net.inbox import Backlog, Gate, Inbox, RejectLog
+from zflock.net.inbox import Gate, Inbox, RejectLog
 
 if TYPE_CHECKING:
     from orchestrator.forkserver import ForkedProcess
@@ -227,19 +228,12 @@ class DistributedRun:
         self.ev_gate = Gate("events", max_bytes=self.limits.event, capacity=1024,
                             prefixes=(wire.header_prefix("event", run_id),),
                             explain=lambda d: wire.explain_header(d, "event", run_id))
-        self.assembler = wire.TelemetryAssembler(max_parts=self.limits.telemetry_parts,
-                                                 max_records=self.limits.telemetry_records)
-        self.rounds_logged = 0
-        self.last_k = -1  # the last round logged
         self.last_error: dict[str, str] = {}  # process name -> its last error event
-        self.final_logged = False
         self.signal_received: int | None = None
         self.claims: list[_Claim] = []  # end events on event/plant, not yet confirmed or refuted
         self.refuted: list[str] = []  # end events on event/plant that the run went on after (forged)
         self.forged_stops: list[str] = []  # texts of stops on event/orchestrator (never this orchestrator's)
         self.stop_sent = False
-        self.record_problems: list[str] = []
-        self._conflicts_logged = 0
         self._last_progress = time.monotonic()
         self._events_seen: deque[bytes] = deque(maxlen=4096)  # digests of the events taken, to drop replays
         self._events_seen_set: set[bytes] = set()
@@ -248,7 +242,10 @@ class DistributedRun:
         self.store_error: str | None = None  # the first disk error (store or events.log): it ends the run
         self.result = DistributedResult(wall_s=0.0, error=None)
         self.tolerant = records_answered(sc.runtime.on_follower_loss)
-        self.outage_tracker = OutageTracker(sc.n_followers)
+        self.telemetry = TelemetryIntake(run_id, self.keys.telemetry, self.dims, sc.rounds, self.limits,
+                                         tolerant=self.tolerant, policy=sc.runtime.on_follower_loss,
+                                         note_reject=self.rejects.note, log_line=self._log_line,
+                                         on_batch=self._on_batch)
         self.retired: list[Child] = []  # processes of followers that were started again
         self._restart_due: dict[int, float] = {}  # follower -> when to start it again
         self._restarts: dict[int, int] = {}  # follower -> restarts so far
@@ -446,83 +443,19 @@ class DistributedRun:
 
     # ------------------------------------------------------------------ telemetry and events
 
-    def _handle_telemetry(self, payload: bytes, writer) -> None:
-        try:
-            part = wire.decode_telemetry_part(payload, run=self.run_id)
-            batches = self.assembler.feed(part)
-        except wire.WireError as exc:
-            self.rejects.note(self.keys.telemetry, str(exc), payload)
-            return
-        self._log_conflicts()
-        for _seq, packed in batches:
-            self._take_batch(packed, writer)
-
-    def _log_conflicts(self) -> None:
-        conflicts = self.assembler.conflicts
-        while self._conflicts_logged < len(conflicts):
-            self._log_line("orchestrator", "error", f"telemetry: {conflicts[self._conflicts_logged]} — a process "
-                           "other than the plant publishes on its key (nothing authenticates senders with "
-                           "--security off); the run cannot be reported ok")
-            self._conflicts_logged += 1
-
-    def _take_batch(self, packed: list[bytes], writer) -> None:
-        """Log a released batch's records, in round order; a record out of order is kept out
-        of the log and counted against the verdict."""
-        records = []
-        rounds = self.rounds_planned
-        columns: dict = {}  # the batch's arrays, one block per quantity (when each record decoded compiled)
-        decoded = wire.unpack_records(packed, self.dims, columns)
-        for rec in decoded:  # each a dict, or the WireError it raised
-            if type(rec) is not dict:
-                self.rejects.note(self.keys.telemetry, f"a record of a telemetry batch: {rec}")
-                self._record_problem(f"a telemetry record did not decode ({rec})")
-                continue
-            k, final = rec["k"], rec["final"]
-            want = self.last_k + 1 if not self.final_logged else None
-            if final and (want is None or k != want or k != rounds):
-                self._record_problem(f"a final record for round {k} where round {want} was next "
-                                     f"(the run has {rounds} rounds)")
-                continue
-            if not final and (want is None or k < want or k >= rounds):
-                self._record_problem(f"a record for round {k} where round {want} was next")
-                continue
-            if not final and k > want:
-                self._record_problem(f"rounds {want}..{k - 1} missing from the telemetry")
-            if self.tolerant and not final:
-                answered = rec.get(ANSWERED_KEY)
-                if answered is None:
-                    self._record_problem(f"the record of round {k} has no '{ANSWERED_KEY}' (the run's "
-                                         f"runtime.on_follower_loss is {self.sc.runtime.on_follower_loss!r})")
-                    continue
-                self.outage_tracker.feed(k, answered)
-            records.append(rec)
-            self.last_k = k
-            if final:
-                self.final_logged = True
-            else:
-                self.rounds_logged += 1
-        if records:
-            try:
-                # the batch's rows in one copy per quantity (from the decoder's blocks if every record was taken)
-                writer.write_many(records, columns if len(records) == len(decoded) else None)
-            except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
-                self.store_error = self.store_error or str(exc)
-            self._last_progress = time.monotonic()
-            if self.feed is not None:
-                self.feed.records(records)
-        if self.on_round is not None:
-            self.on_round(self, self.rounds_logged)
-
-    def _record_problem(self, text: str) -> None:
-        if len(self.record_problems) < 20:
-            self.record_problems.append(text)
-            self._log_line("orchestrator", "error", f"telemetry: {text}")
-
     def _log_line(self, sender: str, level: str, text: str) -> None:
         if self.events is not None:
             self.events.line(sender, level, text)
         elif self.feed is not None:
             self.feed.event(f"[{sender}] {wire.printable(text)}", level)
+
+    def _on_batch(self, took: bool) -> None:
+        """After every telemetry batch: the rounds are moving (the watchdog's clock), and
+        ``on_round``."""
+        if took:
+            self._last_progress = time.monotonic()
+        if self.on_round is not None:
+            self.on_round(self, self.telemetry.rounds_logged)
 
     def _disk_error(self, text: str) -> None:
         """A write to the run directory failed (a full disk): the run stops with the first."""
@@ -626,7 +559,7 @@ class DistributedRun:
         rounds = value if cmd == "step" else None
         pace = value if cmd == "pace" else None
         try:
-            payload = wire.encode_control(cmd, run=self.run_id, seq=self._control_seq + 1, k=max(self.last_k, 0),
+            payload = wire.encode_control(cmd, run=self.run_id, seq=self._control_seq + 1, k=max(self.telemetry.last_k, 0),
                                           rounds=rounds, pace=pace)
         except (wire.WireError, TypeError, ValueError) as exc:
             self._log_line("orchestrator", "warning", f"control {cmd} {value!r} not sent: {exc}")
@@ -693,7 +626,7 @@ class DistributedRun:
         if self._t_ready is None:
             return None
         h = self.plant_health or {}
-        k = h.get("k", max(self.last_k, 0))
+        k = h.get("k", max(self.telemetry.last_k, 0))
         pids = {name: c.pid for name, c in self.children.items() if c.popen.poll() is None}
         pids["orchestrator"] = os.getpid()
         rejected = dict(self.result.rejected)
@@ -749,7 +682,7 @@ class DistributedRun:
         self.env = child_env(self.opts)
         try:
             self.events = EventLog(logs / "events.log", on_disk_error=self._disk_error)
-            writer = RunLogWriter(self.run_dir, self.meta)
+            writer = self.telemetry.writer = RunLogWriter(self.run_dir, self.meta)
         except (OSError, StoreError) as exc:
             raise DistributedError(f"cannot write the run directory: {exc}") from None
         old_handlers = self._install_signals()
@@ -763,7 +696,7 @@ class DistributedRun:
         display.set_pace(self.pace)
         self.health_log = HealthLog(logs / "health.jsonl")
         if self.monitor is not None:
-            self.feed = self.events.feed = MonitorFeed(self.monitor)
+            self.feed = self.events.feed = self.telemetry.feed = MonitorFeed(self.monitor)
         try:
             if self.use_forkserver:  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
                 from orchestrator.forkserver import ForkServer
@@ -820,7 +753,7 @@ class DistributedRun:
             error = None
             ended = None
             while t_ready is None and error is None:
-                kind, item, ev = self._pump(writer, 0.1)
+                kind, item, ev = self._pump(0.1)
                 if ev is not None and ev.sender == "plant":
                     if ev.kind == "ready":
                         t_ready = self._t_ready = time.perf_counter()
@@ -844,7 +777,7 @@ class DistributedRun:
             stop_deadline = 0.0
             self._last_progress = time.monotonic()
             if t_ready is not None:
-                display.update_rounds(self.rounds_logged, t_ready)  # the rounds' bar (paused at round 0, maybe)
+                display.update_rounds(self.telemetry.rounds_logged, t_ready)  # the rounds' bar (paused at round 0, maybe)
                 if self.key_control is not None:
                     self.key_control.bind(self)  # the keys steer the run from here on
                     display.show_hint()
@@ -853,27 +786,27 @@ class DistributedRun:
                     # ask the plant to end the run: its abort event comes after the telemetry it has
                     try:
                         stop_pub.put(wire.encode_event("stop", error, run=self.run_id, sender="orchestrator",
-                                                       k=max(self.rounds_logged, 0), level="error"))
+                                                       k=max(self.telemetry.rounds_logged, 0), level="error"))
                     except zenoh.ZError:
                         pass
                     self.stop_sent = True
                     stop_deadline = time.monotonic() + 3.0
                 if self.stop_sent and (time.monotonic() > stop_deadline or self._plant_gone(ready)):
-                    ended = self._await_end_event(writer, 0.5)
+                    ended = self._await_end_event(0.5)
                     break
-                kind, item, ev = self._pump(writer, 0.1)
+                kind, item, ev = self._pump(0.1)
                 if self._restart_due and not self.stop_sent:
                     self._restart_due_followers()
-                if self.store_error is not None and error is None:
-                    error = self.store_error
+                if error is None and (self.store_error or self.telemetry.store_error):
+                    error = self.store_error or self.telemetry.store_error
                 if kind == "tel" or kind is None:  # (idle: the last batch's count shows, e.g. when paused)
-                    display.update_rounds(self.rounds_logged, t_ready)
+                    display.update_rounds(self.telemetry.rounds_logged, t_ready)
                 elif kind == "key" and not self.stop_sent:
                     self._on_key(item)
                 elif kind == "control" and not self.stop_sent:
                     self.send_control(*item)
                 elif kind == "sig" and error is None:
-                    error = f"interrupted by {signal.Signals(item).name} after {self.rounds_logged} logged rounds"
+                    error = f"interrupted by {signal.Signals(item).name} after {self.telemetry.rounds_logged} logged rounds"
                 if self.stop_sent:
                     ended = next((c.ev for c in self.claims if c.ev.kind == "abort"), None)
                     continue
@@ -884,7 +817,7 @@ class DistributedRun:
                     # a plant that ends on its own sends its end event before its token leaves;
                     # give that event a moment to come through (an end event already read,
                     # the plant gone since, is the end: not a loss)
-                    ended = self._confirmed_end(ready) or self._await_end_event(writer)
+                    ended = self._confirmed_end(ready) or self._await_end_event()
                     if ended is None:
                         error = self._lost_message("plant")
                         self.result.failed_process = "plant"
@@ -897,11 +830,9 @@ class DistributedRun:
                 if ended.kind == "finished":
                     self.result.loop_s = ended.stats.get("loop_s")
                     self.result.warm_loop_s = ended.stats.get("warm_loop_s")
-                self._drain(ended, writer)
-            for _seq, packed in self.assembler.finish(self._claimed_batches(ended)):
-                self._take_batch(packed, writer)
-            self._log_conflicts()
-            display.update_rounds(self.rounds_logged, t_ready, final=True)
+                self._drain(ended)
+            self.telemetry.finish(self._claimed_batches(ended))
+            display.update_rounds(self.telemetry.rounds_logged, t_ready, final=True)
             self.result.error = self._verdict(error, ended)
         except TransportError as exc:
             raise DistributedError(str(exc)) from None
@@ -939,7 +870,7 @@ class DistributedRun:
                 writer.close()
             except StoreError as exc:
                 self.result.error = self.result.error or str(exc)
-            self.result.rounds = self.rounds_logged
+            self.result.rounds = self.telemetry.rounds_logged
             self.result.signal = self.signal_received
             self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
             self._write_report()
@@ -950,21 +881,21 @@ class DistributedRun:
             self._restore_signals(old_handlers)
         return self.result
 
-    def _drain(self, ended: wire.Event, writer) -> None:
+    def _drain(self, ended: wire.Event) -> None:
         """Take in the telemetry batches the plant's end event says it sent (waiting up to
         DRAIN_S from the last batch that came: a backlog may still be on its way)."""
         want = self._claimed_batches(ended)
-        if want is None or (ended.kind == "finished" and self.final_logged):
+        if want is None or (ended.kind == "finished" and self.telemetry.final_logged):
             return
         deadline = time.monotonic() + DRAIN_S
-        while self.assembler.next_seq < want and time.monotonic() < deadline:
-            seq = self.assembler.next_seq
-            self._pump(writer, 0.1)
-            if self.assembler.next_seq > seq:
+        while self.telemetry.assembler.next_seq < want and time.monotonic() < deadline:
+            seq = self.telemetry.assembler.next_seq
+            self._pump(0.1)
+            if self.telemetry.assembler.next_seq > seq:
                 deadline = time.monotonic() + DRAIN_S  # still working through a backlog
-        if self.assembler.next_seq < want:
+        if self.telemetry.assembler.next_seq < want:
             self._log_line("orchestrator", "warning",
-                           f"only {self.assembler.next_seq} of {want} telemetry batches arrived")
+                           f"only {self.telemetry.assembler.next_seq} of {want} telemetry batches arrived")
 
     @staticmethod
     def _claimed_batches(ended: wire.Event | None) -> int | None:
@@ -995,11 +926,11 @@ class DistributedRun:
         """An end event on event/plant: a claim until what follows confirms it."""
         if len(self.claims) >= 32:
             return
-        self.claims.append(_Claim(ev, time.monotonic(), self.rounds_logged))
+        self.claims.append(_Claim(ev, time.monotonic(), self.telemetry.rounds_logged))
         planned = self.sc.rounds
         if ev.kind == "finished" and (ev.k != planned or ev.stats.get("rounds") != planned):
             self._log_line("orchestrator", "warning",
-                           f"a 'finished' on event/plant at round {ev.k} of {planned} ({self.rounds_logged} logged): "
+                           f"a 'finished' on event/plant at round {ev.k} of {planned} ({self.telemetry.rounds_logged} logged): "
                            "the run ends only once the plant's final record is in (or the plant is gone)")
 
     def _confirmed_end(self, ready: Readiness) -> wire.Event | None:
@@ -1010,14 +941,14 @@ class DistributedRun:
         for c in list(self.claims):
             ev = c.ev
             if ev.kind == "finished":
-                if self.final_logged:
+                if self.telemetry.final_logged:
                     return ev
                 continue
-            if self.last_k >= ev.k or (self.rounds_logged > c.rounds_logged
+            if self.telemetry.last_k >= ev.k or (self.telemetry.rounds_logged > c.rounds_logged
                                        and time.monotonic() - c.t >= CLAIM_CONFIRM_S):
                 self.claims.remove(c)
                 text = (f"ignored an 'abort' on event/plant ({ev.text!r}, blaming {ev.who or 'no one'}): "
-                        f"the plant went on to log round {self.last_k} — not the plant's (forged)")
+                        f"the plant went on to log round {self.telemetry.last_k} — not the plant's (forged)")
                 self.refuted.append(text)
                 self._log_line("orchestrator", "warning", text)
                 continue
@@ -1027,7 +958,7 @@ class DistributedRun:
                 return ev
         return None
 
-    def _await_end_event(self, writer, wait_s: float = 1.0) -> wire.Event | None:
+    def _await_end_event(self, wait_s: float = 1.0) -> wire.Event | None:
         """The plant's finished/abort event, if it arrives within ``wait_s`` of the last
         message taken in: a backlog of telemetry queued ahead of it (a monitor slower than
         the run) is worked through first, however long that takes.  A claim that stands —
@@ -1039,17 +970,17 @@ class DistributedRun:
         while True:
             fin = [c.ev for c in self.claims if c.ev.kind == "finished"]
             standing = [c.ev for c in self.claims
-                        if (c.ev.kind == "finished" and self.final_logged)
-                        or (c.ev.kind == "abort" and self.last_k < c.ev.k)]
+                        if (c.ev.kind == "finished" and self.telemetry.final_logged)
+                        or (c.ev.kind == "abort" and self.telemetry.last_k < c.ev.k)]
             if standing:
                 return ([e for e in standing if e.kind == "finished"] or standing)[-1]
             if time.monotonic() >= deadline:
                 return (fin or [self.claims[-1].ev])[-1] if self.claims else None
-            kind, _, _ = self._pump(writer, 0.05)
+            kind, _, _ = self._pump(0.05)
             if kind == "tel":
                 deadline = time.monotonic() + wait_s
 
-    def _pump(self, writer, timeout_s: float):
+    def _pump(self, timeout_s: float):
         """Take one queued message (waiting up to ``timeout_s``) and do what every phase
         does with it: telemetry is logged, an event decoded and logged (an end event on
         event/plant becomes a claim), a join or a leave written to events.log.  Returns
@@ -1063,7 +994,7 @@ class DistributedRun:
         ev = None
         if gate is self.tel_gate:
             kind = "tel"
-            self._handle_telemetry(item, writer)
+            self.telemetry.handle(item)
         elif gate is self.ev_gate:
             kind = "ev"
             ev = self._handle_event((key, item))
@@ -1099,15 +1030,15 @@ class DistributedRun:
         problems = []
         if error is None:
             if ended is None:
-                problems.append(f"the plant ended without reporting 'finished' ({self.rounds_logged} of {planned} "
+                problems.append(f"the plant ended without reporting 'finished' ({self.telemetry.rounds_logged} of {planned} "
                                 "rounds logged)")
-            elif self.rounds_logged != planned or not self.final_logged:
+            elif self.telemetry.rounds_logged != planned or not self.telemetry.final_logged:
                 claimed = ended.stats.get("rounds", ended.k)
-                what = f"{self.rounds_logged} of {planned} rounds" + ("" if self.final_logged else
+                what = f"{self.telemetry.rounds_logged} of {planned} rounds" + ("" if self.telemetry.final_logged else
                                                                       " and no final record")
                 problems.append(f"the plant reported 'finished' after {claimed} of {planned} rounds, but {what} "
                                 "were logged")
-        lost = self.assembler.lost
+        lost = self.telemetry.assembler.lost
         if lost:
             shown = ", ".join(map(str, lost[:8])) + (f" and {len(lost) - 8} more" if len(lost) > 8 else "")
             problems.append(f"telemetry batch{'es' if len(lost) > 1 else ''} {shown} lost")
@@ -1115,13 +1046,13 @@ class DistributedRun:
         if isinstance(dropped, int) and dropped > 0:
             problems.append(f"the plant dropped {dropped} telemetry batches (its sender was blocked up to "
                             f"{ended.stats.get('telemetry_blocked_max_s')} s: a telemetry reader that stopped reading)")
-        if self.assembler.conflicts:
-            problems.append(f"conflicting telemetry ({self.assembler.conflicts[0]}"
-                            + (f" and {len(self.assembler.conflicts) - 1} more" if len(self.assembler.conflicts) > 1
+        if self.telemetry.assembler.conflicts:
+            problems.append(f"conflicting telemetry ({self.telemetry.assembler.conflicts[0]}"
+                            + (f" and {len(self.telemetry.assembler.conflicts) - 1} more" if len(self.telemetry.assembler.conflicts) > 1
                                else "") + "): another process publishes on the telemetry key")
-        if self.record_problems:
-            problems.append(f"telemetry records out of order ({self.record_problems[0]})")
-        self.result.outages = [dict(o) for o in self.outage_tracker.outages]
+        if self.telemetry.record_problems:
+            problems.append(f"telemetry records out of order ({self.telemetry.record_problems[0]})")
+        self.result.outages = [dict(o) for o in self.telemetry.outage_tracker.outages]
         if self.tolerant and ended is not None and ended.kind == "finished":
             claimed = ended.stats.get("outages")
             total = ended.stats.get("outages_total")
@@ -1133,12 +1064,12 @@ class DistributedRun:
                 problems.append(f"the plant reported {total!r} outages ({str(claimed)[:200]}), the telemetry shows "
                                 f"{len(self.result.outages)} ({str(self.result.outages)[:200]})")
         self.result.integrity = {
-            "telemetry_lost": list(lost[:100]), "telemetry_conflicts": list(self.assembler.conflicts),
-            "telemetry_duplicates": self.assembler.duplicates, "record_problems": list(self.record_problems),
+            "telemetry_lost": list(lost[:100]), "telemetry_conflicts": list(self.telemetry.assembler.conflicts),
+            "telemetry_duplicates": self.telemetry.assembler.duplicates, "record_problems": list(self.telemetry.record_problems),
             "refuted_end_events": list(self.refuted), "forged_stops": list(self.forged_stops),
             "end_events": [f"{c.ev.kind}: {c.ev.text}" for c in self.claims][:32],
             "rejected_by_orchestrator": self.rejects.total,
-            "telemetry_batches": {"claimed": self._claimed_batches(ended), "received": self.assembler.next_seq},
+            "telemetry_batches": {"claimed": self._claimed_batches(ended), "received": self.telemetry.assembler.next_seq},
         }
         if self.tolerant:
             self.result.integrity["outages"] = self.result.outages[:100]
@@ -1157,7 +1088,7 @@ class DistributedRun:
         paced = self.sc.dt_s / self.pace if self.pace is not None else 0.0  # a paced round's own time
         if quiet <= timeout + WATCHDOG_MARGIN_S + paced:
             return None
-        head = (f"no round logged for {quiet:.1f} s (" + (f"the last was round {self.last_k}" if self.last_k >= 0
+        head = (f"no round logged for {quiet:.1f} s (" + (f"the last was round {self.telemetry.last_k}" if self.telemetry.last_k >= 0
                                                           else "none yet")
                 + f"; runtime.round_timeout_s = {timeout:g} s" + (f", pace {_pace_text(self.pace)}" if paced else "")
                 + ") and no timeout reported by the plant")
@@ -1214,7 +1145,7 @@ class DistributedRun:
         code = child.popen.poll() if child is not None else None
         how = f" (exit status {code})" if code is not None else ""
         last = child.last_error_line() if child is not None else ""
-        return f"{name} exited unexpectedly{how} after {self.rounds_logged} logged rounds" + (f": {last}" if last else "")
+        return f"{name} exited unexpectedly{how} after {self.telemetry.rounds_logged} logged rounds" + (f": {last}" if last else "")
 
     def _check_children(self, during: str) -> str | None:
         for name, c in self.children.items():
@@ -1245,7 +1176,7 @@ class DistributedRun:
         r = self.result
         report = {
             "run_id": self.run_id, "error": r.error, "failed_process": r.failed_process,
-            "rounds_logged": r.rounds, "final_logged": self.final_logged,
+            "rounds_logged": r.rounds, "final_logged": self.telemetry.final_logged,
             "wall_s": r.wall_s, "loop_s": r.loop_s, "warm_loop_s": r.warm_loop_s, "startup_s": r.startup_s,
             "exit_codes": r.exit_codes, "peak_rss_mb": r.peak_rss_mb, "rejected": r.rejected, "cpu_s": r.cpu_s,
             "integrity": r.integrity,

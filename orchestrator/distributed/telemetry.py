@@ -1,0 +1,120 @@
+"""The plant's telemetry taken in: parts decoded and checked (``wire.decode_telemetry_part``),
+batches reassembled in order (``wire.TelemetryAssembler``: none lost, no two different
+versions of one), every record in round order into the run's store and the live view's
+feed; what is out of order, missing or conflicting is kept for the verdict.  No Zenoh:
+testable with bytes alone."""
+from __future__ import annotations
+
+from typing import Callable
+
+from orchestrator.runlog import StoreError
+from zflock.core.outages import ANSWERED_KEY, OutageTracker
+from zflock.net import wire
+
+MAX_PROBLEMS = 20  # record problems kept (and written to events.log); the verdict names the first
+
+
+class TelemetryIntake:
+    """``handle(payload)`` takes one telemetry part; ``finish(claimed)`` releases what the
+    assembler still holds once the plant's end event says how many batches it sent.
+
+    ``rounds_logged`` (records with controls), ``last_k`` (the last round logged),
+    ``final_logged`` and ``record_problems`` are what the verdict reads; ``outage_tracker``
+    collects the lost followers from the records' ``answered`` flags when ``tolerant`` (the
+    run's loss policy keeps lost followers).  ``writer`` (the store's) and ``feed`` (the live
+    view's) are set by the run; ``store_error`` is the first failed write (a full disk).
+    ``note_reject(key, why, payload)`` counts a rejected message; ``log_line(sender, level,
+    text)`` writes to events.log; ``on_batch()`` is called after every batch taken."""
+
+    def __init__(self, run_id: str, key: str, dims: wire.Dims, rounds: int, limits: wire.Limits, *,
+                 tolerant: bool, policy: str, note_reject: Callable, log_line: Callable,
+                 on_batch: Callable[[], None] = lambda: None):
+        self.run_id, self.key, self.dims, self.rounds = run_id, key, dims, rounds
+        self.assembler = wire.TelemetryAssembler(max_parts=limits.telemetry_parts, max_records=limits.telemetry_records)
+        self.tolerant, self.policy = tolerant, policy
+        self.outage_tracker = OutageTracker(dims.n)
+        self.note_reject, self.log_line, self.on_batch = note_reject, log_line, on_batch
+        self.writer = None
+        self.feed = None
+        self.rounds_logged = 0
+        self.last_k = -1
+        self.final_logged = False
+        self.record_problems: list[str] = []
+        self.store_error: str | None = None
+        self._conflicts_logged = 0
+
+    def handle(self, payload: bytes) -> None:
+        try:
+            part = wire.decode_telemetry_part(payload, run=self.run_id)
+            batches = self.assembler.feed(part)
+        except wire.WireError as exc:
+            self.note_reject(self.key, str(exc), payload)
+            return
+        self.log_conflicts()
+        for _seq, packed in batches:
+            self.take(packed)
+
+    def finish(self, claimed: int | None) -> None:
+        """The batches the assembler still holds, released as far as ``claimed`` says."""
+        for _seq, packed in self.assembler.finish(claimed):
+            self.take(packed)
+        self.log_conflicts()
+
+    def log_conflicts(self) -> None:
+        conflicts = self.assembler.conflicts
+        while self._conflicts_logged < len(conflicts):
+            self.log_line("orchestrator", "error", f"telemetry: {conflicts[self._conflicts_logged]} — a process "
+                          "other than the plant publishes on its key (nothing authenticates senders with "
+                          "--security off); the run cannot be reported ok")
+            self._conflicts_logged += 1
+
+    def take(self, packed: list[bytes]) -> None:
+        """A released batch's records, in round order; a record out of order is kept out of
+        the store and counted against the verdict."""
+        records = []
+        rounds = self.rounds
+        columns: dict = {}  # the batch's arrays, one block per quantity (when each record decoded compiled)
+        decoded = wire.unpack_records(packed, self.dims, columns)
+        for rec in decoded:  # each a dict, or the WireError it raised
+            if type(rec) is not dict:
+                self.note_reject(self.key, f"a record of a telemetry batch: {rec}")
+                self.problem(f"a telemetry record did not decode ({rec})")
+                continue
+            k, final = rec["k"], rec["final"]
+            want = self.last_k + 1 if not self.final_logged else None
+            if final and (want is None or k != want or k != rounds):
+                self.problem(f"a final record for round {k} where round {want} was next (the run has {rounds} rounds)")
+                continue
+            if not final and (want is None or k < want or k >= rounds):
+                self.problem(f"a record for round {k} where round {want} was next")
+                continue
+            if not final and k > want:
+                self.problem(f"rounds {want}..{k - 1} missing from the telemetry")
+            if self.tolerant and not final:
+                answered = rec.get(ANSWERED_KEY)
+                if answered is None:
+                    self.problem(f"the record of round {k} has no '{ANSWERED_KEY}' (the run's "
+                                 f"runtime.on_follower_loss is {self.policy!r})")
+                    continue
+                self.outage_tracker.feed(k, answered)
+            records.append(rec)
+            self.last_k = k
+            if final:
+                self.final_logged = True
+            else:
+                self.rounds_logged += 1
+        if records:
+            if self.writer is not None:
+                try:
+                    # the batch's rows in one copy per quantity (from the decoder's blocks if every record was taken)
+                    self.writer.write_many(records, columns if len(records) == len(decoded) else None)
+                except StoreError as exc:  # a full disk: the run stops (the rounds loop reads store_error)
+                    self.store_error = self.store_error or str(exc)
+            if self.feed is not None:
+                self.feed.records(records)
+        self.on_batch(bool(records))
+
+    def problem(self, text: str) -> None:
+        if len(self.record_problems) < MAX_PROBLEMS:
+            self.record_problems.append(text)
+            self.log_line("orchestrator", "error", f"telemetry: {text}")
