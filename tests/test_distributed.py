@@ -40,7 +40,7 @@ def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_p
             assert p.is_running() and p.status() != psutil.STATUS_ZOMBIE, nm
             parent = p.parent()
             if forkserver:  # a child of the run's fork server, itself a child of this process
-                assert parent.pid == run.forkserver.proc.pid and parent.ppid() == os.getpid(), nm
+                assert parent.pid == run.procs.forkserver.proc.pid and parent.ppid() == os.getpid(), nm
             else:
                 assert parent.pid == os.getpid(), nm
             # what it writes to is its own log: the process is the role it claims to be

@@ -88,20 +88,19 @@ import math
 import os
 import queue
 import signal
-import subprocess
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Iterable
+from typing import Callable, Iterable
 
 import zenoh
 
 from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, kernels_in_use, make_sample
-from orchestrator.procgroup import signal_groups, stop_groups
 from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventLog  # noqa: F401
+from orchestrator.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
 from orchestrator.distributed.telemetry import TelemetryIntake
 from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed  # noqa: F401
 from orchestrator.progress import RunProgress
@@ -110,8 +109,6 @@ from zflock.core.outages import records_answered
 from zflock.net import wire
 from zflock.net.inbox import Gate, Inbox, RejectLog
 
-if TYPE_CHECKING:
-    from orchestrator.forkserver import ForkedProcess
 from zflock.net.keys import RunKeys, check_run_id
 from zflock.net.roleproc import ignore_stop_signals, peak_rss_mb
 from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
@@ -120,8 +117,6 @@ from zflock.net.transport import (
 )
 
 BLOCK = zenoh.CongestionControl.BLOCK
-GRACE_S = 5.0  # children's time to exit on their own after the run ends
-GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by itself)
 DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces (from the last batch taken in)
 CLAIM_CONFIRM_S = 2.0  # an abort claim stands once the plant is gone, or this long after it with no round logged
 WATCHDOG_MARGIN_S = 2.0  # beyond runtime.round_timeout_s: no round logged for that long and the run is stuck
@@ -129,31 +124,6 @@ WATCHDOG_MARGIN_S = 2.0  # beyond runtime.round_timeout_s: no round logged for t
 
 class DistributedError(RuntimeError):
     """The distributed run could not be set up (one line, for the CLI)."""
-
-
-@dataclass
-class Child:
-    name: str
-    cmd: list[str]
-    popen: "subprocess.Popen | ForkedProcess"  # ForkedProcess: a child of orchestrator/forkserver.py
-    out_path: Path
-    err_path: Path
-
-    @property
-    def pid(self) -> int:
-        return self.popen.pid
-
-    def last_error_line(self) -> str:
-        """The last line of the child's stderr, if it reports an error."""
-        try:
-            lines = [ln.strip() for ln in self.err_path.read_text(errors="replace").splitlines() if ln.strip()]
-        except OSError:
-            return ""
-        if not lines:
-            return ""
-        last = lines[-1]
-        return last[:300] if ("error" in last.lower() or "exception" in last.lower() or ": " in last
-                              and not last[:2].isdigit()) else ""
 
 
 @dataclass
@@ -211,15 +181,10 @@ class DistributedRun:
         self.plant_listen = tuple(plant_listen)
         self.external = set(external)
         self.on_round = on_round
-        self.python = sys.executable
         self.also_connect = tuple(also_connect)  # more endpoints every launched child connects to (taps, tests)
-        self.use_forkserver = bool(forkserver) and hasattr(os, "fork")  # orchestrator/forkserver.py
-        self.forkserver = None
         self.dims = wire.Dims.of(sc)
         self.rounds_planned = sc.rounds  # (a property computed on each use: read per record)
         self.limits = wire.Limits.of(sc, run_id)
-        self.children: dict[str, Child] = {}
-        self._launch_args: dict[str, tuple] = {}  # name -> _launch's (module, extra, endpoints), to start it again
         self.rejects = RejectLog(self._report_rejects)
         self.inbox = Inbox(self.rejects)
         self.tel_gate = Gate("telemetry", key=self.keys.telemetry, max_bytes=self.limits.telemetry, capacity=8192,
@@ -246,9 +211,11 @@ class DistributedRun:
                                          tolerant=self.tolerant, policy=sc.runtime.on_follower_loss,
                                          note_reject=self.rejects.note, log_line=self._log_line,
                                          on_batch=self._on_batch)
-        self.retired: list[Child] = []  # processes of followers that were started again
-        self._restart_due: dict[int, float] = {}  # follower -> when to start it again
-        self._restarts: dict[int, int] = {}  # follower -> restarts so far
+        self.scenario_path = (self.run_dir / "scenario.toml").resolve()
+        self.procs = Children(self.run_dir, run_id, self.scenario_path, child_env(self.opts), sys.executable, sc.runtime,
+                              forkserver=forkserver, log_line=self._log_line)
+        self.children = self.procs.procs  # name -> Child (children.py), the current process of each
+        self.result.restarts = self.procs.restarts
         # pace and pause (module docstring): what this orchestrator asked for, and what the plant says
         from zflock.core.pacing import check_pace
 
@@ -302,107 +269,6 @@ class DistributedRun:
     def _on_signal(self, signum, _frame) -> None:
         self.signal_received = signum
         self.inbox.put("sig", signum)
-
-    # ------------------------------------------------------------------ launching
-
-    def _launch(self, name: str, module: str, extra: list[str], endpoints: ZenohOptions) -> None:
-        self._launch_all([(name, module, extra, endpoints)])
-
-    def _launch_all(self, specs: list[tuple[str, str, list[str], ZenohOptions]], together: bool = False) -> None:
-        """Start each ``(name, module, extra flags, endpoints)``: forked by the fork server,
-        all asked for in one request (it forks them back to back; with ``together`` none
-        runs before all are forked), or — without it, or for any it could not start — as
-        fresh interpreters."""
-        logs = self.run_dir / "logs"
-        planned = []
-        for name, module, extra, endpoints in specs:
-            cmd = [self.python, "-m", module, "--run", self.run_id, "--scenario", str(self.scenario_path)] + extra
-            cmd += endpoints.cli_args()
-            planned.append((name, module, extra, endpoints, cmd, logs / f"{name}.out", logs / f"{name}.err"))
-        forked = {}
-        if self.use_forkserver:
-            from orchestrator.forkserver import ForkServer, ForkServerError
-
-            try:
-                if self.forkserver is None:
-                    self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
-                    if self.credentials is not None:
-                        self.forkserver.remove_at_exit(self.credentials.private_paths)
-                got = self.forkserver.spawn_many([(name, f"{module}.process", cmd[3:], out_path, err_path)
-                                                  for name, module, _, _, cmd, out_path, err_path in planned],
-                                                 together=together)
-            except ForkServerError as exc:
-                got = {name: exc for name, *_ in planned}
-            failed = [g for g in got.values() if isinstance(g, ForkServerError)]
-            if failed:
-                self._log_line("orchestrator", "warning", f"{failed[0]}; starting processes without it")
-                self.use_forkserver = False
-            forked = {name: g for name, g in got.items() if not isinstance(g, ForkServerError)}
-        for name, module, extra, endpoints, cmd, out_path, err_path in planned:
-            p = forked.get(name)
-            if p is None:
-                with open(out_path, "wb") as out, open(err_path, "wb") as err:
-                    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=err, env=self.env,
-                                         start_new_session=True, close_fds=True)
-            self.children[name] = Child(name, cmd, p, out_path, err_path)
-            self._launch_args[name] = (module, extra, endpoints)
-
-    # ------------------------------------------------------------------ lost followers
-
-    def _on_outage(self, outage) -> None:
-        """The plant lost a follower (its warning's ``stats.outage``): under "restart",
-        plan to start it again (bounded attempts, back-off)."""
-        if self.sc.runtime.on_follower_loss != "restart" or not isinstance(outage, dict):
-            return
-        i = outage.get("follower")
-        name = f"agent-{i}"
-        if type(i) is not int or name not in self._launch_args or i in self._restart_due:
-            return
-        done = self._restarts.get(i, 0)
-        rt = self.sc.runtime
-        if done >= rt.restart_attempts:
-            self._log_line("orchestrator", "warning", f"{name} lost again: not restarted ({done} of "
-                           f"runtime.restart_attempts = {rt.restart_attempts} restarts used); it drifts")
-            return
-        wait_s = rt.restart_backoff_s * 2 ** done
-        self._restart_due[i] = time.monotonic() + wait_s
-        self._log_line("orchestrator", "info", f"{name} lost: restarting it in {wait_s:g} s "
-                       f"(restart {done + 1} of {rt.restart_attempts})")
-
-    def _restart_due_followers(self) -> None:
-        """Start again the followers whose back-off is over: what is left of the old
-        process (a frozen one) is killed first."""
-        if not self._restart_due:
-            return
-        now = time.monotonic()
-        for i in [i for i, t in self._restart_due.items() if t <= now]:
-            del self._restart_due[i]
-            name = f"agent-{i}"
-            old = self.children.get(name)
-            if old is not None:
-                signal_groups([old.popen], signal.SIGKILL, 2.0)
-                self.retired.append(old)
-            module, extra, endpoints = self._launch_args[name]
-            logs = self.run_dir / "logs"
-            n = self._restarts[i] = self._restarts.get(i, 0) + 1
-            for suffix in ("out", "err"):  # the old process's logs stay, renamed
-                path = logs / f"{name}.{suffix}"
-                if path.exists():
-                    path.replace(logs / f"{name}.{n - 1}.{suffix}")
-            extra = [*extra, "--rejoin"] if "--rejoin" not in extra else extra
-            try:
-                self._launch(name, module, extra, endpoints)
-            except OSError as exc:
-                self._log_line("orchestrator", "error", f"cannot start {name} again: {exc}")
-                continue
-            self.result.restarts[name] = n
-            try:
-                (logs / "processes.json").write_text(json.dumps(
-                    {nm: {"pid": c.pid, "cmd": c.cmd} for nm, c in self.children.items()}, indent=1) + "\n")
-            except OSError:
-                pass
-            self._log_line("orchestrator", "info", f"started {name} again (pid {self.children[name].pid}, "
-                           f"--rejoin; restart {n} of {self.sc.runtime.restart_attempts})")
 
     def _issue_credentials(self) -> None:
         """The run's CA and a certificate for every process (zflock/net/security.py):
@@ -515,7 +381,7 @@ class DistributedRun:
             self.last_error[sender] = ev.text
         st = ev.stats or {}
         if sender == "plant" and ev.kind == "log" and "outage" in st:
-            self._on_outage(st["outage"])
+            self.procs.on_outage(st["outage"])
         if sender == "plant" and ev.kind == "log" and ("paused" in st or "pace" in st):
             self._on_plant_control(st)
         if isinstance(st.get("peak_rss_mb"), (int, float)):
@@ -627,7 +493,7 @@ class DistributedRun:
             return None
         h = self.plant_health or {}
         k = h.get("k", max(self.telemetry.last_k, 0))
-        pids = {name: c.pid for name, c in self.children.items() if c.popen.poll() is None}
+        pids = self.procs.live_pids()
         pids["orchestrator"] = os.getpid()
         rejected = dict(self.result.rejected)
         if "rejected" in h:
@@ -674,12 +540,10 @@ class DistributedRun:
         sc = self.sc
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        self.scenario_path = (self.run_dir / "scenario.toml").resolve()
         if not self.scenario_path.exists():
             from zflock.core.scenario import write_scenario
 
             write_scenario(sc, self.scenario_path)
-        self.env = child_env(self.opts)
         try:
             self.events = EventLog(logs / "events.log", on_disk_error=self._disk_error)
             writer = self.telemetry.writer = RunLogWriter(self.run_dir, self.meta)
@@ -698,14 +562,10 @@ class DistributedRun:
         if self.monitor is not None:
             self.feed = self.events.feed = self.telemetry.feed = MonitorFeed(self.monitor)
         try:
-            if self.use_forkserver:  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
-                from orchestrator.forkserver import ForkServer
-
-                self.forkserver = ForkServer(self.run_id, self.env, self.python, logs / "forkserver.err")
+            self.procs.start_forkserver()  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
             if self.security:
                 self._issue_credentials()
-                if self.forkserver is not None:  # the keys go with the server even if we are killed
-                    self.forkserver.remove_at_exit(self.credentials.private_paths)
+                self.procs.remove_at_exit(self.credentials.private_paths)  # the keys go even if we are killed
             session = self._open_session()
             self.inbox.subscribe(session, self.keys.telemetry, self.tel_gate)
             self.inbox.subscribe(session, self.keys.event_all, self.ev_gate)
@@ -738,11 +598,10 @@ class DistributedRun:
                 (["--start-paused"] if self.paused_asked else [])
             specs = [("plant", "plant", plant_flags, base.with_endpoints(listen=plant_listen, connect=my_eps + taps)),
                      ("leader", "leader", [], child_opts)]
-            self._launch_all([spec for spec in specs if spec[0] not in self.external])
-            self._launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts) for i in range(1, sc.n_followers + 1)
+            self.procs.launch_all([spec for spec in specs if spec[0] not in self.external])
+            self.procs.launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts) for i in range(1, sc.n_followers + 1)
                               if f"agent-{i}" not in self.external], together=True)
-            (self.run_dir / "logs" / "processes.json").write_text(json.dumps(
-                {name: {"pid": c.pid, "cmd": c.cmd} for name, c in self.children.items()}, indent=1) + "\n")
+            self.procs.write_processes_json()
             if self.external:
                 self._log_line("orchestrator", "info",
                                f"waiting for external processes: {', '.join(sorted(self.external))} "
@@ -762,7 +621,7 @@ class DistributedRun:
                         error, ended = ev.text, ev
                 elif kind == "sig":
                     error = f"interrupted by {signal.Signals(item).name} during startup"
-                error = error or self._check_children(during="startup")
+                error = error or self.procs.first_exit(during="startup")
                 if error is None and time.monotonic() > deadline:
                     missing = sorted(set(self.names) - ready.present)
                     error = f"not ready after {sc.runtime.startup_timeout_s:g} s: missing {', '.join(missing[:8])}"
@@ -795,8 +654,8 @@ class DistributedRun:
                     ended = self._await_end_event(0.5)
                     break
                 kind, item, ev = self._pump(0.1)
-                if self._restart_due and not self.stop_sent:
-                    self._restart_due_followers()
+                if self.procs.restarts_due and not self.stop_sent:
+                    self.procs.restart_due()
                 if error is None and (self.store_error or self.telemetry.store_error):
                     error = self.store_error or self.telemetry.store_error
                 if kind == "tel" or kind is None:  # (idle: the last batch's count shows, e.g. when paused)
@@ -819,7 +678,7 @@ class DistributedRun:
                     # the plant gone since, is the end: not a loss)
                     ended = self._confirmed_end(ready) or self._await_end_event()
                     if ended is None:
-                        error = self._lost_message("plant")
+                        error = self.procs.lost_message("plant", self.telemetry.rounds_logged)
                         self.result.failed_process = "plant"
                     break
                 if ended is None:
@@ -842,12 +701,10 @@ class DistributedRun:
                 self.key_control.unbind()
             display.stop()
             ignore_stop_signals()
-            self._stop_children()
-            if self.forkserver is not None:
-                self.forkserver.close()
+            self.procs.stop(failed=self.result.error is not None)
             self._drain_events()
             self.rejects.flush(force=True)
-            self.result.exit_codes = {n: c.popen.returncode for n, c in self.children.items()}
+            self.result.exit_codes = self.procs.exit_codes()
             self.result.peak_rss_mb.setdefault("orchestrator", peak_rss_mb())
             self.inbox.close()
             if self.feed is not None:
@@ -916,9 +773,9 @@ class DistributedRun:
                 self._log_presence(key, item)  # every process's leave is logged, not only the first's
 
     def _plant_gone(self, ready: Readiness) -> bool:
-        child = self.children.get("plant")
-        if child is not None:
-            return child.popen.poll() is not None
+        gone = self.procs.gone("plant")
+        if gone is not None:
+            return gone
         with ready.cond:
             return "plant" not in ready.present
 
@@ -1110,7 +967,7 @@ class DistributedRun:
             return f"{head}: {cause}"
         causes += self.foreign_controls[-2:]  # e.g. a forged pace that holds every round back
         plant = self.children.get("plant")
-        if plant is not None and _process_state(plant.pid) in ("T", "t"):
+        if self.procs.stopped("plant"):
             causes.append("the plant's process is stopped (SIGSTOP or a debugger)")
         said = plant.last_error_line() if plant is not None else ""
         if "blocked for" in said:
@@ -1118,8 +975,7 @@ class DistributedRun:
         with ready.cond:
             present = set(ready.present)
         for name in self.names:
-            c = self.children.get(name)
-            if c is not None and name != "plant" and _process_state(c.pid) in ("T", "t"):
+            if name != "plant" and self.procs.stopped(name):
                 others.append((name, f"{name}'s process is stopped (SIGSTOP or a debugger)"))
             elif name not in present:
                 (causes.append if name == "plant" else others.append)(
@@ -1139,38 +995,6 @@ class DistributedRun:
         if error is None or not cause or cause in error:
             return error
         return f"{error} — {who}: {cause}"
-
-    def _lost_message(self, name: str) -> str:
-        child = self.children.get(name)
-        code = child.popen.poll() if child is not None else None
-        how = f" (exit status {code})" if code is not None else ""
-        last = child.last_error_line() if child is not None else ""
-        return f"{name} exited unexpectedly{how} after {self.telemetry.rounds_logged} logged rounds" + (f": {last}" if last else "")
-
-    def _check_children(self, during: str) -> str | None:
-        for name, c in self.children.items():
-            code = c.popen.poll()
-            if code is None:
-                continue
-            last = c.last_error_line()
-            return f"{name} exited during {during} with status {code}" + (f": {last}" if last else "")
-        return None
-
-    def _stop_children(self) -> None:
-        """Let the children exit on their own, then SIGTERM, then SIGKILL their groups."""
-        deadline = time.monotonic() + (GRACE_S if self.result.error is None else GRACE_FAILED_S)
-        for c in self.children.values():
-            try:
-                c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        stop_groups([c.popen for c in [*self.children.values(), *self.retired]])
-        # a process group may hold grandchildren: make sure none survive
-        for c in [*self.children.values(), *self.retired]:
-            try:
-                os.killpg(c.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
 
     def _write_report(self) -> None:
         r = self.result
@@ -1219,15 +1043,6 @@ def _pace_text(pace) -> str:
     from zflock.core.pacing import pace_text
 
     return pace_text(pace)
-
-
-def _process_state(pid: int) -> str | None:
-    """The state letter of process ``pid`` in /proc (R, S, T stopped, Z, ...), or None."""
-    try:
-        with open(f"/proc/{int(pid)}/stat", "rb") as f:
-            return f.read().rsplit(b")", 1)[1].split()[0].decode()
-    except (OSError, IndexError, ValueError):
-        return None
 
 
 def run_distributed(sc, run_dir: Path, run_id: str, meta: dict, **kw) -> DistributedResult:
