@@ -101,6 +101,7 @@ import zenoh
 from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, kernels_in_use, make_sample
 from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventLog  # noqa: F401
 from orchestrator.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
+from orchestrator.distributed.claims import CLAIM_CONFIRM_S, Claim, EndClaims, claimed_batches  # noqa: F401
 from orchestrator.distributed.telemetry import TelemetryIntake
 from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed  # noqa: F401
 from orchestrator.progress import RunProgress
@@ -118,7 +119,6 @@ from zflock.net.transport import (
 
 BLOCK = zenoh.CongestionControl.BLOCK
 DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces (from the last batch taken in)
-CLAIM_CONFIRM_S = 2.0  # an abort claim stands once the plant is gone, or this long after it with no round logged
 WATCHDOG_MARGIN_S = 2.0  # beyond runtime.round_timeout_s: no round logged for that long and the run is stuck
 
 
@@ -195,8 +195,8 @@ class DistributedRun:
                             explain=lambda d: wire.explain_header(d, "event", run_id))
         self.last_error: dict[str, str] = {}  # process name -> its last error event
         self.signal_received: int | None = None
-        self.claims: list[_Claim] = []  # end events on event/plant, not yet confirmed or refuted
-        self.refuted: list[str] = []  # end events on event/plant that the run went on after (forged)
+        self.end = EndClaims(sc.rounds, self._log_line)  # the plant's end events, confirmed or refuted (claims.py)
+        self.claims = self.end.claims
         self.forged_stops: list[str] = []  # texts of stops on event/orchestrator (never this orchestrator's)
         self.stop_sent = False
         self._last_progress = time.monotonic()
@@ -667,7 +667,7 @@ class DistributedRun:
                 elif kind == "sig" and error is None:
                     error = f"interrupted by {signal.Signals(item).name} after {self.telemetry.rounds_logged} logged rounds"
                 if self.stop_sent:
-                    ended = next((c.ev for c in self.claims if c.ev.kind == "abort"), None)
+                    ended = self.end.first_abort()
                     continue
                 if error is not None:
                     continue
@@ -690,7 +690,7 @@ class DistributedRun:
                     self.result.loop_s = ended.stats.get("loop_s")
                     self.result.warm_loop_s = ended.stats.get("warm_loop_s")
                 self._drain(ended)
-            self.telemetry.finish(self._claimed_batches(ended))
+            self.telemetry.finish(claimed_batches(ended))
             display.update_rounds(self.telemetry.rounds_logged, t_ready, final=True)
             self.result.error = self._verdict(error, ended)
         except TransportError as exc:
@@ -741,7 +741,7 @@ class DistributedRun:
     def _drain(self, ended: wire.Event) -> None:
         """Take in the telemetry batches the plant's end event says it sent (waiting up to
         DRAIN_S from the last batch that came: a backlog may still be on its way)."""
-        want = self._claimed_batches(ended)
+        want = claimed_batches(ended)
         if want is None or (ended.kind == "finished" and self.telemetry.final_logged):
             return
         deadline = time.monotonic() + DRAIN_S
@@ -753,11 +753,6 @@ class DistributedRun:
         if self.telemetry.assembler.next_seq < want:
             self._log_line("orchestrator", "warning",
                            f"only {self.telemetry.assembler.next_seq} of {want} telemetry batches arrived")
-
-    @staticmethod
-    def _claimed_batches(ended: wire.Event | None) -> int | None:
-        want = ended.stats.get("batches") if ended is not None else None
-        return want if isinstance(want, int) and 0 <= want < 1 << 40 else None
 
     def _drain_events(self, quiet_s: float = 0.1) -> None:
         """Log the events still in flight from children that have just exited."""
@@ -779,41 +774,10 @@ class DistributedRun:
         with ready.cond:
             return "plant" not in ready.present
 
-    def _claim(self, ev: wire.Event) -> None:
-        """An end event on event/plant: a claim until what follows confirms it."""
-        if len(self.claims) >= 32:
-            return
-        self.claims.append(_Claim(ev, time.monotonic(), self.telemetry.rounds_logged))
-        planned = self.sc.rounds
-        if ev.kind == "finished" and (ev.k != planned or ev.stats.get("rounds") != planned):
-            self._log_line("orchestrator", "warning",
-                           f"a 'finished' on event/plant at round {ev.k} of {planned} ({self.telemetry.rounds_logged} logged): "
-                           "the run ends only once the plant's final record is in (or the plant is gone)")
-
     def _confirmed_end(self, ready: Readiness) -> wire.Event | None:
-        """The end of the run, once a claim stands: a ``finished`` with the final record
-        logged; an ``abort`` with the plant gone, or CLAIM_CONFIRM_S after it with no round
-        logged since.  An abort after which rounds went on is dropped as forged."""
-        gone = None
-        for c in list(self.claims):
-            ev = c.ev
-            if ev.kind == "finished":
-                if self.telemetry.final_logged:
-                    return ev
-                continue
-            if self.telemetry.last_k >= ev.k or (self.telemetry.rounds_logged > c.rounds_logged
-                                       and time.monotonic() - c.t >= CLAIM_CONFIRM_S):
-                self.claims.remove(c)
-                text = (f"ignored an 'abort' on event/plant ({ev.text!r}, blaming {ev.who or 'no one'}): "
-                        f"the plant went on to log round {self.telemetry.last_k} — not the plant's (forged)")
-                self.refuted.append(text)
-                self._log_line("orchestrator", "warning", text)
-                continue
-            if gone is None:
-                gone = self._plant_gone(ready)
-            if gone or time.monotonic() - c.t >= CLAIM_CONFIRM_S:
-                return ev
-        return None
+        t = self.telemetry
+        return self.end.confirmed(last_k=t.last_k, rounds_logged=t.rounds_logged, final_logged=t.final_logged,
+                                  plant_gone=lambda: self._plant_gone(ready))
 
     def _await_end_event(self, wait_s: float = 1.0) -> wire.Event | None:
         """The plant's finished/abort event, if it arrives within ``wait_s`` of the last
@@ -825,14 +789,11 @@ class DistributedRun:
         returned only when nothing more comes within ``wait_s``."""
         deadline = time.monotonic() + wait_s
         while True:
-            fin = [c.ev for c in self.claims if c.ev.kind == "finished"]
-            standing = [c.ev for c in self.claims
-                        if (c.ev.kind == "finished" and self.telemetry.final_logged)
-                        or (c.ev.kind == "abort" and self.telemetry.last_k < c.ev.k)]
-            if standing:
-                return ([e for e in standing if e.kind == "finished"] or standing)[-1]
+            ev = self.end.standing(last_k=self.telemetry.last_k, final_logged=self.telemetry.final_logged)
+            if ev is not None:
+                return ev
             if time.monotonic() >= deadline:
-                return (fin or [self.claims[-1].ev])[-1] if self.claims else None
+                return self.end.last()
             kind, _, _ = self._pump(0.05)
             if kind == "tel":
                 deadline = time.monotonic() + wait_s
@@ -856,7 +817,7 @@ class DistributedRun:
             kind = "ev"
             ev = self._handle_event((key, item))
             if ev is not None and ev.sender == "plant" and ev.kind in ("finished", "abort"):
-                self._claim(ev)
+                self.end.add(ev, self.telemetry.rounds_logged)
         else:
             kind = key
             self._log_presence(kind, item)
@@ -873,7 +834,6 @@ class DistributedRun:
     def _verdict(self, error: str | None, ended: wire.Event | None) -> str | None:
         """The run's error, or None when it is ok (module docstring): every planned round
         and the final record logged, a 'finished' from event/plant, the telemetry whole."""
-        planned = self.sc.rounds
         if error is None and ended is not None and ended.kind == "abort":
             error = ended.text
             self.result.failed_process = ended.who
@@ -884,52 +844,17 @@ class DistributedRun:
         if self.signal_received is not None and ended is not None and ended.kind == "abort":
             error = f"interrupted by {signal.Signals(self.signal_received).name} during round {ended.k}"
         error = self._with_cause(error)
-        problems = []
-        if error is None:
-            if ended is None:
-                problems.append(f"the plant ended without reporting 'finished' ({self.telemetry.rounds_logged} of {planned} "
-                                "rounds logged)")
-            elif self.telemetry.rounds_logged != planned or not self.telemetry.final_logged:
-                claimed = ended.stats.get("rounds", ended.k)
-                what = f"{self.telemetry.rounds_logged} of {planned} rounds" + ("" if self.telemetry.final_logged else
-                                                                      " and no final record")
-                problems.append(f"the plant reported 'finished' after {claimed} of {planned} rounds, but {what} "
-                                "were logged")
-        lost = self.telemetry.assembler.lost
-        if lost:
-            shown = ", ".join(map(str, lost[:8])) + (f" and {len(lost) - 8} more" if len(lost) > 8 else "")
-            problems.append(f"telemetry batch{'es' if len(lost) > 1 else ''} {shown} lost")
-        dropped = (ended.stats.get("telemetry_dropped") if ended is not None else None) or 0
-        if isinstance(dropped, int) and dropped > 0:
-            problems.append(f"the plant dropped {dropped} telemetry batches (its sender was blocked up to "
-                            f"{ended.stats.get('telemetry_blocked_max_s')} s: a telemetry reader that stopped reading)")
-        if self.telemetry.assembler.conflicts:
-            problems.append(f"conflicting telemetry ({self.telemetry.assembler.conflicts[0]}"
-                            + (f" and {len(self.telemetry.assembler.conflicts) - 1} more" if len(self.telemetry.assembler.conflicts) > 1
-                               else "") + "): another process publishes on the telemetry key")
-        if self.telemetry.record_problems:
-            problems.append(f"telemetry records out of order ({self.telemetry.record_problems[0]})")
-        self.result.outages = [dict(o) for o in self.telemetry.outage_tracker.outages]
+        problems = self.telemetry.verdict_problems(ended, error)
+        self.result.outages = self.telemetry.outages()
         if self.tolerant and ended is not None and ended.kind == "finished":
-            claimed = ended.stats.get("outages")
-            total = ended.stats.get("outages_total")
             late = ended.stats.get("late_answers")
             if isinstance(late, list) and len(late) == self.sc.n_followers and all(type(x) is int for x in late):
                 self.result.late_answers = late
-            if total != len(self.result.outages) or (claimed != self.result.outages[:len(claimed)]
-                                                     if isinstance(claimed, list) else True):
-                problems.append(f"the plant reported {total!r} outages ({str(claimed)[:200]}), the telemetry shows "
-                                f"{len(self.result.outages)} ({str(self.result.outages)[:200]})")
         self.result.integrity = {
-            "telemetry_lost": list(lost[:100]), "telemetry_conflicts": list(self.telemetry.assembler.conflicts),
-            "telemetry_duplicates": self.telemetry.assembler.duplicates, "record_problems": list(self.telemetry.record_problems),
-            "refuted_end_events": list(self.refuted), "forged_stops": list(self.forged_stops),
-            "end_events": [f"{c.ev.kind}: {c.ev.text}" for c in self.claims][:32],
-            "rejected_by_orchestrator": self.rejects.total,
-            "telemetry_batches": {"claimed": self._claimed_batches(ended), "received": self.telemetry.assembler.next_seq},
+            **self.telemetry.integrity(claimed_batches(ended)),
+            "refuted_end_events": list(self.end.refuted), "forged_stops": list(self.forged_stops),
+            "end_events": self.end.texts(), "rejected_by_orchestrator": self.rejects.total,
         }
-        if self.tolerant:
-            self.result.integrity["outages"] = self.result.outages[:100]
         if not problems:
             return error
         return "; ".join(([error] if error else []) + problems)
@@ -1030,15 +955,6 @@ class DistributedRun:
                 signal.signal(s, h)
 
 
-@dataclass
-class _Claim:
-    """An end event on event/plant, when it came and how many rounds were logged then."""
-
-    ev: wire.Event
-    t: float
-    rounds_logged: int
-
-
 def _pace_text(pace) -> str:
     from zflock.core.pacing import pace_text
 
@@ -1051,3 +967,4 @@ def run_distributed(sc, run_dir: Path, run_id: str, meta: dict, **kw) -> Distrib
 
 
 _MonitorFeed = MonitorFeed  # the name tests and older code use
+_Claim = Claim  # the name tests use

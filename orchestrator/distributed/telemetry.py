@@ -114,6 +114,58 @@ class TelemetryIntake:
                 self.feed.records(records)
         self.on_batch(bool(records))
 
+    def verdict_problems(self, ended: wire.Event | None, error: str | None) -> list[str]:
+        """What the telemetry says against a run being ok (the verdict): rounds or the final
+        record missing after a 'finished' (only when there is no other error), batches lost
+        or dropped by the plant, conflicting versions of a batch, records out of order, and
+        outages the plant reported against those its telemetry shows."""
+        planned = self.rounds
+        problems = []
+        if error is None:
+            if ended is None:
+                problems.append(f"the plant ended without reporting 'finished' ({self.rounds_logged} of {planned} "
+                                "rounds logged)")
+            elif self.rounds_logged != planned or not self.final_logged:
+                claimed = ended.stats.get("rounds", ended.k)
+                what = f"{self.rounds_logged} of {planned} rounds" + ("" if self.final_logged else " and no final record")
+                problems.append(f"the plant reported 'finished' after {claimed} of {planned} rounds, but {what} "
+                                "were logged")
+        lost = self.assembler.lost
+        if lost:
+            shown = ", ".join(map(str, lost[:8])) + (f" and {len(lost) - 8} more" if len(lost) > 8 else "")
+            problems.append(f"telemetry batch{'es' if len(lost) > 1 else ''} {shown} lost")
+        dropped = (ended.stats.get("telemetry_dropped") if ended is not None else None) or 0
+        if isinstance(dropped, int) and dropped > 0:
+            problems.append(f"the plant dropped {dropped} telemetry batches (its sender was blocked up to "
+                            f"{ended.stats.get('telemetry_blocked_max_s')} s: a telemetry reader that stopped reading)")
+        conflicts = self.assembler.conflicts
+        if conflicts:
+            problems.append(f"conflicting telemetry ({conflicts[0]}" + (f" and {len(conflicts) - 1} more"
+                                                                        if len(conflicts) > 1 else "")
+                            + "): another process publishes on the telemetry key")
+        if self.record_problems:
+            problems.append(f"telemetry records out of order ({self.record_problems[0]})")
+        if self.tolerant and ended is not None and ended.kind == "finished":
+            shown = self.outages()
+            claimed, total = ended.stats.get("outages"), ended.stats.get("outages_total")
+            if total != len(shown) or (claimed != shown[:len(claimed)] if isinstance(claimed, list) else True):
+                problems.append(f"the plant reported {total!r} outages ({str(claimed)[:200]}), the telemetry shows "
+                                f"{len(shown)} ({str(shown)[:200]})")
+        return problems
+
+    def outages(self) -> list[dict]:
+        """The lost followers the records show: [{follower, from_round, to_round}]."""
+        return [dict(o) for o in self.outage_tracker.outages]
+
+    def integrity(self, claimed: int | None) -> dict:
+        """What the telemetry's checks found, for logs/distributed.json."""
+        out = {"telemetry_lost": list(self.assembler.lost[:100]), "telemetry_conflicts": list(self.assembler.conflicts),
+               "telemetry_duplicates": self.assembler.duplicates, "record_problems": list(self.record_problems),
+               "telemetry_batches": {"claimed": claimed, "received": self.assembler.next_seq}}
+        if self.tolerant:
+            out["outages"] = self.outages()[:100]
+        return out
+
     def problem(self, text: str) -> None:
         if len(self.record_problems) < MAX_PROBLEMS:
             self.record_problems.append(text)
