@@ -609,26 +609,26 @@ def test_the_watchdog_knows_the_pause_it_asked_for_and_the_pace(tmp_path):
     assert run._stalled(Ready()) is None
     run._last_progress = time.monotonic() - 4.5
     assert "pace ×0.01" in run._stalled(Ready())
-    run.paused_asked = True  # paused as asked: never a stall
+    run.steer.paused_asked = True  # paused as asked: never a stall
     run._last_progress = time.monotonic() - 1e6
     assert run._stalled(Ready()) is None
-    run._on_plant_control({"paused": True, "k": 7, "control": {"cmd": "pause", "seq": 55}})  # not ours
+    run.steer.on_plant({"paused": True, "k": 7, "control": {"cmd": "pause", "seq": 55}})  # not ours
     run._last_progress = time.monotonic() - 1e6
     assert run._stalled(Ready()) is None  # (paused as asked, whoever else asked too)
-    run.paused_asked = False
+    run.steer.paused_asked = False
     assert "the plant says it was paused at round 7 by a control this orchestrator did not send" in \
         run._stalled(Ready())
-    run._controls_sent[3] = "resume"
-    run.paused_asked = False
-    run._on_plant_control({"paused": True, "k": 9, "control": {"cmd": "pause", "seq": 3}})  # a resume's seq: not ours
+    run.steer.sent[3] = "resume"
+    run.steer.paused_asked = False
+    run.steer.on_plant({"paused": True, "k": 9, "control": {"cmd": "pause", "seq": 3}})  # a resume's seq: not ours
     run._last_progress = time.monotonic() - 10
     assert "paused at round 9 by a control this orchestrator did not send" in run._stalled(Ready())
-    run._controls_sent[4] = "pause"
-    run._on_plant_control({"paused": True, "k": 11, "control": {"cmd": "pause", "seq": 4}})  # ours, resume not taken
+    run.steer.sent[4] = "pause"
+    run.steer.on_plant({"paused": True, "k": 11, "control": {"cmd": "pause", "seq": 4}})  # ours, resume not taken
     run._last_progress = time.monotonic() - 10
     assert "paused at round 11, and the resume this orchestrator sent was not taken" in run._stalled(Ready())
     started = DistributedRun(sc, tmp_path, "zt-stall2", {})  # a plant started paused by hand, no keys here
-    started._on_plant_control({"paused": True, "k": 0, "control": {"cmd": "start", "seq": 0}})
+    started.steer.on_plant({"paused": True, "k": 0, "control": {"cmd": "start", "seq": 0}})
     started._last_progress = time.monotonic() - 10
     assert "started paused at round 0 (--start-paused by hand)" in started._stalled(Ready())
 

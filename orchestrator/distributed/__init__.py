@@ -84,7 +84,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import queue
 import signal
@@ -102,6 +101,7 @@ from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, kernels_in_
 from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventLog  # noqa: F401
 from orchestrator.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
 from orchestrator.distributed.claims import CLAIM_CONFIRM_S, Claim, EndClaims, claimed_batches  # noqa: F401
+from orchestrator.distributed.steering import PlantSteering
 from orchestrator.distributed.telemetry import TelemetryIntake
 from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed  # noqa: F401
 from orchestrator.progress import RunProgress
@@ -216,18 +216,10 @@ class DistributedRun:
                               forkserver=forkserver, log_line=self._log_line)
         self.children = self.procs.procs  # name -> Child (children.py), the current process of each
         self.result.restarts = self.procs.restarts
-        # pace and pause (module docstring): what this orchestrator asked for, and what the plant says
-        from zflock.core.pacing import check_pace
-
-        self.pace = check_pace(pace, "--pace")
-        self.paused_asked = bool(start_paused)  # this orchestrator wants the plant paused
         self.key_control = control  # orchestrator/console.py RunControl: the keys, bound once the rounds begin
-        self._control_pub = None
-        self._control_seq = 0
-        self._controls_sent: dict[int, str] = {}  # seq -> cmd of every control sent
-        self.plant_paused: dict | None = None  # the plant's last "paused" stats while it says it is paused
+        self.steer = PlantSteering(run_id, sc.dt_s, pace, start_paused, log_line=self._log_line,
+                                   keys_active=lambda: self.key_control is not None and self.key_control.active)
         self.plant_health: dict | None = None  # the plant's last "health" stats
-        self.foreign_controls: list[str] = []  # what the plant says controls this orchestrator did not send did
         self.display: RunProgress | None = None
         self._t_ready: float | None = None
         self._health_due = 0.0
@@ -365,11 +357,7 @@ class DistributedRun:
                 self.rejects.note(key, f"a 'health' event from {sender} (only the plant's are taken)", payload)
             return None
         if sender == "plant" and ev.kind == "ready":
-            pace = (ev.stats or {}).get("pace")
-            if pace is None or (type(pace) is float and math.isfinite(pace) and pace > 0):
-                self.pace = pace  # the plant's own (one started by hand may have been given another --pace)
-                if self.display is not None:
-                    self.display.set_pace(pace)
+            self.steer.on_ready(ev.stats)
             # the plant declares its token before it sends "ready", but the token's news
             # travels another way and can come second: the join goes first in events.log
             self._log_presence("joined", "plant")
@@ -383,7 +371,9 @@ class DistributedRun:
         if sender == "plant" and ev.kind == "log" and "outage" in st:
             self.procs.on_outage(st["outage"])
         if sender == "plant" and ev.kind == "log" and ("paused" in st or "pace" in st):
-            self._on_plant_control(st)
+            self.steer.on_plant(st)
+            if "paused" in st:
+                self._last_progress = time.monotonic()
         if isinstance(st.get("peak_rss_mb"), (int, float)):
             self.result.peak_rss_mb[sender] = float(st["peak_rss_mb"])
         if isinstance(st.get("cpu_s"), (int, float)):
@@ -411,81 +401,13 @@ class DistributedRun:
         return None if not rate else rate * self.sc.dt_s
 
     def _on_key(self, ch: str) -> None:
-        from orchestrator.console import actions_for_key
-
-        for cmd, value in actions_for_key(ch, paused=self.paused_asked, pace=self.pace, rate=self._rate(),
-                                          dt_s=self.sc.dt_s):
-            self.send_control(cmd, value)
+        if self.steer.on_key(ch, self._rate(), self.telemetry.last_k):
+            self._last_progress = time.monotonic()  # the quiet time counts from what was asked last
 
     def send_control(self, cmd: str, value=None) -> None:
-        """A control to the plant, with the next sequence number; what it asks for is what
-        the watchdog then expects (``_stalled``)."""
-        if self._control_pub is None:
-            return
-        rounds = value if cmd == "step" else None
-        pace = value if cmd == "pace" else None
-        try:
-            payload = wire.encode_control(cmd, run=self.run_id, seq=self._control_seq + 1, k=max(self.telemetry.last_k, 0),
-                                          rounds=rounds, pace=pace)
-        except (wire.WireError, TypeError, ValueError) as exc:
-            self._log_line("orchestrator", "warning", f"control {cmd} {value!r} not sent: {exc}")
-            return
-        self._control_seq += 1
-        self._controls_sent[self._control_seq] = cmd
-        if len(self._controls_sent) > 4096:  # (keys held down): the plant names the last few only
-            del self._controls_sent[next(iter(self._controls_sent))]
-        try:
-            self._control_pub.put(payload)
-        except zenoh.ZError as exc:
-            self._log_line("orchestrator", "warning", f"control {cmd} not sent: {exc}")
-            return
-        if cmd == "pause" or cmd == "step":
-            self.paused_asked = True
-        elif cmd == "resume":
-            self.paused_asked = False
-        else:
-            self.pace = pace
-            if self.display is not None:
-                self.display.set_pace(pace)
-        self._last_progress = time.monotonic()  # the quiet time counts from what was asked last
-        what = {"step": f"step {value} round{'s' if value != 1 else ''}", "pace": f"pace {_pace_text(pace)}"}.get(cmd, cmd)
-        self._log_line("orchestrator", "info", f"asked the plant to {what} (control {self._control_seq})")
-
-    def _on_plant_control(self, st: dict) -> None:
-        """The plant says it paused, resumed or changed its pace, and which control did it."""
-        by = st.get("control")
-        seq = by.get("seq") if isinstance(by, dict) else None
-        cmd = by.get("cmd") if isinstance(by, dict) else None
-        k = st.get("k") if type(st.get("k")) is int else None
-        ours = (type(seq) is int and self._controls_sent.get(seq) == cmd) or (cmd == "start" and seq == 0)
-        if cmd == "start" and (self.key_control is None or not self.key_control.active) and not self.paused_asked:
-            ours = False  # started paused by hand, and this orchestrator reads no keys that could resume it
-        if "paused" in st:
-            paused = st.get("paused") is True
-            if paused:
-                self.plant_paused = {"k": k, "control": by, "ours": ours}
-                if ours and cmd == "start":
-                    self.paused_asked = True  # a plant started paused by hand: the keys resume it
-            else:
-                self.plant_paused = None
+        """A control to the plant (steering.py); the watchdog's quiet time counts from it."""
+        if self.steer.send(cmd, value, self.telemetry.last_k):
             self._last_progress = time.monotonic()
-            if self.display is not None:
-                step = st.get("step")
-                self.display.paused(k if paused else None, step if type(step) is int and step > 0 else 0)
-        if "pace" in st and isinstance(st.get("pace"), (int, float, type(None))) and self.display is not None:
-            self.display.set_pace(st.get("pace"))
-        if not ours and by is not None:
-            what = (f"paused at round {k}" if st.get("paused") is True else f"resumed at round {k}" if "paused" in st
-                    else f"set to pace {_pace_text(st.get('pace'))} from round {k}")
-            how = ("started paused (--start-paused by hand) and this orchestrator reads no keys to resume it "
-                   "(stdin/stdout not a terminal)" if cmd == "start" else
-                   f"by a control this orchestrator did not send (control {str(seq)[:20]}, {str(cmd)[:16]!r})")
-            text = f"the plant says it was {what} {how}"
-            if len(self.foreign_controls) < 20:
-                self.foreign_controls.append(text)
-            self._log_line("orchestrator", "warning", text + (" — another process publishes as the orchestrator "
-                                                                "(nothing authenticates senders with --security off)"
-                                                                if cmd != "start" else ""))
 
     def _health_sample(self) -> dict | None:
         """One health sample (orchestrator/health.py), or None before the rounds began."""
@@ -502,7 +424,7 @@ class DistributedRun:
         return make_sample(
             k=k, t=h.get("t", k * self.sc.dt_s), wall_s=time.perf_counter() - self._t_ready,
             rounds_per_s=h.get("rounds_per_s"), round_ms_p50=h.get("round_ms_p50"), round_ms_p99=h.get("round_ms_p99"),
-            paused=h.get("paused", self.paused_asked), pace=h.get("pace", self.pace),
+            paused=h.get("paused", self.steer.paused_asked), pace=h.get("pace", self.steer.pace),
             telemetry_waiting=h.get("telemetry_waiting"),
             monitor_waiting=self.feed.backlog.items if self.feed is not None else None,
             rejected=rejected, processes=self._procs.sample(pids), kernels=self._kernels)
@@ -557,7 +479,8 @@ class DistributedRun:
         token = None
         display = self.display = RunProgress(sc.rounds, sc.dt_s, self.progress,
                                              hint=self.key_control.hint if self.key_control is not None else None)
-        display.set_pace(self.pace)
+        display.set_pace(self.steer.pace)
+        self.steer.display = display
         self.health_log = HealthLog(logs / "health.jsonl")
         if self.monitor is not None:
             self.feed = self.events.feed = self.telemetry.feed = MonitorFeed(self.monitor)
@@ -573,8 +496,8 @@ class DistributedRun:
             # remote-only: a stop on event/orchestrator that this orchestrator hears is someone else's
             stop_pub = session.declare_publisher(self.keys.event("orchestrator"), congestion_control=BLOCK,
                                                  allowed_destination=zenoh.Locality.REMOTE)
-            self._control_pub = session.declare_publisher(self.keys.control, congestion_control=BLOCK,
-                                                          allowed_destination=zenoh.Locality.REMOTE)
+            self.steer.publisher = session.declare_publisher(self.keys.control, congestion_control=BLOCK,
+                                                             allowed_destination=zenoh.Locality.REMOTE)
             token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
             self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
 
@@ -594,8 +517,7 @@ class DistributedRun:
             # the followers forked all before any runs: forking N children one after the
             # other while the earlier ones start competes with them for the CPU (at 256
             # followers the forks spread over seconds)
-            plant_flags = (["--pace", repr(self.pace)] if self.pace is not None else []) + \
-                (["--start-paused"] if self.paused_asked else [])
+            plant_flags = self.steer.plant_flags()
             specs = [("plant", "plant", plant_flags, base.with_endpoints(listen=plant_listen, connect=my_eps + taps)),
                      ("leader", "leader", [], child_opts)]
             self.procs.launch_all([spec for spec in specs if spec[0] not in self.external])
@@ -865,32 +787,21 @@ class DistributedRun:
         have reported by then), what is known of the cause."""
         quiet = time.monotonic() - self._last_progress
         timeout = float(self.sc.runtime.round_timeout_s)
-        if self.paused_asked:
+        if self.steer.paused_asked:
             return None  # paused as asked: no round is due (a process that leaves still ends the run)
-        paced = self.sc.dt_s / self.pace if self.pace is not None else 0.0  # a paced round's own time
+        paced = self.steer.paced_round_s()
         if quiet <= timeout + WATCHDOG_MARGIN_S + paced:
             return None
-        head = (f"no round logged for {quiet:.1f} s (" + (f"the last was round {self.telemetry.last_k}" if self.telemetry.last_k >= 0
-                                                          else "none yet")
-                + f"; runtime.round_timeout_s = {timeout:g} s" + (f", pace {_pace_text(self.pace)}" if paced else "")
+        last = self.telemetry.last_k
+        head = (f"no round logged for {quiet:.1f} s (" + (f"the last was round {last}" if last >= 0 else "none yet")
+                + f"; runtime.round_timeout_s = {timeout:g} s" + (f", pace {_pace_text(self.steer.pace)}" if paced else "")
                 + ") and no timeout reported by the plant")
         causes, others = [], []
-        held = self.plant_paused
-        if held is not None:  # the plant says it is paused, and not as this orchestrator asked
-            by = held.get("control") or {}
-            if by.get("cmd") == "start" and not held["ours"]:
-                cause = (f"the plant says it was started paused at round {held['k']} (--start-paused by hand) and "
-                         "this orchestrator reads no keys to resume it (stdin/stdout not a terminal)")
-            elif not held["ours"]:
-                cause = (f"the plant says it was paused at round {held['k']} by a control this orchestrator did not "
-                         f"send (control {str(by.get('seq'))[:20]}, {str(by.get('cmd'))[:16]!r}: with --security off "
-                         "anyone may publish as the orchestrator)")
-            else:
-                cause = (f"the plant says it is paused at round {held['k']}, and the resume this orchestrator sent "
-                         "was not taken" + (f" ({self.foreign_controls[-1]})" if self.foreign_controls else ""))
+        cause = self.steer.hold_cause()
+        if cause is not None:  # the plant says it is paused, and not as this orchestrator asked
             self.result.failed_process = None
             return f"{head}: {cause}"
-        causes += self.foreign_controls[-2:]  # e.g. a forged pace that holds every round back
+        causes += self.steer.foreign[-2:]  # e.g. a forged pace that holds every round back
         plant = self.children.get("plant")
         if self.procs.stopped("plant"):
             causes.append("the plant's process is stopped (SIGSTOP or a debugger)")
