@@ -38,6 +38,8 @@ HEALTH_S = 1.0
 
 
 def kernels_in_use() -> str:
+    """"compiled" or "python": which forms of the per-round kernels this interpreter runs
+    (zflock/core/kernels.py); a run's processes are forked from it or run the same code."""
     from zflock.core import kernels
 
     return "compiled" if kernels.AVAILABLE else "python"

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from orchestrator import metrics
+from orchestrator.health import kernels_in_use
 from orchestrator.cli import CliError
 from orchestrator.runlog import StoreError, open_run
 from zflock.core.faults import FAULT_KEYS, FaultTally
@@ -24,14 +25,6 @@ def new_run_id(sc: Scenario) -> str:
 
 def default_run_dir(run_id: str) -> Path:
     return Path("runs") / run_id
-
-
-def kernels_in_use() -> str:
-    """"compiled" or "python": which forms of the per-round kernels this interpreter runs
-    (zflock/core/kernels.py); a run's processes are forked from it or run the same code."""
-    from zflock.core import kernels
-
-    return "compiled" if kernels.AVAILABLE else "python"
 
 
 def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple = (), log_every: int = 1,

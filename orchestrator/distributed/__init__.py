@@ -84,7 +84,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import queue
 import signal
 import sys
@@ -97,7 +96,7 @@ from typing import Callable, Iterable
 
 import zenoh
 
-from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, kernels_in_use, make_sample
+from orchestrator.distributed.health import HealthReporter
 from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventLog  # noqa: F401
 from orchestrator.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
 from orchestrator.distributed.claims import CLAIM_CONFIRM_S, Claim, EndClaims, claimed_batches  # noqa: F401
@@ -219,14 +218,8 @@ class DistributedRun:
         self.key_control = control  # orchestrator/console.py RunControl: the keys, bound once the rounds begin
         self.steer = PlantSteering(run_id, sc.dt_s, pace, start_paused, log_line=self._log_line,
                                    keys_active=lambda: self.key_control is not None and self.key_control.active)
-        self.plant_health: dict | None = None  # the plant's last "health" stats
         self.display: RunProgress | None = None
-        self._t_ready: float | None = None
-        self._health_due = 0.0
-        self.health_log: HealthLog | None = None
-        self._procs = ProcessSampler()
-        self._kernels = kernels_in_use()
-        self.health_samples = 0
+        self.health: HealthReporter | None = None  # logs/health.jsonl and the live view's health, once the run begins
         names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
         unknown = self.external - set(names) - {MONITOR}
         if unknown:
@@ -352,7 +345,8 @@ class DistributedRun:
             return None
         if ev.kind == "health":  # once a second, for the health samples; not for events.log
             if sender == "plant":
-                self.plant_health = ev.stats
+                if self.health is not None:
+                    self.health.plant(ev.stats)
             else:
                 self.rejects.note(key, f"a 'health' event from {sender} (only the plant's are taken)", payload)
             return None
@@ -394,14 +388,8 @@ class DistributedRun:
         "resume", "step" (``value`` rounds), "pace" (``value`` × real time, or None)."""
         self.inbox.put("control", (cmd, value))
 
-    def _rate(self) -> float | None:
-        """How fast the run goes now, × real time (from the plant's health)."""
-        h = self.plant_health
-        rate = h.get("rounds_per_s") if h else None
-        return None if not rate else rate * self.sc.dt_s
-
     def _on_key(self, ch: str) -> None:
-        if self.steer.on_key(ch, self._rate(), self.telemetry.last_k):
+        if self.steer.on_key(ch, self.health.rate() if self.health is not None else None, self.telemetry.last_k):
             self._last_progress = time.monotonic()  # the quiet time counts from what was asked last
 
     def send_control(self, cmd: str, value=None) -> None:
@@ -409,46 +397,16 @@ class DistributedRun:
         if self.steer.send(cmd, value, self.telemetry.last_k):
             self._last_progress = time.monotonic()
 
-    def _health_sample(self) -> dict | None:
-        """One health sample (orchestrator/health.py), or None before the rounds began."""
-        if self._t_ready is None:
-            return None
-        h = self.plant_health or {}
-        k = h.get("k", max(self.telemetry.last_k, 0))
-        pids = self.procs.live_pids()
-        pids["orchestrator"] = os.getpid()
-        rejected = dict(self.result.rejected)
-        if "rejected" in h:
-            rejected["plant"] = h["rejected"]
-        rejected["orchestrator"] = self.rejects.total
-        return make_sample(
-            k=k, t=h.get("t", k * self.sc.dt_s), wall_s=time.perf_counter() - self._t_ready,
-            rounds_per_s=h.get("rounds_per_s"), round_ms_p50=h.get("round_ms_p50"), round_ms_p99=h.get("round_ms_p99"),
-            paused=h.get("paused", self.steer.paused_asked), pace=h.get("pace", self.steer.pace),
-            telemetry_waiting=h.get("telemetry_waiting"),
-            monitor_waiting=self.feed.backlog.items if self.feed is not None else None,
-            rejected=rejected, processes=self._procs.sample(pids), kernels=self._kernels)
-
     def _health_tick(self) -> None:
-        self._health_due = time.monotonic() + HEALTH_S
-        sample = self._health_sample()
-        if sample is None:
-            return
-        self.health_samples += 1
-        log = self.health_log
-        if log is not None:
-            log.write(sample)
-            if log.error is not None and log.samples >= 0:
-                self._log_line("orchestrator", "warning", f"{log.error}: no more health samples are written")
-                log.samples = -1 << 62  # (said once)
-        if self.feed is not None:
-            self.feed.health(sample)
+        if self.health is not None:
+            rejected = {**self.result.rejected, "orchestrator": self.rejects.total}
+            self.health.report(last_k=self.telemetry.last_k, paused_asked=self.steer.paused_asked,
+                               pace=self.steer.pace, pids=self.procs.live_pids(), rejected=rejected, feed=self.feed)
 
     def _tick(self) -> None:
         """Once a second: the rejections and the events not shown; a health sample."""
         self.rejects.flush()
-        now = time.monotonic()
-        if self._t_ready is not None and now >= self._health_due:
+        if self.health is not None and self.health.due():
             self._health_tick()
         if self.events is not None:
             self.events.tick()
@@ -481,7 +439,7 @@ class DistributedRun:
                                              hint=self.key_control.hint if self.key_control is not None else None)
         display.set_pace(self.steer.pace)
         self.steer.display = display
-        self.health_log = HealthLog(logs / "health.jsonl")
+        self.health = HealthReporter(logs / "health.jsonl", sc.dt_s, self._log_line)
         if self.monitor is not None:
             self.feed = self.events.feed = self.telemetry.feed = MonitorFeed(self.monitor)
         try:
@@ -537,8 +495,8 @@ class DistributedRun:
                 kind, item, ev = self._pump(0.1)
                 if ev is not None and ev.sender == "plant":
                     if ev.kind == "ready":
-                        t_ready = self._t_ready = time.perf_counter()
-                        self._health_due = time.monotonic() + HEALTH_S
+                        t_ready = time.perf_counter()
+                        self.health.start(t_ready)
                     elif ev.kind == "abort":
                         error, ended = ev.text, ev
                 elif kind == "sig":
@@ -655,8 +613,8 @@ class DistributedRun:
             self._write_report()
             if self.events is not None:
                 self.events.close()
-            if self.health_log is not None:
-                self.health_log.close()
+            if self.health is not None:
+                self.health.close()
             self._restore_signals(old_handlers)
         return self.result
 
@@ -743,7 +701,7 @@ class DistributedRun:
         else:
             kind = key
             self._log_presence(kind, item)
-        if self.rejects.due() or (self._t_ready is not None and time.monotonic() >= self._health_due):
+        if self.rejects.due() or (self.health is not None and self.health.due()):
             self._tick()
         return kind, item, ev
 
