@@ -82,14 +82,12 @@ events.log at most once per reason per second; a process's own events are limite
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import queue
 import signal
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -97,7 +95,7 @@ from typing import Callable, Iterable
 import zenoh
 
 from orchestrator.distributed.health import HealthReporter
-from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventLog  # noqa: F401
+from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventIntake, EventLog  # noqa: F401
 from orchestrator.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
 from orchestrator.distributed.claims import CLAIM_CONFIRM_S, Claim, EndClaims, claimed_batches  # noqa: F401
 from orchestrator.distributed.steering import PlantSteering
@@ -196,11 +194,10 @@ class DistributedRun:
         self.signal_received: int | None = None
         self.end = EndClaims(sc.rounds, self._log_line)  # the plant's end events, confirmed or refuted (claims.py)
         self.claims = self.end.claims
-        self.forged_stops: list[str] = []  # texts of stops on event/orchestrator (never this orchestrator's)
+        self.intake = EventIntake(self.keys, run_id, self.rejects.note, self._log_line)  # checks events (eventlog.py)
+        self.forged_stops = self.intake.forged  # texts of events on event/orchestrator (never this orchestrator's)
         self.stop_sent = False
         self._last_progress = time.monotonic()
-        self._events_seen: deque[bytes] = deque(maxlen=4096)  # digests of the events taken, to drop replays
-        self._events_seen_set: set[bytes] = set()
         self.feed: MonitorFeed | None = None
         self.events: EventLog | None = None  # logs/events.log, once the run has begun
         self.store_error: str | None = None  # the first disk error (store or events.log): it ends the run
@@ -319,30 +316,10 @@ class DistributedRun:
         """An event, its sender taken from the key it came on (``event/<name>``: only
         ``<name>`` may publish there) and checked against the message's own field."""
         key, payload = item
-        sender = self.keys.name_of_event(key)
-        try:
-            if sender is None:
-                raise wire.WireError(f"{key!r} is not a process's event key")
-            ev = wire.decode_event(payload, run=self.run_id, sender=sender)
-        except wire.WireError as exc:
-            self.rejects.note(key, str(exc), payload)
+        ev = self.intake.decode(key, payload)
+        if ev is None:
             return None
-        digest = hashlib.blake2b(payload, digest_size=16).digest()
-        if digest in self._events_seen_set:
-            self.rejects.note(key, "an exact copy of an event already taken (a replay)", payload)
-            return None
-        if len(self._events_seen) == self._events_seen.maxlen:
-            self._events_seen_set.discard(self._events_seen[0])
-        self._events_seen.append(digest)
-        self._events_seen_set.add(digest)
-        if sender == "orchestrator":  # never this orchestrator's own: its publisher is remote-only
-            if len(self.forged_stops) < 20:
-                self.forged_stops.append(ev.text)
-                self._log_line("orchestrator", "warning",
-                               f"a '{ev.kind}' on {key} that this orchestrator did not send ({ev.text!r}): another "
-                               "process publishes as the orchestrator (nothing authenticates senders with "
-                               "--security off)")
-            return None
+        sender = ev.sender
         if ev.kind == "health":  # once a second, for the health samples; not for events.log
             if sender == "plant":
                 if self.health is not None:

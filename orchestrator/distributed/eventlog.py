@@ -2,10 +2,13 @@
 each (``HH:MM:SS [sender] level: text``), every text printable (``wire.printable``) under
 the sender named by the key it came on; at most ``EVENT_LINES_PER_S`` lines a second from
 one sender (the rest counted, one line a second says how many); each line also goes to the
-live view's feed.  No Zenoh: testable on its own."""
+live view's feed; ``EventIntake`` checks an event as it comes in.  No Zenoh: testable on
+its own."""
 from __future__ import annotations
 
+import hashlib
 import time
+from collections import deque
 from pathlib import Path
 from typing import Callable
 
@@ -80,3 +83,48 @@ class EventLog:
         if self._file is not None:
             self._file.close()
             self._file = None
+
+
+class EventIntake:
+    """An event taken in: its sender from the key it came on (``event/<name>``: access
+    control lets ``<name>`` alone publish there) and checked against the message's own
+    field (``wire.decode_event``); an exact copy of one already taken is a replay; an
+    event on ``event/orchestrator`` is never this orchestrator's own (its publisher is
+    remote-only), so it is kept as forged (``forged``).  ``decode(key, payload)`` gives the
+    event to act on, or None.  No Zenoh."""
+
+    SEEN = 4096  # digests of the events taken, to drop replays
+    MAX_FORGED = 20
+
+    def __init__(self, keys, run_id: str, note_reject: Callable, log_line: Callable[[str, str, str], None]):
+        self.keys, self.run_id, self.note_reject, self.log_line = keys, run_id, note_reject, log_line
+        self._seen: deque[bytes] = deque(maxlen=self.SEEN)
+        self._seen_set: set[bytes] = set()
+        self.forged: list[str] = []  # texts of events on event/orchestrator (never this orchestrator's)
+
+    def decode(self, key: str, payload: bytes):
+        sender = self.keys.name_of_event(key)
+        try:
+            if sender is None:
+                raise wire.WireError(f"{key!r} is not a process's event key")
+            ev = wire.decode_event(payload, run=self.run_id, sender=sender)
+        except wire.WireError as exc:
+            self.note_reject(key, str(exc), payload)
+            return None
+        digest = hashlib.blake2b(payload, digest_size=16).digest()
+        if digest in self._seen_set:
+            self.note_reject(key, "an exact copy of an event already taken (a replay)", payload)
+            return None
+        if len(self._seen) == self._seen.maxlen:
+            self._seen_set.discard(self._seen[0])
+        self._seen.append(digest)
+        self._seen_set.add(digest)
+        if sender == "orchestrator":
+            if len(self.forged) < self.MAX_FORGED:
+                self.forged.append(ev.text)
+                self.log_line("orchestrator", "warning",
+                              f"a '{ev.kind}' on {key} that this orchestrator did not send ({ev.text!r}): another "
+                              "process publishes as the orchestrator (nothing authenticates senders with "
+                              "--security off)")
+            return None
+        return ev
