@@ -81,6 +81,7 @@ events.log at most once per reason per second; a process's own events are limite
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import queue
@@ -394,206 +395,251 @@ class DistributedRun:
     # ------------------------------------------------------------------ the run
 
     def run(self) -> DistributedResult:
-        sc = self.sc
+        """The run, in phases: the run directory's files, the orchestrator's session, the
+        processes, their start-up, the rounds, the end.  Every resource is closed by the one
+        ``ExitStack`` that opened it, in the reverse order (``_teardown``'s steps)."""
+        self._open_files()
+        self._t_start = time.perf_counter()
+        self._t_ready = self._t_end = None
+        with contextlib.ExitStack() as stack:
+            stack.callback(self._close_files)  # last: the store (its error), the result, the report, the logs
+            stack.callback(self._restore_signals, self._install_signals())
+            self._open_display(stack)
+            try:
+                ready, stop_pub = self._open_network(stack)
+                stack.callback(self._stop_processes)  # every process of ours, then what they still sent
+                stack.callback(self._end_interaction)  # first: the end time, the keys, no more Ctrl-C
+                self._launch_processes()
+                ended, error = self._startup(ready)
+                if self._t_ready is not None:  # a failed start-up ends with SIGTERM
+                    ended, error = self._rounds(ready, stop_pub, error)
+                    self._health_tick()  # the last sample: how the rounds ended
+                if ended is not None:
+                    if ended.kind == "finished":
+                        self.result.loop_s = ended.stats.get("loop_s")
+                        self.result.warm_loop_s = ended.stats.get("warm_loop_s")
+                    self._drain(ended)
+                self.telemetry.finish(claimed_batches(ended))
+                self.display.update_rounds(self.telemetry.rounds_logged, self._t_ready, final=True)
+                self.result.error = self._verdict(error, ended)
+            except TransportError as exc:
+                raise DistributedError(str(exc)) from None
+        return self.result
+
+    # ------------------------------------------------------------------ the phases
+
+    def _open_files(self) -> None:
+        """The run directory: the resolved scenario, logs/events.log, the store's writer,
+        logs/health.jsonl."""
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         if not self.scenario_path.exists():
             from zflock.core.scenario import write_scenario
 
-            write_scenario(sc, self.scenario_path)
+            write_scenario(self.sc, self.scenario_path)
         try:
             self.events = EventLog(logs / "events.log", on_disk_error=self._disk_error)
-            writer = self.telemetry.writer = RunLogWriter(self.run_dir, self.meta)
+            self.telemetry.writer = RunLogWriter(self.run_dir, self.meta)
         except (OSError, StoreError) as exc:
             raise DistributedError(f"cannot write the run directory: {exc}") from None
-        old_handlers = self._install_signals()
-        t_start = time.perf_counter()
-        t_ready = None
-        session = None
-        ready = None
-        token = None
-        display = self.display = RunProgress(sc.rounds, sc.dt_s, self.progress,
-                                             hint=self.key_control.hint if self.key_control is not None else None)
-        display.set_pace(self.steer.pace)
-        self.steer.display = display
-        self.health = HealthReporter(logs / "health.jsonl", sc.dt_s, self._log_line)
+        self.health = HealthReporter(logs / "health.jsonl", self.sc.dt_s, self._log_line)
+
+    def _open_display(self, stack: contextlib.ExitStack) -> None:
+        """The progress line and the live view's feed."""
+        sc = self.sc
+        self.display = RunProgress(sc.rounds, sc.dt_s, self.progress,
+                                   hint=self.key_control.hint if self.key_control is not None else None)
+        self.display.set_pace(self.steer.pace)
+        self.steer.display = self.display
+        stack.callback(self.display.stop)
         if self.monitor is not None:
             self.feed = self.events.feed = self.telemetry.feed = MonitorFeed(self.monitor)
-        try:
-            self.procs.start_forkserver()  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
-            if self.security:
-                self._issue_credentials()
-                self.procs.remove_at_exit(self.credentials.private_paths)  # the keys go even if we are killed
-            session = self._open_session()
-            self.inbox.subscribe(session, self.keys.telemetry, self.tel_gate)
-            self.inbox.subscribe(session, self.keys.event_all, self.ev_gate)
-            ready = Readiness(session, self.keys, on_leave=self._on_leave, on_join=self._on_join)
-            # remote-only: a stop on event/orchestrator that this orchestrator hears is someone else's
-            stop_pub = session.declare_publisher(self.keys.event("orchestrator"), congestion_control=BLOCK,
-                                                 allowed_destination=zenoh.Locality.REMOTE)
-            self.steer.publisher = session.declare_publisher(self.keys.control, congestion_control=BLOCK,
-                                                             allowed_destination=zenoh.Locality.REMOTE)
-            token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
-            self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
+            stack.callback(self._close_feed)
 
-            # endpoints of the children
-            my_eps = [_endpoint_for_children(e) for e in self.my_listen]
-            if "plant" not in self.external:
-                plant_listen = list(self.plant_listen) or [loopback(free_port(), self.scheme)]
-                plant_eps = [_endpoint_for_children(e) for e in plant_listen]
-            else:
-                plant_listen, plant_eps = [], list(self.opts.connect)
-            base = ZenohOptions(config_file=self.opts.config_file, tuned=self.opts.tuned,
-                                connect_timeout_ms=self.opts.connect_timeout_ms, tls_dir=self.opts.tls_dir)
-            display.start(f"starting {len(self.names) - len(self.external)} processes")
-            taps = list(self.also_connect)
-            child_opts = base.with_endpoints(connect=plant_eps + my_eps + taps)
-            # the plant first (its listener must be up before the followers connect), then
-            # the followers forked all before any runs: forking N children one after the
-            # other while the earlier ones start competes with them for the CPU (at 256
-            # followers the forks spread over seconds)
-            plant_flags = self.steer.plant_flags()
-            specs = [("plant", "plant", plant_flags, base.with_endpoints(listen=plant_listen, connect=my_eps + taps)),
-                     ("leader", "leader", [], child_opts)]
-            self.procs.launch_all([spec for spec in specs if spec[0] not in self.external])
-            self.procs.launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts) for i in range(1, sc.n_followers + 1)
-                              if f"agent-{i}" not in self.external], together=True)
-            self.procs.write_processes_json()
-            if self.external:
-                self._log_line("orchestrator", "info",
-                               f"waiting for external processes: {', '.join(sorted(self.external))} "
-                               f"(plant at {', '.join(plant_eps) or '?'}, orchestrator at {', '.join(my_eps)})")
+    def _open_network(self, stack: contextlib.ExitStack):
+        """The fork server (early: its imports overlap the rest), the run's CA and
+        certificates, the orchestrator's session, its subscriptions, its publishers (the
+        stop and the controls: remote-only, so a stop this orchestrator hears is someone
+        else's) and its liveliness token.  Returns (readiness, the stop's publisher)."""
+        self.procs.start_forkserver()  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
+        if self.security:
+            self._issue_credentials()
+            stack.callback(self.credentials.close)  # after every process of ours is gone: no key outlives the run
+            self.procs.remove_at_exit(self.credentials.private_paths)  # the keys go even if we are killed
+        session = self._open_session()
+        stack.callback(session.close)
+        self.inbox.subscribe(session, self.keys.telemetry, self.tel_gate)
+        self.inbox.subscribe(session, self.keys.event_all, self.ev_gate)
+        ready = Readiness(session, self.keys, on_leave=self._on_leave, on_join=self._on_join)
+        stack.callback(ready.close)
+        stop_pub = session.declare_publisher(self.keys.event("orchestrator"), congestion_control=BLOCK,
+                                             allowed_destination=zenoh.Locality.REMOTE)
+        self.steer.publisher = session.declare_publisher(self.keys.control, congestion_control=BLOCK,
+                                                         allowed_destination=zenoh.Locality.REMOTE)
+        token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
+        stack.callback(token.undeclare)
+        self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
+        return ready, stop_pub
 
-            # startup: until the plant says ready
-            deadline = time.monotonic() + sc.runtime.startup_timeout_s + 15.0
-            error = None
-            ended = None
-            while t_ready is None and error is None:
-                kind, item, ev = self._pump(0.1)
-                if ev is not None and ev.sender == "plant":
-                    if ev.kind == "ready":
-                        t_ready = time.perf_counter()
-                        self.health.start(t_ready)
-                    elif ev.kind == "abort":
-                        error, ended = ev.text, ev
-                elif kind == "sig":
-                    error = f"interrupted by {signal.Signals(item).name} during startup"
-                error = error or self.procs.first_exit(during="startup")
-                if error is None and time.monotonic() > deadline:
-                    missing = sorted(set(self.names) - ready.present)
-                    error = f"not ready after {sc.runtime.startup_timeout_s:g} s: missing {', '.join(missing[:8])}"
-                with ready.cond:
-                    n_ready = len(ready.present & set(self.names))
-                # the plant says ready once it sees every process: our own view of their
-                # liveliness tokens may lag it (fork-server children start in well under 0.5 s)
-                display.update_startup(len(self.names) if t_ready is not None else n_ready, len(self.names))
-            self.result.startup_s = time.perf_counter() - t_start
+    def _launch_processes(self) -> None:
+        """The plant first (its listener must be up before the followers connect), then the
+        followers forked all before any runs: forking N children one after the other while
+        the earlier ones start competes with them for the CPU (at 256 followers the forks
+        spread over seconds)."""
+        sc = self.sc
+        my_eps = [_endpoint_for_children(e) for e in self.my_listen]
+        if "plant" not in self.external:
+            plant_listen = list(self.plant_listen) or [loopback(free_port(), self.scheme)]
+            plant_eps = [_endpoint_for_children(e) for e in plant_listen]
+        else:
+            plant_listen, plant_eps = [], list(self.opts.connect)
+        base = ZenohOptions(config_file=self.opts.config_file, tuned=self.opts.tuned,
+                            connect_timeout_ms=self.opts.connect_timeout_ms, tls_dir=self.opts.tls_dir)
+        self.display.start(f"starting {len(self.names) - len(self.external)} processes")
+        taps = list(self.also_connect)
+        child_opts = base.with_endpoints(connect=plant_eps + my_eps + taps)
+        specs = [("plant", "plant", self.steer.plant_flags(), base.with_endpoints(listen=plant_listen,
+                                                                                   connect=my_eps + taps)),
+                 ("leader", "leader", [], child_opts)]
+        self.procs.launch_all([spec for spec in specs if spec[0] not in self.external])
+        self.procs.launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts)
+                               for i in range(1, sc.n_followers + 1) if f"agent-{i}" not in self.external],
+                              together=True)
+        self.procs.write_processes_json()
+        if self.external:
+            self._log_line("orchestrator", "info",
+                           f"waiting for external processes: {', '.join(sorted(self.external))} "
+                           f"(plant at {', '.join(plant_eps) or '?'}, orchestrator at {', '.join(my_eps)})")
 
-            # the rounds: until an end claim is confirmed, the plant is gone, or an error
-            stop_deadline = 0.0
-            self._last_progress = time.monotonic()
-            if t_ready is not None:
-                display.update_rounds(self.telemetry.rounds_logged, t_ready)  # the rounds' bar (paused at round 0, maybe)
-                if self.key_control is not None:
-                    self.key_control.bind(self)  # the keys steer the run from here on
-                    display.show_hint()
-            while ended is None and t_ready is not None:  # a failed startup ends with SIGTERM
-                if error is not None and not self.stop_sent:
-                    # ask the plant to end the run: its abort event comes after the telemetry it has
-                    try:
-                        stop_pub.put(wire.encode_event("stop", error, run=self.run_id, sender="orchestrator",
-                                                       k=max(self.telemetry.rounds_logged, 0), level="error"))
-                    except zenoh.ZError:
-                        pass
-                    self.stop_sent = True
-                    stop_deadline = time.monotonic() + 3.0
-                if self.stop_sent and (time.monotonic() > stop_deadline or self._plant_gone(ready)):
-                    ended = self._await_end_event(0.5)
-                    break
-                kind, item, ev = self._pump(0.1)
-                if self.procs.restarts_due and not self.stop_sent:
-                    self.procs.restart_due()
-                if error is None and (self.store_error or self.telemetry.store_error):
-                    error = self.store_error or self.telemetry.store_error
-                if kind == "tel" or kind is None:  # (idle: the last batch's count shows, e.g. when paused)
-                    display.update_rounds(self.telemetry.rounds_logged, t_ready)
-                elif kind == "key" and not self.stop_sent:
-                    self._on_key(item)
-                elif kind == "control" and not self.stop_sent:
-                    self.send_control(*item)
-                elif kind == "sig" and error is None:
-                    error = f"interrupted by {signal.Signals(item).name} after {self.telemetry.rounds_logged} logged rounds"
-                if self.stop_sent:
-                    ended = self.end.first_abort()
-                    continue
-                if error is not None:
-                    continue
-                ended = self._confirmed_end(ready)
-                if ended is None and ((kind == "left" and item == "plant") or self._plant_gone(ready)):
-                    # a plant that ends on its own sends its end event before its token leaves;
-                    # give that event a moment to come through (an end event already read,
-                    # the plant gone since, is the end: not a loss)
-                    ended = self._confirmed_end(ready) or self._await_end_event()
-                    if ended is None:
-                        error = self.procs.lost_message("plant", self.telemetry.rounds_logged)
-                        self.result.failed_process = "plant"
-                    break
+    def _startup(self, ready: Readiness) -> tuple[wire.Event | None, str | None]:
+        """Until the plant says ready (``_t_ready``), or an error: (an end event, an error)."""
+        sc = self.sc
+        deadline = time.monotonic() + sc.runtime.startup_timeout_s + 15.0
+        error = ended = None
+        while self._t_ready is None and error is None:
+            kind, item, ev = self._pump(0.1)
+            if ev is not None and ev.sender == "plant":
+                if ev.kind == "ready":
+                    self._t_ready = time.perf_counter()
+                    self.health.start(self._t_ready)
+                elif ev.kind == "abort":
+                    error, ended = ev.text, ev
+            elif kind == "sig":
+                error = f"interrupted by {signal.Signals(item).name} during startup"
+            error = error or self.procs.first_exit(during="startup")
+            if error is None and time.monotonic() > deadline:
+                missing = sorted(set(self.names) - ready.present)
+                error = f"not ready after {sc.runtime.startup_timeout_s:g} s: missing {', '.join(missing[:8])}"
+            with ready.cond:
+                n_ready = len(ready.present & set(self.names))
+            # the plant says ready once it sees every process: our own view of their
+            # liveliness tokens may lag it (fork-server children start in well under 0.5 s)
+            self.display.update_startup(len(self.names) if self._t_ready is not None else n_ready, len(self.names))
+        self.result.startup_s = time.perf_counter() - self._t_start
+        return ended, error
+
+    def _rounds(self, ready: Readiness, stop_pub, error: str | None) -> tuple[wire.Event | None, str | None]:
+        """Until an end claim is confirmed, the plant is gone, or an error (then the plant is
+        asked to stop: its abort event comes after the telemetry it has)."""
+        display, t_ready = self.display, self._t_ready
+        stop_deadline = 0.0
+        ended = None
+        self._last_progress = time.monotonic()
+        display.update_rounds(self.telemetry.rounds_logged, t_ready)  # the rounds' bar (paused at round 0, maybe)
+        if self.key_control is not None:
+            self.key_control.bind(self)  # the keys steer the run from here on
+            display.show_hint()
+        while ended is None:
+            if error is not None and not self.stop_sent:
+                try:
+                    stop_pub.put(wire.encode_event("stop", error, run=self.run_id, sender="orchestrator",
+                                                   k=max(self.telemetry.rounds_logged, 0), level="error"))
+                except zenoh.ZError:
+                    pass
+                self.stop_sent = True
+                stop_deadline = time.monotonic() + 3.0
+            if self.stop_sent and (time.monotonic() > stop_deadline or self._plant_gone(ready)):
+                ended = self._await_end_event(0.5)
+                break
+            kind, item, ev = self._pump(0.1)
+            if self.procs.restarts_due and not self.stop_sent:
+                self.procs.restart_due()
+            if error is None and (self.store_error or self.telemetry.store_error):
+                error = self.store_error or self.telemetry.store_error
+            if kind == "tel" or kind is None:  # (idle: the last batch's count shows, e.g. when paused)
+                display.update_rounds(self.telemetry.rounds_logged, t_ready)
+            elif kind == "key" and not self.stop_sent:
+                self._on_key(item)
+            elif kind == "control" and not self.stop_sent:
+                self.send_control(*item)
+            elif kind == "sig" and error is None:
+                error = f"interrupted by {signal.Signals(item).name} after {self.telemetry.rounds_logged} logged rounds"
+            if self.stop_sent:
+                ended = self.end.first_abort()
+                continue
+            if error is not None:
+                continue
+            ended = self._confirmed_end(ready)
+            if ended is None and ((kind == "left" and item == "plant") or self._plant_gone(ready)):
+                # a plant that ends on its own sends its end event before its token leaves;
+                # give that event a moment to come through (an end event already read,
+                # the plant gone since, is the end: not a loss)
+                ended = self._confirmed_end(ready) or self._await_end_event()
                 if ended is None:
-                    error = self._stalled(ready)
-            if t_ready is not None:
-                self._health_tick()  # the last sample: how the rounds ended
-            if ended is not None:
-                if ended.kind == "finished":
-                    self.result.loop_s = ended.stats.get("loop_s")
-                    self.result.warm_loop_s = ended.stats.get("warm_loop_s")
-                self._drain(ended)
-            self.telemetry.finish(claimed_batches(ended))
-            display.update_rounds(self.telemetry.rounds_logged, t_ready, final=True)
-            self.result.error = self._verdict(error, ended)
-        except TransportError as exc:
-            raise DistributedError(str(exc)) from None
-        finally:
-            t_end = time.perf_counter()
-            if self.key_control is not None:
-                self.key_control.unbind()
-            display.stop()
-            ignore_stop_signals()
-            self.procs.stop(failed=self.result.error is not None)
-            self._drain_events()
-            self.rejects.flush(force=True)
-            self.result.exit_codes = self.procs.exit_codes()
-            self.result.peak_rss_mb.setdefault("orchestrator", peak_rss_mb())
-            self.inbox.close()
-            if self.feed is not None:
-                self.feed.close()  # the run ends once the monitor's backlog is in
-                if self.feed.stuck:
-                    self._log_line("orchestrator", "warning", f"the monitor took no telemetry for 30 s; "
-                                   f"{self.feed.backlog.items} batches not shown (the run's log has them all)")
-                if self.feed.dropped:
-                    self._log_line("orchestrator", "warning", f"the monitor fell behind: {self.feed.dropped} "
-                                   f"telemetry batches were not shown (the run's log has them all)")
-            if token is not None:
-                token.undeclare()
-            if ready is not None:
-                ready.close()
-            if session is not None:
-                session.close()
-            if self.credentials is not None:
-                self.credentials.close()  # every process of ours is gone: no key outlives the run
-            try:
-                writer.close()
-            except StoreError as exc:
-                self.result.error = self.result.error or str(exc)
-            self.result.rounds = self.telemetry.rounds_logged
-            self.result.signal = self.signal_received
-            self.result.wall_s = (t_end - t_ready) if t_ready is not None else (t_end - t_start)
-            self._write_report()
-            if self.events is not None:
-                self.events.close()
-            if self.health is not None:
-                self.health.close()
-            self._restore_signals(old_handlers)
-        return self.result
+                    error = self.procs.lost_message("plant", self.telemetry.rounds_logged)
+                    self.result.failed_process = "plant"
+                break
+            if ended is None:
+                error = self._stalled(ready)
+        return ended, error
+
+    # ------------------------------------------------------------------ the teardown (in the order it runs)
+
+    def _end_interaction(self) -> None:
+        """The end time; the keys no longer steer; a second Ctrl-C no longer interrupts."""
+        self._t_end = time.perf_counter()
+        if self.key_control is not None:
+            self.key_control.unbind()
+        ignore_stop_signals()
+
+    def _stop_processes(self) -> None:
+        """Every process of ours (and the fork server) stopped; the events they still sent
+        logged; the rejections written; the inbox closed."""
+        self.procs.stop(failed=self.result.error is not None)
+        self._drain_events()
+        self.rejects.flush(force=True)
+        self.result.exit_codes = self.procs.exit_codes()
+        self.result.peak_rss_mb.setdefault("orchestrator", peak_rss_mb())
+        self.inbox.close()
+
+    def _close_feed(self) -> None:
+        """The run ends once the monitor's backlog is in (or it takes none for 30 s)."""
+        feed = self.feed
+        if feed is None:
+            return
+        feed.close()
+        if feed.stuck:
+            self._log_line("orchestrator", "warning", f"the monitor took no telemetry for 30 s; "
+                           f"{feed.backlog.items} batches not shown (the run's log has them all)")
+        if feed.dropped:
+            self._log_line("orchestrator", "warning", f"the monitor fell behind: {feed.dropped} "
+                           f"telemetry batches were not shown (the run's log has them all)")
+
+    def _close_files(self) -> None:
+        """The store closed (a failed close is the run's error), the result's last fields,
+        logs/distributed.json, events.log and health.jsonl."""
+        t_end = self._t_end if self._t_end is not None else time.perf_counter()
+        try:
+            self.telemetry.writer.close()
+        except StoreError as exc:
+            self.result.error = self.result.error or str(exc)
+        r = self.result
+        r.rounds = self.telemetry.rounds_logged
+        r.signal = self.signal_received
+        r.wall_s = t_end - (self._t_ready if self._t_ready is not None else self._t_start)
+        self._write_report()
+        self.events.close()
+        self.health.close()
 
     def _drain(self, ended: wire.Event) -> None:
         """Take in the telemetry batches the plant's end event says it sent (waiting up to
