@@ -483,9 +483,9 @@ def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_p
     def body(run):
         stolen.mkdir(mode=0o700)
         for f in ("ca.pem", "agent-2.pem", "agent-2.key"):
-            shutil.copy2(run.credentials.key_dir / f, stolen / f)
+            shutil.copy2(run.net.credentials.key_dir / f, stolen / f)
         sessions = [attacker(tls_config(tls_files(stolen, "agent-2"))),
-                    attacker(tls_config(tls_files(run.credentials.bundle_dirs["monitor"], "monitor")))]
+                    attacker(tls_config(tls_files(run.net.credentials.bundle_dirs["monitor"], "monitor")))]
         try:
             time.sleep(0.3)
             done["peers"] = [len(s.info.peers_zid()) for s in sessions]

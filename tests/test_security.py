@@ -297,9 +297,9 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids,
     def body(run):
         stolen.mkdir(mode=0o700)
         for f in ("ca.pem", "agent-2.pem", "agent-2.key"):
-            shutil.copy2(run.credentials.key_dir / f, stolen / f)
+            shutil.copy2(run.net.credentials.key_dir / f, stolen / f)
         a2 = _attacker(eps, tls_config(tls_files(stolen, "agent-2")))
-        m = _attacker(eps, tls_config(tls_files(run.credentials.bundle_dirs["monitor"], "monitor")))
+        m = _attacker(eps, tls_config(tls_files(run.net.credentials.bundle_dirs["monitor"], "monitor")))
         try:
             own = counter("agent-2 meas/2")
 
@@ -373,12 +373,12 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids,
     # do not forward: docs/security.md — the monitor's identity may read, but is sent nothing)
     assert keys_seen["monitor"] <= {"telemetry", "event/plant", "event/orchestrator"}, keys_seen
     assert res.rejected.get("plant", 0) == 0 and res.rounds == sc.rounds
-    key_dir = attack.run.credentials.key_dir
+    key_dir = attack.run.net.credentials.key_dir
     for name, proc in json.loads((tmp_path / "run" / "logs" / "processes.json").read_text()).items():
         cmd = proc["cmd"]  # a path to the bundle on the command line, never key material
         assert cmd[cmd.index("--tls-dir") + 1] == str(key_dir) and "PRIVATE KEY" not in " ".join(cmd), name
     assert not key_dir.exists()  # the run's keys went with it (the bundles too)
-    assert not attack.run.credentials.bundle_dirs["monitor"].exists()
+    assert not attack.run.net.credentials.bundle_dirs["monitor"].exists()
     assert "rejected" not in (tmp_path / "run" / "logs" / "events.log").read_text()
     cmp = compare_runs(tmp_path / "run", long_reference)
     assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)

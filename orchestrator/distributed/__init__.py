@@ -82,7 +82,6 @@ events.log at most once per reason per second; a process's own events are limite
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import queue
 import signal
@@ -100,6 +99,7 @@ from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventIntake, Ev
 from orchestrator.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
 from orchestrator.distributed.claims import CLAIM_CONFIRM_S, Claim, EndClaims, claimed_batches  # noqa: F401
 from orchestrator.distributed.steering import PlantSteering
+from orchestrator.distributed.network import DistributedError, RunNetwork, endpoint_for_children  # noqa: F401
 from orchestrator.distributed.telemetry import TelemetryIntake
 from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed  # noqa: F401
 from orchestrator.progress import RunProgress
@@ -107,21 +107,13 @@ from orchestrator.runlog import RunLogWriter, StoreError
 from zflock.core.outages import records_answered
 from zflock.net import wire
 from zflock.net.inbox import Gate, Inbox, RejectLog
-
 from zflock.net.keys import RunKeys, check_run_id
 from zflock.net.roleproc import ignore_stop_signals, peak_rss_mb
-from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
-from zflock.net.transport import (
-    ACCEPT_MARGIN, Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, name_order, open_session,
-)
+from zflock.net.transport import Readiness, TransportError, ZenohOptions, child_env
 
 BLOCK = zenoh.CongestionControl.BLOCK
 DRAIN_S = 10.0  # time to wait for the telemetry batches an end event announces (from the last batch taken in)
 WATCHDOG_MARGIN_S = 2.0  # beyond runtime.round_timeout_s: no round logged for that long and the run is stuck
-
-
-class DistributedError(RuntimeError):
-    """The distributed run could not be set up (one line, for the CLI)."""
 
 
 @dataclass
@@ -145,14 +137,6 @@ class DistributedResult:
     restarts: dict = field(default_factory=dict)  # follower name -> processes started again
 
 
-def _endpoint_for_children(endpoint: str) -> str:
-    """Children on this host reach a wildcard listener through loopback."""
-    for wild, local in (("0.0.0.0", "127.0.0.1"), ("[::]", "[::1]")):
-        if f"/{wild}:" in endpoint:
-            return endpoint.replace(f"/{wild}:", f"/{local}:")
-    return endpoint
-
-
 class DistributedRun:
     """One distributed run.  ``external`` names processes started by hand elsewhere (the
     run waits for their liveliness tokens); ``plant_listen`` / ``opts.listen`` fix the
@@ -173,13 +157,9 @@ class DistributedRun:
         self.meta = meta
         self.monitor = monitor
         self.progress = progress
-        self.opts = opts or ZenohOptions()
-        if self.opts.accept_pending is None:  # every process of the run dials this one (transport.ACCEPT_MARGIN)
-            self.opts = dataclasses.replace(self.opts, accept_pending=sc.n_followers + ACCEPT_MARGIN)
-        self.plant_listen = tuple(plant_listen)
-        self.external = set(external)
+        self.net = RunNetwork(sc, self.run_id, self.run_dir, opts, plant_listen=plant_listen, external=external,
+                              also_connect=also_connect, security=security, tls_sans=tls_sans, bundles=bundles)
         self.on_round = on_round
-        self.also_connect = tuple(also_connect)  # more endpoints every launched child connects to (taps, tests)
         self.dims = wire.Dims.of(sc)
         self.rounds_planned = sc.rounds  # (a property computed on each use: read per record)
         self.limits = wire.Limits.of(sc, run_id)
@@ -209,7 +189,8 @@ class DistributedRun:
                                          note_reject=self.rejects.note, log_line=self._log_line,
                                          on_batch=self._on_batch)
         self.scenario_path = (self.run_dir / "scenario.toml").resolve()
-        self.procs = Children(self.run_dir, run_id, self.scenario_path, child_env(self.opts), sys.executable, sc.runtime,
+        self.procs = Children(self.run_dir, run_id, self.scenario_path, child_env(self.net.opts), sys.executable,
+                              sc.runtime,
                               forkserver=forkserver, log_line=self._log_line)
         self.children = self.procs.procs  # name -> Child (children.py), the current process of each
         self.result.restarts = self.procs.restarts
@@ -218,28 +199,6 @@ class DistributedRun:
                                    keys_active=lambda: self.key_control is not None and self.key_control.active)
         self.display: RunProgress | None = None
         self.health: HealthReporter | None = None  # logs/health.jsonl and the live view's health, once the run begins
-        names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
-        unknown = self.external - set(names) - {MONITOR}
-        if unknown:
-            raise DistributedError(f"--external {', '.join(sorted(unknown))}: not a process of this run "
-                                   f"(plant, leader, agent-1..agent-{sc.n_followers}, or monitor)")
-        self.names = names  # the processes the run waits for (a monitor only reads: it is not waited for)
-        self.bundle_names = sorted(self.external, key=name_order)  # each gets a certificate bundle
-        self.external.discard(MONITOR)
-        self.security = bool(security)
-        self.scheme = "tls" if self.security else "tcp"
-        self.tls_sans = tuple(tls_sans)
-        self.bundles = Path(bundles) if bundles is not None else None
-        self.credentials = None  # zflock/net/security.RunCredentials of a secured run
-        if not self.security and (self.tls_sans or self.bundles is not None):
-            raise DistributedError("--tls-san and --tls-bundles are for certificates: with --security off there are none")
-        for what, eps in (("--listen", self.opts.listen), ("--plant-listen", self.plant_listen),
-                          ("--connect", self.opts.connect)):
-            for ep in eps:
-                if not ep.startswith(self.scheme + "/"):
-                    raise DistributedError(
-                        f"{what} {ep}: with --security {'on' if self.security else 'off'} the endpoints are "
-                        f"{self.scheme}/HOST:PORT" + (" (or run with --security off)" if self.security else ""))
 
     # ------------------------------------------------------------------ callbacks (other threads)
 
@@ -253,42 +212,14 @@ class DistributedRun:
         self.signal_received = signum
         self.inbox.put("sig", signum)
 
-    def _issue_credentials(self) -> None:
-        """The run's CA and a certificate for every process (zflock/net/security.py):
-        certificates into the run directory, keys into a private directory, a bundle for
-        each external process; the orchestrator's own session uses its certificate."""
-        names = [n for n in self.names if n not in self.external] + ["orchestrator"]
-        sans = listener_sans(list(self.opts.listen) + list(self.plant_listen), self.tls_sans)
-        t0 = time.perf_counter()
-        try:
-            self.credentials = RunCredentials(self.run_id, names, cert_dir=self.run_dir / "certs",
-                                              external=self.bundle_names, sans=sans, bundles=self.bundles)
-        except SecurityError as exc:
-            raise DistributedError(str(exc)) from None
-        self.result.credentials_s = time.perf_counter() - t0
-        self.opts = dataclasses.replace(self.opts, tls_dir=self.credentials.key_dir,
-                                        identity=Identity("orchestrator", self.run_id, self.sc.n_followers))
-        self._log_line("orchestrator", "info",
-                       f"{len(names) + len(self.bundle_names)} certificates of the run's own CA in "
-                       f"{self.result.credentials_s * 1000:.0f} ms (certs/; names for the listeners: {', '.join(sans)})")
-        for name, where in self.credentials.bundle_dirs.items():
-            text = (f"certificate bundle for {name}: {where} — copy it to the host that runs {name} and give "
-                    f"it as --tls-dir (it is removed when the run ends)")
-            self._log_line("orchestrator", "info", text)
-            print(f"zflock: {text}", file=sys.stderr, flush=True)
+    @property
+    def credentials(self):
+        """zflock/net/security.py RunCredentials of a secured run (None before, or off)."""
+        return self.net.credentials
 
-    def _open_session(self) -> zenoh.Session:
-        if self.opts.listen:
-            self.my_listen = list(self.opts.listen)
-            return open_session(self.opts)
-        for attempt in range(3):  # a free port can be taken between the probe and the bind
-            self.my_listen = [loopback(free_port(), self.scheme)]
-            try:
-                return open_session(self.opts.with_endpoints(listen=self.my_listen))
-            except TransportError as exc:
-                if "address already in use" not in str(exc) or attempt == 2:
-                    raise
-        raise AssertionError("unreachable")
+    @property
+    def names(self) -> list[str]:
+        return self.net.names
 
     # ------------------------------------------------------------------ telemetry and events
 
@@ -462,11 +393,12 @@ class DistributedRun:
         stop and the controls: remote-only, so a stop this orchestrator hears is someone
         else's) and its liveliness token.  Returns (readiness, the stop's publisher)."""
         self.procs.start_forkserver()  # its imports (≈ 0.25 s of CPU) overlap the credentials and our session
-        if self.security:
-            self._issue_credentials()
-            stack.callback(self.credentials.close)  # after every process of ours is gone: no key outlives the run
-            self.procs.remove_at_exit(self.credentials.private_paths)  # the keys go even if we are killed
-        session = self._open_session()
+        if self.net.security:
+            credentials = self.net.issue_credentials(self._log_line)
+            self.result.credentials_s = self.net.credentials_s
+            stack.callback(credentials.close)  # after every process of ours is gone: no key outlives the run
+            self.procs.remove_at_exit(credentials.private_paths)  # the keys go even if we are killed
+        session = self.net.open_session()
         stack.callback(session.close)
         self.inbox.subscribe(session, self.keys.telemetry, self.tel_gate)
         self.inbox.subscribe(session, self.keys.event_all, self.ev_gate)
@@ -478,7 +410,7 @@ class DistributedRun:
                                                          allowed_destination=zenoh.Locality.REMOTE)
         token = session.liveliness().declare_token(self.keys.alive("orchestrator"))
         stack.callback(token.undeclare)
-        self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.my_listen)}")
+        self._log_line("orchestrator", "info", f"run {self.run_id}: listening on {', '.join(self.net.my_listen)}")
         return ready, stop_pub
 
     def _launch_processes(self) -> None:
@@ -486,29 +418,17 @@ class DistributedRun:
         followers forked all before any runs: forking N children one after the other while
         the earlier ones start competes with them for the CPU (at 256 followers the forks
         spread over seconds)."""
-        sc = self.sc
-        my_eps = [_endpoint_for_children(e) for e in self.my_listen]
-        if "plant" not in self.external:
-            plant_listen = list(self.plant_listen) or [loopback(free_port(), self.scheme)]
-            plant_eps = [_endpoint_for_children(e) for e in plant_listen]
-        else:
-            plant_listen, plant_eps = [], list(self.opts.connect)
-        base = ZenohOptions(config_file=self.opts.config_file, tuned=self.opts.tuned,
-                            connect_timeout_ms=self.opts.connect_timeout_ms, tls_dir=self.opts.tls_dir)
-        self.display.start(f"starting {len(self.names) - len(self.external)} processes")
-        taps = list(self.also_connect)
-        child_opts = base.with_endpoints(connect=plant_eps + my_eps + taps)
-        specs = [("plant", "plant", self.steer.plant_flags(), base.with_endpoints(listen=plant_listen,
-                                                                                   connect=my_eps + taps)),
-                 ("leader", "leader", [], child_opts)]
-        self.procs.launch_all([spec for spec in specs if spec[0] not in self.external])
+        sc, external = self.sc, self.net.external
+        plant_opts, child_opts, plant_eps, my_eps = self.net.children()
+        self.display.start(f"starting {len(self.net.local)} processes")
+        specs = [("plant", "plant", self.steer.plant_flags(), plant_opts), ("leader", "leader", [], child_opts)]
+        self.procs.launch_all([spec for spec in specs if spec[0] not in external])
         self.procs.launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts)
-                               for i in range(1, sc.n_followers + 1) if f"agent-{i}" not in self.external],
-                              together=True)
+                               for i in range(1, sc.n_followers + 1) if f"agent-{i}" not in external], together=True)
         self.procs.write_processes_json()
-        if self.external:
+        if external:
             self._log_line("orchestrator", "info",
-                           f"waiting for external processes: {', '.join(sorted(self.external))} "
+                           f"waiting for external processes: {', '.join(sorted(external))} "
                            f"(plant at {', '.join(plant_eps) or '?'}, orchestrator at {', '.join(my_eps)})")
 
     def _startup(self, ready: Readiness) -> tuple[wire.Event | None, str | None]:
@@ -823,11 +743,7 @@ class DistributedRun:
             "integrity": r.integrity,
             "outages": r.outages, "late_answers": r.late_answers, "restarts": r.restarts,
             "processes": {n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
-            "external": sorted(self.external),
-            "security": {"mode": "on" if self.security else "off", "credentials_s": r.credentials_s,
-                         "certificates": "certs/" if self.security else None,
-                         "bundles": {n: str(p) for n, p in self.credentials.bundle_dirs.items()}
-                         if self.credentials is not None else {}},
+            **self.net.report(),
         }
         try:
             (self.run_dir / "logs" / "distributed.json").write_text(json.dumps(report, indent=2))
