@@ -67,9 +67,10 @@ from zflock.core import kernels
 from zflock.core.models import LagrangeModel
 from zflock.core.scenario import LawSpec, Scenario
 from zflock.core.types import AgentOutput, Controls, Measurement, Measurements, output_floats
+from zflock.errors import ProtocolError
 
 
-class AgentError(ValueError):
+class AgentError(ProtocolError):
     """A measurement that this follower must not act on (wrong id or round)."""
 
 

@@ -115,6 +115,7 @@ from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError
 from zflock.net.transport import (
     ACCEPT_MARGIN, Readiness, TransportError, ZenohOptions, child_env, free_port, loopback, name_order, open_session,
 )
+from zflock.errors import RunError
 
 BLOCK = zenoh.CongestionControl.BLOCK
 GRACE_S = 5.0  # children's time to exit on their own after the run ends
@@ -127,7 +128,7 @@ MONITOR_BACKLOG = 2048  # telemetry batches waiting for the monitor; beyond, the
 MONITOR_BACKLOG_BYTES = 128 * 2**20  # and the most bytes of their arrays (a batch at N = 64 is megabytes)
 
 
-class DistributedError(RuntimeError):
+class DistributedError(RunError):
     """The distributed run could not be set up (one line, for the CLI)."""
 
 

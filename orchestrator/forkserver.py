@@ -53,6 +53,7 @@ import threading
 import time
 import traceback
 from pathlib import Path
+from zflock.errors import RunError
 
 MODULES = ("agent.process", "leader.process", "plant.process", "orchestrator.floor")
 """What a child may run (its ``main(argv)``); all imported once by the server.  The bare
@@ -298,7 +299,7 @@ class ForkedProcess:
         return self.returncode
 
 
-class ForkServerError(RuntimeError):
+class ForkServerError(RunError):
     pass
 
 

@@ -80,6 +80,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from zflock.core.record import CONTROL_KEYS, STATE_KEYS
+from zflock.errors import RunError
 
 STORE_NAME = "store.zarr"
 META_NAME = "meta.json"
@@ -107,7 +108,7 @@ _UNITS = {"t": "s", "k": "round"}
 _NOT_ARRAYS = {"final", "neighbours"}
 
 
-class StoreError(RuntimeError):
+class StoreError(RunError):
     """The store cannot be written or read; the message is one line naming the path and cause."""
 
 

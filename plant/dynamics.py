@@ -36,6 +36,7 @@ from zflock.core.graph import adjacency, adjacency_numpy
 from zflock.core.models import LagrangeModel
 from zflock.core.scenario import PlantSpec, Scenario
 from zflock.core.types import LeaderState, Measurements, PlantState
+from zflock.errors import ProtocolError
 
 
 @dataclass(frozen=True)
@@ -216,7 +217,7 @@ def _rk4(model: LagrangeModel, q, qd, u, theta, h: float):
     )
 
 
-class NonFiniteInput(ValueError):
+class NonFiniteInput(ProtocolError):
     """A follower's commanded input holds a NaN or an infinity: the plant cannot integrate
     it (the distributed plant refuses the same message, zflock/net/wire.py)."""
 

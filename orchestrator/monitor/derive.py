@@ -16,9 +16,10 @@ import numpy as np
 
 from orchestrator.metrics import agent_positions, min_pair_distance, velocity_errors
 from zflock.core.graph import lambda_min_H_rows
+from zflock.errors import RunError
 
 
-class MonitorError(RuntimeError):
+class MonitorError(RunError):
     """The monitor cannot run as asked (no display, no viewer at the URL, bad meta ...).
     The message is one line naming the reason."""
 

@@ -31,6 +31,7 @@ import importlib
 import typing
 from dataclasses import dataclass
 from typing import Any
+from zflock.errors import UsageError
 
 BUILTIN_LAWS = ("A", "B", "C")
 ENTRY_POINT_GROUP = "zflock.laws"
@@ -43,7 +44,7 @@ SHARED_FIELDS = {
 (``reads``)."""
 
 
-class LawPluginError(Exception):
+class LawPluginError(UsageError):
     """``law.kind`` names no usable law; the message says why (the scenario loader turns
     it into a ``ScenarioError`` on ``law.kind``)."""
 

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
+from zflock.errors import UsageError
 
 ANSWERED_KEY = "answered"
 """Optional per-round record key, (n,) bool: follower i's answer for the round was used."""
@@ -57,7 +58,7 @@ def lost_row(previous: np.ndarray | None, width: int, p: int) -> np.ndarray:
     return row
 
 
-class OutageError(ValueError):
+class OutageError(UsageError):
     """An outage schedule that cannot be replayed (one line)."""
 
 

@@ -29,9 +29,10 @@ import math
 import time
 from array import array
 from typing import Callable
+from zflock.errors import UsageError
 
 
-class PacingError(ValueError):
+class PacingError(UsageError):
     """A pace, a step or a time step that a Pacer cannot take; ``str(err)`` names the value."""
 
 

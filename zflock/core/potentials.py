@@ -44,9 +44,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from zflock.errors import UsageError
 
 
-class PotentialError(ValueError):
+class PotentialError(UsageError):
     """A potential's parameters are inconsistent (names the field and the value)."""
 
 

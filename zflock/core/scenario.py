@@ -61,9 +61,10 @@ import numpy as np
 from zflock.core.lawplugin import BUILTIN_LAWS, validate_parameters
 from zflock.core.models import MODEL_KINDS, LagrangeModel, make_model
 from zflock.core.potentials import POTENTIAL_KINDS, PotentialError
+from zflock.errors import UsageError
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UsageError):
     """A scenario field is missing, unknown or out of range.  ``field`` is its dotted path."""
 
     def __init__(self, field_path: str, value: Any, reason: str):

@@ -25,13 +25,14 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from zflock.errors import UsageError
 
 ROOT = "zflock"
 ROLES = ("plant", "leader", "agent", "orchestrator")
 _RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
 
 
-class KeyExprError(ValueError):
+class KeyExprError(UsageError):
     """A run id, process name or key expression that zflock cannot use."""
 
 

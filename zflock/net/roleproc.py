@@ -33,13 +33,8 @@ from zflock.net.inbox import CONTROL, Gate, Inbox, RejectLog
 from zflock.net.keys import KeyExprError, RunKeys, check_run_id
 from zflock.net.transport import (Readiness, TransportError, open_session, options_from_args, role_identity,
                                   zenoh_defaults)
-
-EXIT_OK = 0
-EXIT_ABORTED = 1
-EXIT_USAGE = 2
-EXIT_PEER_LOST = 3
-EXIT_SIGINT = 130
-EXIT_SIGTERM = 143
+from zflock.errors import EXIT_FAILED as EXIT_ABORTED  # the exit statuses above: zflock/errors.py's table
+from zflock.errors import EXIT_OK, EXIT_PEER_LOST, EXIT_SIGINT, EXIT_SIGTERM, EXIT_USAGE, UsageError
 
 CONFLICT_WINDOW = 2
 """Rounds back a receiver keeps the messages it acted on, to tell a replayed copy (the
@@ -145,7 +140,7 @@ class RoundLoopGC:
             gc.enable()
 
 
-class RoleSetupError(Exception):
+class RoleSetupError(UsageError):
     """Printed as one line; the process exits with status 2."""
 
 

@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Iterable
 
 from zflock.net.keys import RunKeys, parse_process_name, process_name
+from zflock.errors import RunError
 
 CA_FILE = "ca.pem"
 MONITOR = "monitor"
@@ -76,7 +77,7 @@ VALIDITY_DAYS = 366
 """Certificates outlive any run (the CA dies with the run, so a longer life grants nothing)."""
 
 
-class SecurityError(RuntimeError):
+class SecurityError(RunError):
     """Credentials that cannot be made or read; the text is one clear line."""
 
 

@@ -56,6 +56,7 @@ import zenoh
 
 from zflock.net.keys import KeyExprError, RunKeys, process_name
 from zflock.net.security import Identity, SecurityError, access_control, tls_config, tls_files
+from zflock.errors import RunError
 
 RUNTIME_ENV = {
     "ZENOH_RUNTIME": "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
@@ -70,7 +71,7 @@ without a word, and the peer retries a second or more later: 256 followers start
 together dial the plant and the orchestrator within the same second)."""
 
 
-class TransportError(RuntimeError):
+class TransportError(RunError):
     """A Zenoh session could not be configured or opened; the text is one clear line."""
 
 
