@@ -23,23 +23,66 @@ Exit status:
     70   an internal error (a bug), printed as one line naming the file its traceback went
          to (the run directory's logs/traceback.txt, or a temporary file)
     130  interrupted by Ctrl-C (SIGINT); 143 by SIGTERM (128 + the signal, as shells do)
+
+(zflock/errors.py holds the table, and the errors: this module catches every ``ZflockError``
+in one place, ``main``, and prints it as one line naming the flags: ``user_message``.)
 """
 from __future__ import annotations
 
 import argparse
+import ast
 import errno
 import json
+import re
+import shlex
 import sys
 from pathlib import Path
 
-EXIT_USAGE = 2
-EXIT_RUN_FAILED = 1
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention (SIGTERM: 143)
-EXIT_INTERNAL = 70  # EX_SOFTWARE (sysexits.h)
+from zflock.errors import EXIT_FAILED as EXIT_RUN_FAILED
+from zflock.errors import EXIT_INTERNAL, EXIT_SIGINT as EXIT_INTERRUPTED, EXIT_USAGE  # noqa: F401 - tests use them
+from zflock.errors import FLAGS, SWITCHES, CliError, UsageError, ZflockError, exit_status, flag_of  # noqa: F401
+
+# --------------------------------------------------------------------------- errors as one line
 
 
-class CliError(Exception):
-    """An error to print as one line (no traceback)."""
+def _typed(value) -> str:
+    """A value as it would be typed after its flag (``spawn``, ``0``, ``'a b'``)."""
+    if isinstance(value, (list, tuple)):
+        return " ".join(_typed(v) for v in value)
+    return shlex.quote(str(value)) if isinstance(value, (str, Path)) else repr(value)
+
+
+_REFERENCE = re.compile(r"(?<![\w.'\"-])(" + "|".join(sorted(FLAGS, key=len, reverse=True))
+                        + r")=(True|False|None|'[^']*'|\"[^\"]*\"|[\w.+-]+)")
+"""Another parameter named in a message as a keyword argument: ``pass overwrite=True``."""
+
+
+def _flag_for(name: str, literal: str) -> str:
+    try:
+        value = ast.literal_eval(literal)
+    except (ValueError, SyntaxError):
+        value = literal  # a placeholder: log_every=M
+    if name in SWITCHES and SWITCHES[name] == value and type(SWITCHES[name]) is type(value):
+        return FLAGS[name]
+    return f"{FLAGS[name]} {_typed(value)}"
+
+
+def user_message(exc: ZflockError) -> str:
+    """The one line ``zflock`` prints for ``exc``: the API's message with its parameter,
+    and any other it names, spelled as the flags that set them — ``log_every = 0: ...``
+    becomes ``--log-every 0: ...``, ``rerun = 'spawn': ...`` ``--rerun spawn: ...``,
+    ``pass overwrite=True`` ``pass --overwrite`` (zflock/errors.py: the convention)."""
+    text = str(exc)
+    param, flag = exc.param, flag_of(exc.param)
+    if flag is None:  # not about a parameter the command line sets (a scenario field, a path): as it is
+        return text
+    head = f"{param} = {exc.value!r}"
+    if text.startswith(head):
+        switch = param in SWITCHES and SWITCHES[param] == exc.value
+        text = (flag if switch else f"{flag} {_typed(exc.value)}") + text[len(head):]
+    elif text.startswith((f"{param}:", f"{param} ")):
+        text = flag + text[len(param):]
+    return _REFERENCE.sub(lambda m: _flag_for(m.group(1), m.group(2)), text)
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -156,10 +199,7 @@ def cmd_run(args) -> int:
     from orchestrator.console import KeyReader, RunControl
     from zflock.net.cliargs import parse_pace
 
-    try:
-        pace = parse_pace(args.pace)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    pace = parse_pace(args.pace)  # a UsageError naming --pace and the text
     sc = _load(args)
     rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
     options = {}
@@ -191,7 +231,7 @@ def cmd_run(args) -> int:
         _print_summary(exc.result.summary, exc.result.run_dir)
         _print_store_errors(exc.result.summary)
         print(f"zflock: {exc}", file=sys.stderr)
-        return 128 + exc.signal  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
+        return exit_status(exc)  # the shell's convention: 130 for Ctrl-C (SIGINT), 143 for SIGTERM
     with result:
         _print_summary(result.summary, result.run_dir)
         _print_store_errors(result.summary)
@@ -396,25 +436,22 @@ def cmd_check(args) -> int:
 def cmd_view(args) -> int:
     from orchestrator.replay import replay_run
 
-    from orchestrator.runlog import StoreError, open_run
+    from orchestrator.runlog import open_run
 
     mode, url = _rerun_mode(args.rerun)
     if mode == "off":
-        raise CliError("--rerun off: nothing to replay into (save, spawn, serve or connect URL)")
+        raise UsageError("--rerun off: nothing to replay into (save, spawn, serve or connect URL)")
     run_dir = args.run_dir
     if not run_dir.is_dir():
-        raise CliError(f"{run_dir}: no such run directory")
+        raise UsageError(f"{run_dir}: no such run directory")
     if not (run_dir / "meta.json").is_file():
-        raise CliError(f"{run_dir}: not a run directory (no meta.json)")
-    try:
-        reader = open_run(run_dir)
-    except StoreError as exc:
-        raise CliError(str(exc)) from None
+        raise UsageError(f"{run_dir}: not a run directory (no meta.json)")
+    reader = open_run(run_dir)  # a store that cannot be read: its StoreError, one line
     if reader.rounds == 0 and reader.final is None:
-        raise CliError(f"{run_dir}: the store holds no rounds: nothing to replay")
+        raise UsageError(f"{run_dir}: the store holds no rounds: nothing to replay")
     n = int(reader.meta.get("n_followers", 0))
     if args.focus is not None and not 1 <= args.focus <= n:
-        raise CliError(f"--focus {args.focus}: the run has followers 1..{n}")
+        raise UsageError(f"--focus {args.focus}: the run has followers 1..{n}")
     print(f"{run_dir}: {reader.describe()}")
     out = replay_run(run_dir, mode=mode, url=url, focus=args.focus)
     if out:
@@ -459,21 +496,19 @@ def _write_traceback(run_dir: Path | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from zflock.core.scenario import ScenarioError
-
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (CliError, ScenarioError) as exc:  # runner.RunDirError is a CliError
-        print(f"zflock: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    except ZflockError as exc:  # every error zflock raises on purpose: one line, its exit status
+        print(f"zflock: {user_message(exc)}", file=sys.stderr)
+        return exit_status(exc)
     except ModuleNotFoundError as exc:
         print(f"zflock: missing dependency '{exc.name}': install the package with `pip install -e .`", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print("zflock: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        return exit_status(exc)
     except OSError as exc:
         if exc.errno in USER_ERRNOS:
             where = f": {exc.filename}" if exc.filename else ""

@@ -61,13 +61,11 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
 
 
 def zenoh_options_from_run_args(args):
-    from orchestrator.cli import CliError
-    from zflock.net.transport import TransportError, options_from_args
+    """The Zenoh options of ``zflock run``'s flags; a bad ``--zenoh-config`` raises its
+    TransportError (a RunError), which ``zflock`` prints as one line."""
+    from zflock.net.transport import options_from_args
 
-    try:
-        return options_from_args(args)
-    except TransportError as exc:
-        raise CliError(str(exc)) from None
+    return options_from_args(args)
 
 
 def distributed_options_from_cli(args) -> dict:
@@ -98,13 +96,9 @@ def _role(module: str):
 
 
 def cmd_compare(args) -> int:
-    from orchestrator.cli import CliError
     from orchestrator.compare import compare_runs, print_comparison
 
-    try:
-        cmp = compare_runs(args.run_a, args.run_b)
-    except FileNotFoundError as exc:
-        raise CliError(str(exc)) from None
+    cmp = compare_runs(args.run_a, args.run_b)  # a run that cannot be read: its StoreError, one line
     print_comparison(cmp, args.tol, str(args.run_a), str(args.run_b))
     return 1 if cmp.differs(args.tol) else 0
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.runlog import RunReader, StoreError, open_run
+from orchestrator.runlog import RunReader, open_run
 from zflock.core.record import CONTROL_KEYS, STATE_KEYS
 
 QUANTITIES = ("t",) + STATE_KEYS + CONTROL_KEYS
@@ -159,13 +159,8 @@ def _unlike(A: RunReader, B: RunReader) -> list[str]:
 
 
 def compare_runs(run_a: Path, run_b: Path) -> Comparison:
-    readers = []
-    for d in (run_a, run_b):
-        try:
-            readers.append(open_run(Path(d)))
-        except StoreError as exc:  # the CLI shows a missing or unreadable run as one line
-            raise FileNotFoundError(str(exc)) from None
-    return compare_readers(*readers)
+    # a missing or unreadable run: its StoreError (a RunError), which the CLI shows as one line
+    return compare_readers(open_run(Path(run_a)), open_run(Path(run_b)))
 
 
 def print_comparison(cmp: Comparison, tol: float, name_a: str = "A", name_b: str = "B") -> None:

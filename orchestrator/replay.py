@@ -80,11 +80,8 @@ def replay_run(run_dir: Path, mode: str = "save", url: str | None = None, focus:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise MonitorError(f"no run directory {run_dir}")
-    try:
-        reader = runlog.open_run(run_dir)
-        meta = reader.meta
-    except runlog.StoreError as exc:
-        raise MonitorError(str(exc)) from None
+    reader = runlog.open_run(run_dir)  # a StoreError (a RunError) names the path and the cause
+    meta = reader.meta
     notes: list[str] = []
     if not reader.complete or reader.rounds == 0:
         notes.append(f"replay of {run_dir}: the store holds {reader.describe()}")

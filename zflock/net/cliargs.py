@@ -70,17 +70,20 @@ def add_pace_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_pace(text) -> float | None:
-    """``--pace``'s value: None, or a finite number > 0; ValueError naming the flag and the value."""
+    """``--pace``'s value: None, or a finite number > 0; a UsageError (a ValueError) naming
+    the flag and the value as typed."""
     import math
+
+    from zflock.errors import UsageError
 
     if text is None:
         return None
     try:
         x = float(text)
     except (TypeError, ValueError):
-        raise ValueError(f"--pace {text}: expected a number > 0 (1 = real time, 2 = twice as fast)") from None
+        raise UsageError(f"--pace {text}: expected a number > 0 (1 = real time, 2 = twice as fast)") from None
     if not math.isfinite(x) or x <= 0.0:
-        raise ValueError(f"--pace {text}: must be a finite number > 0 (1 = real time, 2 = twice as fast)")
+        raise UsageError(f"--pace {text}: must be a finite number > 0 (1 = real time, 2 = twice as fast)")
     return x
 
 
