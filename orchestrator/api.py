@@ -7,10 +7,13 @@
     again = zflock.open_run(result.run_dir)       # a finished run directory, the same object
 
 ``zflock run`` on the command line is these functions plus printing (orchestrator/cli.py):
-``load`` is its ``SCENARIO --duration --dt --set``, ``run`` its run, and the errors are the
-exceptions the command line turns into one-line messages with exit status 2 —
-``ScenarioError`` (a field, by its dotted name) and ``CliError`` (anything else a user can
-fix: the run directory, a busy port, an argument).  docs/api.md documents every parameter.
+``load`` is its ``SCENARIO --duration --dt --set``, ``run`` its run.  Every error they
+raise on purpose is a ``zflock.errors.ZflockError`` (zflock/errors.py): a ``UsageError``
+(a ``ValueError``) for input the caller can fix — ``ScenarioError`` names a field by its
+dotted path, the others a parameter of these functions (``log_every = 0: ...``) — and a
+``RunError`` (a ``RuntimeError``) for a run that cannot start (a busy port, no display for
+the viewer).  The command line prints them as one line naming its flags, with exit
+status 2.  docs/api.md documents every parameter.
 
 A run's numbers are always in a run directory (``out``, or with ``out=None`` a temporary
 one that the result owns and removes when it is closed or collected): the distributed run
@@ -34,14 +37,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
 
-from orchestrator.cli import CliError
 from zflock.core.scenario import Scenario, ScenarioError, load_scenario, scenario_from_dict, apply_overrides
+from zflock.errors import CliError, RunError, UsageError, ZflockError
 
 Mode = Literal["inproc", "distributed"]
 MODES = ("inproc", "distributed")
 
 __all__ = ["load", "run", "open_run", "RunResult", "RunInterrupted", "Mode", "CliError", "ScenarioError",
-           "override_text"]
+           "override_text", "ZflockError", "UsageError", "RunError"]
 
 
 # ----------------------------------------------------------------------------- load
@@ -125,12 +128,9 @@ class RunArrays(Mapping):
     @property
     def reader(self):
         if self._reader is None:
-            from orchestrator.runlog import StoreError, open_run
+            from orchestrator.runlog import open_run
 
-            try:
-                self._reader = open_run(self._run_dir)
-            except StoreError as exc:
-                raise CliError(str(exc)) from None
+            self._reader = open_run(self._run_dir)  # a StoreError (a RunError) names the path and the cause
         return self._reader
 
     def __getitem__(self, name: str):
@@ -236,15 +236,16 @@ def open_run(run_dir: str | os.PathLike) -> RunResult:
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise CliError(f"{run_dir}: no such run directory")
+        raise UsageError.about("run_dir", "no such run directory", value=str(run_dir))
     missing = [name for name in ("meta.json", "scenario.toml", "summary.json") if not (run_dir / name).is_file()]
     if missing:
-        raise CliError(f"{run_dir}: not a finished run directory (no {' and no '.join(missing)})")
+        raise UsageError.about("run_dir", f"not a finished run directory (no {' and no '.join(missing)})",
+                               value=str(run_dir))
     try:
         meta = json.loads((run_dir / "meta.json").read_text())
         summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError) as exc:
-        raise CliError(f"{run_dir}: cannot read the run: {exc}") from None
+        raise UsageError.about("run_dir", f"cannot read the run: {exc}", value=str(run_dir)) from None
     sc = load_scenario(run_dir / "scenario.toml")
     sc = dataclasses.replace(sc, overrides=tuple(meta.get("overrides", ())))
     return RunResult(run_dir, summary, meta, sc)
@@ -302,19 +303,25 @@ class LiveMonitor:
 
 
 def rerun_mode(values: str | Sequence[str]) -> tuple[str, str | None]:
-    """``"save"``, ``["connect", URL]`` (``--rerun``'s words) → (mode, URL or None)."""
+    """``"save"``, ``["connect", URL]`` (``--rerun``'s words) → (mode, URL or None); a
+    ``UsageError`` about ``rerun`` otherwise."""
+    given = values
     values = values.split() if isinstance(values, str) else list(values)
+
+    def bad(reason: str) -> UsageError:
+        return UsageError.about("rerun", reason, value=given)
+
     if not values:
-        raise CliError("--rerun: expected save, spawn, serve, off or connect URL")
+        raise bad("expected save, spawn, serve, off or connect URL")
     mode = values[0]
     if mode not in ("save", "spawn", "serve", "connect", "off"):
-        raise CliError(f"--rerun {mode!r}: expected save, spawn, serve, off or connect URL")
+        raise bad("expected save, spawn, serve, off or connect URL")
     if mode == "connect":
         if len(values) != 2:
-            raise CliError("--rerun connect needs the viewer's URL, e.g. --rerun connect rerun+http://127.0.0.1:9876/proxy")
+            raise bad("needs the viewer's URL too, e.g. rerun+http://127.0.0.1:9876/proxy")
         return mode, values[1]
     if len(values) != 1:
-        raise CliError(f"--rerun {mode} takes no further argument, got {values[1:]}")
+        raise bad(f"{mode} takes no further argument")
     return mode, None
 
 
@@ -329,8 +336,9 @@ def make_monitor(values: str | Sequence[str], run_dir: Path, meta: dict, sc, foc
     try:
         mon = Monitor(mode, run_dir, meta, url=url, focus=focus)
     except MonitorError as exc:
-        text = str(exc)
-        raise CliError(text if text.startswith("--rerun") else f"--rerun {mode}: {text}") from None
+        if exc.param is not None:  # it names what it is about already (rerun = 'spawn': no display ...)
+            raise
+        raise MonitorError.about("rerun", str(exc), value=mode) from None
     if getattr(mon, "address", None):
         print(f"rerun viewer: {mon.address}")
     return LiveMonitor(mon, sc)
@@ -357,10 +365,7 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     from orchestrator.runlog import RunLogWriter, StoreError
 
     t0 = time.perf_counter()
-    try:
-        writer = RunLogWriter(run_dir, meta)
-    except StoreError as exc:
-        raise CliError(str(exc)) from None
+    writer = RunLogWriter(run_dir, meta)  # a StoreError: the run cannot start (run() says so, and cleans up)
     batch: list[dict] = []
     batch_rounds = sc.runtime.telemetry_batch_rounds
     error = interrupted = None
@@ -495,14 +500,11 @@ def run_distributed_to_dir(sc, run_dir: Path, run_id: str, meta: dict, monitor=N
     """Run as separate processes into ``run_dir``; ``options``: the keyword options of
     ``orchestrator.distributed.run_distributed`` (``opts``, ``plant_listen``, ``external``,
     ``forkserver``, ...)."""
-    from orchestrator.distributed import DistributedError, run_distributed
-    from zflock.net.keys import KeyExprError
+    from orchestrator.distributed import run_distributed
 
     t0 = time.perf_counter()
-    try:
-        res = run_distributed(sc, run_dir, run_id, meta, monitor=monitor, progress=progress, **options)
-    except (DistributedError, KeyExprError) as exc:
-        raise CliError(str(exc)) from None
+    # a run that cannot start raises its DistributedError (a RunError) or KeyExprError (a UsageError) as it is
+    res = run_distributed(sc, run_dir, run_id, meta, monitor=monitor, progress=progress, **options)
     # the plant times its own rounds loop; after a failure it has not, and the orchestrator's
     # time from the plant's "ready" to the end stands in (None if the rounds never began)
     loop_s = res.loop_s if res.loop_s is not None else (res.wall_s if res.rounds > 0 else None)
@@ -565,53 +567,53 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
 
     A run that fails mid-way returns its result (``ok`` False, ``error`` why), with every
     round it logged; Ctrl-C or SIGTERM raises ``RunInterrupted`` (a ``KeyboardInterrupt``)
-    once the summary is written.  A run that cannot start raises ``CliError`` or
-    ``ScenarioError`` and leaves no run directory behind."""
+    once the summary is written.  A run that cannot start raises a ``UsageError`` (a bad
+    argument, named as the parameter: ``log_every = 0: ...``; a run directory that holds a
+    run) or a ``RunError`` (a busy port, no display for the viewer), both ``ZflockError``,
+    and leaves no run directory behind."""
     from orchestrator.runner import (
         check_disk, default_run_dir, finalize, make_meta, new_run_id, prepare_run_dir,
     )
 
     if mode not in MODES:
-        raise CliError(f"mode {mode!r}: expected 'inproc' or 'distributed'")
+        raise UsageError.about("mode", "expected 'inproc' or 'distributed'", value=mode)
     if mode == "inproc" and distributed:
-        raise CliError(f"{', '.join(sorted(distributed))}: options of the distributed run (mode='distributed')")
+        names = sorted(distributed)
+        raise UsageError(f"{', '.join(names)}: options of the distributed run (mode='distributed')", param=names[0])
     schedule = None
     if outages is not None:
         from zflock.core.outages import OutageError, load_schedule
 
         if mode != "inproc":
-            raise CliError("--outages: an outage schedule is replayed by the in-process run (--inproc)")
+            raise UsageError.about("outages", "an outage schedule is replayed by the in-process run (mode='inproc')")
         try:
             schedule = load_schedule(outages, sc.n_followers, sc.rounds)
         except OutageError as exc:
-            raise CliError(f"--outages: {exc}") from None
+            raise OutageError.about("outages", str(exc)) from None
     if not isinstance(sc, Scenario):
-        raise CliError(f"zflock.run needs a Scenario (zflock.load(...)), got {type(sc).__name__}")
+        raise UsageError(f"sc: zflock.run needs a Scenario (zflock.load(...)), got {type(sc).__name__}", param="sc")
     rerun_kind, _ = rerun_mode(rerun)  # validate before starting anything
     if focus is not None and (isinstance(focus, bool) or not isinstance(focus, int)
                               or not 1 <= focus <= sc.n_followers):
-        raise CliError(f"--focus {focus!r}: the run has followers 1..{sc.n_followers}")
+        raise UsageError.about("focus", f"the run has followers 1..{sc.n_followers}", value=focus)
     if isinstance(log_every, bool) or not isinstance(log_every, int) or log_every < 1:
-        raise CliError(f"--log-every {log_every}: need a whole number >= 1")
-    from zflock.core.pacing import PacingError, check_pace
+        raise UsageError.about("log_every", "need a whole number >= 1", value=log_every)
+    from zflock.core.pacing import check_pace
 
-    try:
-        pace = check_pace(pace, "--pace")
-    except PacingError as exc:
-        raise CliError(str(exc)) from None
+    pace = check_pace(pace)  # a PacingError (a UsageError) about pace
     if start_paused and (control is None or not getattr(control, "active", False)):
-        raise CliError("--start-paused: nothing could resume the run — keys are read only when stdin and stdout "
-                       "are a terminal (and the run is in its foreground)")
+        raise UsageError.about("start_paused", "nothing could resume the run — keys are read only when stdin and "
+                               "stdout are a terminal (and the run is in its foreground)")
     if run_id is not None:  # a run id names a directory and a key prefix, in either mode
         from zflock.net.keys import KeyExprError, check_run_id
 
         try:
             check_run_id(run_id)
         except KeyExprError as exc:
-            raise CliError(f"--run-id: {exc}") from None
+            raise KeyExprError.about("run_id", str(exc)) from None
     run_id = run_id or new_run_id(sc)
     note = check_disk(Path(out) if out is not None else Path(tempfile.gettempdir()), sc, rerun_kind,
-                      log_every) if disk_check else None
+                      log_every, param="out" if out is not None else None) if disk_check else None
     if note:
         print(f"zflock: note: {note}", file=sys.stderr)
     temporary = out is None
@@ -645,8 +647,8 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
         else:
             outcome = run_distributed_to_dir(sc, run_dir, run_id, meta, monitor, progress=progress, pace=pace,
                                              start_paused=start_paused, control=control, **distributed)
-    except CliError:
-        not_started = True  # a user error before round 0 (no viewer, a busy port): nothing was run
+    except (UsageError, RunError):
+        not_started = True  # an error before round 0 (no viewer, a busy port, an unwritable store): nothing was run
         raise
     finally:
         if outcome is None:  # nothing to summarise: close what was opened and leave

@@ -261,7 +261,7 @@ class DistributedRun:
         # pace and pause (module docstring): what this orchestrator asked for, and what the plant says
         from zflock.core.pacing import check_pace
 
-        self.pace = check_pace(pace, "--pace")
+        self.pace = check_pace(pace)
         self.paused_asked = bool(start_paused)  # this orchestrator wants the plant paused
         self.key_control = control  # orchestrator/console.py RunControl: the keys, bound once the rounds begin
         self._control_pub = None

@@ -11,10 +11,10 @@ import time
 from pathlib import Path
 
 from orchestrator import metrics
-from orchestrator.cli import CliError
 from orchestrator.runlog import StoreError, open_run
 from zflock.core.faults import FAULT_KEYS, FaultTally
 from zflock.core.scenario import Scenario, write_scenario
+from zflock.errors import UsageError
 
 
 def new_run_id(sc: Scenario) -> str:
@@ -69,8 +69,8 @@ def make_meta(sc: Scenario, mode: str, run_id: str, overrides: list[str] | tuple
     }
 
 
-class RunDirError(CliError):
-    """The run directory cannot be used (one line for the CLI, naming the directory)."""
+class RunDirError(UsageError):
+    """The run directory (``out``) cannot be used: the message names it."""
 
 
 RUN_MARKERS = ("meta.json", "scenario.toml", "store.zarr", "log.msgpack", "summary.json")
@@ -95,13 +95,15 @@ def prepare_run_dir(run_dir: Path, sc: Scenario, overwrite: bool = False) -> Pat
     directory that holds no run is refused even then (``--out ~ --overwrite`` must not
     empty a home directory)."""
     run_dir = Path(run_dir)
+
+    def refused(reason: str) -> RunDirError:
+        return RunDirError.about("out", reason, value=str(run_dir))
+
     if run_dir.is_dir() and any(run_dir.iterdir()):
         if not holds_run(run_dir):
-            raise RunDirError(f"--out {run_dir}: the directory is not empty and holds no run; "
-                              "choose a new or empty directory")
+            raise refused("the directory is not empty and holds no run; choose a new or empty directory")
         if not overwrite:
-            raise RunDirError(f"--out {run_dir}: already holds a run; choose another directory "
-                              "or pass --overwrite to replace it")
+            raise refused("already holds a run; choose another directory or pass overwrite=True to replace it")
         try:
             for entry in run_dir.iterdir():
                 if entry.is_dir() and not entry.is_symlink():
@@ -109,15 +111,15 @@ def prepare_run_dir(run_dir: Path, sc: Scenario, overwrite: bool = False) -> Pat
                 else:
                     entry.unlink()
         except OSError as exc:
-            raise RunDirError(f"--out {run_dir}: cannot remove the earlier run: {_why(exc)}: {exc.filename}") from None
+            raise refused(f"cannot remove the earlier run: {_why(exc)}: {exc.filename}") from None
     elif run_dir.exists() and not run_dir.is_dir():
-        raise RunDirError(f"--out {run_dir}: exists and is not a directory")
+        raise refused("exists and is not a directory")
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_scenario(sc, run_dir / "scenario.toml")
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(run_dir) else ""
-        raise RunDirError(f"--out {run_dir}: cannot create the run directory: {_why(exc)}{where}") from None
+        raise refused(f"cannot create the run directory: {_why(exc)}{where}") from None
     return run_dir
 
 
@@ -147,10 +149,11 @@ def _size(b: float) -> str:
     return f"{b:.0f} B"
 
 
-def check_disk(run_dir: Path, sc: Scenario, rerun: str, log_every: int = 1) -> str | None:
+def check_disk(run_dir: Path, sc: Scenario, rerun: str, log_every: int = 1, param: str | None = "out") -> str | None:
     """Refuse (``RunDirError``, with the figures) a run whose planned store and recording
     would not fit in the free space where ``run_dir`` goes; a note (returned) when they
-    would take more than half of it; None otherwise."""
+    would take more than half of it; None otherwise.  ``param``: the parameter that gave
+    ``run_dir`` (None: a temporary directory nobody named)."""
     where = Path(run_dir).resolve()
     while not where.exists() and where != where.parent:
         where = where.parent
@@ -166,11 +169,12 @@ def check_disk(run_dir: Path, sc: Scenario, rerun: str, log_every: int = 1) -> s
             f"≈ {_size(plan['store'])}" + (f", monitor.rrd ≈ {_size(plan['recording'])}" if plan["recording"] else "")
             + f") against {_size(free)} free on {where}")
     if plan["total"] > DISK_MARGIN * free:
-        cures = ["a shorter --duration", "--log-every M to store every M-th round"]
+        cures = ["a shorter duration_s=S", "log_every=M to store every M-th round"]
         if plan["recording"]:
-            cures.append("--rerun off")
-        cures.append("--no-disk-check to start anyway")
-        raise RunDirError(f"--out {run_dir}: this run would write {what}: it does not fit; try {', '.join(cures)}")
+            cures.append("rerun='off'")
+        cures.append("disk_check=False to start anyway")
+        reason = f"this run would write {what}: it does not fit; try {', '.join(cures)}"
+        raise RunDirError.about(param, reason, value=str(run_dir)) if param else RunDirError(f"{run_dir}: {reason}")
     if plan["total"] > 0.5 * free:
         return f"this run will write {what}"
     return None

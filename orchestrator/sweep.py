@@ -57,8 +57,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from orchestrator.api import CliError, Mode, MODES, override_text
+from orchestrator.api import Mode, MODES, override_text
 from zflock.core.scenario import ScenarioError, apply_overrides, parse_override, read_raw
+from zflock.errors import CliError, RunError, UsageError  # noqa: F401 - CliError: the name this module had
 
 TABLE_NAME = "results.parquet"
 SWEEP_NAME = "sweep.json"
@@ -106,20 +107,21 @@ def parse_grid(text: str) -> Axis:
     """``law.alpha=0.02,0.04`` → ``Axis("law.alpha", (0.02, 0.04))``; each value is read as
     ``--set`` reads one (a TOML value, else a bare string)."""
     if "=" not in text:
-        raise CliError(f"--grid {text!r}: must look like FIELD=V1,V2,..., e.g. law.alpha=0.02,0.04")
+        raise UsageError.about("grid", "must look like FIELD=V1,V2,..., e.g. law.alpha=0.02,0.04", value=text)
     name, values_text = text.split("=", 1)
     name = name.strip()
     parts = _split_values(values_text)
     if not name or any(not p for p in parts):
-        raise CliError(f"--grid {text!r}: must look like FIELD=V1,V2,..., e.g. law.alpha=0.02,0.04 (no empty value)")
+        raise UsageError.about("grid", "must look like FIELD=V1,V2,..., e.g. law.alpha=0.02,0.04 (no empty value)",
+                               value=text)
     values = []
     for part in parts:
         try:
             _, value = parse_override(f"{name}={part}")
         except ScenarioError as exc:
-            raise CliError(f"--grid {text!r}: {exc}") from None
+            raise UsageError.about("grid", str(exc), value=text) from None
         if value in values:
-            raise CliError(f"--grid {name}: the value {part} is given twice")
+            raise UsageError(f"grid {name}: the value {part} is given twice", param="grid")
         values.append(value)
     return Axis(name, tuple(values))
 
@@ -130,16 +132,16 @@ def _axes(grid: Mapping[str, Sequence] | Iterable[str] | Iterable[Axis]) -> list
         for name, values in grid.items():
             values = list(values) if not isinstance(values, (str, bytes)) else [values]
             if not values:
-                raise CliError(f"--grid {name}: no values")
+                raise UsageError(f"grid {name}: no values", param="grid")
             axes.append(Axis(str(name), tuple(v.tolist() if hasattr(v, "tolist") else v for v in values)))
     else:
         axes = [g if isinstance(g, Axis) else parse_grid(str(g)) for g in grid]
     if not axes:
-        raise CliError("--grid: a sweep needs at least one grid field, e.g. --grid law.alpha=0.02,0.04")
+        raise UsageError.about("grid", "a sweep needs at least one grid field, e.g. law.alpha=0.02,0.04")
     seen = set()
     for ax in axes:
         if ax.field in seen:
-            raise CliError(f"--grid {ax.field}: given twice (one --grid per field)")
+            raise UsageError(f"grid {ax.field}: given twice (a field is swept by one grid entry)", param="grid")
         seen.add(ax.field)
     return axes
 
@@ -192,14 +194,14 @@ def make_points(raw: dict, axes: list[Axis], base_set: list[str], tail: list[str
             sc = _load_point(raw, texts)
         except ScenarioError as exc:
             if not (exc.field == SEED_FIELD and exc.value is None):
-                raise CliError(f"--grid point {label}: {exc}") from None
+                raise UsageError(f"grid point {label}: {exc}", param="grid") from exc  # .__cause__: the field
             # a [network] field that may draw and no seed yet: the sweep's seeds are the point's
             seeded = True
             texts = base_set + grid_texts + [override_text(SEED_FIELD, 0)] + tail
             try:
                 sc = _load_point(raw, texts)
             except ScenarioError as exc:
-                raise CliError(f"--grid point {label}: {exc}") from None
+                raise UsageError(f"grid point {label}: {exc}", param="grid") from exc  # .__cause__: the field
         if not sc.network.random:  # e.g. drop_probability = 0: every seed is the same run
             n_fixed += 1
             points.append(Point({**values, SEED_FIELD: 0} if seeded else values, texts, sc.digest, False))
@@ -210,19 +212,19 @@ def make_points(raw: dict, axes: list[Axis], base_set: list[str], tail: list[str
             try:
                 sc = _load_point(raw, texts_r)
             except ScenarioError as exc:
-                raise CliError(f"--grid point {label} {SEED_FIELD}={seed}: {exc}") from None
+                raise UsageError(f"grid point {label} {SEED_FIELD}={seed}: {exc}", param="grid") from exc
             points.append(Point({**values, SEED_FIELD: seed}, texts_r, sc.digest, True))
     if seeds > 1 and n_fixed:
         total = n_fixed + (len(points) - n_fixed) // seeds
         if n_fixed == total:
-            raise CliError(f"--seeds {seeds}: no point of this sweep has random parts (a [network] loss, delay "
-                           "jitter or noise, whose draws network.seed keys), so every seed would be the same run; "
-                           "drop --seeds, or sweep a scenario with random parts")
+            raise UsageError.about("seeds", "no point of this sweep has random parts (a [network] loss, delay jitter "
+                                   "or noise, whose draws network.seed keys), so every seed would be the same run; "
+                                   "use seeds=1, or sweep a scenario with random parts", value=seeds)
         notes.append(f"{n_fixed} of {total} grid points have no random parts and run once each, not {seeds} times")
     digests = [p.digest for p in points]
     if len(set(digests)) != len(digests):
-        raise CliError("--grid: two points resolve to the same scenario (a value that equals another once "
-                       "validated, e.g. 1 and 1.0)")
+        raise UsageError.about("grid", "two points resolve to the same scenario (a value that equals another once "
+                               "validated, e.g. 1 and 1.0)")
     return points, notes
 
 
@@ -287,7 +289,7 @@ def read_table(path: str | os.PathLike) -> list[dict]:
     try:
         table = pq.read_table(path)
     except Exception as exc:  # noqa: BLE001 - pyarrow's errors are several types
-        raise CliError(f"{path}: not a readable sweep table: {exc}") from None
+        raise UsageError(f"{path}: not a readable sweep table: {exc}") from None
     meta = table.schema.metadata or {}
     as_json = set(json.loads(meta.get(_JSON_COLUMNS_KEY, b"[]")))
     rows = table.to_pylist()
@@ -312,7 +314,7 @@ def run_point(task: dict) -> dict:
     try:
         sc = api.load(task["raw"], overrides=task["overrides"])
         if sc.digest != task["digest"]:
-            raise CliError(f"this worker resolves the point to scenario {sc.digest}, the client to {task['digest']} "
+            raise RunError(f"this worker resolves the point to scenario {sc.digest}, the client to {task['digest']} "
                            "(another zflock version on the worker?)")
         with api.run(sc, task["mode"], task["out"], overwrite=True, figures=task["figures"]) as res:
             summary = res.summary
@@ -347,27 +349,28 @@ class SweepResult:
 
 def _base_identity(raw: dict, base_set: list[str], tail: list[str]) -> str:
     """The digest of the base table (the scenario file with --set, --duration, --dt applied)."""
-    try:
-        table = apply_overrides(raw, base_set + tail)
-    except ScenarioError as exc:
-        raise CliError(str(exc)) from None
+    table = apply_overrides(raw, base_set + tail)  # a ScenarioError names the field
     return hashlib.sha256(json.dumps(table, sort_keys=True, separators=(",", ":")).encode()).hexdigest()[:16]
 
 
 def _check_out(out: Path, identity: dict) -> None:
     """``out`` is new, empty, or holds a sweep of the same base (it is then resumed)."""
     spec = out / SWEEP_NAME
+
+    def refused(reason: str) -> UsageError:
+        return UsageError.about("out", reason, value=str(out))
+
     if spec.exists():
         try:
             old = json.loads(spec.read_text())
         except (OSError, ValueError) as exc:
-            raise CliError(f"--out {out}: {SWEEP_NAME} cannot be read: {exc}") from None
+            raise refused(f"{SWEEP_NAME} cannot be read: {exc}") from None
         if old.get("base_digest") != identity["base_digest"]:
-            raise CliError(f"--out {out}: holds a sweep of another base scenario ({old.get('scenario')} with "
-                           f"{' '.join(old.get('base_overrides', [])) or 'no overrides'}); choose another directory")
+            raise refused(f"holds a sweep of another base scenario ({old.get('scenario')} with "
+                          f"{' '.join(old.get('base_overrides', [])) or 'no overrides'}); choose another directory")
     elif out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise CliError(f"--out {out}: {'is not a directory' if not out.is_dir() else 'not empty and holds no sweep'}; "
-                       "choose a new or empty directory")
+        raise refused(f"{'is not a directory' if not out.is_dir() else 'not empty and holds no sweep'}; "
+                      "choose a new or empty directory")
 
 
 def _make_client(workers: int, scheduler: str | None):
@@ -379,7 +382,7 @@ def _make_client(workers: int, scheduler: str | None):
         try:
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError) as exc:
-            raise CliError(f"--scheduler {scheduler}: cannot connect: {exc}") from None
+            raise RunError.about("scheduler", f"cannot connect: {exc}", value=scheduler) from None
     # security=True: Dask's temporary credentials — the scheduler listens on tls:// and takes
     # only clients and workers that hold this cluster's certificate, so another user of the
     # host cannot connect to the loopback port and have code run as ours (a tcp:// scheduler
@@ -391,8 +394,8 @@ def _make_client(workers: int, scheduler: str | None):
         script = getattr(sys.modules.get("__main__"), "__file__", None)
         hint = (f"; if {script} calls zflock.sweep at its top level, put the call under "
                 f"{GUARD!r}: Dask starts each worker process by importing the script again") if script else ""
-        raise CliError(f"could not start {workers} local Dask worker process(es) ({type(exc).__name__}: {exc}){hint}") \
-            from None
+        raise RunError(f"could not start {workers} local Dask worker process(es) ({type(exc).__name__}: {exc}){hint}",
+                       param="workers") from None
     return Client(cluster), cluster
 
 
@@ -406,8 +409,8 @@ def _refuse_while_a_worker_starts() -> None:
     import multiprocessing
 
     if getattr(multiprocessing.current_process(), "_inheriting", False):
-        raise CliError(f"zflock.sweep was called while a worker process was starting (it imports the script that "
-                       f"started it): put the call under {GUARD!r}")
+        raise UsageError(f"zflock.sweep was called while a worker process was starting (it imports the script that "
+                         f"started it): put the call under {GUARD!r}")
 
 
 def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[str], *, out: str | os.PathLike,
@@ -429,12 +432,12 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
     _refuse_while_a_worker_starts()
     echo = echo or (lambda text: print(text, flush=True))
     if mode not in MODES:
-        raise CliError(f"--mode {mode!r}: expected 'inproc' or 'distributed'")
+        raise UsageError.about("mode", "expected 'inproc' or 'distributed'", value=mode)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
-        raise CliError(f"--seeds {seeds!r}: need a whole number >= 1")
+        raise UsageError.about("seeds", "need a whole number >= 1", value=seeds)
     workers = (os.cpu_count() or 1) if workers is None else workers
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise CliError(f"--workers {workers!r}: need a whole number >= 1")
+        raise UsageError.about("workers", "need a whole number >= 1", value=workers)
     axes = _axes(grid)
     raw = read_raw(scenario)
     base_set = _override_list(overrides)
@@ -443,9 +446,10 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
     fixed = {_field_of(t): t for t in base_set + tail}
     for ax in axes:
         if ax.field in fixed:
-            raise CliError(f"--grid {ax.field}: also fixed by {fixed[ax.field]!r} (a field is either swept or set)")
+            raise UsageError(f"grid {ax.field}: also fixed by {fixed[ax.field]!r} (a field is either swept or set)",
+                             param="grid")
         if ax.field == SEED_FIELD and seeds > 1:
-            raise CliError(f"--grid {SEED_FIELD} with --seeds {seeds}: choose one way of varying the seed")
+            raise UsageError(f"grid {SEED_FIELD} with seeds={seeds}: choose one way of varying the seed", param="grid")
     points, notes = make_points(raw, axes, base_set, tail, seeds)
     out = Path(out)
     identity = {"scenario": str(scenario), "name": raw.get("scenario", {}).get("name"),
@@ -457,7 +461,7 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
             **identity, "grid": {ax.field: list(ax.values) for ax in axes}, "seeds": seeds, "mode": mode,
             "points": len(points), "keep_runs": keep_runs}, indent=2))
     except OSError as exc:
-        raise CliError(f"--out {out}: cannot write the sweep: {exc.strerror or exc}") from None
+        raise UsageError.about("out", f"cannot write the sweep: {exc.strerror or exc}", value=str(out)) from None
     for note in notes:
         echo(f"note: {note}")
     table = SweepTable(out / TABLE_NAME)

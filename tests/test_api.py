@@ -63,11 +63,11 @@ def test_bad_fields_raise_the_errors_the_cli_prints():
         zflock.load("paper-case-3", overrides={"law.alpha": 0.05})  # a field law C never reads
     assert exc.value.field == "law.alpha"
     sc = zflock.load("paper-case-3", **QUICK)
-    with pytest.raises(zflock.CliError, match="mode 'sideways'"):
+    with pytest.raises(zflock.UsageError, match="^mode = 'sideways': expected 'inproc' or 'distributed'"):
         zflock.run(sc, mode="sideways")
     with pytest.raises(zflock.CliError, match="plant_listen"):
         zflock.run(sc, plant_listen=["tcp/127.0.0.1:7447"])
-    with pytest.raises(zflock.CliError, match="--rerun 'loud'"):
+    with pytest.raises(zflock.UsageError, match="^rerun = 'loud': expected save"):
         zflock.run(sc, rerun="loud")
 
 
@@ -150,12 +150,14 @@ def test_a_run_that_would_not_fit_on_the_disk_is_refused_before_it_starts(tmp_pa
     from orchestrator.runner import planned_bytes
 
     sc = zflock.load("paper-case-3", duration_s=1e9)
-    with pytest.raises(zflock.CliError, match=r"does not fit.*--log-every.*--rerun off") as err:
+    with pytest.raises(zflock.CliError, match=r"^out = .*does not fit.*log_every=M.*rerun='off'") as err:
         zflock.run(sc, out=tmp_path / "huge", rerun="save")
     assert "TB" in str(err.value) and "free on" in str(err.value)
     assert not (tmp_path / "huge").exists()
     out = zflock_cli("run", "paper-case-3", "--duration", "1e9", "--out", str(tmp_path / "cli"))
     assert out.returncode == 2 and "does not fit" in out.stderr and not (tmp_path / "cli").exists()
+    assert f"--out {tmp_path / 'cli'}: " in out.stderr and "--log-every M" in out.stderr, out.stderr  # the flags
+    assert "--rerun off" in out.stderr and "--no-disk-check" in out.stderr and "log_every" not in out.stderr
     assert planned_bytes(sc, "off")["recording"] == 0 < planned_bytes(sc, "save")["recording"]
 
 

@@ -644,11 +644,11 @@ def test_the_focus_follower_is_the_one_drawn(tmp_path):
     np.testing.assert_allclose(centers[0][0], recs[0]["q"][2], rtol=1e-6)
     _, alpha = _column(path, "/series/alpha_focus", "Scalars:scalars")
     assert alpha[-1] == pytest.approx(recs[ROUNDS - 1]["alpha"][2, [j for j in range(N + 1) if j != 3]].tolist())
-    with pytest.raises(MonitorError, match=r"--focus 5: the run has followers 1..4"):
+    with pytest.raises(MonitorError, match=r"focus = 5: the run has followers 1..4"):
         Monitor("save", tmp_path / "x", synthetic_meta(), focus=5)
     import zflock
 
-    with pytest.raises(zflock.CliError, match="--focus 0"):
+    with pytest.raises(zflock.UsageError, match="^focus = 0: the run has followers 1..4"):
         zflock.run(zflock.load("paper-case-3", duration_s=0.1), rerun="save", focus=0)
 
 

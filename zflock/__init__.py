@@ -7,6 +7,9 @@
 
     zflock.load, zflock.run, zflock.open_run, zflock.sweep   the Python API (docs/api.md;
                                                   orchestrator/api.py, orchestrator/sweep.py)
+    zflock.ZflockError   the base of every error zflock raises on purpose: UsageError (a
+                  ValueError: input to fix), RunError (a RuntimeError), ProtocolError
+                  (zflock/errors.py; docs/api.md, "Errors")
     zflock.core   the pure core (models, potentials, graph, scenario, log record)
     zflock.net    the network shell (wire schema, key expressions, transport, role loop)
 
@@ -22,7 +25,11 @@ _API = {
     "override_text": "orchestrator.api",
     "RunResult": "orchestrator.api",
     "RunInterrupted": "orchestrator.api",
-    "CliError": "orchestrator.api",
+    "CliError": "zflock.errors",  # the old name of UsageError, the same class
+    "ZflockError": "zflock.errors",
+    "UsageError": "zflock.errors",
+    "RunError": "zflock.errors",
+    "ProtocolError": "zflock.errors",
     "ScenarioError": "zflock.core.scenario",
     "Scenario": "zflock.core.scenario",
     "sweep": "orchestrator.sweep",

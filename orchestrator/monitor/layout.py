@@ -175,7 +175,7 @@ def plan(meta: MonitorMeta, focus: int | None = None) -> Plan:
     n = meta.n_followers
     focus = 1 if focus is None else focus
     if isinstance(focus, bool) or not isinstance(focus, int) or not 1 <= focus <= n:
-        raise MonitorError(f"--focus {focus!r}: the run has followers 1..{n}")
+        raise MonitorError.about("focus", f"the run has followers 1..{n}", value=focus)
     aggregate = n > LINES_MAX
     pnames = meta.param_names
     theta_tail = tuple(pnames) if len(pnames) > 1 else ("",)

@@ -72,12 +72,12 @@ def display_problem() -> str | None:
             return None
     disp = os.environ.get("DISPLAY")
     if not disp:
-        return "no display (neither DISPLAY nor WAYLAND_DISPLAY is set); use --rerun save or serve"
+        return "no display (neither DISPLAY nor WAYLAND_DISPLAY is set); use rerun='save' or rerun='serve'"
     host, _, rest = disp.rpartition(":")
     num = rest.split(".")[0]
     if host in ("", "unix") and num.isdigit():
         if not Path(f"/tmp/.X11-unix/X{num}").exists():
-            return f"DISPLAY={disp} but no X server socket /tmp/.X11-unix/X{num}; use --rerun save or serve"
+            return f"DISPLAY={disp} but no X server socket /tmp/.X11-unix/X{num}; use rerun='save' or rerun='serve'"
     return None
 
 
@@ -85,7 +85,8 @@ def normalise_url(url: str | None) -> str:
     """A viewer's gRPC URL: ``rerun+http://HOST:PORT/proxy``; a bare port or HOST:PORT is
     expanded.  Raises MonitorError for anything else."""
     if url is None or not str(url).strip():
-        raise MonitorError("--rerun connect needs the viewer's URL, e.g. rerun+http://127.0.0.1:9876/proxy")
+        raise MonitorError.about("rerun", "needs the viewer's URL too, e.g. rerun+http://127.0.0.1:9876/proxy",
+                                 value="connect")
     url = str(url).strip()
     if url.isdigit():
         url = f"rerun+http://127.0.0.1:{url}/proxy"
@@ -102,10 +103,10 @@ def spawn_native(url: str | None) -> str:
     reused if one already listens there; returns its gRPC URL."""
     why = display_problem()
     if why:
-        raise MonitorError(f"--rerun spawn: {why}")
+        raise MonitorError.about("rerun", why, value="spawn")
     exe = rerun_executable()
     if exe is None:
-        raise MonitorError("--rerun spawn: no `rerun` executable (pip install rerun-sdk)")
+        raise MonitorError.about("rerun", "no `rerun` executable (pip install rerun-sdk)", value="spawn")
     port = DEFAULT_SPAWN_PORT if url is None else int(urlsplit(normalise_url(url)).port or DEFAULT_SPAWN_PORT)
     if not port_open("127.0.0.1", port):
         import rerun as rr
@@ -114,9 +115,9 @@ def spawn_native(url: str | None) -> str:
             rr.spawn(port=port, connect=False, hide_welcome_screen=True, detach_process=True,
                      executable_path=exe, memory_limit=VIEWER_MEMORY_LIMIT)
         except Exception as err:  # noqa: BLE001 - rerun raises what it likes
-            raise MonitorError(f"--rerun spawn: {err}") from None
+            raise MonitorError.about("rerun", str(err), value="spawn") from None
     if not port_open("127.0.0.1", port, 2.0):
-        raise MonitorError(f"--rerun spawn: the viewer did not come up on port {port}")
+        raise MonitorError.about("rerun", f"the viewer did not come up on port {port}", value="spawn")
     return f"rerun+http://127.0.0.1:{port}/proxy"
 
 
@@ -127,7 +128,7 @@ def start_web_server(log_path: Path, timeout_s: float = 15.0) -> tuple[subproces
 
     exe = rerun_executable()
     if exe is None:
-        raise MonitorError("--rerun serve: no `rerun` executable (pip install rerun-sdk)")
+        raise MonitorError.about("rerun", "no `rerun` executable (pip install rerun-sdk)", value="serve")
     grpc_port, web_port = free_port(), free_port()
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "wb") as logf:
@@ -139,13 +140,13 @@ def start_web_server(log_path: Path, timeout_s: float = 15.0) -> tuple[subproces
     while time.monotonic() < deadline:
         if server.poll() is not None:
             lines = log_path.read_text(errors="replace").strip().splitlines()
-            raise MonitorError(f"--rerun serve: rerun exited ({lines[-1] if lines else 'no output'})")
+            raise MonitorError.about("rerun", f"rerun exited ({lines[-1] if lines else 'no output'})", value="serve")
         if port_open("127.0.0.1", grpc_port) and port_open("127.0.0.1", web_port):
             grpc = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
             return server, grpc, f"http://127.0.0.1:{web_port}/?url={quote(grpc, safe='')}"
         time.sleep(0.05)
     stop_groups([server], VIEWER_STOP)
-    raise MonitorError(f"--rerun serve: rerun did not listen within {timeout_s:.0f} s")
+    raise MonitorError.about("rerun", f"rerun did not listen within {timeout_s:.0f} s", value="serve")
 
 
 def stop_viewer(proc: subprocess.Popen | None) -> None:

@@ -46,17 +46,17 @@ def check_pace(pace, name: str = "pace") -> float | None:
     if pace is None:
         return None
     if isinstance(pace, bool) or not isinstance(pace, (int, float)):
-        raise PacingError(f"{name} {pace!r}: expected a number > 0 (1 = real time) or None (as fast as it goes)")
+        raise PacingError.about(name, "expected a number > 0 (1 = real time) or None (as fast as it goes)", value=pace)
     x = float(pace)
     if not math.isfinite(x) or x <= 0.0:
-        raise PacingError(f"{name} {pace!r}: must be a finite number > 0 (1 = real time, 2 = twice as fast)")
+        raise PacingError.about(name, "must be a finite number > 0 (1 = real time, 2 = twice as fast)", value=pace)
     return x
 
 
 def check_rounds(rounds, name: str = "rounds") -> int:
     """A number of rounds to step: a whole number 1 .. MAX_STEP_ROUNDS."""
     if isinstance(rounds, bool) or not isinstance(rounds, int) or not 1 <= rounds <= MAX_STEP_ROUNDS:
-        raise PacingError(f"{name} {rounds!r}: expected a whole number of rounds >= 1")
+        raise PacingError.about(name, "expected a whole number of rounds >= 1", value=rounds)
     return rounds
 
 
@@ -70,7 +70,7 @@ class Pacer:
     def __init__(self, dt_s: float, pace: float | None = None, paused: bool = False,
                  clock: Callable[[], float] = time.monotonic, max_lag_s: float = 1.0):
         if isinstance(dt_s, bool) or not isinstance(dt_s, (int, float)) or not math.isfinite(dt_s) or dt_s <= 0:
-            raise PacingError(f"dt_s {dt_s!r}: the round period must be a finite number of seconds > 0")
+            raise PacingError.about("dt_s", "the round period must be a finite number of seconds > 0", value=dt_s)
         self.dt_s = float(dt_s)
         self.max_lag_s = float(max_lag_s)
         self.clock = clock
