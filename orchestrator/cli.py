@@ -71,8 +71,9 @@ def user_message(exc: ZflockError) -> str:
     """The one line ``zflock`` prints for ``exc``: the API's message with its parameter,
     and any other it names, spelled as the flags that set them — ``log_every = 0: ...``
     becomes ``--log-every 0: ...``, ``rerun = 'spawn': ...`` ``--rerun spawn: ...``,
-    ``pass overwrite=True`` ``pass --overwrite`` (zflock/errors.py: the convention)."""
-    text = str(exc)
+    ``pass overwrite=True`` ``pass --overwrite`` (zflock/errors.py: the convention).  Always
+    one line: a message that holds several (another library's, quoted) is joined."""
+    text = " ".join(line.strip() for line in str(exc).splitlines() if line.strip())
     param, flag = exc.param, flag_of(exc.param)
     if flag is None:  # not about a parameter the command line sets (a scenario field, a path): as it is
         return text

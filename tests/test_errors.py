@@ -221,6 +221,8 @@ def test_user_message_spells_parameters_as_flags():
         (_load("zflock.core.scenario.ScenarioError")("scenario.duration_s", "out=5", "must be a number"),
          "scenario field 'scenario.duration_s' = 'out=5': must be a number"),
         (UsageError("plain words, pace=2 and all"), "plain words, pace=2 and all"),
+        (RunError.about("scheduler", "cannot connect: Timed out\n  trying to connect", value="tcp://h:8786"),
+         "--scheduler tcp://h:8786: cannot connect: Timed out trying to connect"),  # one line, always
     ]
     for exc, line in cases:
         assert cli.user_message(exc) == line, (str(exc), cli.user_message(exc))
