@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from zflock.core.graph import edge_set, lambda_min_H, leader_reaches_all, pair_distances
+from zflock.core.graph import edge_set, lambda_min_H, pair_distances
 from zflock.core.scenario import Scenario
 
 

@@ -21,11 +21,12 @@ import time
 from pathlib import Path
 from typing import Callable, Iterable
 
+from zflock.errors import RunError
 from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
 from zflock.net.transport import ACCEPT_MARGIN, TransportError, ZenohOptions, free_port, loopback, name_order, open_session
 
 
-class DistributedError(RuntimeError):
+class DistributedError(RunError):
     """The distributed run could not be set up (its endpoints, certificates or run
     directory): one line, for the command line."""
 

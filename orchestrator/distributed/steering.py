@@ -34,7 +34,7 @@ class PlantSteering:
     def __init__(self, run_id: str, dt_s: float, pace: float | None, start_paused: bool, *,
                  log_line: Callable[[str, str, str], None], keys_active: Callable[[], bool] = lambda: False):
         self.run_id, self.dt_s = run_id, float(dt_s)
-        self.pace = check_pace(pace, "--pace")
+        self.pace = check_pace(pace)
         self.paused_asked = bool(start_paused)
         self.log_line, self.keys_active = log_line, keys_active
         self.publisher = None  # the control/plant publisher, once the session is open
