@@ -1,83 +1,18 @@
-"""The distributed run: launch the plant, the leader and one OS process per follower,
-collect their telemetry and logs over Zenoh, and stop every process it started.
+"""The distributed run: the plant, the leader and one OS process per follower launched,
+their telemetry and events collected over Zenoh, every process stopped at the end;
+docs/design.md "The distributed run" has the sequence, the verdict and the watchdog.
 
-Topology (peers in Zenoh's default peer_to_peer routing do not forward between other
-peers, so whoever must talk is linked directly):
+    network.py    who takes part and how they link: endpoints, the run's CA, the session
+    children.py   the run's processes: started, restarted after a loss, stopped
+    telemetry.py  the plant's telemetry: reassembled, in round order, into the store
+    eventlog.py   events.log, and each event's checks as it comes in
+    claims.py     the plant's end events, confirmed or refuted
+    steering.py   pace, pause and step, as asked and as the plant did them
+    health.py     the once-a-second health samples
+    feed.py       the live view's own queue and thread
 
-            ┌──────────── orchestrator (listens O) ────────────┐
-            │ telemetry, events, liveliness        events, liveliness
-          plant (listens P, connects O) ── meas/ctrl, leader/req/state ── agent-i, leader
-                                                          (connect P and O)
-
-Sequence:
-1. the orchestrator opens its session (listening on O), subscribes to ``telemetry`` and
-   ``event``, watches liveliness, and declares ``alive/orchestrator/0``;
-2. it starts the plant (``--listen P --connect O``), the leader and the followers
-   (``--connect P --connect O``), each in its own session/process group, stdout and
-   stderr to ``logs/<name>.out|err``, the resolved scenario file from the run directory;
-3. every child declares its liveliness token once its publishers are matched; the plant
-   starts round 0 once it sees every token (and announces ``ready``);
-4. telemetry batches are validated and their records handed to the run's store writer
-   (orchestrator/runlog.py) as they arrive, and to the monitor through a queue and thread
-   of its own (a slow viewer queues or loses its own data, never the run's log); every
-   event goes to ``logs/events.log`` (and the monitor); a disk error ends the run like any
-   failure;
-5. the plant's ``finished`` or ``abort`` event ends the run; the orchestrator waits for
-   the batches the event counts, lets the children exit, then terminates whatever is left.
-
-SIGINT / SIGTERM on the orchestrator sends the plant a ``stop`` and ends the same way.
-
-Lost followers (``runtime.on_follower_loss`` "drift" / "restart", plant/process.py): the
-run goes on.  Its outages are read from the telemetry itself — every record of such a run
-carries ``answered`` (zflock/core/outages.py ``OutageTracker``) — and must equal the
-outages the plant's ``finished`` lists, else the run is not ok.  Under "restart" the
-plant's warning that follower i is lost (``stats.outage``) makes the orchestrator kill
-what is left of its process (a frozen one) and start it again with ``--rejoin`` after
-``runtime.restart_backoff_s`` (doubled for each further restart of it), at most
-``runtime.restart_attempts`` times per follower; the new process uses the same
-certificate and key (issued for its name at the start) and the fork server if there is one.
-A child that exits early, or a plant that vanishes, ends the run with a message naming it.
-
-The verdict cannot be faked by a message (issue 9).  With ``--security off`` any process
-that reaches a listener can publish on any key, so an end event on ``event/plant`` is a
-*claim*, checked against what the orchestrator sees:
-
-* the run is ``ok`` only if the plant's ``finished`` came on ``event/plant``, every planned
-  round and the final record were logged, and the telemetry is whole — no batch lost, no
-  two different versions of one (``wire.TelemetryAssembler``), records in round order;
-  otherwise the error names what is missing ("the plant reported 'finished' after 301 of
-  6000 rounds, but 301 of 6000 rounds were logged ...");
-* a ``finished`` ends the run only once the final record is in (or the plant is gone); an
-  ``abort`` only once the plant is gone, or ``CLAIM_CONFIRM_S`` have passed with no round
-  logged since — an abort after which rounds go on being logged was not the plant's, and
-  is reported and ignored;
-* a ``stop`` on ``event/orchestrator`` is never this orchestrator's own (its publisher is
-  remote-only), so a plant stopped by it is named as stopped by a forged stop;
-* a watchdog on round progress: no round logged for ``runtime.round_timeout_s`` +
-  ``WATCHDOG_MARGIN_S`` (the plant's own timeout would have reported by then) ends the run
-  naming what it knows — the plant's process state, its last line on stderr (it reports
-  a put it is stuck in), who has lost its liveliness token.
-
-Pace, pause, step (``pace``, ``start_paused``; keys on a terminal, orchestrator/console.py):
-the plant is given ``--pace`` / ``--start-paused`` and is steered with controls on
-``control/plant`` (zflock/net/wire.py "control"; access control lets only this
-orchestrator send them, only the plant receive them), each with the next sequence number.
-The orchestrator keeps what it asked for: while it asked for a pause the watchdog gives
-no stall verdict (a process that exits or loses its token still ends the run); paced, it
-allows the paced round time too.  The plant says when it paused and resumed and which
-control did it; a pause this orchestrator did not ask for (a forged control with
-``--security off``) is named by the watchdog once the quiet time passes its limit.
-
-Health: once a second (``_tick``) a sample (orchestrator/health.py) — the plant's latest
-"health" event, which is not written to events.log, with the CPU and memory of every local
-process, the monitor's backlog and every process's rejections — goes to
-``logs/health.jsonl`` and to the monitor (``monitor.health(sample)``, in its feed's thread).
-
-Inbound messages go through an ``Inbox`` (zflock/net/inbox.py): size and header checked in
-the Zenoh callback, bounded per key, rejections counted per reason and written to
-events.log at most once per reason per second; a process's own events are limited to
-``EVENT_LINES_PER_S`` lines a second in events.log, and every text there is printable
-(``wire.printable``) under the sender named by the key, not by the message.
+``DistributedRun`` (here) holds them and runs the phases; none of them but the network's
+session and the run itself touches Zenoh.
 """
 from __future__ import annotations
 
