@@ -12,7 +12,7 @@ from pathlib import Path
 
 from orchestrator import metrics
 from orchestrator.health import kernels_in_use
-from orchestrator.runlog import StoreError, open_run
+from orchestrator.runlog import SUMMARY_NAME, StoreError, open_run
 from zflock.core.faults import FAULT_KEYS, FaultTally
 from zflock.core.scenario import Scenario, write_scenario
 from zflock.errors import UsageError
@@ -113,7 +113,36 @@ def prepare_run_dir(run_dir: Path, sc: Scenario, overwrite: bool = False) -> Pat
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(run_dir) else ""
         raise refused(f"cannot create the run directory: {_why(exc)}{where}") from None
+    _reserve_summary_room(run_dir)
     return run_dir
+
+
+SUMMARY_ROOM = ".summary-room"
+"""A file holding ``SUMMARY_ROOM_BYTES`` of disk for ``summary.json``, made when the run
+directory is and removed just before the summary is written: a run that fills the disk
+still leaves room to say so."""
+SUMMARY_ROOM_BYTES = 128 * 1024  # a summary is 2–15 kB (the largest: a faulted swarm-64)
+
+
+def _reserve_summary_room(run_dir: Path) -> None:
+    try:
+        with open(run_dir / SUMMARY_ROOM, "wb") as f:
+            f.write(b"\0" * SUMMARY_ROOM_BYTES)  # written, not sparse: the blocks are the run's
+    except OSError:  # a disk too full for this is too full for the run, which says so itself
+        (run_dir / SUMMARY_ROOM).unlink(missing_ok=True)
+
+
+def write_summary(run_dir: Path, summary: dict) -> None:
+    """Write ``summary.json`` whole or not at all: the room set aside for it is given back
+    first, the text goes to a temporary file that replaces the summary only once written."""
+    run_dir = Path(run_dir)
+    (run_dir / SUMMARY_ROOM).unlink(missing_ok=True)
+    part = run_dir / (SUMMARY_NAME + ".part")
+    try:
+        part.write_text(json.dumps(summary, indent=2))
+        os.replace(part, run_dir / SUMMARY_NAME)
+    finally:
+        part.unlink(missing_ok=True)
 
 
 STORE_BYTES_PER_FOLLOWER = 160
@@ -266,7 +295,7 @@ def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str |
         except Exception as exc:  # a figure must never cost the run its summary
             summary["figures_error"] = f"{type(exc).__name__}: {exc}"
     try:
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        write_summary(run_dir, summary)
     except OSError as exc:
         summary["summary_error"] = f"cannot write {run_dir / 'summary.json'}: {exc.strerror or exc}"
     return summary

@@ -2,6 +2,7 @@
 reader and through the users' tools (zarr, xarray); extra record keys are stored; a killed
 writer leaves every flushed round readable; the streamed summary equals the one computed
 from whole arrays; memory does not depend on the run's length; a full disk is one line."""
+import contextlib
 import json
 import os
 import signal
@@ -19,7 +20,7 @@ from orchestrator import figures, metrics, runlog
 from orchestrator.compare import compare_readers, compare_runs
 from orchestrator.inproc import iter_rounds
 from orchestrator.runlog import RunLogWriter, StoreError, open_run, read_records, stack_records
-from orchestrator.runner import finalize, make_meta, summarise_run
+from orchestrator.runner import SUMMARY_ROOM, finalize, make_meta, prepare_run_dir, summarise_run
 
 SHORT = ["scenario.duration_s=6", "scenario.dt_s=0.02"]  # 300 rounds of paper-case-3
 
@@ -461,3 +462,18 @@ def test_figures_keep_stacked_time_axes_aligned_and_fill_every_panel(tmp_path, m
     assert gains.lines and "estimation error" in gains.get_title()
     for fig in shown:
         close(fig)
+
+
+def test_a_disk_filled_to_the_last_byte_still_gets_a_whole_summary(small_disk):
+    """The distributed full-disk run left an empty summary.json about one time in three:
+    its processes' logs had taken the last blocks before the summary was written."""
+    sc = make_scenario("paper-case-3", SHORT)
+    run_dir = prepare_run_dir(small_disk("1m") / "run", sc)
+    with open(run_dir.parent / "filler", "wb", buffering=0) as f:  # the disk as a run leaves it: full
+        with contextlib.suppress(OSError):
+            while True:
+                f.write(b"x" * 4096)
+    summary = finalize(run_dir, sc, "inproc", 1.0, error="No space left on device", make_figures=False)
+    assert "summary_error" not in summary, summary.get("summary_error")
+    assert json.loads((run_dir / "summary.json").read_text())["status"] == "failed"
+    assert not (run_dir / SUMMARY_ROOM).exists() and not list(run_dir.glob("*.part"))
