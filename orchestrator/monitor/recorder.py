@@ -550,27 +550,36 @@ class Monitor:
     # ----------------------------------------------------------------- a batch of records
 
     def _log_batch(self, records: list[dict]) -> None:
-        rr = _rr()
-        rec, m, p = self._rec, self.meta, self.plan
-        n, R = m.n_followers, m.sensing_radius_m
-        b = stack(records, n)
-        d = derive(b, R, self._lam_cache)
+        """One batch of round records: stacked, derived once, then each view's rows."""
+        b = stack(records, self.meta.n_followers)
+        d = derive(b, self.meta.sensing_radius_m, self._lam_cache)
         ev: list[tuple[int, float, str, str]] = []
-
-        # --- the 3-D scene's rows: every round, or every world_every-th (and every change of
-        # the graph, and the final record) when only the .rrd is written
         E = d.E
         prev = np.vstack([(self._last_edges if self._last_edges is not None else E[0])[None], E[:-1]])
-        changed = (E != prev).any(axis=1)
-        f_dropped = np.zeros_like(E)
-        if b.f_rows.size:
-            f_dropped[b.f_rows] = edge_mask(b.dropped) & E[b.f_rows]
-        w = (b.k % self.world_every == 0) | b.final | changed
+        # the 3-D scene's rows: every round, or every world_every-th (and every change of the
+        # graph, and the final record) when only the .rrd is written
+        w = (b.k % self.world_every == 0) | b.final | (E != prev).any(axis=1)
         if self._last_k is None:
             w[0] = True
+        idx_w = self._index(b.k[w], b.t[w])
+        self._log_scene(b, d, w, idx_w)
+        self._log_graph(b, d, prev, w, idx_w, ev)
+        self._log_trails(b, d)
+        self._log_flocking(b, d)
+        if b.a_rows.size:
+            self._log_agents(b, ev)
+        self._log_faults(b, ev)
+        self._log_end(b, ev)
+        if ev:
+            self._send_events(*zip(*ev))
+        self._note_rate(b)
+
+    def _log_scene(self, b, d, w: np.ndarray, idx_w: list) -> None:
+        """Where the agents are and where they head (the flock view's points and arrows)."""
+        rr = _rr()
+        rec, n, R = self._rec, self.meta.n_followers, self.meta.sensing_radius_m
         Kw = int(w.sum())
         Pw = d.P[w]
-        idx_w = self._index(b.k[w], b.t[w])
         rec.send_columns("/world/leader", indexes=idx_w, columns=rr.Points3D.columns(positions=Pw[:, 0]))
         rec.send_columns("/world/followers", indexes=idx_w,
                          columns=rr.Points3D.columns(positions=Pw[:, 1:].reshape(-1, 3)).partition(np.full(Kw, n)))
@@ -582,11 +591,13 @@ class Monitor:
         rec.send_columns("/world/velocities", indexes=idx_w, columns=rr.Arrows3D.columns(
             origins=Pw.reshape(-1, 3), vectors=(d.V[w] * scale).reshape(-1, 3)).partition(np.full(Kw, n + 1)))
         rec.send_columns("/world/sensing/focus", indexes=idx_w,
-                         columns=rr.Ellipsoids3D.columns(centers=Pw[:, p.focus]))
+                         columns=rr.Ellipsoids3D.columns(centers=Pw[:, self.plan.focus]))
         rec.send_columns("/world/sensing/all", indexes=idx_w, columns=rr.Ellipsoids3D.columns(
             centers=Pw.reshape(-1, 3)).partition(np.full(Kw, n + 1)))
 
-        # --- graph: edges by class, flashes of this round's changes, and events for them
+    def _log_graph(self, b, d, prev: np.ndarray, w: np.ndarray, idx_w: list, ev: list) -> None:
+        """The edges by class, flashes of each round's changes, and an event for each change."""
+        m, R, E = self.meta, self.meta.sensing_radius_m, d.E
         if self._edge0 is None:
             self._edge0 = E[0].copy()
             names = [edge_label(a, c) for a, c in self._pairs[E[0]]]
@@ -600,11 +611,14 @@ class Monitor:
         is_leader = self._pairs[:, 1] == 0
         new = E & ~prev
         lost = ~E & prev
-        classes = {"leader": E & e0 & is_leader, "follower": E & e0 & ~is_leader, "added": E & ~e0,
-                   "dropped": f_dropped}
+        classes = {"leader": E & e0 & is_leader, "follower": E & e0 & ~is_leader, "added": E & ~e0}
+        if m.links_impaired:
+            dropped = np.zeros_like(E)
+            if b.f_rows.size:
+                dropped[b.f_rows] = edge_mask(b.dropped) & E[b.f_rows]
+            classes["dropped"] = dropped
+        Pw = d.P[w]
         for kind, mask in classes.items():
-            if kind == "dropped" and not m.links_impaired:
-                continue
             self._edges(kind, mask[w], Pw, idx_w)
         for kind, mask in (("new", new), ("lost", lost)):  # only rows where it happened
             rows = np.flatnonzero(mask.any(axis=1))
@@ -624,17 +638,22 @@ class Monitor:
                        f"in rounds {b.k[r0]}–{b.k[r1]}", "INFO"))
         self._last_edges = E[-1].copy()
 
-        # --- trails: a segment per agent every trail_every rounds (and at the final record)
-        tr = np.flatnonzero((b.k % p.trail_every == 0) | b.final)
-        if tr.size:
-            starts = np.concatenate([(self._trail_last if self._trail_last is not None else d.P[tr[0]])[None],
-                                     d.P[tr[:-1]]])
-            strips = np.stack([starts, d.P[tr]], axis=2).reshape(-1, 2, 3)  # (T·(n+1), 2, 3)
-            rec.send_columns("/world/trails", indexes=self._index(b.k[tr], b.t[tr]),
-                             columns=rr.LineStrips3D.columns(strips=strips).partition(np.full(tr.size, n + 1)))
-            self._trail_last = d.P[tr[-1]].copy()
+    def _log_trails(self, b, d) -> None:
+        """A segment per agent every trail_every rounds (and at the final record)."""
+        tr = np.flatnonzero((b.k % self.plan.trail_every == 0) | b.final)
+        if not tr.size:
+            return
+        starts = np.concatenate([(self._trail_last if self._trail_last is not None else d.P[tr[0]])[None],
+                                 d.P[tr[:-1]]])
+        strips = np.stack([starts, d.P[tr]], axis=2).reshape(-1, 2, 3)  # (T·(n+1), 2, 3)
+        self._rec.send_columns("/world/trails", indexes=self._index(b.k[tr], b.t[tr]),
+                               columns=_rr().LineStrips3D.columns(strips=strips).partition(
+                                   np.full(tr.size, self.meta.n_followers + 1)))
+        self._trail_last = d.P[tr[-1]].copy()
 
-        # --- flocking
+    def _log_flocking(self, b, d) -> None:
+        """The flocking views: velocity error, distances against their bounds, λmin(H), V, ‖u‖."""
+        m, R = self.meta, self.meta.sensing_radius_m
         self._per_follower("velocity_error", b.k, b.t, d.verr)
         self._scalars("/series/distances/min_pair", b.k, b.t, d.dmin)
         nn = band(d.nearest)
@@ -661,22 +680,16 @@ class Monitor:
                 if cu.any():
                     self._scalars("/series/u_norm/limit", ku[cu], tu[cu], np.full(int(cu.sum()), m.u_max_N))
 
-        # --- estimator and gains
-        if b.a_rows.size:
-            self._log_agents(b, ev)
-
-        # --- modelled impairments
-        self._log_faults(b, ev)
-
-        # --- the run's end
+    def _log_end(self, b, ev: list) -> None:
         for r in np.flatnonzero(b.final):
             if not self._ended:
                 self._ended = True
                 if self._lost_window.any():
                     self._summarise_lost(int(b.k[r]), float(b.t[r]))
                 ev.append((int(b.k[r]), float(b.t[r]), f"run ended at round {b.k[r]}, t = {b.t[r]:g} s", "INFO"))
-        if ev:
-            self._send_events(*zip(*ev))
+
+    def _note_rate(self, b) -> None:
+        """The rounds/s the status shows, measured over a second or more of wall time."""
         now = time.monotonic()
         if self._rate_ref is None:
             self._rate_ref = (now, int(b.k[0]))
