@@ -12,7 +12,6 @@ import glob
 import os
 import signal
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,6 +21,7 @@ from urllib.parse import urlsplit
 
 from orchestrator.monitor.derive import MonitorError
 from orchestrator.procgroup import stop_groups
+from zflock.net.ports import free_port, port_open
 
 VIEWER_STOP = ((signal.SIGINT, 5.0), (signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0))
 """How a viewer is stopped: SIGINT is its clean shutdown (it removes its temporary files), then harder."""
@@ -45,20 +45,6 @@ def rerun_executable() -> str | None:
     except ImportError:
         pass
     return shutil.which("rerun")
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return True
-    except OSError:
-        return False
 
 
 def display_problem() -> str | None:

@@ -45,7 +45,6 @@ import functools
 import json
 import os
 import secrets
-import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -55,6 +54,7 @@ from typing import Callable, Iterable
 import zenoh
 
 from zflock.net.keys import KeyExprError, RunKeys, process_name
+from zflock.net.ports import free_port as free_port  # (re-exported: the endpoints are built here)
 from zflock.net.security import Identity, SecurityError, access_control, tls_config, tls_files
 from zflock.errors import RunError
 
@@ -390,13 +390,6 @@ def open_session(opts: ZenohOptions) -> zenoh.Session:
         elif not isinstance(exc, zenoh.ZError):
             msg = f"Zenoh failed to open a session: {msg}"
         raise TransportError(msg) from None
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port the OS reports free right now (the caller retries if it is taken)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
 
 
 def loopback(port: int, scheme: str = "tcp") -> str:
