@@ -1,6 +1,6 @@
 """Scenarios: a TOML file validated at load time into a frozen ``Scenario``.
 
-Everything that changes a result is a field here (SPEC.md: "A scenario is data").  A bad
+Everything that changes a result is a field here: a scenario is data.  A bad
 field fails at load with ``ScenarioError`` naming the field path and the value, and an
 unknown key fails too, so a typo never silently falls back to a default.
 
@@ -77,7 +77,7 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class LawSpec:
-    """Control law A, B or C of SPEC.md and its common gains, or a plugged-in law
+    """Control law A, B or C (agent/law.py) and its common gains, or a plugged-in law
     (zflock/core/lawplugin.py): ``target`` is its class ("module:Name"), ``params`` its
     validated ``Parameters``, and the built-in gains are unused."""
 
@@ -407,14 +407,45 @@ def _require(tab: dict, section: str, key: str) -> Any:
 
 
 def scenario_from_dict(raw: dict) -> Scenario:
-    """Validate a raw scenario table (as parsed from TOML) into a frozen ``Scenario``."""
+    """Validate a raw scenario table (as parsed from TOML) into a frozen ``Scenario``.  Each
+    table has a parser of its own, called in the file's order (so a table with two bad
+    fields is reported by the same first one)."""
     raw = copy.deepcopy(raw)
     unknown = set(raw) - set(_SCHEMA) - {"followers"}
     if unknown:
         key = sorted(unknown)[0]
         raise ScenarioError(key, raw[key], f"unknown table (known: {', '.join(sorted(_SCHEMA) + ['followers'])})")
+    top = _scenario_spec(_table(raw, "scenario"))
+    model = _model_spec(_table(raw, "model"))
+    p, ptheta = model.dof, model.n_params
+    R, collision_m = _graph_spec(_table(raw, "graph"))
+    potential = _potential_spec(_table(raw, "potential"), R)
+    law, plugin, law_defaults = _law_spec(raw)
+    defaults = {**law_defaults, **_init_spec(_table(raw, "init", required=False), law.kind, plugin, p, ptheta)}
+    leader = _leader_spec(_table(raw, "leader"), p)
+    runtime = _runtime_spec(_table(raw, "runtime", required=False))
+    followers = _followers_spec(raw.get("followers"), p, ptheta, law.kind, plugin, defaults)
+    _check_geometry(followers, leader)
+    network = _network_spec(_table(raw, "network", required=False))
+    plant = _plant_spec(_table(raw, "plant", required=False))
+    return Scenario(
+        **top,
+        model=model,
+        sensing_radius_m=R,
+        collision_distance_m=collision_m,
+        potential=potential,
+        law=law,
+        leader=leader,
+        followers=tuple(followers),
+        runtime=runtime,
+        network=network,
+        plant=plant,
+        raw_json=json.dumps(raw, sort_keys=True, separators=(",", ":")),
+    )
 
-    top = _table(raw, "scenario")
+
+def _scenario_spec(top: dict) -> dict:
+    """``[scenario]``: the ``Scenario`` fields name, description, duration_s, dt_s, plant_substeps."""
     name = _require(top, "scenario", "name")
     if not isinstance(name, str) or not name:
         raise ScenarioError("scenario.name", name, "must be a non-empty string")
@@ -424,8 +455,12 @@ def scenario_from_dict(raw: dict) -> Scenario:
     if dt_s > duration_s:
         raise ScenarioError("scenario.dt_s", dt_s, f"must not exceed scenario.duration_s = {duration_s}")
     substeps = _int("scenario.plant_substeps", top.get("plant_substeps", 1), minimum=1)
+    return {"name": name, "description": str(description), "duration_s": duration_s, "dt_s": dt_s,
+            "plant_substeps": substeps}
 
-    mtab = _table(raw, "model")
+
+def _model_spec(mtab: dict) -> LagrangeModel:
+    """``[model]``: the kind and only the fields that kind takes."""
     mkind = _require(mtab, "model", "kind")
     if mkind not in MODEL_KINDS:
         raise ScenarioError("model.kind", mkind, f"unknown model (known: {', '.join(sorted(MODEL_KINDS))})")
@@ -434,18 +469,22 @@ def scenario_from_dict(raw: dict) -> Scenario:
         raise ScenarioError(f"model.{key}", mtab[key], f"does not apply to model '{mkind}' "
                             f"(its fields: {', '.join(accepted) if accepted else 'none'})")
     try:
-        model = make_model(mkind, **{k: v for k, v in mtab.items() if k != "kind"})
+        return make_model(mkind, **{k: v for k, v in mtab.items() if k != "kind"})
     except (TypeError, ValueError) as exc:
         raise ScenarioError("model", {k: v for k, v in mtab.items()}, str(exc)) from None
-    p, ptheta = model.dof, model.n_params
 
-    gtab = _table(raw, "graph")
+
+def _graph_spec(gtab: dict) -> tuple[float, float]:
+    """``[graph]``: (the sensing radius R, the collision distance, below R)."""
     R = _num("graph.sensing_radius_m", _require(gtab, "graph", "sensing_radius_m"), positive=True)
     collision_m = _num("graph.collision_distance_m", gtab.get("collision_distance_m", 0.0), nonneg=True)
     if collision_m >= R:
         raise ScenarioError("graph.collision_distance_m", collision_m, f"must be below graph.sensing_radius_m = {R}")
+    return R, collision_m
 
-    ptab = _table(raw, "potential")
+
+def _potential_spec(ptab: dict, R: float):
+    """``[potential]``: the kind (default "paper") and its positive parameters, over radius R."""
     pkind = ptab.get("kind", "paper")
     if pkind not in POTENTIAL_KINDS:
         raise ScenarioError("potential.kind", pkind, f"unknown potential (known: {', '.join(POTENTIAL_KINDS)})")
@@ -453,10 +492,16 @@ def scenario_from_dict(raw: dict) -> Scenario:
     if pkind == "smooth" and "wavenumber_rad_per_m" in pargs:
         raise ScenarioError("potential.wavenumber_rad_per_m", pargs["wavenumber_rad_per_m"], "applies to kind 'paper' only")
     try:
-        potential = POTENTIAL_KINDS[pkind](sensing_radius_m=R, **pargs)
+        return POTENTIAL_KINDS[pkind](sensing_radius_m=R, **pargs)
     except PotentialError as exc:
         raise ScenarioError("potential", ptab, str(exc)) from None
 
+
+def _law_spec(raw: dict) -> tuple[LawSpec, Any, dict]:
+    """``[law]``: (the ``LawSpec``, the plugged-in law or None, the followers' defaults
+    Gamma, gamma1, gamma2 — unvalidated: each follower's parser validates what it uses).
+    A built-in law's table is checked like every table; a plugged-in law's keys are its
+    own (``_check_law_fields``, ``lawplugin.validate_parameters``)."""
     lraw = raw.get("law")
     lkind = _require(lraw, "law", "kind") if isinstance(lraw, dict) else None
     plugin = None
@@ -470,44 +515,45 @@ def scenario_from_dict(raw: dict) -> Scenario:
         _check_law_fields("law", ltab, lkind, plugin=plugin)
         law = LawSpec(kind=lkind, gamma=0.0, alpha=0.0, sign="sgn", tanh_gain=1000.0, deadzone=0.0, target=plugin.target,
                       params=validate_parameters(plugin, ltab, _fail))
-        law_gamma1 = law_gamma2 = 0.0
-        law_Gamma = _require(ltab, "law", "Gamma") if "Gamma" in plugin.reads else 1.0  # Γ unread: I
-    else:
-        if lkind == "A":
-            _require(ltab, "law", "gamma")
-        if lkind == "B":
-            _require(ltab, "law", "alpha")
-        if lkind == "C":
-            _require(ltab, "law", "gamma1")
-            _require(ltab, "law", "gamma2")
-        sign = ltab.get("sign", "sgn")
-        _check_law_fields("law", ltab, lkind, sign)
-        if sign not in ("sgn", "tanh"):
-            raise ScenarioError("law.sign", sign, "must be 'sgn' or 'tanh'")
-        law = LawSpec(
-            kind=lkind,
-            gamma=_num("law.gamma", ltab.get("gamma", 0.0), nonneg=True),
-            alpha=_num("law.alpha", ltab.get("alpha", 0.0), nonneg=True),
-            sign=sign,
-            tanh_gain=_num("law.tanh_gain", ltab.get("tanh_gain", 1000.0), positive=True),
-            deadzone=_num("law.deadzone", ltab.get("deadzone", 0.0), nonneg=True),
-        )
-        law_gamma1 = ltab.get("gamma1", 0.0)
-        law_gamma2 = ltab.get("gamma2", 0.0)
-        law_Gamma = _require(ltab, "law", "Gamma")
+        Gamma = _require(ltab, "law", "Gamma") if "Gamma" in plugin.reads else 1.0  # Γ unread: I
+        return law, plugin, {"Gamma": Gamma, "gamma1": 0.0, "gamma2": 0.0}
+    if lkind == "A":
+        _require(ltab, "law", "gamma")
+    if lkind == "B":
+        _require(ltab, "law", "alpha")
+    if lkind == "C":
+        _require(ltab, "law", "gamma1")
+        _require(ltab, "law", "gamma2")
+    sign = ltab.get("sign", "sgn")
+    _check_law_fields("law", ltab, lkind, sign)
+    if sign not in ("sgn", "tanh"):
+        raise ScenarioError("law.sign", sign, "must be 'sgn' or 'tanh'")
+    law = LawSpec(
+        kind=lkind,
+        gamma=_num("law.gamma", ltab.get("gamma", 0.0), nonneg=True),
+        alpha=_num("law.alpha", ltab.get("alpha", 0.0), nonneg=True),
+        sign=sign,
+        tanh_gain=_num("law.tanh_gain", ltab.get("tanh_gain", 1000.0), positive=True),
+        deadzone=_num("law.deadzone", ltab.get("deadzone", 0.0), nonneg=True),
+    )
+    defaults = {"gamma1": ltab.get("gamma1", 0.0), "gamma2": ltab.get("gamma2", 0.0)}
+    return law, None, {"Gamma": _require(ltab, "law", "Gamma"), **defaults}
 
-    itab = _table(raw, "init", required=False)
+
+def _init_spec(itab: dict, lkind: str, plugin, p: int, ptheta: int) -> dict:
+    """``[init]``: the followers' default controller state v0_m_s, theta_hat0, alpha0,
+    beta0 (unvalidated: each follower's parser validates what it uses)."""
     _check_law_fields("init", itab, lkind, plugin=plugin)
-    init_defaults = {
+    return {
         "v0_m_s": itab.get("v0_m_s", [0.0] * p),
         "theta_hat0": itab.get("theta_hat0", [0.0] * ptheta),
         "alpha0": itab.get("alpha0", 0.0),
         "beta0": itab.get("beta0", 0.0),
     }
 
-    leader = _leader_spec(_table(raw, "leader"), p)
 
-    rtab = _table(raw, "runtime", required=False)
+def _runtime_spec(rtab: dict) -> RuntimeSpec:
+    """``[runtime]``: timeouts, batch sizes and the lost-follower policy, each with its default."""
     runtime = RuntimeSpec(
         round_timeout_s=_num("runtime.round_timeout_s", rtab.get("round_timeout_s", 10.0), positive=True),
         startup_timeout_s=_num("runtime.startup_timeout_s", rtab.get("startup_timeout_s", 60.0), positive=True),
@@ -521,60 +567,47 @@ def scenario_from_dict(raw: dict) -> Scenario:
     if runtime.leader_batch_rounds > MAX_LEADER_BATCH:
         raise ScenarioError("runtime.leader_batch_rounds", runtime.leader_batch_rounds,
                             f"must be <= {MAX_LEADER_BATCH} (one leader/state message must stay below Zenoh's frame)")
+    return runtime
 
-    flist = raw.get("followers")
+
+def _followers_spec(flist: Any, p: int, ptheta: int, lkind: str, plugin, defaults: dict) -> list[FollowerSpec]:
+    """``[[followers]]``: a non-empty array, numbered 1..n in order (``_follower_spec`` each)."""
     if not isinstance(flist, list) or not flist:
         raise ScenarioError("followers", flist, "must be a non-empty array of tables [[followers]]")
-    followers = []
-    for idx, ftab in enumerate(flist):
-        path = f"followers[{idx}]"
-        if not isinstance(ftab, dict):
-            raise ScenarioError(path, ftab, "must be a table")
-        unknown = set(ftab) - _FOLLOWER_KEYS
-        if unknown:
-            key = sorted(unknown)[0]
-            raise ScenarioError(f"{path}.{key}", ftab[key], f"unknown key (known: {', '.join(sorted(_FOLLOWER_KEYS))})")
-        fid = _int(f"{path}.id", _require(ftab, path, "id"), minimum=1)
-        if fid != idx + 1:
-            raise ScenarioError(f"{path}.id", fid, f"followers must be numbered 1..n in order; expected {idx + 1}")
-        path = f"followers.{fid}"
-        _check_law_fields(path, ftab, lkind, plugin=plugin)
-        followers.append(
-            FollowerSpec(
-                id=fid,
-                q0_m=_vec(f"{path}.q0_m", _require(ftab, path, "q0_m"), p),
-                qd0_m_s=_vec(f"{path}.qd0_m_s", ftab.get("qd0_m_s", [0.0] * p), p),
-                theta=_positive_params(f"{path}.theta", _require(ftab, path, "theta"), ptheta),
-                theta_hat0=_vec(f"{path}.theta_hat0", ftab.get("theta_hat0", init_defaults["theta_hat0"]), ptheta),
-                v0_m_s=_vec(f"{path}.v0_m_s", ftab.get("v0_m_s", init_defaults["v0_m_s"]), p),
-                Gamma=_gain_matrix(f"{path}.Gamma" if "Gamma" in ftab else "law.Gamma", ftab.get("Gamma", law_Gamma), ptheta),
-                gamma1=_num(f"{path}.gamma1" if "gamma1" in ftab else "law.gamma1", ftab.get("gamma1", law_gamma1), nonneg=True),
-                gamma2=_num(f"{path}.gamma2" if "gamma2" in ftab else "law.gamma2", ftab.get("gamma2", law_gamma2), nonneg=True),
-                alpha0=_num(f"{path}.alpha0" if "alpha0" in ftab else "init.alpha0", ftab.get("alpha0", init_defaults["alpha0"]), nonneg=True),
-                beta0=_num(f"{path}.beta0" if "beta0" in ftab else "init.beta0", ftab.get("beta0", init_defaults["beta0"]), nonneg=True),
-            )
-        )
-    _check_geometry(followers, leader)
-    network = _network_spec(_table(raw, "network", required=False))
-    plant = _plant_spec(_table(raw, "plant", required=False))
+    return [_follower_spec(idx, ftab, p, ptheta, lkind, plugin, defaults) for idx, ftab in enumerate(flist)]
 
-    return Scenario(
-        name=name,
-        description=str(description),
-        duration_s=duration_s,
-        dt_s=dt_s,
-        plant_substeps=substeps,
-        model=model,
-        sensing_radius_m=R,
-        collision_distance_m=collision_m,
-        potential=potential,
-        law=law,
-        leader=leader,
-        followers=tuple(followers),
-        runtime=runtime,
-        network=network,
-        plant=plant,
-        raw_json=json.dumps(raw, sort_keys=True, separators=(",", ":")),
+
+def _follower_spec(idx: int, ftab: Any, p: int, ptheta: int, lkind: str, plugin, defaults: dict) -> FollowerSpec:
+    """The follower at ``idx``: its own fields, and the law's and ``[init]``'s ``defaults``
+    for those it does not set (an error in a default names the table it came from)."""
+    path = f"followers[{idx}]"
+    if not isinstance(ftab, dict):
+        raise ScenarioError(path, ftab, "must be a table")
+    unknown = set(ftab) - _FOLLOWER_KEYS
+    if unknown:
+        key = sorted(unknown)[0]
+        raise ScenarioError(f"{path}.{key}", ftab[key], f"unknown key (known: {', '.join(sorted(_FOLLOWER_KEYS))})")
+    fid = _int(f"{path}.id", _require(ftab, path, "id"), minimum=1)
+    if fid != idx + 1:
+        raise ScenarioError(f"{path}.id", fid, f"followers must be numbered 1..n in order; expected {idx + 1}")
+    path = f"followers.{fid}"
+    _check_law_fields(path, ftab, lkind, plugin=plugin)
+
+    def own(key: str, table: str) -> str:  # the field path of a value: the follower's own, or the default's
+        return f"{path}.{key}" if key in ftab else f"{table}.{key}"
+
+    return FollowerSpec(
+        id=fid,
+        q0_m=_vec(f"{path}.q0_m", _require(ftab, path, "q0_m"), p),
+        qd0_m_s=_vec(f"{path}.qd0_m_s", ftab.get("qd0_m_s", [0.0] * p), p),
+        theta=_positive_params(f"{path}.theta", _require(ftab, path, "theta"), ptheta),
+        theta_hat0=_vec(f"{path}.theta_hat0", ftab.get("theta_hat0", defaults["theta_hat0"]), ptheta),
+        v0_m_s=_vec(f"{path}.v0_m_s", ftab.get("v0_m_s", defaults["v0_m_s"]), p),
+        Gamma=_gain_matrix(own("Gamma", "law"), ftab.get("Gamma", defaults["Gamma"]), ptheta),
+        gamma1=_num(own("gamma1", "law"), ftab.get("gamma1", defaults["gamma1"]), nonneg=True),
+        gamma2=_num(own("gamma2", "law"), ftab.get("gamma2", defaults["gamma2"]), nonneg=True),
+        alpha0=_num(own("alpha0", "init"), ftab.get("alpha0", defaults["alpha0"]), nonneg=True),
+        beta0=_num(own("beta0", "init"), ftab.get("beta0", defaults["beta0"]), nonneg=True),
     )
 
 
