@@ -34,7 +34,7 @@ import sys
 from agent.law import AgentError, agent_init, agent_params_from_scenario, agent_step_flat
 from zflock.net import wire
 from zflock.net.cliargs import add_rejoin_argument, add_role_arguments
-from zflock.net.roleproc import RoleSetupError, answer_plant, load_role_inputs, role_main
+from zflock.net.roleproc import RoleProtocol, RoleSetupError, answer_plant, load_role_inputs, role_main
 
 
 def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None = None, rejoin: bool = False) -> int:
@@ -83,11 +83,11 @@ def run_agent(sc, keys, opts, follower_id: int, startup_timeout_s: float | None 
         got = codec.parse(payload, k)  # a rejoined controller (or a plugged-in law): its own round count in step
         return None if got is None else step(k, *got)
 
-    return answer_plant(sc, keys, opts, name=f"agent-{follower_id}", alive_key=keys.alive("agent", follower_id),
-                        in_key=keys.meas(follower_id), out_key=keys.ctrl(follower_id), answer=answer,
-                        validate=validate, answer_fast=answer_fast, expected=lambda k: k, request_type="meas",
-                        max_bytes=wire.Limits.of(sc, keys.run_id).meas, startup_timeout_s=startup_timeout_s,
-                        unit="rounds", rejoin=rejoin)
+    role = RoleProtocol(name=f"agent-{follower_id}", alive_key=keys.alive("agent", follower_id),
+                        in_key=keys.meas(follower_id), out_key=keys.ctrl(follower_id), request_type="meas",
+                        max_bytes=wire.Limits.of(sc, keys.run_id).meas, answer=answer, validate=validate,
+                        expected=lambda k: k, answer_fast=answer_fast, unit="rounds")
+    return answer_plant(sc, keys, opts, role, startup_timeout_s=startup_timeout_s, rejoin=rejoin)
 
 
 def build_parser(ap) -> None:

@@ -71,11 +71,11 @@ EDITS = [
      "    def run(self) -> int:\n        try:\n            return self._run_stamped()\n        finally:\n"
      "            _dump('plant')\n\n    def _run_stamped(self) -> int:\n"),
     ("zflock/net/roleproc.py",
-     "            if st.done is not None or not st.started or st.stop is not None or (rejoin and not st.joined):\n",
-     "            _st('E')\n"
-     "            if st.done is not None or not st.started or st.stop is not None or (rejoin and not st.joined):\n"),
-    ("zflock/net/roleproc.py", "            pub.put(reply)\n            answered(hk, payload, k)\n",
-     "            _st('F')\n            pub.put(reply)\n            _st('G')\n            answered(hk, payload, k)\n"),
+     "        if self.done is not None or not self.started or self.stop is not None or self.joining:\n",
+     "        _st('E')\n"
+     "        if self.done is not None or not self.started or self.stop is not None or self.joining:\n"),
+    ("zflock/net/roleproc.py", "        self.pub.put(reply)\n        self._answered(hk, payload, k)\n",
+     "        _st('F')\n        self.pub.put(reply)\n        _st('G')\n        self._answered(hk, payload, k)\n"),
     ("agent/process.py", "def _run(ns) -> int:\n",
      "def _run(ns) -> int:\n    try:\n        return _run_stamped(ns)\n    finally:\n        _dump('agent')\n\n\n"
      "def _run_stamped(ns) -> int:\n"),

@@ -18,7 +18,7 @@ import sys
 from leader.trajectories import leader_params_from_scenario, leader_states
 from zflock.net import wire
 from zflock.net.cliargs import add_role_arguments
-from zflock.net.roleproc import answer_plant, load_role_inputs, role_main
+from zflock.net.roleproc import RoleProtocol, answer_plant, load_role_inputs, role_main
 
 
 def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:
@@ -39,10 +39,11 @@ def run_leader(sc, keys, opts, startup_timeout_s: float | None = None) -> int:
         next_round = first + count
         return reply
 
-    return answer_plant(sc, keys, opts, name="leader", alive_key=keys.alive("leader"), in_key=keys.leader_req,
-                        out_key=keys.leader_state, answer=answer, validate=validate, expected=lambda _: next_round,
-                        request_type="leader_req", max_bytes=wire.Limits.of(sc, keys.run_id).leader_req,
-                        startup_timeout_s=startup_timeout_s, unit="requests")
+    role = RoleProtocol(name="leader", alive_key=keys.alive("leader"), in_key=keys.leader_req,
+                        out_key=keys.leader_state, request_type="leader_req",
+                        max_bytes=wire.Limits.of(sc, keys.run_id).leader_req, answer=answer, validate=validate,
+                        expected=lambda _: next_round, unit="requests")
+    return answer_plant(sc, keys, opts, role, startup_timeout_s=startup_timeout_s)
 
 
 def build_parser(ap) -> None:

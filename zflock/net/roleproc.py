@@ -1,7 +1,18 @@
-"""Scaffolding shared by the role processes (plant, leader, agent): command-line flags,
-stop signals, and a log that goes both to stderr and, as ``event`` messages, to the
-orchestrator — so a run spread over several machines still gathers every process's log
-lines into its run directory.
+"""Scaffolding shared by the role processes (plant, leader, agent):
+
+* ``role_main`` / ``role_run``: a role's flags (``role_parser``), its scenario, run keys
+  and Zenoh options (``load_role_inputs``, from what the fork server preloaded when it
+  can), stop signals (SIGINT / SIGTERM raise ``Stopped``), one-line errors;
+* ``ProcessLog``: a log that goes both to stderr and, as ``event`` messages, to the
+  orchestrator — so a run spread over several machines still gathers every process's log
+  lines into its run directory — with rejected messages counted per reason per second;
+* ``RoundLoopGC``: the cyclic garbage collector held off while the rounds run;
+* ``answer_plant`` / ``Responder``: the loop of a process that answers the plant (the
+  followers and the leader), one reply per request, described by a ``RoleProtocol``:
+  requests answered in Zenoh's callback thread (a compiled fast path for the one expected
+  next, the general path for the rest), the plant's stop obeyed once the plant has left,
+  replays dropped, a second different request for a round a conflict (docs/design.md,
+  "Untrusted input").
 
 Exit statuses of a role process:
     0   the run finished (or the process was told to stop after it did)
@@ -13,6 +24,7 @@ Exit statuses of a role process:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import gc
@@ -25,6 +37,7 @@ import threading
 import time
 import traceback
 from pathlib import Path
+from typing import Callable
 
 import zenoh
 
@@ -246,8 +259,8 @@ class ProcessLog:
         self.k = 0
         self.rejects = RejectLog(self._report_rejects)
         if session is not None and keys is not None:
-            # REMOTE: a process never hears its own events (the plant's own put into its own
-            # full inbound channel was the deadlock of issue 9)
+            # REMOTE: a process never hears its own events (a put of its own into its own
+            # full inbound queue, read only by the thread making the put, would deadlock it)
             self._pub = session.declare_publisher(keys.event(name), congestion_control=zenoh.CongestionControl.BLOCK,
                                                   allowed_destination=zenoh.Locality.REMOTE)
 
@@ -331,253 +344,312 @@ STOP_IN_FLIGHT_S = 0.25
 """How long a process whose plant has left waits for the plant's stop still in flight."""
 
 
-def answer_plant(sc, keys, opts, *, name: str, alive_key: str, in_key: str, out_key: str, answer, validate,
-                 expected, request_type: str, max_bytes: int, startup_timeout_s: float | None = None,
-                 unit: str = "rounds", rejoin: bool = False, answer_fast=None) -> int:
-    """The loop of a process that answers the plant, one message per request (the
-    followers and the leader): ``answer(msg, k) -> bytes`` decodes the k-th request
-    (raising ``wire.WireError`` for one to reject), calls the role's step function and
-    encodes the reply, which is published on ``out_key``; ``validate(msg, header_k)``
-    decodes a request without acting on it; ``expected(k)`` is the round (header ``k``) of
-    the k-th request, of type ``request_type``, at most ``max_bytes`` long.
+@dataclasses.dataclass(frozen=True)
+class RoleProtocol:
+    """What a process that answers the plant (a follower, the leader) exchanges with it:
+    one reply on ``out_key`` per request on ``in_key``.
+
+    ``name``, ``alive_key``: the process's name (its log's and events' sender) and its
+    liveliness token.  Requests are ``request_type`` messages of at most ``max_bytes``;
+    ``expected(k)`` is the round (header ``k``) of the k-th.  ``answer(msg, k) -> bytes``
+    decodes the k-th request (raising ``wire.WireError`` for one to reject), calls the
+    role's step function and encodes the reply; ``validate(msg, header_k)`` decodes a
+    request without acting on it (is a second request a valid one: a conflict?).
     ``answer_fast(payload, header_k) -> bytes | None``, if given, is tried first on the raw
     payload: the reply to the request expected next if it is in the canonical layout and
-    passes every check (the compiled codec), else None, and the general path below
-    (unpack, stop events, replays and conflicts, ``answer``) decides.
+    passes every check (the compiled codec), else None, and the general path decides.
+    ``unit`` is what the role counts in its log lines ("rounds", "requests")."""
 
-    The requests are answered in the Zenoh callback thread of the ``in_key`` subscription,
-    as they pass its gate (zflock/net/inbox.py); the main thread waits for the end: a lost
-    plant, a stop, a signal, or what the answering thread posts (a conflict, a bug).
+    name: str
+    alive_key: str
+    in_key: str
+    out_key: str
+    request_type: str
+    max_bytes: int
+    answer: Callable[[dict, int], bytes]
+    validate: Callable[[dict, int], object]
+    expected: Callable[[int], int]
+    answer_fast: Callable[[bytes, int], bytes | None] | None = None
+    unit: str = "rounds"
 
-    Readiness: the liveliness token ``alive_key`` is declared only once the subscriber on
-    ``in_key`` exists and the ``out_key`` publisher is matched by the plant.  A vanished
-    plant ends the loop with status 3; SIGINT / SIGTERM with 130 / 143.  A ``stop`` event
-    from the plant ends it (status 0, or 1 for an abort) once the plant has left too — the
-    genuine plant exits right after its stop, while a stop that someone else forged is
-    followed by the plant's next request: that stop is reported and ignored.  (Only a plant
-    that neither leaves nor asks within ``max(runtime.round_timeout_s, 2 s)`` is obeyed
-    anyway.)  A rejected message is counted with its reason and the loop waits for the real
-    one — except a scenario-digest mismatch, which no later message can repair: logged as
-    an error, exit status 2 — and a second, different request for a round already answered
-    (``CONFLICT_WINDOW``): logged as an error naming it, exit status 1, since an answer may
-    rest on a forged request.
+
+def answer_plant(sc, keys, opts, role: RoleProtocol, *, startup_timeout_s: float | None = None,
+                 rejoin: bool = False) -> int:
+    """The loop of a process that answers the plant (``Responder``), on a session of its
+    own that connects only (the plant listens); its exit status.
 
     ``rejoin``: the process joins a run under way (a restarted follower, ``--rejoin``): the
     first request it answers may be of any round (header ``k``), and it counts from there
     (``answer(msg, k)`` with that round first; plant/process.py takes it back at a round
-    boundary).
-    """
-    run_id = keys.run_id
+    boundary)."""
     startup = sc.runtime.startup_timeout_s if startup_timeout_s is None else startup_timeout_s
-    stop_wait_s = max(float(sc.runtime.round_timeout_s), 2.0)
-    event_prefix = wire.header_prefix("event", run_id)
-    window: list[int] = []
-
-    def explain(data: bytes) -> str:
-        return wire.explain_header(data, request_type, run_id, window)
-
-    with open_session(opts.connecting_only()) as session:
-        log = ProcessLog(name, run_id, session, keys)
-        inbox = Inbox(log.rejects)
-        gate = Gate(in_key, key=in_key, max_bytes=max(max_bytes, wire.MAX_EVENT_BYTES), explain=explain)
-        recent: dict[int, bytes] = {}  # header k -> the request answered for it, the last CONFLICT_WINDOW
-        st = _Answering()
-        loop_gc = RoundLoopGC()
-        pub = None
-
-        prefixes = wire.HeaderPrefixes(request_type, run_id)
-
-        def open_window(k: int) -> None:
-            st.stale = False
-            if rejoin and not st.joined:  # any round: the plant is where it is
-                window[:] = []
-                gate.prefixes = (wire.header_prefix(request_type, run_id), event_prefix)
-                return
-            window[:] = [expected(k), *recent]
-            gate.prefixes = prefixes.of(window) + (event_prefix,)
-            gate.seen = {(in_key, payload) for payload in recent.values()}
-
-        def finish(status: int, text: str) -> None:
-            if st.done is None:
-                st.done = (status, text)
-                inbox.put("done")
-
-        def on_request(key: str, payload: bytes) -> None:
-            """One request, in the subscription's callback thread (Inbox.subscribe)."""
-            if st.done is not None or not st.started:
-                return
-            k = st.k
-            try:
-                hk = expected(k)
-                # a rejoiner learns its first round from the message itself: the slow path
-                fast = answer_fast is not None and (st.joined or not rejoin)
-                reply = answer_fast(payload, hk) if fast else None
-                msg = wire.unpack(payload) if reply is None else None
-                if msg is not None and msg["type"] == "event":
-                    ev = wire.decode_event(msg, run=run_id, sender="plant")
-                    if ev.kind != "stop":
-                        raise wire.WireError(f"unexpected '{ev.kind}' event")
-                    if st.stop is None:
-                        st.stop = (ev, time.monotonic() + stop_wait_s)
-                    inbox.wake()
-                    return
-                hk = msg["k"] if msg is not None else hk
-                if msg is not None and hk in recent:
-                    if payload == recent[hk]:
-                        raise wire.WireError("an exact copy of a message already taken (a replay)")
-                    validate(msg, hk)
-                    finish(EXIT_ABORTED, f"two different requests on {in_key} for round {hk}: a process other than "
-                                         "the plant publishes on this key (with --security off nothing authenticates "
-                                         "the sender); stopping, since an answer may rest on the forged one")
-                    return
-                if reply is None:
-                    if rejoin and not st.joined:
-                        k = hk if type(hk) is int and hk >= 0 else k
-                    reply = answer(msg, k)
-                st.joined = True
-            except wire.DigestMismatch as exc:
-                finish(EXIT_USAGE, f"cannot take part in this run: {exc}")
-                return
-            except wire.WireError as exc:
-                log.reject(key, str(exc), payload)
-                return
-            if st.stop is not None:
-                log.warning(f"ignored a 'stop' on {in_key} that claimed to be the plant's ({st.stop[0].text!r}): "
-                            f"the plant went on with {unit[:-1]} {k} (forged?)")
-                st.stop = None
-            answered(hk, payload, k)
-            open_window(k + 1)  # before the reply: the plant's next request may come right after it
-            pub.put(reply)
-            loop_gc.tick(k + 1)
-            log.tick()
-
-        def answered(hk: int, payload: bytes, k: int) -> None:
-            """The k-th request (header round hk) answered: kept for replays and conflicts."""
-            recent[hk] = payload
-            if len(recent) > CONFLICT_WINDOW:
-                del recent[next(iter(recent))]
-            st.k = k + 1
-            log.k = k + 1
-
-        def on_expected(key: str, payload: bytes) -> bool:
-            """The gate's fast path (zflock/net/inbox.py ``Gate.fast``): the request waited
-            for next, in the compiled codec's layout and passing its every check, answered as
-            ``on_request`` answers it; anything else (another layout, an event, a replay, a
-            request to reject, a stop pending, a rejoiner's first request) is left to the
-            gate's checks and ``on_request``.  The gate's window is rebuilt only when the
-            general path next needs it (``refresh``), not every round."""
-            if st.done is not None or not st.started or st.stop is not None or (rejoin and not st.joined):
-                return False
-            k = st.k
-            hk = expected(k)
-            try:
-                reply = answer_fast(payload, hk)
-            except wire.WireError:  # (the frame limit) on_request rejects it, saying why
-                return False
-            if reply is None:
-                return False
-            # the reply first: the next request is taken by this thread only after this returns,
-            # so the bookkeeping below need not come before it
-            pub.put(reply)
-            answered(hk, payload, k)
-            st.stale = True  # the gate's prefixes and seen are of round k: refresh() rebuilds them if asked
-            loop_gc.tick(k + 1)
-            log.tick()
-            return True
-
-        def refresh() -> None:
-            if st.stale:
-                open_window(st.k)
-
-        gate.handler = on_request
-        if answer_fast is not None:
-            gate.fast, gate.refresh = on_expected, refresh
-        open_window(0)
-        inbox.subscribe(session, session.declare_keyexpr(in_key), gate)
-        plant_gone = threading.Event()
-
-        def on_leave(who: str) -> None:
-            if who == "plant":
-                plant_gone.set()
-                inbox.wake()
-
-        ready = Readiness(session, keys, on_leave=on_leave)
-        pub = ready.watch(session.declare_publisher(session.declare_keyexpr(out_key),
-                                                    congestion_control=zenoh.CongestionControl.BLOCK, express=True))
-        token = None
-
-        def stopping(ev: wire.Event) -> int:
-            (log.info if ev.level == "info" else log.warning)(
-                f"stopping after {st.k} {unit}: {ev.text}",
-                stats={"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "rounds": st.k, "rejected": log.rejected})
-            return EXIT_OK if ev.level == "info" else EXIT_ABORTED
-
-        try:
-            if ready.wait_for_names((), startup, [pub]):
-                log.error(f"not ready after {startup:g} s: no plant subscribed to {out_key}")
-                return EXIT_ABORTED
-            loop_gc.start()
-            st.started = True
-            token = session.liveliness().declare_token(alive_key)  # the plant may ask from now on
-            while True:
-                stop = st.stop
-                try:
-                    got, what, item = inbox.get(timeout=1.0 if stop is None else max(0.0, stop[1] - time.monotonic()))
-                except queue.Empty:
-                    got = what = item = None
-                if st.done is not None:
-                    status, text = st.done
-                    log.error(text)
-                    return status
-                if got is CONTROL and what == "error":
-                    raise item
-                stop = st.stop
-                if plant_gone.is_set():
-                    # the plant's stop and its leaving travel apart (the departure may be
-                    # reported as its link closes): a stop may still be on its way
-                    deadline = time.monotonic() + STOP_IN_FLIGHT_S
-                    while st.stop is None and time.monotonic() < deadline:
-                        try:
-                            inbox.get(timeout=max(0.0, deadline - time.monotonic()))
-                        except queue.Empty:
-                            pass
-                    if st.stop is not None:
-                        return stopping(st.stop[0])
-                    log.error(f"the plant vanished (liveliness lost) while waiting for {unit[:-1]} {st.k}")
-                    return EXIT_PEER_LOST
-                if stop is not None and time.monotonic() >= stop[1]:
-                    return stopping(stop[0])
-                log.tick()
-        except Stopped as exc:
-            ignore_stop_signals()
-            st.done = (exc.exit_status, "")
-            log.warning(f"stopped by {exc} at {unit[:-1]} {st.k}")
-            return exc.exit_status
-        except Exception as exc:  # noqa: BLE001 - a bug must still leave a line in the run's log
-            st.done = (EXIT_ABORTED, "")
-            traceback.print_exc()
-            log.error(f"failed at round {st.k}: {type(exc).__name__}: {exc}")
-            return EXIT_ABORTED
-        finally:
-            st.done = st.done or (EXIT_OK, "")
-            inbox.close()  # before anything else: callbacks must not touch a closing session
-            loop_gc.stop()
-            ready.close()
-            if token is not None:
-                token.undeclare()
-            log.close()
+    with contextlib.ExitStack() as stack:
+        session = stack.enter_context(open_session(opts.connecting_only()))
+        log = ProcessLog(role.name, keys.run_id, session, keys)
+        stack.callback(log.close)  # last, after the responder's own teardown
+        responder = Responder(role, log, run_id=keys.run_id, stop_wait_s=max(float(sc.runtime.round_timeout_s), 2.0),
+                              rejoin=rejoin)
+        return responder.run(session, keys, startup)
 
 
-class _Answering:
-    """What the answering thread and the main thread of ``answer_plant`` share (each field
-    is written by one of them, read by the other)."""
+class Responder:
+    """One role's answers to the plant (``answer_plant``; docs/design.md "Untrusted input").
 
-    __slots__ = ("k", "stop", "done", "started", "joined", "stale")
+    Requests are answered in the Zenoh callback thread of the ``in_key`` subscription, as
+    they pass its gate (zflock/net/inbox.py): the one expected next on the fast path
+    (``on_expected``, ``Gate.fast``), anything else on the general path (``on_request``).
+    The main thread (``run``) waits for the end: a lost plant (exit status 3), a stop, a
+    signal (130 / 143), or what the answering thread posts in ``done`` (a conflict, a
+    digest mismatch, a bug).
 
-    def __init__(self):
+    * A ``stop`` event from the plant ends the loop (status 0, or 1 for an abort) once the
+      plant has left too: the genuine plant exits right after its stop, while a stop that
+      someone else forged is followed by the plant's next request — that stop is reported
+      and ignored.  (A plant that neither leaves nor asks within ``stop_wait_s`` is obeyed
+      anyway.)
+    * A rejected message is counted with its reason and the loop waits for the real one;
+      an exact copy of a request answered in the last ``CONFLICT_WINDOW`` is a replay.
+    * A second, different valid request for a round already answered ends the loop with
+      status 1, naming it: an answer may rest on a forged request.  A scenario-digest
+      mismatch, which no later message can repair, ends it with status 2.
+
+    The two threads share ``k``, ``stop``, ``done``, ``started``, ``joining`` and ``stale``
+    (each written by one of them, read by the other).  Attributes are slots, and more than
+    twenty: the fast path reads its callables and the shared state as one attribute each,
+    once per request."""
+
+    __slots__ = ("role", "log", "run_id", "stop_wait_s", "inbox", "gate", "window", "recent", "loop_gc", "pub",
+                 "plant_gone", "_expected", "_answer_fast", "_prefixes", "_event_prefix", "_token",
+                 "k", "stop", "done", "started", "joining", "stale")
+
+    def __init__(self, role: RoleProtocol, log: ProcessLog, *, run_id: str, stop_wait_s: float, rejoin: bool = False):
+        self.role, self.log, self.run_id = role, log, run_id
+        self.stop_wait_s = stop_wait_s
+        self._expected, self._answer_fast = role.expected, role.answer_fast
+        self.inbox = Inbox(log.rejects)
+        self.gate = Gate(role.in_key, key=role.in_key, max_bytes=max(role.max_bytes, wire.MAX_EVENT_BYTES),
+                         explain=self.explain, handler=self.on_request)
+        if role.answer_fast is not None:
+            self.gate.fast, self.gate.refresh = self.on_expected, self.refresh
+        self.window: list[int] = []  # the rounds the gate admits, the one expected first
+        self.recent: dict[int, bytes] = {}  # header k -> the request answered for it, the last CONFLICT_WINDOW
+        self.loop_gc = RoundLoopGC()
+        self.pub = None  # the reply publisher (``run`` declares it; ``put(reply)`` is all this uses)
+        self.plant_gone = threading.Event()
+        self._prefixes = wire.HeaderPrefixes(role.request_type, run_id)
+        self._event_prefix = wire.header_prefix("event", run_id)
+        self._token = None
+        # shared by the two threads
         self.k = 0  # requests answered
         self.stop: tuple[wire.Event, float] | None = None  # a stop from the plant, and until when to wait for its leaving
         self.done: tuple[int, str] | None = None  # (exit status, error line) posted by the answering thread
         self.started = False  # the liveliness token is declared: requests may come
-        self.joined = False  # a request answered (``rejoin``: the round it counts from is known)
+        self.joining = rejoin  # a rejoiner that has answered nothing yet: its first round is not known
         self.stale = False  # the gate's window is behind ``k`` (the fast path moved on): rebuilt when needed
+        self._open_window(0)
+
+    # ------------------------------------------------------------------ the answering thread
+
+    def explain(self, data: bytes) -> str:
+        """Why the gate turned ``data`` away."""
+        return wire.explain_header(data, self.role.request_type, self.run_id, self.window)
+
+    def _open_window(self, k: int) -> None:
+        """The gate admits the k-th request, the last ones answered (a replay or a conflict
+        is told apart by the general path) and the plant's events."""
+        self.stale = False
+        if self.joining:  # any round: the plant is where it is
+            self.window = []
+            self.gate.prefixes = (wire.header_prefix(self.role.request_type, self.run_id), self._event_prefix)
+            return
+        self.window = [self._expected(k), *self.recent]
+        self.gate.prefixes = self._prefixes.of(self.window) + (self._event_prefix,)
+        self.gate.seen = {(self.role.in_key, payload) for payload in self.recent.values()}
+
+    def refresh(self) -> None:
+        """``Gate.refresh``: the window brought up to ``k`` if the fast path moved on."""
+        if self.stale:
+            self._open_window(self.k)
+
+    def _finish(self, status: int, text: str) -> None:
+        """The answering thread ends the loop (the first status posted wins)."""
+        if self.done is None:
+            self.done = (status, text)
+            self.inbox.put("done")
+
+    def _answered(self, hk: int, payload: bytes, k: int) -> None:
+        """The k-th request (header round hk) answered: kept for replays and conflicts."""
+        recent = self.recent
+        recent[hk] = payload
+        if len(recent) > CONFLICT_WINDOW:
+            del recent[next(iter(recent))]
+        self.k = k + 1
+        self.log.k = k + 1
+
+    def on_expected(self, key: str, payload: bytes) -> bool:
+        """The gate's fast path (``Gate.fast``): the request expected next, in the compiled
+        codec's layout and passing its every check, answered as ``on_request`` answers it;
+        anything else (another layout, an event, a replay, a request to reject, a stop
+        pending, a rejoiner's first request) is left to the gate's checks and
+        ``on_request``.  The gate's window is rebuilt only when the general path next needs
+        it (``refresh``), not every round."""
+        if self.done is not None or not self.started or self.stop is not None or self.joining:
+            return False
+        k = self.k
+        hk = self._expected(k)
+        try:
+            reply = self._answer_fast(payload, hk)
+        except wire.WireError:  # (the frame limit) on_request rejects it, saying why
+            return False
+        if reply is None:
+            return False
+        # the reply first: the next request is taken by this thread only after this returns,
+        # so the bookkeeping below need not come before it
+        self.pub.put(reply)
+        self._answered(hk, payload, k)
+        self.stale = True  # the gate's prefixes and seen are of round k: refresh() rebuilds them if asked
+        self.loop_gc.tick(k + 1)
+        self.log.tick()
+        return True
+
+    def on_request(self, key: str, payload: bytes) -> None:
+        """A message that passed the gate (the general path): the plant's stop, a replay, a
+        conflict, a request to reject, or the request to answer."""
+        if self.done is not None or not self.started:
+            return
+        role = self.role
+        k = self.k
+        try:
+            hk = self._expected(k)
+            # a rejoiner learns its first round from the message itself: the slow path
+            fast = self._answer_fast is not None and not self.joining
+            reply = self._answer_fast(payload, hk) if fast else None
+            msg = wire.unpack(payload) if reply is None else None
+            if msg is not None and msg["type"] == "event":
+                ev = wire.decode_event(msg, run=self.run_id, sender="plant")
+                if ev.kind != "stop":
+                    raise wire.WireError(f"unexpected '{ev.kind}' event")
+                if self.stop is None:
+                    self.stop = (ev, time.monotonic() + self.stop_wait_s)
+                self.inbox.wake()
+                return
+            hk = msg["k"] if msg is not None else hk
+            if msg is not None and hk in self.recent:
+                if payload == self.recent[hk]:
+                    raise wire.WireError("an exact copy of a message already taken (a replay)")
+                role.validate(msg, hk)
+                self._finish(EXIT_ABORTED, f"two different requests on {role.in_key} for round {hk}: a process other "
+                                           "than the plant publishes on this key (with --security off nothing "
+                                           "authenticates the sender); stopping, since an answer may rest on the "
+                                           "forged one")
+                return
+            if reply is None:
+                if self.joining:
+                    k = hk if type(hk) is int and hk >= 0 else k
+                reply = role.answer(msg, k)
+            self.joining = False
+        except wire.DigestMismatch as exc:
+            self._finish(EXIT_USAGE, f"cannot take part in this run: {exc}")
+            return
+        except wire.WireError as exc:
+            self.log.reject(key, str(exc), payload)
+            return
+        if self.stop is not None:
+            self.log.warning(f"ignored a 'stop' on {role.in_key} that claimed to be the plant's "
+                             f"({self.stop[0].text!r}): the plant went on with {role.unit[:-1]} {k} (forged?)")
+            self.stop = None
+        self._answered(hk, payload, k)
+        self._open_window(k + 1)  # before the reply: the plant's next request may come right after it
+        self.pub.put(reply)
+        self.loop_gc.tick(k + 1)
+        self.log.tick()
+
+    def _on_leave(self, who: str) -> None:
+        if who == "plant":
+            self.plant_gone.set()
+            self.inbox.wake()
+
+    # ------------------------------------------------------------------ the main thread
+
+    def run(self, session, keys: RunKeys, startup_s: float) -> int:
+        """Subscribe, declare the reply publisher, wait for the plant, declare the
+        liveliness token and wait for the end; the exit status.  What it opens is closed in
+        one place, the ExitStack (last opened, first closed)."""
+        role = self.role
+        self.inbox.subscribe(session, session.declare_keyexpr(role.in_key), self.gate)
+        ready = Readiness(session, keys, on_leave=self._on_leave)
+        self.pub = ready.watch(session.declare_publisher(session.declare_keyexpr(role.out_key),
+                                                         congestion_control=zenoh.CongestionControl.BLOCK,
+                                                         express=True))
+        with contextlib.ExitStack() as stack:
+            # closed in this order: ``done`` set (the answering thread does nothing more), the
+            # subscription (callbacks must not touch a closing session), the collector, liveliness, the token
+            stack.callback(self._undeclare_token)
+            stack.callback(ready.close)
+            stack.callback(self.loop_gc.stop)
+            stack.callback(self.inbox.close)
+            stack.callback(self._end)
+            try:
+                return self._serve(session, ready, startup_s)
+            except Stopped as exc:
+                ignore_stop_signals()
+                self.done = (exc.exit_status, "")
+                self.log.warning(f"stopped by {exc} at {role.unit[:-1]} {self.k}")
+                return exc.exit_status
+            except Exception as exc:  # noqa: BLE001 - a bug must still leave a line in the run's log
+                self.done = (EXIT_ABORTED, "")
+                traceback.print_exc()
+                self.log.error(f"failed at round {self.k}: {type(exc).__name__}: {exc}")
+                return EXIT_ABORTED
+
+    def _serve(self, session, ready, startup_s: float) -> int:
+        role, log, inbox = self.role, self.log, self.inbox
+        if ready.wait_for_names((), startup_s, [self.pub]):
+            log.error(f"not ready after {startup_s:g} s: no plant subscribed to {role.out_key}")
+            return EXIT_ABORTED
+        self.loop_gc.start()
+        self.started = True
+        self._token = session.liveliness().declare_token(role.alive_key)  # the plant may ask from now on
+        while True:
+            stop = self.stop
+            try:
+                got, what, item = inbox.get(timeout=1.0 if stop is None else max(0.0, stop[1] - time.monotonic()))
+            except queue.Empty:
+                got = what = item = None
+            if self.done is not None:
+                status, text = self.done
+                log.error(text)
+                return status
+            if got is CONTROL and what == "error":
+                raise item
+            stop = self.stop
+            if self.plant_gone.is_set():
+                # the plant's stop and its leaving travel apart (the departure may be
+                # reported as its link closes): a stop may still be on its way
+                deadline = time.monotonic() + STOP_IN_FLIGHT_S
+                while self.stop is None and time.monotonic() < deadline:
+                    try:
+                        inbox.get(timeout=max(0.0, deadline - time.monotonic()))
+                    except queue.Empty:
+                        pass
+                if self.stop is not None:
+                    return self._stopping(self.stop[0])
+                log.error(f"the plant vanished (liveliness lost) while waiting for {role.unit[:-1]} {self.k}")
+                return EXIT_PEER_LOST
+            if stop is not None and time.monotonic() >= stop[1]:
+                return self._stopping(stop[0])
+            log.tick()
+
+    def _stopping(self, ev: wire.Event) -> int:
+        (self.log.info if ev.level == "info" else self.log.warning)(
+            f"stopping after {self.k} {self.role.unit}: {ev.text}",
+            stats={"peak_rss_mb": peak_rss_mb(), "cpu_s": cpu_s(), "rounds": self.k, "rejected": self.log.rejected})
+        return EXIT_OK if ev.level == "info" else EXIT_ABORTED
+
+    def _end(self) -> None:
+        """The loop is over: the answering thread does nothing more."""
+        self.done = self.done or (EXIT_OK, "")
+
+    def _undeclare_token(self) -> None:
+        if self._token is not None:
+            self._token.undeclare()
