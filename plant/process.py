@@ -39,26 +39,19 @@ What comes in goes through the gates of one bounded inbox (zflock/net/inbox.py) 
 keys addressed to the plant only (``ctrl/*``, ``leader/state``, ``event/orchestrator``,
 ``control/plant``); docs/design.md, "Untrusted input", says what each check is for.
 
-Who runs a round: the followers' answers are validated where Zenoh delivers them (the
-callback thread of the ``ctrl/*`` subscription, ``ControlIntake``), and the thread that
-takes a round's last answer applies the controls and starts the next round itself
-(``_round_complete`` → ``_advance``: ``plant_step``, sensing, the N measurements out, the
-leader asked ahead, the last round logged) — at N = 4 the main thread's wake-up for every
-round (a condition variable, the GIL handed over) was a sizeable share of a 0.3 ms round.
-It does so only when the round can simply go on: every answer in, the next leader state at
-hand, no lost process, no abort posted, not the last round, the pacer not holding it.
-Everything else — leader batches, events, controls, lost processes, the round's deadline,
-a pause, the end of the run — stays with the main thread (``_drive``/``_step``/``_check``),
-which then runs the round itself; the two take turns under one lock, so the round state
-has one writer at a time.
+Who runs a round: the thread that takes a round's last answer (the ``ctrl/*``
+subscription's callback thread, ``ControlIntake``) applies the controls and starts the next
+round itself (``_round_complete`` → ``_advance``), when the round can simply go on: every
+answer in, the next leader state at hand, no lost process, no abort posted, not the last
+round, the pacer not holding it.  Everything else — leader batches, events, controls, lost
+processes, the round's deadline, a pause, the end of the run — stays with the main thread
+(``_drive``/``_step``/``_check``), which then runs the round itself; the two take turns
+under ``_lock``.  docs/design.md, "The plant process", says why and what fails the run.
 
-Failures (``Abort``): a follower or the leader that does not answer within
-``runtime.round_timeout_s`` of the round's start (a watchdog thread wakes the main thread;
-one stuck in a put is named on stderr, ``wake``), a process whose liveliness token vanishes
-(a lost follower under "drift" / "restart" drifts instead: docs/design.md "Lost
-followers"), a conflict, a ``stop`` event from the orchestrator, or SIGINT/SIGTERM.  The
-plant then publishes every record it has, an ``abort`` event naming the process and the
-round, and ``stop`` to the others, and exits with status 1.
+Failures (``Abort``): a process that does not answer within ``runtime.round_timeout_s`` or
+whose liveliness token vanishes (a follower under "drift" / "restart" is lost instead), a
+conflict, a ``stop`` from the orchestrator, SIGINT/SIGTERM: the records out, an ``abort``
+event naming the process and the round, ``stop`` to the others, exit status 1.
 
 Readiness: the plant waits until every follower, the leader and (unless
 ``--no-collector``) the orchestrator have declared their liveliness tokens and every
