@@ -121,8 +121,10 @@ class Plant:
     (``_round_complete`` → ``_advance`` → ``_tail``, ``_head``) reads as one attribute each
     with no call in between (``_have``, the leader states; ``_vanished``; ``_starts``,
     ``_ends``, ``_tmask``, the round times; ``pacer`` and ``_held``) — more than twenty
-    for that reason.  It also holds the run's lifecycle (``run``: open, ready, the rounds,
-    the end event, one teardown), which reads the same state."""
+    for that reason.  More than 300 lines for another: besides the round loop (about 330)
+    it holds the run's lifecycle (``run``: open, ready, the rounds, the end event, one
+    teardown; about 170), which reads and writes the same round state and collaborators,
+    so a class of its own for it would reach into this one's attributes throughout."""
 
     def __init__(self, sc, keys, opts, *, collector: bool = True, startup_timeout_s: float | None = None,
                  pace: float | None = None, start_paused: bool = False):
