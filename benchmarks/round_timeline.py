@@ -63,19 +63,19 @@ EDITS = [
      "        _st('R')\n        lock = self._lock\n        if not self._closing"),
     ("plant/process.py", "        self._putting = (time.monotonic(), self._meas_key)\n",
      "        self._putting = (time.monotonic(), self._meas_key)\n        _st('C')\n"),
-    ("plant/process.py", "        self._putting = None\n        self._ask_leader",
-     "        self._putting = None\n        _st('D')\n        self._ask_leader"),
-    ("plant/process.py", "        r = self._round\n        if r is None or self._abort is not None:\n            return False\n",
-     "        _st('A')\n        r = self._round\n        if r is None or self._abort is not None:\n            return False\n"),
+    ("plant/process.py", "        self._putting = None\n        feed = self._feed",
+     "        self._putting = None\n        _st('D')\n        feed = self._feed"),
+    ("plant/intake.py", "        r = self.round\n        if r is None or self.abort is not None:\n            return False\n",
+     "        _st('A')\n        r = self.round\n        if r is None or self.abort is not None:\n            return False\n"),
     ("plant/process.py", "    def run(self) -> int:\n",
      "    def run(self) -> int:\n        try:\n            return self._run_stamped()\n        finally:\n"
      "            _dump('plant')\n\n    def _run_stamped(self) -> int:\n"),
     ("zflock/net/roleproc.py",
-     "            if st.done is not None or not st.started or st.stop is not None or (rejoin and not st.joined):\n",
-     "            _st('E')\n"
-     "            if st.done is not None or not st.started or st.stop is not None or (rejoin and not st.joined):\n"),
-    ("zflock/net/roleproc.py", "            pub.put(reply)\n            answered(hk, payload, k)\n",
-     "            _st('F')\n            pub.put(reply)\n            _st('G')\n            answered(hk, payload, k)\n"),
+     "        if self.done is not None or not self.started or self.stop is not None or self.joining:\n",
+     "        _st('E')\n"
+     "        if self.done is not None or not self.started or self.stop is not None or self.joining:\n"),
+    ("zflock/net/roleproc.py", "        self.pub.put(reply)\n        self._answered(hk, payload, k)\n",
+     "        _st('F')\n        self.pub.put(reply)\n        _st('G')\n        self._answered(hk, payload, k)\n"),
     ("agent/process.py", "def _run(ns) -> int:\n",
      "def _run(ns) -> int:\n    try:\n        return _run_stamped(ns)\n    finally:\n        _dump('agent')\n\n\n"
      "def _run_stamped(ns) -> int:\n"),
