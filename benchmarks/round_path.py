@@ -15,7 +15,9 @@ step, hot and cold, for this tree and — with ``--base DIR`` — another source
   encodings ("general": ``encode_measurement`` one by one; "flat": ``MeasEncoder.encode_all``),
   N answer decodings ("general": ``decode_output_block``; "flat": ``CtrlDecoder``), the
   stacking of the answers (``Controls.from_blocks``), the log record packed
-  (``make_record`` + ``pack_record``) and its bytes.
+  (``make_record`` + ``pack_record``; the plant's compiled packer ``pack_round``) and its
+  bytes, and the orchestrator's decoding of a telemetry batch of such records
+  (``unpack_records``: the compiled batch decoder).
 
 Hot: the best of ``--repeat`` tight loops; cold: the median CPU time of one call right
 after a 2 ms sleep (a role process wakes once per round with cold caches).  The figures
@@ -120,6 +122,11 @@ def measure_case(role: str, n: int, repeat: int) -> dict:
         enc, dec = wire.MeasEncoder(run, digest), wire.CtrlDecoder(run, digest, dims)
         cases["N meas encodings (flat)"] = lambda: enc.encode_all(meas1)
         cases["N ctrl decodings (flat)"] = lambda: [dec.decode_block(b, j, 1) for j, b in enumerate(answers, 1)]
+    if hasattr(wire, "pack_round"):
+        cases["pack_round (compiled record)"] = lambda: wire.pack_round(plant, leader, meas, controls)
+    if hasattr(wire, "unpack_records"):
+        batch = [wire.pack_record(make_record(plant, leader, meas, controls))] * int(sc.runtime.telemetry_batch_rounds)
+        cases[f"unpack_records ({len(batch)} records)"] = lambda: wire.unpack_records(batch, dims, {})
     for label, f in cases.items():
         out[label] = (hot_us(f, number, repeat), cold_us(f, 60))
     rec = wire.pack_record(make_record(plant, leader, meas, controls))
