@@ -1,7 +1,7 @@
 """What the per-round wire path costs per role (#12 phase B): the messages' codec and the
 step, hot and cold, for this tree and — with ``--base DIR`` — another source tree.
 
-    python benchmarks/round_path.py [--followers 16 64 256] [--repeat 3] [--base DIR] [--json FILE]
+    python benchmarks/round_path.py [--followers 16 64 256] [--repeat 3] [--base DIR] [--trials K] [--json FILE]
 
 * follower (N = 4, 16, 64; an inner follower, 8 neighbours at N ≥ 16): the whole round a
   follower process does on a measurement message — decode, step, encode:
@@ -22,7 +22,11 @@ step, hot and cold, for this tree and — with ``--base DIR`` — another source
 Hot: the best of ``--repeat`` tight loops; cold: the median CPU time of one call right
 after a 2 ms sleep (a role process wakes once per round with cold caches).  The figures
 of ``--base`` come from a child process with that tree first on ``sys.path``, measured
-right after this tree's, row by row in turn, so both see the same machine state.
+right after this tree's, row by row in turn, so both see the same machine state.  With
+``--trials K`` each row is measured K times per tree, the trees alternating (this, base,
+base, this, ...), and each figure is the median of the K; the last column is this tree's
+hot figure over the base's (on the shared VM one trial of the same code in both trees
+differs by up to 2× in a row, so a before/after wants K ≥ 5).
 """
 from __future__ import annotations
 
@@ -140,6 +144,7 @@ def main(argv=None) -> int:
     ap.add_argument("--followers", type=int, nargs="+", default=[16, 64, 256])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--base", type=Path, help="another source tree to measure beside this one")
+    ap.add_argument("--trials", type=int, default=1, help="measurements per row and tree, trees alternating (median)")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--child", nargs=2, metavar=("ROLE", "N"), help=argparse.SUPPRESS)
     ns = ap.parse_args(argv)
@@ -151,29 +156,36 @@ def main(argv=None) -> int:
     for role, n in [("follower", n) for n in (4, 16, 64)] + [("plant", n) for n in ns.followers]:
         print(f"round_path: {role}, N = {n} ...", file=sys.stderr, flush=True)
         trees = {"this": ROOT} | ({"base": ns.base.resolve()} if ns.base else {})
-        got = {}
-        for name, tree in trees.items():
-            res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", role, str(n),
-                                  "--repeat", str(ns.repeat)], capture_output=True, text=True, cwd=tree,
-                                 env={**__import__("os").environ, "PYTHONPATH": str(tree)}, check=True)
-            got[name] = json.loads(res.stdout.strip().splitlines()[-1])
-        for label in dict.fromkeys([*got.get("base", {}), *got["this"]]):
+        got: dict = {name: [] for name in trees}
+        for trial in range(max(1, ns.trials)):
+            order = list(trees.items()) if trial % 2 == 0 else list(trees.items())[::-1]
+            for name, tree in order:
+                res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--child", role, str(n),
+                                      "--repeat", str(ns.repeat)], capture_output=True, text=True, cwd=tree,
+                                     env={**__import__("os").environ, "PYTHONPATH": str(tree)}, check=True)
+                got[name].append(json.loads(res.stdout.strip().splitlines()[-1]))
+        for label in dict.fromkeys([*(got["base"][0] if ns.base else {}), *got["this"][0]]):
             row = {"role": role, "n": n, "part": label}
             for name in trees:
-                hot, cold = got[name].get(label, (None, None))
-                row[name] = {"hot_us": hot, "cold_us": cold}
+                vals = [g[label] for g in got[name] if label in g]
+                hot = statistics.median(v[0] for v in vals) if vals else None
+                cold = statistics.median(v[1] for v in vals) if vals else None
+                row[name] = {"hot_us": hot, "cold_us": cold, "trials": vals}
             rows.append(row)
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title="Per-round wire path [CPU µs]: hot (best) / cold (median after a 2 ms sleep)")
-    for col in ["role", "N", "part", "this: hot", "this: cold"] + (["base: hot", "base: cold"] if ns.base else []):
+    for col in ["role", "N", "part", "this: hot", "this: cold"] + (["base: hot", "base: cold", "hot: this / base"]
+                                                                   if ns.base else []):
         t.add_column(col, justify="left" if col in ("role", "part") else "right")
     fmt = lambda x: "—" if x is None or x != x else f"{x:.1f}"  # noqa: E731
     for r in rows:
         cells = [r["role"], str(r["n"]), r["part"], fmt(r["this"]["hot_us"]), fmt(r["this"]["cold_us"])]
         if ns.base:
-            cells += [fmt(r["base"]["hot_us"]), fmt(r["base"]["cold_us"])]
+            h, hb = r["this"]["hot_us"], r["base"]["hot_us"]
+            ratio = h / hb if h is not None and hb and h == h and hb == hb and "bytes" not in r["part"] else None
+            cells += [fmt(r["base"]["hot_us"]), fmt(r["base"]["cold_us"]), "—" if ratio is None else f"{ratio:.2f}"]
         t.add_row(*cells)
     Console(width=None if sys.stdout.isatty() else 140).print(t)
     if ns.json:
