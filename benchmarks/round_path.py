@@ -24,9 +24,10 @@ after a 2 ms sleep (a role process wakes once per round with cold caches).  The 
 of ``--base`` come from a child process with that tree first on ``sys.path``, measured
 right after this tree's, row by row in turn, so both see the same machine state.  With
 ``--trials K`` each row is measured K times per tree, the trees alternating (this, base,
-base, this, ...), and each figure is the median of the K; the last column is this tree's
-hot figure over the base's (on the shared VM one trial of the same code in both trees
-differs by up to 2× in a row, so a before/after wants K ≥ 5).
+base, this, ...): the hot figure is the smallest of the K, the cold one their median;
+the last column is this tree's hot figure over the base's (on the shared VM one trial of
+the same code in both trees differs by up to 2× in a row, and the median of 5 by up to
+1.7×, so a before/after wants K ≥ 5 and the smallest).
 """
 from __future__ import annotations
 
@@ -168,7 +169,7 @@ def main(argv=None) -> int:
             row = {"role": role, "n": n, "part": label}
             for name in trees:
                 vals = [g[label] for g in got[name] if label in g]
-                hot = statistics.median(v[0] for v in vals) if vals else None
+                hot = min(v[0] for v in vals) if vals else None  # the least disturbed of the K bests
                 cold = statistics.median(v[1] for v in vals) if vals else None
                 row[name] = {"hot_us": hot, "cold_us": cold, "trials": vals}
             rows.append(row)
