@@ -628,6 +628,7 @@ def test_the_compiled_record_packer_writes_the_answered_flags_as_pack_record(n, 
     rec[ANSWERED_KEY] = answered
     want = wire.pack_record(rec)
     monkeypatch.setattr(wire, "pack_record", None)  # the compiled call alone: no dict fallback behind it
+    monkeypatch.setattr(wire.records, "pack_record", None)  # (the name pack_round's fallback calls)
     got = wire.pack_round(plant, leader, meas, controls, answered=answered)
     assert got == want
     back = wire.unpack_record(got, Dims(n=n, p=p, n_params=npar))
