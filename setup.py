@@ -1,13 +1,19 @@
-"""Builds zflock's compiled kernels (zflock/core/_kernels.pyx) with the package; the rest of
-the metadata is in pyproject.toml.
+"""Builds zflock's two compiled extensions with the package; the rest of the metadata is in
+pyproject.toml:
+
+    zflock.core._kernels   zflock/core/_kernels.pyx (+ _kernels.pxd): the physics — models,
+                           potentials, the follower's law, the plant's RK4, the neighbour search
+    zflock.net._codec      zflock/net/_codec.pyx: the msgpack framing of the per-round
+                           messages and records, and the follower's fused round, which cimports
+                           the core's kernel through zflock/core/_kernels.pxd
 
     python -m pip install -e .        # or, in a source tree: python setup.py build_ext --inplace
 
-The extension is optional: without a C compiler (or Cython) the build prints a warning
-and zflock runs on its Python/numpy forms of the same functions (zflock/core/kernels.py
-says which; ``python -m zflock.core.kernels`` reports what this install uses).  With
-``ZFLOCK_REQUIRE_KERNELS=1`` a build that cannot compile them fails instead (CI).
-Floating point is kept exact: no fast-math, no FMA contraction, so the compiled
+Both are optional: without a C compiler (or Cython) the build prints a warning and zflock
+runs on its Python/numpy forms of the same functions (zflock/core/kernels.py and
+zflock/net/codec.py say which; ``python -m zflock.core.kernels`` reports what this install
+uses).  With ``ZFLOCK_REQUIRE_KERNELS=1`` a build that cannot compile either fails instead
+(CI).  Floating point is kept exact: no fast-math, no FMA contraction, so the compiled
 follower step equals the Python one bit for bit.
 """
 import hashlib
@@ -18,8 +24,14 @@ from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
 HERE = Path(__file__).resolve().parent
-SOURCE = Path("zflock") / "core" / "_kernels.pyx"
 REQUIRED = os.environ.get("ZFLOCK_REQUIRE_KERNELS") == "1"
+FLAGS = ["-O2", "-ffp-contract=off", "-fno-fast-math"]
+EXTENSIONS = [  # (module, its .pyx, the digest's macro, the sources the digest covers: the Python faces check them)
+    ("zflock.core._kernels", "zflock/core/_kernels.pyx", "ZFLOCK_KERNELS_SHA256",
+     ["zflock/core/_kernels.pyx", "zflock/core/_kernels.pxd"]),
+    ("zflock.net._codec", "zflock/net/_codec.pyx", "ZFLOCK_CODEC_SHA256",
+     ["zflock/net/_codec.pyx", "zflock/core/_kernels.pxd"]),
+]
 
 
 def _skip(why: str) -> None:
@@ -29,15 +41,29 @@ def _skip(why: str) -> None:
           "Python forms, several times slower per round (benchmarks/README.md)")
 
 
+def source_digest(paths) -> str:
+    """SHA-256 of the files' bytes one after another (zflock/core/kernels.py ``source_digest``)."""
+    h = hashlib.sha256()
+    for rel in paths:
+        h.update((HERE / rel).read_bytes())
+    return h.hexdigest()
+
+
 class OptionalBuildExt(build_ext):
-    """build_ext that turns a failed compile into a warning (setuptools' ``optional``
-    flag does not cover every way a compiler can be missing)."""
+    """build_ext that turns a failed compile into a warning, extension by extension
+    (setuptools' ``optional`` flag does not cover every way a compiler can be missing)."""
 
     def run(self):
         try:
             super().run()
         except Exception as exc:  # noqa: BLE001 - no compiler, a failed compile, ...
             _skip(f"{type(exc).__name__}: {exc}")
+
+    def build_extension(self, ext):
+        try:
+            super().build_extension(ext)
+        except Exception as exc:  # noqa: BLE001 - one extension failed: the other may still build
+            _skip(f"{ext.name}: {type(exc).__name__}: {exc}")
 
     def get_outputs(self):
         return [p for p in super().get_outputs() if Path(p).exists()]
@@ -49,14 +75,13 @@ def extensions():
     except ImportError:
         _skip("Cython is not installed in the build environment")
         return []
-    sha = hashlib.sha256((HERE / SOURCE).read_bytes()).hexdigest()
-    ext = Extension(
-        "zflock.core._kernels",
-        [str(SOURCE)],
-        define_macros=[("ZFLOCK_KERNELS_SHA256", f'"{sha}"'), ("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
-        extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"],
-    )
-    return cythonize([ext], language_level=3, quiet=True)
+    exts = [Extension(name, [source],
+                      define_macros=[(macro, f'"{source_digest(covered)}"'),
+                                     ("NPY_NO_DEPRECATED_API", "NPY_1_7_API_VERSION")],
+                      extra_compile_args=FLAGS)
+            for name, source, macro, covered in EXTENSIONS]
+    # include_path: the codec's ``cimport zflock.core._kernels`` finds zflock/core/_kernels.pxd here
+    return cythonize(exts, language_level=3, quiet=True, include_path=[str(HERE)])
 
 
 setup(ext_modules=extensions(), cmdclass={"build_ext": OptionalBuildExt})

@@ -276,6 +276,22 @@ class PythonLaw(FollowerLaw):
         return new, out
 
 
+_wire_round = None
+"""The network shell's compiled follower round (zflock/net/codec.py ``follower_round``),
+found on the first ``CompiledLaw.step_wire``: this module imports nothing of the shell
+(tests/test_layout.py), and only a follower process, which holds the wire, steps on it."""
+
+
+def _load_wire_round():
+    global _wire_round
+    from zflock.net import codec
+
+    if not codec.AVAILABLE:
+        raise ValueError(f"the compiled wire codec is not in use ({codec.STATUS})")
+    _wire_round = codec.follower_round
+    return _wire_round
+
+
 class CompiledLaw(FollowerLaw):
     """Laws A, B, C as one compiled call per round (zflock/core/kernels.py
     ``FollowerKernel``) on flat float64 buffers; the state is a ``FlatAgentState``.
@@ -313,13 +329,14 @@ class CompiledLaw(FollowerLaw):
     def step_wire(self, state: FlatAgentState, k: int, payload: bytes, meas_head: bytes, ctrl_head: bytes,
                   limit: int) -> tuple[FlatAgentState, bytes] | None:
         """``step_flat`` with the wire's decode and encode around it in one compiled call
-        (kernels ``follower_round``, given the messages' header bytes by zflock/net/wire.py
+        (the network shell's ``follower_round``, zflock/net/codec.py, which steps this law's
+        kernel; the messages' header bytes from zflock/net/wire/rounds.py
         ``FollowerCodec.heads``): (the next state, the ctrl message) from the meas message,
         or None when the compiled codec does not take it (the general path decides)."""
         if k != state.round:
             raise AgentError(f"follower {self.params.follower_id} expects round {state.round}, got {k}")
-        got = kernels.follower_round(self.kernel, payload, meas_head, ctrl_head, k, self.params.follower_id, state.buf,
-                                     limit)
+        got = (_wire_round or _load_wire_round())(self.kernel, payload, meas_head, ctrl_head, k,
+                                                  self.params.follower_id, state.buf, limit)
         if got is None:
             return None
         return FlatAgentState(k + 1, got[0], self.p, self.n_params, self.n1), got[1]

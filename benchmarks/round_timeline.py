@@ -97,7 +97,8 @@ STAMPED_FILES = sorted({f for f, _, _ in EDITS})
 def stamped_copy(dest: Path) -> None:
     """This tree's tracked files and built kernels in ``dest``, with the stamps."""
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
-    files += [str(p.relative_to(ROOT)) for p in (ROOT / "zflock" / "core").glob("_kernels*.so")]
+    files += [str(p.relative_to(ROOT)) for p in [*(ROOT / "zflock" / "core").glob("_kernels*.so"),
+                                                 *(ROOT / "zflock" / "net").glob("_codec*.so")]]
     for rel in files:
         src = ROOT / rel
         if src.is_file():

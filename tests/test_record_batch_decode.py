@@ -1,5 +1,5 @@
-"""The compiled decoder of a telemetry batch's records (zflock/core/_kernels.pyx
-``decode_records``, behind zflock/net/wire.py ``unpack_records``) against its oracle,
+"""The compiled decoder of a telemetry batch's records (zflock/net/_codec.pyx
+``decode_records``, behind zflock/net/wire/records.py ``unpack_records``) against its oracle,
 ``wire.unpack_record``: for records packed by the plant's real packer (``wire.pack_round``:
 compiled for plain rounds, ``pack_record`` for rounds with fault fields; the final record)
 the same dicts — keys in the same order, arrays bit for bit, the same types — and the
@@ -19,14 +19,13 @@ from agent.law import FollowerGroup, agent_params_from_scenario
 from leader.trajectories import leader_params_from_scenario, leader_state
 from orchestrator.bench import scaled_scenario
 from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
-from zflock.core import kernels
 from zflock.core.faults import fault_key_shapes
 from zflock.core.outages import records_answered
 from zflock.core.record import make_final_record
 from zflock.core.scenario import apply_overrides, scenario_from_dict
-from zflock.net import wire
+from zflock.net import codec, wire
 
-pytestmark = pytest.mark.skipif(not kernels.AVAILABLE, reason="the compiled kernels are not built")
+pytestmark = pytest.mark.skipif(not codec.AVAILABLE, reason=codec.STATUS)
 
 FAULTS = ["network.seed=7", "network.drop_probability=0.25", "network.burst_mean_rounds=3",
           "network.delay_rounds=2", "network.delay_jitter_rounds=2", "network.noise_position_m=0.2",
@@ -82,7 +81,7 @@ def assert_same(got: dict, want: dict) -> None:
 
 
 def compiled(packed: list[bytes], dims: wire.Dims) -> list:
-    return kernels._ext.decode_records(list(packed), dims.n, dims.p, dims.n_params)
+    return codec._ext.decode_records(list(packed), dims.n, dims.p, dims.n_params)
 
 
 def check_batch(packed: list[bytes], dims: wire.Dims, *, all_compiled: bool = True) -> None:

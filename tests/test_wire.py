@@ -1,4 +1,4 @@
-"""The wire schema (zflock/net/wire.py) and key expressions (zflock/net/keys.py): exact round trips,
+"""The wire schema (zflock/net/wire/) and key expressions (zflock/net/keys.py): exact round trips,
 and every kind of bad message rejected with a reason before it can reach the math."""
 import math
 
@@ -400,10 +400,10 @@ def test_stacked_controls_from_messages_equal_those_from_outputs():
 
 # ----------------------------------------------------------------------------- the compiled codec
 
-from zflock.core import kernels  # noqa: E402
+from zflock.net import codec as net_codec  # noqa: E402  (the compiled wire codec, zflock/net/_codec.pyx)
 from zflock.core.types import Measurements, output_floats  # noqa: E402
 
-needs_kernels = pytest.mark.skipif(not kernels.AVAILABLE, reason=kernels.STATUS)
+needs_kernels = pytest.mark.skipif(not net_codec.AVAILABLE, reason=net_codec.STATUS)
 
 
 def _stacked(k, n, p, rows):
@@ -471,7 +471,7 @@ def test_the_compiled_parsers_take_nothing_the_general_decoders_reject():
     accepted."""
     dec = wire.CtrlDecoder(RUN, None, DIMS)
     for payload in [c[0] for c in test_bad_control_messages_are_rejected_with_a_reason.pytestmark[0].args[1]]:
-        assert kernels._ext.parse_ctrl(payload, dec._head.common(3), dec._senders[2], 2, 4, 3, 1) is None
+        assert net_codec._ext.parse_ctrl(payload, dec._head.common(3), dec._senders[2], 2, 4, 3, 1) is None
         with pytest.raises(WireError):
             dec.decode_block(payload, 2, 3)
     # a flipped byte anywhere in a good message: never a different accepted answer
@@ -481,7 +481,7 @@ def test_the_compiled_parsers_take_nothing_the_general_decoders_reject():
         for flip in (0x01, 0x80):
             bad = bytearray(good)
             bad[pos] ^= flip
-            fast = kernels._ext.parse_ctrl(bytes(bad), dec._head.common(3), dec._senders[2], 2, 4, 3, 1)
+            fast = net_codec._ext.parse_ctrl(bytes(bad), dec._head.common(3), dec._senders[2], 2, 4, 3, 1)
             try:
                 general = wire.decode_output_block(bytes(bad), run=RUN, follower_id=2, dims=DIMS, round=3)
             except WireError:

@@ -1,4 +1,4 @@
-"""The compiled kernels of the per-round path, and which forms they stand in for.
+"""The compiled kernels of the per-round path — the physics — and which forms they stand in for.
 
 Why compiled (benchmarks/README.md has the figures): a round's arithmetic is small — a
 follower does a few hundred flops, the plant O(N + pairs in range) — and in Python
@@ -24,8 +24,14 @@ stay as the tested oracles and as the fallback when the extension is not built:
 fast-math, no FMA contraction, so a kernel inlined into the in-process run's loop
 computes what the same kernel called once in a follower process computes.
 
+The messages' framing is not here: the network shell has its own extension
+(zflock/net/_codec.pyx, its face zflock/net/codec.py) for the per-round messages' codec,
+the follower's fused round (parse, this module's ``FollowerKernel``, encode: one compiled
+call, reaching the kernel through _kernels.pxd), the record packer and the batch decoder.
+
 Which form runs: the compiled one when the extension is built from this source, else
-the Python one (``STATUS`` says why; ``python -m zflock.core.kernels`` prints it).
+the Python one (``STATUS`` says why; ``python -m zflock.core.kernels`` prints it, and the
+network shell's codec beside it).
 ``ZFLOCK_KERNELS=python`` in the environment selects the Python forms (for the
 benchmarks' before/after and the oracle tests); a run's processes inherit it, so one run
 never mixes the two.  The follower's results are the same either way; the plant's
@@ -88,7 +94,16 @@ GRID_MIN_AGENTS = 48
 (O(N log N) plus the pairs within 2R); below it checking every pair is cheaper
 (benchmarks/compute.py measures both)."""
 
-_SOURCE = Path(__file__).with_name("_kernels.pyx")
+_SOURCES = (Path(__file__).with_name("_kernels.pyx"), Path(__file__).with_name("_kernels.pxd"))
+"""What the extension's build digest covers (setup.py passes the same in)."""
+
+
+def source_digest(paths) -> str:
+    """SHA-256 of the files' bytes one after another: a build's ``SOURCE_SHA256``."""
+    h = hashlib.sha256()
+    for path in paths:
+        h.update(Path(path).read_bytes())
+    return h.hexdigest()
 
 
 def _load():
@@ -101,11 +116,11 @@ def _load():
     except ImportError as exc:
         return None, (f"Python forms: the compiled kernels are not built ({exc}); "
                       "build them with `python -m pip install -e .` (needs a C compiler)")
-    if _SOURCE.exists():
-        sha = hashlib.sha256(_SOURCE.read_bytes()).hexdigest()
-        if _kernels.SOURCE_SHA256 != sha:
+    if all(path.exists() for path in _SOURCES):
+        if _kernels.SOURCE_SHA256 != source_digest(_SOURCES):
             return None, ("Python forms: the compiled kernels were built from another version of "
-                          f"{_SOURCE.name}; rebuild them with `python -m pip install -e .`")
+                          f"{' / '.join(path.name for path in _SOURCES)}; rebuild them with "
+                          "`python -m pip install -e .`")
     here = {k: v for k, v in globals().items() if k in _kernels.CONSTANTS}
     if here != _kernels.CONSTANTS:
         return None, "Python forms: the compiled kernels' codes differ from zflock/core/kernels.py"
@@ -179,7 +194,6 @@ if AVAILABLE:
     FollowerKernel = _ext.FollowerKernel
     law_step_all = _ext.law_step_all
     alpha_sparse = _ext.alpha_sparse
-    follower_round = _ext.follower_round
     alpha_dense_checked = _ext.alpha_dense
     plant_rk4 = _ext.plant_rk4
     plant_step_rk4 = _ext.plant_step_rk4
@@ -192,8 +206,12 @@ if AVAILABLE:
         return _ext.neighbour_csr(q, qd, q0, qd0, float(R), q.shape[0] + 1 >= GRID_MIN_AGENTS)
 
 
-def main() -> int:  # pragma: no cover - a one-line report
+def main() -> int:  # pragma: no cover - a two-line report
     print(f"zflock kernels: {STATUS}")
+    # the report only (never an import of this module): the network shell's half beside it
+    from zflock.net import codec
+
+    print(f"zflock wire codec: {codec.STATUS}")
     return 0
 
 

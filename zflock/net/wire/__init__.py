@@ -13,7 +13,8 @@ write ``wire.X`` whatever module holds it:
     limits      ``Limits``, the largest payload of each type
 
 The schema itself — every message's fields, the decoding checks, the header layout — is
-docs/design.md, "Wire schema"; the compiled codec is zflock/core/_kernels.pyx, "the wire codec".
+docs/design.md, "Wire schema"; the compiled codec is zflock/net/_codec.pyx (its face
+zflock/net/codec.py).
 """
 from zflock.net.wire.control import CONTROL_CMDS, MAX_PACE, Control, decode_control, encode_control
 from zflock.net.wire.events import (EVENT_KINDS, HEALTH_FIELDS, LEVELS, MAX_EVENT_BYTES, MAX_TEXT, Event, check_health,

@@ -1,5 +1,6 @@
 """The checked fields every message family decodes (numbers, strings, array maps) and the
-float blocks ``f`` its floats travel in (wire schema v3), and the compiled codec's handle."""
+float blocks ``f`` its floats travel in (wire schema v3), and the compiled codec's handle
+(zflock/net/codec.py)."""
 from __future__ import annotations
 
 import math
@@ -8,6 +9,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from zflock.net import codec as _compiled
 from zflock.net.wire.header import WireError
 
 _F8 = np.dtype("<f8")
@@ -159,6 +161,5 @@ def _unblock(msg: dict, dims_expected: list, parts: list[tuple[str, tuple]]) -> 
 
 
 def _codec():
-    from zflock.core import kernels
-
-    return kernels._ext if kernels.AVAILABLE else None
+    """The compiled wire codec (zflock/net/_codec.pyx), or None where its Python forms run."""
+    return _compiled._ext

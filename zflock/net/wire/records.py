@@ -45,7 +45,7 @@ def pack_record(record: dict) -> bytes:
 def pack_round(plant, leader, measurements, controls, faults=None, answered=None) -> bytes:
     """``pack_record(make_record(plant, leader, measurements, controls, faults))`` — the
     same bytes — in one compiled call from the plant's arrays when the round has no fault
-    fields and the kernels are built (the plant packs a record every round); else exactly
+    fields and the compiled codec is built (the plant packs a record every round); else exactly
     that.  ``answered`` ((n,) bool, runs under ``runtime.on_follower_loss`` "drift" or
     "restart") is the record's optional last key ``ANSWERED_KEY`` (zflock/core/outages.py),
     packed by the same call."""
@@ -224,9 +224,9 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
 
 def unpack_records(packed: Sequence[bytes], dims: Dims, columns: dict | None = None) -> list:
     """``unpack_record`` of each record of a telemetry batch: the decoded dict, or the
-    ``WireError`` it raises (the instance, in the batch's place).  With the kernels built,
+    ``WireError`` it raises (the instance, in the batch's place).  With the compiled codec built,
     the records in the layout the plant's packer writes are decoded in one compiled pass
-    (zflock/core/_kernels.pyx ``decode_records``: the same checks, the same dicts, their
+    (zflock/net/_codec.pyx ``decode_records``: the same checks, the same dicts, their
     arrays read-only rows of one block per quantity of the batch); any other record — one
     to reject among them — goes through ``unpack_record``, which names the reason.
 

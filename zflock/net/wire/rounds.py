@@ -190,7 +190,7 @@ def decode_output(data: bytes, *, run: str, follower_id: int, dims: Dims,
 class _Head:
     """The bytes every message of one type, run and sender starts with, as ``_header`` and
     msgpack pack them (map byte, v, type, run, k, from and, in round 0, sc): the compiled
-    codec writes and checks the rest (zflock/core/_kernels.pyx, "the wire codec")."""
+    codec writes and checks the rest (zflock/net/_codec.pyx, "the wire codec")."""
 
     def __init__(self, type_: str, run: str, sender: str | None, digest: str | None, fields: int):
         self._base = header_prefix(type_, run) + b"\xa1k"
