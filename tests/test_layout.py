@@ -1,8 +1,10 @@
 """The tree's split: the pure core and the role step functions import nothing of the
 network shell (no zenoh, msgpack or rerun), so the math is testable in one process."""
+import os
 import subprocess
 import sys
 
+import pytest
 from conftest import ROOT
 
 PURE = ["zflock.core.types", "zflock.core.models", "zflock.core.potentials", "zflock.core.graph",
@@ -29,3 +31,52 @@ def test_importing_zflock_and_its_core_loads_no_orchestrator():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "", f"import zflock.core pulled in: {out.stdout.strip()}"
+
+
+def test_no_module_of_the_core_imports_msgpack_or_the_network_shell():
+    """Every module of ``zflock.core`` — its compiled kernels included — loads no msgpack,
+    Zenoh, Rerun or ``zflock.net``: the wire's framing, compiled or not, is the network
+    shell's (zflock/net/wire/, zflock/net/_codec.pyx)."""
+    import pkgutil
+
+    import zflock.core
+
+    mods = sorted(f"zflock.core.{m.name}" for m in pkgutil.iter_modules(zflock.core.__path__))
+    assert "zflock.core.kernels" in mods and "zflock.core.record" in mods
+    code = ("import importlib, sys\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods)
+            + "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'rerun')"
+              " or m.startswith('zflock.net'))\nprint(','.join(bad))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "", f"zflock.core pulled in: {out.stdout.strip()}"
+
+
+def test_the_core_s_sources_frame_no_message():
+    """No source of ``zflock/core`` (.py, .pyx, .pxd) imports msgpack or the network shell
+    at its top level, and the core's extension defines none of the wire codec's calls:
+    those are zflock/net/_codec.pyx's."""
+    import re
+
+    top = re.compile(r"^(import|from|cimport)\s+(msgpack|zenoh|rerun|zflock\.net)\b", re.M)
+    sources = [p for p in (ROOT / "zflock" / "core").iterdir() if p.suffix in (".py", ".pyx", ".pxd")]
+    assert any(p.suffix == ".pyx" for p in sources)
+    for p in sources:
+        assert not top.search(p.read_text()), f"{p.name} imports the network shell or msgpack"
+    codec_calls = ("encode_meas_all", "parse_meas", "encode_ctrl", "parse_ctrl", "follower_round",
+                   "pack_round_record", "decode_records")
+    core_src = (ROOT / "zflock" / "core" / "_kernels.pyx").read_text()
+    net_src = (ROOT / "zflock" / "net" / "_codec.pyx").read_text()
+    for name in codec_calls:
+        assert f"def {name}(" not in core_src and f"def {name}(" in net_src, name
+
+
+def test_both_compiled_extensions_are_in_use_where_required():
+    """With ``ZFLOCK_REQUIRE_KERNELS=1`` (CI) the install built both extensions, the core's
+    and the network shell's, and both load (tests/test_kernels.py checks the core's alone)."""
+    from zflock.core import kernels
+    from zflock.net import codec
+
+    if os.environ.get("ZFLOCK_REQUIRE_KERNELS") != "1":
+        pytest.skip("ZFLOCK_REQUIRE_KERNELS is not set")
+    assert kernels.AVAILABLE, kernels.STATUS
+    assert codec.AVAILABLE, codec.STATUS
