@@ -7,7 +7,7 @@ Loop (design.md "Round k", step 3): for k = 0, 1, ...
     meas/<i>  →  decode (run, sender "plant", follower i, round k, shapes, finite)
               →  (state, out) = agent_step_flat(state, k, ids, block, params)
               →  ctrl/<i>
-(the flat blocks of zflock/net/wire.py: the measurement's float block goes to the law as
+(the flat blocks of zflock/net/wire/rounds.py: the measurement's float block goes to the law as
 it came, the law's answer block to the encoder; the compiled codec parses and writes the
 canonical layout, anything else takes the general decoder, which accepts it or says why)
 A message that fails decoding is counted with the reason and dropped; the loop waits for

@@ -218,7 +218,7 @@ def _rk4(model: LagrangeModel, q, qd, u, theta, h: float):
 
 class NonFiniteInput(ValueError):
     """A follower's commanded input holds a NaN or an infinity: the plant cannot integrate
-    it (the distributed plant refuses the same message, zflock/net/wire.py)."""
+    it (the distributed plant refuses the same message, zflock/net/wire/)."""
 
 
 def _check_finite(u: np.ndarray, k: int) -> None:

@@ -1,5 +1,5 @@
 """The inbound path of every process (zflock/net/inbox.py) and what it checks before a
-payload is queued (zflock/net/wire.py: Limits, header prefixes, printable texts), without
+payload is queued (zflock/net/wire/: Limits, header prefixes, printable texts), without
 Zenoh: a fake session hands samples to the callback the way Zenoh does."""
 import queue
 import threading

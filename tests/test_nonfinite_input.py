@@ -1,6 +1,6 @@
 """A follower whose law answers a non-finite input fails the in-process run, naming the
 follower and the round, as the distributed run fails (its plant refuses the message:
-zflock/net/wire.py checks every float).  Before, the in-process plant integrated the
+zflock/net/wire/ checks every float).  Before, the in-process plant integrated the
 inf, and the run ended "ok" with a NaN velocity error and an infinite minimum distance.
 
 The case that found it (docs/robustness.md): the paper's barrier potential is infinite at
@@ -41,7 +41,7 @@ def test_a_law_that_diverges_fails_the_inproc_run_instead_of_ending_ok():
 
 
 def test_a_law_that_diverges_is_named_when_the_distributed_round_times_out(tmp_path, run_ids):
-    """The distributed plant refuses the follower's non-finite answer (zflock/net/wire.py);
+    """The distributed plant refuses the follower's non-finite answer (zflock/net/wire/);
     the round then times out waiting for it.  The run's error names the refusal, not only
     'did not answer' (before, the cause was only a rate-limited line of events.log)."""
     from conftest import zflock as zflock_cli

@@ -1,5 +1,5 @@
 """``wire.unpack_record`` checks a record's float arrays for finiteness in one pass
-(zflock/net/wire.py): the field named is still the first problem in key order, whichever
+(zflock/net/wire/records.py): the field named is still the first problem in key order, whichever
 field holds it and whatever comes after it."""
 import numpy as np
 import pytest

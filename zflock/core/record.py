@@ -15,7 +15,7 @@ Keys and shapes (n followers, p = dof, pθ = parameters):
     u, v, v_dot, s (n, p)   (not in the final record)
     theta_hat (n, pθ), alpha (n, n+1), beta (n,)
 
-α travels sparse wherever it is packed (zflock/net/wire.py ``pack_record``: the telemetry,
+α travels sparse wherever it is packed (zflock/net/wire/records.py ``pack_record``: the telemetry,
 a legacy log): row i−1 against its own entry α_ii, which no round changes (α̇_ij is zero
 off the graph, and i is never its own neighbour), listing the other columns whose bits
 differ — the neighbours follower i has had — with their values (``alpha_sparse``,

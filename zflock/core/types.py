@@ -35,7 +35,7 @@ class Measurement(NamedTuple):
     ``neighbour_ids`` is sorted ascending; row r of ``rel_q``/``rel_qd`` belongs to
     ``neighbour_ids[r]``.  rel_q = q_i − q_j [m], rel_qd = q̇_i − q̇_j [m/s].
     The plant builds it with (read-only) numpy arrays; decoded from the wire in a
-    follower's process it holds tuples of the same floats (zflock/net/wire.py).
+    follower's process it holds tuples of the same floats (zflock/net/wire/rounds.py).
     """
 
     round: int

@@ -23,7 +23,7 @@ thread reads.  In the Zenoh callback, before the payload is even copied out of Z
 What fails is dropped and counted in the process's ``RejectLog`` with its reason (the
 reason is worked out only for a message that failed, from its header:
 ``wire.explain_header``).  The main thread then decodes and validates in full
-(zflock/net/wire.py) what got through.  ``wake`` (a watchdog, a lost process) and control
+(zflock/net/wire/) what got through.  ``wake`` (a watchdog, a lost process) and control
 items bypass the gates and are never dropped.
 
 Cost per message, measured on the 2-core VM: the callback style is as fast as a FIFO
