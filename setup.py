@@ -34,10 +34,10 @@ EXTENSIONS = [  # (module, its .pyx, the digest's macro, the sources the digest 
 ]
 
 
-def _skip(why: str) -> None:
+def _skip(why: str, what: str = "compiled kernels") -> None:
     if REQUIRED:
-        raise SystemExit(f"error: zflock's compiled kernels cannot be built: {why}")
-    print(f"warning: zflock is installed without its compiled kernels ({why}); it runs on the "
+        raise SystemExit(f"error: zflock's {what} cannot be built: {why}")
+    print(f"warning: zflock is installed without its {what} ({why}); it runs on the "
           "Python forms, several times slower per round (benchmarks/README.md)")
 
 
@@ -63,7 +63,17 @@ class OptionalBuildExt(build_ext):
         try:
             super().build_extension(ext)
         except Exception as exc:  # noqa: BLE001 - one extension failed: the other may still build
-            _skip(f"{ext.name}: {type(exc).__name__}: {exc}")
+            self.failed = getattr(self, "failed", set()) | {ext.name}
+            _skip(f"{ext.name}: {type(exc).__name__}: {exc}",
+                  "compiled wire codec" if ext.name == "zflock.net._codec" else "compiled kernels")
+
+    def copy_extensions_to_source(self):  # --inplace / editable: only what was built
+        kept, failed = self.extensions, getattr(self, "failed", set())
+        self.extensions = [ext for ext in kept if ext.name not in failed]
+        try:
+            super().copy_extensions_to_source()
+        finally:
+            self.extensions = kept
 
     def get_outputs(self):
         return [p for p in super().get_outputs() if Path(p).exists()]
