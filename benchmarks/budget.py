@@ -4,7 +4,7 @@
 
 Two measurements for each N, printed side by side:
 
-1. **The budget.**  The bare Zenoh floor (orchestrator/floor.py) is run with synthetic
+1. **The budget.**  The bare Zenoh floor (orchestrator/bench/floor.py) is run with synthetic
    CPU work added — ``--echo-work-us W`` busy-spins W µs in every follower echo before it
    answers, ``--hub-work-us H`` spins H µs in the hub before it publishes (the plant's
    serial path: measure, encode, … physics).  Round time ÷ the plain floor's round time

@@ -12,7 +12,7 @@ shared: every figure is the best of ``--repeat``; cold figures are medians).
   process does (wire decode + step + encode).  Hot: a tight loop.  Cold: one call right
   after a 2 ms sleep (a follower process wakes once per round, its caches cold), the
   median of 200, in CPU µs of this process.
-* ``plant``: the plant's serial path for the bench scenario (orchestrator/bench.py
+* ``plant``: the plant's serial path for the bench scenario (orchestrator/bench/
   ``scaled_scenario``: N followers on a 110 m grid) at each ``--followers``: ``measure``
   and ``plant_step`` compiled and on numpy, the record, and — unchanged by this work,
   for the whole picture — the N measurement encodings and N answer decodings.

@@ -3,10 +3,10 @@
     python benchmarks/cpu_per_round.py [--followers 4 16] [--rounds 1000] [--repeat 3] [--security on|off|both]
                                        [--base DIR]
 
-For each N it runs ``zflock bench``'s scenario for N followers (orchestrator/bench.py)
+For each N it runs ``zflock bench``'s scenario for N followers (orchestrator/bench/)
 twice, for R and for 3R rounds, and prints (CPU seconds at 3R − CPU seconds at R) / 2R
 for the plant, the leader and the mean follower: the start-up (imports, Zenoh session,
-readiness) cancels out.  The floor (orchestrator/floor.py) is measured the same way for
+readiness) cancels out.  The floor (orchestrator/bench/floor.py) is measured the same way for
 its hub and its echoes.  CPU time is what 2 cores have to share, so on this machine it,
 not the message latency, sets the round rate: total CPU per round / 2 is a lower bound
 on the round time.  With ``--repeat K`` every figure is the smallest of K measurements

@@ -5,7 +5,7 @@ the run costs on disk per round.
                                 [--modes inproc distributed] [--rerun save|off] [--json FILE]
 
 Each row is one ``zflock run`` of ``zflock bench``'s scenario for N followers (law C on a
-110 m grid, orchestrator/bench.py), as a user runs it (figures and summary included, the
+110 m grid, orchestrator/bench/), as a user runs it (figures and summary included, the
 monitor as ``--rerun`` says).  Peak memory is each process's own high-water mark (VmHWM):
 the ``zflock`` process's (the in-process run, or the distributed run's orchestrator and
 its monitor) as it exits, the plant's, the leader's and the largest follower's from

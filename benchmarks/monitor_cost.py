@@ -5,7 +5,7 @@ thread and Rerun's encoder threads, as process CPU time) and the bytes of ``moni
                                       [--module orchestrator.monitor] [--world-every 1]
 
 The records are those of ``zflock bench``'s scenario for N followers (law C on a 110 m
-grid, orchestrator/bench.py), made in-process first (with V attached, as the live run
+grid, orchestrator/bench/), made in-process first (with V attached, as the live run
 does) and then fed to a ``save``-mode Monitor synchronously in telemetry-sized batches;
 the monitor's start-up (importing rerun, the blueprint) is not counted.  ``--module``
 names another module with a ``Monitor`` of the same interface (an older tree's, to
@@ -28,9 +28,9 @@ sys.path.insert(0, str(ROOT))
 
 def measure(n: int, rounds: int, batch: int, module: str, world_every: int | None = None) -> dict:
     from orchestrator.bench import scaled_scenario
-    from orchestrator.inproc import iter_rounds
-    from orchestrator.metrics import LyapunovTracker
-    from orchestrator.runner import make_meta
+    from orchestrator.run.inproc import iter_rounds
+    from zflock.analysis.metrics import LyapunovTracker
+    from orchestrator.run.runner import make_meta
 
     Monitor = importlib.import_module(module).Monitor
     sc = scaled_scenario(n, rounds)

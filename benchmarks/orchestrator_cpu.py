@@ -4,7 +4,7 @@
                                           [--tree DIR ...] [--security on|off]
 
 For each N and each tree (default: this one; give ``--tree /tmp/zflock-base`` to compare
-A/B), ``zflock bench``'s scenario for N followers (orchestrator/bench.py) runs as
+A/B), ``zflock bench``'s scenario for N followers (orchestrator/bench/) runs as
 ``python -m orchestrator run`` from that tree, and the orchestrator process's CPU time
 (user + system, every thread: ``os.times()``) is read each time it takes a telemetry
 message (a wrapper around the progress display's ``update_rounds``, in both trees), so that
@@ -34,7 +34,7 @@ def _report():
     with open(out, "w") as f:
         json.dump({"samples": samples}, f)
 atexit.register(_report)
-import orchestrator.progress as progress
+import orchestrator.run.progress as progress
 _update = progress.RunProgress.update_rounds
 def update_rounds(self, done, t_loop_start, final=False):
     t = os.times()

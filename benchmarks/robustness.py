@@ -31,7 +31,7 @@ the end and its largest value over the last leader period (the end value alone d
 on where the 60 s sinusoid is, docs/sweeps.md); the minimum distance between any two
 agents (leader included) and whether it is within the scenario's collision distance;
 edges lost against the unimpaired run's proximity graph (``edges_lost_against``); the
-Lyapunov function V of orchestrator/metrics.py (without law C's V3): V_end / V(0) and its
+Lyapunov function V of zflock/analysis/metrics.py (without law C's V3): V_end / V(0) and its
 largest rise; the adaptive gains at the end; the fault counts.
 """
 from __future__ import annotations

@@ -79,16 +79,16 @@ EDITS = [
     ("agent/process.py", "def _run(ns) -> int:\n",
      "def _run(ns) -> int:\n    try:\n        return _run_stamped(ns)\n    finally:\n        _dump('agent')\n\n\n"
      "def _run_stamped(ns) -> int:\n"),
-    ("orchestrator/floor.py", "                if key.startswith(ctrl_head):\n                    got += 1\n",
+    ("orchestrator/bench/floor.py", "                if key.startswith(ctrl_head):\n                    got += 1\n",
      "                if key.startswith(ctrl_head):\n                    _st('A')\n                    got += 1\n"),
-    ("orchestrator/floor.py", "            for p in pubs:\n                p.put(meas_payload)\n            ask(",
+    ("orchestrator/bench/floor.py", "            for p in pubs:\n                p.put(meas_payload)\n            ask(",
      "            _st('C')\n            for p in pubs:\n                p.put(meas_payload)\n            _st('D')\n            ask("),
-    ("orchestrator/floor.py", "        wall = time.perf_counter() - t0\n",
+    ("orchestrator/bench/floor.py", "        wall = time.perf_counter() - t0\n",
      "        wall = time.perf_counter() - t0\n        _dump('hub')\n"),
-    ("orchestrator/floor.py", "            _spin(work_us)\n            pub.put(answer)\n",
+    ("orchestrator/bench/floor.py", "            _spin(work_us)\n            pub.put(answer)\n",
      "            if ns.id:\n                _st('E')\n            _spin(work_us)\n            if ns.id:\n                _st('F')\n"
      "            pub.put(answer)\n            if ns.id:\n                _st('G')\n"),
-    ("orchestrator/floor.py", "        sys.stdout.write(json.dumps({\"peak_rss_mb\"",
+    ("orchestrator/bench/floor.py", "        sys.stdout.write(json.dumps({\"peak_rss_mb\"",
      "        if ns.id:\n            _dump('echo')\n        sys.stdout.write(json.dumps({\"peak_rss_mb\""),
 ]
 STAMPED_FILES = sorted({f for f, _, _ in EDITS})

@@ -3,7 +3,7 @@
     python benchmarks/sensing.py [--followers 16 64 256] [--rounds 400] [--rng]
 
 The plant's serial path sets the round rate (README "Speed"), so this times, in a tight
-loop, the sensing step on the bench's grid scenario (orchestrator/bench.py
+loop, the sensing step on the bench's grid scenario (orchestrator/bench/
 ``scaled_scenario``: swarm-16's law, N followers 110 m apart) with each ``[network]``
 impairment alone and all together, against today's ``measure``; and ``plant_step`` with
 and without ``plant.u_max_N``.  The link state is warm (the delay history full, the

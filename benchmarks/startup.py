@@ -1,5 +1,5 @@
 """Start-up time of a distributed run: launch to "every process ready", with and without
-the fork server (orchestrator/forkserver.py), secured (the default) and with --security off,
+the fork server (orchestrator/run/forkserver.py), secured (the default) and with --security off,
 and what the run's certificates cost to make.
 
     python benchmarks/startup.py [--followers 4 16 64] [--repeat 2]

@@ -1,4 +1,4 @@
-"""Which on-disk format for a run's arrays: the measurement behind orchestrator/runlog.py.
+"""Which on-disk format for a run's arrays: the measurement behind zflock/store/.
 
     python benchmarks/store_formats.py [--followers 16 64] [--rounds 2000] [--kills 12]
 
@@ -7,7 +7,7 @@ array per quantity (t, q, qd, q0, qd0, qdd0, u, v, v_dot, s, theta_hat, alpha, b
 the adjacency as bool) and written block by block, ``--block`` rounds at a time (as a
 run's writer flushes), by each candidate:
 
-* ``zflock``: the run's own writer (orchestrator/runlog.py), fed records as a run feeds
+* ``zflock``: the run's own writer (zflock/store/), fed records as a run feeds
   it: Zarr format 2 written by hand, Blosc-LZ4 + shuffle, Fortran order within a chunk,
   chunks of about 4 MiB, flushed when full and every second (its own chunking: ``--chunk``
   and ``--block`` do not apply);
@@ -50,7 +50,7 @@ QUANTITIES = ("t", "q", "qd", "q0", "qd0", "qdd0", "u", "v", "v_dot", "s", "thet
 
 def make_arrays(n: int, rounds: int) -> dict[str, np.ndarray]:
     from orchestrator.bench import scaled_scenario
-    from orchestrator.inproc import iter_rounds
+    from orchestrator.run.inproc import iter_rounds
 
     sc = scaled_scenario(n, rounds)
     recs = [r for r in iter_rounds(sc) if not r["final"]]
@@ -181,12 +181,12 @@ def h5_read(path: Path) -> dict:
 
 
 class ZflockWriter:
-    """The run's own writer (orchestrator/runlog.py): Zarr format 2, Blosc-LZ4 + shuffle over
+    """The run's own writer (zflock/store/): Zarr format 2, Blosc-LZ4 + shuffle over
     Fortran-ordered chunks, written by hand (chunk files and metadata renamed into place),
     flushed when a chunk fills and every second; fed records, as a run feeds it."""
 
     def __init__(self, path: Path, like: dict, chunk: int):
-        from orchestrator.runlog import RunLogWriter
+        from zflock.store import RunLogWriter
 
         n = like["q"].shape[1]
         self.w = RunLogWriter(path, {"n_followers": n})
@@ -201,7 +201,7 @@ class ZflockWriter:
 
 
 def records_of(arrays: dict, start: int = 0, stop: int | None = None) -> list[dict]:
-    from orchestrator.runlog import adjacency_to_neighbours
+    from zflock.store import adjacency_to_neighbours
 
     stop = len(arrays["t"]) if stop is None else stop
     out = []
@@ -215,7 +215,7 @@ def records_of(arrays: dict, start: int = 0, stop: int | None = None) -> list[di
 
 
 def zflock_read(path: Path) -> dict:
-    from orchestrator.runlog import open_run
+    from zflock.store import open_run
 
     run = open_run(path)
     return {key: run.array(key) for key in QUANTITIES}

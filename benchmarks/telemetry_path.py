@@ -2,7 +2,7 @@
 
     python benchmarks/telemetry_path.py [--followers 4 16 64] [--rounds 3000] [--tree DIR ...]
 
-For N followers it packs the records of ``zflock bench``'s scenario (orchestrator/bench.py)
+For N followers it packs the records of ``zflock bench``'s scenario (orchestrator/bench/)
 as the plant does (``wire.pack_record``: the bytes ``pack_round`` sends), batches them as
 the plant's telemetry (``runtime.telemetry_batch_rounds`` records a batch), then times, in
 µs per round (smallest of ``--repeat``):
@@ -36,8 +36,8 @@ RATE = {4: 900, 16: 500, 64: 120, 256: 20}  # rounds/s of a distributed run on 2
 
 def measure(n: int, rounds: int, rate: int, repeat: int) -> dict:
     from orchestrator.bench import scaled_scenario
-    from orchestrator.inproc import iter_rounds
-    from orchestrator.runlog import RunLogWriter
+    from orchestrator.run.inproc import iter_rounds
+    from zflock.store import RunLogWriter
     from zflock.net import wire
 
     import numcodecs  # imported once per run in the orchestrator: outside the timing

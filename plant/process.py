@@ -92,7 +92,7 @@ BLOCK = zenoh.CongestionControl.BLOCK
 REMOTE = zenoh.Locality.REMOTE
 WARMUP_ROUNDS = 50
 """The plant also times its loop from the start of this round on (``warm_loop_s`` in its
-``finished`` stats): the bare floor's warm-up (orchestrator/floor.py ``--warmup``), so
+``finished`` stats): the bare floor's warm-up (orchestrator/bench/floor.py ``--warmup``), so
 ``zflock bench`` times both after the same first rounds, which run on cold paths."""
 CLOSE_LOCK_S = 2.0
 """How long a failing plant waits for a round the answer thread is running (a few hundred

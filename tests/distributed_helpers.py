@@ -12,10 +12,10 @@ from pathlib import Path
 
 import psutil
 
-from orchestrator.distributed import run_distributed
-from orchestrator.inproc import run_inproc
-from orchestrator.runlog import RunLogWriter
-from orchestrator.runner import make_meta
+from orchestrator.run.distributed import run_distributed
+from orchestrator.run.inproc import run_inproc
+from zflock.store import RunLogWriter
+from orchestrator.run.runner import make_meta
 from zflock.core.scenario import write_scenario
 
 _counter = itertools.count()

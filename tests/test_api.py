@@ -1,4 +1,4 @@
-"""The Python API (orchestrator/api.py, re-exported by ``zflock``): what the CLI is built on."""
+"""The Python API (zflock/api.py, re-exported by ``zflock``): what the CLI is built on."""
 import json
 import signal
 import subprocess
@@ -27,16 +27,16 @@ def _untimed(summary: dict) -> dict:
 
 def test_zflock_core_stays_light_and_the_api_loads_on_first_use():
     code = ("import sys, zflock, zflock.core.scenario\n"
-            "heavy = lambda: sorted(m for m in sys.modules if m.split('.')[0] in ('orchestrator', 'zenoh', 'rerun', 'dask'))\n"
+            "heavy = lambda: sorted(m for m in sys.modules if m.split('.')[0] in ('orchestrator', 'zenoh', 'rerun', 'dask') or m == 'zflock.api')\n"
             "print(','.join(heavy()))\n"
             "zflock.load\n"
             "print(','.join(heavy()))\n"
-            "print(zflock.run is __import__('orchestrator.api').api.run)\n")
+            "print(zflock.run is __import__('zflock.api').api.run)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 0, out.stderr
     before, after, same = out.stdout.splitlines()
     assert before == "", f"import zflock.core pulled in: {before}"
-    assert "orchestrator.api" in after.split(",")
+    assert "zflock.api" in after.split(",")
     assert not any(m.split(".")[0] in ("zenoh", "rerun", "dask") for m in after.split(",") if m), after
     assert same == "True"
 
@@ -117,7 +117,7 @@ def test_a_run_without_out_owns_a_temporary_directory(tmp_path):
 
 
 def test_ctrl_c_raises_run_interrupted_with_the_rounds_that_ran(tmp_path, monkeypatch):
-    from orchestrator import inproc
+    from orchestrator.run import inproc
 
     real = inproc.run_inproc
 
@@ -147,7 +147,7 @@ def test_distributed_through_the_api_equals_inproc(run_ids):
 def test_a_run_that_would_not_fit_on_the_disk_is_refused_before_it_starts(tmp_path):
     """``--duration 1e9`` would write tens of terabytes: refused with the figures, nothing
     created (it used to start, and fill the disk for as long as it was let run)."""
-    from orchestrator.runner import planned_bytes
+    from orchestrator.run.runner import planned_bytes
 
     sc = zflock.load("paper-case-3", duration_s=1e9)
     with pytest.raises(zflock.CliError, match=r"^out = .*does not fit.*log_every=M.*rerun='off'") as err:
@@ -162,7 +162,7 @@ def test_a_run_that_would_not_fit_on_the_disk_is_refused_before_it_starts(tmp_pa
 
 
 def test_the_planned_bytes_are_of_the_size_a_run_writes(tmp_path):
-    from orchestrator.runner import planned_bytes
+    from orchestrator.run.runner import planned_bytes
 
     sc = zflock.load("swarm-16", duration_s=5.0)
     with zflock.run(sc, out=tmp_path / "r", rerun="save", figures=False) as result:

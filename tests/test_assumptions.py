@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import make_scenario, zflock
-from orchestrator.metrics import graph_check, theorem_assumptions
+from zflock.analysis.metrics import graph_check, theorem_assumptions
 from zflock.core.graph import adjacency, lambda_min_H
 
 # paper-case-3's follower 4 moved out of every other agent's range (R = 200 m): the leader

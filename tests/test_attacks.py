@@ -25,8 +25,8 @@ import pytest
 from attack_helpers import Outsider, junk
 from conftest import ROOT, make_scenario
 from distributed_helpers import distributed_run, inproc_run
-from orchestrator.compare import compare_runs
-from orchestrator.runlog import read_records
+from zflock.analysis.compare import compare_runs
+from zflock.store import read_records
 from zflock.core.types import AgentOutput, LeaderState
 from zflock.net import wire
 from zflock.net.transport import ZenohOptions, free_port, loopback
@@ -102,7 +102,7 @@ def test_the_end_awaited_after_the_plant_left_is_its_own_finished_not_a_forged_o
     "reported 'finished' after 30 of 300 rounds").
     A claim that stands (a real abort) still ends the wait at once, and a lone forged
     claim is what is returned when nothing more comes."""
-    from orchestrator.distributed import DistributedRun, _Claim
+    from orchestrator.run.distributed import DistributedRun, _Claim
 
     sc = scenario(300)
     planned = sc.rounds

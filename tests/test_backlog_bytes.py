@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from orchestrator.distributed import _MonitorFeed
+from orchestrator.run.distributed import _MonitorFeed
 from plant.process import TelemetrySender
 
 

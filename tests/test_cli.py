@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from orchestrator.runlog import open_run
+from zflock.store import open_run
 
 from conftest import zflock
 
@@ -92,7 +92,7 @@ def test_the_run_path_imports_no_matplotlib_until_figures_are_made():
     import subprocess
     import sys
 
-    code = ("import sys, orchestrator.cli, orchestrator.runner, orchestrator.distributed, orchestrator.inproc, "
+    code = ("import sys, orchestrator.cli, orchestrator.run.runner, orchestrator.run.distributed, orchestrator.run.inproc, "
             "orchestrator.bench, plant.process, agent.process, leader.process; "
             "print('matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

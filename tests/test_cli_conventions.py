@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, zflock
-from orchestrator import api, cli
+from orchestrator import cli
+from zflock import api
 
 QUICK = ("--inproc", "--quiet", "--rerun", "off", "--no-figures", "--duration", "0.5")
 WIDE = dict(os.environ, COLUMNS="400")
@@ -103,7 +104,7 @@ def test_user_errors_are_one_line_with_status_2(tmp_path):
 
 
 def test_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
-    from orchestrator import runlog
+    from zflock import store as runlog
 
     def full(self, rec):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "run" / "store.zarr" / "q" / "0.0.0"))
@@ -128,9 +129,9 @@ def test_an_internal_error_is_one_line_naming_its_traceback(tmp_path, monkeypatc
     assert f"traceback in {trace}" in err[0]
     assert "Traceback (most recent call last)" in trace.read_text() and "ZeroDivisionError" in trace.read_text()
 
-    import orchestrator.metrics
+    import zflock.analysis.metrics
 
-    monkeypatch.setattr(orchestrator.metrics, "graph_check", bug)  # no run directory: a temporary file
+    monkeypatch.setattr(zflock.analysis.metrics, "graph_check", bug)  # no run directory: a temporary file
     status = cli.main(["check", "paper-case-3"])
     err = capsys.readouterr().err.strip().splitlines()
     assert status == cli.EXIT_INTERNAL and len(err) == 1
@@ -145,7 +146,7 @@ def test_an_internal_error_is_one_line_naming_its_traceback(tmp_path, monkeypatc
 
 
 def _rounds_stored(run_dir) -> int:
-    from orchestrator.runlog import StoreError, open_run
+    from zflock.store import StoreError, open_run
 
     try:
         return open_run(run_dir).rounds

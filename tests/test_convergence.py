@@ -3,8 +3,8 @@ continuous-time closed loop (scipy DOP853 at tight tolerance) at first order in 
 import numpy as np
 import pytest
 
-from orchestrator.inproc import iter_rounds
-from orchestrator.reference import ClosedLoop
+from orchestrator.run.inproc import iter_rounds
+from zflock.analysis.reference import ClosedLoop
 from conftest import make_scenario
 
 

@@ -11,8 +11,8 @@ import psutil
 import pytest
 
 from distributed_helpers import StartedByHand, distributed_run, inproc_run
-from orchestrator.runlog import open_run
-from orchestrator.compare import compare_runs
+from zflock.store import open_run
+from zflock.analysis.compare import compare_runs
 from conftest import ROOT, make_scenario, zflock
 from zflock.net.transport import TransportError, ZenohOptions, free_port, loopback, open_session, session_config
 
@@ -25,7 +25,7 @@ def short(name: str, rounds: int = 40, *extra: str):
                                                    ("paper-case-3", "C", True)])
 def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_path, run_ids, name, law, forkserver):
     """Law B runs with every process started by ``subprocess`` (no fork server), A and C
-    with the fork server (orchestrator/forkserver.py): the numbers must not care."""
+    with the fork server (orchestrator/run/forkserver.py): the numbers must not care."""
     # the first telemetry batch (10 rounds) reaches the callback while ~990 rounds remain
     # (with the compiled kernels 200 rounds could be over, and the processes gone, by then)
     sc = short(name, 1000, "runtime.telemetry_batch_rounds=10")
@@ -283,7 +283,7 @@ def test_a_plant_gone_by_the_time_its_end_event_is_read_is_not_a_failure(tmp_pat
     the plant's exit status is in."""
     import time
 
-    from orchestrator.distributed import DistributedRun
+    from orchestrator.run.distributed import DistributedRun
 
     handle = DistributedRun._handle_event
 

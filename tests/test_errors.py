@@ -25,19 +25,19 @@ KINDS = {
     "zflock.core.lawplugin.LawPluginError": UsageError,
     "zflock.net.keys.KeyExprError": UsageError,
     "zflock.net.roleproc.RoleSetupError": UsageError,
-    "orchestrator.runner.RunDirError": UsageError,
+    "orchestrator.run.runner.RunDirError": UsageError,
     # a run that cannot start or go on: RunError, and so still a RuntimeError
     "zflock.net.transport.TransportError": RunError,
     "zflock.net.security.SecurityError": RunError,
-    "orchestrator.runlog.StoreError": RunError,
+    "zflock.store.format.StoreError": RunError,
     "orchestrator.monitor.derive.MonitorError": RunError,
-    "orchestrator.distributed.network.DistributedError": RunError,
-    "orchestrator.forkserver.ForkServerError": RunError,
+    "orchestrator.run.distributed.network.DistributedError": RunError,
+    "orchestrator.run.forkserver.ForkServerError": RunError,
     # a message a process must not act on: ProtocolError, a ValueError
     "agent.law.AgentError": ProtocolError,
     "plant.dynamics.NonFiniteInput": ProtocolError,
 }
-STOPS = {"orchestrator.api.RunInterrupted", "zflock.net.roleproc.Stopped", "plant.process.Abort"}
+STOPS = {"zflock.api.RunInterrupted", "zflock.net.roleproc.Stopped", "plant.process.Abort"}
 """Not errors: a stop carried through the stack (a KeyboardInterrupt, a role's stop signal,
 the plant's end of a failed run), each caught where it ends (zflock/errors.py)."""
 WIRE = {"WireError", "DigestMismatch"}
@@ -95,7 +95,8 @@ def test_every_exception_class_is_a_zflock_error_of_its_kind():
         builtin = RuntimeError if kind is RunError else ValueError
         assert issubclass(cls, builtin), (path, builtin)
     assert zflock.CliError is UsageError and zflock.ScenarioError is _load("zflock.core.scenario.ScenarioError")
-    from orchestrator import api, runner, sweep
+    from orchestrator.run import runner
+    from zflock import api, sweeps as sweep
 
     assert cli.CliError is api.CliError is sweep.CliError is UsageError and issubclass(runner.RunDirError, UsageError)
 
@@ -198,7 +199,7 @@ def test_the_command_line_prints_the_same_errors_naming_its_flags(tmp_path, caps
 
 
 def test_user_message_spells_parameters_as_flags():
-    from orchestrator.runner import RunDirError
+    from orchestrator.run.runner import RunDirError
 
     cases = [
         (UsageError.about("log_every", "need a whole number >= 1", value=0), "--log-every 0: need a whole number >= 1"),
@@ -229,7 +230,7 @@ def test_user_message_spells_parameters_as_flags():
 
 
 def test_one_exit_status_per_kind_of_error():
-    from orchestrator.api import RunInterrupted
+    from zflock.api import RunInterrupted
 
     class Result:
         error, summary, run_dir = "interrupted", {"rounds": 3}, "runs/x"

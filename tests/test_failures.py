@@ -18,8 +18,8 @@ import zenoh
 
 from conftest import make_scenario
 from distributed_helpers import StartedByHand, distributed_run, inproc_run, processes_of
-from orchestrator.compare import compare_runs
-from orchestrator.runlog import open_run, read_records
+from zflock.analysis.compare import compare_runs
+from zflock.store import open_run, read_records
 from zflock.net import wire
 from zflock.net.keys import RunKeys
 from zflock.net.transport import ZenohOptions, free_port, loopback, open_session

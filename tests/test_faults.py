@@ -12,10 +12,10 @@ import pytest
 
 from conftest import make_scenario
 from distributed_helpers import distributed_run, inproc_run
-from orchestrator.inproc import iter_rounds
-from orchestrator.compare import compare_runs
-from orchestrator.runlog import open_run, read_records
-from orchestrator.runner import summarise_run
+from orchestrator.run.inproc import iter_rounds
+from zflock.analysis.compare import compare_runs
+from zflock.store import open_run, read_records
+from orchestrator.run.runner import summarise_run
 from plant.dynamics import measure, plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
 from zflock.core import faults
 from zflock.core.graph import adjacency
@@ -479,7 +479,7 @@ def test_monitor_shows_the_faults(tmp_path):
     pytest.importorskip("pyarrow")
     from conftest_viewer import rrd_rows
     from orchestrator.monitor import Monitor
-    from orchestrator.runner import make_meta
+    from orchestrator.run.runner import make_meta
     from test_monitor import _column
 
     sc = short(rounds=60, extra=ALL_ON)

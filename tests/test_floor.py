@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.floor import run_floor
+from orchestrator.bench.floor import run_floor
 
 
 def test_synthetic_work_is_spent_in_the_hub_and_every_follower_echo():

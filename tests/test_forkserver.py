@@ -1,4 +1,4 @@
-"""The fork server (orchestrator/forkserver.py): children are real processes in their own
+"""The fork server (orchestrator/run/forkserver.py): children are real processes in their own
 sessions, their exit statuses come back as subprocess.Popen's would, and nothing outlives
 the server."""
 import os
@@ -10,7 +10,7 @@ import psutil
 import pytest
 import zenoh
 
-from orchestrator.forkserver import ForkServer, ForkServerError
+from orchestrator.run.forkserver import ForkServer, ForkServerError
 from zflock.net.transport import ZenohOptions, child_env, free_port, loopback, session_config
 
 
@@ -28,7 +28,7 @@ def test_children_are_own_sessions_and_report_exit_statuses(server, tmp_path):
     assert bad.wait(timeout=20) == 2
     assert "python -m agent" in (tmp_path / "a.err").read_text()
     # a child that waits (a floor echo with nobody to talk to), then is killed
-    echo = server.spawn("echo", "orchestrator.floor", ["--run", "fs-test-run", "echo", "--id", "1",
+    echo = server.spawn("echo", "orchestrator.bench.floor", ["--run", "fs-test-run", "echo", "--id", "1",
                                                        "--connect", "tcp/127.0.0.1:9", "--security", "off"], None, None)
     p = psutil.Process(echo.pid)
     assert p.ppid() == server.proc.pid and os.getpgid(echo.pid) == echo.pid  # its own session

@@ -330,7 +330,7 @@ def test_python_forms_when_asked_and_the_same_run_to_a_few_ulp(tmp_path):
     last bits."""
     code = ("import json, sys, numpy as np\n"
             "from zflock.core import kernels\n"
-            "from orchestrator.inproc import iter_rounds\n"
+            "from orchestrator.run.inproc import iter_rounds\n"
             "from conftest import make_scenario\n"
             "sc = make_scenario('swarm-16', ['scenario.duration_s=0.3'])\n"
             "recs = list(iter_rounds(sc))\n"

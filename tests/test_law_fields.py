@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, make_scenario, zflock
-from orchestrator.inproc import iter_rounds
+from orchestrator.run.inproc import iter_rounds
 from zflock.core.scenario import ScenarioError, load_scenario, scenario_names
 
 CASE = {"A": "paper-case-1", "B": "paper-case-2", "C": "paper-case-3"}

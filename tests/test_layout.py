@@ -10,7 +10,7 @@ from conftest import ROOT
 PURE = ["zflock.core.types", "zflock.core.models", "zflock.core.potentials", "zflock.core.graph",
         "zflock.core.scenario", "zflock.core.record", "zflock.core.faults", "zflock.core.kernels", "zflock.core.pacing",
         "agent.law",
-        "plant.dynamics", "leader.trajectories", "orchestrator.inproc"]
+        "plant.dynamics", "leader.trajectories", "orchestrator.run.inproc"]
 
 
 def test_pure_core_imports_no_network_shell():
@@ -23,7 +23,7 @@ def test_pure_core_imports_no_network_shell():
 
 
 def test_importing_zflock_and_its_core_loads_no_orchestrator():
-    """``zflock/__init__.py`` re-exports the API (orchestrator/api.py) lazily: ``import
+    """``zflock/__init__.py`` re-exports the API (zflock/api.py) lazily: ``import
     zflock.core`` must not pull in the orchestrator, Zenoh, Rerun or Dask."""
     code = ("import sys, zflock, zflock.core, zflock.core.scenario, zflock.core.lawplugin\n"
             "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in "
@@ -37,11 +37,11 @@ def test_the_api_sweep_and_runner_never_load_the_command_line():
     """The library does not borrow from the command line: ``zflock``, the API, the sweep and
     the runner (and a run, and a refused one) leave ``orchestrator.cli`` unloaded — the
     command line imports the API, never the reverse (zflock/errors.py holds the errors)."""
-    code = ("import sys, zflock, orchestrator.api, orchestrator.sweep, orchestrator.runner\n"
+    code = ("import sys, zflock, zflock.api, zflock.sweeps, orchestrator.run.runner\n"
             "sc = zflock.load('paper-case-3', duration_s=0.05, overrides={'law.gamma1': 0.01})\n"
             "try:\n    zflock.run(sc, log_every=0)\nexcept Exception:\n    pass\n"
             "with zflock.run(sc) as result:\n    assert result.ok, result.error\n"
-            "print(','.join(sorted(m for m in sys.modules if m in ('orchestrator.cli', 'orchestrator.cli_roles'))))\n")
+            "print(','.join(sorted(m for m in sys.modules if m in ('orchestrator.cli', 'orchestrator.cli.roles'))))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "", f"the library loaded the command line: {out.stdout.strip()}"
@@ -56,7 +56,7 @@ def test_the_exit_statuses_are_defined_once():
     from zflock import errors
     from zflock.net import roleproc
 
-    for path in ("orchestrator/cli.py", "zflock/net/roleproc.py"):
+    for path in ("orchestrator/cli/__init__.py", "zflock/net/roleproc.py"):
         text = (ROOT / path).read_text()
         assert not re.search(r"^EXIT_\w+ *= *\d", text, re.M), f"{path} defines an exit status of its own"
     assert (cli.EXIT_USAGE, cli.EXIT_RUN_FAILED, cli.EXIT_INTERRUPTED, cli.EXIT_INTERNAL) == (

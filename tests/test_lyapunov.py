@@ -3,9 +3,9 @@ it does not grow, and its decrease matches V̇ = −γ q̃̇ᵀ (H(t) ⊗ I) q̃
 import numpy as np
 import pytest
 
-from orchestrator.inproc import iter_rounds
-from orchestrator.metrics import lyapunov_series
-from orchestrator.runlog import stack_records
+from orchestrator.run.inproc import iter_rounds
+from zflock.analysis.metrics import lyapunov_series
+from zflock.store import stack_records
 from zflock.core.graph import topology_matrix
 from conftest import make_scenario
 

@@ -1,4 +1,4 @@
-"""orchestrator/monitor/ and orchestrator/replay.py without a viewer.
+"""orchestrator/monitor/ and orchestrator/monitor/replay.py without a viewer.
 
 The derived series are checked against plain loops; the layout's plan per flock size
 against its rules (no time-series view with more than 16 series, bands beyond 8
@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from orchestrator import metrics
+from zflock.analysis import metrics
 from orchestrator import monitor as mon_mod
 from orchestrator.monitor import Monitor, MonitorError, MonitorMeta, derive, layout
-from orchestrator.replay import replay_records, replay_run
+from orchestrator.monitor.replay import replay_records, replay_run
 
 from conftest_viewer import N_FOLLOWERS, R_M, ROUNDS, rrd_entities, rrd_rows, synthetic_meta, synthetic_records
 
@@ -537,7 +537,7 @@ def test_replay_matches_the_live_recording(tmp_path):
 
 def test_replay_run_reads_through_runlog(tmp_path, monkeypatch):
     recs = synthetic_records()
-    fake = types.ModuleType("orchestrator.runlog")
+    fake = types.ModuleType("zflock.store")
 
     class FakeReader:
         meta = synthetic_meta("from-runlog")
@@ -548,7 +548,7 @@ def test_replay_run_reads_through_runlog(tmp_path, monkeypatch):
 
     fake.StoreError = RuntimeError
     fake.open_run = lambda run_dir: FakeReader()
-    monkeypatch.setitem(sys.modules, "orchestrator.runlog", fake)
+    monkeypatch.setitem(sys.modules, "zflock.store", fake)
     out = replay_run(tmp_path)
     assert out == tmp_path / "replay.rrd"
     assert rrd_rows(out)["/world/followers"] == ROUNDS + 1
@@ -573,7 +573,7 @@ def test_a_real_short_run_records_and_replays(tmp_path):
     """The real core end to end: ``zflock run --rerun save`` writes monitor.rrd with one row
     per round in every time series and the 3-D scene every world_every-th round (save mode:
     no viewer), and ``replay_run`` of its directory gives every round of both, plus V."""
-    pytest.importorskip("orchestrator.runlog")
+    pytest.importorskip("zflock.store")
     run_dir = tmp_path / "run"
     res = subprocess.run(
         [sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--inproc", "--quiet", "--no-figures",
@@ -605,7 +605,7 @@ def test_replay_shows_the_runs_health(tmp_path):
                 "round_ms_p99": 2.0, "processes": {"plant": {"cpu_pct": 50.0, "rss_mb": 70.0}}} for k in (5, 15, 40)]
     (logs / "health.jsonl").write_text("\n".join(json.dumps(s) for s in samples) + "\nnot json\n")
     notes: list[str] = []
-    from orchestrator.replay import read_health
+    from orchestrator.monitor.replay import read_health
 
     assert [s["k"] for s in read_health(tmp_path, notes)] == [5, 15, 40] and "1 lines" in notes[0]
     out = replay_records(synthetic_records(), synthetic_meta(), tmp_path, batch_rounds=10,
@@ -656,7 +656,7 @@ def test_the_focus_follower_is_the_one_drawn(tmp_path):
 def test_the_monitors_thread_yields_the_cpu_to_the_rounds(tmp_path):
     """The live view's worker runs at nice 10 (the rounds first, on 2 cores shared with
     every follower); the thread that made the Monitor keeps its priority."""
-    from orchestrator.procgroup import BACKGROUND_NICE
+    from orchestrator.run.procgroup import BACKGROUND_NICE
 
     mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
     with Monitor("save", tmp_path, synthetic_meta(), flush_interval_s=0.05) as mon:

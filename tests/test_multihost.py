@@ -19,7 +19,7 @@ import pytest
 
 from conftest import ROOT
 from distributed_helpers import StartedByHand, inproc_run
-from orchestrator.compare import compare_runs
+from zflock.analysis.compare import compare_runs
 from zflock.core.scenario import load_scenario
 from zflock.net.security import RunCredentials
 

@@ -19,10 +19,10 @@ import pytest
 
 from conftest import ROOT, make_scenario
 from distributed_helpers import StartedByHand, distributed_run
-from orchestrator.compare import compare_runs
-from orchestrator.inproc import iter_rounds
-from orchestrator.runlog import RunLogWriter, open_run, read_records
-from orchestrator.runner import make_meta
+from zflock.analysis.compare import compare_runs
+from orchestrator.run.inproc import iter_rounds
+from zflock.store import RunLogWriter, open_run, read_records
+from orchestrator.run.runner import make_meta
 from zflock.core.outages import OutageError, OutageSchedule, OutageTracker, load_schedule
 from zflock.core.scenario import ScenarioError
 from zflock.net.transport import ZenohOptions, free_port, loopback
@@ -305,7 +305,7 @@ def test_a_follower_started_by_hand_with_rejoin_takes_the_place_of_a_lost_one(tm
 def test_the_verdict_takes_the_outages_from_the_telemetry_and_rejects_a_different_claim(tmp_path):
     """A drift run is ok only with every round and the final record logged (as any run) and
     the plant's claimed outages equal to those its telemetry shows."""
-    from orchestrator.distributed import DistributedRun
+    from orchestrator.run.distributed import DistributedRun
     from zflock.net import wire
 
     sc = _scenario("drift", 0.2)
@@ -414,9 +414,9 @@ def test_the_monitor_shows_who_is_lost(tmp_path):
     from conftest_viewer import rrd_rows
     from test_monitor import _column
 
-    from orchestrator.inproc import iter_rounds
+    from orchestrator.run.inproc import iter_rounds
     from orchestrator.monitor import Monitor
-    from orchestrator.runner import make_meta
+    from orchestrator.run.runner import make_meta
     from zflock.core.outages import OutageSchedule
 
     sc = make_scenario("paper-case-3", ["scenario.duration_s=0.4", 'runtime.on_follower_loss="drift"'])

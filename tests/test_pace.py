@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 from conftest import ROOT, make_scenario, zflock
-from orchestrator.console import MAX_PACE, MIN_PACE, actions_for_key
+from orchestrator.run.console import MAX_PACE, MIN_PACE, actions_for_key
 from zflock.core.pacing import Pacer, PacingError, RoundTimes, check_pace, quantile
 from zflock.net import wire
 
@@ -340,7 +340,7 @@ def _samples(run_dir: Path) -> list[dict]:
 
 
 def _check_samples(samples: list[dict], sc, *, process: str, pace=None) -> None:
-    from orchestrator.health import SAMPLE_KEYS
+    from orchestrator.run.health import SAMPLE_KEYS
 
     assert samples
     for s in samples:
@@ -369,7 +369,7 @@ def unpaced(tmp_path_factory):
 def test_a_paced_run_takes_its_simulated_time_over_the_pace_and_gives_the_same_numbers(tmp_path, mode, unpaced,
                                                                                       run_ids):
     import zflock
-    from orchestrator.compare import compare_runs
+    from zflock.analysis.compare import compare_runs
 
     sc = _scenario(1.5)
     pace = 2.0
@@ -397,7 +397,7 @@ def test_a_pause_longer_than_the_round_timeout_loses_no_one_and_a_step_runs_one_
     watchdog limit), stepped while paused, then resumed: it ends ok with every round, its
     numbers the unpaused run's; the plant said where it paused, stepped and resumed."""
     from distributed_helpers import distributed_run, inproc_run
-    from orchestrator.compare import compare_runs
+    from zflock.analysis.compare import compare_runs
 
     sc = _scenario(20.0, "runtime.round_timeout_s=0.5")  # orchestrator's limit: 0.5 + 2 s
     plan = []
@@ -522,8 +522,8 @@ def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_p
 
 
 def test_the_monitor_feed_hands_health_to_a_monitor_that_has_it_and_survives_one_that_fails():
-    from orchestrator.api import LiveMonitor
-    from orchestrator.distributed import _MonitorFeed
+    from zflock.api import LiveMonitor
+    from orchestrator.run.distributed import _MonitorFeed
 
     class Shows:
         def __init__(self):
@@ -568,8 +568,8 @@ def test_the_monitor_feed_hands_health_to_a_monitor_that_has_it_and_survives_one
 
 
 def test_the_in_process_run_gives_the_monitor_its_health_samples(tmp_path):
-    from orchestrator.api import run_inproc_to_dir
-    from orchestrator.runner import make_meta
+    from zflock.api import run_inproc_to_dir
+    from orchestrator.run.runner import make_meta
 
     class Mon:
         def __init__(self):
@@ -596,7 +596,7 @@ def test_the_in_process_run_gives_the_monitor_its_health_samples(tmp_path):
 
 
 def test_the_watchdog_knows_the_pause_it_asked_for_and_the_pace(tmp_path):
-    from orchestrator.distributed import DistributedRun
+    from orchestrator.run.distributed import DistributedRun
 
     sc = _scenario(10.0, "runtime.round_timeout_s=1")
 
@@ -762,7 +762,7 @@ def test_keys_on_a_terminal_pause_step_and_resume_the_run(tmp_path, mode, run_id
     """Space pauses (the progress line says where, the live view's logs too), n runs one
     round, space resumes, and the run ends ok with the unpaused run's numbers."""
     from distributed_helpers import inproc_run
-    from orchestrator.compare import compare_runs
+    from zflock.analysis.compare import compare_runs
 
     out = tmp_path / "run"
     extra = ["--inproc"] if mode == "inproc" else ["--run-id", run_ids("keys")]

@@ -396,7 +396,7 @@ def test_the_store_from_the_batch_blocks_is_the_store_from_the_records(tmp_path,
     """``write_many(records, columns)`` (the blocks ``unpack_records`` hands out) stores
     what ``write_many(records)`` stores, byte for byte, across chunk boundaries and with
     rounds skipped (``log_every``)."""
-    from orchestrator.runlog import RunLogWriter, open_run
+    from zflock.store import RunLogWriter, open_run
 
     sc = scenario(4, 60, FAULTS + ["runtime.on_follower_loss='drift'"])
     dims = wire.Dims.of(sc)

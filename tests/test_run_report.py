@@ -7,7 +7,7 @@ import os
 import re
 
 from conftest import zflock
-from orchestrator.progress import PLAIN_INTERVAL_S, RunProgress
+from orchestrator.run.progress import PLAIN_INTERVAL_S, RunProgress
 
 PLAIN = re.compile(r"^round (\d+)/(\d+) \((\d+) %\)  t = [\d.]+ s  \d+ rounds/s  elapsed [\d.]+ s")
 NOT_A_TERMINAL = {k: v for k, v in os.environ.items() if k not in ("FORCE_COLOR", "TTY_COMPATIBLE")}

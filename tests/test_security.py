@@ -21,8 +21,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from conftest import make_scenario
 from distributed_helpers import distributed_run, inproc_run
-from orchestrator.compare import compare_runs
-from orchestrator.inproc import iter_rounds
+from zflock.analysis.compare import compare_runs
+from orchestrator.run.inproc import iter_rounds
 from zflock.core.types import AgentOutput
 from zflock.net import wire
 from zflock.net.keys import RunKeys

@@ -1,4 +1,4 @@
-"""The run's store (orchestrator/runlog.py): what goes in comes back bit for bit, through our
+"""The run's store (zflock/store/): what goes in comes back bit for bit, through our
 reader and through the users' tools (zarr, xarray); extra record keys are stored; a killed
 writer leaves every flushed round readable; the streamed summary equals the one computed
 from whole arrays; memory does not depend on the run's length; a full disk is one line."""
@@ -16,11 +16,12 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, make_scenario, zflock
-from orchestrator import figures, metrics, runlog
-from orchestrator.compare import compare_readers, compare_runs
-from orchestrator.inproc import iter_rounds
-from orchestrator.runlog import RunLogWriter, StoreError, open_run, read_records, stack_records
-from orchestrator.runner import SUMMARY_ROOM, finalize, make_meta, prepare_run_dir, summarise_run
+from zflock import store as runlog
+from zflock.analysis import figures, metrics
+from zflock.analysis.compare import compare_readers, compare_runs
+from orchestrator.run.inproc import iter_rounds
+from zflock.store import RunLogWriter, StoreError, open_run, read_records, stack_records
+from orchestrator.run.runner import SUMMARY_ROOM, finalize, make_meta, prepare_run_dir, summarise_run
 
 SHORT = ["scenario.duration_s=6", "scenario.dt_s=0.02"]  # 300 rounds of paper-case-3
 
@@ -80,7 +81,7 @@ def test_xarray_opens_the_store_as_one_dataset(tmp_path):
     # (a fill value of 0 / False made xarray mask them: k[0] NaN, adjacency an object array)
     assert ds["k"].dtype == np.int64 and ds["k"].values.tolist() == list(range(300))
     assert ds["adjacency"].dtype == bool
-    from orchestrator.runlog import open_run as zflock_open
+    from zflock.store import open_run as zflock_open
 
     assert _same(ds["adjacency"].values, zflock_open(tmp_path).array("adjacency"))
 
@@ -165,7 +166,7 @@ def test_streamed_summary_equals_the_one_from_whole_arrays(tmp_path, monkeypatch
     sc = make_scenario(case, overrides)
     recs = list(iter_rounds(sc))
     _write(tmp_path, recs, sc, chunk_rows=64)
-    monkeypatch.setattr(runlog, "BLOCK_BYTES", 20_000)  # many small blocks: every block boundary is crossed
+    monkeypatch.setattr(runlog.reader, "BLOCK_BYTES", 20_000)  # many small blocks: every block boundary is crossed
     run = open_run(tmp_path)
     assert len(list(run.iter_blocks(["q", "alpha"]))) > 3
     streamed = summarise_run(run, sc, "inproc", 1.0, None)
@@ -209,7 +210,7 @@ def _traced_peak(tmp_path: Path, rounds: int, trace: bool = True) -> int:
 
 def _retained_peaks(tmp: str) -> tuple[int, int]:
     """(peak at 256 rounds, peak at 768 rounds), measured in this interpreter."""
-    runlog.BLOCK_BYTES = 1
+    runlog.reader.BLOCK_BYTES = 1
     figures.POINTS = 50
     tmp_path = Path(tmp)
     _traced_peak(tmp_path / "warm", 256, trace=False)  # first-use allocations (imports, caches) untraced

@@ -1,4 +1,4 @@
-"""The store's flush (orchestrator/runlog.py): a flush before a chunk is full appends the new
+"""The store's flush (zflock/store/): a flush before a chunk is full appends the new
 rows to the chunk's tail file and rewrites nothing; a writer that stops at any point (killed,
 no close) leaves every flushed round readable, through our reader, also when its last append
 was cut short; batches written at once (``write_many``, telemetry's path) store the same
@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from conftest import make_scenario
-from orchestrator.inproc import iter_rounds
-from orchestrator.runlog import FLUSH_BYTES, RunLogWriter, open_run, read_records, tail_name
-from orchestrator.runner import make_meta
+from orchestrator.run.inproc import iter_rounds
+from zflock.store import FLUSH_BYTES, RunLogWriter, open_run, read_records, tail_name
+from orchestrator.run.runner import make_meta
 
 SHORT = ["scenario.duration_s=6", "scenario.dt_s=0.02"]  # 300 rounds of paper-case-3
 

@@ -1,4 +1,4 @@
-"""Sweeps (orchestrator/sweep.py): a point is the single run with the same overrides, bit
+"""Sweeps (zflock/sweeps.py): a point is the single run with the same overrides, bit
 for bit; seeds only where the scenario draws random numbers; resumable; one table."""
 import json
 from pathlib import Path
@@ -8,7 +8,7 @@ import pytest
 
 import zflock
 from conftest import zflock as zflock_cli
-from orchestrator.sweep import SweepTable, _theorem2_bound, parse_grid, read_table
+from zflock.sweeps import SweepTable, _theorem2_bound, parse_grid, read_table
 from zflock.core.scenario import read_raw
 
 TIMING = {"wall_s", "startup_s", "loop_s", "rounds_per_s", "mode"}
@@ -188,7 +188,7 @@ _CREDENTIALS_PROBE = r"""
 import sys
 from distributed import Client
 from distributed.security import Security
-from orchestrator.sweep import _make_client
+from zflock.sweeps import _make_client
 
 client, cluster = _make_client(1, None)
 try:
@@ -260,7 +260,7 @@ def test_a_script_that_sweeps_without_a_main_guard_is_told_the_cure(tmp_path):
 
 
 def test_the_sweep_figure_names_its_y_axis_with_its_unit(tmp_path, monkeypatch):
-    from orchestrator import sweep as sweep_mod
+    from zflock import sweeps as sweep_mod
 
     labels = []
     import matplotlib.axes

@@ -6,7 +6,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from orchestrator import runlog
+from zflock import store as runlog
 from zflock.net import wire
 from zflock.net.keys import KeyExprError, RunKeys, check_run_id, parse_process_name, process_name
 from zflock.core.types import AgentOutput, LeaderState, Measurement
@@ -351,7 +351,7 @@ def _cycles_of_30_rounds() -> int:
     import gc
 
     from agent.law import agent_init, agent_params_from_scenario, agent_step
-    from orchestrator.inproc import iter_rounds
+    from orchestrator.run.inproc import iter_rounds
     from plant.dynamics import measure, plant_init
     from leader.trajectories import leader_params_from_scenario, leader_state
     from zflock.core.scenario import load_scenario

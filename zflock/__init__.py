@@ -6,10 +6,12 @@
     result.summary["final_velocity_error"]; result.arrays["q"]
 
     zflock.load, zflock.run, zflock.open_run, zflock.sweep   the Python API (docs/api.md;
-                                                  orchestrator/api.py, orchestrator/sweep.py)
+                                                  zflock/api.py, zflock/sweeps.py)
     zflock.ZflockError   the base of every error zflock raises on purpose: UsageError (a
                   ValueError: input to fix), RunError (a RuntimeError), ProtocolError
                   (zflock/errors.py; docs/api.md, "Errors")
+    zflock.store  a run directory's store: open_run, RunReader, the writer (zflock/store/)
+    zflock.analysis  metrics, compare, the reference closed loop, figures
     zflock.core   the pure core (models, potentials, graph, scenario, log record)
     zflock.net    the network shell (wire schema, key expressions, transport, role loop)
 
@@ -19,12 +21,12 @@ Zenoh or Rerun; tests/test_layout.py).
 __version__ = "0.1.0"
 
 _API = {
-    "load": "orchestrator.api",
-    "run": "orchestrator.api",
-    "open_run": "orchestrator.api",
-    "override_text": "orchestrator.api",
-    "RunResult": "orchestrator.api",
-    "RunInterrupted": "orchestrator.api",
+    "load": "zflock.api",
+    "run": "zflock.api",
+    "open_run": "zflock.api",
+    "override_text": "zflock.api",
+    "RunResult": "zflock.api",
+    "RunInterrupted": "zflock.api",
     "CliError": "zflock.errors",  # the old name of UsageError, the same class
     "ZflockError": "zflock.errors",
     "UsageError": "zflock.errors",
@@ -32,8 +34,8 @@ _API = {
     "ProtocolError": "zflock.errors",
     "ScenarioError": "zflock.core.scenario",
     "Scenario": "zflock.core.scenario",
-    "sweep": "orchestrator.sweep",
-    "SweepResult": "orchestrator.sweep",
+    "sweep": "zflock.sweeps",
+    "SweepResult": "zflock.sweeps",
 }
 
 __all__ = ["__version__", *_API]

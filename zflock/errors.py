@@ -20,7 +20,7 @@ would (``pass overwrite=True``), so that the one line ``zflock`` prints can say
 ``--out DIR: ...`` and ``pass --overwrite`` instead.
 
 Not errors, and so not ZflockErrors: the exceptions that carry a stop through the stack,
-each caught where it ends — ``orchestrator.api.RunInterrupted`` (a ``KeyboardInterrupt``:
+each caught where it ends — ``zflock.api.RunInterrupted`` (a ``KeyboardInterrupt``:
 Ctrl-C or SIGTERM during a run), ``zflock.net.roleproc.Stopped`` (a role process's stop
 signal) and ``plant.process.Abort`` (the plant's round loop ending a run it reports as
 failed; it never leaves the plant).

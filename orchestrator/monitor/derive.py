@@ -14,7 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
-from orchestrator.metrics import agent_positions, min_pair_distance, velocity_errors
+from zflock.analysis.metrics import agent_positions, min_pair_distance, velocity_errors
 from zflock.core.graph import lambda_min_H_rows
 from zflock.errors import RunError
 
@@ -359,7 +359,7 @@ _AGENT_KEYS = ("theta_hat", "alpha", "beta")
 _FAULT_SHAPES = {"dropped": lambda n: (n, n + 1), "delivered": lambda n: (n, n + 1), "saturated": lambda n: (n,),
                  "answered": lambda n: (n,)}
 CARRIED = ("velocity_error", "min_distance", "lambda_min_H", "lyapunov")
-"""Values a record may carry itself (e.g. from orchestrator.metrics); a carried value wins
+"""Values a record may carry itself (e.g. from zflock.analysis.metrics); a carried value wins
 over the one computed here."""
 
 

@@ -5,7 +5,7 @@ This package is the only part of the project that imports ``rerun`` (and only wh
 ``Monitor`` is opened in a mode other than ``off``).  It reads nothing from inside the
 plant: its input is the per-round log record (docs/design.md, "Log record") as it
 arrives in telemetry batches, or as a finished run's store replays it
-(orchestrator/replay.py), and the health samples the run's supervisor makes once a second.
+(orchestrator/monitor/replay.py), and the health samples the run's supervisor makes once a second.
 
 Entities ("round" is a sequence timeline, "sim_time" a duration timeline in seconds; every
 temporal row carries both; ``Plan.page_path`` / ``band_path`` name the series folders):
@@ -49,7 +49,7 @@ from orchestrator.monitor.derive import (
     edge_pairs, follower_colors, lambda_min_h, record_problem, run_starts, stack, theta_errors,
 )
 from orchestrator.monitor.viewers import normalise_url, port_open, spawn_native, start_web_server, stop_viewer
-from orchestrator.procgroup import lower_this_thread
+from orchestrator.run.procgroup import lower_this_thread
 
 log = logging.getLogger(__name__)
 
@@ -385,7 +385,7 @@ class Monitor:
             self.flush()
 
     def health(self, sample: dict) -> None:
-        """A health sample (orchestrator/distributed.py, the in-process run: once a second of
+        """A health sample (orchestrator/run/distributed.py, the in-process run: once a second of
         wall time) for the health views and the status line."""
         if self._rec is None or self._closed or not isinstance(sample, dict):
             return

@@ -20,7 +20,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from orchestrator.monitor.derive import MonitorError
-from orchestrator.procgroup import stop_groups
+from orchestrator.run.procgroup import stop_groups
 from zflock.net.ports import free_port, port_open
 
 VIEWER_STOP = ((signal.SIGINT, 5.0), (signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0))

@@ -29,7 +29,7 @@ k .. k₂−1 were lost, None if it never ended.  ``OutageTracker`` derives the 
 per-round ``answered`` arrays (the distributed run's orchestrator from the telemetry it
 checks, the in-process run from its own records), so a run's outages are what its log
 shows.  ``OutageSchedule`` is the same list read back: the in-process run replays it
-(orchestrator/inproc.py) and gives the distributed run's numbers bit for bit.
+(orchestrator/run/inproc.py) and gives the distributed run's numbers bit for bit.
 """
 from __future__ import annotations
 

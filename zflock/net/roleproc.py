@@ -159,7 +159,7 @@ class RoleSetupError(UsageError):
 
 _PRELOADED: dict = {}
 """(scenario path, its bytes' SHA-256, overrides) -> Scenario, filled by ``preload_role_inputs``
-in the fork server before it forks a role (orchestrator/forkserver.py)."""
+in the fork server before it forks a role (orchestrator/run/forkserver.py)."""
 
 
 def _scenario_key(path, overrides) -> tuple | None:

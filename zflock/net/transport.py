@@ -348,7 +348,7 @@ _gate_fd: int | None = None
 
 
 def hold_first_session(gate_fd: int) -> None:
-    """In a child of the fork server's held batch (orchestrator/forkserver.py): this
+    """In a child of the fork server's held batch (orchestrator/run/forkserver.py): this
     process's first session opens only once the batch is released (EOF on ``gate_fd``).
     Everything before — its flags, scenario, controller, session config and access
     control, ≈ 9 ms of CPU a follower — runs while the server is still forking, on the

@@ -232,7 +232,7 @@ def unpack_records(packed: Sequence[bytes], dims: Dims, columns: dict | None = N
 
     ``columns``, if given, gets those blocks when every record of the batch was decoded
     so and none is final: key → array whose row j is record j's value, for each key all
-    the records carry (orchestrator/runlog.py ``write_many`` stores them in one copy)."""
+    the records carry (zflock/store/ ``write_many`` stores them in one copy)."""
     ext = _codec()
     decode = getattr(ext, "decode_records", None) if ext is not None else None
     packed = list(packed)

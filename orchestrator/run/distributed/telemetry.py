@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from orchestrator.runlog import StoreError
+from zflock.store import StoreError
 from zflock.core.outages import ANSWERED_KEY, OutageTracker
 from zflock.net import wire
 

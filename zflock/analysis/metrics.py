@@ -1,4 +1,4 @@
-"""Figures of merit computed from a run's logged arrays (orchestrator/runlog.py layout).
+"""Figures of merit computed from a run's logged arrays (zflock/store/ layout).
 
 * velocity error          e_i(t_k) = ||q̇_i − q̇_0||                         [m/s]
 * minimum pair distance   min over all agent pairs (leader included)          [m]

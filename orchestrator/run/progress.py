@@ -12,7 +12,7 @@ slow run prints every 10 s, a fast one at most every 5 s, never two lines at onc
 last line, at the end of the run, is always printed.
 
 A paused run shows "paused at round k" (on the bar; as a line elsewhere), a paced one its
-pace ("×2"); with keys read on the terminal (orchestrator/console.py) a one-line key hint
+pace ("×2"); with keys read on the terminal (orchestrator/run/console.py) a one-line key hint
 is printed above the bar once the rounds begin (``show_hint``).
 """
 from __future__ import annotations

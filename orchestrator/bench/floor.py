@@ -1,6 +1,6 @@
 """The bare Zenoh floor: the distributed run's message pattern with no math.
 
-Same processes and topology as ``orchestrator/distributed.py`` — a hub in the plant's
+Same processes and topology as ``orchestrator/run/distributed.py`` — a hub in the plant's
 place (listening), a leader echo and N follower echoes, each connected to the hub and to
 the calling (orchestrator) process — the same keys, the same Zenoh configuration and
 publisher settings, the same readiness (liveliness + matching, no sleeps) and the same
@@ -14,7 +14,7 @@ can reach on this machine.  Its processes are secured like the runtime's (their 
 mutual TLS, the runtime's access control under the runtime's process names) unless
 ``--security off``, so the floor and the runtime pay the same for it.
 
-    python -m orchestrator.floor --followers 16 --rounds 2000
+    python -m orchestrator.bench.floor --followers 16 --rounds 2000
 """
 from __future__ import annotations
 
@@ -185,9 +185,9 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
     """Launch hub + leader echo + ``followers`` echoes, return the hub's measurement:
     ``{"rounds_per_s", "wall_s", "peak_rss_mb"}`` (peak RSS of the largest process).
     The processes are started as the runtime's are: forked from a fork server
-    (orchestrator/forkserver.py) unless ``forkserver`` is False, and secured as the
+    (orchestrator/run/forkserver.py) unless ``forkserver`` is False, and secured as the
     runtime's are (mutual TLS and access control) unless ``security`` is False."""
-    from orchestrator.procgroup import signal_groups
+    from orchestrator.run.procgroup import signal_groups
 
     opts = opts or ZenohOptions()
     run_id = f"floor-{followers}-{int(time.time() * 1000) % 10**9}"
@@ -214,16 +214,16 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
         procs = []
         try:
             if forkserver and hasattr(os, "fork"):
-                from orchestrator.forkserver import ForkServer
+                from orchestrator.run.forkserver import ForkServer
 
                 server = ForkServer(run_id, env, sys.executable, Path(tmp) / "forkserver.err")
                 for name, argv in argvs:
-                    procs.append(server.spawn(name, "orchestrator.floor", argv, outs[name],
+                    procs.append(server.spawn(name, "orchestrator.bench.floor", argv, outs[name],
                                               outs[name] if name == "hub" else None))
             else:
                 for name, argv in argvs:
                     with open(outs[name], "wb") as f:
-                        procs.append(subprocess.Popen([sys.executable, "-m", "orchestrator.floor"] + argv,
+                        procs.append(subprocess.Popen([sys.executable, "-m", "orchestrator.bench.floor"] + argv,
                                                       stdout=f, stderr=f if name == "hub" else subprocess.DEVNULL,
                                                       env=env, start_new_session=True))
             procs[0].wait(timeout=timeout_s)
@@ -256,7 +256,7 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m orchestrator.floor", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m orchestrator.bench.floor", description=__doc__.splitlines()[0])
     ap.add_argument("--run", default=None)
     ap.add_argument("--followers", type=int, default=4)
     ap.add_argument("--rounds", type=int, default=1000)

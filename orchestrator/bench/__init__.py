@@ -1,5 +1,5 @@
 """``zflock bench``: rounds per second for N followers — distributed, in-process, and the
-bare Zenoh floor (orchestrator/floor.py: the same fan-out/fan-in between the same number
+bare Zenoh floor (orchestrator/bench/floor.py: the same fan-out/fan-in between the same number
 of processes, no math) — measured in one invocation, on one machine state.
 
     zflock bench [--followers 4 16 64 256] [--rounds R] [--repeat K] [--security on|off|both] [--json FILE]
@@ -12,7 +12,7 @@ leader above the top row.  Rates:
 * distributed: rounds / the plant's own timing of its round loop (from round 0 to the
   last round; process start-up and readiness excluded), all processes as in ``zflock run``
   (telemetry collected and validated, log written);
-* inproc: ``orchestrator.inproc.iter_rounds`` in a fresh process, every record packed
+* inproc: ``orchestrator.run.inproc.iter_rounds`` in a fresh process, every record packed
   as for the log (no disk);
 * zenoh-floor: the floor's hub timing of its loop, with payloads of the size of this
   scenario's real measurement, control and leader-batch messages, and its leader batch.
@@ -24,7 +24,7 @@ ways in turn and prints what mutual TLS + access control cost per round.
 
 Peak memory is the largest ``VmHWM`` among the processes of that measurement.  The floor's
 processes and the run's are started the same way: forked from a fork server
-(orchestrator/forkserver.py), or with ``--no-forkserver`` as fresh interpreters.
+(orchestrator/run/forkserver.py), or with ``--no-forkserver`` as fresh interpreters.
 """
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def message_sizes(sc) -> dict:
 
 def _inproc_child(n: int, rounds: int) -> None:
     """Run in a fresh process: print {"rounds_per_s", "peak_rss_mb"}."""
-    from orchestrator.inproc import iter_rounds
+    from orchestrator.run.inproc import iter_rounds
     from zflock.net.roleproc import peak_rss_mb
     from zflock.net.wire import pack_record
 
@@ -155,7 +155,7 @@ def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True, securit
     """``run_floor`` with the real message sizes of the scaled scenario for ``n``
     followers, secured as the runtime is unless ``security`` is False; ``floor_kw`` goes
     to ``run_floor`` (e.g. synthetic work)."""
-    from orchestrator.floor import run_floor
+    from orchestrator.bench.floor import run_floor
 
     sizes = message_sizes(scaled_scenario(n, 10))
     return {**run_floor(n, rounds, opts=opts, forkserver=forkserver, security=security, **sizes, **floor_kw),

@@ -29,16 +29,16 @@ from typing import Callable, Iterable
 
 import zenoh
 
-from orchestrator.distributed.health import HealthReporter
-from orchestrator.distributed.eventlog import EVENT_LINES_PER_S, EventIntake, EventLog  # noqa: F401
-from orchestrator.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
-from orchestrator.distributed.claims import CLAIM_CONFIRM_S, Claim, EndClaims, claimed_batches  # noqa: F401
-from orchestrator.distributed.steering import PlantSteering
-from orchestrator.distributed.network import DistributedError, RunNetwork, endpoint_for_children  # noqa: F401
-from orchestrator.distributed.telemetry import TelemetryIntake
-from orchestrator.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed  # noqa: F401
-from orchestrator.progress import RunProgress
-from orchestrator.runlog import RunLogWriter, StoreError
+from orchestrator.run.distributed.health import HealthReporter
+from orchestrator.run.distributed.eventlog import EVENT_LINES_PER_S, EventIntake, EventLog  # noqa: F401
+from orchestrator.run.distributed.children import GRACE_FAILED_S, GRACE_S, Child, Children, process_state  # noqa: F401
+from orchestrator.run.distributed.claims import CLAIM_CONFIRM_S, Claim, EndClaims, claimed_batches  # noqa: F401
+from orchestrator.run.distributed.steering import PlantSteering
+from orchestrator.run.distributed.network import DistributedError, RunNetwork, endpoint_for_children  # noqa: F401
+from orchestrator.run.distributed.telemetry import TelemetryIntake
+from orchestrator.run.distributed.feed import MONITOR_BACKLOG, MONITOR_BACKLOG_BYTES, MonitorFeed  # noqa: F401
+from orchestrator.run.progress import RunProgress
+from zflock.store import RunLogWriter, StoreError
 from zflock.core.outages import records_answered
 from zflock.net import wire
 from zflock.net.inbox import Gate, Inbox, RejectLog
@@ -129,7 +129,7 @@ class DistributedRun:
                               forkserver=forkserver, log_line=self._log_line)
         self.children = self.procs.procs  # name -> Child (children.py), the current process of each
         self.result.restarts = self.procs.restarts
-        self.key_control = control  # orchestrator/console.py RunControl: the keys, bound once the rounds begin
+        self.key_control = control  # orchestrator/run/console.py RunControl: the keys, bound once the rounds begin
         self.steer = PlantSteering(run_id, sc.dt_s, pace, start_paused, log_line=self._log_line,
                                    keys_active=lambda: self.key_control is not None and self.key_control.active)
         self.display: RunProgress | None = None
@@ -223,7 +223,7 @@ class DistributedRun:
     # ------------------------------------------------------------------ pace, pause, health
 
     def key(self, ch: str) -> None:
-        """A key pressed on the terminal (orchestrator/console.py; any thread): acted on by
+        """A key pressed on the terminal (orchestrator/run/console.py; any thread): acted on by
         the run's main thread."""
         self.inbox.put("key", ch)
 

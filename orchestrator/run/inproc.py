@@ -111,7 +111,7 @@ def run_inproc(sc: Scenario, sink: Callable[[dict], None], rounds: int | None = 
     """Run the scenario in-process, handing every record to ``sink``; returns rounds run;
     ``outages``: a schedule of lost followers to replay; ``before_round(k)``, if given, is
     called before round k is run (k = rounds: before the final record) — the pace and the
-    pause wait there (orchestrator/api.py), which changes no number."""
+    pause wait there (zflock/api.py), which changes no number."""
     done = 0
     records = iter_rounds(sc, rounds, outages)
     if before_round is not None:

@@ -2,7 +2,7 @@
 
     zflock compare RUN_A RUN_B [--tol 0]
 
-Both runs' stores (orchestrator/runlog.py) are read block by block (memory does not grow
+Both runs' stores (zflock/store/) are read block by block (memory does not grow
 with the runs' length) and matched by round k.  For every quantity (t, q, qd, q0, qd0,
 qdd0, u, v, v_dot, s, theta_hat, alpha, beta, and any extra one both hold) the largest
 |a − b| over the common rounds is reported; ``neighbours`` (the stored adjacency) count
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orchestrator.runlog import RunReader, open_run
+from zflock.store import RunReader, open_run
 from zflock.core.record import CONTROL_KEYS, STATE_KEYS
 
 QUANTITIES = ("t",) + STATE_KEYS + CONTROL_KEYS

@@ -22,8 +22,8 @@ One sample (``SAMPLE_KEYS``, exactly these keys, in both run modes)::
     kernels            "compiled" | "python"   which forms of the per-round kernels run
 
 The distributed run builds it from the plant's latest "health" event (zflock/net/wire.py
-``HEALTH_FIELDS``) and its own sampling of its children (orchestrator/distributed.py
-``_tick``); the in-process run from its own loop (orchestrator/api.py).
+``HEALTH_FIELDS``) and its own sampling of its children (orchestrator/run/distributed.py
+``_tick``); the in-process run from its own loop (zflock/api.py).
 """
 from __future__ import annotations
 

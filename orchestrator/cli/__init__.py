@@ -3,7 +3,7 @@
     zflock run SCENARIO [--inproc] [--out DIR [--overwrite]] [--duration S] [--dt S] [--set F=V ...]
                         [--rerun save|spawn|serve|off|connect URL] [--pace X] [--start-paused]
                       (on a terminal: space pauses and resumes, n steps a round, s a simulated
-                      second, + and - double and halve the pace: orchestrator/console.py)
+                      second, + and - double and halve the pace: orchestrator/run/console.py)
     zflock scenarios                  list the shipped scenarios
     zflock sweep SCENARIO --grid F=V1,V2 [--grid ...] [--seeds K] [--workers W] --out DIR
                                       a grid of runs on Dask into one table (results.parquet)
@@ -95,7 +95,7 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 
 
 def _load(args):
-    from orchestrator.api import load
+    from zflock.api import load
 
     return load(args.scenario, duration_s=args.duration, dt_s=args.dt, overrides=args.overrides)
 
@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_view)
 
     try:
-        from orchestrator import cli_roles
+        from orchestrator.cli import roles as cli_roles
     except ImportError:  # pragma: no cover - the distributed runtime is part of the package
         cli_roles = None
     if cli_roles is not None:
@@ -187,17 +187,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _rerun_mode(values: list[str]) -> tuple[str, str | None]:
-    from orchestrator.api import rerun_mode
+    from zflock.api import rerun_mode
 
     return rerun_mode(values)
 
 
 def cmd_run(args) -> int:
-    """``zflock run``: ``zflock.load`` and ``zflock.run`` (orchestrator/api.py), printed."""
-    from orchestrator import api
-    from orchestrator.runner import default_run_dir, new_run_id
+    """``zflock run``: ``zflock.load`` and ``zflock.run`` (zflock/api.py), printed."""
+    from zflock import api
+    from orchestrator.run.runner import default_run_dir, new_run_id
 
-    from orchestrator.console import KeyReader, RunControl
+    from orchestrator.run.console import KeyReader, RunControl
     from zflock.net.cliargs import parse_pace
 
     pace = parse_pace(args.pace)  # a UsageError naming --pace and the text
@@ -205,7 +205,7 @@ def cmd_run(args) -> int:
     rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
     options = {}
     if not args.inproc:
-        from orchestrator.cli_roles import distributed_options_from_cli
+        from orchestrator.cli.roles import distributed_options_from_cli
 
         options = distributed_options_from_cli(args)  # a bad --zenoh-config fails before the run directory exists
 
@@ -248,8 +248,8 @@ def cmd_run(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    """``zflock sweep``: ``zflock.sweep`` (orchestrator/sweep.py), printed."""
-    from orchestrator.sweep import sweep
+    """``zflock sweep``: ``zflock.sweep`` (zflock/sweeps.py), printed."""
+    from zflock.sweeps import sweep
 
     res = sweep(args.scenario, args.grid, out=args.out, seeds=args.seeds, workers=args.workers,
                 duration_s=args.duration, dt_s=args.dt, overrides=args.overrides, scheduler=args.scheduler,
@@ -390,14 +390,14 @@ def _duration_note(sc) -> str | None:
 
 def _warn_assumptions(sc) -> None:
     """One line on stderr per assumption of the theorems the scenario breaks."""
-    from orchestrator.metrics import theorem_assumptions
+    from zflock.analysis.metrics import theorem_assumptions
 
     for text in theorem_assumptions(sc)["warnings"]:
         print(f"zflock: warning: {text}", file=sys.stderr)
 
 
 def cmd_check(args) -> int:
-    from orchestrator.metrics import graph_check
+    from zflock.analysis.metrics import graph_check
 
     sc = _load(args)
     chk = graph_check(sc)
@@ -435,9 +435,9 @@ def cmd_check(args) -> int:
 
 
 def cmd_view(args) -> int:
-    from orchestrator.replay import replay_run
+    from orchestrator.monitor.replay import replay_run
 
-    from orchestrator.runlog import open_run
+    from zflock.store import open_run
 
     mode, url = _rerun_mode(args.rerun)
     if mode == "off":

@@ -1,6 +1,6 @@
 """``zflock view RUN_DIR``: replay a finished run's log into Rerun.
 
-The run's store (``store.zarr``, read block by block by ``orchestrator.runlog``, so memory
+The run's store (``store.zarr``, read block by block by ``zflock.store``, so memory
 does not grow with the run) goes, as per-round records, to the same ``Monitor`` a live run
 uses, in large batches (one ``send_columns`` per entity per batch, not one call per value),
 so a replay shows what the live view showed.  A store the writer did not close (a killed
@@ -73,10 +73,10 @@ def replay_records(
 
 
 def replay_run(run_dir: Path, mode: str = "save", url: str | None = None, focus: int | None = None) -> Path | None:
-    """Replay ``run_dir``: its records and meta (``orchestrator.runlog``), and, when the
+    """Replay ``run_dir``: its records and meta (``zflock.store``), and, when the
     resolved ``scenario.toml`` is there, the Lyapunov function V attached to each record
     as ``lyapunov`` by the same ``metrics.LyapunovTracker`` the live view uses."""
-    runlog = importlib.import_module("orchestrator.runlog")  # looked up at call time (tests substitute it)
+    runlog = importlib.import_module("zflock.store")  # looked up at call time (tests substitute it)
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise MonitorError(f"no run directory {run_dir}")
@@ -131,7 +131,7 @@ def _lyapunov_tracker(run_dir: Path, notes: list[str]):
         notes.append("V not shown: no scenario.toml in the run directory")
         return None
     try:
-        from orchestrator.metrics import LyapunovTracker
+        from zflock.analysis.metrics import LyapunovTracker
         from zflock.core.scenario import load_scenario
 
         return LyapunovTracker(load_scenario(toml))

@@ -4,7 +4,7 @@ A role process spends ~0.25 s of CPU before it does anything: the interpreter st
 imports numpy, msgpack, zenoh and zflock.  With 64 followers on 2 cores that is most of a
 run's start-up.  The orchestrator therefore starts one fork server per run,
 
-    python -m orchestrator.forkserver --run RUN_ID
+    python -m orchestrator.run.forkserver --run RUN_ID
 
 which imports the three role modules once (single-threaded: ``OPENBLAS_NUM_THREADS=1``,
 so forking is safe) and then, for each request on its stdin, forks a child that becomes
@@ -55,9 +55,9 @@ import traceback
 from pathlib import Path
 from zflock.errors import RunError
 
-MODULES = ("agent.process", "leader.process", "plant.process", "orchestrator.floor")
+MODULES = ("agent.process", "leader.process", "plant.process", "orchestrator.bench.floor")
 """What a child may run (its ``main(argv)``); all imported once by the server.  The bare
-floor (orchestrator/floor.py) starts its processes the same way as the runtime."""
+floor (orchestrator/bench/floor.py) starts its processes the same way as the runtime."""
 ENV = {"OPENBLAS_NUM_THREADS": "1"}
 """Environment the server needs (numpy's BLAS must not start threads before a fork)."""
 
@@ -143,7 +143,7 @@ def _preload(req: dict) -> None:
     (most of it copy-on-write faults on pages its earlier children share)."""
     module = sys.modules.get(req["module"])
     build = getattr(module, "build_parser", None)
-    if build is not None and req["module"] != "orchestrator.floor":
+    if build is not None and req["module"] != "orchestrator.bench.floor":
         key = _preload_key(req)
         if key == _preloaded_for[0]:
             return
@@ -313,7 +313,7 @@ class ForkServer:
         self._procs: dict[int, ForkedProcess] = {}
         self._early: dict[int, int] = {}  # exits reported before the pid reply was handled
         self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen([python, "-m", "orchestrator.forkserver", "--run", run_id],
+        self.proc = subprocess.Popen([python, "-m", "orchestrator.run.forkserver", "--run", run_id],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log,
                                      env={**env, **ENV}, start_new_session=True, close_fds=True)
         self._reader = threading.Thread(target=self._read, name="zflock-forkserver", daemon=True)
@@ -423,7 +423,7 @@ class ForkServer:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m orchestrator.forkserver", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m orchestrator.run.forkserver", description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, help="the run id (so the server and its children are found by it)")
     ap.parse_args(argv)
     return serve()

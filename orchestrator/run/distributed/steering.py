@@ -21,13 +21,13 @@ MAX_FOREIGN = 20
 
 class PlantSteering:
     """``send(cmd, value)`` a control; ``on_key(ch, rate)`` what a terminal key asks
-    (orchestrator/console.py); ``on_plant(stats)`` what the plant says it did;
+    (orchestrator/run/console.py); ``on_plant(stats)`` what the plant says it did;
     ``hold_cause()`` why the plant holds its rounds when that is not as asked.
 
     ``pace`` (× real time, None: as fast as it goes) and ``paused_asked`` are what this
     orchestrator asked for; ``plant_paused`` the plant's last "paused" stats while it
     says it is paused; ``foreign`` what it says controls this orchestrator did not send did.
-    ``display`` (orchestrator/progress.py) shows the pace and the pause; ``log_line``
+    ``display`` (orchestrator/run/progress.py) shows the pace and the pause; ``log_line``
     writes to events.log; ``keys_active()`` says whether a terminal's keys could resume a
     plant started paused by hand."""
 
@@ -60,7 +60,7 @@ class PlantSteering:
     def on_key(self, ch: str, rate: float | None, last_k: int) -> bool:
         """A key pressed on the terminal; ``rate`` how fast the run goes now, × real time.
         True if a control was sent (the watchdog's clock restarts)."""
-        from orchestrator.console import actions_for_key
+        from orchestrator.run.console import actions_for_key
 
         sent = False
         for cmd, value in actions_for_key(ch, paused=self.paused_asked, pace=self.pace, rate=rate, dt_s=self.dt_s):

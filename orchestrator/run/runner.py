@@ -10,9 +10,9 @@ import shutil
 import time
 from pathlib import Path
 
-from orchestrator import metrics
-from orchestrator.health import kernels_in_use
-from orchestrator.runlog import SUMMARY_NAME, StoreError, open_run
+from zflock.analysis import metrics
+from orchestrator.run.health import kernels_in_use
+from zflock.store import SUMMARY_NAME, StoreError, open_run
 from zflock.core.faults import FAULT_KEYS, FaultTally
 from zflock.core.scenario import Scenario, write_scenario
 from zflock.errors import UsageError
@@ -289,7 +289,7 @@ def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str |
         summary["store_incomplete"] = run.describe()
     if make_figures and run is not None:
         try:
-            from orchestrator import figures  # matplotlib (≈ 0.4–0.8 s to import): only when figures are made
+            from zflock.analysis import figures  # matplotlib (≈ 0.4–0.8 s to import): only when figures are made
 
             summary["figures"] = figures.write_all(run, sc, run_dir)
         except Exception as exc:  # a figure must never cost the run its summary

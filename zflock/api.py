@@ -6,7 +6,7 @@
     result.summary["final_velocity_error"]; result.arrays["q"]
     again = zflock.open_run(result.run_dir)       # a finished run directory, the same object
 
-``zflock run`` on the command line is these functions plus printing (orchestrator/cli.py):
+``zflock run`` on the command line is these functions plus printing (orchestrator/cli/):
 ``load`` is its ``SCENARIO --duration --dt --set``, ``run`` its run.  Every error they
 raise on purpose is a ``zflock.errors.ZflockError`` (zflock/errors.py): a ``UsageError``
 (a ``ValueError``) for input the caller can fix — ``ScenarioError`` names a field by its
@@ -116,7 +116,7 @@ def load(scenario: str | os.PathLike | Scenario | Mapping, *, duration_s: float 
 class RunArrays(Mapping):
     """The run's logged quantities by name, each a numpy array with one row per stored
     round (k, t, q, qd, q0, qd0, qdd0, adjacency, u, v, v_dot, s, theta_hat, alpha, beta,
-    and the fault keys of a run with impairments; the store's layout, orchestrator/runlog.py).
+    and the fault keys of a run with impairments; the store's layout, zflock/store/).
     Each is read from the run's store on first use and kept; ``reader`` is the store's
     ``RunReader`` (blocks of rows, the final record), opened on first use too."""
 
@@ -128,7 +128,7 @@ class RunArrays(Mapping):
     @property
     def reader(self):
         if self._reader is None:
-            from orchestrator.runlog import open_run
+            from zflock.store import open_run
 
             self._reader = open_run(self._run_dir)  # a StoreError (a RunError) names the path and the cause
         return self._reader
@@ -180,7 +180,7 @@ class RunResult:
 
     @property
     def reader(self):
-        """The run store's ``orchestrator.runlog.RunReader`` (``iter_blocks`` for runs too
+        """The run store's ``zflock.store.RunReader`` (``iter_blocks`` for runs too
         long to hold in memory)."""
         return self.arrays.reader
 
@@ -275,7 +275,7 @@ class LiveMonitor:
     LYAPUNOV_HZ = 25.0  # beyond 16 followers V is evaluated this often per simulated second (it is O(n²))
 
     def __init__(self, monitor, sc):
-        from orchestrator.metrics import LyapunovTracker
+        from zflock.analysis.metrics import LyapunovTracker
 
         self._monitor = monitor
         every = 1 if sc.n_followers <= 16 else max(1, int(round(1.0 / (self.LYAPUNOV_HZ * sc.dt_s))))
@@ -289,7 +289,7 @@ class LiveMonitor:
         self._monitor.event(text, level)
 
     def health(self, sample: dict) -> None:
-        """A health sample (orchestrator/health.py), for a wrapped monitor that shows them."""
+        """A health sample (orchestrator/run/health.py), for a wrapped monitor that shows them."""
         fn = getattr(self._monitor, "health", None)
         if fn is not None:
             fn(sample)
@@ -354,15 +354,15 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
                       control=None) -> RunOutcome:
     """Run in-process into ``run_dir``; ``outages``: an ``OutageSchedule`` to replay;
     ``pace``, ``start_paused``: as ``run``'s; ``control``: the keys
-    (orchestrator/console.py ``RunControl``), bound to the run's pacer."""
-    from orchestrator.console import SharedPacer
-    from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, call_health, make_sample
-    from orchestrator.inproc import run_inproc
+    (orchestrator/run/console.py ``RunControl``), bound to the run's pacer."""
+    from orchestrator.run.console import SharedPacer
+    from orchestrator.run.health import HEALTH_S, HealthLog, ProcessSampler, call_health, make_sample
+    from orchestrator.run.inproc import run_inproc
     from zflock.core.outages import ANSWERED_KEY, OutageTracker, records_answered
     from zflock.core.pacing import RoundTimes
-    from orchestrator.progress import RunProgress
+    from orchestrator.run.progress import RunProgress
     from plant.dynamics import NonFiniteInput
-    from orchestrator.runlog import RunLogWriter, StoreError
+    from zflock.store import RunLogWriter, StoreError
 
     t0 = time.perf_counter()
     writer = RunLogWriter(run_dir, meta)  # a StoreError: the run cannot start (run() says so, and cleans up)
@@ -373,7 +373,7 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
     display.set_pace(pace)
     done = 0
     tracker = OutageTracker(sc.n_followers) if (outages or records_answered(sc.runtime.on_follower_loss)) else None
-    # pace, pause, health (orchestrator/health.py): the loop's own timing, the keys acting on its pacer
+    # pace, pause, health (orchestrator/run/health.py): the loop's own timing, the keys acting on its pacer
     perf = time.perf_counter  # the loop's one clock (the pacer's too)
     pacing = SharedPacer(sc.dt_s, pace, paused=start_paused, clock=perf) if (
         pace is not None or start_paused or control is not None) else None
@@ -498,9 +498,9 @@ def run_inproc_to_dir(sc, run_dir: Path, meta: dict, monitor=None, progress: boo
 def run_distributed_to_dir(sc, run_dir: Path, run_id: str, meta: dict, monitor=None, progress: bool = False,
                            **options) -> RunOutcome:
     """Run as separate processes into ``run_dir``; ``options``: the keyword options of
-    ``orchestrator.distributed.run_distributed`` (``opts``, ``plant_listen``, ``external``,
+    ``orchestrator.run.distributed.run_distributed`` (``opts``, ``plant_listen``, ``external``,
     ``forkserver``, ...)."""
-    from orchestrator.distributed import run_distributed
+    from orchestrator.run.distributed import run_distributed
 
     t0 = time.perf_counter()
     # a run that cannot start raises its DistributedError (a RunError) or KeyExprError (a UsageError) as it is
@@ -549,13 +549,13 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     ``on_start(run_dir)`` is called once the directory is ready, before round 0.
     ``pace``: run at ``pace`` × real time (1 = real time; None, the default: as fast as it
     goes), in either mode, with the same numbers bit for bit (``--pace``; recorded in
-    meta.json).  ``control``: an ``orchestrator.console.RunControl`` whose keys pause, step
+    meta.json).  ``control``: an ``orchestrator.run.console.RunControl`` whose keys pause, step
     and pace the run as it goes (``zflock run`` on a terminal); ``start_paused`` starts the
     run paused at round 0 and needs one that reads keys (``control.active``).
     ``focus``: the follower whose sensing sphere and α_ij lines the live view draws
     (``--focus``; default 1).
     ``disk_check``: refuse a run whose planned store and recording would not fit in the
-    free space (``orchestrator.runner.check_disk``; False: start anyway, and stop when the
+    free space (``orchestrator.run.runner.check_disk``; False: start anyway, and stop when the
     disk is full with every round stored so far).
     ``outages`` (in-process only): replay a distributed run's lost followers — a finished
     run's directory or summary.json, or its ``faults.outages`` list (``zflock run --inproc
@@ -563,7 +563,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     bit (its scenario must be that run's, ``runs/RUN/scenario.toml``).
     ``distributed``: options of the distributed run (``opts`` a
     ``zflock.net.transport.ZenohOptions``, ``plant_listen``, ``external``, ``forkserver``;
-    ``orchestrator.distributed.DistributedRun``).
+    ``orchestrator.run.distributed.DistributedRun``).
 
     A run that fails mid-way returns its result (``ok`` False, ``error`` why), with every
     round it logged; Ctrl-C or SIGTERM raises ``RunInterrupted`` (a ``KeyboardInterrupt``)
@@ -571,7 +571,7 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     argument, named as the parameter: ``log_every = 0: ...``; a run directory that holds a
     run) or a ``RunError`` (a busy port, no display for the viewer), both ``ZflockError``,
     and leaves no run directory behind."""
-    from orchestrator.runner import (
+    from orchestrator.run.runner import (
         check_disk, finalize, make_meta, new_run_id, prepare_run_dir,
     )
 

@@ -1,4 +1,4 @@
-"""The distributed run's health samples, once a second (orchestrator/health.py says what a
+"""The distributed run's health samples, once a second (orchestrator/run/health.py says what a
 sample holds): the plant's latest "health" event (it is not written to events.log) with
 this orchestrator's sampling of every local process's CPU and memory, the monitor's
 backlog and every process's rejections — to ``logs/health.jsonl`` and the live view."""
@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from orchestrator.health import HEALTH_S, HealthLog, ProcessSampler, kernels_in_use, make_sample
+from orchestrator.run.health import HEALTH_S, HealthLog, ProcessSampler, kernels_in_use, make_sample
 
 
 class HealthReporter:

@@ -1,4 +1,4 @@
-"""The run's own processes: started — forked by the fork server (orchestrator/forkserver.py)
+"""The run's own processes: started — forked by the fork server (orchestrator/run/forkserver.py)
 or as fresh interpreters — each in its own process group with its stdout and stderr in
 ``logs/<name>.out|err``; watched; started again after a loss under
 ``runtime.on_follower_loss = "restart"`` (bounded attempts, doubling back-off, the old
@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
-from orchestrator.procgroup import signal_groups, stop_groups
+from orchestrator.run.procgroup import signal_groups, stop_groups
 
 if TYPE_CHECKING:
-    from orchestrator.forkserver import ForkedProcess
+    from orchestrator.run.forkserver import ForkedProcess
 
 GRACE_S = 5.0  # children's time to exit on their own after the run ends
 GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by itself)
@@ -29,7 +29,7 @@ GRACE_FAILED_S = 1.5  # ... after a failed run (a frozen child will not exit by 
 class Child:
     name: str
     cmd: list[str]
-    popen: "subprocess.Popen | ForkedProcess"  # ForkedProcess: a child of orchestrator/forkserver.py
+    popen: "subprocess.Popen | ForkedProcess"  # ForkedProcess: a child of orchestrator/run/forkserver.py
     out_path: Path
     err_path: Path
 
@@ -88,7 +88,7 @@ class Children:
     def start_forkserver(self) -> None:
         """The fork server, early: its imports overlap the credentials and the session."""
         if self.use_forkserver and self.forkserver is None:
-            from orchestrator.forkserver import ForkServer
+            from orchestrator.run.forkserver import ForkServer
 
             self.forkserver = ForkServer(self.run_id, self.env, self.python, self.logs / "forkserver.err")
 
@@ -110,7 +110,7 @@ class Children:
             planned.append((name, module, extra, endpoints, cmd, self.logs / f"{name}.out", self.logs / f"{name}.err"))
         forked = {}
         if self.use_forkserver:
-            from orchestrator.forkserver import ForkServer, ForkServerError
+            from orchestrator.run.forkserver import ForkServer, ForkServerError
 
             try:
                 if self.forkserver is None:

@@ -57,7 +57,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from orchestrator.api import Mode, MODES, override_text
+from zflock.api import Mode, MODES, override_text
 from zflock.core.scenario import ScenarioError, apply_overrides, parse_override, read_raw
 from zflock.errors import CliError, RunError, UsageError  # noqa: F401 - CliError: the name this module had
 
@@ -174,7 +174,7 @@ class Point:
 
 
 def _load_point(raw: dict, texts: list[str]):
-    from orchestrator.api import load
+    from zflock.api import load
 
     return load(raw, overrides=texts)
 
@@ -307,7 +307,7 @@ def run_point(task: dict) -> dict:
     """Run one point (on a Dask worker): load its scenario from the raw table and override
     texts, ``zflock.run`` it, and return its row.  An exception becomes a row with status
     "error" (the table says which point and why; the others go on)."""
-    from orchestrator import api
+    from zflock import api
 
     head = dict(task["head"])
     tail = {"digest": task["digest"], "overrides": list(task["overrides"]), "run_dir": task["out"]}
@@ -427,7 +427,7 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
     (with its figures) under ``out/runs/``; ``plot``: the summary field drawn against the
     first grid field; ``progress``: Dask's progress bar on a terminal, else a line per
     point; ``echo(text)``: where those lines go (default: stdout)."""
-    from orchestrator.api import _override_list
+    from zflock.api import _override_list
 
     _refuse_while_a_worker_starts()
     echo = echo or (lambda text: print(text, flush=True))
@@ -579,7 +579,7 @@ def _is_number(v) -> bool:
 
 def _theorem2_bound(raw: dict, base_set: list[str], tail: list[str], values: dict) -> float | None:
     """Theorem 2's gain bound of the line's scenario (law B only)."""
-    from orchestrator.metrics import graph_check
+    from zflock.analysis.metrics import graph_check
 
     texts = base_set + [override_text(k, v) for k, v in values.items() if k != SEED_FIELD] + tail
     try:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
     """The ``run`` subcommand's flags for the distributed mode (``--zenoh-config`` is
-    defined with ``run`` itself, orchestrator/cli.py, as the in-process run reads it too)."""
+    defined with ``run`` itself, orchestrator/cli/, as the in-process run reads it too)."""
     from zflock.net.cliargs import add_security_argument
 
     group = run_parser.add_argument_group("distributed run")
@@ -57,7 +57,7 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
         help="do not apply zflock's Zenoh latency tuning (lowlatency, QoS off, handover runtime)")
     add("--no-forkserver", dest="forkserver", action="store_false",
         help="start every process with a fresh interpreter instead of forking a preloaded one "
-             "(orchestrator/forkserver.py; slower start-up, the same run)")
+             "(orchestrator/run/forkserver.py; slower start-up, the same run)")
 
 
 def zenoh_options_from_run_args(args):
@@ -71,7 +71,7 @@ def zenoh_options_from_run_args(args):
 def distributed_options_from_cli(args) -> dict:
     """The options of the distributed run that ``zflock run``'s flags give: the keyword
     arguments ``zflock.run(sc, "distributed", ...)`` passes on to
-    ``orchestrator.distributed.run_distributed``.  A bad ``--zenoh-config`` fails here,
+    ``orchestrator.run.distributed.run_distributed``.  A bad ``--zenoh-config`` fails here,
     before the run directory exists."""
     external = [x.strip() for x in (getattr(args, "external", "") or "").split(",") if x.strip()]
     return dict(opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
@@ -96,7 +96,7 @@ def _role(module: str):
 
 
 def cmd_compare(args) -> int:
-    from orchestrator.compare import compare_runs, print_comparison
+    from zflock.analysis.compare import compare_runs, print_comparison
 
     cmp = compare_runs(args.run_a, args.run_b)  # a run that cannot be read: its StoreError, one line
     print_comparison(cmp, args.tol, str(args.run_a), str(args.run_b))

@@ -6,7 +6,7 @@ from __future__ import annotations
 import queue
 import threading
 
-from orchestrator.procgroup import lower_this_thread
+from orchestrator.run.procgroup import lower_this_thread
 from zflock.net.inbox import Backlog
 
 MONITOR_BACKLOG = 2048  # telemetry batches waiting for the monitor; beyond, the monitor skips (and counts) them
@@ -50,7 +50,7 @@ class MonitorFeed:
             self._q.put(("event", (text, level)))
 
     def health(self, sample: dict) -> None:
-        """A health sample (orchestrator/health.py) for ``monitor.health``: skipped if the
+        """A health sample (orchestrator/run/health.py) for ``monitor.health``: skipped if the
         monitor has no such method or it once raised (``health_failed``)."""
         if (self.failed is None and self.health_failed is None and getattr(self.monitor, "health", None) is not None
                 and self.backlog.items < self.backlog.max_items):

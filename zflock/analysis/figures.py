@@ -32,7 +32,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from orchestrator import metrics  # noqa: E402
+from zflock.analysis import metrics  # noqa: E402
 from zflock.core.graph import edge_set, lambda_min_H  # noqa: E402
 from zflock.core.scenario import Scenario  # noqa: E402
 
