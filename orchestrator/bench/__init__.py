@@ -296,6 +296,3 @@ def main(argv=None) -> int:
     add_bench_arguments(ap)
     return main_from_args(ap.parse_args(argv))
 
-
-if __name__ == "__main__":
-    sys.exit(main())
