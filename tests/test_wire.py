@@ -107,6 +107,22 @@ def test_leader_batches_are_checked_against_the_request():
         wire.decode_leader_request(wire.unpack(wire.encode_leader_request(0, RUN, 0)), run=RUN, round=0)
 
 
+def test_a_leader_batch_is_bounded_by_the_scenario_s_own_limit():
+    """One bound for one meaning: the wire refuses a leader request or batch of more rounds
+    than ``runtime.leader_batch_rounds`` may be (zflock.core.scenario.MAX_LEADER_BATCH)."""
+    from zflock.core.scenario import MAX_LEADER_BATCH
+
+    assert wire.MAX_LEADER_BATCH == MAX_LEADER_BATCH
+    ok = wire.decode_leader_request(wire.unpack(wire.encode_leader_request(0, RUN, MAX_LEADER_BATCH)), run=RUN, round=0)
+    assert ok[1] == MAX_LEADER_BATCH
+    with pytest.raises(WireError, match="field 'n'"):
+        wire.decode_leader_request(wire.unpack(wire.encode_leader_request(0, RUN, MAX_LEADER_BATCH + 1)),
+                                   run=RUN, round=0)
+    big = wire.encode_leader_states([leader(k) for k in range(MAX_LEADER_BATCH + 1)], RUN)
+    with pytest.raises(WireError, match="field 'n'"):
+        wire.decode_leader_states(big, run=RUN, dims=DIMS, round=0)
+
+
 def test_events_round_trip():
     data = wire.encode_event("abort", "agent-3 vanished", run=RUN, sender="plant", k=12, level="error",
                              who="agent-3", stats={"batches": 2})

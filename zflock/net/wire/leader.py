@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from typing import Sequence
 
+from zflock.core.scenario import MAX_LEADER_BATCH
 from zflock.core.types import LeaderState
 from zflock.net.wire.fields import _block, _float, _int, _unblock
 from zflock.net.wire.header import Dims, WireError, _as_msg, _check, _header, _pack
 
-
-MAX_LEADER_BATCH = 4096
-"""Most rounds one leader request may ask for (the scenario allows far fewer)."""
+# MAX_LEADER_BATCH (the scenario's bound on runtime.leader_batch_rounds) is also the most
+# rounds one leader request or states message may carry: a larger one is refused on decode
 
 
 def encode_leader_request(k: int, run: str, count: int = 1) -> bytes:
