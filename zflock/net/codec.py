@@ -56,10 +56,8 @@ if AVAILABLE:
     follower_round = _ext.follower_round
 
 
-def main() -> int:  # pragma: no cover - a two-line report
-    print(f"zflock kernels: {kernels.STATUS}")
-    print(f"zflock wire codec: {STATUS}")
-    return 0
+def main() -> int:  # pragma: no cover - the kernels' two-line report
+    return kernels.main()
 
 
 if __name__ == "__main__":  # pragma: no cover
