@@ -1,46 +1,18 @@
 """Parameter sweeps on Dask: the product of a grid of scenario fields (and K seeds where
 the scenario has random parts), each point one ``zflock.run``, into one table.
 
-    zflock sweep paper-case-2 --grid law.alpha=0.02,0.04,0.06 --grid 'init.theta_hat0=[0.0],[20.0]' \\
-                 --seeds 1 --workers 2 --out sweeps/case2-alpha
-    zflock.sweep("paper-case-2", {"law.alpha": [0.02, 0.04, 0.06]}, out="sweeps/case2-alpha", workers=2)
+    zflock sweep paper-case-2 --grid law.alpha=0.02,0.04,0.06 --seeds 1 --workers 2 --out sweeps/a
+    zflock.sweep("paper-case-2", {"law.alpha": [0.02, 0.04, 0.06]}, out="sweeps/a", workers=2)
 
-OUT/ holds
-    sweep.json        what the sweep is: the scenario, its --set/--duration/--dt (the base),
-                      the grid, the seeds, the mode
-    results.parquet   one row per point: the grid fields (and network.seed), then the point's
-                      summary.json flattened (a nested key is "faults.totals.dropped"; a
-                      column pyarrow cannot type, such as edge_events, is JSON text, named
-                      in the file's metadata "zflock.json_columns"), then digest (the point's
-                      resolved scenario), overrides (its --set texts) and run_dir
-    <field>.png       the summary field (--plot, default final_velocity_error) against the
-                      first grid field, one line per combination of the others; seeds are
-                      averaged, their range shaded
-    runs/<digest>/    each point's run directory (--keep-runs only)
-
-A point is the run ``zflock run SCENARIO --set <base --set> --set <grid fields> [--set
-network.seed=S] [--duration D] [--dt T]`` would make: its scenario is loaded from the same
-raw table with the same override texts in the same order, and runs through the same
-``zflock.run``, so the two are equal bit for bit (tests/test_sweep.py).
-
-Seeds: ``--seeds K`` runs each point whose scenario draws random numbers (``[network]``
-loss, delay jitter or noise: ``NetworkSpec.random``) with ``network.seed`` = s0, s0+1, ...,
-s0+K−1, where s0 is the point's own seed (0 if it has none yet).  A point without random
-parts runs once: K runs of it would be K times the same run.  If no point has random parts,
-K > 1 is an error that says so.
-
-Resuming: a point is named by its resolved scenario's digest.  Points whose digest already
-has an "ok" row in the table are skipped, so the same command after an interruption runs
-only what is missing, and a wider grid runs only the new points.  A table of another base
-(another scenario, --set, --duration or --dt) is refused.
-
-Where points run: a ``distributed.LocalCluster`` of ``workers`` worker processes (one
-thread each: a point is one CPU-bound run) on loopback with Dask's temporary TLS
-credentials (mutual TLS: no other client can reach it), or the existing cluster at
-``scheduler`` (``tcp://HOST:8786``, or ``tls://`` with the credentials of Dask's own
-configuration, ``distributed.comm.tls``; its workers need this zflock installed — the worker checks that it
-resolves each point's scenario to the same digest).  Points run in-process by default,
-``mode="distributed"`` runs each as a distributed run.
+OUT/ holds sweep.json (what the sweep is), results.parquet (one row per point: the grid
+fields, the point's summary flattened, its digest, overrides and run directory), one
+figure of a summary field against the first grid field, and with --keep-runs each point's
+run directory.  A point is the run ``zflock run`` with the same --set texts would make,
+bit for bit; points are named by their resolved scenario's digest, so the same command
+after an interruption runs only what is missing.  Points run on a loopback
+``distributed.LocalCluster`` with Dask's temporary TLS credentials, or on the cluster at
+``scheduler``.  Seeds, resuming, the table's columns and clusters: docs/api.md,
+"zflock.sweep".
 """
 from __future__ import annotations
 
