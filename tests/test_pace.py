@@ -221,6 +221,8 @@ def test_controls_round_trip():
     assert wire.has_header(wire.encode_control("pause", run=run, seq=1), (wire.header_prefix("control", run),))
     lim = wire.Limits.of(make_scenario("paper-case-3"), run)
     assert len(wire.encode_control("step", run=run, seq=(1 << 62), k=(1 << 62), rounds=1 << 40)) < lim.control
+    with pytest.raises(wire.WireError, match="names its rounds"):  # not a TypeError from int(None)
+        wire.encode_control("step", run=run, seq=1)
 
 
 def _control(**fields) -> bytes:

@@ -634,3 +634,24 @@ def test_the_compiled_record_packer_writes_the_answered_flags_as_pack_record(n, 
     back = wire.unpack_record(got, Dims(n=n, p=p, n_params=npar))
     assert back[ANSWERED_KEY].dtype == bool and (back[ANSWERED_KEY] == answered).all()
     assert got != wire.pack_round(plant, leader, meas, controls, answered=~answered)
+
+
+def test_a_record_takes_measurements_decoded_from_the_wire():
+    """make_record over a list of ``Measurement``s whose fields are the wire's tuples (as
+    decode_measurement gives them) lists the same neighbours as over numpy arrays."""
+    import numpy as np
+
+    from zflock.core.record import make_record
+    from zflock.core.types import Controls, LeaderState, Measurement, PlantState
+
+    n, p, npar = 2, 3, 1
+    ids = [(0, 2), (1,)]
+    tup = [Measurement(round=5, follower_id=i + 1, q=(0.0,) * p, qd=(0.0,) * p, neighbour_ids=ids[i],
+                       rel_q=((1.0,) * p,) * len(ids[i]), rel_qd=((0.0,) * p,) * len(ids[i])) for i in range(n)]
+    arr = [m._replace(neighbour_ids=np.asarray(m.neighbour_ids, dtype=np.int64)) for m in tup]
+    plant = PlantState(round=5, t=0.05, q=rand(n, p), qd=rand(n, p))
+    leader = LeaderState(round=5, t=0.05, q=rand(p), qd=rand(p), qdd=rand(p))
+    controls = Controls(rand(n, 4 * p + npar + n + 2), p, npar)
+    got = make_record(plant, leader, tup, controls)["neighbours"]
+    assert got == make_record(plant, leader, arr, controls)["neighbours"] == [[0, 2], [1]]
+    assert all(type(j) is int for row in got for j in row)

@@ -172,6 +172,8 @@ class LinkModel:
     @property
     def own_noise_keys(self) -> np.ndarray:
         """(n,) the keys of the followers' own-state noise: the diagonal (i, i)."""
+        if self.keys_noise is None:
+            raise ValueError("a link model without measurement noise has no noise keys")
         ids = np.arange(self.n)
         return self.keys_noise[ids, ids + 1]
 
@@ -212,6 +214,8 @@ def gilbert_elliott_lost(model: LinkModel, state: SensingState, rows: np.ndarray
                          u: np.ndarray, k: int) -> tuple[np.ndarray, SensingState]:
     """Advance the chains of candidate links (rows, cols) to round k with their uniforms
     ``u``; returns which are lost (in Bad) and the state with the chains updated."""
+    if model.burst is None or state.bad is None or state.since is None:
+        raise ValueError("Gilbert–Elliott losses need a burst model and its chains' state (sensing_state_init)")
     pi, lam = model.burst
     since = state.since[rows, cols]
     g = (k - since).astype(float)
@@ -228,6 +232,8 @@ def saturate(u: np.ndarray, spec: PlantSpec) -> tuple[np.ndarray, np.ndarray]:
     """(u applied, saturated (n,) bool): ``u`` (n, p) limited as ``spec`` says.  Rows
     within the limit are returned unchanged, bit for bit."""
     u_max = spec.u_max_N
+    if u_max is None:
+        raise ValueError("saturate needs plant.u_max_N set")
     if spec.u_saturation == "axis":
         over = np.abs(u) > u_max
         saturated = over.any(axis=1)

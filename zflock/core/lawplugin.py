@@ -79,7 +79,7 @@ def registered_laws() -> list[str]:
     return sorted({ep.name for ep in entry_points(group=ENTRY_POINT_GROUP)})
 
 
-def _load_target(target: str) -> type:
+def _load_target(target: str) -> object:
     module_name, _, attr = target.partition(":")
     if not module_name or not attr:
         raise LawPluginError(f"must be 'package.module:Name' (got {target!r})")
@@ -127,7 +127,7 @@ def resolve_law(kind: str) -> LawPlugin:
         if not callable(getattr(cls, method, None)):
             raise LawPluginError(f"{target} has no {method}() (a law is an agent.law.FollowerLaw)")
     params = getattr(cls, "Parameters", None)
-    if params is not None and not dataclasses.is_dataclass(params):
+    if params is not None and not (isinstance(params, type) and dataclasses.is_dataclass(params)):
         raise LawPluginError(f"{target}.Parameters must be a dataclass (its fields are the [law] table's)")
     reads = frozenset(getattr(cls, "reads", ()))
     unknown = sorted(reads - set(SHARED_FIELDS))

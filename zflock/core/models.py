@@ -224,7 +224,7 @@ class LVLHSpacecraft(LagrangeModel):
     _c0coef: np.ndarray = field(init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "lvlh"
-    dof: ClassVar[int] = 3
+    dof = 3  # class-level here (the base class allows a field)
     n_params: ClassVar[int] = 1
     param_names: ClassVar[tuple[str, ...]] = ("mass_kg",)
     satisfies_p2: ClassVar[bool] = True
@@ -444,7 +444,7 @@ class TwoLinkArm(LagrangeModel):
     """
 
     name: ClassVar[str] = "two_link_arm"
-    dof: ClassVar[int] = 2
+    dof = 2  # class-level here (the base class allows a field)
     n_params: ClassVar[int] = 5
     param_names: ClassVar[tuple[str, ...]] = (
         "theta1_kg_m2",

@@ -138,7 +138,7 @@ def _outage_of(d: Mapping, j: int) -> Outage:
     return Outage(f, k, to)
 
 
-def load_schedule(source: str | Path | Sequence, n_followers: int, rounds: int | None = None) -> OutageSchedule:
+def load_schedule(source: str | Path | Sequence[Outage | Mapping], n_followers: int, rounds: int | None = None) -> OutageSchedule:
     """An outage schedule from a finished run's directory or summary.json (its
     ``faults.outages``), a JSON file holding such a list, or the list itself."""
     if isinstance(source, (str, Path)):
@@ -152,13 +152,13 @@ def load_schedule(source: str | Path | Sequence, n_followers: int, rounds: int |
         except ValueError as exc:
             raise OutageError(f"{path}: not JSON ({exc})") from None
         if isinstance(data, dict):
-            faults = data.get("faults") if isinstance(data.get("faults"), dict) else {}
-            if "outages" not in faults:
+            faults = data.get("faults")
+            if not isinstance(faults, dict) or "outages" not in faults:
                 raise OutageError(f"{path}: no faults.outages (a run with no lost follower, or not a summary)")
             data = faults["outages"]
         if not isinstance(data, list):
             raise OutageError(f"{path}: expected a list of outages")
-        source = data
+        return OutageSchedule(data, n_followers, rounds)
     return OutageSchedule(source, n_followers, rounds)
 
 

@@ -56,6 +56,15 @@ def _check_positive(name: str, value: float) -> None:
         raise PotentialError(f"potential.{name} must be a positive finite number, got {value!r}")
 
 
+def _barrier_slope(d: float, d_bar: float, R: float, k_far: float, k_barrier: float) -> float:
+    """dV/dd of the paper's barrier family (initially connected pairs) at one distance d."""
+    e = d - d_bar
+    if e <= 0.0:
+        return k_far * e / d if d != 0.0 else -math.inf
+    y = d - R
+    return k_barrier * e / (y * y) if y < 0.0 else math.inf
+
+
 @dataclass(frozen=True)
 class PaperPotential:
     """The paper's example potentials (§IV).  Vectorised over d (any shape)."""
@@ -93,7 +102,7 @@ class PaperPotential:
         return _map_slope(self, d, initially_connected)
 
     # --- V -----------------------------------------------------------------
-    def value(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
+    def value(self, d: np.ndarray, initially_connected: np.ndarray | bool) -> np.ndarray:
         d = np.asarray(d, dtype=float)
         ic = np.broadcast_to(np.asarray(initially_connected, dtype=bool), d.shape)
         db, R, kf, kb, w = self.d_bar_m, self.sensing_radius_m, self.k_far, self.k_barrier, self.wavenumber_rad_per_m
@@ -136,7 +145,7 @@ class SmoothPotential:
     def _barrier(self) -> PaperPotential:
         return PaperPotential(self.d_bar_m, self.sensing_radius_m, self.k_far, self.k_barrier)
 
-    def _far_antiderivative(self, d: np.ndarray) -> np.ndarray:
+    def _far_antiderivative(self, d: np.ndarray | float) -> np.ndarray | float:
         db, R = self.d_bar_m, self.sensing_radius_m
         # (d − d̄)(R − d)²/d = d² − (2R + d̄) d + (R² + 2R d̄) − d̄ R²/d
         return d**3 / 3 - (2 * R + db) * d**2 / 2 + (R**2 + 2 * R * db) * d - db * R**2 * np.log(d)
@@ -144,7 +153,7 @@ class SmoothPotential:
     def slope(self, d: float, initially_connected: bool) -> float:
         """dV/dd at one distance d [m] (plain floats: the follower's per-round path)."""
         if initially_connected:
-            return PaperPotential.slope(self, d, True)  # the paper's barrier (same fields)
+            return _barrier_slope(d, self.d_bar_m, self.sensing_radius_m, self.k_far, self.k_barrier)
         R = self.sensing_radius_m
         if d >= R:
             return 0.0
@@ -156,7 +165,7 @@ class SmoothPotential:
         """``slope`` over an array of distances (and flags, broadcast)."""
         return _map_slope(self, d, initially_connected)
 
-    def value(self, d: np.ndarray, initially_connected: np.ndarray) -> np.ndarray:
+    def value(self, d: np.ndarray, initially_connected: np.ndarray | bool) -> np.ndarray:
         d = np.asarray(d, dtype=float)
         ic = np.broadcast_to(np.asarray(initially_connected, dtype=bool), d.shape)
         db, R, k = self.d_bar_m, self.sensing_radius_m, self.k_far

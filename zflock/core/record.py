@@ -68,7 +68,7 @@ def make_record(
         "qd0": leader.qd,
         "qdd0": leader.qdd,
         "neighbours": (measurements.neighbour_lists() if isinstance(measurements, Measurements)
-                       else [m.neighbour_ids.tolist() for m in measurements]),
+                       else [list(map(int, m.neighbour_ids)) for m in measurements]),  # (arrays or the wire's tuples)
         "u": controls.u,
         "v": controls.v,
         "v_dot": controls.v_dot,

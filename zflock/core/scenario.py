@@ -511,6 +511,7 @@ def _law_spec(raw: dict) -> tuple[LawSpec, Any, dict]:
         lkind = _require(ltab, "law", "kind")
     else:
         plugin = _plugin_law(lkind)
+        assert isinstance(lraw, dict)  # (lkind was read from it above)
         ltab = lraw
     if plugin is not None:
         _check_law_fields("law", ltab, lkind, plugin=plugin)

@@ -40,11 +40,11 @@ class Measurement(NamedTuple):
 
     round: int
     follower_id: int
-    q: np.ndarray  # (p,)
-    qd: np.ndarray  # (p,)
-    neighbour_ids: np.ndarray  # (k,) int64, sorted, values in 0..n, never follower_id
-    rel_q: np.ndarray  # (k, p)
-    rel_qd: np.ndarray  # (k, p)
+    q: np.ndarray | tuple[float, ...]  # (p,)
+    qd: np.ndarray | tuple[float, ...]  # (p,)
+    neighbour_ids: np.ndarray | tuple[int, ...]  # (k,) int64, sorted, values in 0..n, never follower_id
+    rel_q: np.ndarray | tuple[tuple[float, ...], ...]  # (k, p)
+    rel_qd: np.ndarray | tuple[tuple[float, ...], ...]  # (k, p)
 
 
 class Measurements(Sequence):

@@ -33,6 +33,8 @@ def encode_control(cmd: str, *, run: str, seq: int, k: int = 0, rounds: int | No
     msg["cmd"] = cmd
     msg["seq"] = int(seq)
     if cmd == "step":
+        if rounds is None:
+            raise WireError("a step control names its rounds")
         msg["rounds"] = int(rounds)
     elif cmd == "pace":
         msg["pace"] = None if pace is None else float(pace)

@@ -91,7 +91,7 @@ def unpack(data: bytes) -> dict:
 def _as_msg(data: "bytes | dict") -> dict:
     """``data`` as a header-checked map: bytes are unpacked; a map is taken to come from
     ``unpack`` already (a receiver that dispatches on ``type`` unpacks once)."""
-    return data if type(data) is dict else unpack(data)
+    return data if isinstance(data, dict) else unpack(data)
 
 
 def _check(msg: dict, type_: str, run: str, sender: str | None, round_: int | None,

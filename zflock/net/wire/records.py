@@ -92,7 +92,7 @@ def unpack_alpha(obj: Any, n: int) -> np.ndarray:
         raise WireError("record field 'alpha' is not a sparse array map")
     if obj.get("shape") != [n, n + 1] or obj.get("dtype") != "<f8":
         raise WireError(f"record field 'alpha' has shape {obj.get('shape')!r}, expected [{n}, {n + 1}]")
-    parts = {}
+    parts: dict[str, np.ndarray] = {}
     for name, dt in (("fill", _F8), ("offsets", _I8), ("cols", _I8), ("vals", _F8)):
         data = obj.get(name)
         if type(data) is not bytes or len(data) % 8:
@@ -205,8 +205,8 @@ def unpack_record(data: bytes, dims: Dims) -> dict:
             raise
     _check_finite(keys, blocks)
     nb = raw.get("neighbours")
-    ok = type(nb) is list and len(nb) == dims.n and all(type(row) is list for row in nb)
-    if ok:
+    ok = False
+    if type(nb) is list and len(nb) == dims.n and all(type(row) is list for row in nb):
         flat = list(chain.from_iterable(nb))
         ok = not flat or (set(map(type, flat)) == {int} and min(flat) >= 0 and max(flat) <= dims.n)
     if not ok:
@@ -237,7 +237,7 @@ def unpack_records(packed: Sequence[bytes], dims: Dims, columns: dict | None = N
     decode = getattr(ext, "decode_records", None) if ext is not None else None
     packed = list(packed)
     blocks: dict | None = {} if columns is not None else None
-    out = decode(packed, dims.n, dims.p, dims.n_params, blocks) if decode is not None else [None] * len(packed)
+    out: list = decode(packed, dims.n, dims.p, dims.n_params, blocks) if decode is not None else [None] * len(packed)
     compiled = True
     for j, rec in enumerate(out):
         if rec is None:
@@ -246,7 +246,7 @@ def unpack_records(packed: Sequence[bytes], dims: Dims, columns: dict | None = N
                 out[j] = unpack_record(packed[j], dims)
             except WireError as exc:
                 out[j] = exc
-    if blocks and compiled and not any(rec["final"] for rec in out):
+    if columns is not None and blocks and compiled and not any(rec["final"] for rec in out):
         m = len(out)
         columns.update((key, block) for key, block in blocks.items() if len(block) == m)
     return out

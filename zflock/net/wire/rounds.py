@@ -78,7 +78,7 @@ _MEAS_NAMES = ("q", "qd", "rel_q", "rel_qd")
 # ----------------------------------------------------------------------------- agent output
 
 
-def _encode_ctrl(k: int, follower_id: int, p: int, n_params: int, floats: Sequence[float], run: str,
+def _encode_ctrl(k: int, follower_id: int, p: int, n_params: int, floats: Sequence[float] | np.ndarray, run: str,
                  digest: str | None) -> bytes:
     """A ctrl message from follower ``follower_id``'s answer as ``types.output_floats``
     (u, v, v̇, s, θ̂, α (n+1), β), α made sparse: follower i's own α_ii, which no round
@@ -129,7 +129,7 @@ def _output_msg(data: "bytes | dict", run: str, follower_id: int, dims: Dims, ro
     return msg
 
 
-def decode_output_block(data: bytes, *, run: str, follower_id: int, dims: Dims,
+def decode_output_block(data: bytes | dict, *, run: str, follower_id: int, dims: Dims,
                         round: int | None = None, digest: str | None = None) -> bytes:
     """Follower ``follower_id``'s answer (it arrived on ``ctrl/<follower_id>``) as one dense
     float block (``types.output_floats`` order, α over all n + 1 agents, little-endian
@@ -291,7 +291,7 @@ class FollowerCodec:
         meas_open, meas_sender, ctrl_open, ctrl_sender = self._opened
         return meas_open + kb + meas_sender, ctrl_open + kb + ctrl_sender
 
-    def parse(self, payload: bytes, k: int) -> tuple[tuple, bytes] | None:
+    def parse(self, payload: bytes | dict, k: int) -> tuple[tuple, bytes] | None:
         """(ids, f) of a measurement for round k in exactly the compiled codec's layout
         that passes every check, else None (``decode`` then accepts it or says why not)."""
         if self._ext is None or type(payload) is not bytes:
