@@ -152,6 +152,23 @@ class Injector:
     def _attack(self, key: str, data: bytes, hist: list[bytes]) -> None:
         msg = msgpack.unpackb(data, raw=False)
         tampered = lambda **ch: msgpack.packb({**msg, **ch}, use_bin_type=True)  # noqa: E731
+        # first the copies whose reason shows only while their round is still checked (the
+        # receivers check the round before the sender, the key and the fields): put at once,
+        # before the ones below that are rejected whenever they come
+        if key.endswith("/ctrl/2"):
+            self.put(self.keys.ctrl(3), data)  # mis-addressed: agent-2's answer on agent-3's key
+            self.put(self.keys.ctrl(9), data)  # a follower that does not exist
+            self.put(key, tampered(**{"from": "plant"}))  # wrong sender
+            nan_u = bytearray(msg["f"])
+            nan_u[8:16] = np.float64(np.nan).tobytes()  # u[1] = NaN
+            self.put(key, tampered(f=bytes(nan_u)))  # non-finite
+            self.put(key, tampered(dims=[3, 1, 2], f=msg["f"][:-16]))  # wrong shape (alpha of 3)
+        elif key.endswith("/meas/1"):
+            self.put(self.keys.meas(2), data)  # mis-addressed: follower 1's measurement to follower 2
+            self.put(key, tampered(**{"from": "agent-1"}))  # wrong sender
+            self.put(key, tampered(ids=[0, 1]))  # follower 1 listed as its own neighbour
+        else:  # leader/req
+            self.put(self.keys.leader_state, tampered(type="leader_state", **{"from": "plant"}))
         self.put(key, data)  # duplicated (or, if it overtakes the original, the original is)
         if len(hist) > 1:
             self.put(key, hist[-2])  # last round's message again: a replay (the receiver still checks that round)
@@ -162,20 +179,6 @@ class Injector:
         self.put(key, tampered(v=99))  # another schema version
         self.put(key, tampered(run="someone-else"))  # another run
         self.put(key, tampered(k=msg["k"] + 1000))  # early (a near future round would be valid later)
-        if key.endswith("/ctrl/2"):
-            nan_u = bytearray(msg["f"])
-            nan_u[8:16] = np.float64(np.nan).tobytes()  # u[1] = NaN
-            self.put(key, tampered(f=bytes(nan_u)))  # non-finite
-            self.put(key, tampered(dims=[3, 1, 2], f=msg["f"][:-16]))  # wrong shape (alpha of 3)
-            self.put(self.keys.ctrl(3), data)  # mis-addressed: agent-2's answer on agent-3's key
-            self.put(self.keys.ctrl(9), data)  # a follower that does not exist
-            self.put(key, tampered(**{"from": "plant"}))  # wrong sender
-        elif key.endswith("/meas/1"):
-            self.put(self.keys.meas(2), data)  # mis-addressed: follower 1's measurement to follower 2
-            self.put(key, tampered(ids=[0, 1]))  # follower 1 listed as its own neighbour
-            self.put(key, tampered(**{"from": "agent-1"}))  # wrong sender
-        else:  # leader/req
-            self.put(self.keys.leader_state, tampered(type="leader_state", **{"from": "plant"}))
         if msg["k"] == 5:
             # a stop on the orchestrator's key from someone else, and a forged end on another's key
             self.put(self.keys.event("orchestrator"), wire.encode_event("stop", "not yours to stop", run=self.run_id,
@@ -200,7 +203,11 @@ def test_bad_messages_are_rejected_without_disturbing_the_run(tmp_path, run_ids)
         # --security off: every process links to this tap, which must reach each of them with
         # messages of every kind to test what their own validation rejects (with security on,
         # access control refuses most of them before they are decoded: tests/test_security.py)
-        res = distributed_run(sc, tmp_path / "run", rid, also_connect=[loopback(port)], security=False)
+        # paced at 0.4 × real time (50 ms a round): the copies that must land while their round
+        # is still checked (CONFLICT_WINDOW rounds back) have 150 ms to, not the few ms a round
+        # takes unpaced, which a loaded machine's injector fell behind by (all 29 copies on
+        # ctrl/9 stale, "no follower '9'" never said)
+        res = distributed_run(sc, tmp_path / "run", rid, also_connect=[loopback(port)], security=False, pace=0.4)
     finally:
         inj.close()
     assert res.error is None, res.error
