@@ -71,6 +71,7 @@ def test_bad_fields_raise_the_errors_the_cli_prints():
         zflock.run(sc, rerun="loud")
 
 
+@pytest.mark.slow
 def test_run_equals_the_cli_run_and_open_run_is_the_same_object(tmp_path):
     overrides = {"law.gamma1": 0.01}
     cli_dir = tmp_path / "cli"
@@ -135,6 +136,7 @@ def test_ctrl_c_raises_run_interrupted_with_the_rounds_that_ran(tmp_path, monkey
     assert "figures" not in res.summary and json.loads((tmp_path / "run" / "summary.json").read_text())["rounds"] == 20
 
 
+@pytest.mark.slow
 def test_distributed_through_the_api_equals_inproc(run_ids):
     sc = zflock.load("paper-case-3", duration_s=0.3, dt_s=0.01)
     with zflock.run(sc, mode="distributed", run_id=run_ids("api")) as dist, zflock.run(sc) as ref:
@@ -161,6 +163,7 @@ def test_a_run_that_would_not_fit_on_the_disk_is_refused_before_it_starts(tmp_pa
     assert planned_bytes(sc, "off")["recording"] == 0 < planned_bytes(sc, "save")["recording"]
 
 
+@pytest.mark.slow
 def test_the_planned_bytes_are_of_the_size_a_run_writes(tmp_path):
     from orchestrator.runner import planned_bytes
 

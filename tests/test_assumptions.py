@@ -55,6 +55,7 @@ def test_law_a_needs_a_constant_velocity_leader_and_p2():
     assert theorem_assumptions(damped)["holds"]["model_satisfies_P2"] is False
 
 
+@pytest.mark.slow
 def test_check_flags_each_broken_assumption_and_strict_fails(tmp_path):
     r = zflock("check", "paper-case-3", "--set", ISOLATED, "--set", CRAMMED, env=WIDE)
     assert r.returncode == 0, r.stderr
@@ -68,6 +69,7 @@ def test_check_flags_each_broken_assumption_and_strict_fails(tmp_path):
     assert zflock("check", "paper-case-2", "--strict").returncode == 1  # the paper's α below its bound
 
 
+@pytest.mark.slow
 def test_run_warns_and_records_the_broken_assumptions(tmp_path):
     out = tmp_path / "run"
     r = zflock("run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--duration", "1",

@@ -31,6 +31,8 @@ from zflock.core.types import AgentOutput, LeaderState
 from zflock.net import wire
 from zflock.net.transport import ZenohOptions, free_port, loopback
 
+pytestmark = pytest.mark.slow  # every test here runs the distributed system under attack
+
 
 def scenario(rounds: int, *extra: str, name: str = "paper-case-3"):
     return make_scenario(name, [f"scenario.duration_s={rounds * 0.02}", "scenario.dt_s=0.02",
@@ -76,6 +78,7 @@ def once(fn):
 # ----------------------------------------------------------------------------- the end of a run
 
 
+@pytest.mark.slow
 def test_a_forged_finished_neither_ends_the_run_nor_makes_it_ok(tmp_path, run_ids):
     sc = scenario(300)
 
@@ -139,6 +142,7 @@ def test_the_end_awaited_after_the_plant_left_is_its_own_finished_not_a_forged_o
     assert aborted._await_end_event(5.0) is abort
 
 
+@pytest.mark.slow
 def test_a_forged_finished_then_a_lost_plant_names_what_is_missing(tmp_path, run_ids):
     """The issue's run: 'finished' after 301 of 6000 rounds, status ok.  Here the plant is
     killed right after the forged end: the run fails naming the rounds that are missing."""
@@ -164,6 +168,7 @@ def test_a_forged_finished_then_a_lost_plant_names_what_is_missing(tmp_path, run
     assert summary_like["error"] == res.error and summary_like["rounds_logged"] == res.rounds
 
 
+@pytest.mark.slow
 def test_a_forged_abort_blaming_a_healthy_agent_is_refuted_by_the_rounds_that_follow(tmp_path, run_ids):
     sc = scenario(400)
 
@@ -184,6 +189,7 @@ def test_a_forged_abort_blaming_a_healthy_agent_is_refuted_by_the_rounds_that_fo
     assert res.integrity["refuted_end_events"]
 
 
+@pytest.mark.slow
 def test_a_forged_stop_to_the_plant_is_named_and_blames_no_one(tmp_path, run_ids):
     sc = scenario(400)
 
@@ -201,6 +207,7 @@ def test_a_forged_stop_to_the_plant_is_named_and_blames_no_one(tmp_path, run_ids
     assert res.failed_process is None and res.rounds < sc.rounds
 
 
+@pytest.mark.slow
 def test_a_forged_stop_to_a_follower_is_ignored_when_the_plant_goes_on(tmp_path, run_ids):
     sc = scenario(1500)  # long enough that the plant still goes on when the forged stop arrives (the compiled
     # codec runs 300 rounds in about the time the stop takes to be forged from the telemetry)
@@ -222,6 +229,7 @@ def test_a_forged_stop_to_a_follower_is_ignored_when_the_plant_goes_on(tmp_path,
 # ----------------------------------------------------------------------------- forged data
 
 
+@pytest.mark.slow
 def test_a_forged_telemetry_batch_is_detected_not_logged_as_the_run(tmp_path, run_ids):
     """The issue: a batch with the next sequence number, follower 2 placed 1 m from follower
     1, logged as the run while the plant's own was rejected as out of order.  Now the two
@@ -259,6 +267,7 @@ def test_a_forged_telemetry_batch_is_detected_not_logged_as_the_run(tmp_path, ru
     assert res.integrity["telemetry_conflicts"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("junk_first", [False, True], ids=["forged", "junk-then-forged"])
 def test_a_forged_answer_racing_the_real_one_ends_the_run_naming_the_conflict(tmp_path, run_ids, junk_first):
     """A forged ctrl/4 that passes every check: without authentication it cannot be told
@@ -293,6 +302,7 @@ def test_a_forged_answer_racing_the_real_one_ends_the_run_naming_the_conflict(tm
     assert res.failed_process is None and res.rounds < sc.rounds
 
 
+@pytest.mark.slow
 def test_a_forged_leader_batch_ends_the_run_naming_the_conflict(tmp_path, run_ids):
     sc = scenario(400, "runtime.leader_batch_rounds=8")
     p = sc.dof
@@ -340,6 +350,7 @@ def _flood(out, count: int, n: int, captured: list[bytes]) -> float:
     return time.monotonic() - t0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tuned", [True, False], ids=["tuned", "zenoh-plain"])
 def test_a_burst_of_junk_on_every_key_leaves_the_run_as_it_was(tmp_path, run_ids, tuned):
     """The issue's burst: 1000 junk messages in under 0.1 s deadlocked the plant (its own
@@ -365,6 +376,7 @@ def test_a_burst_of_junk_on_every_key_leaves_the_run_as_it_was(tmp_path, run_ids
     assert "rejected" in events_log(tmp_path)
 
 
+@pytest.mark.slow
 def test_a_flood_of_100000_junk_messages_on_every_key_leaves_the_numbers_bit_for_bit(tmp_path, run_ids):
     sc = scenario(24000, name="paper-case-1")  # long enough to outlast the flood (3–4 s) at up to 5000 rounds/s
     captured: list[bytes] = []
@@ -448,6 +460,7 @@ def _frozen_reader(tmp_path, run_ids, keys: list[str], rounds: int):
     return sc, res, frozen, time.monotonic() - t0
 
 
+@pytest.mark.slow
 def test_a_frozen_reader_of_telemetry_and_events_holds_up_nothing(tmp_path, run_ids):
     """Telemetry travels on a session of the plant that connects to the orchestrator only:
     whoever connects to the plant's port never receives it, so a reader there that stops
@@ -458,6 +471,7 @@ def test_a_frozen_reader_of_telemetry_and_events_holds_up_nothing(tmp_path, run_
     assert frozen["gap"] < 1.0, frozen
 
 
+@pytest.mark.slow
 def test_a_frozen_reader_of_every_key_stalls_the_plant_and_the_watchdog_names_it(tmp_path, run_ids):
     """An open risk of plain tcp: a reader of the plant's measurements that stops reading
     blocks the plant's put — Zenoh's lowlatency transport writes to each subscriber's socket
@@ -470,6 +484,7 @@ def test_a_frozen_reader_of_every_key_stalls_the_plant_and_the_watchdog_names_it
     assert took < 60, took
 
 
+@pytest.mark.slow
 def test_a_frozen_monitor_holds_up_no_round(tmp_path, run_ids):
     """The monitor is fed through a queue and thread of its own: frozen for 8 s on its first
     batch, it lags, and the run's rounds do not wait for it (they take ~1 s)."""
@@ -524,6 +539,7 @@ def test_a_newline_in_an_event_cannot_forge_a_line_of_events_log(tmp_path, run_i
     assert "sender 'plant' may not send on this key (only 'agent-2')" in events_log(tmp_path)
 
 
+@pytest.mark.slow
 def test_a_50_mb_payload_is_dropped_on_its_length_before_it_is_copied_or_decoded(tmp_path, run_ids):
     """With --zenoh-plain Zenoh fragments, so 50 MB do arrive (the lowlatency transport
     drops any message above a batch on the sender's side); the plant, a follower and the

@@ -16,6 +16,7 @@ def test_scenarios_lists_shipped():
         assert name in r.stdout
 
 
+@pytest.mark.slow
 def test_check_reports_graph_and_theorem2_bound():
     r = zflock("check", "paper-case-2", "--json")
     assert r.returncode == 0, r.stderr
@@ -32,6 +33,7 @@ def test_check_reports_graph_and_theorem2_bound():
     assert "does NOT satisfy" in r.stdout
 
 
+@pytest.mark.slow
 def test_run_inproc_writes_run_directory_and_records_overrides(tmp_path):
     out = tmp_path / "run"
     r = zflock("run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off", "--duration", "3", "--dt", "0.02",
@@ -52,6 +54,7 @@ def test_run_inproc_writes_run_directory_and_records_overrides(tmp_path):
     assert not (out / "log.msgpack").exists() and not (out / "arrays.npz").exists()  # one copy of the numbers
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", [["--inproc"], []], ids=["inproc", "distributed"])
 def test_a_run_without_out_is_kept_in_runs_run_id(tmp_path, mode):
     """The README's quick start, ``zflock run paper-case-3``, without ``--out``: the run

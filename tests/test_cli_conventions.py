@@ -35,6 +35,7 @@ def _one_line_error(r, status=2) -> str:
 # ----------------------------------------------------------------------------- --out
 
 
+@pytest.mark.slow
 def test_out_onto_an_earlier_run_is_refused_and_leaves_it_untouched(tmp_path):
     out = tmp_path / "run"
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out)).returncode == 0
@@ -48,6 +49,7 @@ def test_out_onto_an_earlier_run_is_refused_and_leaves_it_untouched(tmp_path):
     assert _snapshot(out) == before
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_the_earlier_run_whole(tmp_path):
     out = tmp_path / "run"
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out), "--run-id", "first").returncode == 0
@@ -64,6 +66,7 @@ def test_overwrite_replaces_the_earlier_run_whole(tmp_path):
     assert [p.name for p in (out / "logs").iterdir()] == ["health.jsonl"]  # the new run's own, nothing else
 
 
+@pytest.mark.slow
 def test_a_non_empty_directory_that_holds_no_run_is_never_emptied(tmp_path):
     out = tmp_path / "mine"
     out.mkdir()
@@ -80,6 +83,7 @@ def test_a_non_empty_directory_that_holds_no_run_is_never_emptied(tmp_path):
 # ----------------------------------------------------------------------------- one-line errors
 
 
+@pytest.mark.slow
 def test_user_errors_are_one_line_with_status_2(tmp_path):
     afile = tmp_path / "afile"
     afile.write_text("x")
@@ -153,6 +157,7 @@ def _rounds_stored(run_dir) -> int:
         return 0
 
 
+@pytest.mark.slow
 def test_ctrl_c_on_an_inprocess_run_exits_130_and_keeps_its_rounds(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off",
@@ -211,6 +216,7 @@ def test_a_duration_between_rounds_prints_what_runs(tmp_path):
     assert "scenario.duration_s = 0.015 s is 1.5 rounds of dt = 0.01 s: the run is 2 rounds = 0.02 s" in r.stderr
 
 
+@pytest.mark.slow
 def test_a_run_that_cannot_start_leaves_no_run_directory(tmp_path):
     """A user error found after the directory was made (no display for the viewer, a busy
     port) must not leave a 'run' behind that the corrected command would be refused."""
@@ -234,6 +240,7 @@ def test_a_run_that_cannot_start_leaves_no_run_directory(tmp_path):
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out)).returncode == 0
 
 
+@pytest.mark.slow
 def test_serve_prints_the_summary_before_it_waits_and_does_not_time_the_wait(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-3", "--inproc", "--quiet", "--no-figures",

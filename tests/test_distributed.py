@@ -21,6 +21,7 @@ def short(name: str, rounds: int = 40, *extra: str):
     return make_scenario(name, [f"scenario.duration_s={rounds * 0.02}", "scenario.dt_s=0.02", *extra])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, law, forkserver", [("paper-case-1", "A", True), ("paper-case-2", "B", False),
                                                    ("paper-case-3", "C", True)])
 def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_path, run_ids, name, law, forkserver):
@@ -73,6 +74,7 @@ def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_p
     assert all(dist.final[name].tobytes() == ref.final[name].tobytes() for name in ref.final)
 
 
+@pytest.mark.slow
 def test_rounds_run_by_the_answer_thread_or_the_main_thread_give_the_in_process_numbers(tmp_path, run_ids):
     """The plant's round is started by the thread that takes the last answer when the next
     leader state is at hand, else by the main thread once it is (plant/process.py "Who
@@ -90,6 +92,7 @@ def test_rounds_run_by_the_answer_thread_or_the_main_thread_give_the_in_process_
     assert cmp.rounds_a == cmp.rounds_b == sc.rounds
 
 
+@pytest.mark.slow
 def test_zflock_run_is_distributed_and_compare_reports_differences(tmp_path, run_ids):
     rid = run_ids("cli")
     d, i, j = tmp_path / "d", tmp_path / "i", tmp_path / "j"
@@ -114,6 +117,7 @@ def test_zflock_run_is_distributed_and_compare_reports_differences(tmp_path, run
     assert zflock("compare", str(d), str(j), "--tol", "1e6").returncode == 0
 
 
+@pytest.mark.slow
 def test_follower_started_by_hand_with_a_user_zenoh_config(tmp_path, run_ids):
     """One run spanning "machines": agent-2 is started by hand with endpoints and the
     certificate bundle the run wrote for it, like on another host, and every process
@@ -187,6 +191,7 @@ def test_transport_errors_are_one_line(tmp_path):
         open_session(ZenohOptions(connect=(loopback(free_port()),), connect_timeout_ms=300))
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line_without_traceback(tmp_path):
     import socket
 
@@ -229,6 +234,7 @@ def test_missing_dependency_is_one_line(tmp_path):
         assert r.returncode == 2 and len(lines) == 1 and "zenoh" in lines[0], (cmd, r.stderr)
 
 
+@pytest.mark.slow
 def test_bench_writes_the_rows_it_prints(tmp_path):
     out = tmp_path / "bench.json"
     r = zflock("bench", "--followers", "2", "--rounds", "60", "--json", str(out), timeout=240)
@@ -254,6 +260,7 @@ def test_bench_repeat_keeps_one_row_per_mode(tmp_path):
     assert bad.returncode == 2 and "--repeat must be at least 1, got 0" in bad.stderr
 
 
+@pytest.mark.slow
 def test_a_monitor_slower_than_the_run_loses_nothing(tmp_path, run_ids):
     """The plant may finish (and exit) long before the orchestrator has taken in its
     telemetry: the end of the run is the plant's end event, behind the backlog, not the
@@ -276,6 +283,7 @@ def test_a_monitor_slower_than_the_run_loses_nothing(tmp_path, run_ids):
     assert not compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref")).differs(0.0)
 
 
+@pytest.mark.slow
 def test_a_plant_gone_by_the_time_its_end_event_is_read_is_not_a_failure(tmp_path, run_ids, monkeypatch):
     """The orchestrator may read the plant's "finished" event only after the plant process
     has exited (a busy orchestrator, e.g. recording the monitor); the run is still a

@@ -107,6 +107,7 @@ def _refusal(**kwargs) -> ZflockError:
     return info.value
 
 
+@pytest.mark.slow
 def test_the_api_names_its_parameters_not_flags(tmp_path):
     """``zflock.run(sc, log_every=0)`` says ``log_every = 0``, not ``--log-every 0``: the
     parameter the caller gave, with its value as Python writes it."""

@@ -26,6 +26,8 @@ from zflock.net.transport import ZenohOptions, free_port, loopback, open_session
 
 from conftest import ROOT
 
+pytestmark = pytest.mark.slow  # every test here runs the distributed system
+
 
 def start_cli_run(run_dir: Path, run_id: str, *extra: str) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--duration", "200", "--rerun", "off",

@@ -512,6 +512,7 @@ def test_monitor_shows_the_faults(tmp_path):
 # ----------------------------------------------------------------------------- distributed
 
 
+@pytest.mark.slow
 def test_distributed_equals_inproc_bit_for_bit_with_every_impairment_on(tmp_path, run_ids):
     sc = short(rounds=60, extra=ALL_ON)
     res = distributed_run(sc, tmp_path / "dist", run_ids("faults"))

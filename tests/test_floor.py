@@ -8,6 +8,7 @@ import pytest
 from orchestrator.floor import run_floor
 
 
+@pytest.mark.slow
 def test_synthetic_work_is_spent_in_the_hub_and_every_follower_echo():
     rounds, warmup = 20, 5
     echo_s, hub_s = 5e-3, 6e-3  # large against the noise of a process's CPU on a busy machine (≈ 10 ms)

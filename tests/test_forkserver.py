@@ -150,6 +150,7 @@ def _held_batch(server, reqs):
     return got, release
 
 
+@pytest.mark.slow
 def test_a_held_batch_opens_no_session_before_every_child_of_it_is_forked(server, tmp_path):
     """``spawn_many(..., together=True)``: every child leads its own session and has its pid
     reported at once, and runs its role up to its first Zenoh session (its flags, scenario

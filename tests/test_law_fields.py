@@ -80,6 +80,7 @@ def test_a_model_field_the_model_does_not_have_names_the_model(model, override):
     assert exc.value.field == override.split("=")[0] and f"model '{model}'" in str(exc.value)
 
 
+@pytest.mark.slow
 def test_check_reports_theorem2_for_law_b_only():
     for law, case in CASE.items():
         r = zflock("check", case, "--json")

@@ -557,6 +557,7 @@ def test_replay_run_reads_through_runlog(tmp_path, monkeypatch):
         replay_run(tmp_path / "missing")
 
 
+@pytest.mark.slow
 def test_replay_of_a_long_run_is_batched(tmp_path):
     """2000 rounds go in a couple of seconds: one send_columns per entity per batch."""
     base = synthetic_records(50, final=False)
@@ -569,6 +570,7 @@ def test_replay_of_a_long_run_is_batched(tmp_path):
     assert elapsed < 10.0, elapsed
 
 
+@pytest.mark.slow
 def test_a_real_short_run_records_and_replays(tmp_path):
     """The real core end to end: ``zflock run --rerun save`` writes monitor.rrd with one row
     per round in every time series and the 3-D scene every world_every-th round (save mode:

@@ -23,6 +23,8 @@ from orchestrator.compare import compare_runs
 from zflock.core.scenario import load_scenario
 from zflock.net.security import RunCredentials
 
+pytestmark = pytest.mark.slow  # every test here runs the distributed system
+
 HOST_A, HOST_B = "10.231.0.1", "10.231.0.2"
 P_PORT, O_PORT = 7451, 7450
 

@@ -40,6 +40,7 @@ def test_a_law_that_diverges_fails_the_inproc_run_instead_of_ending_ok():
         assert result.ok and np.isfinite(result.summary["final_velocity_error"])
 
 
+@pytest.mark.slow
 def test_a_law_that_diverges_is_named_when_the_distributed_round_times_out(tmp_path, run_ids):
     """The distributed plant refuses the follower's non-finite answer (zflock/net/wire/);
     the round then times out waiting for it.  The run's error names the refusal, not only

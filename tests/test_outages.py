@@ -144,6 +144,7 @@ def test_replay_integrates_a_lost_follower_with_zero_input_and_restarts_its_cont
 # ----------------------------------------------------------------------------- processes
 
 
+@pytest.mark.slow
 def test_kill_9_under_drift_finishes_ok_with_faults_and_replays_bit_for_bit(tmp_path, run_ids):
     """The user's path: ``zflock run`` with ``--set runtime.on_follower_loss=drift``, agent-2
     killed mid-run → exit 0, "ok_with_faults", the outage from the first round it did not
@@ -190,6 +191,7 @@ def test_kill_9_under_drift_finishes_ok_with_faults_and_replays_bit_for_bit(tmp_
     assert again["final_velocity_error"] == summary["final_velocity_error"]
 
 
+@pytest.mark.slow
 def test_kill_9_under_restart_rejoins_and_answers_rounds(tmp_path, run_ids):
     sc = _scenario("restart", 60.0)  # 3000 rounds: the restart (≈ 0.2 s back-off + start-up) comes well before the end
     killer = _killer("agent-2", 30)
@@ -212,6 +214,7 @@ def test_kill_9_under_restart_rejoins_and_answers_rounds(tmp_path, run_ids):
     assert not compare_runs(tmp_path / "run", ref).differs(0.0)
 
 
+@pytest.mark.slow
 def test_sigstop_past_the_round_timeout_under_drift_and_sigcont_after(tmp_path, run_ids):
     """agent-3 frozen past runtime.round_timeout_s: lost from the round it did not answer;
     woken 200 logged rounds later (rounds go on only once it is lost, so it is lost by
@@ -272,6 +275,7 @@ def _stop(proc) -> None:
         proc.wait()
 
 
+@pytest.mark.slow
 def test_a_follower_started_by_hand_with_rejoin_takes_the_place_of_a_lost_one(tmp_path, run_ids):
     """``zflock agent --rejoin`` (as on another host) for agent-2, killed under "drift":
     the plant takes it back at a round boundary and it answers until the end."""
@@ -338,6 +342,7 @@ def test_outages_option_errors_are_one_line(tmp_path, extra, says):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
     """runtime.restart_attempts = 1: agent-2 killed, restarted, rejoins; killed again, it is
     not restarted and drifts to the end (the run still completes).  The second kill waits
@@ -371,6 +376,7 @@ def test_restarts_are_bounded_per_follower(tmp_path, run_ids):
     assert not compare_runs(tmp_path / "run", _replay(sc, res.outages, tmp_path / "ref")).differs(0.0)
 
 
+@pytest.mark.slow
 def test_an_external_follower_rejoins_by_hand_with_its_certificate_bundle(tmp_path, run_ids):
     """Secured (mutual TLS, access control): agent-2 runs by hand (``--external agent-2``,
     its bundle); killed, it is started again by hand with ``--rejoin`` and the same bundle,

@@ -367,6 +367,7 @@ def unpaced(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["inproc", "distributed"])
 def test_a_paced_run_takes_its_simulated_time_over_the_pace_and_gives_the_same_numbers(tmp_path, mode, unpaced,
                                                                                       run_ids):
@@ -394,6 +395,7 @@ def test_a_paced_run_takes_its_simulated_time_over_the_pace_and_gives_the_same_n
         assert not any("health" in line for line in (tmp_path / "run" / "logs" / "events.log").read_text().splitlines())
 
 
+@pytest.mark.slow
 def test_a_pause_longer_than_the_round_timeout_loses_no_one_and_a_step_runs_one_round(tmp_path, run_ids):
     """A distributed run paused for several round timeouts (and the orchestrator's own
     watchdog limit), stepped while paused, then resumed: it ends ok with every round, its
@@ -428,6 +430,7 @@ def test_a_pause_longer_than_the_round_timeout_loses_no_one_and_a_step_runs_one_
     assert all(s["rounds_per_s"] <= 1.5 for s in held[1:]) and sum(s["rounds_per_s"] == 0.0 for s in held) >= 1, held
 
 
+@pytest.mark.slow
 def test_a_forged_pause_with_security_off_is_named_by_the_orchestrator(tmp_path, run_ids):
     from attack_helpers import Outsider
     from distributed_helpers import distributed_run
@@ -455,6 +458,7 @@ def test_a_forged_pause_with_security_off_is_named_by_the_orchestrator(tmp_path,
     assert "by a control this orchestrator did not send" in (tmp_path / "run" / "logs" / "events.log").read_text()
 
 
+@pytest.mark.slow
 def test_with_security_on_another_roles_certificate_cannot_pause_the_plant(tmp_path, run_ids):
     """agent-2's certificate (and the read-only monitor's) publishing pauses on the control
     key: access control drops them before the plant sees them — no pause, nothing rejected."""
@@ -569,6 +573,7 @@ def test_the_monitor_feed_hands_health_to_a_monitor_that_has_it_and_survives_one
     assert got == [{"k": 5}]
 
 
+@pytest.mark.slow
 def test_the_in_process_run_gives_the_monitor_its_health_samples(tmp_path):
     from orchestrator.api import run_inproc_to_dir
     from orchestrator.runner import make_meta
@@ -638,6 +643,7 @@ def test_the_watchdog_knows_the_pause_it_asked_for_and_the_pace(tmp_path):
 # ----------------------------------------------------------------------------- the command line
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("value", ["0", "nan", "-1", "inf", "fast"])
 def test_a_bad_pace_is_one_line_naming_the_flag(tmp_path, value):
     r = zflock("run", "paper-case-3", "--inproc", "--pace", value, "--out", str(tmp_path / "x"))
@@ -647,6 +653,7 @@ def test_a_bad_pace_is_one_line_naming_the_flag(tmp_path, value):
     assert r.returncode == 2 and f"--pace {value}" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+@pytest.mark.slow
 def test_start_paused_off_a_terminal_is_refused(tmp_path):
     for mode in (["--inproc"], []):
         r = zflock("run", "paper-case-3", *mode, "--start-paused", "--out", str(tmp_path / "x"))
@@ -759,6 +766,7 @@ def _paused_at(term: Terminal, since: int, timeout: float = 60.0) -> int:
     return int(term.expect(r"paused at round (\d+)", timeout, since).group(1))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["inproc", "distributed"])
 def test_keys_on_a_terminal_pause_step_and_resume_the_run(tmp_path, mode, run_ids):
     """Space pauses (the progress line says where, the live view's logs too), n runs one
@@ -801,6 +809,7 @@ def test_keys_on_a_terminal_pause_step_and_resume_the_run(tmp_path, mode, run_id
     assert not compare_runs(out, inproc_run(sc, tmp_path / "ref")).differs(0.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["inproc", "distributed"])
 def test_ctrl_c_while_paused_interrupts_the_run_and_gives_the_terminal_back(tmp_path, mode, run_ids):
     out = tmp_path / "run"

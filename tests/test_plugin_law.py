@@ -60,6 +60,7 @@ def test_a_bad_plugged_in_field_is_one_line_from_the_cli(tmp_path):
     assert r.returncode == 2 and r.stderr.strip() == "zflock: scenario field 'law.gamma' = 0: must be > 0"
 
 
+@pytest.mark.slow
 def test_an_entry_point_name_resolves_to_the_registered_law(tmp_path):
     dist = tmp_path / "zflock_consensus_law-0.1.0.dist-info"
     dist.mkdir()
@@ -78,6 +79,7 @@ def test_an_entry_point_name_resolves_to_the_registered_law(tmp_path):
     assert r.stdout.split() == ["['consensus']", KIND], r.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("forkserver", [True, False], ids=["forkserver", "fresh-interpreters"])
 def test_a_plugged_in_law_runs_distributed_equal_to_inproc_bit_for_bit(run_ids, forkserver):
     sc = zflock.load(SCENARIO, duration_s=0.3)
@@ -133,6 +135,7 @@ def test_with_the_true_masses_and_a_constant_leader_the_flock_energy_never_incre
     assert not s["collision"] and s["edges_lost"] == []
 
 
+@pytest.mark.slow
 def test_check_on_a_plugged_in_law_names_no_theorem():
     """``zflock check`` looked the law up in the paper's theorems (KeyError, an internal error)."""
     r = subprocess.run([sys.executable, "-m", "orchestrator", "check", str(SCENARIO), "--json"], capture_output=True,

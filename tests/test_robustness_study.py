@@ -73,6 +73,7 @@ def _csv(rb, tmp_path, name, seed, figures=None, families="drop,u_max"):
     return out.read_text()
 
 
+@pytest.mark.slow
 def test_the_quick_path_is_a_function_of_its_seed(rb, tmp_path, capsys):
     first = _csv(rb, tmp_path, "a.csv", 5, figures=tmp_path / "fig")
     assert _csv(rb, tmp_path, "b.csv", 5) == first  # same seed: the same table, byte for byte

@@ -6,6 +6,8 @@ import json
 import os
 import re
 
+import pytest
+
 from conftest import zflock
 from orchestrator.progress import PLAIN_INTERVAL_S, RunProgress
 
@@ -62,6 +64,7 @@ def test_disabled_progress_prints_nothing():
     assert out.getvalue() == ""
 
 
+@pytest.mark.slow
 def test_inprocess_run_off_a_terminal_prints_plain_progress_and_the_loop_rate(tmp_path):
     out = tmp_path / "run"
     r = zflock("run", "paper-case-3", "--inproc", "--rerun", "off", "--no-figures", "--duration", "3",
@@ -74,6 +77,7 @@ def test_inprocess_run_off_a_terminal_prints_plain_progress_and_the_loop_rate(tm
     assert s["rounds_per_s"] == s["rounds"] / s["loop_s"]
 
 
+@pytest.mark.slow
 def test_distributed_run_reports_the_loop_rate_progress_and_every_leave(tmp_path, run_ids):
     out = tmp_path / "run"
     r = zflock("run", "paper-case-3", "--rerun", "off", "--no-figures", "--duration", "2", "--out", str(out),

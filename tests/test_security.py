@@ -264,6 +264,7 @@ class _Attack:
             raise self.error
 
 
+@pytest.mark.slow
 def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids, long_reference):
     """agent-2's valid certificate (stolen from the run's key directory) cannot read
     meas/3, answer for agent-3 on ctrl/3, forge the plant's 'finished' or 'abort', its
@@ -390,6 +391,7 @@ def _leader(sc, j):
     return leader_state(leader_params_from_scenario(sc), j)
 
 
+@pytest.mark.slow
 def test_outsiders_get_no_link_and_read_nothing(tmp_path, run_ids, long_reference):
     """With no certificate (plain tcp to the run's ports, as tests the before-stop hook;
     TLS without a client certificate) or with a certificate of another run's CA (named
@@ -468,6 +470,7 @@ def test_outsiders_get_no_link_and_read_nothing(tmp_path, run_ids, long_referenc
     assert res.error is None and seen_off["n"] > 0
 
 
+@pytest.mark.slow
 def test_contradicting_or_insecure_flags_are_one_line_errors(tmp_path):
     from conftest import zflock
 

@@ -65,6 +65,7 @@ def test_records_come_back_bit_for_bit_through_the_store_and_zarr(tmp_path):
     assert g.attrs["complete"] is True and g["q"].attrs["_ARRAY_DIMENSIONS"] == ["round", "follower", "coord"]
 
 
+@pytest.mark.slow
 def test_xarray_opens_the_store_as_one_dataset(tmp_path):
     xr = pytest.importorskip("xarray")
     sc = make_scenario("paper-case-3", SHORT)
@@ -161,6 +162,7 @@ def _reference_summary(arrays: dict, sc) -> dict:
     # law A with edges added within 60 s (followers start 150 m apart, the leader far): edge events
     ("paper-case-1", ["scenario.duration_s=60", "scenario.dt_s=0.05"]),
 ])
+@pytest.mark.slow
 def test_streamed_summary_equals_the_one_from_whole_arrays(tmp_path, monkeypatch, case, overrides):
     sc = make_scenario(case, overrides)
     recs = list(iter_rounds(sc))
@@ -216,6 +218,7 @@ def _retained_peaks(tmp: str) -> tuple[int, int]:
     return _traced_peak(tmp_path, 256), _traced_peak(tmp_path, 768)
 
 
+@pytest.mark.slow
 def test_retained_memory_does_not_depend_on_the_number_of_rounds(tmp_path):
     """Writing, summarising, figures, compare and replay hold a bounded amount whatever the
     run's length: blocks of one chunk (64 rounds here, so that both runs span several),
@@ -258,6 +261,7 @@ def _assert_prefix_of_reference(run_dir: Path, sc) -> int:
     return run.rounds
 
 
+@pytest.mark.slow
 def test_kill_9_of_an_inprocess_run_keeps_every_flushed_round(tmp_path):
     run_dir = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--inproc", "--quiet",
@@ -279,6 +283,7 @@ def test_kill_9_of_an_inprocess_run_keeps_every_flushed_round(tmp_path):
     assert "rounds, up to its last flush: the store was not closed" in r.stdout
 
 
+@pytest.mark.slow
 def test_kill_9_of_a_distributed_orchestrator_keeps_every_flushed_round(tmp_path, run_ids):
     """... and leaves no private key behind: the fork server removes the secured run's key
     directory when the orchestrator is gone (it was left, 0700, in the temp dir)."""
@@ -308,6 +313,7 @@ def test_kill_9_of_a_distributed_orchestrator_keeps_every_flushed_round(tmp_path
     assert not key_dirs[0].exists(), sorted(p.name for p in key_dirs[0].iterdir())
 
 
+@pytest.mark.slow
 def test_compare_of_runs_of_different_length_says_so_plainly(tmp_path):
     sc = make_scenario("paper-case-3", SHORT)
     recs = list(iter_rounds(sc))
@@ -325,6 +331,7 @@ def test_compare_of_runs_of_different_length_says_so_plainly(tmp_path):
     assert r.returncode == 1 and "compared over the 120 they share" in r.stdout.replace("\n", " ")
 
 
+@pytest.mark.slow
 def test_compare_of_runs_of_other_scenarios_says_why_they_differ(tmp_path):
     """4 followers against 16 (or another dt): the reason, not a column of inf."""
     a, b = make_scenario("paper-case-3", SHORT), make_scenario("swarm-16", SHORT)
@@ -345,6 +352,7 @@ def test_compare_of_runs_of_other_scenarios_says_why_they_differ(tmp_path):
     assert "dt 0.02 s in A, 0.01 s in B" in " ".join(compare_runs(tmp_path / "a", tmp_path / "c").problems)
 
 
+@pytest.mark.slow
 def test_a_store_with_no_rounds_or_no_store_is_a_clear_statement(tmp_path):
     sc = make_scenario("paper-case-3", SHORT)
     w = RunLogWriter(tmp_path / "empty", make_meta(sc, "inproc", "t"))  # killed before its first record
@@ -415,6 +423,7 @@ def _assert_full_disk_failure(r, run_dir: Path, sc) -> None:
     assert summary["rounds"] >= n
 
 
+@pytest.mark.slow
 def test_a_full_disk_in_process_is_one_line_and_keeps_what_was_flushed(small_disk):
     run_dir = small_disk("4m") / "run"  # room for the first flushes (a second of rounds each), not for the run
     r = zflock("run", "paper-case-1", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--out", str(run_dir),
@@ -422,6 +431,7 @@ def test_a_full_disk_in_process_is_one_line_and_keeps_what_was_flushed(small_dis
     _assert_full_disk_failure(r, run_dir, make_scenario("paper-case-1"))
 
 
+@pytest.mark.slow
 def test_a_full_disk_distributed_stops_every_process(small_disk, run_ids):
     rid, run_dir = run_ids("disk"), small_disk("1m") / "run"
     r = zflock("run", "paper-case-1", "--quiet", "--rerun", "off", "--no-figures", "--out", str(run_dir),
@@ -443,6 +453,7 @@ def test_a_store_that_cannot_be_created_is_one_line(tmp_path):
     os.chmod(tmp_path / "store.zarr", 0o755)
 
 
+@pytest.mark.slow
 def test_figures_keep_stacked_time_axes_aligned_and_fill_every_panel(tmp_path, monkeypatch):
     """swarm-16's colour bar took its room from the top panel only (its time axis no longer
     lined up with the others'); law A's gains panel was an empty 0–1 axis."""

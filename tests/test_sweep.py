@@ -33,6 +33,7 @@ def _same_arrays(a, b) -> None:
         assert np.array_equal(np.asarray(a[key]), np.asarray(b[key])), key
 
 
+@pytest.mark.slow
 def test_a_sweep_point_equals_the_single_run_bit_for_bit(tmp_path):
     out = tmp_path / "sweep"
     r = zflock_cli("sweep", "paper-case-3", "--duration", "0.3", "--set", "law.gamma2=0.01",
@@ -59,6 +60,7 @@ def test_a_sweep_point_equals_the_single_run_bit_for_bit(tmp_path):
     assert (point.run_dir / "velocity_errors.png").exists()  # a kept run has its figures
 
 
+@pytest.mark.slow
 def test_resume_skips_the_points_in_the_table_and_a_wider_grid_runs_only_the_new(tmp_path, scheduler):
     out = tmp_path / "sweep"
     kw = dict(out=out, duration_s=0.2, scheduler=scheduler, echo=lambda _t: None)
@@ -73,6 +75,7 @@ def test_resume_skips_the_points_in_the_table_and_a_wider_grid_runs_only_the_new
         zflock.sweep("paper-case-3", {"law.gamma1": [0.003]}, **{**kw, "duration_s": 0.3})
 
 
+@pytest.mark.slow
 def test_seeds_vary_only_the_points_that_draw_random_numbers(tmp_path, scheduler):
     res = zflock.sweep("paper-case-3", {"network.drop_probability": [0.0, 0.3]}, seeds=2, out=tmp_path / "s",
                        duration_s=0.3, scheduler=scheduler, echo=lambda _t: None)
@@ -88,6 +91,7 @@ def test_seeds_vary_only_the_points_that_draw_random_numbers(tmp_path, scheduler
     assert not (tmp_path / "no").exists()
 
 
+@pytest.mark.slow
 def test_a_distributed_sweep_point_equals_the_inprocess_run(tmp_path, scheduler):
     from distributed_helpers import processes_of
 
@@ -129,6 +133,7 @@ def test_grid_values_and_the_table_round_trip(tmp_path):
     assert [r["digest"] for r in read_table(table.path)] == ["b", "a"]
 
 
+@pytest.mark.slow
 def test_the_figure_marks_theorem2s_bound_on_law_bs_alpha():
     chk = zflock_cli("check", "paper-case-2", "--json")
     bound = json.loads(chk.stdout)["theorem2_alpha_bound"]
@@ -146,6 +151,7 @@ def _spawned() -> set[int]:
     return out
 
 
+@pytest.mark.slow
 def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_path):
     import os
     import signal
@@ -212,6 +218,7 @@ print("refused")
 """
 
 
+@pytest.mark.slow
 def test_the_local_cluster_takes_no_client_without_its_credentials():
     """A tcp:// Dask scheduler runs whatever a client sends: on a shared host any local user
     could reach the sweep's loopback port and run code as the sweep's user.  The local
@@ -236,6 +243,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.slow
 def test_a_script_that_sweeps_without_a_main_guard_is_told_the_cure(tmp_path):
     """The README's sweep call pasted into a script at its top level: Dask's workers start
     by importing the script again, which used to end in a wall of multiprocessing's
@@ -259,6 +267,7 @@ def test_a_script_that_sweeps_without_a_main_guard_is_told_the_cure(tmp_path):
             assert time.monotonic() - t0 < 60
 
 
+@pytest.mark.slow
 def test_the_sweep_figure_names_its_y_axis_with_its_unit(tmp_path, monkeypatch):
     from orchestrator import sweep as sweep_mod
 

@@ -23,7 +23,7 @@ import pytest
 
 from conftest_viewer import ROUNDS, synthetic_meta, synthetic_records
 
-pytestmark = pytest.mark.viewer
+pytestmark = [pytest.mark.viewer, pytest.mark.slow]
 
 STARTUP_TIMEOUT_S = 20.0
 
