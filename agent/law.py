@@ -1,6 +1,6 @@
 """Follower i's controller: the paper's three distributed adaptive flocking laws.
 
-Symbols (paper §III, SPEC.md "The three control laws"):
+Symbols (paper §III, the three control laws):
 
     s_i   = q̇_i − v_i                                        (equ2)
     P_i   = Σ_j ∂V_ij/∂q_i  over current neighbours j = 0..n  (potential term)
@@ -13,7 +13,7 @@ Symbols (paper §III, SPEC.md "The three control laws"):
     v̇_i = −P_i − α Σ_j a_ij sgn(q̇_i − q̇_j),  û_i = v̇_i − α sgn(s_i)   (u-hat-, v-dot-varying-vel)
   Law C (fully distributed, Theorem 3):
     v̇_i = −P_i − Σ_j α_ij a_ij sgn(q̇_i − q̇_j),  û_i = v̇_i − β_i sgn(s_i)   (equ29, equ30)
-    α̇_ij = γ_1i a_ij ||q̇_i − q̇_j||_1      (equ32 with SPEC.md's correction: the relative
+    α̇_ij = γ_1i a_ij ||q̇_i − q̇_j||_1      (equ32 corrected, docs/reproduction.md: the relative
                                             velocity to neighbour j, not to the leader)
     β̇_i  = γ_2i ||s_i||_1                  (equ33)
 
@@ -21,12 +21,12 @@ sgn is componentwise; ``law.sign = "tanh"`` replaces it by tanh(k ·) (the paper
 simulations, k = 1000).  ``law.deadzone`` > 0 stops gain growth while the 1-norm on the
 right-hand side of α̇_ij (resp. β̇_i) is below it (the paper's Remark after equ33).
 
-What the follower uses (SPEC.md): only its ``Measurement`` — its own q_i, q̇_i and the
+What the follower uses (the paper's information constraint): only its ``Measurement`` — its own q_i, q̇_i and the
 relative q_i − q_j, q̇_i − q̇_j of current neighbours.  The pair family of V_ij (within R
 at t = 0 or not) is the follower's own record of its round-0 neighbours.  It never sees
 θ_i, another follower's state, or the leader's state except relatively and in range.
 
-Sampled-data discretisation (paper silent; SPEC.md: a documented choice): the plant holds
+Sampled-data discretisation (the paper is silent; our choice, docs/reproduction.md): the plant holds
 u_i(t_k) over [t_k, t_k + dt] (zero-order hold) and the controller states advance by
 forward Euler on their own continuous-time right-hand sides evaluated at t_k:
 
@@ -41,7 +41,7 @@ built-in laws have two implementations of it, equal bit for bit (tests/test_kern
 
     PythonLaw     the formulas above on plain floats (``_rates``): the oracle, the
                   fallback without the compiled kernels, and the shape a plugged-in
-                  Python law takes (#13)
+                  Python law takes (docs/api.md)
     CompiledLaw   the same formulas as one compiled call on flat float64 buffers
                   (zflock/core/kernels.py ``law_step``; layouts there): the hot path
 
@@ -197,7 +197,7 @@ class FollowerLaw(abc.ABC):
     """A follower's control law as the process loop and the in-process run use it:
     an initial state from the follower's parameters, and one step from the follower's
     ``Measurement`` alone (its own q_i, q̇_i and the relative states of its current
-    neighbours — the information constraint of SPEC.md is this signature).  The state
+    neighbours — the paper's information constraint is this signature).  The state
     is the law's own value (opaque to the loop); the step returns the next one and the
     ``AgentOutput`` the plant receives.
 

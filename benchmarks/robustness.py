@@ -1,5 +1,5 @@
 """The impairment study of docs/robustness.md: paper-case-3 and swarm-16 under lost, late
-and noisy relative measurements and under thrust saturation (issue 10, section 3).
+and noisy relative measurements and under thrust saturation.
 
     python benchmarks/robustness.py                 # the study of docs/robustness.md
     python benchmarks/robustness.py --quick         # 1 seed, 30 s horizons: a smoke test

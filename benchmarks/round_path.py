@@ -1,4 +1,4 @@
-"""What the per-round wire path costs per role (#12 phase B): the messages' codec and the
+"""What the per-round wire path costs per role: the messages' codec and the
 step, hot and cold, for this tree and — with ``--base DIR`` — another source tree.
 
     python benchmarks/round_path.py [--followers 16 64 256] [--repeat 3] [--base DIR] [--trials K] [--json FILE]

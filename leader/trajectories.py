@@ -1,6 +1,6 @@
 """The leader's motion (agent 0): q_0(t), q̇_0(t), q̈_0(t), closed form in t = k · dt.
 
-The leader never listens to followers (the proximity graph is directed, SPEC.md), so its
+The leader never listens to followers (the proximity graph is directed: no edge into the leader), so its
 state is a pure function of the round number: ``leader_state(params, k)``.
 
 * ``constant``:  q̇_0 = c                    (paper case 1: c = [0.1, 0.1, 0.2] m/s)

@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 
 DEFAULT_FOLLOWERS = (4, 16, 64, 256)
-"""256: the flock the runtime is sized for on this kind of machine (issue #12); a row of its own."""
+"""256: the largest flock the runtime is sized for on a 2-core machine (start-up under 5 s); a row of its own."""
 SPACING_M = 110.0
 
 

@@ -10,7 +10,7 @@ classical fourth-order Runge–Kutta method in ``plant_substeps`` equal substeps
 the right-hand side is smooth, so RK4's error is O(h⁴) per unit time — far below the
 controller's first-order sampling error (agent/law.py).
 
-Measurements (SPEC.md "A follower may use only"): follower i receives its own absolute
+Measurements (all a follower may use, the paper's information constraint): follower i receives its own absolute
 q_i, q̇_i and, for each current neighbour j in Ḡ(t_k) (||q_i − q_j|| < R, leader j = 0
 included when in range), q_i − q_j and q̇_i − q̇_j.  Nothing else.
 

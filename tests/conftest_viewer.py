@@ -3,7 +3,7 @@ conftest): synthetic per-round log records in the format of docs/design.md ("Log
 record"), so the monitor's tests depend on neither the core nor a run; and summing a
 .rrd's rows per entity with Rerun's own reader.
 
-The synthetic flock starts from the paper's initial positions (SPEC.md) and eases each
+The synthetic flock starts from the paper's initial positions and eases each
 follower towards a slot around the moving leader; with R = 200 m this adds edges
 (leader–F2, F1–F3, ...) and, because F4 swings out and back, loses F3–F4 for a while.
 Nothing here is the paper's dynamics; it only has to move and rewire.

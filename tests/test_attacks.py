@@ -1,4 +1,4 @@
-"""Every attack of issue 9, replayed by an outsider on plain tcp (``--security off``: no
+"""Every attack on the runtime's inputs (docs/security.md), replayed by an outsider on plain tcp (``--security off``: no
 certificate, no access control), each against a live run (tests/attack_helpers.py links
 the outsider to every process).  Each run must either finish with numbers bit for bit
 equal to an unattacked run (the in-process reference), or end non-zero with a message that

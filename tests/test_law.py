@@ -1,5 +1,5 @@
 """The follower's step (agent/law.py) against the paper's formulas, computed by hand,
-and the plant's measurements against SPEC.md's rule of what a follower may know."""
+and the plant's measurements against the paper's rule of what a follower may know."""
 import numpy as np
 import pytest
 
@@ -56,7 +56,7 @@ def test_step_matches_paper_formulas(case):
     np.testing.assert_allclose(new.theta_hat, th - dt * params.Gamma @ Y.T @ s, rtol=1e-12)
     np.testing.assert_allclose(new.v, st.v + dt * v_dot, rtol=1e-12)
     if law.kind == "C":
-        # SPEC.md correction: α̇_ij uses the relative velocity to neighbour j
+        # the corrected law (docs/reproduction.md): α̇_ij uses the relative velocity to neighbour j
         exp_alpha = np.full(sc.n_followers + 1, 0.3)
         exp_alpha[ids] += dt * params.gamma1 * np.abs(rel_qd).sum(1)
         np.testing.assert_allclose(new.alpha, exp_alpha, rtol=1e-12)

@@ -1,4 +1,4 @@
-"""Lost followers (#10 §2): ``runtime.on_follower_loss`` = abort | drift | restart.
+"""Lost followers: ``runtime.on_follower_loss`` = abort | drift | restart.
 
 A follower killed (kill −9) or frozen (SIGSTOP past ``runtime.round_timeout_s``) under
 "drift" is lost from the round it stopped answering: the run goes on to exit 0 with status

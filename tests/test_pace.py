@@ -1,4 +1,4 @@
-"""Pace, pause and step (issue 22, part 2): ``zflock run --pace X``, the keys on a terminal,
+"""Pace, pause and step: ``zflock run --pace X``, the keys on a terminal,
 the plant's controls, and the health samples.
 
 The pacer is checked on a fake clock; the wire's control message and health stats round

@@ -1,5 +1,5 @@
 """Potentials: gradients against finite differences of the values, and the paper's
-formulas (SPEC.md "Potentials") as written."""
+formulas (§III-A, §IV; zflock/core/potentials.py) as written."""
 import math
 
 import numpy as np

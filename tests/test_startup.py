@@ -1,4 +1,4 @@
-"""Start-up of a large run (issue #12: 256 followers under 5 s): what a listener of the
+"""Start-up of a large run (256 followers under 5 s): what a listener of the
 run accepts at once (benchmarks/README.md, "Phase C" has the figures)."""
 import json
 import tempfile

@@ -1,7 +1,7 @@
 """Lagrange models of the followers: the true M, C, g of the plant and the regressor Y
 the followers use, all behind one interface (pure numpy).
 
-Paper symbols (SPEC.md "Agents and dynamics"; equation labels are the paper's):
+Paper symbols (§II, agents and dynamics; equation labels are the paper's):
 
     (EL-dyn)  M_i(q_i) q̈_i + C_i(q_i, q̇_i) q̇_i + g_i(q_i) = u_i
               ``inertia`` = M_i, ``coriolis`` = C_i, ``gravity`` = g_i,

@@ -9,7 +9,7 @@ follower's step runs on plain floats (agent/law.py says why).  They carry no tra
 ``zflock.net.wire`` turns them into versioned msgpack and back, and the in-process run
 passes them around directly, so both runs hand the step functions identical values.
 
-Symbols (paper, SPEC.md):
+Symbols (the paper's):
     q_i, q̇_i        follower i's generalised coordinates and velocity   [m], [m/s]
     q_0, q̇_0, q̈_0   leader position, velocity, acceleration            [m], [m/s], [m/s²]
     u_i             follower i's control input (EL-dyn)                 [N] for LVLH
@@ -28,8 +28,8 @@ LEADER_ID = 0
 
 
 class Measurement(NamedTuple):
-    """Everything follower ``follower_id`` may know at round ``round`` (SPEC.md,
-    "A follower may use only"): its own absolute state and, for each current
+    """Everything follower ``follower_id`` may know at round ``round`` (the paper's
+    information constraint): its own absolute state and, for each current
     neighbour j (0 = leader), the relative state.
 
     ``neighbour_ids`` is sorted ascending; row r of ``rel_q``/``rel_qd`` belongs to

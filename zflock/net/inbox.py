@@ -5,7 +5,7 @@ Why: a Zenoh FIFO channel handler blocks the Zenoh thread that delivers into it 
 full, and a ``put`` delivers to the process's own matching subscribers on the calling
 thread.  A flood of junk on a process's key therefore filled its channel, and the next put
 of its own (a rejection event) blocked its main thread — the only reader of that channel —
-for good: the plant deadlocked with every thread in a futex wait (issue 9).  Here the
+for good: the plant deadlocked with every thread in a futex wait (a junk flood did it).  Here the
 Zenoh callback never waits for anything: it puts into a Python queue or drops.
 
 Each subscription has a ``Gate``: what it lets into the one queue the process's main
