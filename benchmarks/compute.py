@@ -1,7 +1,7 @@
 """What the compiled compute path costs per round, role by role, against the Python forms.
 
     python benchmarks/compute.py [--followers 16 64 256] [--repeat 5]
-                                 [--base DIR] [--choice] [--sections follower plant search inproc]
+                                 [--base DIR] [--sections follower plant search inproc]
 
 All in one invocation, so the ratios are measured on one machine state (the machine is
 shared: every figure is the best of ``--repeat``; cold figures are medians).
@@ -26,10 +26,6 @@ shared: every figure is the best of ``--repeat``; cold figures are medians).
 * ``growth`` (not by default): each piece of a distributed round (the plant's, one
   follower's, the orchestrator's record decoding), hot, at N = 64 and 200, for this tree
   and ``--base``: which grow faster than N.
-* ``--choice``: the follower's kernel as typed Cython (zflock/core/_kernels.pyx) and as
-  numba (benchmarks/numba_law.py, when numba is installed), each in a fresh process:
-  import CPU, first call (numba: load from its cache, or compile), resident memory
-  added, hot and cold cost.
 """
 from __future__ import annotations
 
@@ -309,93 +305,11 @@ def growth_section(repeat: int, base: Path | None) -> None:
           ["", "N=64", "N=200", "ratio"], rows)
 
 
-# ----------------------------------------------------------------------------- choice
-
-_CHOICE_CHILD = r'''
-import sys, time, statistics
-def rss_mb():
-    for line in open("/proc/self/status"):
-        if line.startswith("VmRSS"):
-            return int(line.split()[1]) / 1024
-mode = sys.argv[1]
-import numpy as np
-r0 = rss_mb(); c0 = time.process_time()
-if mode == "cython":
-    from zflock.core import _kernels as K
-else:
-    import numba_law as K
-c1 = time.process_time()
-r1 = rss_mb()
-from zflock.core import kernels
-from agent.law import CompiledLaw, agent_params_from_scenario, flat_measurement
-from leader.trajectories import leader_params_from_scenario, leader_state
-from orchestrator.bench import scaled_scenario
-from plant.dynamics import measure, plant_init
-sc = scaled_scenario(16, 100)
-params = agent_params_from_scenario(sc, 6)
-meas = measure(plant_init(sc), leader_state(leader_params_from_scenario(sc), 0), sc.sensing_radius_m)[5]
-law = CompiledLaw(params)
-ids, block = flat_measurement(meas)
-st = law.initial_state().buf
-r2 = rss_mb()
-c2 = time.process_time()
-if mode == "cython":
-    kern = K.FollowerKernel(law.icfg, law.fcfg)
-    new, out = kern.step(0, 6, ids.tolist(), block.tobytes(), st)
-    f = lambda: kern.step(1, 6, ids.tolist(), block.tobytes(), new)
-else:
-    st_a = np.frombuffer(st).copy()
-    new_a, out_a = np.empty(law.state_size), np.empty(law.output_size)
-    K.law_step(law.icfg, law.fcfg, 0, 6, ids, block, st_a, new_a, out_a)
-    new, out = new_a.tobytes(), out_a.tobytes()
-    nn = np.empty_like(new_a)
-    f = lambda: K.law_step(law.icfg, law.fcfg, 1, 6, ids, block, new_a, nn, out_a)
-c3 = time.process_time()
-r3 = rss_mb()
-ref_new, ref_out = law.kernel.step(0, 6, ids, block, st)
-assert out == ref_out and new == ref_new, "not the same floats"
-import timeit
-hot = min(timeit.repeat(f, number=2000, repeat=5)) / 2000 * 1e6
-cold = []
-for _ in range(200):
-    time.sleep(0.002)
-    t = time.thread_time_ns(); f(); cold.append(time.thread_time_ns() - t)
-import json
-print(json.dumps({"import_ms": 1e3 * (c1 - c0), "first_ms": 1e3 * (c3 - c2), "rss_mb": (r1 - r0) + (r3 - r2), "hot_us": hot,
-                  "cold_us": statistics.median(cold) / 1e3}))
-'''
-
-
-def choice_section(repeat: int) -> None:
-    rows = []
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "benchmarks")])}
-    modes = ["cython"]
-    try:
-        import numba  # noqa: F401
-        modes.append("numba")
-    except ImportError:
-        rows.append(["numba (not installed)", float("nan"), float("nan"), float("nan"), float("nan"), float("nan")])
-    for mode in modes:
-        runs = []
-        for _ in range(repeat):
-            out = subprocess.run([sys.executable, "-c", _CHOICE_CHILD, mode], capture_output=True, text=True, env=env,
-                                 cwd=ROOT, timeout=600)
-            if out.returncode != 0:
-                raise RuntimeError(f"{mode}: {out.stderr.strip()[-400:]}")
-            runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
-        best = {k: min(r[k] for r in runs) for k in runs[0]}
-        rows.append([mode, best["import_ms"], best["first_ms"], best["rss_mb"], best["hot_us"], best["cold_us"]])
-    table("The follower's kernel, Cython against numba (fresh processes, best of the repeats; numba's first call "
-          "loads its cache, or compiles the first time; +RSS: the import and the first call)",
-          ["", "import [ms CPU]", "first call [ms CPU]", "+RSS [MB]", "hot [µs]", "cold [µs]"], rows)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--followers", type=int, nargs="+", default=[16, 64, 256])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--base", type=Path, default=None, help="another source tree to time the in-process run of")
-    ap.add_argument("--choice", action="store_true", help="also time the Cython kernel against the numba one")
     ap.add_argument("--sections", nargs="*", default=["follower", "plant", "search", "inproc"],
                     choices=["follower", "plant", "search", "inproc", "growth"])
     ns = ap.parse_args(argv)
@@ -415,8 +329,6 @@ def main(argv=None) -> int:
         inproc_section(ns.followers, ns.repeat, ns.base.resolve() if ns.base else None)
     if "growth" in ns.sections:
         growth_section(ns.repeat, ns.base.resolve() if ns.base else None)
-    if ns.choice:
-        choice_section(ns.repeat)
     return 0
 
 
