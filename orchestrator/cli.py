@@ -367,16 +367,34 @@ def _print_summary(summary: dict, run_dir: Path) -> None:
 
 
 def cmd_scenarios(args) -> int:
+    from rich.console import Console
+    from rich.text import Text
     from zflock.core.scenario import load_scenario, scenario_names
 
-    t = _table("shipped scenarios (zflock/scenarios/)", "name", "law", "followers", "leader",
-               "duration [s]", "dt [s]", "description")
+    rows = []
     for name in scenario_names():
         sc = load_scenario(name)
-        t.add_row(name, sc.law.kind, sc.n_followers, sc.leader.kind, f"{sc.duration_s:g}", f"{sc.dt_s:g}", sc.description)
-    for col in t.columns[:-1]:
-        col.no_wrap = True  # a name is copied from here: only the description wraps
-    _print(t)
+        rows.append((name, sc.law.kind, sc.n_followers, sc.leader.kind, f"{sc.duration_s:g}", f"{sc.dt_s:g}",
+                     sc.description))
+    heads = ("name", "law", "followers", "leader", "duration [s]", "dt [s]")
+    title = "shipped scenarios (zflock/scenarios/)"
+    console = Console()
+    compact = _table(title, *heads)
+    for row in rows:
+        compact.add_row(*row[:-1])
+    for col in compact.columns:
+        col.no_wrap = True  # a name is copied from here
+    if console.width - console.measure(compact).maximum >= 40:  # room for the descriptions in a column
+        t = _table(title, *heads, "description")
+        for row in rows:
+            t.add_row(*row)
+        for col in t.columns[:-1]:
+            col.no_wrap = True  # only the description wraps
+        console.print(t)
+        return 0
+    console.print(compact)  # a narrow terminal: the descriptions below, each wrapped to its width
+    for row in rows:
+        console.print(Text(f"{row[0]}: {row[-1]}"))
     return 0
 
 

@@ -208,6 +208,22 @@ def test_tables_show_their_units():
     assert r.returncode == 0 and "round [ms]" in r.stdout, r.stdout + r.stderr
 
 
+def test_scenarios_are_readable_at_80_columns():
+    """At 80 columns every line fits, no cell is cut short with an ellipsis, and each
+    scenario's name and whole description are there (wrapped, the words kept whole)."""
+    from zflock.core.scenario import load_scenario, scenario_names
+
+    text = zflock("scenarios", env=dict(os.environ, COLUMNS="80")).stdout
+    assert "…" not in text, text
+    assert max(len(ln) for ln in text.splitlines()) <= 80, text
+    assert "duration [s]" in text and "dt [s]" in text
+    words = text.split()
+    for name in scenario_names():
+        assert name in words or f"{name}:" in words, name
+        desc = load_scenario(name).description.split()
+        assert any(words[i:i + len(desc)] == desc for i in range(len(words))), (name, text)
+
+
 def test_a_duration_between_rounds_prints_what_runs(tmp_path):
     r = zflock("run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--duration", "0.015",
                "--out", str(tmp_path / "run"), env=WIDE)
