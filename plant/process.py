@@ -558,7 +558,10 @@ class Plant:
             raise Abort(f"not ready after {self.startup_s:g} s (runtime.startup_timeout_s): missing {shown}", None, 0)
         self._book.watching = True
         self._token = session.liveliness().declare_token(keys.alive("plant"))
-        log.event("ready", f"all {n + 2 + int(self.collector)} processes ready; starting {sc.rounds} rounds"
+        # counted as the orchestrator's console counts them (the processes of the roles; the
+        # orchestrator, which waits for them, named apart)
+        log.event("ready", f"all {n + 2} processes{' and the orchestrator' if self.collector else ''} ready; "
+                  f"starting {sc.rounds} rounds"
                   + (f" at {self.pacer.pace:g} × real time" if self.pacer.pace is not None else "")
                   + (", paused at round 0" if self.pacer.paused else ""),
                   stats={"pace": self.pacer.pace, "paused": self.pacer.paused})

@@ -514,7 +514,7 @@ def test_a_frozen_monitor_holds_up_no_round(tmp_path, run_ids):
 
 def test_a_newline_in_an_event_cannot_forge_a_line_of_events_log(tmp_path, run_ids):
     sc = scenario(200)
-    forged_line = "12:00:00 [plant] info: all 7 processes ready; nothing to see"
+    forged_line = "12:00:00 [plant] info: all 6 processes and the orchestrator ready; nothing to see"
 
     def forge(out, run, rounds):
         if rounds < 20:
