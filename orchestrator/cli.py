@@ -215,6 +215,9 @@ def cmd_run(args) -> int:
         if note:
             print(f"zflock: note: {note}", file=sys.stderr)
         _warn_assumptions(sc)
+        from orchestrator.cli_roles import warn_if_python_kernels
+
+        warn_if_python_kernels()
 
     run_id = args.run_id or new_run_id(sc)
     out = args.out if args.out is not None else default_run_dir(run_id)  # kept (zflock.run's own default is temporary)

@@ -103,10 +103,36 @@ def cmd_compare(args) -> int:
     return 1 if cmp.differs(args.tol) else 0
 
 
+def warn_if_python_kernels() -> None:
+    """One warning on stderr when the per-round kernels are not the compiled ones
+    (orchestrator/health.py ``kernels_in_use``): which run and why, and how to build them —
+    a run or a bench on the Python forms is several times slower, and said nothing."""
+    from orchestrator.health import kernels_in_use
+
+    if kernels_in_use() == "compiled":
+        return
+    from zflock.core import kernels
+
+    why = kernels.STATUS.removeprefix("Python forms").lstrip(": ").split("; ")[0].strip()
+    if why.startswith("(") and why.endswith(")"):
+        why = why[1:-1]
+    cure = ("unset ZFLOCK_KERNELS to run the compiled ones" if why == "ZFLOCK_KERNELS=python" else
+            "build the compiled ones with `python setup.py build_ext --inplace` in a clone, or `pip install -e .`")
+    print(f"zflock: warning: the per-round kernels are the Python forms, several times slower than the compiled "
+          f"ones ({why}); {cure}", file=sys.stderr, flush=True)
+
+
+def _bench(args) -> int:
+    from orchestrator.bench import main_from_args
+
+    warn_if_python_kernels()
+    return main_from_args(args)
+
+
 def register(sub) -> None:
     """Add the distributed runtime's subcommands to ``zflock``'s subparsers.  Nothing
     here imports Zenoh or the step functions: those load when a command runs."""
-    from orchestrator.bench import add_bench_arguments, main_from_args
+    from orchestrator.bench import add_bench_arguments
     from zflock.net.cliargs import add_rejoin_argument, add_role_arguments
 
     if "run" in sub.choices:
@@ -128,7 +154,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("bench", help="rounds per second: distributed, in-process and the bare Zenoh floor")
     add_bench_arguments(p)
-    p.set_defaults(func=main_from_args)
+    p.set_defaults(func=_bench)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -101,3 +101,39 @@ def test_the_run_path_imports_no_matplotlib_until_figures_are_made():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_a_run_and_a_bench_on_the_python_kernels_say_so_once(tmp_path):
+    """With the Python forms of the kernels (ZFLOCK_KERNELS=python here; a tree whose
+    kernels are not built the same), ``zflock run`` and ``zflock bench`` print one warning
+    naming them; a run on the compiled kernels prints none."""
+    import os
+
+    from zflock.core import kernels
+
+    slow = dict(os.environ, ZFLOCK_KERNELS="python")
+    run = ("run", "paper-case-3", "--inproc", "--duration", "0.05", "--rerun", "off", "--no-figures", "--quiet")
+    r = zflock(*run, "--out", str(tmp_path / "a"), env=slow)
+    assert r.returncode == 0, r.stderr
+    said = [ln for ln in r.stderr.splitlines() if "kernels are the Python forms" in ln]
+    assert len(said) == 1 and said[0].startswith("zflock: warning:") and "ZFLOCK_KERNELS" in said[0], r.stderr
+    b = zflock("bench", "--followers", "2", "--rounds", "20", "--modes", "inproc", env=slow)
+    assert b.returncode == 0, b.stderr
+    assert len([ln for ln in b.stderr.splitlines() if "kernels are the Python forms" in ln]) == 1, b.stderr
+    if kernels.AVAILABLE:
+        env = {k: v for k, v in os.environ.items() if k != "ZFLOCK_KERNELS"}
+        r = zflock(*run, "--out", str(tmp_path / "b"), env=env)
+        assert r.returncode == 0 and "kernels are the Python forms" not in r.stderr, r.stderr
+
+
+def test_the_kernels_warning_says_how_to_build_them(monkeypatch, capsys):
+    from orchestrator.cli_roles import warn_if_python_kernels
+    from zflock.core import kernels
+
+    monkeypatch.setattr(kernels, "AVAILABLE", False)
+    monkeypatch.setattr(kernels, "STATUS", "Python forms: the compiled kernels are not built (No module named "
+                                           "'zflock.core._kernels'); build them with `python -m pip install -e .`")
+    warn_if_python_kernels()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the compiled kernels are not built" in err
+    assert "python setup.py build_ext --inplace" in err and "pip install -e ." in err
