@@ -21,35 +21,21 @@ sgn is componentwise; ``law.sign = "tanh"`` replaces it by tanh(k ·) (the paper
 simulations, k = 1000).  ``law.deadzone`` > 0 stops gain growth while the 1-norm on the
 right-hand side of α̇_ij (resp. β̇_i) is below it (the paper's Remark after equ33).
 
-What the follower uses (the paper's information constraint): only its ``Measurement`` — its own q_i, q̇_i and the
-relative q_i − q_j, q̇_i − q̇_j of current neighbours.  The pair family of V_ij (within R
-at t = 0 or not) is the follower's own record of its round-0 neighbours.  It never sees
-θ_i, another follower's state, or the leader's state except relatively and in range.
+What the follower uses (the paper's information constraint): only its ``Measurement`` —
+its own q_i, q̇_i and the relative states of its current neighbours — and its own record
+of its round-0 neighbours (which fixes each pair's potential family).
 
-Sampled-data discretisation (the paper is silent; our choice, docs/reproduction.md): the plant holds
-u_i(t_k) over [t_k, t_k + dt] (zero-order hold) and the controller states advance by
-forward Euler on their own continuous-time right-hand sides evaluated at t_k:
+Sampled-data discretisation (the paper is silent; our choice, docs/reproduction.md): u_i(t_k)
+is held over [t_k, t_k + dt] and the controller states advance by forward Euler,
+x_{k+1} = x_k + dt · ẋ(t_k) for x ∈ {v_i, θ̂_i, α_ij, β_i}: first order in dt
+(tests/test_convergence.py measures the order).
 
-    x_{k+1} = x_k + dt · ẋ(t_k),  x ∈ {v_i, θ̂_i, α_ij, β_i}
-
-This is first order in dt, and the sampled closed loop converges to the continuous one
-as dt → 0 (tests/test_convergence.py measures the order).
-
-The law as a seam (``FollowerLaw``): initial state from the follower's parameters, one
-step from its ``Measurement`` alone — the information constraint is the interface.  The
-built-in laws have two implementations of it, equal bit for bit (tests/test_kernels.py):
-
-    PythonLaw     the formulas above on plain floats (``_rates``): the oracle, the
-                  fallback without the compiled kernels, and the shape a plugged-in
-                  Python law takes (docs/api.md)
-    CompiledLaw   the same formulas as one compiled call on flat float64 buffers
-                  (zflock/core/kernels.py ``law_step``; layouts there): the hot path
-
-``follower_law(params)`` picks one (compiled when the kernels are built and the model
-and potential have compiled forms); ``agent_init`` / ``agent_step`` are its two methods
-as functions, the step every process loop calls.  ``FollowerGroup`` steps every
-follower of the in-process run: with compiled laws in one call (``law_step_all``, the
-same kernel in a loop over the plant's stacked measurement), else law by law.
+The law is a seam (``FollowerLaw``: an initial state, and a step from the ``Measurement``
+alone).  The built-in laws have two forms of it, equal bit for bit (tests/test_kernels.py):
+``PythonLaw`` (the formulas above on plain floats: the oracle, the fallback, and the shape
+of a plugged-in law, docs/api.md) and ``CompiledLaw`` (one compiled call on flat buffers,
+zflock/core/kernels.py: the hot path).  ``follower_law(params)`` picks one;
+``FollowerGroup`` steps every follower of the in-process run at once.
 """
 from __future__ import annotations
 

@@ -4,58 +4,29 @@
                     --listen tcp/0.0.0.0:7447 [--connect tcp/ORCH_HOST:PORT]
 
 The plant listens; the leader, the followers and the orchestrator connect to it.  It holds
-the true state and true parameters and runs the lock-step rounds (docs/design.md "Round k"):
-
-    before round 0   leader/req [0, B) → leader/state of rounds 0 .. B−1
-    round k          sense(plant_k, leader_k, ...)  →  meas/<i> for every follower i (impairments: plant/dynamics.py)
-                     leader/req for the next B rounds once fewer than B are asked for
-                     (B = runtime.leader_batch_rounds: the leader answers a batch ahead)
-                     wait for ctrl/<i> of round k from every follower and leader state k+1
-                     record = make_record(plant_k, leader_k, meas, controls)  → telemetry batch
-                     plant_{k+1} = plant_step(plant_k, stack(u_i), params)
-    after the last   make_final_record → telemetry; "finished" event; "stop" to everyone
+the true state and parameters and runs the lock-step rounds (docs/design.md "Round k").
 
 ``Plant`` is the round loop: it owns the round state and the lock under which one thread
 at a time acts on it (``_head`` starts a round, ``_tail`` ends it, ``_advance`` goes from
 one to the next, ``_drive`` is the main thread's part), decides what a lost process or a
 passed deadline does (``_check``), and hands every other job to a collaborator:
 
-    Truth         (plant/truth.py)        the true state: round k's measurements sensed and
-                                          encoded, the answers stacked and the state stepped
+    Truth         (plant/truth.py)        round k's measurements sensed and encoded, the
+                                          answers stacked and the state stepped
     ControlIntake (plant/intake.py)       the followers' answers, taken in Zenoh's callback
-                                          thread into the open round: the compiled fast path,
-                                          the general path, replays, conflicts, rejections
-    LeaderFeed    (plant/leader_feed.py)  the leader's states, asked for a batch ahead and
-                                          taken; a second, different batch is a conflict
-    OutageBook    (plant/outages.py)      liveliness, and lost followers under "drift" /
-                                          "restart": their rows of u = 0, late answers,
-                                          outages, rejoins
-    TelemetryOut  (plant/telemetry.py)    the records batched, packed at the flush, put by a
-                                          sender thread on a session of their own
-    PaceKeeper    (plant/pace.py)         pace, pause and step (the orchestrator's controls),
-                                          the rounds' times and the once-a-second health event
+                                          thread into the open round
+    LeaderFeed    (plant/leader_feed.py)  the leader's states, asked for a batch ahead
+    OutageBook    (plant/outages.py)      liveliness, lost followers, outages, rejoins
+    TelemetryOut  (plant/telemetry.py)    the records batched and put by a sender thread
+    PaceKeeper    (plant/pace.py)         pace, pause and step, round times, health events
 
-What comes in goes through the gates of one bounded inbox (zflock/net/inbox.py) on the
-keys addressed to the plant only (``ctrl/*``, ``leader/state``, ``event/orchestrator``,
-``control/plant``); docs/design.md, "Untrusted input", says what each check is for.
-
-Who runs a round: the thread that takes a round's last answer (the ``ctrl/*``
-subscription's callback thread, ``ControlIntake``) applies the controls and starts the next
-round itself (``_round_complete`` → ``_advance``), when the round can simply go on: every
-answer in, the next leader state at hand, no lost process, no abort posted, not the last
-round, the pacer not holding it.  Everything else — leader batches, events, controls, lost
-processes, the round's deadline, a pause, the end of the run — stays with the main thread
-(``_drive``/``_step``/``_check``), which then runs the round itself; the two take turns
-under ``_lock``.  docs/design.md, "The plant process", says why and what fails the run.
-
-Failures (``Abort``): a process that does not answer within ``runtime.round_timeout_s`` or
-whose liveliness token vanishes (a follower under "drift" / "restart" is lost instead), a
-conflict, a ``stop`` from the orchestrator, SIGINT/SIGTERM: the records out, an ``abort``
-event naming the process and the round, ``stop`` to the others, exit status 1.
-
-Readiness: the plant waits until every follower, the leader and (unless
-``--no-collector``) the orchestrator have declared their liveliness tokens and every
-one of its publishers is matched, then declares ``alive/plant/0`` and starts round 0.
+The thread that takes a round's last answer starts the next round itself when the round
+can simply go on; everything else (leader batches, events, controls, lost processes,
+deadlines, pauses, the end) stays with the main thread, and the two take turns under
+``_lock`` (docs/design.md, "The plant process").  Inputs pass the gates of one bounded
+inbox (zflock/net/inbox.py).  A failure (``Abort``: a process silent past
+``runtime.round_timeout_s`` or gone, a conflict, a stop, a signal) sends the records out,
+an ``abort`` event naming the process and the round and ``stop`` to the others: exit 1.
 """
 from __future__ import annotations
 

@@ -1,72 +1,25 @@
 """Modelled impairments: what the scenario's ``[network]`` and ``[plant]`` tables do to
 the plant's sensing and actuation, as pure, seeded functions.
 
-The paper's theorems assume perfect one-hop sensing.  These models degrade it the way a
-real inter-spacecraft link does; each is a field of the scenario (zflock/core/scenario.py)
-and all of them are applied inside the plant's step functions (plant/dynamics.py
-``sense`` and ``plant_step``), never by the transport, so a run stays a function of its
-scenario and the in-process run equals the distributed one bit for bit.
+The paper's theorems assume perfect one-hop sensing; these models degrade it as a real
+inter-spacecraft link does.  They act inside the plant's step functions (plant/dynamics.py
+``sense`` and ``plant_step``), never in the transport, so a run stays a function of its
+scenario and the in-process run equals the distributed one bit for bit.  The follower is
+told nothing.  A *link* (i, j) is follower i's relative measurement of agent j (directed,
+0 = leader); its measurement of round k is a *candidate* when the pair was within R then.
 
-Symbols: follower i = 1..n, neighbour j = 0..n (0 = leader), round k, p = dof.
-A *link* (i, j) is follower i's relative measurement of agent j (directed: (i, j) and
-(j, i) are two measurements with their own draws).  Its measurement of round k is a
-*candidate* when the pair was within R at the round the measurement is of.
+* loss: independent (``network.drop_probability`` p) or in Gilbert–Elliott bursts of mean
+  length ``network.burst_mean_rounds`` (stationary loss rate p; a chain advances only on
+  its link's candidate rounds, by its exact multi-round transition);
+* delay: a relative measurement of round k − a, a = ``delay_rounds`` + a uniform
+  0..``delay_jitter_rounds`` per link and round (the own state is never delayed);
+* noise: Gaussian, per component, on the own state and every delivered relative state;
+* saturation (``plant.u_max_N``, ``plant.u_saturation``): per axis or on the norm.
 
-Random streams (counter-based, no generator state).  Every draw is a pure function of
-(seed, purpose, i, j, k, c): ``key[i−1, j] = SplitMix64(seed, purpose)`` at index
-``(i << 32) | j`` is computed once per link, and a draw is
-``mix64(key ⊕ h(k, c))`` with ``h`` a SplitMix64 output at index ``64 k + c`` and
-``mix64`` SplitMix64's finaliser (a bijection of 64-bit words), its top 53 bits read as a
-uniform in [0, 1).  So adding a follower adds new keys and changes no other link's
-draws, a draw for link (i, j) at round k costs a few numpy operations over only the
-links that need one, and nothing depends on the order in which draws are made.
-(Measured against numpy's Philox drawing a whole block per round,
-``python benchmarks/sensing.py --rng``: the hash is as fast for a full n×(n+1) block —
-21 against 27 µs at N = 64, 257 against 296 at N = 256 — and needs no block: 2p normals
-for 640 candidate links cost 80 µs at N = 64 where a Philox block of 2p(n+1)² normals
-costs 316.)
-
-Purposes: ``LOSS`` (one uniform per candidate and round), ``AGE`` (the jitter of a
-delay), ``NOISE`` (2p uniforms → p Box–Muller pairs (ρ cos φ, ρ sin φ): the cosines are
-the position noise, the sines the velocity noise; a follower's own-state noise uses the
-diagonal key (i, i), which is never a link).
-
-Loss, independent (``network.drop_probability`` = p): a candidate is lost iff its uniform
-is below p.  Bursty (``network.burst_mean_rounds`` = b): every link has a two-state
-Gilbert–Elliott chain, Good (delivered) and Bad (lost) — Gilbert's special case, loss
-probability 0 in Good and 1 in Bad — with
-
-    P(Bad → Good) = r = 1 / b,      P(Good → Bad) = s = r p / (1 − p)
-
-so a burst lasts b rounds on average (geometric) and the stationary loss rate is
-s / (r + s) = p.  (b = 1/(1 − p) gives back independent loss; b must be ≥ p/(1 − p),
-else s > 1.)  A link's chain starts in its stationary law and advances only on the rounds
-the link is a candidate, by the exact g-round transition of the chain since its last
-candidate round (g ≥ 1):  P(Bad at k) = π + (x − π) λ^g, with π = p, λ = 1 − r − s and
-x ∈ {0, 1} its state then.  This is the chain run every round, observed when it matters,
-for O(candidates) work a round instead of O(n²).
-
-Delay (``network.delay_rounds`` = d, ``network.delay_jitter_rounds`` = J): the relative
-measurement of link (i, j) that follower i receives in round k is of round k − a, with
-a = d + ⌊(J + 1) u⌋ drawn per link and round (a = d when J = 0): q_i(t_{k−a}) − q_j(t_{k−a})
-and the same for q̇.  It exists iff the pair was within R then, so a link that has just
-appeared reaches the follower a rounds later and one that has just vanished keeps
-arriving for a rounds (the old measurement is still in flight).  Before round a the
-history is the initial state (a is capped at k: the usual constant initial function of a
-delay system, x(t) = x(0) for t < 0).  The follower's own q_i, q̇_i are never delayed.
-
-Round 0 is delivered whole (no loss, no delay): it is each follower's record of Ḡ(0),
-which fixes every pair's potential family (agent/law.py), and the theorems take Ḡ(0) as
-given.  Noise applies from round 0.
-
-Noise (``network.noise_position_m`` = σ_q, ``network.noise_velocity_m_s`` = σ_v): independent
-zero-mean Gaussian noise, per component, on the follower's own q_i (σ_q), q̇_i (σ_v) and on
-every delivered q_i − q_j (σ_q), q̇_i − q̇_j (σ_v), drawn per link and round.  Which
-agents are neighbours is decided on the true distances (the noise is on the values).
-
-Saturation (``plant.u_max_N`` = u_max, ``plant.u_saturation``): the plant applies
-``axis``: u_c ← clip(u_c, −u_max, u_max) per component, or ``norm``: u ← u · min(1,
-u_max / ‖u‖₂), to the commanded u before integrating; the follower is told nothing.
+Round 0 is delivered whole (it fixes every pair's potential family).  Every draw is a
+counter-based hash of (seed, purpose, link, round, draw) — SplitMix64 keys per link, no
+generator state — so adding a follower changes no other link's draws and nothing depends
+on the order of the draws.  What each does to a follower's law: docs/robustness.md.
 """
 from __future__ import annotations
 

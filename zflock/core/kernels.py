@@ -1,45 +1,30 @@
 """The compiled kernels of the per-round path — the physics — and which forms they stand in for.
 
-Why compiled (benchmarks/README.md has the figures): a round's arithmetic is small — a
-follower does a few hundred flops, the plant O(N + pairs in range) — and in Python
-every numpy call or float operation costs more than the arithmetic it wraps, several
-times more in a process woken once per round with cold caches.  The kernels are typed
-Cython (``zflock/core/_kernels.pyx``, built by ``pip install -e .`` through setup.py)
-and are the same formulas as the Python/numpy forms they replace on the hot path, which
-stay as the tested oracles and as the fallback when the extension is not built:
+A round's arithmetic is small, and in Python every numpy call or float operation costs
+more than the arithmetic it wraps (benchmarks/README.md has the figures), so the hot path
+runs typed Cython (``zflock/core/_kernels.pyx``, built by setup.py).  The Python/numpy
+forms it replaces stay as the tested oracles and the fallback (tests/test_kernels.py holds
+each pair together):
 
-    FollowerKernel,     agent/law.py ``PythonLaw`` (``_rates`` + forward Euler), laws
-    law_step_all        A, B, C on the models' ``regressor_point`` and the potentials'
-                        ``slope``: equal bit for bit
-    plant_rk4           plant/dynamics.py ``_rk4`` on the models' ``acceleration``: equal
-                        to a few ulp (numpy's log1p/expm1 are its own SIMD code on some
-                        CPUs, the kernel's are the C library's)
-    neighbour_csr       graph.adjacency (numpy/cKDTree) and the gathers of
-                        plant/dynamics.measure: the same edges, the same floats
-    plant_step_rk4,     plant_rk4 with u's finiteness check in one call, and then
-    plant_step_sense    neighbour_csr of the state it gives (the plant process's step and
-                        next measurement): the same floats as the calls one by one
+    FollowerKernel, law_step_all   agent/law.py ``PythonLaw``: equal bit for bit
+    plant_rk4                      plant/dynamics.py ``_rk4``: equal to a few ulp (numpy's
+                                   log1p/expm1 are its own SIMD code on some CPUs)
+    neighbour_csr                  graph.adjacency and plant/dynamics.measure's gathers
+    plant_step_rk4/_sense          the plant's step and next measurement in one call
 
-(tests/test_kernels.py holds each pair together.)  Floating point is exact IEEE: no
-fast-math, no FMA contraction, so a kernel inlined into the in-process run's loop
-computes what the same kernel called once in a follower process computes.
+Floating point is exact IEEE (no fast-math, no FMA contraction).  The messages' framing is
+the network shell's extension (zflock/net/_codec.pyx, zflock/net/codec.py), which reaches
+``FollowerKernel`` through _kernels.pxd.
 
-The messages' framing is not here: the network shell has its own extension
-(zflock/net/_codec.pyx, its face zflock/net/codec.py) for the per-round messages' codec,
-the follower's fused round (parse, this module's ``FollowerKernel``, encode: one compiled
-call, reaching the kernel through _kernels.pxd), the record packer and the batch decoder.
+Which form runs: the compiled one when the extension is built from this source, else the
+Python one (``STATUS`` says why; ``python -m zflock.core.kernels`` prints it).
+``ZFLOCK_KERNELS=python`` selects the Python forms; a run's processes inherit it, so one
+run never mixes the two.
 
-Which form runs: the compiled one when the extension is built from this source, else
-the Python one (``STATUS`` says why; ``python -m zflock.core.kernels`` prints it, and the
-network shell's codec beside it).
-``ZFLOCK_KERNELS=python`` in the environment selects the Python forms (for the
-benchmarks' before/after and the oracle tests); a run's processes inherit it, so one run
-never mixes the two.  The follower's results are the same either way; the plant's
-differ in the last bits of the few-ulp above, as numpy's results already differ between
-CPUs.
-
-Buffer layouts of the follower's step (n followers, p = dof, pθ parameters, k neighbours;
-all float64 unless said):
+The follower's step on flat buffers (n followers, p = dof, pθ parameters, k neighbours;
+float64 unless said), ``FollowerKernel(icfg, fcfg).step(k, follower_id, ids, meas, state)
+-> (new_state, out)`` as new bytes (``law_step_all`` is the same for every follower at once,
+on rows of arrays):
 
     icfg   int64 [7]              law, sign, model, potential, p, pθ, n   (``law_config``)
     fcfg   [16 + pθ²]             dt, γ, α, tanh k, dead-zone, γ1, γ2, model parameters (4),
@@ -48,22 +33,6 @@ all float64 unless said):
     meas   [2p + 2kp]             q ‖ q̇ ‖ rel_q (k, p) ‖ rel_q̇ (k, p) — the wire's meas block
     state  [p + pθ + 2(n+1) + 1]  v ‖ θ̂ ‖ α (n+1) ‖ β ‖ initial (n+1; 1.0 = neighbour at round 0)
     out    [4p + pθ + n + 2]      u ‖ v ‖ v̇ ‖ s ‖ θ̂ ‖ α (n+1) ‖ β — the wire's ctrl block
-                                  (types.output_floats order; v, θ̂, α, β as used at t_k)
-
-    kernel = FollowerKernel(icfg, fcfg)                    # once per follower
-    new_state, out = kernel.step(k, follower_id, ids, meas, state)
-
-``step`` takes the measurement block as bytes or a float64 array, the ids as a list,
-tuple or int64 array, the state as bytes, and returns the state at t_{k+1} and the
-answer as new bytes objects (native float64: on a little-endian host ``out`` is the
-wire's ctrl block ``f`` as it is sent); ``step_fields`` takes q, q̇, rel_q, rel_q̇ as
-sequences instead (the wire's tuples today).  Round 0 records the initial neighbours.
-Reading bytes and building bytes, not numpy arrays, keeps the call cheap in a process
-that wakes with cold caches: typed memoryviews and new arrays cost tens of µs there
-(benchmarks/README.md).  ``law_step_all(icfg (n, 7), fcfg (n, F), k, q, qd, offsets,
-cols, rel_q, rel_qd, states (n, S), new_states, out (n, W))`` is the same kernel for
-every follower at once (the in-process run) on the plant's stacked measurement
-(``types.Measurements``), states and answers as rows of float64 arrays.
 """
 from __future__ import annotations
 

@@ -1,42 +1,16 @@
 """Scenarios: a TOML file validated at load time into a frozen ``Scenario``.
 
-Everything that changes a result is a field here: a scenario is data.  A bad
-field fails at load with ``ScenarioError`` naming the field path and the value, and an
-unknown key fails too, so a typo never silently falls back to a default.
+Everything that changes a result is a field here: a scenario is data.  A bad field fails
+at load with ``ScenarioError`` naming the field path and the value, and an unknown key
+fails too, so a typo never silently falls back to a default.
 
-File layout (see the shipped ``zflock/scenarios/*.toml`` for complete examples)::
-
-    [scenario]  name, description, duration_s, dt_s, plant_substeps
-    [model]     kind = "lvlh" | "double_integrator" | "damped_point_mass", + its parameters
-    [graph]     sensing_radius_m (R), collision_distance_m (closer than this is a collision)
-    [potential] kind = "paper" | "smooth", d_bar_m, k_far, k_barrier, wavenumber_rad_per_m
-    [law]       kind = "A" | "B" | "C"; gamma (A), alpha (B), gamma1, gamma2 (C), Gamma (Γ_i),
-                sign = "sgn" | "tanh", tanh_gain (k in tanh(k·)), deadzone
-    [init]      defaults for every follower's controller state: v0_m_s, theta_hat0, alpha0, beta0
-    [leader]    kind = "constant" | "sinusoid" | "waypoints", q0_m, + its parameters
-    [runtime]   round_timeout_s, startup_timeout_s, telemetry_batch_rounds, leader_batch_rounds,
-                on_follower_loss (abort | drift | restart), restart_attempts, restart_backoff_s
-    [network]   optional, modelled link impairments (zflock/core/faults.py); absent or all
-                zero = perfect links, today's run bit for bit:
-                  seed                 int ≥ 0, keys every random stream (one per link and
-                                       purpose); required with any random field below, an
-                                       error without one
-                  drop_probability     0..1, long-run fraction of relative measurements lost
-                  burst_mean_rounds    ≥ 1 and ≥ p/(1−p): losses in Gilbert–Elliott bursts of
-                                       this mean length (needs drop_probability)
-                  delay_rounds         int ≥ 0: a relative measurement is of round k − d
-                  delay_jitter_rounds  int ≥ 0: plus a uniform 0..J more, per link and round
-                                       (d + J ≤ MAX_DELAY_ROUNDS)
-                  noise_position_m     σ of Gaussian noise on q_i and q_i − q_j [m]
-                  noise_velocity_m_s   σ on q̇_i and q̇_i − q̇_j [m/s]
-    [plant]     optional, what the plant does to a commanded input:
-                  u_max_N              > 0, the actuator limit (model input units: N for
-                                       lvlh and the point masses, N·m for the arm)
-                  u_saturation         "axis" (default: clip each component to ±u_max) or
-                                       "norm" (scale u to ‖u‖₂ ≤ u_max); needs u_max_N
-                The follower is told nothing about either table.
-    [[followers]]  id, q0_m, qd0_m_s, theta (true, plant only); optional per-follower
-                   Gamma, gamma1, gamma2, theta_hat0, v0_m_s, alpha0, beta0
+Tables (the shipped ``zflock/scenarios/*.toml`` are complete examples): ``[scenario]``
+(name, duration, dt), ``[model]``, ``[graph]`` (R, collision distance), ``[potential]``,
+``[law]`` (A, B, C or a plugged-in law), ``[init]`` (the controllers' initial state),
+``[leader]``, ``[runtime]`` (timeouts, batches, what a lost follower does), the optional
+``[network]`` (modelled link impairments, zflock/core/faults.py; absent = perfect links)
+and ``[plant]`` (actuator saturation), and ``[[followers]]`` (initial state, true θ, and
+per-follower gains).  Each field's meaning and range: the parsers below and docs/.
 
 Overrides from the command line (``--set law.gamma=0.05``, ``--set followers.2.theta=[40.0]``,
 ``--duration``, ``--dt``) are applied to the raw table before validation, so an override is

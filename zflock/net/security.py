@@ -1,57 +1,20 @@
 """Who may join a run and what each process may send or read: a per-run certificate
 authority, one certificate per process, and a generated Zenoh access-control config.
 
-Identity (mutual TLS).  Every secured run creates its own certificate authority (EC
-P-256, in memory only: its private key is never written, so no certificate can be added
-to the run once it has started) and signs one certificate per process, common name = the
-process name: ``plant``, ``leader``, ``agent-<i>``, ``orchestrator`` and, for a read-only
-subscriber of telemetry and events, ``monitor``.  Leaves are X.509 v3 with both the
-serverAuth and clientAuth usages (a process listens and dials with one certificate), and SubjectAltNames
-for the addresses the listeners are dialled on (loopback always; ``--tls-san`` and the
-hosts of explicit listen endpoints; every local interface address for a wildcard
-listener).  Zenoh's ``tls/`` transport then runs with ``enable_mtls`` on both sides: a
-peer without a certificate of this run's CA gets no link at all.
+Identity (mutual TLS): every secured run creates its own CA (EC P-256, in memory only, so
+no certificate can be added once the run has started) and signs one certificate per
+process, common name = the process name (``plant``, ``leader``, ``agent-<i>``,
+``orchestrator``, ``monitor``), with the SubjectAltNames its listeners are dialled on.
+Zenoh's ``tls/`` transport runs with ``enable_mtls``: a peer without a certificate of the
+run's CA gets no link.  ``RunCredentials`` writes the certificates with the run, the keys
+in a fresh 0700 directory outside it (0600, ``O_EXCL``), and one bundle per
+``--external`` process; keys and bundles are removed when the run ends.
 
-Files (``RunCredentials``):
-
-    RUN_DIR/certs/ca.pem, RUN_DIR/certs/<name>.pem     the certificates (kept with the run)
-    KEY_DIR/ca.pem, KEY_DIR/<name>.pem, KEY_DIR/<name>.key
-                          what the processes started here read (``--tls-dir KEY_DIR``)
-    BUNDLES/<name>/ca.pem, <name>.pem, <name>.key
-                          one bundle per ``--external`` process, to copy to its host
-
-KEY_DIR is a fresh 0700 directory outside the run directory (under ``$XDG_RUNTIME_DIR``
-when it is a private directory, else the system temp dir); every key file is created
-0600 with ``O_EXCL``; KEY_DIR and the bundles are removed when the run ends
-(``RunCredentials.close``), and by the run's fork server when the orchestrator is killed
-(``ForkServer.remove_at_exit``: the server sees its stdin close).  Processes get paths on their command line, never key
-material.
-
-Least privilege (``access_control``).  Each process builds its own Zenoh
-``access_control`` config from its identity (name, run id, number of followers): default
-deny, subjects matched by the certificate common name of the process at the other end of
-a link, and exactly the flows of docs/design.md (``flows``): only the plant publishes
-``meas/<i>`` (to agent-i alone), ``leader/req``, ``telemetry`` and ``event/plant``; only
-agent-i publishes ``ctrl/<i>`` and ``event/agent-<i>``; only the leader publishes
-``leader/state``; only the orchestrator publishes ``event/orchestrator`` (the stop); the
-orchestrator and the monitor read telemetry and events; the liveliness token
-``alive/<role>/<id>`` only by its owner, seen by those that watch it.  Both ends of a link
-enforce the same table — the sender's egress and the receiver's ingress — so a peer with
-a valid certificate of another role is refused by whichever honest process it talks to.
-A rule must *include* the key expression a subscriber declares, so the rules name each
-process's own declarations (``subscriptions``: the plant's one subscriber on the run's
-whole prefix, the orchestrator's ``event/*``).
-
-Each process builds its config from the flows it takes part in only (``flows_seen_by``:
-five for a follower or the leader whatever the flock's size, O(N) for the plant, the
-orchestrator and the monitor), and writes it compactly (``access_control``): a rule per
-(flow, message) listing its keys, and one policy for the rules a set of peers holds alike
-— what Zenoh grants (policies × subjects × rules × flows × messages × keys) is exactly
-``permissions(me)``, the table above (tests/test_access_control.py holds the exhaustive
-construction it replaced as its oracle).  At 256 followers a follower's config took
-≈ 1.5 ms of CPU to build and now ≈ 0.05 ms; the plant's is 1036 rules / 208 kB instead
-of 2068 / 478 kB, which it builds, Zenoh parses and installs in ≈ 44 instead of ≈ 104 ms
-per session (benchmarks/README.md, "Phase C").
+Least privilege (``access_control``): each process builds its own Zenoh config from its
+identity — default deny, subjects matched by the peer's certificate common name, exactly
+the flows of docs/design.md (``flows``, ``flows_seen_by``), enforced at both ends of a
+link — so a peer with another role's valid certificate is refused.  docs/security.md says
+what this covers and what it does not, and the files and flags.
 """
 from __future__ import annotations
 
