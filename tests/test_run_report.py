@@ -97,7 +97,8 @@ def test_distributed_run_reports_the_loop_rate_progress_and_every_leave(tmp_path
 
     events = (out / "logs" / "events.log").read_text().splitlines()
     text = [ln.split(" ", 1)[1] for ln in events]  # without the clock
-    ready = next(i for i, ln in enumerate(text) if ln.startswith("[plant] info: all 6 processes and the orchestrator ready"))
+    ready = next(i for i, ln in enumerate(text)
+                 if ln.startswith("[plant] info: all 6 processes and the orchestrator ready"))
     # the console and the log count the same processes
     console_n = next(m.group(1) for ln in lines if (m := re.match(r"all (\d+) processes ready after", ln)))
     log_n = re.match(r"\[plant\] info: all (\d+) processes", text[ready]).group(1)
