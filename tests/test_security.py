@@ -218,8 +218,8 @@ def _long_run(rounds: int = 15000):
     # long enough (≥ 3 s on the 2-core machine) for the attacks to happen while it runs; a
     # stall ends it within the round and start-up bounds (each test bounds its own time).
     # (4000 rounds took under 3 s once rounds ran at 0.7 ms, and 6000 once they ran at
-    # 0.3 ms (after the large-flock work on the round path): a full-suite run ended before the outsiders' 3 s of forging did,
-    # and attack.rounds_at_end < sc.rounds failed; 15000 last ≥ 3 s up to 5000 rounds/s)
+    # 0.3 ms: a full-suite run ended before the outsiders' 3 s of forging did, and
+    # attack.rounds_at_end < sc.rounds failed; 15000 last ≥ 3 s up to 5000 rounds/s)
     return make_scenario("paper-case-1", [f"scenario.duration_s={rounds * 0.02}", "scenario.dt_s=0.02",
                                           "runtime.telemetry_batch_rounds=20", "runtime.round_timeout_s=5",
                                           "runtime.startup_timeout_s=20"])
