@@ -36,6 +36,7 @@ def _one_line_error(r, status=2) -> str:
 # ----------------------------------------------------------------------------- --out
 
 
+@pytest.mark.slow
 def test_out_onto_an_earlier_run_is_refused_and_leaves_it_untouched(tmp_path):
     out = tmp_path / "run"
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out)).returncode == 0
@@ -49,6 +50,7 @@ def test_out_onto_an_earlier_run_is_refused_and_leaves_it_untouched(tmp_path):
     assert _snapshot(out) == before
 
 
+@pytest.mark.slow
 def test_overwrite_replaces_the_earlier_run_whole(tmp_path):
     out = tmp_path / "run"
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out), "--run-id", "first").returncode == 0
@@ -65,6 +67,7 @@ def test_overwrite_replaces_the_earlier_run_whole(tmp_path):
     assert [p.name for p in (out / "logs").iterdir()] == ["health.jsonl"]  # the new run's own, nothing else
 
 
+@pytest.mark.slow
 def test_a_non_empty_directory_that_holds_no_run_is_never_emptied(tmp_path):
     out = tmp_path / "mine"
     out.mkdir()
@@ -81,6 +84,7 @@ def test_a_non_empty_directory_that_holds_no_run_is_never_emptied(tmp_path):
 # ----------------------------------------------------------------------------- one-line errors
 
 
+@pytest.mark.slow
 def test_user_errors_are_one_line_with_status_2(tmp_path):
     afile = tmp_path / "afile"
     afile.write_text("x")
@@ -154,6 +158,7 @@ def _rounds_stored(run_dir) -> int:
         return 0
 
 
+@pytest.mark.slow
 def test_ctrl_c_on_an_inprocess_run_exits_130_and_keeps_its_rounds(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off",
@@ -204,6 +209,22 @@ def test_tables_show_their_units():
     assert r.returncode == 0 and "round [ms]" in r.stdout, r.stdout + r.stderr
 
 
+def test_scenarios_are_readable_at_80_columns():
+    """At 80 columns every line fits, no cell is cut short with an ellipsis, and each
+    scenario's name and whole description are there (wrapped, the words kept whole)."""
+    from zflock.core.scenario import load_scenario, scenario_names
+
+    text = zflock("scenarios", env=dict(os.environ, COLUMNS="80")).stdout
+    assert "…" not in text, text
+    assert max(len(ln) for ln in text.splitlines()) <= 80, text
+    assert "duration [s]" in text and "dt [s]" in text
+    words = text.split()
+    for name in scenario_names():
+        assert name in words or f"{name}:" in words, name
+        desc = load_scenario(name).description.split()
+        assert any(words[i:i + len(desc)] == desc for i in range(len(words))), (name, text)
+
+
 def test_a_duration_between_rounds_prints_what_runs(tmp_path):
     r = zflock("run", "paper-case-3", "--inproc", "--quiet", "--rerun", "off", "--no-figures", "--duration", "0.015",
                "--out", str(tmp_path / "run"), env=WIDE)
@@ -212,6 +233,7 @@ def test_a_duration_between_rounds_prints_what_runs(tmp_path):
     assert "scenario.duration_s = 0.015 s is 1.5 rounds of dt = 0.01 s: the run is 2 rounds = 0.02 s" in r.stderr
 
 
+@pytest.mark.slow
 def test_a_run_that_cannot_start_leaves_no_run_directory(tmp_path):
     """A user error found after the directory was made (no display for the viewer, a busy
     port) must not leave a 'run' behind that the corrected command would be refused."""
@@ -235,6 +257,7 @@ def test_a_run_that_cannot_start_leaves_no_run_directory(tmp_path):
     assert zflock("run", "paper-case-3", *QUICK, "--out", str(out)).returncode == 0
 
 
+@pytest.mark.slow
 def test_serve_prints_the_summary_before_it_waits_and_does_not_time_the_wait(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "orchestrator", "run", "paper-case-3", "--inproc", "--quiet", "--no-figures",

@@ -6,6 +6,8 @@ import json
 import os
 import re
 
+import pytest
+
 from conftest import zflock
 from orchestrator.run.progress import PLAIN_INTERVAL_S, RunProgress
 
@@ -62,6 +64,7 @@ def test_disabled_progress_prints_nothing():
     assert out.getvalue() == ""
 
 
+@pytest.mark.slow
 def test_inprocess_run_off_a_terminal_prints_plain_progress_and_the_loop_rate(tmp_path):
     out = tmp_path / "run"
     r = zflock("run", "paper-case-3", "--inproc", "--rerun", "off", "--no-figures", "--duration", "3",
@@ -74,6 +77,7 @@ def test_inprocess_run_off_a_terminal_prints_plain_progress_and_the_loop_rate(tm
     assert s["rounds_per_s"] == s["rounds"] / s["loop_s"]
 
 
+@pytest.mark.slow
 def test_distributed_run_reports_the_loop_rate_progress_and_every_leave(tmp_path, run_ids):
     out = tmp_path / "run"
     r = zflock("run", "paper-case-3", "--rerun", "off", "--no-figures", "--duration", "2", "--out", str(out),
@@ -93,7 +97,12 @@ def test_distributed_run_reports_the_loop_rate_progress_and_every_leave(tmp_path
 
     events = (out / "logs" / "events.log").read_text().splitlines()
     text = [ln.split(" ", 1)[1] for ln in events]  # without the clock
-    ready = next(i for i, ln in enumerate(text) if ln.startswith("[plant] info: all 7 processes ready"))
+    ready = next(i for i, ln in enumerate(text)
+                 if ln.startswith("[plant] info: all 6 processes and the orchestrator ready"))
+    # the console and the log count the same processes
+    console_n = next(m.group(1) for ln in lines if (m := re.match(r"all (\d+) processes ready after", ln)))
+    log_n = re.match(r"\[plant\] info: all (\d+) processes", text[ready]).group(1)
+    assert console_n == log_n == "6", (console_n, log_n)
     assert text.index("[plant] info: joined the run (liveliness token declared)") < ready
     names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, 5)]
     for name in names:

@@ -1,7 +1,7 @@
 """Lagrange models of the followers: the true M, C, g of the plant and the regressor Y
 the followers use, all behind one interface (pure numpy).
 
-Paper symbols (SPEC.md "Agents and dynamics"; equation labels are the paper's):
+Paper symbols (§II, agents and dynamics; equation labels are the paper's):
 
     (EL-dyn)  M_i(q_i) q̈_i + C_i(q_i, q̇_i) q̇_i + g_i(q_i) = u_i
               ``inertia`` = M_i, ``coriolis`` = C_i, ``gravity`` = g_i,
@@ -224,7 +224,7 @@ class LVLHSpacecraft(LagrangeModel):
     _c0coef: np.ndarray = field(init=False, repr=False, compare=False)
 
     name: ClassVar[str] = "lvlh"
-    dof: ClassVar[int] = 3
+    dof = 3  # class-level here (the base class allows a field)
     n_params: ClassVar[int] = 1
     param_names: ClassVar[tuple[str, ...]] = ("mass_kg",)
     satisfies_p2: ClassVar[bool] = True
@@ -444,7 +444,7 @@ class TwoLinkArm(LagrangeModel):
     """
 
     name: ClassVar[str] = "two_link_arm"
-    dof: ClassVar[int] = 2
+    dof = 2  # class-level here (the base class allows a field)
     n_params: ClassVar[int] = 5
     param_names: ClassVar[tuple[str, ...]] = (
         "theta1_kg_m2",
