@@ -373,7 +373,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
     for r in rows:
         groups.setdefault((r["case"], r["family"], r["level"], r["setting"]), []).append(r)
     out = []
-    for (case, fam, level, setting), rs in groups.items():
+    for (case, fam, _level, setting), rs in groups.items():
         ve = [r["vel_err_last_period_m_s"] for r in rs]
         out.append({
             "case": case, "family": fam, "setting": setting, "runs": len(rs),

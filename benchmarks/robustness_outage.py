@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         results[policy] = (res, kill.done)
     report = {}
     s_ref = _series(ref, args.follower)
-    for key, (res, done) in results.items():
+    for key, (res, _done) in results.items():
         s = _series(res, args.follower)
         outages = res.summary.get("faults", {}).get("outages", [])
         o = next((x for x in outages if x["follower"] == args.follower), None)

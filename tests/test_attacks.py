@@ -23,13 +23,12 @@ import numpy as np
 import pytest
 
 from attack_helpers import Outsider, junk
-from conftest import ROOT, make_scenario
+from conftest import make_scenario
 from distributed_helpers import distributed_run, inproc_run
 from zflock.analysis.compare import compare_runs
-from zflock.store import read_records
 from zflock.core.types import AgentOutput, LeaderState
 from zflock.net import wire
-from zflock.net.transport import ZenohOptions, free_port, loopback
+from zflock.net.transport import free_port, loopback
 
 pytestmark = pytest.mark.slow  # every test here runs the distributed system under attack
 

@@ -127,7 +127,7 @@ def test_a_run_and_a_bench_on_the_python_kernels_say_so_once(tmp_path):
 
 
 def test_the_kernels_warning_says_how_to_build_them(monkeypatch, capsys):
-    from orchestrator.cli_roles import warn_if_python_kernels
+    from orchestrator.cli.roles import warn_if_python_kernels
     from zflock.core import kernels
 
     monkeypatch.setattr(kernels, "AVAILABLE", False)

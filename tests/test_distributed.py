@@ -57,7 +57,7 @@ def test_distributed_equals_inproc_bit_for_bit_and_followers_are_processes(tmp_p
     assert sorted(agents) == [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
     pids = [v[0] for v in seen.values()]
     assert len(set(pids)) == len(pids) == sc.n_followers + 2 and os.getpid() not in pids
-    for nm, (pid, cmd, stderr_path) in agents.items():
+    for nm, (_pid, cmd, stderr_path) in agents.items():
         assert stderr_path == str((tmp_path / "dist" / "logs" / f"{nm}.err").resolve()) and rid in " ".join(cmd)
         if not forkserver:
             assert cmd[cmd.index("--id") + 1] == nm.split("-")[1]

@@ -22,7 +22,7 @@ def paper_runs(tmp_path_factory):
             [sys.executable, "-m", "orchestrator", "run", case, "--inproc", "--quiet", "--rerun", "off", "--out", str(out)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
     try:
-        for case, (out, p) in procs.items():
+        for _case, (_out, p) in procs.items():
             text, _ = p.communicate(timeout=600)
             assert p.returncode == 0, text
     finally:

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cryptography.exceptions import InvalidSignature
 import zenoh
 from cryptography import x509
 from cryptography.hazmat.primitives.asymmetric import ec
@@ -83,7 +84,7 @@ def test_run_credentials_layout_modes_and_certificates(tmp_path):
         assert key_pem.startswith(b"-----BEGIN PRIVATE KEY-----")  # PKCS#8
         other = RunCredentials("r-2", ["plant"], cert_dir=tmp_path / "other")
         other.close()
-        with pytest.raises(Exception):  # another run's CA does not vouch for this run's processes
+        with pytest.raises((ValueError, InvalidSignature)):  # another run's CA does not vouch for this run's processes
             _cert(run_dir / "certs" / "plant.pem").verify_directly_issued_by(_cert(tmp_path / "other" / "ca.pem"))
     finally:
         creds.close()
@@ -132,7 +133,7 @@ def test_access_control_allows_exactly_the_flows_of_the_design():
     k = RunKeys(run)
     acl = {name: access_control(Identity(name, run, n))
            for name in ["plant", "leader", "agent-1", "agent-2", "agent-3", "orchestrator", "monitor"]}
-    for name, a in acl.items():
+    for a in acl.values():
         assert a["enabled"] is True and a["default_permission"] == "deny"
         assert all(s["cert_common_names"] == [s["id"]] for s in a["subjects"])
         zenoh.Config().insert_json5("access_control", json.dumps(a))  # Zenoh takes it
@@ -331,7 +332,7 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids,
             # 1000 junk messages in a burst on each key agent-2 may not send on
             denied = [keys.ctrl(3), keys.meas(1), keys.meas(3), keys.leader_req, keys.leader_state, keys.telemetry,
                       keys.event("plant"), keys.event("orchestrator"), keys.event("agent-3")]
-            for j in range(1000):
+            for _ in range(1000):
                 for key in denied:
                     a2.put(key, os.urandom(64))
             sent["n"] += 1000 * len(denied)

@@ -153,7 +153,6 @@ def _spawned() -> set[int]:
 
 @pytest.mark.slow
 def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_path):
-    import os
     import signal
     import subprocess
     import sys

@@ -273,7 +273,7 @@ def test_the_layout_read_back_from_the_viewer(headless, tmp_path, n):
     moves; the default timeline is simulated time; no view reports an error; and the
     whole window, saved, shows the flock's colours."""
     t0 = time.perf_counter()
-    sc = _size_run(n, tmp_path / "run")
+    _size_run(n, tmp_path / "run")
     rrd = tmp_path / "run" / "monitor.rrd"
     c = headless.client
     sid = c.open(str(rrd)).store_ids[0]

@@ -215,7 +215,7 @@ def cmd_run(args) -> int:
         if note:
             print(f"zflock: note: {note}", file=sys.stderr)
         _warn_assumptions(sc)
-        from orchestrator.cli_roles import warn_if_python_kernels
+        from orchestrator.cli.roles import warn_if_python_kernels
 
         warn_if_python_kernels()
 

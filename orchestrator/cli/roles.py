@@ -105,9 +105,9 @@ def cmd_compare(args) -> int:
 
 def warn_if_python_kernels() -> None:
     """One warning on stderr when the per-round kernels are not the compiled ones
-    (orchestrator/health.py ``kernels_in_use``): which run and why, and how to build them —
+    (orchestrator/run/health.py ``kernels_in_use``): which run and why, and how to build them —
     a run or a bench on the Python forms is several times slower, and said nothing."""
-    from orchestrator.health import kernels_in_use
+    from orchestrator.run.health import kernels_in_use
 
     if kernels_in_use() == "compiled":
         return

@@ -371,7 +371,7 @@ class ForkServer:
         deadline = time.monotonic() + self.timeout_s
         with self._cond:
             for name, module, argv, *_ in requests:
-                ok = self._cond.wait_for(lambda: name in self._replies or "\0eof" in self._replies,
+                ok = self._cond.wait_for(lambda: name in self._replies or "\0eof" in self._replies,  # noqa: B023 (called here)
                                          max(0.0, deadline - time.monotonic()))
                 msg = self._replies.pop(name, None)
                 if not ok or msg is None:

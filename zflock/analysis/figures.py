@@ -281,7 +281,7 @@ def trajectories(run, sc: Scenario, path: Path) -> None:
     else:
         fa = fb = 0
     any_added = False
-    for col, (r, row) in enumerate(zip(snaps, snap_rows)):
+    for col, (_r, row) in enumerate(zip(snaps, snap_rows)):
         sax = fig.add_subplot(gs[1, col])
         pts = snap_pts[col]
         if p >= 2:

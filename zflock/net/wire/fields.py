@@ -130,7 +130,7 @@ def _checked_block(msg: dict, dims_expected: list, total: int) -> bytes:
 def _nonfinite(names: Sequence[str], sizes: Sequence[int], bad: int, value: float) -> WireError:
     """The error for element ``bad`` of a block (``value`` is not finite), naming its part."""
     lo = 0
-    for name, n in zip(names, sizes):
+    for name, n in zip(names, sizes):  # noqa: B007 (the part found is named after the loop)
         if bad < lo + n:
             break
         lo += n
