@@ -36,6 +36,7 @@ alone).  The built-in laws have two forms of it, equal bit for bit (tests/test_k
 of a plugged-in law, docs/api.md) and ``CompiledLaw`` (one compiled call on flat buffers,
 zflock/core/kernels.py: the hot path).  ``follower_law(params)`` picks one;
 ``FollowerGroup`` steps every follower of the in-process run at once.
+More: docs/design.md, 'The law seam'.
 """
 from __future__ import annotations
 

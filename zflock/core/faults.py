@@ -20,6 +20,7 @@ Round 0 is delivered whole (it fixes every pair's potential family).  Every draw
 counter-based hash of (seed, purpose, link, round, draw) — SplitMix64 keys per link, no
 generator state — so adding a follower changes no other link's draws and nothing depends
 on the order of the draws.  What each does to a follower's law: docs/robustness.md.
+More: docs/robustness.md, 'The impairments in the model'.
 """
 from __future__ import annotations
 

@@ -33,6 +33,7 @@ on rows of arrays):
     meas   [2p + 2kp]             q ‖ q̇ ‖ rel_q (k, p) ‖ rel_q̇ (k, p) — the wire's meas block
     state  [p + pθ + 2(n+1) + 1]  v ‖ θ̂ ‖ α (n+1) ‖ β ‖ initial (n+1; 1.0 = neighbour at round 0)
     out    [4p + pθ + n + 2]      u ‖ v ‖ v̇ ‖ s ‖ θ̂ ‖ α (n+1) ‖ β — the wire's ctrl block
+More: docs/design.md, 'Compiled kernels'.
 """
 from __future__ import annotations
 

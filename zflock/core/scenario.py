@@ -15,6 +15,7 @@ per-follower gains).  Each field's meaning and range: the parsers below and docs
 Overrides from the command line (``--set law.gamma=0.05``, ``--set followers.2.theta=[40.0]``,
 ``--duration``, ``--dt``) are applied to the raw table before validation, so an override is
 validated exactly like the file.
+More: docs/scenarios.md, 'Every field'.
 """
 from __future__ import annotations
 
