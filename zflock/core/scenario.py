@@ -164,7 +164,7 @@ class Scenario:
     plant_substeps: int
     model: LagrangeModel
     sensing_radius_m: float
-    collision_distance_m: float  # two agents closer than this have collided (0: only d = 0)
+    collision_distance_m: float  # two agents this close or closer have collided (d <= this; 0: only d = 0)
     potential: Any  # PaperPotential | SmoothPotential
     law: LawSpec
     leader: LeaderSpec
