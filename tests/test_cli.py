@@ -137,3 +137,22 @@ def test_the_kernels_warning_says_how_to_build_them(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "the compiled kernels are not built" in err
     assert "python setup.py build_ext --inplace" in err and "pip install -e ." in err
+
+
+def test_a_wire_codec_not_built_is_said_too(monkeypatch, capsys):
+    """The core's kernels compiled but not the wire codec: the run is slower too, and says
+    so; meta.json and the health samples record which half runs."""
+    from orchestrator.cli.roles import warn_if_python_kernels
+    from orchestrator.run.health import KERNELS_PARTLY, kernels_in_use
+    from zflock.core import kernels
+    from zflock.net import codec
+
+    monkeypatch.setattr(kernels, "AVAILABLE", True)
+    monkeypatch.setattr(codec, "AVAILABLE", False)
+    monkeypatch.setattr(codec, "STATUS", "Python forms: the compiled wire codec is not built (No module named "
+                                         "'zflock.net._codec'); build it with `python -m pip install -e .`")
+    assert kernels_in_use() == KERNELS_PARTLY
+    warn_if_python_kernels()
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the wire codec is the Python forms" in err
+    assert "the compiled wire codec is not built" in err and "pip install -e ." in err

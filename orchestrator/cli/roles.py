@@ -109,16 +109,20 @@ def warn_if_python_kernels() -> None:
     a run or a bench on the Python forms is several times slower, and said nothing."""
     from orchestrator.run.health import kernels_in_use
 
-    if kernels_in_use() == "compiled":
+    in_use = kernels_in_use()
+    if in_use == "compiled":
         return
     from zflock.core import kernels
+    from zflock.net import codec
 
-    why = kernels.STATUS.removeprefix("Python forms").lstrip(": ").split("; ")[0].strip()
+    what = "per-round kernels are" if in_use == "python" else "wire codec is"
+    status = kernels.STATUS if in_use == "python" else codec.STATUS
+    why = status.removeprefix("Python forms").lstrip(": ").split("; ")[0].strip()
     if why.startswith("(") and why.endswith(")"):
         why = why[1:-1]
     cure = ("unset ZFLOCK_KERNELS to run the compiled ones" if why == "ZFLOCK_KERNELS=python" else
             "build the compiled ones with `python setup.py build_ext --inplace` in a clone, or `pip install -e .`")
-    print(f"zflock: warning: the per-round kernels are the Python forms, several times slower than the compiled "
+    print(f"zflock: warning: the {what} the Python forms, several times slower than the compiled "
           f"ones ({why}); {cure}", file=sys.stderr, flush=True)
 
 

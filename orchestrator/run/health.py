@@ -37,12 +37,20 @@ HEALTH_S = 1.0
 """Wall time between two samples."""
 
 
-def kernels_in_use() -> str:
-    """"compiled" or "python": which forms of the per-round kernels this interpreter runs
-    (zflock/core/kernels.py); a run's processes are forked from it or run the same code."""
-    from zflock.core import kernels
+KERNELS_PARTLY = "compiled physics, python wire codec"
+"""``kernels_in_use()`` when the core's kernels are compiled but the wire codec is not."""
 
-    return "compiled" if kernels.AVAILABLE else "python"
+
+def kernels_in_use() -> str:
+    """"compiled", "python" or ``KERNELS_PARTLY``: which forms of the per-round kernels
+    (zflock/core/kernels.py) and of the wire codec (zflock/net/codec.py) this interpreter
+    runs; a run's processes are forked from it or run the same code."""
+    from zflock.core import kernels
+    from zflock.net import codec
+
+    if not kernels.AVAILABLE:
+        return "python"
+    return "compiled" if codec.AVAILABLE else KERNELS_PARTLY
 
 
 def make_sample(*, k: int, t: float, wall_s: float, rounds_per_s: float | None = None,
