@@ -120,6 +120,8 @@ FLAGS = {
     "disk_check": "--no-disk-check",
     "figures": "--no-figures",
     "keep_runs": "--keep-runs",
+    "cluster": "--cluster",
+    "place": "--place",
 }
 """A Python parameter of zflock.load / zflock.run / zflock.sweep -> the flag of ``zflock
 run`` / ``sweep`` that sets it."""

@@ -204,6 +204,8 @@ def cmd_run(args) -> int:
     sc = _load(args)
     rerun_mode, _ = _rerun_mode(args.rerun)  # validate before starting anything
     options = {}
+    if args.inproc and (getattr(args, "cluster", None) or getattr(args, "place", None)):
+        raise UsageError("--cluster/--place: a run placed on a cluster is a distributed run; drop --inproc")
     if not args.inproc:
         from orchestrator.cli.roles import distributed_options_from_cli
 

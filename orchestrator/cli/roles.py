@@ -53,6 +53,13 @@ def _add_run_flags(run_parser: argparse.ArgumentParser) -> None:
     add("--tls-bundles", type=Path, default=None, metavar="DIR",
         help="write the --external processes' certificate bundles into DIR/<name>/ (default: the run's "
              "private key directory, printed); removed when the run ends")
+    add("--cluster", default=None, metavar="ADDRESS",
+        help="place the plant, the leader and the followers on the workers of this Dask scheduler "
+             "(tls://HOST:8786; its TLS files from Dask's own configuration; tcp:// only with --security off); "
+             "the orchestrator stays here (docs/cluster.md)")
+    add("--place", action="append", default=[], metavar="ROLE=WORKER_OR_HOST",
+        help="with --cluster: where a process runs, e.g. plant=10.0.0.2 or agent-1..8=HOST (a host, a worker's "
+             "address or name; repeatable; default round-robin over the workers)")
     add("--zenoh-plain", action="store_true",
         help="do not apply zflock's Zenoh latency tuning (lowlatency, QoS off, handover runtime)")
     add("--no-forkserver", dest="forkserver", action="store_false",
@@ -74,7 +81,12 @@ def distributed_options_from_cli(args) -> dict:
     ``orchestrator.run.distributed.run_distributed``.  A bad ``--zenoh-config`` fails here,
     before the run directory exists."""
     external = [x.strip() for x in (getattr(args, "external", "") or "").split(",") if x.strip()]
-    return dict(opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
+    placed = {}
+    if getattr(args, "cluster", None) is not None:
+        placed["cluster"] = args.cluster
+    if getattr(args, "place", None):
+        placed["place"] = list(args.place)
+    return dict(**placed,opts=zenoh_options_from_run_args(args), plant_listen=getattr(args, "plant_listen", None) or (),
                 external=external, forkserver=getattr(args, "forkserver", True),
                 security=getattr(args, "security", "on") == "on", tls_sans=getattr(args, "tls_san", None) or (),
                 bundles=getattr(args, "tls_bundles", None))

@@ -10,6 +10,8 @@ docs/design.md "The distributed run" has the sequence, the verdict and the watch
     steering.py   pace, pause and step, as asked and as the plant did them
     health.py     the once-a-second health samples
     feed.py       the live view's own queue and thread
+    cluster.py    a run placed on a Dask cluster's workers (``cluster=``): its processes
+                  are the run's external ones, started there by long-running Dask tasks
 
 ``DistributedRun`` (here) holds them and runs the phases; none of them but the network's
 session and the run itself touches Zenoh.
@@ -84,7 +86,7 @@ class DistributedRun:
                  also_connect: Iterable[str] = (),
                  forkserver: bool = True, security: bool = True, tls_sans: Iterable[str] = (),
                  bundles: Path | None = None, pace: float | None = None, start_paused: bool = False,
-                 control=None):
+                 control=None, cluster: str | None = None, place: Iterable[str] = ()):
         self.sc = sc
         self.run_dir = Path(run_dir)
         self.run_id = check_run_id(run_id)
@@ -92,8 +94,24 @@ class DistributedRun:
         self.meta = meta
         self.monitor = monitor
         self.progress = progress
-        self.net = RunNetwork(sc, self.run_id, self.run_dir, opts, plant_listen=plant_listen, external=external,
-                              also_connect=also_connect, security=security, tls_sans=tls_sans, bundles=bundles)
+        self.cluster = self.placed = None
+        placed: list[str] = []
+        if cluster is not None:  # every process is placed on the cluster's workers (cluster.py)
+            opts, plant_listen, placed = self._place(cluster, place, opts, plant_listen, external, security)
+            external = placed
+        elif place:
+            from zflock.errors import UsageError
+
+            raise UsageError.about("place", "places processes on a cluster's workers: give cluster= too "
+                                   "(--cluster ADDRESS)", value=list(place)[0])
+        try:
+            self.net = RunNetwork(sc, self.run_id, self.run_dir, opts, plant_listen=plant_listen, external=external,
+                                  also_connect=also_connect, security=security, tls_sans=tls_sans, bundles=bundles,
+                                  placed=placed)
+        except BaseException:
+            if self.cluster is not None:
+                self.cluster.close()
+            raise
         self.on_round = on_round
         self.dims = wire.Dims.of(sc)
         self.rounds_planned = sc.rounds  # (a property computed on each use: read per record)
@@ -134,6 +152,39 @@ class DistributedRun:
                                    keys_active=lambda: self.key_control is not None and self.key_control.active)
         self.display: RunProgress | None = None
         self.health: HealthReporter | None = None  # logs/health.jsonl and the live view's health, once the run begins
+
+    def _place(self, address: str, place, opts, plant_listen, external, security: bool):
+        """Connect to the cluster, check it, plan where each process runs: (the Zenoh
+        options with the orchestrator's listener on this host's address toward the cluster,
+        the plant's listener on its worker's address, the names placed)."""
+        import dataclasses
+
+        from orchestrator.run.distributed.cluster import Cluster, parse_place, plan_placement
+        from zflock.errors import UsageError
+        from zflock.net.transport import free_port
+
+        sc = self.sc
+        if list(external):
+            raise UsageError.about("cluster", "places every process on the cluster: no external=/--external with it",
+                                   value=address)
+        place = list(place)
+        parse_place(place, sc.n_followers)  # bad --place input fails before any connection
+        names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
+        self.cluster = Cluster(address, security=security)
+        try:
+            plan = plan_placement(names, self.cluster.workers, place, sc.n_followers)
+            scheme = "tls" if security else "tcp"
+            opts = opts or ZenohOptions()
+            if not opts.listen:
+                opts = dataclasses.replace(opts, listen=(f"{scheme}/{self.cluster.my_address()}:{free_port()}",))
+            plant_listen = list(plant_listen) or [f"{scheme}/{plan['plant'].host}:{self.cluster.free_port(plan['plant'])}"]
+        except BaseException:
+            self.cluster.close()
+            raise
+        self.plan = plan
+        self.meta["placement"] = {"cluster": self.cluster.address,
+                                  "processes": {n: {"host": s.host, "worker": s.worker} for n, s in plan.items()}}
+        return opts, plant_listen, names
 
     # ------------------------------------------------------------------ callbacks (other threads)
 
@@ -250,6 +301,8 @@ class DistributedRun:
     def _tick(self) -> None:
         """Once a second: the rejections and the events not shown; a health sample."""
         self.rejects.flush()
+        if self.placed is not None:
+            self.placed.tick()  # a worker gone: its processes lost (the plant decides what that means)
         if self.health is not None and self.health.due():
             self._health_tick()
         if self.events is not None:
@@ -264,10 +317,17 @@ class DistributedRun:
         """The run, in phases: the run directory's files, the orchestrator's session, the
         processes, their start-up, the rounds, the end.  Every resource is closed by the one
         ``ExitStack`` that opened it, in the reverse order (``_teardown``'s steps)."""
-        self._open_files()
+        try:
+            self._open_files()
+        except BaseException:
+            if self.cluster is not None:
+                self.cluster.close()
+            raise
         self._t_start = time.perf_counter()
         self._t_ready = self._t_end = None
         with contextlib.ExitStack() as stack:
+            if self.cluster is not None:
+                stack.callback(self.cluster.close)  # the client, once its tasks are done
             stack.callback(self._close_files)  # last: the store (its error), the result, the report, the logs
             stack.callback(self._restore_signals, self._install_signals())
             self._open_display(stack)
@@ -361,10 +421,50 @@ class DistributedRun:
         self.procs.launch_all([(f"agent-{i}", "agent", ["--id", str(i)], child_opts)
                                for i in range(1, sc.n_followers + 1) if f"agent-{i}" not in external], together=True)
         self.procs.write_processes_json()
-        if external:
+        if self.cluster is not None:
+            self._launch_placed(specs + [(f"agent-{i}", "agent", ["--id", str(i)], child_opts)
+                                         for i in range(1, sc.n_followers + 1)])
+        elif external:
             self._log_line("orchestrator", "info",
                            f"waiting for external processes: {', '.join(sorted(external))} "
                            f"(plant at {', '.join(plant_eps) or '?'}, orchestrator at {', '.join(my_eps)})")
+
+    def _launch_placed(self, specs: list[tuple]) -> None:
+        """Start every process on its worker (cluster.py): the same command as by hand, with
+        the scenario, its bundle and a --zenoh-config file sent along (never over a
+        connection that is not TLS, unless the run is not secured)."""
+        import dataclasses
+
+        from orchestrator.run.distributed.cluster import PLACEHOLDER, PlacedProcesses, placement_text
+        from zflock.net.security import CA_FILE, cert_file, key_file
+
+        text = f"placed on the cluster {self.cluster.address}: {placement_text(self.plan)}"
+        self._log_line("orchestrator", "info", text)
+        print(f"zflock: {text}", file=sys.stderr, flush=True)
+        self.placed = PlacedProcesses(self.cluster, self.plan, self.run_id, self.run_dir / "logs",
+                                      log_line=self._log_line)
+        scenario = self.scenario_path.read_bytes()
+        cfg = self.net.opts.config_file
+        config = Path(cfg).read_bytes() if cfg is not None else None
+        tasks = []
+        for name, module, extra, endpoints in specs:
+            files = {"scenario.toml": (scenario, 0o644)}
+            endpoints = dataclasses.replace(endpoints, tls_dir=Path(PLACEHOLDER) if endpoints.tls_dir else None,
+                                            config_file=Path(PLACEHOLDER) / "zenoh.json5" if config is not None else None)
+            if config is not None:
+                files["zenoh.json5"] = (config, 0o644)
+            if self.net.security:
+                bundle = self.net.credentials.bundle_dirs[name]
+                files[CA_FILE] = ((bundle / CA_FILE).read_bytes(), 0o644)
+                files[cert_file(name)] = ((bundle / cert_file(name)).read_bytes(), 0o644)
+                files[key_file(name)] = ((bundle / key_file(name)).read_bytes(), 0o600)
+            argv = [module, "--run", self.run_id, "--scenario", f"{PLACEHOLDER}/scenario.toml", *extra,
+                    *endpoints.cli_args()]
+            tasks.append((name, argv, files, endpoints.tuned))
+        self.placed.launch(tasks, timeout_s=float(self.sc.runtime.startup_timeout_s))
+        plant_eps, my_eps = self.net.children()[2:]
+        self._log_line("orchestrator", "info", f"{len(tasks)} processes started on the cluster's workers "
+                       f"(plant at {', '.join(plant_eps)}, orchestrator at {', '.join(my_eps)})")
 
     def _startup(self, ready: Readiness) -> tuple[wire.Event | None, str | None]:
         """Until the plant says ready (``_t_ready``), or an error: (an end event, an error)."""
@@ -382,6 +482,8 @@ class DistributedRun:
             elif kind == "sig":
                 error = f"interrupted by {signal.Signals(item).name} during startup"
             error = error or self.procs.first_exit(during="startup")
+            if error is None and self.placed is not None:
+                error = self.placed.first_exit(during="startup")
             if error is None and time.monotonic() > deadline:
                 missing = sorted(set(self.names) - ready.present)
                 error = f"not ready after {sc.runtime.startup_timeout_s:g} s: missing {', '.join(missing[:8])}"
@@ -461,9 +563,16 @@ class DistributedRun:
         """Every process of ours (and the fork server) stopped; the events they still sent
         logged; the rejections written; the inbox closed."""
         self.procs.stop(failed=self.result.error is not None)
+        if self.placed is not None:
+            self.placed.stop(GRACE_FAILED_S if self.result.error is not None else GRACE_S)
         self._drain_events()
         self.rejects.flush(force=True)
         self.result.exit_codes = self.procs.exit_codes()
+        if self.placed is not None:
+            self.result.exit_codes.update(self.placed.exit_codes())
+            for name, st in self.placed.stats().items():
+                self.result.cpu_s.setdefault(name, st["cpu_s"])
+                self.result.peak_rss_mb.setdefault(name, st["peak_rss_mb"])
         self.result.peak_rss_mb.setdefault("orchestrator", peak_rss_mb())
         self.inbox.close()
 
@@ -664,6 +773,9 @@ class DistributedRun:
         (e.g. "agent-3 exited ... — agent-3: cannot take part in this run: ...")."""
         who = self.result.failed_process
         cause = self.last_error.get(who) if who else None
+        where = self.placed.where(who) if self.placed is not None and who else None
+        if error is not None and where and where not in error:
+            error = f"{error} [{who} placed on {where}]"
         if error is None or not cause or cause in error:
             return error
         return f"{error} — {who}: {cause}"
@@ -677,7 +789,8 @@ class DistributedRun:
             "exit_codes": r.exit_codes, "peak_rss_mb": r.peak_rss_mb, "rejected": r.rejected, "cpu_s": r.cpu_s,
             "integrity": r.integrity,
             "outages": r.outages, "late_answers": r.late_answers, "restarts": r.restarts,
-            "processes": {n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
+            "processes": {**{n: {"pid": c.pid, "cmd": c.cmd} for n, c in self.children.items()},
+                          **(self.placed.report() if self.placed is not None else {})},
             **self.net.report(),
         }
         try:

@@ -46,8 +46,10 @@ class RunNetwork:
 
     def __init__(self, sc, run_id: str, run_dir: Path, opts: ZenohOptions | None, *, plant_listen: Iterable[str] = (),
                  external: Iterable[str] = (), also_connect: Iterable[str] = (), security: bool = True,
-                 tls_sans: Iterable[str] = (), bundles: Path | None = None):
+                 tls_sans: Iterable[str] = (), bundles: Path | None = None, placed: Iterable[str] = ()):
         self.sc, self.run_id, self.run_dir = sc, run_id, Path(run_dir)
+        self.placed = set(placed)  # external processes this run starts on a cluster (cluster.py): their bundles travel
+        # through the cluster, not by hand
         self.opts = opts or ZenohOptions()
         if self.opts.accept_pending is None:  # every process of the run dials this one (transport.ACCEPT_MARGIN)
             self.opts = dataclasses.replace(self.opts, accept_pending=sc.n_followers + ACCEPT_MARGIN)
@@ -101,6 +103,8 @@ class RunNetwork:
         log_line("orchestrator", "info", f"{len(names) + len(self.bundle_names)} certificates of the run's own CA in "
                  f"{self.credentials_s * 1000:.0f} ms (certs/; names for the listeners: {', '.join(sans)})")
         for name, where in self.credentials.bundle_dirs.items():
+            if name in self.placed:
+                continue
             text = (f"certificate bundle for {name}: {where} — copy it to the host that runs {name} and give "
                     f"it as --tls-dir (it is removed when the run ends)")
             log_line("orchestrator", "info", text)
@@ -129,6 +133,8 @@ class RunNetwork:
         if "plant" not in self.external:
             plant_listen = list(self.plant_listen) or [loopback(free_port(), self.scheme)]
             plant_eps = [endpoint_for_children(e) for e in plant_listen]
+        elif "plant" in self.placed:  # started on a cluster's worker, listening on its address
+            plant_listen, plant_eps = list(self.plant_listen), list(self.plant_listen)
         else:
             plant_listen, plant_eps = [], list(self.opts.connect)
         base = ZenohOptions(config_file=self.opts.config_file, tuned=self.opts.tuned,
@@ -139,7 +145,7 @@ class RunNetwork:
 
     def report(self) -> dict:
         """What logs/distributed.json says of the run's links."""
-        return {"external": sorted(self.external),
+        return {"external": sorted(self.external - self.placed), "placed": sorted(self.placed, key=name_order),
                 "security": {"mode": "on" if self.security else "off", "credentials_s": self.credentials_s,
                              "certificates": "certs/" if self.security else None,
                              "bundles": {n: str(p) for n, p in self.credentials.bundle_dirs.items()}

@@ -1,0 +1,531 @@
+"""A distributed run placed on a Dask cluster's workers (``zflock run --cluster ADDRESS``).
+
+The orchestrator stays where the command runs; the plant, the leader and the followers are
+the run's ``external`` processes (network.py: the run waits for their liveliness tokens and
+writes each a certificate bundle), and this module starts them: one long-running Dask task
+per process (``run_role``, on the worker it is placed on) writes the process's bundle and
+the scenario into a private 0700 directory on the worker (keys 0600), starts the same
+``python -m plant|leader|agent ...`` command a user would type by hand, waits for it and
+returns its exit status, stdout, stderr and stats, which the orchestrator writes into
+RUN/logs/ as a local child's.  The task's directory goes when the process ends.
+
+    Cluster          the client: address checked (keys only over tls://), versions
+                     compared, workers listed, placement planned (round-robin, --place)
+    PlacedProcesses  the tasks of one run: launched, their pids, watched (a worker that
+                     leaves the cluster loses its processes), stopped, their logs written
+
+The Dask client takes its TLS settings (``distributed.comm.tls.*``) from Dask's own
+configuration, as any Dask client does.  No Zenoh here, and nothing of the math.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+from zflock.errors import RunError, UsageError
+
+PLACEHOLDER = "{ZFLOCK_PRIVATE_DIR}"
+"""Stands for the task's private directory on the worker in a placed process's command line."""
+MAX_LOG_BYTES = 8 << 20  # of stdout and of stderr brought back per process (the tail past it is cut)
+STOP_GRACE_S = 3.0  # a placed process's time to exit after SIGTERM before SIGKILL
+WATCH_EVERY_S = 0.5  # how often the orchestrator asks the scheduler which workers are still there
+ROLE_ORDER = {"plant": 0, "leader": 1}
+
+
+# ----------------------------------------------------------------------------- placement
+
+
+@dataclass(frozen=True)
+class Slot:
+    """Where one process runs: the worker's address, its host and its name."""
+    worker: str
+    host: str
+    worker_name: str
+
+    def text(self) -> str:
+        return f"host {self.host} (worker {self.worker})"
+
+
+def worker_host(address: str) -> str:
+    """``tls://10.0.0.2:40123`` → ``10.0.0.2``; ``tcp://[::1]:1`` → ``::1``."""
+    rest = address.split("://", 1)[-1]
+    if rest.startswith("["):
+        return rest[1:rest.index("]")]
+    return rest.rsplit(":", 1)[0]
+
+
+def _names_of(target: str, names: list[str], n: int, spec: str) -> list[str]:
+    m = re.fullmatch(r"agent-(\d+)\.\.(?:agent-)?(\d+)", target)
+    if m:
+        lo, hi = int(m.group(1)), int(m.group(2))
+        if not 1 <= lo <= hi <= n:
+            raise UsageError.about("place", f"followers {lo}..{hi}: the run has followers 1..{n}", value=spec)
+        return [f"agent-{i}" for i in range(lo, hi + 1)]
+    if target not in names:
+        raise UsageError.about("place", f"'{target}' is not a process of this run (plant, leader, agent-I or "
+                               f"agent-I..J with I, J in 1..{n})", value=spec)
+    return [target]
+
+
+def parse_place(values: Iterable[str], n_followers: int) -> list[tuple[list[str], str, str]]:
+    """``--place ROLE=WORKER_OR_HOST`` values → [(process names, target, the value as typed)]."""
+    names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, n_followers + 1)]
+    out = []
+    for spec in values:
+        if not isinstance(spec, str) or spec.count("=") != 1:
+            raise UsageError.about("place", "expected ROLE=WORKER_OR_HOST, e.g. plant=10.0.0.2 or agent-1..8=HOST",
+                                   value=spec)
+        role, target = (s.strip() for s in spec.split("="))
+        if not role or not target:
+            raise UsageError.about("place", "expected ROLE=WORKER_OR_HOST, e.g. plant=10.0.0.2 or agent-1..8=HOST",
+                                   value=spec)
+        out.append((_names_of(role, names, n_followers, spec), target, spec))
+    return out
+
+
+def plan_placement(names: list[str], workers: dict[str, dict], place: Iterable[str] = (),
+                   n_followers: int | None = None) -> dict[str, Slot]:
+    """Each process's worker: those ``place`` names go to the worker it names (an address,
+    a worker's name, or a host: then round-robin over that host's workers), the others
+    round-robin over every worker (sorted by address), the plant first."""
+    if not workers:
+        raise RunError.about("cluster", "the cluster has no workers")
+    n = n_followers if n_followers is not None else sum(1 for x in names if x.startswith("agent-"))
+    slots = {addr: Slot(addr, info.get("host") or worker_host(addr), str(info.get("name", addr)))
+             for addr, info in sorted(workers.items())}
+    order = list(slots.values())
+    fixed: dict[str, Slot] = {}
+    for targets, target, spec in parse_place(place, n):
+        matches = [s for s in order if target in (s.worker, s.worker_name)] or [s for s in order if s.host == target]
+        if not matches:
+            known = ", ".join(sorted({s.host for s in order}))
+            raise UsageError.about("place", f"no worker is '{target}' and none runs on that host (the cluster's "
+                                   f"hosts: {known}; or a worker's address or name)", value=spec)
+        for j, name in enumerate(targets):
+            fixed[name] = matches[j % len(matches)]
+    plan, k = {}, 0
+    for name in names:
+        if name in fixed:
+            plan[name] = fixed[name]
+        else:
+            plan[name] = order[k % len(order)]
+            k += 1
+    return plan
+
+
+def placement_text(plan: dict[str, Slot]) -> str:
+    """``plant, leader → 10.0.0.2 (tcp://...); agent-1..4 → ...``: runs of names per worker."""
+    groups: dict[str, list[str]] = {}
+    for name, slot in plan.items():
+        groups.setdefault(slot.worker, []).append(name)
+    parts = []
+    for worker, names in groups.items():
+        parts.append(f"{_ranges(names)} → {plan[names[0]].host} ({worker})")
+    return "; ".join(parts)
+
+
+def _ranges(names: list[str]) -> str:
+    out, agents = [n for n in names if not n.startswith("agent-")], sorted(int(n[6:]) for n in names if n.startswith("agent-"))
+    i = 0
+    while i < len(agents):
+        j = i
+        while j + 1 < len(agents) and agents[j + 1] == agents[j] + 1:
+            j += 1
+        out.append(f"agent-{agents[i]}" if i == j else f"agent-{agents[i]}..{agents[j]}")
+        i = j + 1
+    return ", ".join(out)
+
+
+# ----------------------------------------------------------------------------- the client
+
+
+def check_address(address: str, security: bool) -> str:
+    """The scheduler's address; a tcp:// one only with ``security`` off (the processes'
+    keys would cross the network in the clear)."""
+    if not isinstance(address, str) or not address.strip():
+        raise UsageError.about("cluster", "expected a Dask scheduler address, e.g. tls://HOST:8786", value=address)
+    address = address.strip()
+    scheme = address.split("://", 1)[0] if "://" in address else "tcp"
+    if scheme not in ("tls", "tcp", "inproc", "ws", "wss"):
+        raise UsageError.about("cluster", "expected tls://HOST:PORT (or tcp:// with --security off)", value=address)
+    if security and scheme not in ("tls", "wss"):
+        raise UsageError.about("cluster", f"the connection to the scheduler is {scheme}://, not TLS: the run's keys "
+                               "would cross the network in the clear — use a tls:// scheduler (Dask's "
+                               "distributed.comm.tls configuration), or --security off", value=address)
+    return address
+
+
+def _worker_facts() -> dict:
+    """What a worker says of itself (run there by ``Client.run``)."""
+    import zflock
+
+    return {"zflock": zflock.__version__, "python": sys.version.split()[0], "executable": sys.executable}
+
+
+def _free_port(host: str) -> int:
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+class Cluster:
+    """The Dask client of one placed run: connected, versions checked, workers listed."""
+
+    def __init__(self, address: str, *, security: bool, timeout_s: float = 20.0):
+        self.address = check_address(address, security)
+        try:
+            from distributed import Client
+        except ImportError:  # pragma: no cover - a dependency of zflock
+            raise RunError.about("cluster", "needs the 'distributed' package (pip install distributed)") from None
+        try:
+            self.client = Client(self.address, timeout=f"{timeout_s:g}s", set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise RunError.about("cluster", f"cannot connect: {' '.join(str(exc).split())}", value=self.address) from None
+        try:
+            self.check_versions()
+            self.workers = self.client.scheduler_info(n_workers=-1)["workers"]
+        except BaseException:
+            self.close()
+            raise
+
+    def check_versions(self) -> None:
+        """Dask's own check (client, scheduler and workers run the same dask, distributed
+        and their required packages), then zflock's version on every worker: one line."""
+        from zflock import __version__
+
+        try:
+            self.client.get_versions(check=True)
+        except ValueError as exc:
+            text = " ".join(str(exc).split())
+            raise RunError.about("cluster", f"the client and the cluster disagree on versions: {text[:400]}",
+                                 value=self.address) from None
+        try:
+            facts = self.client.run(_worker_facts)
+        except Exception as exc:  # noqa: BLE001 - a worker without zflock: say so
+            raise RunError.about("cluster", f"a worker cannot run zflock ({type(exc).__name__}: {exc}); install "
+                                 f"zflock {__version__} on every worker", value=self.address) from None
+        wrong = {w: f["zflock"] for w, f in facts.items() if f["zflock"] != __version__}
+        if wrong:
+            w, v = sorted(wrong.items())[0]
+            raise RunError.about("cluster", f"worker {w} runs zflock {v}, this orchestrator zflock {__version__} "
+                                 f"({len(wrong)} of {len(facts)} workers differ): install the same version",
+                                 value=self.address)
+
+    def my_address(self) -> str:
+        """The address of this host toward the scheduler (the orchestrator's listener binds it)."""
+        host = worker_host(self.client.scheduler.address)
+        port = int(self.client.scheduler.address.rsplit(":", 1)[1])
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect((host, port))
+            return s.getsockname()[0]
+
+    def free_port(self, slot: Slot) -> int:
+        """A free port on the worker's host (for the plant's listener)."""
+        return self.client.run(_free_port, slot.host, workers=[slot.worker])[slot.worker]
+
+    def live_workers(self) -> set[str]:
+        return set(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    def close(self) -> None:
+        try:
+            self.client.close(timeout=5)
+        except Exception:  # noqa: BLE001 - closing a client whose scheduler is gone
+            pass
+
+
+# ----------------------------------------------------------------------------- on the worker
+
+_LIVE: dict[tuple[str, str], dict] = {}
+"""On a worker: (run id, name) → {"pid", "stop" (a threading.Event)} of the placed processes it runs."""
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """The role process gets SIGKILL when the thread that started it dies (its worker killed)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _abandoned(worker, key) -> bool:
+    """The client no longer wants the task (it was cancelled, or its client is gone)."""
+    try:
+        ts = worker.state.tasks.get(key)
+    except Exception:  # noqa: BLE001 - another version's worker state
+        return False
+    return ts is None or ts.state in ("cancelled", "released", "forgotten")
+
+
+def _tail(path: Path) -> bytes:
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        if size <= MAX_LOG_BYTES:
+            return f.read()
+        f.seek(size - MAX_LOG_BYTES)
+        return b"[zflock: the first %d bytes were cut]\n" % (size - MAX_LOG_BYTES) + f.read()
+
+
+def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[bytes, int]], tuned: bool) -> dict:
+    """A Dask task: process ``name`` of run ``run_id`` (``python -m`` + ``argv``, where
+    PLACEHOLDER stands for a fresh private directory holding ``files``: name → (bytes,
+    mode)), waited for; returns its exit status, stdout, stderr and stats.  It ends the
+    process when asked (``stop_roles``) or when the client no longer wants the task."""
+    from distributed import get_worker, secede
+
+    from zflock.net.security import _private_base, _write_new
+    from zflock.net.transport import ZenohOptions, child_env
+
+    worker = get_worker()
+    key = worker.get_current_task()
+    secede()  # a long-running task: it does not hold one of the worker's threads
+    t0 = time.time()
+    tmp = Path(tempfile.mkdtemp(prefix=f"zflock-{run_id[:40]}-{name}-", dir=_private_base()))
+    ended_by = "exit"
+    try:
+        os.chmod(tmp, 0o700)
+        for fname, (data, mode) in files.items():
+            _write_new(tmp / fname, data, mode)
+        cmd = [sys.executable, "-m", *[a.replace(PLACEHOLDER, str(tmp)) for a in argv]]
+        out_path, err_path = tmp / "stdout", tmp / "stderr"
+        with open(out_path, "wb") as out, open(err_path, "wb") as err:
+            p = subprocess.Popen(cmd, cwd=tmp, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
+                                 env=child_env(ZenohOptions(tuned=tuned)), start_new_session=True, close_fds=True,
+                                 preexec_fn=_die_with_parent)
+        stop = threading.Event()
+        _LIVE[(run_id, name)] = {"pid": p.pid, "stop": stop}
+        status = ru = None
+        term_at = None
+        while status is None:
+            pid, st, r = os.wait4(p.pid, os.WNOHANG)
+            if pid:
+                status, ru = st, r
+                p.returncode = os.waitstatus_to_exitcode(st)  # (Popen must not wait for it again)
+                break
+            if term_at is None and (stop.is_set() or _abandoned(worker, key)):
+                ended_by = "stop" if stop.is_set() else "abandoned"
+                term_at = time.monotonic()
+                _signal_group(p.pid, signal.SIGTERM)
+            elif term_at is not None and time.monotonic() - term_at > STOP_GRACE_S:
+                _signal_group(p.pid, signal.SIGKILL)
+            stop.wait(0.05 if term_at is not None else 0.2)
+        _signal_group(p.pid, signal.SIGKILL)  # whatever it left in its group
+        return {"name": name, "returncode": os.waitstatus_to_exitcode(status), "pid": p.pid,
+                "worker": worker.address, "host": worker_host(worker.address), "ended_by": ended_by,
+                "stdout": _tail(out_path), "stderr": _tail(err_path), "cmd": cmd,
+                "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mb": ru.ru_maxrss / 1024.0,
+                "wall_s": time.time() - t0}
+    finally:
+        _LIVE.pop((run_id, name), None)
+        shutil.rmtree(tmp, ignore_errors=True)  # the key with it
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    try:
+        os.killpg(pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def live_roles(run_id: str) -> dict[str, int]:
+    """On a worker: name → pid of run ``run_id``'s processes it runs."""
+    return {name: v["pid"] for (rid, name), v in list(_LIVE.items()) if rid == run_id}
+
+
+def stop_roles(run_id: str, names: list[str] | None = None) -> list[str]:
+    """On a worker: ask run ``run_id``'s processes (``names``, or all) to end."""
+    hit = []
+    for (rid, name), v in list(_LIVE.items()):
+        if rid == run_id and (names is None or name in names):
+            v["stop"].set()
+            hit.append(name)
+    return hit
+
+
+# ----------------------------------------------------------------------------- the orchestrator's side
+
+
+@dataclass
+class Placed:
+    name: str
+    slot: Slot
+    future: object
+    cmd: list[str]
+    pid: int | None = None
+    result: dict | None = None
+    lost: str | None = None  # why the process is gone without a result (its worker left)
+    logged: bool = False
+    extra: dict = field(default_factory=dict)
+
+
+class PlacedProcesses:
+    """The placed processes of one run (``Cluster``'s client, the ``plan``): ``launch``,
+    ``first_exit``, ``tick`` (a worker gone), ``stop``; their logs into ``logs``."""
+
+    def __init__(self, cluster: Cluster, plan: dict[str, Slot], run_id: str, logs: Path, *,
+                 log_line: Callable[[str, str, str], None]):
+        self.cluster, self.plan, self.run_id, self.logs = cluster, plan, run_id, Path(logs)
+        self.log_line = log_line
+        self.procs: dict[str, Placed] = {}
+        self._next_watch = 0.0
+
+    @property
+    def client(self):
+        return self.cluster.client
+
+    def launch(self, specs: list[tuple[str, list[str], dict[str, tuple[bytes, int]], bool]],
+               timeout_s: float = 30.0) -> None:
+        """Submit one task per ``(name, argv, files, tuned)``, then wait (up to
+        ``timeout_s``) until each has its process's pid or has ended."""
+        from orchestrator.run.distributed.cluster import run_role  # (by reference: the worker imports it)
+
+        for name, argv, files, tuned in specs:
+            slot = self.plan[name]
+            fut = self.client.submit(run_role, self.run_id, name, argv, files, tuned,
+                                     key=f"zflock-{self.run_id}-{name}", workers=[slot.worker],
+                                     allow_other_workers=False, pure=False, retries=0)
+            self.procs[name] = Placed(name, slot, fut, ["python", "-m", *argv])
+        deadline = time.monotonic() + timeout_s
+        workers = sorted({p.slot.worker for p in self.procs.values()})
+        while time.monotonic() < deadline:
+            try:
+                live = self.client.run(live_roles, self.run_id, workers=workers, on_error="return")
+            except Exception:  # noqa: BLE001 - a worker gone: tick() finds it
+                live = {}
+            for w, got in live.items():
+                if isinstance(got, dict):
+                    for name, pid in got.items():
+                        if name in self.procs:
+                            self.procs[name].pid = pid
+            if all(p.pid is not None or p.future.done() for p in self.procs.values()):
+                break
+            time.sleep(0.05)
+        self.write_processes_json()
+
+    # ------------------------------------------------------------------ watching
+
+    def _collect(self, p: Placed) -> None:
+        if p.logged or not p.future.done():
+            return
+        p.logged = True
+        try:
+            p.result = p.future.result(timeout=10)
+        except Exception as exc:  # noqa: BLE001 - the task failed, was cancelled, or its worker went
+            p.lost = p.lost or f"its task ended without a result ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})"
+            return
+        p.pid = p.result.get("pid", p.pid)
+        for suffix, data in (("out", p.result.get("stdout", b"")), ("err", p.result.get("stderr", b""))):
+            try:
+                (self.logs / f"{p.name}.{suffix}").write_bytes(data)
+            except OSError:
+                pass
+
+    def tick(self) -> None:
+        """At most every WATCH_EVERY_S: the finished tasks' logs written; a process whose
+        worker has left the cluster marked lost (its task cancelled: it is never run again)."""
+        now = time.monotonic()
+        if now < self._next_watch:
+            return
+        self._next_watch = now + WATCH_EVERY_S
+        for p in self.procs.values():
+            self._collect(p)
+        try:
+            live = self.cluster.live_workers()
+        except Exception:  # noqa: BLE001 - the scheduler itself unreachable: the processes may run on
+            return
+        for p in self.procs.values():
+            if p.result is None and p.lost is None and p.slot.worker not in live:
+                p.lost = f"its worker {p.slot.worker} (host {p.slot.host}) left the cluster"
+                p.logged = True
+                p.future.cancel()
+                self.log_line("orchestrator", "warning", f"{p.name} lost: {p.lost}")
+
+    def first_exit(self, during: str) -> str | None:
+        self.tick()
+        for p in self.procs.values():
+            if p.lost is not None:
+                return f"{p.name} on host {p.slot.host} lost during {during}: {p.lost}"
+            if p.result is not None:
+                last = _last_error_line(p.result.get("stderr", b""))
+                return (f"{p.name} exited during {during} with status {p.result['returncode']} on "
+                        f"{p.slot.text()}" + (f": {last}" if last else ""))
+        return None
+
+    def where(self, name: str) -> str | None:
+        p = self.procs.get(name)
+        if p is None:
+            return None
+        return p.slot.text() + (f"; {p.lost}" if p.lost else "")
+
+    def exit_codes(self) -> dict[str, int | None]:
+        return {n: (p.result or {}).get("returncode") for n, p in self.procs.items()}
+
+    def stats(self) -> dict[str, dict]:
+        return {n: {k: p.result[k] for k in ("cpu_s", "peak_rss_mb", "wall_s", "ended_by")}
+                for n, p in self.procs.items() if p.result is not None}
+
+    def report(self) -> dict[str, dict]:
+        """name → {host, worker, pid, cmd, ...} (logs/processes.json, distributed.json)."""
+        out = {}
+        for n, p in self.procs.items():
+            out[n] = {"pid": p.pid, "host": p.slot.host, "worker": p.slot.worker, "cmd": (p.result or {}).get("cmd", p.cmd)}
+            if p.result is not None:
+                out[n]["exit"] = p.result["returncode"]
+            if p.lost:
+                out[n]["lost"] = p.lost
+        return out
+
+    def write_processes_json(self) -> None:
+        path = self.logs / "processes.json"
+        try:
+            old = json.loads(path.read_text()) if path.exists() else {}
+        except (OSError, ValueError):
+            old = {}
+        try:
+            path.write_text(json.dumps({**old, **self.report()}, indent=1) + "\n")
+        except OSError:
+            pass
+
+    # ------------------------------------------------------------------ the end
+
+    def stop(self, grace_s: float) -> None:
+        """Let the processes exit on their own (``grace_s``), then ask the tasks to end
+        theirs (SIGTERM, then SIGKILL), then cancel what is left; every result's logs
+        written, processes.json brought up to date."""
+        deadline = time.monotonic() + grace_s
+        pending = lambda: [p for p in self.procs.values() if not p.future.done() and p.lost is None]  # noqa: E731
+        while pending() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if pending():
+            workers = sorted({p.slot.worker for p in pending()})
+            try:
+                self.client.run(stop_roles, self.run_id, workers=workers, on_error="return")
+            except Exception:  # noqa: BLE001
+                pass
+            deadline = time.monotonic() + STOP_GRACE_S + 5.0
+            while pending() and time.monotonic() < deadline:
+                time.sleep(0.05)
+        for p in self.procs.values():
+            if not p.future.done():
+                p.future.cancel()  # the task sees it (``_abandoned``) and kills its process
+                p.lost = p.lost or "its task did not end: cancelled"
+            self._collect(p)
+        self.write_processes_json()
+
+
+def _last_error_line(stderr: bytes) -> str:
+    lines = [ln.strip() for ln in stderr.decode(errors="replace").splitlines() if ln.strip()]
+    return lines[-1][:300] if lines else ""
