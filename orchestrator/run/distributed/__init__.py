@@ -773,6 +773,8 @@ class DistributedRun:
         (e.g. "agent-3 exited ... — agent-3: cannot take part in this run: ...")."""
         who = self.result.failed_process
         cause = self.last_error.get(who) if who else None
+        if self.placed is not None and who:
+            self.placed.tick(force=True)  # (its worker gone by now, perhaps: the message says so)
         where = self.placed.where(who) if self.placed is not None and who else None
         if error is not None and where and where not in error:
             error = f"{error} [{who} placed on {where}]"

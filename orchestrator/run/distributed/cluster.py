@@ -433,11 +433,11 @@ class PlacedProcesses:
             except OSError:
                 pass
 
-    def tick(self) -> None:
+    def tick(self, force: bool = False) -> None:
         """At most every WATCH_EVERY_S: the finished tasks' logs written; a process whose
         worker has left the cluster marked lost (its task cancelled: it is never run again)."""
         now = time.monotonic()
-        if now < self._next_watch:
+        if now < self._next_watch and not force:
             return
         self._next_watch = now + WATCH_EVERY_S
         for p in self.procs.values():
@@ -507,12 +507,14 @@ class PlacedProcesses:
         written, processes.json brought up to date."""
         deadline = time.monotonic() + grace_s
         pending = lambda: [p for p in self.procs.values() if not p.future.done() and p.lost is None]  # noqa: E731
+        self.tick(force=True)  # (a process whose worker is gone is not waited for, nor asked)
         while pending() and time.monotonic() < deadline:
             time.sleep(0.05)
+            self.tick()
         if pending():
             workers = sorted({p.slot.worker for p in pending()})
             try:
-                self.client.run(stop_roles, self.run_id, workers=workers, on_error="return")
+                self.client.run(stop_roles, self.run_id, workers=workers, on_error="ignore", wait=False)  # (a worker gone: not waited for)
             except Exception:  # noqa: BLE001
                 pass
             deadline = time.monotonic() + STOP_GRACE_S + 5.0
