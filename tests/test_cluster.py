@@ -1,0 +1,322 @@
+"""A distributed run placed on a Dask cluster's workers (``zflock run --cluster``,
+orchestrator/run/distributed/cluster.py).
+
+On one host: a ``distributed.LocalCluster`` of worker processes on loopback, plain tcp://
+with ``--security off`` and tls:// (a test CA of our own for Dask, the run's own CA for
+Zenoh); the placed run equals the in-process run bit for bit.  Refusals: keys over tcp://,
+bad --place input, a zflock version the workers do not run.  Failures: a worker killed
+mid-run loses its follower (drift goes on, abort names the host); the orchestrator killed
+leaves no process and no key behind.  Across hosts: a scheduler and a worker in one network
+namespace, the orchestrator in another (as tests/test_multihost.py; skipped without root).
+"""
+from __future__ import annotations
+
+import glob
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cluster_helpers import dask_client_config, dask_client_env, dask_security, dask_tls_files
+from conftest import ROOT
+from distributed_helpers import distributed_run, inproc_run, processes_of
+from zflock.analysis.compare import compare_runs
+from zflock.api import load
+
+
+def _cluster(n_workers=2, **kw):
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR, **kw)
+
+
+@pytest.fixture(scope="module")
+def tcp_cluster():
+    cl = _cluster()
+    try:
+        yield cl
+    finally:
+        cl.close()
+
+
+@pytest.fixture(scope="module")
+def tls_cluster(tmp_path_factory):
+    files = dask_tls_files(tmp_path_factory.mktemp("dask-tls"))
+    cl = _cluster(protocol="tls://", security=dask_security(files))
+    try:
+        yield cl, files
+    finally:
+        cl.close()
+
+
+def _key_dirs(rid: str) -> list[str]:
+    return glob.glob(f"/tmp/zflock-{rid[:40]}*") + glob.glob(f"/run/user/*/zflock-{rid[:40]}*")
+
+
+def _placement_recorded(run_dir: Path, names: list[str]) -> dict:
+    procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+    meta = json.loads((run_dir / "meta.json").read_text())
+    for n in names:
+        assert {"host", "worker", "pid"} <= set(procs[n]), procs[n]
+        assert procs[n]["pid"] and procs[n]["host"] == "127.0.0.1"
+        assert meta["placement"]["processes"][n]["worker"] == procs[n]["worker"]
+        assert (run_dir / "logs" / f"{n}.err").is_file()  # its stderr came back
+    return procs
+
+
+def test_a_placed_run_equals_the_inproc_run(tmp_path, run_ids, tcp_cluster):
+    sc = load("paper-case-1", duration_s=1.0, dt_s=0.02)
+    rid = run_ids("cl")
+    res = distributed_run(sc, tmp_path / "run", rid, cluster=tcp_cluster.scheduler_address, security=False)
+    assert res.error is None and res.rounds == sc.rounds
+    assert set(res.exit_codes.values()) == {0}
+    procs = _placement_recorded(tmp_path / "run", ["plant", "leader"] + [f"agent-{i}" for i in range(1, 5)])
+    assert len({p["worker"] for p in procs.values() if "worker" in p}) == 2  # round-robin over both workers
+    assert "stopping after 50 rounds" in (tmp_path / "run" / "logs" / "agent-3.err").read_text()
+    cmp = compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref"))
+    assert not cmp.differs(0.0) and cmp.rounds_a == sc.rounds, (cmp.max_abs, cmp.problems)
+
+
+def test_a_secured_run_placed_over_tls(tmp_path, run_ids, tls_cluster):
+    import dask
+
+    cl, files = tls_cluster
+    sc = load("paper-case-1", duration_s=1.0, dt_s=0.02)
+    rid = run_ids("cltls")
+    with dask.config.set(dask_client_config(files)):  # the client's TLS: Dask's own configuration
+        res = distributed_run(sc, tmp_path / "run", rid, cluster=cl.scheduler_address,
+                              place=["plant=127.0.0.1", "agent-1..4=" + sorted(cl.workers.values(),
+                                                                              key=lambda w: w.worker_address)[1].worker_address])
+    assert res.error is None and res.rounds == sc.rounds, res.error
+    procs = _placement_recorded(tmp_path / "run", ["plant", "leader", "agent-1"])
+    plant = procs["plant"]["cmd"]
+    assert "--tls-dir" in plant and plant[plant.index("--listen") + 1].startswith("tls/127.0.0.1:")  # no wildcard
+    assert len({procs[f"agent-{i}"]["worker"] for i in range(1, 5)}) == 1
+    assert not _key_dirs(rid)  # every private directory (the keys with it) went with its process
+    cmp = compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref"))
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+
+
+def _zflock(*args, env=None, timeout=120):
+    return subprocess.run([sys.executable, "-m", "orchestrator", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def test_keys_are_not_sent_over_tcp(tmp_path, tcp_cluster):
+    r = _zflock("run", "paper-case-1", "--quiet", "--rerun", "off", "--out", str(tmp_path / "run"),
+                "--cluster", tcp_cluster.scheduler_address)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"zflock: --cluster {tcp_cluster.scheduler_address}: "), lines
+    assert "not TLS" in lines[0] and "--security off" in lines[0]
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("place, says", [
+    ("agent-9=127.0.0.1", "--place agent-9=127.0.0.1: 'agent-9' is not a process of this run"),
+    ("agent-2..7=127.0.0.1", "--place agent-2..7=127.0.0.1: followers 2..7: the run has followers 1..4"),
+    ("plant", "--place plant: expected ROLE=WORKER_OR_HOST"),
+    ("plant=10.9.9.9", "--place plant=10.9.9.9: no worker is '10.9.9.9'"),
+])
+def test_bad_place_names_the_flag_and_the_value(tmp_path, tcp_cluster, place, says):
+    r = _zflock("run", "paper-case-1", "--quiet", "--rerun", "off", "--out", str(tmp_path / "run"),
+                "--security", "off", "--cluster", tcp_cluster.scheduler_address, "--place", place)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()] and r.stderr.startswith(f"zflock: {says}"), r.stderr
+
+
+def test_a_zflock_version_the_workers_do_not_run_is_one_line(tmp_path, tcp_cluster, monkeypatch):
+    import zflock
+    from zflock.errors import RunError
+
+    monkeypatch.setattr(zflock, "__version__", "0.0.0-other")
+    sc = load("paper-case-1", duration_s=1.0, dt_s=0.02)
+    with pytest.raises(RunError) as exc:
+        distributed_run(sc, tmp_path / "run", "zt-version", cluster=tcp_cluster.scheduler_address, security=False)
+    text = str(exc.value)
+    assert "\n" not in text and "runs zflock" in text and "0.0.0-other" in text, text
+
+
+def _kill_worker_at(cluster, worker: str, at_round: int):
+    """An ``on_round`` that SIGKILLs ``worker``'s process (and so, by PR_SET_PDEATHSIG, the
+    role process it runs: a host lost) once ``at_round`` rounds are logged."""
+    from distributed import Client
+
+    with Client(cluster.scheduler_address, set_as_default=False) as c:
+        pid = c.run(os.getpid, workers=[worker])[worker]
+    done = []
+
+    def on_round(run, rounds):
+        if rounds >= at_round and not done:
+            done.append(time.monotonic())
+            os.kill(pid, signal.SIGKILL)
+    return on_round, done
+
+
+@pytest.mark.parametrize("policy", ["drift", "abort"])
+def test_a_worker_lost_mid_run_loses_its_follower(tmp_path, run_ids, policy):
+    cl = _cluster()
+    try:
+        w1, w2 = sorted(w.worker_address for w in cl.workers.values())
+        sc = load("paper-case-1", duration_s=6.0, dt_s=0.02, overrides=[f"runtime.on_follower_loss={policy}"])
+        on_round, done = _kill_worker_at(cl, w2, 40)
+        rid = run_ids(f"cl{policy}")
+        res = distributed_run(sc, tmp_path / "run", rid, cluster=cl.scheduler_address, security=False,
+                              place=[f"plant={w1}", f"leader={w1}", f"agent-1..2={w1}", f"agent-4={w1}",
+                                     f"agent-3={w2}"], on_round=on_round, pace=2.0)
+        assert done, "the worker was never killed"
+        t_killed = done
+        procs = json.loads((tmp_path / "run" / "logs" / "processes.json").read_text())
+        events = (tmp_path / "run" / "logs" / "events.log").read_text()
+        if policy == "drift":
+            assert "agent-3 lost" in events, events[-2000:]
+            assert res.error is None and res.rounds == sc.rounds, res.error
+            assert [o["follower"] for o in res.outages] == [3]
+            assert procs["agent-3"].get("lost") and "left the cluster" in procs["agent-3"]["lost"]
+        else:
+            assert res.error is not None and res.failed_process == "agent-3", res.error
+            assert "agent-3" in res.error and "host 127.0.0.1" in res.error and w2 in res.error, res.error
+            assert time.monotonic() - t_killed[0] < 15  # the end is not held up by the worker that is gone
+    finally:
+        cl.close()
+
+
+def test_the_orchestrator_killed_leaves_no_process_and_no_key(tmp_path, run_ids, tls_cluster):
+    cl, files = tls_cluster
+    rid = run_ids("clkill")
+    run_dir = tmp_path / "run"
+    env = {**os.environ, **dask_client_env(files)}
+    proc = subprocess.Popen([sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--dt", "0.02",
+                             "--duration", "30", "--pace", "1", "--quiet", "--rerun", "off", "--no-figures",
+                             "--out", str(run_dir), "--run-id", rid, "--cluster", cl.scheduler_address],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        events = run_dir / "logs" / "events.log"
+        while time.monotonic() < deadline and not (events.exists() and "starting 1500 rounds" in events.read_text()):
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.1)
+        assert events.exists() and "starting 1500 rounds" in events.read_text()
+        assert len(processes_of(rid)) >= 7  # the orchestrator (and its fork server) and its six placed processes
+        t0 = time.monotonic()
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        sc = load(str(run_dir / "scenario.toml"))
+        bound = float(sc.runtime.round_timeout_s) + 5.0
+        while time.monotonic() - t0 < bound and (processes_of(rid) or _key_dirs(rid)):
+            time.sleep(0.1)
+        assert not processes_of(rid) and not _key_dirs(rid), (time.monotonic() - t0, _key_dirs(rid))
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+# ----------------------------------------------------------------------------- across network namespaces
+
+HOST_A, HOST_B = "10.232.0.1", "10.232.0.2"
+SCHED_PORT = 8791
+
+
+def _netns(host_a, host_b):
+    import secrets
+
+    from test_multihost import _ip, _unavailable
+
+    why = _unavailable()
+    if why:
+        if os.environ.get("ZFLOCK_REQUIRE_NETNS") == "1":
+            pytest.fail(f"ZFLOCK_REQUIRE_NETNS=1 but {why}")
+        pytest.skip(why)
+    tag = f"zc{os.getpid() % 10000}{secrets.token_hex(2)}"
+    a, b = f"{tag}A", f"{tag}B"
+    made = []
+    try:
+        for ns in (a, b):
+            r = _ip("netns", "add", ns)
+            if r.returncode != 0:
+                msg = f"cannot create a network namespace: {r.stderr.strip()}"
+                if os.environ.get("ZFLOCK_REQUIRE_NETNS") == "1":
+                    pytest.fail(msg)
+                pytest.skip(msg)
+            made.append(ns)
+        for step in [("link", "add", f"{tag}a", "type", "veth", "peer", "name", f"{tag}b"),
+                     ("link", "set", f"{tag}a", "netns", a), ("link", "set", f"{tag}b", "netns", b),
+                     ("-n", a, "addr", "add", f"{host_a}/24", "dev", f"{tag}a"),
+                     ("-n", b, "addr", "add", f"{host_b}/24", "dev", f"{tag}b"),
+                     ("-n", a, "link", "set", f"{tag}a", "up"), ("-n", b, "link", "set", f"{tag}b", "up"),
+                     ("-n", a, "link", "set", "lo", "up"), ("-n", b, "link", "set", "lo", "up")]:
+            r = _ip(*step)
+            assert r.returncode == 0, (step, r.stderr)
+        yield a, b
+    finally:
+        for ns in made:
+            for pid in _ip("netns", "pids", ns).stdout.split():
+                try:
+                    os.kill(int(pid), 9)
+                except (ProcessLookupError, ValueError):
+                    pass
+            _ip("netns", "del", ns)
+
+
+def _wait_for(path_or_fn, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path_or_fn():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_a_run_placed_on_a_worker_on_another_host(tmp_path, run_ids):
+    gen = _netns(HOST_A, HOST_B)
+    a, b = next(gen)
+    started = []
+    try:
+        files = dask_tls_files(tmp_path / "dask", sans=(HOST_B, "127.0.0.1"))
+        tls = ["--tls-ca-file", files["ca"], "--tls-cert", files["cert"], "--tls-key", files["key"]]
+        log = tmp_path / "dask.log"
+        with open(log, "wb") as out:
+            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m", "distributed.cli.dask_scheduler",
+                                             "--host", HOST_B, "--port", str(SCHED_PORT), "--no-dashboard",
+                                             "--protocol", "tls", *tls], cwd=ROOT, stdout=out, stderr=out,
+                                            start_new_session=True))
+            time.sleep(1.0)
+            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m", "distributed.cli.dask_worker",
+                                             f"tls://{HOST_B}:{SCHED_PORT}", "--host", HOST_B, "--nworkers", "1",
+                                             "--nthreads", "1", "--no-dashboard", *tls], cwd=ROOT, stdout=out,
+                                            stderr=out, start_new_session=True))
+        _wait_for(lambda: "Starting established connection" in log.read_text()
+                  or "Register worker" in log.read_text(), 60, "the worker to register")
+        rid = run_ids("clnetns")
+        run_dir = tmp_path / "run"
+        r = subprocess.run(["ip", "netns", "exec", a, sys.executable, "-m", "orchestrator", "run", "paper-case-1",
+                            "--dt", "0.02", "--duration", "2", "--quiet", "--rerun", "off", "--no-figures",
+                            "--out", str(run_dir), "--run-id", rid, "--cluster", f"tls://{HOST_B}:{SCHED_PORT}"],
+                           cwd=ROOT, env={**os.environ, **dask_client_env(files)}, capture_output=True, text=True,
+                           timeout=180)
+        assert r.returncode == 0, (r.stderr, log.read_text()[-3000:])
+        procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+        assert {p["host"] for p in procs.values()} == {HOST_B}
+        plant = procs["plant"]["cmd"]
+        assert plant[plant.index("--listen") + 1].startswith(f"tls/{HOST_B}:")
+        assert any(f"tls/{HOST_A}:" in x for x in plant)  # the orchestrator's listener: its own address, not 0.0.0.0
+        assert "placed on the cluster" in r.stderr
+        sc = load(str(run_dir / "scenario.toml"))
+        cmp = compare_runs(run_dir, inproc_run(sc, tmp_path / "ref"))
+        assert not cmp.differs(0.0) and cmp.rounds_a == sc.rounds == 100, (cmp.max_abs, cmp.problems)
+    finally:
+        for p in started:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+        gen.close()
