@@ -259,6 +259,9 @@ class DistributedRun:
         st = ev.stats or {}
         if sender == "plant" and ev.kind == "log" and "outage" in st:
             self.procs.on_outage(st["outage"])
+            if self.placed is not None and self.sc.runtime.on_follower_loss == "restart":
+                self._log_line("orchestrator", "warning", "a follower placed on a cluster is not started again "
+                               "(restart of placed processes is not built yet): it drifts with u = 0")
         if sender == "plant" and ev.kind == "log" and ("paused" in st or "pace" in st):
             self.steer.on_plant(st)
             if "paused" in st:
