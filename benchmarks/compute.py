@@ -222,7 +222,8 @@ def _inproc_rate(tree: Path, n: int, rounds: int, env_extra: dict | None = None)
 
 
 def inproc_section(followers: list[int], repeat: int, base: Path | None) -> None:
-    variants = {"this tree (compiled)": (ROOT, None), "this tree, ZFLOCK_KERNELS=python": (ROOT, {"ZFLOCK_KERNELS": "python"})}
+    variants = {"this tree (compiled)": (ROOT, None),
+                "this tree, ZFLOCK_KERNELS=python": (ROOT, {"ZFLOCK_KERNELS": "python"})}
     if base is not None:
         variants[f"base {base}"] = (base, None)
     rows = []
@@ -276,8 +277,8 @@ print(json.dumps({
     "plant: plant_step": t(lambda: plant_step(plant, controls.u, pp), num),
     "plant: make_record + pack_record": t(lambda: wire.pack_record(make_record(plant, leader, meas, controls)), num),
     "orchestrator: unpack_record": t(lambda: wire.unpack_record(rec, dims), num),
-    "follower: decode + agent_step + encode": t(lambda: wire.encode_output(agent_step(agents[5], wire.decode_measurement(
-        payload, run=run, follower_id=6, dims=dims, round=0), aps[5])[1], run), 200),
+    "follower: decode + agent_step + encode": t(lambda: wire.encode_output(agent_step(
+        agents[5], wire.decode_measurement(payload, run=run, follower_id=6, dims=dims, round=0), aps[5])[1], run), 200),
     "ctrl message bytes": float(len(answers[0])), "record bytes": float(len(rec)),
 }))
 '''

@@ -83,7 +83,8 @@ def per_round(tree: Path, n: int, rounds: int, security: bool) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--followers", type=int, nargs="+", default=[4, 16, 64])
-    ap.add_argument("--rounds", type=int, default=8000, help="rounds at N <= 16 (fewer above: 8000·16/N, at least 1500)")
+    ap.add_argument("--rounds", type=int, default=8000,
+                    help="rounds at N <= 16 (fewer above: 8000·16/N, at least 1500)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--tree", type=Path, nargs="+", default=[HERE])
     ap.add_argument("--security", choices=("on", "off"), default="on")

@@ -67,9 +67,9 @@ velocities match (0.11 m/s over the last leader period; 3.5 mm/s at 900 s)."""
 EDGE_ROUNDS_LOST_NOTE = "edge-rounds lost: Σ_k |E_base(k) \\ E(k)| / Σ_k |E_base(k)|"
 
 COLUMNS = ("case", "family", "level", "setting", "seed", "status", "vel_err_end_m_s", "vel_err_last_period_m_s",
-           "min_distance_m", "collision", "max_initial_edge_distance_m", "edges_lost_end", "edges_gained_end", "edge_rounds_lost",
-           "V_end_over_V0", "V_max_rise", "alpha_max_end", "beta_max_end", "drop_rate", "delayed_frac",
-           "saturated_frac")
+           "min_distance_m", "collision", "max_initial_edge_distance_m", "edges_lost_end", "edges_gained_end",
+           "edge_rounds_lost", "V_end_over_V0", "V_max_rise", "alpha_max_end", "beta_max_end", "drop_rate",
+           "delayed_frac", "saturated_frac")
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -229,7 +229,8 @@ def run_metrics(result, base_adjacency: np.ndarray | None, period_s: float) -> d
     }
     if base_adjacency is not None:
         lost = edges_lost_against(base_adjacency, a["adjacency"])
-        row.update(edges_lost_end=lost["end"], edges_gained_end=lost["gained_end"], edge_rounds_lost=lost["edge_rounds"])
+        row.update(edges_lost_end=lost["end"], edges_gained_end=lost["gained_end"],
+                   edge_rounds_lost=lost["edge_rounds"])
     else:
         row.update(edges_lost_end=0, edges_gained_end=0, edge_rounds_lost=0.0)
     every = max(1, int(round(1.0 / result.scenario.dt_s)))  # one point per simulated second
@@ -318,8 +319,8 @@ def study(cases=CASES, families=FAMILIES, seeds: int = 3, seed: int = 0, duratio
         futs = {c: pool.submit(run_baseline, baseline_point(c), horizon[c], adj[c]) for c in cases}
         for c in cases:
             base[c] = futs[c].result()
-            echo(f"{c}: unimpaired run of {base[c]['duration_s']:g} s in {base[c]['wall_s']:.1f} s; largest |u_c| = {base[c]['u_abs_max']:.4g} N "
-                 f"(largest ||u|| = {base[c]['u_norm_max']:.4g} N)")
+            echo(f"{c}: unimpaired run of {base[c]['duration_s']:g} s in {base[c]['wall_s']:.1f} s; "
+                 f"largest |u_c| = {base[c]['u_abs_max']:.4g} N (largest ||u|| = {base[c]['u_norm_max']:.4g} N)")
         points = [(c, p) for c in cases for p in study_points(c, families, seeds, seed, base[c]["u_abs_max"])]
         echo(f"{len(points)} impaired runs on {workers} worker(s) ...")
         futs2 = [pool.submit(run_point, p, horizon[c], adj[c]) for c, p in points]
@@ -397,7 +398,8 @@ def aggregate(rows: list[dict]) -> list[dict]:
 def markdown_table(rows: list[dict]) -> str:
     """The aggregated table as GitHub markdown (velocities in mm/s)."""
     head = ("| case | impairment | runs | max ‖q̇_i − q̇_0‖, last period [mm/s] (seeds' range) | at the end [mm/s] "
-            "| min distance [m] | collisions | largest distance of a Ḡ(0) pair [m] | edges lost at the end | edge-rounds lost | V_end / V(0) "
+            "| min distance [m] | collisions | largest distance of a Ḡ(0) pair [m] | edges lost at the end "
+            "| edge-rounds lost | V_end / V(0) "
             "| largest rise of V | max α_ij at the end | max β_i at the end | saturated rounds |")
     lines = [head, "|" + "|".join(["---"] * 2 + ["---:"] * 13) + "|"]
     for r in aggregate(rows):

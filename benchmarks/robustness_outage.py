@@ -127,9 +127,11 @@ def main(argv=None) -> int:
                                                        row["rejoin_t_s"])
         report[key] = row
         print(f"\n{key}: status {row['status']}, outage {o}")
-        print(f"  lost craft's nearest agent after t = {args.kill_at:g} s: {row['min_distance_to_lost_after_m']:.2f} m; "
+        print(f"  lost craft's nearest agent after t = {args.kill_at:g} s: "
+              f"{row['min_distance_to_lost_after_m']:.2f} m; "
               f"closest pair in the run: {row['min_distance_any_pair_m']:.2f} m (collision: {row['collision']})")
-        print("  final velocity error per follower [m/s]: " + ", ".join(f"{x:.3g}" for x in row["final_velocity_error_m_s"]))
+        print("  final velocity error per follower [m/s]: "
+              + ", ".join(f"{x:.3g}" for x in row["final_velocity_error_m_s"]))
         if row["rejoin_t_s"] is not None:
             print(f"  rejoined at t = {row['rejoin_t_s']:.2f} s; velocity error of {name} below {args.match:g} m/s "
                   f"from t = {row['velocity_matched_t_s']} s")

@@ -65,8 +65,10 @@ EDITS = [
      "        self._putting = (time.monotonic(), self._meas_key)\n        _st('C')\n"),
     ("plant/process.py", "        self._putting = None\n        feed = self._feed",
      "        self._putting = None\n        _st('D')\n        feed = self._feed"),
-    ("plant/intake.py", "        r = self.round\n        if r is None or self.abort is not None:\n            return False\n",
-     "        _st('A')\n        r = self.round\n        if r is None or self.abort is not None:\n            return False\n"),
+    ("plant/intake.py",
+     "        r = self.round\n        if r is None or self.abort is not None:\n            return False\n",
+     "        _st('A')\n        r = self.round\n        if r is None or self.abort is not None:\n"
+     "            return False\n"),
     ("plant/process.py", "    def run(self) -> int:\n",
      "    def run(self) -> int:\n        try:\n            return self._run_stamped()\n        finally:\n"
      "            _dump('plant')\n\n    def _run_stamped(self) -> int:\n"),
@@ -82,11 +84,13 @@ EDITS = [
     ("orchestrator/bench/floor.py", "                if key.startswith(ctrl_head):\n                    got += 1\n",
      "                if key.startswith(ctrl_head):\n                    _st('A')\n                    got += 1\n"),
     ("orchestrator/bench/floor.py", "            for p in pubs:\n                p.put(meas_payload)\n            ask(",
-     "            _st('C')\n            for p in pubs:\n                p.put(meas_payload)\n            _st('D')\n            ask("),
+     "            _st('C')\n            for p in pubs:\n                p.put(meas_payload)\n"
+     "            _st('D')\n            ask("),
     ("orchestrator/bench/floor.py", "        wall = time.perf_counter() - t0\n",
      "        wall = time.perf_counter() - t0\n        _dump('hub')\n"),
     ("orchestrator/bench/floor.py", "            _spin(work_us)\n            pub.put(answer)\n",
-     "            if ns.id:\n                _st('E')\n            _spin(work_us)\n            if ns.id:\n                _st('F')\n"
+     "            if ns.id:\n                _st('E')\n            _spin(work_us)\n"
+     "            if ns.id:\n                _st('F')\n"
      "            pub.put(answer)\n            if ns.id:\n                _st('G')\n"),
     ("orchestrator/bench/floor.py", "        sys.stdout.write(json.dumps({\"peak_rss_mb\"",
      "        if ns.id:\n            _dump('echo')\n        sys.stdout.write(json.dumps({\"peak_rss_mb\""),
@@ -113,8 +117,8 @@ def stamped_copy(dest: Path) -> None:
         for f, anchor, new in EDITS:
             if f == rel:
                 if text.count(anchor) != 1:
-                    sys.exit(f"round_timeline: the anchor {anchor.strip()[:60]!r}… occurs {text.count(anchor)} times in "
-                             f"{rel} (the code changed: update EDITS)")
+                    sys.exit(f"round_timeline: the anchor {anchor.strip()[:60]!r}… occurs {text.count(anchor)} "
+                             f"times in {rel} (the code changed: update EDITS)")
                 text = text.replace(anchor, new)
         (dest / rel).write_text(text)
 
@@ -199,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         cells = []
         for rows in modes.values():
             v = np.array(rows[key], dtype=float) / 1e3
-            cells.append(f"{np.median(v):.1f} ({np.percentile(v, 25):.1f}–{np.percentile(v, 75):.1f})" if len(v) else "—")
+            cells.append(f"{np.median(v):.1f} ({np.percentile(v, 25):.1f}–{np.percentile(v, 75):.1f})"
+                         if len(v) else "—")
         table.add_row(key, *cells)
     Console().print(table)
     if ns.keep is None:

@@ -58,7 +58,8 @@ def main(argv=None) -> int:
 
     trees = [t.resolve() for t in ns.tree] if ns.tree else [None]
     t = Table(title="start-up (s): launch to every process ready, smallest of "
-                    f"{ns.repeat}" + (f" (load {os.getloadavg()[0]:.1f} at the start)" if hasattr(os, "getloadavg") else ""))
+                    f"{ns.repeat}" + (f" (load {os.getloadavg()[0]:.1f} at the start)"
+                                      if hasattr(os, "getloadavg") else ""))
     for col in (["tree"] if ns.tree else []) + ["followers", "fork server", "fork server, --security off"] + \
             ([] if ns.no_fresh else ["fresh interpreters"]) + ["certificates [ms]"]:
         t.add_column(col, justify="right")

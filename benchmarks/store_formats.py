@@ -304,8 +304,8 @@ def kill_test(fmt: str, npz: Path, arrays: dict, block: int, chunk: int, tmp: Pa
     K = len(arrays["t"])
     for i in range(kills):
         path = tmp / f"kill-{fmt}-{i}"
-        p = subprocess.Popen([sys.executable, __file__, "--kill-child", fmt, str(npz), str(path), str(block), str(chunk)],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        p = subprocess.Popen([sys.executable, __file__, "--kill-child", fmt, str(npz), str(path), str(block),
+                              str(chunk)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         p.stdout.readline()  # "started"
         time.sleep(rng.uniform(0.05, 1.5))
         p.send_signal(signal.SIGKILL)

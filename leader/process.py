@@ -6,9 +6,11 @@
 Loop (design.md "Round k", steps 1 and 4): ``leader/req`` for rounds k .. k+n−1 →
 decode (run, sender "plant", and k the first round not sent yet: the plant asks for
 consecutive batches in order, ``runtime.leader_batch_rounds`` at a time, one batch ahead)
-→ ``leader_states(params, k, n)`` (``leader_state`` of each round, at once) → one ``leader/state`` message.  Rejected messages are counted and
+→ ``leader_states(params, k, n)`` (``leader_state`` of each round, at once) → one ``leader/state`` message.
+Rejected messages are counted and
 dropped; a ``stop`` event on ``leader/req`` ends the process once the plant has left; a
-vanished plant ends it with status 3 (zflock/net/roleproc.py ``answer_plant``).  The liveliness token ``alive/leader/0`` is declared once the ``leader/state``
+vanished plant ends it with status 3 (zflock/net/roleproc.py ``answer_plant``).
+The liveliness token ``alive/leader/0`` is declared once the ``leader/state``
 publisher is matched by the plant.
 """
 from __future__ import annotations

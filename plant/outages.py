@@ -3,7 +3,8 @@ are lost, since when, and who came back.
 
 A watched process whose liveliness token vanishes is noted (``vanished``) for the round
 loop, which ends the run for it — or, under ``runtime.on_follower_loss`` "drift" and
-"restart" (zflock/core/outages.py), loses it if it is a follower.  A follower lost from round k has the row ``outages.lost_row`` in every round from k (u =
+"restart" (zflock/core/outages.py), loses it if it is a follower.
+A follower lost from round k has the row ``outages.lost_row`` in every round from k (u =
 0, the rest held from its last answer) and no measurement; an answer it sends later is
 dropped and counted (``late``); the outage {follower, from_round, to_round} stays open
 (``to_round`` None) until its process declares its liveliness token again, when it is

@@ -1,7 +1,8 @@
 """The generated access control (zflock/net/security.py ``access_control``) grants each
 process exactly what the exhaustive construction it replaced granted: every flow of the run
 visited for every process, one rule per (peer, flow, message).  That construction is kept
-here, verbatim, as the oracle, over the run's one table of flows (``flows``).  The new one visits only the flows the process takes part
+here, verbatim, as the oracle, over the run's one table of flows (``flows``).
+The new one visits only the flows the process takes part
 in (O(1) for a follower) and writes rules shared by several peers once; both are compared
 as Zenoh reads a config — the set of (certificate common name, flow, message, key
 expression) it allows, policies × subjects × rules × flows × messages × key expressions."""
@@ -31,7 +32,8 @@ def _oracle_access_control(me: Identity) -> dict:
         allowed.setdefault((subject, flow, message), set()).update(exprs)
 
     for f in flows(keys, me.n_followers):
-        put, declare = ("liveliness_token", "declare_liveliness_subscriber") if f.token else ("put", "declare_subscriber")
+        put, declare = (("liveliness_token", "declare_liveliness_subscriber") if f.token
+                        else ("put", "declare_subscriber"))
         pick = 1 if f.token else 0
         if f.sender == me.name:
             for r in f.receivers:

@@ -27,7 +27,8 @@ def _untimed(summary: dict) -> dict:
 
 def test_zflock_core_stays_light_and_the_api_loads_on_first_use():
     code = ("import sys, zflock, zflock.core.scenario\n"
-            "heavy = lambda: sorted(m for m in sys.modules if m.split('.')[0] in ('orchestrator', 'zenoh', 'rerun', 'dask') or m == 'zflock.api')\n"
+            "heavy = lambda: sorted(m for m in sys.modules if m.split('.')[0] in "
+            "('orchestrator', 'zenoh', 'rerun', 'dask') or m == 'zflock.api')\n"
             "print(','.join(heavy()))\n"
             "zflock.load\n"
             "print(','.join(heavy()))\n"
@@ -48,7 +49,8 @@ def test_load_takes_a_mapping_or_set_texts_and_records_them():
                                                                    "law.sign=tanh"])
     assert by_map.digest == by_text.digest
     assert by_map.law.alpha == 0.06 and by_map.law.sign == "tanh" and by_map.rounds == 300
-    assert by_map.overrides == ('law.alpha=0.06', 'init.theta_hat0=[30.0]', 'law.sign="tanh"', "scenario.duration_s=3.0")
+    assert by_map.overrides == ('law.alpha=0.06', 'init.theta_hat0=[30.0]', 'law.sign="tanh"',
+                                "scenario.duration_s=3.0")
     further = zflock.load(by_map, dt_s=0.02)  # a Scenario overridden further
     assert further.rounds == 150 and further.overrides == by_map.overrides + ("scenario.dt_s=0.02",)
     for value in (0.1, 1e-05, 3, True, [0.0, -2.5e300], "tanh"):

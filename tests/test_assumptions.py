@@ -51,7 +51,8 @@ def test_law_a_needs_a_constant_velocity_leader_and_p2():
         "offset_m_s": [0.0, 0.0, 0.2], "period_s": 60.0}})
     assert theorem_assumptions(sc)["holds"]["leader_constant_velocity"] is False
     damped = make_scenario("paper-case-1", ["init.theta_hat0=[20.0, 0.0]"] + [
-        f"followers.{i}.theta=[{30 + 5 * i}.0, 1.0]" for i in range(1, 5)], tables={"model": {"kind": "damped_point_mass"}})
+        f"followers.{i}.theta=[{30 + 5 * i}.0, 1.0]" for i in range(1, 5)],
+                           tables={"model": {"kind": "damped_point_mass"}})
     assert theorem_assumptions(damped)["holds"]["model_satisfies_P2"] is False
 
 

@@ -530,7 +530,8 @@ def test_a_newline_in_an_event_cannot_forge_a_line_of_events_log(tmp_path, run_i
     res, _ = attacked_run(tmp_path, run_ids, sc, attack)
     assert attack.done and res.error is None, res.error
     lines = events_log(tmp_path).splitlines()
-    assert not [ln for ln in lines if ln.startswith(forged_line[:8]) or "nothing to see" in ln and "[agent-2]" not in ln]
+    assert not [ln for ln in lines
+                if ln.startswith(forged_line[:8]) or "nothing to see" in ln and "[agent-2]" not in ln]
     shown = [ln for ln in lines if "nothing to see" in ln]
     assert len(shown) == 1 and "[agent-2] info: hello\\x0a12:00:00 [plant]" in shown[0], shown
     assert "\\x0d\\u2028\\x1b[31m" in shown[0]

@@ -95,8 +95,8 @@ def test_the_run_path_imports_no_matplotlib_until_figures_are_made():
     import subprocess
     import sys
 
-    code = ("import sys, orchestrator.cli, orchestrator.run.runner, orchestrator.run.distributed, orchestrator.run.inproc, "
-            "orchestrator.bench, plant.process, agent.process, leader.process; "
+    code = ("import sys, orchestrator.cli, orchestrator.run.runner, orchestrator.run.distributed, "
+            "orchestrator.run.inproc, orchestrator.bench, plant.process, agent.process, leader.process; "
             "print('matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -24,7 +24,8 @@ WIDE = dict(os.environ, COLUMNS="400")
 
 def _snapshot(root: Path) -> dict:
     """Every file under ``root``: its bytes and its mtime."""
-    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(root.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def _one_line_error(r, status=2) -> str:

@@ -14,8 +14,8 @@ from conftest import make_scenario
         ("paper-case-1", []),
         ("paper-case-3", ["law.sign='tanh'", "law.tanh_gain=20.0", "init.alpha0=0.05", "init.beta0=0.05"]),
         ("paper-case-1", ["model.kind='damped_point_mass'", "model.dof=3", "followers.1.theta=[35.0, 2.0]",
-                          "followers.2.theta=[40.0, 1.0]", "followers.3.theta=[45.0, 0.5]", "followers.4.theta=[50.0, 3.0]",
-                          "init.theta_hat0=[20.0, 0.0]", "law.Gamma=[5.0, 1.0]"]),
+                          "followers.2.theta=[40.0, 1.0]", "followers.3.theta=[45.0, 0.5]",
+                          "followers.4.theta=[50.0, 3.0]", "init.theta_hat0=[20.0, 0.0]", "law.Gamma=[5.0, 1.0]"]),
     ],
     ids=["lawA-lvlh", "lawC-smooth-sign", "lawA-damped"],
 )

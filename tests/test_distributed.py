@@ -111,7 +111,8 @@ def test_zflock_run_is_distributed_and_compare_reports_differences(tmp_path, run
     assert zflock("run", "paper-case-3", *common, "--inproc", "--out", str(i)).returncode == 0
     r = zflock("compare", str(d), str(i))
     assert r.returncode == 0 and "bit for bit" in r.stdout, r.stdout
-    assert zflock("run", "paper-case-3", *common, "--inproc", "--out", str(j), "--set", "law.gamma1=0.01").returncode == 0
+    assert zflock("run", "paper-case-3", *common, "--inproc", "--out", str(j),
+                  "--set", "law.gamma1=0.01").returncode == 0
     r = zflock("compare", str(d), str(j))
     assert r.returncode != 0 and "differs" in r.stdout
     assert zflock("compare", str(d), str(j), "--tol", "1e6").returncode == 0
@@ -155,7 +156,8 @@ def test_follower_started_by_hand_with_a_user_zenoh_config(tmp_path, run_ids):
 def test_session_config_keeps_user_settings_and_adds_ours(tmp_path):
     cfg_file = tmp_path / "z.json5"
     cfg_file.write_text('{ connect: { endpoints: ["tcp/10.1.2.3:7447"] }, '
-                        'transport: { unicast: { qos: { enabled: true }, lowlatency: false }, link: { tx: { lease: 4000 } } } }')
+                        'transport: { unicast: { qos: { enabled: true }, lowlatency: false }, '
+                        'link: { tx: { lease: 4000 } } } }')
     c = session_config(ZenohOptions(connect=("tcp/127.0.0.1:9",), config_file=cfg_file))
     get = lambda k: json.loads(c.get_json(k))  # noqa: E731
     assert get("mode") == "peer" and get("scouting/multicast/enabled") is False
@@ -225,7 +227,8 @@ def test_missing_dependency_is_one_line(tmp_path):
     fake.mkdir()
     (fake / "zenoh.py").write_text("raise ModuleNotFoundError(\"No module named 'zenoh'\", name='zenoh')\n")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(fake), str(ROOT)]))
-    for cmd in ([sys.executable, "-m", "orchestrator", "agent", "--run", "r1", "--scenario", "paper-case-1", "--id", "1"],
+    for cmd in ([sys.executable, "-m", "orchestrator", "agent", "--run", "r1", "--scenario", "paper-case-1",
+                 "--id", "1"],
                 [sys.executable, "-m", "agent", "--run", "r1", "--scenario", "paper-case-1", "--id", "1"],
                 [sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--rerun", "off", "--quiet",
                  "--duration", "0.1", "--out", str(tmp_path / "run")]):

@@ -124,7 +124,8 @@ def test_a_gates_fast_hook_runs_first_after_the_size_check_and_what_it_leaves_ge
     assert taken == [("k/1", expected)] and not handled and not refreshed and rejects.total == 0
     cb(FakeSample("k/1", FakePayload(admitted)))  # left by the hook, refused by the (stale) checks
     assert len(refreshed) == 1 and not handled and rejects.total == 1
-    gate.refresh = lambda: setattr(gate, "prefixes", (wire.header_prefix("event", RUN),))  # brings the window up to date
+    # brings the window up to date
+    gate.refresh = lambda: setattr(gate, "prefixes", (wire.header_prefix("event", RUN),))
     cb(FakeSample("k/1", FakePayload(admitted)))
     assert handled == [admitted]
     gate.seen.add(("k/1", admitted))
@@ -170,7 +171,8 @@ def test_rejections_are_reported_a_count_per_reason_per_period_with_the_first_ex
     assert not log.due() and lines == []  # the period is not over: nothing reported yet
     log.flush(force=True)
     assert len(lines) == 2 and lines[0][1] == 4001
-    assert lines[0][0].startswith("rejected 4000 messages in") and "stale message: round 0, expected round 3" in lines[0][0]
+    assert (lines[0][0].startswith("rejected 4000 messages in")
+            and "stale message: round 0, expected round 3" in lines[0][0])
     assert lines[1][0].startswith("rejected a message on k/x: not msgpack")
     for i in range(100):  # distinct reasons beyond max_reasons fall into one bucket
         log.note("k", f"message of run 'r{chr(65 + i % 26)}{chr(65 + i // 26)}{i}', this is run 'x'")  # 100 kinds

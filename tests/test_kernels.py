@@ -238,7 +238,8 @@ def test_the_plants_step_and_next_measurement_in_one_call_are_the_two_calls_bit_
     bad[n // 2, 1] = np.nan
     assert plant_step_and_measure(state, bad, leader_state(lp, 4), params) is None
     assert plant_step_and_measure(state, u, leader_state(lp, 5), params) is None  # not the next round's leader
-    for extra in (["plant.u_max_N=0.1"], ["network.drop_probability=0.2", "network.seed=3"]):  # the two calls apply these
+    # the two calls apply these
+    for extra in (["plant.u_max_N=0.1"], ["network.drop_probability=0.2", "network.seed=3"]):
         sc2 = make_scenario("paper-case-3", extra)
         st2, lp2 = plant_init(sc2), leader_params_from_scenario(sc2)
         assert plant_step_and_measure(st2, np.zeros(st2.q.shape), leader_state(lp2, 1),
@@ -261,7 +262,8 @@ def test_neighbour_search_is_numpys_edge_for_edge(n, spread):
     state = PlantState(4, 0.04, q, qd)
     leader = LeaderState(4, 0.04, rng.normal(size=3) * 100, rng.normal(size=3), np.zeros(3))
     a, b = measure(state, leader, 200.0), measure_numpy(state, leader, 200.0)
-    for x, y in zip((a.q, a.qd, a.offsets, a.cols, a.rel_q, a.rel_qd), (b.q, b.qd, b.offsets, b.cols, b.rel_q, b.rel_qd)):
+    for x, y in zip((a.q, a.qd, a.offsets, a.cols, a.rel_q, a.rel_qd),
+                    (b.q, b.qd, b.offsets, b.cols, b.rel_q, b.rel_qd)):
         assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
         assert x.flags.c_contiguous and not x.flags.writeable and not y.flags.writeable  # both read-only
     assert a.round == b.round == 4 and type(a.round) is int

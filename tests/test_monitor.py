@@ -383,7 +383,8 @@ def test_health_samples_and_the_status_line(tmp_path):
         mon.health(dict(sample, k=21, t=42.0, wall_s=2.0, rejected={"plant": 13}, paused=True))
         mon.health({"k": "junk", "processes": [1, 2]})  # no round to place it at: skipped, not an error
         text = mon.status_text()
-    assert "**paused** after **21** of 50 rounds · t = 42.00 of 100 s" in text and "2,000 rounds/s (round 0.41 ms, p99 0.90 ms)" in text
+    assert ("**paused** after **21** of 50 rounds · t = 42.00 of 100 s" in text
+            and "2,000 rounds/s (round 0.41 ms, p99 0.90 ms)" in text)
     assert "kernels: compiled" in text and "on follower loss: abort" in text and "ETA" not in text
     ks, cpu = _column(mon.rrd_path, "/health/cpu", "Scalars:scalars")
     assert ks == [19, 20, 21] and cpu[1] == [60.0, 5.0, 30.0, 40.0, 25.0]  # plant, leader, orchestrator, max, median

@@ -19,7 +19,8 @@ def test_plant_step_refuses_a_non_finite_input_naming_the_follower_and_round():
     u = np.zeros((sc.n_followers, 3))
     assert np.isfinite(plant_step(state, u, params).q).all()
     u[2, 1] = np.nan
-    with pytest.raises(NonFiniteInput, match=r"follower 3's input u at round 0 holds a non-finite number \(nan at element 1\)"):
+    with pytest.raises(NonFiniteInput,
+                       match=r"follower 3's input u at round 0 holds a non-finite number \(nan at element 1\)"):
         plant_step(state, u, params)
     u[2, 1], u[0, 0] = 0.0, -np.inf
     with pytest.raises(NonFiniteInput, match=r"follower 1's input u at round 0 .*-inf at element 0"):

@@ -276,9 +276,9 @@ def test_health_events_are_checked_field_by_field():
     assert ok.stats["pace"] == 2.0 and type(ok.stats["pace"]) is float and type(ok.stats["cpu_s"]) is float
     for bad, why in [({"k": -1}, "'k' = -1"), ({"k": True}, "'k' is bool"), ({"t": float("nan")}, "not finite"),
                      ({"rounds_per_s": float("inf")}, "not finite"), ({"round_ms_p99": -1.0}, "out of range"),
-                     ({"paused": 1}, "'paused' is int"), ({"pace": 0.0}, "out of range"), ({"pace": -1.0}, "out of range"),
-                     ({"telemetry_waiting": 0.5}, "is float"), ({"rss_mb": 1e300}, "out of range"),
-                     ({"cpu_s": "1"}, "is str")]:
+                     ({"paused": 1}, "'paused' is int"), ({"pace": 0.0}, "out of range"),
+                     ({"pace": -1.0}, "out of range"), ({"telemetry_waiting": 0.5}, "is float"),
+                     ({"rss_mb": 1e300}, "out of range"), ({"cpu_s": "1"}, "is str")]:
         payload = wire.encode_event("health", "h", run=run, sender="plant", stats=_health(**bad))
         with pytest.raises(wire.WireError, match=re.escape(why)):
             wire.decode_event(payload, run=run)

@@ -19,7 +19,8 @@ def paper_runs(tmp_path_factory):
     for case in CASES:
         out = root / case
         procs[case] = (out, subprocess.Popen(
-            [sys.executable, "-m", "orchestrator", "run", case, "--inproc", "--quiet", "--rerun", "off", "--out", str(out)],
+            [sys.executable, "-m", "orchestrator", "run", case, "--inproc", "--quiet", "--rerun", "off",
+             "--out", str(out)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
     try:
         for _case, (_out, p) in procs.items():

@@ -3,7 +3,9 @@ overrides are validated like the file; a written scenario reloads identical."""
 import numpy as np
 import pytest
 
-from zflock.core.scenario import ScenarioError, load_scenario, read_raw, scenario_from_dict, scenario_names, write_scenario
+from zflock.core.scenario import (
+    ScenarioError, load_scenario, read_raw, scenario_from_dict, scenario_names, write_scenario,
+)
 
 
 def test_shipped_scenarios_load():

@@ -57,7 +57,8 @@ def test_run_credentials_layout_modes_and_certificates(tmp_path):
         assert sorted(p.name for p in (run_dir / "certs").iterdir()) == sorted(["ca.pem"] + [f"{n}.pem" for n in names])
         assert not any(b"PRIVATE KEY" in p.read_bytes() for p in run_dir.rglob("*") if p.is_file())
         for n in ["plant", "leader", "agent-1", "orchestrator"]:
-            assert _mode(kd / f"{n}.key") == 0o600 and (kd / f"{n}.pem").read_bytes() == (run_dir / "certs" / f"{n}.pem").read_bytes()
+            assert (_mode(kd / f"{n}.key") == 0o600
+                    and (kd / f"{n}.pem").read_bytes() == (run_dir / "certs" / f"{n}.pem").read_bytes())
         for n in ["agent-2", "monitor"]:  # a bundle each, to copy to its host; not in the local key dir
             b = creds.bundle_dirs[n]
             assert b == tmp_path / "bundles" / n and _mode(b) == 0o700 and _mode(b / f"{n}.key") == 0o600
@@ -315,7 +316,8 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids,
                                   (0.0,) * (sc.n_followers + 1), 0.0)
                 forged = [(keys.ctrl(3), wire.encode_output(out, rid, sc.digest)),
                           (keys.leader_state, wire.encode_leader_states(
-                              [st._replace(q=st.q + 5000.0) for st in (_leader(sc, j) for j in range(k + 1, k + 3))], rid)),
+                              [st._replace(q=st.q + 5000.0) for st in (_leader(sc, j) for j in range(k + 1, k + 3))],
+                              rid)),
                           (keys.telemetry, wire.encode_telemetry(records[:1], k, k, k // 20 + 1, rid)[0])]
                 for key, payload in forged:
                     a2.put(key, payload)
@@ -341,7 +343,8 @@ def test_an_insider_with_another_roles_certificate_is_refused(tmp_path, run_ids,
             while time.monotonic() < t_end:
                 for s in (a2, m):
                     s.put(keys.event("plant"), wire.encode_event("finished", "forged end", run=rid, sender="plant",
-                                                                 k=10, stats={"rounds": 10, "batches": 1, "loop_s": 0.1}))
+                                                                 k=10, stats={"rounds": 10, "batches": 1,
+                                                                              "loop_s": 0.1}))
                     s.put(keys.event("plant"), wire.encode_event("abort", "agent-3 failed", run=rid, sender="plant",
                                                                  level="error", who="agent-3"))
                     s.put(keys.event("orchestrator"), wire.encode_event("stop", "forged stop", run=rid,
@@ -486,7 +489,8 @@ def test_contradicting_or_insecure_flags_are_one_line_errors(tmp_path):
         (("agent", "--run", "r1", "--scenario", "paper-case-1", "--id", "1", "--security", "off",
           "--tls-dir", str(tmp_path)), "contradict each other"),
         (("leader", "--run", "r1", "--scenario", "paper-case-1", "--tls-dir", str(tmp_path),
-          "--connect", "tls/127.0.0.1:7"), "no ca.pem (the bundle of 'leader' holds ca.pem, leader.pem and leader.key)"),
+          "--connect", "tls/127.0.0.1:7"),
+         "no ca.pem (the bundle of 'leader' holds ca.pem, leader.pem and leader.key)"),
     ]
     for args, text in cases:
         r = zflock(*args, timeout=60)

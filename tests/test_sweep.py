@@ -50,7 +50,8 @@ def test_a_sweep_point_equals_the_single_run_bit_for_bit(tmp_path):
     assert r.returncode == 0, r.stderr
     point, ref = zflock.open_run(row["run_dir"]), zflock.open_run(single)
     _same_arrays(point.arrays, ref.arrays)
-    assert point.meta["overrides"] == ref.meta["overrides"] and point.scenario.digest == ref.scenario.digest == row["digest"]
+    assert (point.meta["overrides"] == ref.meta["overrides"]
+            and point.scenario.digest == ref.scenario.digest == row["digest"])
     summary = json.loads((single / "summary.json").read_text())
     for key, value in summary.items():  # the table's row is the run's summary, flattened
         if key not in TIMING and not isinstance(value, dict):
@@ -146,7 +147,8 @@ def _spawned() -> set[int]:
 
     out = set()
     for p in psutil.process_iter(["pid", "cmdline"]):
-        if "multiprocessing.spawn" in " ".join(p.info["cmdline"] or ()) or "spawn_main" in " ".join(p.info["cmdline"] or ()):
+        if ("multiprocessing.spawn" in " ".join(p.info["cmdline"] or ())
+                or "spawn_main" in " ".join(p.info["cmdline"] or ())):
             out.add(p.pid)
     return out
 
@@ -203,7 +205,8 @@ try:
     let_in = []
     for name, attempt in (("no TLS context", lambda: Client(address, timeout=3)),
                           ("tcp://", lambda: Client(address.replace("tls://", "tcp://"), timeout=3)),
-                          ("a certificate of its own", lambda: Client(address, security=Security.temporary(), timeout=3))):
+                          ("a certificate of its own",
+                           lambda: Client(address, security=Security.temporary(), timeout=3))):
         try:
             attempt().close()
             let_in.append(name)

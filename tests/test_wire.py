@@ -161,7 +161,8 @@ def test_record_bytes_match_the_run_log_format(tmp_path):
     writer.write(back)
     writer.close()
     (logged,) = runlog.read_records(tmp_path)
-    assert logged["neighbours"] == rec["neighbours"] and all(same_bits(logged[k], rec[k]) for k in ("q", "alpha", "beta"))
+    assert (logged["neighbours"] == rec["neighbours"]
+            and all(same_bits(logged[k], rec[k]) for k in ("q", "alpha", "beta")))
     for key in ("q", "u", "alpha", "beta", "theta_hat"):
         assert same_bits(back[key], rec[key])
     batch = wire.unpack_records([packed], DIMS)[0]  # the compiled batch decoder, where built
@@ -467,7 +468,8 @@ def test_compiled_codec_writes_the_bytes_of_the_general_encoders(k, digest):
         assert got[i - 1].startswith(meas_head) and ctrl.startswith(ctrl_head)
         assert (meas_head, ctrl_head) == (codec._meas.of(k), codec._ctrl.of(k))
         aj = msgpack.unpackb(ctrl)["aj"]
-        assert aj == [j for j in range(n + 1) if alpha[j].tobytes() != alpha[i].tobytes()]  # sparse: only the moved α_ij
+        # sparse: only the moved α_ij
+        assert aj == [j for j in range(n + 1) if alpha[j].tobytes() != alpha[i].tobytes()]
         back = wire.CtrlDecoder(RUN, digest, dims).decode_block(ctrl, i, k)
         assert back == block == wire.decode_output_block(ctrl, run=RUN, follower_id=i, dims=dims, round=k,
                                                          digest=digest)
@@ -591,7 +593,8 @@ def test_the_compiled_follower_round_is_parse_step_and_encode_bit_for_bit():
         b, out = agent_step_flat(b, k, ids, block, params)
         assert a == b and reply_a == codec.encode(k, out) == wire.encode_output_block(k, i, out, dims, RUN, sc.digest)
     nan = m0._replace(round=6, rel_q=np.where(np.arange(m0.rel_q.size).reshape(m0.rel_q.shape) == 4, np.nan, m0.rel_q))
-    for bad in (wire.encode_measurement(nan, RUN, sc.digest), tamper(payload, k=7), payload, tamper(payload, k=6, id=5)):
+    for bad in (wire.encode_measurement(nan, RUN, sc.digest), tamper(payload, k=7), payload,
+                tamper(payload, k=6, id=5)):
         assert params.implementation.step_wire(a, 6, bad, *codec.heads(6), wire.MAX_MESSAGE_BYTES) is None
 
 

@@ -87,8 +87,8 @@ def _override_list(overrides: Mapping[str, Any] | Iterable[str]) -> list[str]:
     return [str(x) for x in overrides]
 
 
-def load(scenario: str | os.PathLike | Scenario | Mapping, *, duration_s: float | None = None, dt_s: float | None = None,
-         overrides: Mapping[str, Any] | Iterable[str] = ()) -> Scenario:
+def load(scenario: str | os.PathLike | Scenario | Mapping, *, duration_s: float | None = None,
+         dt_s: float | None = None, overrides: Mapping[str, Any] | Iterable[str] = ()) -> Scenario:
     """A validated, frozen ``Scenario``: a shipped scenario's name, a TOML file, a raw
     table as TOML parses it (a dict), or a ``Scenario`` to override further.  ``overrides`` are ``{"law.alpha": 0.06,
     "followers.2.theta": [42.0]}`` or ``--set`` texts ``["law.alpha=0.06"]``;
@@ -215,8 +215,9 @@ class RunResult:
     def __repr__(self) -> str:
         fve = self.summary.get("final_velocity_error")
         tail = f", final_velocity_error={fve:.3e}" if isinstance(fve, float) else ""
-        return (f"RunResult({self.summary.get('scenario')!r}, mode={self.mode!r}, status={self.summary.get('status')!r}, "
-                f"rounds={self.summary.get('rounds')}{tail}, run_dir={str(self.run_dir)!r})")
+        return (f"RunResult({self.summary.get('scenario')!r}, mode={self.mode!r}, "
+                f"status={self.summary.get('status')!r}, rounds={self.summary.get('rounds')}{tail}, "
+                f"run_dir={str(self.run_dir)!r})")
 
 
 class RunInterrupted(KeyboardInterrupt):
@@ -660,7 +661,8 @@ def run(sc: Scenario, mode: Mode = "inproc", out: str | os.PathLike | None = Non
     error = outcome.error
     try:
         if monitor is not None:
-            monitor.event("run finished" if error is None else f"run failed: {error}", "info" if error is None else "error")
+            monitor.event("run finished" if error is None else f"run failed: {error}",
+                          "info" if error is None else "error")
         # start-up includes the monitor's (a viewer spawned, a server bound)
         startup_s = None if outcome.startup_s is None else outcome.startup_s + (t_monitor - t0)
         # Ctrl-C means "stop now": the summary is written, the figures (seconds for a long run) are not

@@ -151,7 +151,8 @@ def _load_point(raw: dict, texts: list[str]):
     return load(raw, overrides=texts)
 
 
-def make_points(raw: dict, axes: list[Axis], base_set: list[str], tail: list[str], seeds: int) -> tuple[list[Point], list[str]]:
+def make_points(raw: dict, axes: list[Axis], base_set: list[str], tail: list[str],
+                seeds: int) -> tuple[list[Point], list[str]]:
     """Every point of the grid × seeds, each validated; returns (points, notes)."""
     points: list[Point] = []
     notes: list[str] = []
@@ -635,8 +636,8 @@ def plot_sweep(rows: list[dict], axes: list[Axis], y_field: str, out: Path, raw:
     name = raw.get("scenario", {}).get("name", "")
     ax.set_xlabel(x_field)
     ax.set_ylabel(summary_label(y_field))
-    ax.set_title(f"{name}: {y_field} against {x_field}" + (f" (mean of {seeds} seeds, range shaded)" if seeds > 1 else ""),
-                 fontsize=10)
+    ax.set_title(f"{name}: {y_field} against {x_field}"
+                 + (f" (mean of {seeds} seeds, range shaded)" if seeds > 1 else ""), fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=8)

@@ -69,7 +69,8 @@ def main(argv=None) -> int:
     ax1.title.set_fontsize(10)
     ax1.grid(True, which="both", alpha=0.3)
     ax1.legend(fontsize=8)
-    ax2.axhline(runs["law C (paper-case-3)"].collision_distance_m, color="0.4", ls="--", lw=1, label="collision distance")
+    ax2.axhline(runs["law C (paper-case-3)"].collision_distance_m, color="0.4", ls="--", lw=1,
+                label="collision distance")
     ax2.set_ylabel("min pair distance [m]")
     ax2.set_xlabel("t [s]")
     ax2.grid(True, alpha=0.3)

@@ -135,7 +135,8 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, s
         write_scenario(sc, path)
         run_dir = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "orchestrator", "run", str(path), "--rerun", "off", "--quiet", "--no-figures",
-               "--out", str(run_dir), "--run-id", run_id, "--security", "on" if security else "off"] + opts.tuning_args()
+               "--out", str(run_dir), "--run-id", run_id,
+               "--security", "on" if security else "off"] + opts.tuning_args()
         if not forkserver:
             cmd.append("--no-forkserver")
         out = subprocess.run(cmd, capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)),
@@ -271,7 +272,8 @@ def main_from_args(args) -> int:
     samples: dict = {}
     rows = run_bench(args.followers, args.rounds, args.modes, opts,
                      log=lambda s: print(s, file=sys.stderr, flush=True), repeat=args.repeat,
-                     forkserver=args.forkserver, security=("on", "off") if args.security == "both" else (args.security,),
+                     forkserver=args.forkserver,
+                     security=("on", "off") if args.security == "both" else (args.security,),
                      samples=samples)
     print_table(rows, samples)
     if args.json is not None:

@@ -62,10 +62,11 @@ def _hub(ns, opts: ZenohOptions) -> int:
     with open_session(opts) as s:
         sub = s.declare_subscriber(keys.everything)
         ready = Readiness(s, keys)
-        pubs = [ready.watch(s.declare_publisher(s.declare_keyexpr(keys.meas(i)), congestion_control=BLOCK, express=ns.express,
-                                                allowed_destination=REMOTE)) for i in range(1, n + 1)]
-        req = ready.watch(s.declare_publisher(s.declare_keyexpr(keys.leader_req), congestion_control=BLOCK, express=ns.express,
-                                              allowed_destination=REMOTE))
+        pubs = [ready.watch(s.declare_publisher(s.declare_keyexpr(keys.meas(i)), congestion_control=BLOCK,
+                                                express=ns.express, allowed_destination=REMOTE))
+                for i in range(1, n + 1)]
+        req = ready.watch(s.declare_publisher(s.declare_keyexpr(keys.leader_req), congestion_control=BLOCK,
+                                              express=ns.express, allowed_destination=REMOTE))
         names = ["leader"] + [f"agent-{i}" for i in range(1, n + 1)]
         missing = ready.wait_for_names(names, 60.0, pubs + [req])
         if missing:
@@ -118,8 +119,8 @@ def _hub(ns, opts: ZenohOptions) -> int:
         for p in pubs:
             p.put(STOP)
         req.put(STOP)
-        print(json.dumps({"rounds": ns.rounds, "wall_s": wall, "rounds_per_s": ns.rounds / wall, "hub_loop_cpu_s": hub_cpu,
-                          "peak_rss_mb": peak_rss_mb()}), flush=True)
+        print(json.dumps({"rounds": ns.rounds, "wall_s": wall, "rounds_per_s": ns.rounds / wall,
+                          "hub_loop_cpu_s": hub_cpu, "peak_rss_mb": peak_rss_mb()}), flush=True)
         token.undeclare()
         ready.close()
     return 0
@@ -200,13 +201,15 @@ def run_floor(followers: int, rounds: int = 1000, *, warmup: int = 50, meas_byte
         p_port = free_port()
         scheme = opts.scheme
         args = ["--run", run_id, "--followers", str(followers), "--meas-bytes", str(meas_bytes),
-                "--ctrl-bytes", str(ctrl_bytes), "--leader-batch", str(leader_batch), "--leader-bytes", str(leader_bytes),
+                "--ctrl-bytes", str(ctrl_bytes), "--leader-batch", str(leader_batch),
+                "--leader-bytes", str(leader_bytes),
                 "--echo-work-us", repr(float(echo_work_us)), "--hub-work-us", repr(float(hub_work_us))]
         if not express:
             args.append("--no-express")
         settings = opts.cli_args(endpoints=False)
         argvs = [("hub", args + ["hub", "--rounds", str(rounds), "--warmup", str(warmup),
-                                 "--listen", loopback(p_port, scheme), "--connect", loopback(o_port, scheme)] + settings)]
+                                 "--listen", loopback(p_port, scheme),
+                                 "--connect", loopback(o_port, scheme)] + settings)]
         for i in range(0, followers + 1):
             argvs.append((f"echo-{i}", args + ["echo", "--id", str(i), "--connect", loopback(p_port, scheme),
                                                "--connect", loopback(o_port, scheme)] + settings))
@@ -263,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=50)
     ap.add_argument("--meas-bytes", type=int, default=700)
     ap.add_argument("--ctrl-bytes", type=int, default=900)
-    ap.add_argument("--leader-batch", type=int, default=16, help="leader rounds per request (runtime.leader_batch_rounds)")
+    ap.add_argument("--leader-batch", type=int, default=16,
+                    help="leader rounds per request (runtime.leader_batch_rounds)")
     ap.add_argument("--leader-bytes", type=int, default=2000, help="size of one leader answer")
     ap.add_argument("--echo-work-us", type=float, default=0.0,
                     help="busy work per round in each follower echo [µs] (benchmarks/budget.py)")

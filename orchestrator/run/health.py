@@ -53,9 +53,9 @@ def make_sample(*, k: int, t: float, wall_s: float, rounds_per_s: float | None =
     def num(x):
         return None if x is None else round(float(x), 3)
 
-    return {"k": int(k), "t": float(f"{float(t):.12g}"), "wall_s": round(float(wall_s), 3), "rounds_per_s": num(rounds_per_s),
-            "round_ms_p50": num(round_ms_p50), "round_ms_p99": num(round_ms_p99), "paused": bool(paused),
-            "pace": None if pace is None else float(pace),
+    return {"k": int(k), "t": float(f"{float(t):.12g}"), "wall_s": round(float(wall_s), 3),
+            "rounds_per_s": num(rounds_per_s), "round_ms_p50": num(round_ms_p50), "round_ms_p99": num(round_ms_p99),
+            "paused": bool(paused), "pace": None if pace is None else float(pace),
             "telemetry_waiting": None if telemetry_waiting is None else int(telemetry_waiting),
             "monitor_waiting": None if monitor_waiting is None else int(monitor_waiting),
             "rejected": dict(rejected or {}), "processes": dict(processes or {}),

@@ -252,7 +252,8 @@ def trajectories(run, sc: Scenario, path: Path) -> None:
         ax3.plot(q0[:, 0], q0[:, 1], q0[:, 2], "-", color=LEADER_COLOUR, lw=1.2)
         for i in range(n):
             ax3.plot(q[:, i, 0], q[:, i, 1], q[:, i, 2], "-", color=colours[i], lw=0.8)
-        for row, style, fill in ((first, dict(color="0.35", lw=1.0, ls=":"), False), (last, dict(color="0.1", lw=1.0), True)):
+        for row, style, fill in ((first, dict(color="0.35", lw=1.0, ls=":"), False),
+                                 (last, dict(color="0.1", lw=1.0), True)):
             P = np.vstack([row["q0"][None], row["q"]])
             for j, i in edge_set(row["adjacency"]):
                 st = style if (j, i) in e0 else dict(color="tab:red", lw=1.0, ls="--")

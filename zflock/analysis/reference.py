@@ -76,7 +76,8 @@ class ClosedLoop:
         return np.concatenate([qd.ravel(), qdd.ravel(), dv.ravel(), dth.ravel(), dal.ravel(), dbe])
 
     def solve(self, t_eval: np.ndarray, rtol: float = 1e-10, atol: float = 1e-10):
-        sol = solve_ivp(self.rhs, (0.0, float(t_eval[-1])), self.x0(), method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
+        sol = solve_ivp(self.rhs, (0.0, float(t_eval[-1])), self.x0(), method="DOP853", t_eval=t_eval,
+                        rtol=rtol, atol=atol)
         if not sol.success:
             raise RuntimeError(f"reference solve failed: {sol.message}")
         return sol

@@ -138,7 +138,8 @@ def _outage_of(d: Mapping, j: int) -> Outage:
     return Outage(f, k, to)
 
 
-def load_schedule(source: str | Path | Sequence[Outage | Mapping], n_followers: int, rounds: int | None = None) -> OutageSchedule:
+def load_schedule(source: str | Path | Sequence[Outage | Mapping], n_followers: int,
+                  rounds: int | None = None) -> OutageSchedule:
     """An outage schedule from a finished run's directory or summary.json (its
     ``faults.outages``), a JSON file holding such a list, or the list itself."""
     if isinstance(source, (str, Path)):

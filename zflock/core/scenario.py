@@ -219,7 +219,8 @@ _SCHEMA: dict[str, set[str]] = {
                 "noise_position_m", "noise_velocity_m_s"},
     "plant": {"u_max_N", "u_saturation"},
 }
-_FOLLOWER_KEYS = {"id", "q0_m", "qd0_m_s", "theta", "Gamma", "gamma1", "gamma2", "theta_hat0", "v0_m_s", "alpha0", "beta0"}
+_FOLLOWER_KEYS = {"id", "q0_m", "qd0_m_s", "theta", "Gamma", "gamma1", "gamma2", "theta_hat0", "v0_m_s", "alpha0",
+                  "beta0"}
 
 _LAW_ONLY: dict[str, tuple[str, str]] = {
     # field -> (the laws that read it, what it is); a field set for another law is an error,
@@ -254,7 +255,8 @@ def _check_law_fields(path: str, tab: dict, kind: str, sign: str | None = None, 
                                     f"does not apply to law {kind} (it is {_LAW_ONLY[key][1]})")
             if key in SHARED_FIELDS and key not in plugin.reads:
                 raise ScenarioError(f"{path}.{key}", tab[key], f"does not apply to law {kind} (it is "
-                                    f"{SHARED_FIELDS[key]}; the law reads {', '.join(sorted(plugin.reads)) or 'none of them'})")
+                                    f"{SHARED_FIELDS[key]}; the law reads "
+                                    f"{', '.join(sorted(plugin.reads)) or 'none of them'})")
             if path == "law":
                 from zflock.core.lawplugin import parameter_doc
 
@@ -465,7 +467,8 @@ def _potential_spec(ptab: dict, R: float):
         raise ScenarioError("potential.kind", pkind, f"unknown potential (known: {', '.join(POTENTIAL_KINDS)})")
     pargs = {k: _num(f"potential.{k}", v, positive=True) for k, v in ptab.items() if k != "kind"}
     if pkind == "smooth" and "wavenumber_rad_per_m" in pargs:
-        raise ScenarioError("potential.wavenumber_rad_per_m", pargs["wavenumber_rad_per_m"], "applies to kind 'paper' only")
+        raise ScenarioError("potential.wavenumber_rad_per_m", pargs["wavenumber_rad_per_m"],
+                            "applies to kind 'paper' only")
     try:
         return POTENTIAL_KINDS[pkind](sensing_radius_m=R, **pargs)
     except PotentialError as exc:
@@ -489,8 +492,8 @@ def _law_spec(raw: dict) -> tuple[LawSpec, Any, dict]:
         ltab = lraw
     if plugin is not None:
         _check_law_fields("law", ltab, lkind, plugin=plugin)
-        law = LawSpec(kind=lkind, gamma=0.0, alpha=0.0, sign="sgn", tanh_gain=1000.0, deadzone=0.0, target=plugin.target,
-                      params=validate_parameters(plugin, ltab, _fail))
+        law = LawSpec(kind=lkind, gamma=0.0, alpha=0.0, sign="sgn", tanh_gain=1000.0, deadzone=0.0,
+                      target=plugin.target, params=validate_parameters(plugin, ltab, _fail))
         Gamma = _require(ltab, "law", "Gamma") if "Gamma" in plugin.reads else 1.0  # Γ unread: I
         return law, plugin, {"Gamma": Gamma, "gamma1": 0.0, "gamma2": 0.0}
     if lkind == "A":
@@ -533,7 +536,8 @@ def _runtime_spec(rtab: dict) -> RuntimeSpec:
     runtime = RuntimeSpec(
         round_timeout_s=_num("runtime.round_timeout_s", rtab.get("round_timeout_s", 10.0), positive=True),
         startup_timeout_s=_num("runtime.startup_timeout_s", rtab.get("startup_timeout_s", 60.0), positive=True),
-        telemetry_batch_rounds=_int("runtime.telemetry_batch_rounds", rtab.get("telemetry_batch_rounds", 50), minimum=1),
+        telemetry_batch_rounds=_int("runtime.telemetry_batch_rounds", rtab.get("telemetry_batch_rounds", 50),
+                                    minimum=1),
         leader_batch_rounds=_int("runtime.leader_batch_rounds", rtab.get("leader_batch_rounds", 64), minimum=1),
         on_follower_loss=_choice("runtime.on_follower_loss", rtab.get("on_follower_loss", "abort"),
                                  FOLLOWER_LOSS_POLICIES),
@@ -670,7 +674,8 @@ def _leader_spec(tab: dict, p: int) -> LeaderSpec:
         key = sorted(extra)[0]
         raise ScenarioError(f"leader.{key}", tab[key], f"does not apply to leader kind '{kind}'")
     if kind == "constant":
-        return LeaderSpec(kind, q0, velocity_m_s=_vec("leader.velocity_m_s", _require(tab, "leader", "velocity_m_s"), p))
+        return LeaderSpec(kind, q0,
+                          velocity_m_s=_vec("leader.velocity_m_s", _require(tab, "leader", "velocity_m_s"), p))
     if kind == "sinusoid":
         return LeaderSpec(
             kind,
@@ -682,7 +687,8 @@ def _leader_spec(tab: dict, p: int) -> LeaderSpec:
         )
     times = np.asarray(_require(tab, "leader", "times_s"), dtype=float)
     if times.ndim != 1 or times.size < 2 or times[0] != 0.0 or np.any(np.diff(times) <= 0):
-        raise ScenarioError("leader.times_s", tab["times_s"], "must start at 0 and increase strictly, at least 2 entries")
+        raise ScenarioError("leader.times_s", tab["times_s"],
+                            "must start at 0 and increase strictly, at least 2 entries")
     try:
         pos = np.asarray(tab.get("positions_m"), dtype=float)
     except (TypeError, ValueError):
@@ -702,7 +708,8 @@ def _check_geometry(followers: list[FollowerSpec], leader: LeaderSpec) -> None:
     if d[i, j] <= 0:
         who = lambda a: "leader" if a == 0 else f"follower {a}"  # noqa: E731
         raise ScenarioError(
-            f"followers.{max(i, j)}.q0_m", pts[max(i, j)].tolist(), f"coincides with {who(min(i, j))} (collision at t = 0)"
+            f"followers.{max(i, j)}.q0_m", pts[max(i, j)].tolist(),
+            f"coincides with {who(min(i, j))} (collision at t = 0)"
         )
 
 
@@ -730,7 +737,8 @@ def read_raw(path_or_name: str | Path) -> dict:
         res = resources.files("zflock.scenarios") / f"{path_or_name}.toml"
         if not res.is_file():
             raise ScenarioError(
-                "scenario", str(path_or_name), f"no such file or shipped scenario (shipped: {', '.join(scenario_names())})"
+                "scenario", str(path_or_name),
+                f"no such file or shipped scenario (shipped: {', '.join(scenario_names())})"
             )
         text = res.read_text()
     try:

@@ -9,7 +9,8 @@ start-up timeout if longer, zflock/net/roleproc.py ``load_role_inputs``), and â€
 ``transport.unicast.lowlatency = true``,
 ``transport.unicast.qos.enabled = false`` and the ``ZENOH_RUNTIME`` handover
 environment (``RUNTIME_ENV``).  A listening process of a run with N followers accepts up
-to N + ``ACCEPT_MARGIN`` links in handshake at once (``accept_pending``).  Zenoh's lowlatency transport does not fragment: a message
+to N + ``ACCEPT_MARGIN`` links in handshake at once (``accept_pending``).
+Zenoh's lowlatency transport does not fragment: a message
 larger than a batch is lost silently, so zflock's wire keeps every message under
 ``zflock.net.wire.MAX_MESSAGE_BYTES`` and splits telemetry into parts.
 

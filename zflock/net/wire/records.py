@@ -118,7 +118,8 @@ def unpack_alpha(obj: Any, n: int) -> np.ndarray:
         rows = np.repeat(np.arange(n), steps)
         first = np.zeros(E, dtype=bool)
         first[offsets[:-1][steps > 0]] = True
-        if (cols < 0).any() or (cols > n).any() or (cols == rows + 1).any() or (~first[1:] & (cols[1:] <= cols[:-1])).any():
+        if ((cols < 0).any() or (cols > n).any() or (cols == rows + 1).any()
+                or (~first[1:] & (cols[1:] <= cols[:-1])).any()):
             raise WireError("record field 'alpha': a row's columns are not ascending agent ids without its own")
     if not (np.isfinite(fill).all() and np.isfinite(vals).all()):
         raise WireError("field 'alpha' holds a non-finite number")
