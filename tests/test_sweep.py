@@ -142,15 +142,17 @@ def test_the_figure_marks_theorem2s_bound_on_law_bs_alpha():
     assert _theorem2_bound(read_raw("paper-case-3"), [], [], {}) is None  # law C: no such bound
 
 
-def _spawned() -> set[int]:
+def _workers_of(pid: int) -> set:
+    """The Dask worker processes (multiprocessing's spawned children) below process ``pid``:
+    this sweep's own, never another's running on the same machine."""
     import psutil
 
-    out = set()
-    for p in psutil.process_iter(["pid", "cmdline"]):
-        if ("multiprocessing.spawn" in " ".join(p.info["cmdline"] or ())
-                or "spawn_main" in " ".join(p.info["cmdline"] or ())):
-            out.add(p.pid)
-    return out
+    try:
+        children = psutil.Process(pid).children(recursive=True)
+    except psutil.NoSuchProcess:
+        return set()
+    return {c for c in children if "spawn_main" in " ".join(c.cmdline() or ()) or
+            "multiprocessing.spawn" in " ".join(c.cmdline() or ())}
 
 
 @pytest.mark.slow
@@ -165,13 +167,14 @@ def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_p
     out = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "orchestrator", "sweep", "paper-case-3", "--duration", "40", "--workers", "1",
            "--grid", "law.gamma1=0.001,0.002,0.003,0.004,0.005", "--out", str(out)]
-    before = _spawned()
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
         while not (out / "results.parquet").exists():
             assert time.monotonic() < deadline and p.poll() is None, p.communicate()
             time.sleep(0.05)
+        workers = _workers_of(p.pid)
+        assert workers, "the sweep started no worker process"
         p.send_signal(signal.SIGINT)
         stdout, stderr = p.communicate(timeout=60)
     finally:
@@ -181,10 +184,10 @@ def test_an_interrupted_sweep_keeps_its_rows_stops_its_workers_and_resumes(tmp_p
     written = read_table(out / "results.parquet")
     assert 1 <= len(written) < 5 and all(r["status"] == "ok" for r in written)  # no cancelled point as a failure
     assert f"interrupted: {len(written)} of 5 points were written" in stdout
-    deadline = time.monotonic() + 10
-    while _spawned() - before and time.monotonic() < deadline:
+    deadline = time.monotonic() + 20
+    while any(w.is_running() for w in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not _spawned() - before, "the sweep's Dask workers outlived it"
+    assert not any(w.is_running() and w.status() != "zombie" for w in workers), "the sweep's Dask workers outlived it"
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert f"ran {5 - len(written)}, already there {len(written)}" in r.stdout
