@@ -29,6 +29,8 @@ from distributed_helpers import distributed_run, inproc_run, processes_of
 from zflock.analysis.compare import compare_runs
 from zflock.api import load
 
+pytestmark = pytest.mark.slow  # Dask clusters and distributed runs on them
+
 
 def _cluster(n_workers=2, **kw):
     from distributed import LocalCluster
@@ -91,9 +93,9 @@ def test_a_secured_run_placed_over_tls(tmp_path, run_ids, tls_cluster):
     sc = load("paper-case-1", duration_s=1.0, dt_s=0.02)
     rid = run_ids("cltls")
     with dask.config.set(dask_client_config(files)):  # the client's TLS: Dask's own configuration
+        second = sorted(cl.workers.values(), key=lambda w: w.worker_address)[1].worker_address
         res = distributed_run(sc, tmp_path / "run", rid, cluster=cl.scheduler_address,
-                              place=["plant=127.0.0.1", "agent-1..4=" + sorted(cl.workers.values(),
-                                                                              key=lambda w: w.worker_address)[1].worker_address])
+                              place=["plant=127.0.0.1", "agent-1..4=" + second])
     assert res.error is None and res.rounds == sc.rounds, res.error
     procs = _placement_recorded(tmp_path / "run", ["plant", "leader", "agent-1"])
     plant = procs["plant"]["cmd"]
@@ -183,7 +185,9 @@ def test_a_worker_lost_mid_run_loses_its_follower(tmp_path, run_ids, policy):
         else:
             assert res.error is not None and res.failed_process == "agent-3", res.error
             assert "agent-3" in res.error and "host 127.0.0.1" in res.error and w2 in res.error, res.error
-            assert time.monotonic() - t_killed[0] < 15  # the end is not held up by the worker that is gone
+            # the end is not held up by the worker that is gone (waiting on its task would take
+            # Dask's own timeouts, minutes); a bound far above a loaded machine's few seconds
+            assert time.monotonic() - t_killed[0] < 60
     finally:
         cl.close()
 
@@ -196,7 +200,8 @@ def test_the_orchestrator_killed_leaves_no_process_and_no_key(tmp_path, run_ids,
     proc = subprocess.Popen([sys.executable, "-m", "orchestrator", "run", "paper-case-1", "--dt", "0.02",
                              "--duration", "30", "--pace", "1", "--quiet", "--rerun", "off", "--no-figures",
                              "--out", str(run_dir), "--run-id", rid, "--cluster", cl.scheduler_address],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 60
         events = run_dir / "logs" / "events.log"
@@ -284,12 +289,14 @@ def test_a_run_placed_on_a_worker_on_another_host(tmp_path, run_ids):
         tls = ["--tls-ca-file", files["ca"], "--tls-cert", files["cert"], "--tls-key", files["key"]]
         log = tmp_path / "dask.log"
         with open(log, "wb") as out:
-            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m", "distributed.cli.dask_scheduler",
+            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m",
+                                             "distributed.cli.dask_scheduler",
                                              "--host", HOST_B, "--port", str(SCHED_PORT), "--no-dashboard",
                                              "--protocol", "tls", *tls], cwd=ROOT, stdout=out, stderr=out,
                                             start_new_session=True))
             time.sleep(1.0)
-            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m", "distributed.cli.dask_worker",
+            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m",
+                                             "distributed.cli.dask_worker",
                                              f"tls://{HOST_B}:{SCHED_PORT}", "--host", HOST_B, "--nworkers", "1",
                                              "--nthreads", "1", "--no-dashboard", *tls], cwd=ROOT, stdout=out,
                                             stderr=out, start_new_session=True))

@@ -103,7 +103,8 @@ def _load(args):
 def build_parser() -> argparse.ArgumentParser:
     from zflock import __version__
 
-    ap = argparse.ArgumentParser(prog="zflock", description="Distributed adaptive flocking of Lagrange networks over Zenoh.")
+    ap = argparse.ArgumentParser(prog="zflock",
+                                 description="Distributed adaptive flocking of Lagrange networks over Zenoh.")
     ap.add_argument("--version", action="version", version=f"zflock {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -150,10 +151,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="worker processes of the local Dask cluster (default: the CPU count)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="the sweep's directory: results.parquet, the figure, sweep.json; re-running resumes it")
-    p.add_argument("--scheduler", metavar="URL", help="an existing Dask scheduler, e.g. tcp://HOST:8786, instead of a local cluster")
+    p.add_argument("--scheduler", metavar="URL",
+                   help="an existing Dask scheduler, e.g. tcp://HOST:8786, instead of a local cluster")
     p.add_argument("--mode", choices=("inproc", "distributed"), default="inproc",
                    help="run each point in-process (default) or as a distributed run")
-    p.add_argument("--keep-runs", action="store_true", help="keep each point's run directory (DIR/runs/<digest>/, with figures)")
+    p.add_argument("--keep-runs", action="store_true",
+                   help="keep each point's run directory (DIR/runs/<digest>/, with figures)")
     p.add_argument("--plot", default="final_velocity_error", metavar="FIELD",
                    help="the summary field drawn against the first grid field (default final_velocity_error)")
     p.add_argument("--quiet", action="store_true", help="no progress")
@@ -170,7 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("view", help="replay a finished run into Rerun")
-    p.add_argument("run_dir", type=Path, help="a run directory written by `zflock run` (holds meta.json and store.zarr)")
+    p.add_argument("run_dir", type=Path,
+                   help="a run directory written by `zflock run` (holds meta.json and store.zarr)")
     p.add_argument("--rerun", nargs="+", default=["save"], metavar="MODE",
                    help="save (default: replay.rrd in the run directory), spawn, serve or connect URL")
     p.add_argument("--focus", type=int, metavar="I",
@@ -243,11 +247,12 @@ def cmd_run(args) -> int:
         _print_store_errors(result.summary)
         _print_recording(result.run_dir / "monitor.rrd")
         if result.monitor is not None and result.ok:
-            print(f"the run is over; the web viewer stays up at {result.monitor.address} — Ctrl-C to stop it", flush=True)
+            print(f"the run is over; the web viewer stays up at {result.monitor.address} — Ctrl-C to stop it",
+                  flush=True)
             result.monitor.serve_until_interrupted()
     if not result.ok:
-        print(f"zflock: run failed: {result.error} (logs up to round {result.summary['rounds']} are in {result.run_dir})",
-              file=sys.stderr)
+        print(f"zflock: run failed: {result.error} "
+              f"(logs up to round {result.summary['rounds']} are in {result.run_dir})", file=sys.stderr)
         return EXIT_RUN_FAILED
     return 0
 
@@ -351,7 +356,8 @@ def _print_summary(summary: dict, run_dir: Path) -> None:
     rows = [
         ("status", summary["status"]),
         ("rounds", f"{summary['rounds']} × dt {_seconds(summary['dt'])} = {_seconds(summary['duration_s'])}"),
-        ("wall time", f"{summary['wall_s']:.2f} s" + (f" ({', '.join(x for x in timing if x)})" if any(timing) else "")),
+        ("wall time", f"{summary['wall_s']:.2f} s"
+         + (f" ({', '.join(x for x in timing if x)})" if any(timing) else "")),
         ("rounds per second", f"{rate:.0f} (the rounds loop alone)" if rate else "–"),
     ]
     where = f"all in {run_dir / 'summary.json'}"
@@ -424,13 +430,15 @@ def cmd_check(args) -> int:
 
     sc = _load(args)
     chk = graph_check(sc)
-    chk.update({"scenario": sc.name, "law": sc.law.kind, "followers": sc.n_followers, "rounds": sc.rounds, "digest": sc.digest})
+    chk.update({"scenario": sc.name, "law": sc.law.kind, "followers": sc.n_followers, "rounds": sc.rounds,
+                "digest": sc.digest})
     broken = chk["assumptions"]["warnings"]
     status = EXIT_RUN_FAILED if (broken and args.strict) else 0
     if args.json:
         print(json.dumps(chk, indent=2))
         return status
-    verdict = "valid" if not broken else f"valid, but {len(broken)} assumption(s) of {chk['assumptions']['theorem']} broken"
+    verdict = ("valid" if not broken
+               else f"valid, but {len(broken)} assumption(s) of {chk['assumptions']['theorem']} broken")
     t = _table(f"{sc.name}: {verdict} ({sc.n_followers} followers, law {sc.law.kind}, {sc.rounds} rounds)",
                show_header=False)
     t.add_row("edges of Ḡ(0) [j, i]", _short_list(chk["edges_initial"], where="all with --json"))

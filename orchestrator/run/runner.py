@@ -159,7 +159,8 @@ def planned_bytes(sc: Scenario, rerun: str, log_every: int = 1) -> dict[str, flo
     """About how many bytes a run will write: ``store`` (store.zarr), ``recording``
     (monitor.rrd, 0 with ``rerun`` "off"), ``total``."""
     n, rounds = sc.n_followers, sc.rounds
-    store = rounds / max(1, int(log_every)) * (STORE_BYTES_PER_FOLLOWER * n * (1.5 if sc.network.impaired else 1.0) + 200)
+    per_follower = STORE_BYTES_PER_FOLLOWER * (1.5 if sc.network.impaired else 1.0)
+    store = rounds / max(1, int(log_every)) * (per_follower * n + 200)
     rrd = 0.0 if rerun == "off" else rounds * (RRD_BYTES[0] + RRD_BYTES[1] * n) * (1 if rerun == "save" else 3)
     return {"store": store, "recording": rrd, "total": store + rrd}
 

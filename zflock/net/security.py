@@ -354,8 +354,10 @@ def flows(keys: RunKeys, n: int) -> list[Flow]:
     out = [Flow("plant", keys.meas(i), (f"agent-{i}",)) for i in range(1, n + 1)]
     out += [Flow(f"agent-{i}", keys.ctrl(i), ("plant",)) for i in range(1, n + 1)]
     out += [Flow("plant", keys.leader_req, ("leader",)), Flow("leader", keys.leader_state, ("plant",)),
-            Flow("plant", keys.telemetry, readers), Flow("orchestrator", keys.event("orchestrator"), ("plant", MONITOR)),
-            Flow("orchestrator", keys.control, ("plant",))]  # pause, resume, step, pace: the run's own orchestrator only
+            Flow("plant", keys.telemetry, readers),
+            Flow("orchestrator", keys.event("orchestrator"), ("plant", MONITOR)),
+            # pause, resume, step, pace: the run's own orchestrator only
+            Flow("orchestrator", keys.control, ("plant",))]
     out += [Flow(name, keys.event(name), readers) for name in ["plant", "leader"] + agents]
     # liveliness: the plant watches everyone it waits for; the others watch the plant
     out.append(Flow("plant", keys.alive("plant"), ("leader", *agents, "orchestrator", MONITOR), token=True))
@@ -430,7 +432,8 @@ def permissions(me: Identity) -> Permissions:
         allowed.setdefault((subject, flow, message), set()).update(exprs)
 
     for f in flows_seen_by(keys, me.n_followers, me.name):
-        put, declare = ("liveliness_token", "declare_liveliness_subscriber") if f.token else ("put", "declare_subscriber")
+        put, declare = (("liveliness_token", "declare_liveliness_subscriber") if f.token
+                        else ("put", "declare_subscriber"))
         pick = 1 if f.token else 0
         if f.sender == me.name:
             for r in f.receivers:

@@ -177,7 +177,8 @@ class DistributedRun:
             opts = opts or ZenohOptions()
             if not opts.listen:
                 opts = dataclasses.replace(opts, listen=(f"{scheme}/{self.cluster.my_address()}:{free_port()}",))
-            plant_listen = list(plant_listen) or [f"{scheme}/{plan['plant'].host}:{self.cluster.free_port(plan['plant'])}"]
+            plant_listen = list(plant_listen) or [
+                f"{scheme}/{plan['plant'].host}:{self.cluster.free_port(plan['plant'])}"]
         except BaseException:
             self.cluster.close()
             raise
@@ -452,8 +453,9 @@ class DistributedRun:
         tasks = []
         for name, module, extra, endpoints in specs:
             files = {"scenario.toml": (scenario, 0o644)}
-            endpoints = dataclasses.replace(endpoints, tls_dir=Path(PLACEHOLDER) if endpoints.tls_dir else None,
-                                            config_file=Path(PLACEHOLDER) / "zenoh.json5" if config is not None else None)
+            endpoints = dataclasses.replace(
+                endpoints, tls_dir=Path(PLACEHOLDER) if endpoints.tls_dir else None,
+                config_file=Path(PLACEHOLDER) / "zenoh.json5" if config is not None else None)
             if config is not None:
                 files["zenoh.json5"] = (config, 0o644)
             if self.net.security:
@@ -742,7 +744,8 @@ class DistributedRun:
             return None
         last = self.telemetry.last_k
         head = (f"no round logged for {quiet:.1f} s (" + (f"the last was round {last}" if last >= 0 else "none yet")
-                + f"; runtime.round_timeout_s = {timeout:g} s" + (f", pace {_pace_text(self.steer.pace)}" if paced else "")
+                + f"; runtime.round_timeout_s = {timeout:g} s"
+                + (f", pace {_pace_text(self.steer.pace)}" if paced else "")
                 + ") and no timeout reported by the plant")
         causes, others = [], []
         cause = self.steer.hold_cause()

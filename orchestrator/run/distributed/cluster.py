@@ -137,7 +137,8 @@ def placement_text(plan: dict[str, Slot]) -> str:
 
 
 def _ranges(names: list[str]) -> str:
-    out, agents = [n for n in names if not n.startswith("agent-")], sorted(int(n[6:]) for n in names if n.startswith("agent-"))
+    out = [n for n in names if not n.startswith("agent-")]
+    agents = sorted(int(n[6:]) for n in names if n.startswith("agent-"))
     i = 0
     while i < len(agents):
         j = i
@@ -192,7 +193,8 @@ class Cluster:
         try:
             self.client = Client(self.address, timeout=f"{timeout_s:g}s", set_as_default=False)
         except (OSError, TimeoutError, ValueError) as exc:
-            raise RunError.about("cluster", f"cannot connect: {' '.join(str(exc).split())}", value=self.address) from None
+            raise RunError.about("cluster", f"cannot connect: {' '.join(str(exc).split())}",
+                                 value=self.address) from None
         try:
             self.check_versions()
             self.workers = self.client.scheduler_info(n_workers=-1)["workers"]
@@ -405,7 +407,7 @@ class PlacedProcesses:
                 live = self.client.run(live_roles, self.run_id, workers=workers, on_error="return")
             except Exception:  # noqa: BLE001 - a worker gone: tick() finds it
                 live = {}
-            for w, got in live.items():
+            for got in live.values():
                 if isinstance(got, dict):
                     for name, pid in got.items():
                         if name in self.procs:
@@ -424,7 +426,8 @@ class PlacedProcesses:
         try:
             p.result = p.future.result(timeout=10)
         except Exception as exc:  # noqa: BLE001 - the task failed, was cancelled, or its worker went
-            p.lost = p.lost or f"its task ended without a result ({type(exc).__name__}: {' '.join(str(exc).split())[:200]})"
+            why = " ".join(str(exc).split())[:200]
+            p.lost = p.lost or f"its task ended without a result ({type(exc).__name__}: {why})"
             return
         p.pid = p.result.get("pid", p.pid)
         for suffix, data in (("out", p.result.get("stdout", b"")), ("err", p.result.get("stderr", b""))):
@@ -481,7 +484,8 @@ class PlacedProcesses:
         """name → {host, worker, pid, cmd, ...} (logs/processes.json, distributed.json)."""
         out = {}
         for n, p in self.procs.items():
-            out[n] = {"pid": p.pid, "host": p.slot.host, "worker": p.slot.worker, "cmd": (p.result or {}).get("cmd", p.cmd)}
+            out[n] = {"pid": p.pid, "host": p.slot.host, "worker": p.slot.worker,
+                      "cmd": (p.result or {}).get("cmd", p.cmd)}
             if p.result is not None:
                 out[n]["exit"] = p.result["returncode"]
             if p.lost:
@@ -514,7 +518,8 @@ class PlacedProcesses:
         if pending():
             workers = sorted({p.slot.worker for p in pending()})
             try:
-                self.client.run(stop_roles, self.run_id, workers=workers, on_error="ignore", wait=False)  # (a worker gone: not waited for)
+                # (a worker gone: not waited for)
+                self.client.run(stop_roles, self.run_id, workers=workers, on_error="ignore", wait=False)
             except Exception:  # noqa: BLE001
                 pass
             deadline = time.monotonic() + STOP_GRACE_S + 5.0

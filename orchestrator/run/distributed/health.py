@@ -59,7 +59,8 @@ class HealthReporter:
         sample = make_sample(
             k=k, t=h.get("t", k * self.dt_s), wall_s=time.perf_counter() - self.t_ready,
             rounds_per_s=h.get("rounds_per_s"), round_ms_p50=h.get("round_ms_p50"), round_ms_p99=h.get("round_ms_p99"),
-            paused=h.get("paused", paused_asked), pace=h.get("pace", pace), telemetry_waiting=h.get("telemetry_waiting"),
+            paused=h.get("paused", paused_asked), pace=h.get("pace", pace),
+            telemetry_waiting=h.get("telemetry_waiting"),
             monitor_waiting=feed.backlog.items if feed is not None else None,
             rejected=rejected, processes=self._procs.sample(pids), kernels=self._kernels)
         self.samples += 1

@@ -23,7 +23,9 @@ from typing import Callable, Iterable
 
 from zflock.errors import RunError
 from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
-from zflock.net.transport import ACCEPT_MARGIN, TransportError, ZenohOptions, free_port, loopback, name_order, open_session
+from zflock.net.transport import (
+    ACCEPT_MARGIN, TransportError, ZenohOptions, free_port, loopback, name_order, open_session,
+)
 
 
 class DistributedError(RunError):
@@ -71,7 +73,8 @@ class RunNetwork:
         self.credentials_s: float | None = None
         self.my_listen: list[str] = []
         if not self.security and (self.tls_sans or self.bundles is not None):
-            raise DistributedError("--tls-san and --tls-bundles are for certificates: with --security off there are none")
+            raise DistributedError("--tls-san and --tls-bundles are for certificates: "
+                                   "with --security off there are none")
         for what, eps in (("--listen", self.opts.listen), ("--plant-listen", self.plant_listen),
                           ("--connect", self.opts.connect)):
             for ep in eps:

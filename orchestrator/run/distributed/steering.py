@@ -97,7 +97,8 @@ class PlantSteering:
             self.pace = pace
             if self.display is not None:
                 self.display.set_pace(pace)
-        what = {"step": f"step {value} round{'s' if value != 1 else ''}", "pace": f"pace {pace_text(pace)}"}.get(cmd, cmd)
+        what = {"step": f"step {value} round{'s' if value != 1 else ''}",
+                "pace": f"pace {pace_text(pace)}"}.get(cmd, cmd)
         self.log_line("orchestrator", "info", f"asked the plant to {what} (control {self.seq})")
         return True
 

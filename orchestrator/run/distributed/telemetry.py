@@ -127,7 +127,8 @@ class TelemetryIntake:
                                 "rounds logged)")
             elif self.rounds_logged != planned or not self.final_logged:
                 claimed = ended.stats.get("rounds", ended.k)
-                what = f"{self.rounds_logged} of {planned} rounds" + ("" if self.final_logged else " and no final record")
+                what = (f"{self.rounds_logged} of {planned} rounds"
+                        + ("" if self.final_logged else " and no final record"))
                 problems.append(f"the plant reported 'finished' after {claimed} of {planned} rounds, but {what} "
                                 "were logged")
         lost = self.assembler.lost
