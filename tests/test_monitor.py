@@ -417,7 +417,7 @@ def test_worker_sends_in_the_background_and_survives_a_bad_batch(tmp_path, caplo
         del bad["qd"]
         mon.log_records([bad])
         end = time.monotonic() + 5
-        while mon._pending or not mon.errors:
+        while mon._inbox.records or not mon.errors:
             assert time.monotonic() < end, "the worker did not send"
             time.sleep(0.01)
         mon.log_records(recs[31:])

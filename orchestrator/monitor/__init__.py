@@ -3,7 +3,13 @@ size (docs/monitor.md says what each view answers and how to read it).
 
     derive.py     what is shown, computed from records (pure numpy)
     layout.py     which views, from the run's meta (``Plan``), and the blueprint
-    recorder.py   the ``Monitor``: records, health samples and events into a recording
+    recorder.py   the ``Monitor``: the recording's lifecycle (sinks, viewer, worker, queue)
+                  and each batch handed to the views below
+    stream.py     what the views write through: time columns, scalars, pages, events
+    world.py      the 3-D flock (points, arrows, spheres, trails) and its graph's edges
+    series.py     the flocking series and the agents' estimates and gains
+    faults.py     an impaired run's losses, saturations and follower lanes
+    status.py     the health views, the status line and the events log
     viewers.py    the viewers it talks to: spawned, served, connected, headless
 
 This package is the only part of the project that imports ``rerun``.
