@@ -200,6 +200,67 @@ SUMMARY_ROW_KEYS = ("k", "q", "qd", "q0", "qd0", "adjacency")
 SUMMARY_CONTROL_KEYS = ("v", "theta_hat", "alpha", "beta")
 
 
+class GraphSummariser:
+    """The graph's part of the summary, row after row of adjacency: Ḡ(0), the edges added
+    and lost since, the edge events (the first ``MAX_EDGE_EVENTS``, all counted), and
+    λmin(H) at t = 0 and its minimum (computed once per distinct graph)."""
+
+    def __init__(self) -> None:
+        self.e0: set | None = None  # the edges of the first row
+        self.prev_edges: set | None = None
+        self.prev_key: bytes | None = None  # the adjacency bytes of the last row whose edges were taken
+        self.added: set = set()
+        self.lost: set = set()
+        self.events: list = []
+        self.events_total = 0
+        self.lam0 = None
+        self.lam_min = np.inf
+        self.lam_key: bytes | None = None  # the adjacency bytes λmin(H) = lam_val is of
+        self.lam_val = 0.0
+
+    def feed(self, ks: np.ndarray, adj: np.ndarray) -> None:
+        """Rows of adjacency ``adj`` (K, n, n+1) at rounds ``ks``, in round order."""
+        for r in range(len(ks)):
+            key = adj[r].tobytes()
+            if key != self.lam_key:
+                self.lam_key, self.lam_val = key, lambda_min_H(adj[r])
+            if self.lam0 is None:
+                self.lam0 = self.lam_val
+            self.lam_min = min(self.lam_min, self.lam_val)
+            if self.e0 is None:
+                self.e0 = self.prev_edges = edge_set(adj[r])
+                self.prev_key = key
+                continue
+            if key == self.prev_key:
+                continue
+            self.prev_key = key
+            cur = edge_set(adj[r])
+            if cur != self.prev_edges:
+                k = int(ks[r])
+                for kind, es in (("added", sorted(cur - self.prev_edges)), ("lost", sorted(self.prev_edges - cur))):
+                    for e in es:
+                        self.events_total += 1
+                        if len(self.events) < MAX_EDGE_EVENTS:
+                            self.events.append([k, kind, list(e)])
+                self.added |= cur - self.e0
+                self.lost |= self.e0 - cur
+                self.prev_edges = cur
+
+    def result(self) -> dict:
+        def as_list(es):
+            return [list(e) for e in sorted(es)]
+
+        return {
+            "edges_initial": as_list(self.e0),
+            "edges_added": as_list(self.added),
+            "edges_lost": as_list(self.lost),
+            "edge_events": list(self.events),
+            "edge_events_total": self.events_total,
+            "lambda_min_H0": float(self.lam0),
+            "lambda_min_H_min": float(self.lam_min),
+        }
+
+
 class RunSummariser:
     """The summary's figures of merit from a run's rows as they stream by, block after
     block (``feed``), then the final record (``feed_final``): memory does not depend on
@@ -210,7 +271,8 @@ class RunSummariser:
     Rows of state (t_k, k = 0..K, the final record included) feed the state metrics;
     rows with controller states (k < K) feed V and the final estimates.  ``initial``
     (which pairs were within R at t = 0, fixing each pair's potential family) comes from
-    the first row, as ``lyapunov_series`` takes it."""
+    the first row, as ``lyapunov_series`` takes it.  The graph's figures are a
+    ``GraphSummariser``'s."""
 
     def __init__(self, sc: Scenario):
         self.sc = sc
@@ -219,17 +281,7 @@ class RunSummariser:
         self._ve_last = None
         self._dmin = np.inf
         self._dmin_k = None
-        self._e0 = None
-        self._prev_edges = None
-        self._prev_key = None
-        self._added: set = set()
-        self._lost: set = set()
-        self.events: list = []
-        self.events_total = 0
-        self._lam0 = None
-        self._lam_min = np.inf
-        self._lam_key = None
-        self._lam_val = 0.0
+        self._graph = GraphSummariser()
         self._initial = None
         self._V0 = None
         self._V_last = None
@@ -255,31 +307,7 @@ class RunSummariser:
             i = int(np.argmin(dmin))
             if dmin[i] < self._dmin:  # strictly less: the first round of the minimum, as np.argmin
                 self._dmin, self._dmin_k = float(dmin[i]), int(ks[s + i])
-        for r in range(K):
-            key = adj[r].tobytes()
-            if key != self._lam_key:
-                self._lam_key, self._lam_val = key, lambda_min_H(adj[r])
-            if self._lam0 is None:
-                self._lam0 = self._lam_val
-            self._lam_min = min(self._lam_min, self._lam_val)
-            if self._e0 is None:
-                self._e0 = self._prev_edges = edge_set(adj[r])
-                self._prev_key = key
-                continue
-            if key == self._prev_key:
-                continue
-            self._prev_key = key
-            cur = edge_set(adj[r])
-            if cur != self._prev_edges:
-                k = int(ks[r])
-                for kind, es in (("added", sorted(cur - self._prev_edges)), ("lost", sorted(self._prev_edges - cur))):
-                    for e in es:
-                        self.events_total += 1
-                        if len(self.events) < MAX_EDGE_EVENTS:
-                            self.events.append([k, kind, list(e)])
-                self._added |= cur - self._e0
-                self._lost |= self._e0 - cur
-                self._prev_edges = cur
+        self._graph.feed(ks, adj)
         self.rows += K
         if controls:
             self._feed_controls(block, q, qd, q0, qd0)
@@ -305,21 +333,14 @@ class RunSummariser:
         """The summary's metrics (only those the rows fed allow)."""
         out: dict = {}
         if self.rows:
-            as_list = lambda es: [list(e) for e in sorted(es)]  # noqa: E731
             out.update({
                 "final_velocity_error": float(self._ve_last.max()),
                 "final_velocity_error_per_follower": self._ve_last.tolist(),
                 "min_distance": self._dmin,
                 "min_distance_round": self._dmin_k,
                 "collision": bool(self._dmin <= self.sc.collision_distance_m),
-                "edges_initial": as_list(self._e0),
-                "edges_added": as_list(self._added),
-                "edges_lost": as_list(self._lost),
-                "edge_events": list(self.events),
-                "edge_events_total": self.events_total,
-                "lambda_min_H0": float(self._lam0),
-                "lambda_min_H_min": float(self._lam_min),
             })
+            out.update(self._graph.result())
         if self.control_rows:
             last = self._last_controls
             out["lyapunov_initial"] = self._V0
