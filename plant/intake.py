@@ -53,7 +53,10 @@ class ControlIntake:
     ``book`` is the plant's ``OutageBook`` (its ``out``, ``late`` and ``take_lock``);
     ``complete(r)`` is called with a round whose last answer came; ``wake()`` wakes the
     round loop's main thread.  Attributes are slots and the outage book's are bound here:
-    the fast path reads them once per answer."""
+    the fast path reads them once per answer.  More than twenty because it is one job —
+    every answer is checked against the open round, the rounds taken, the lost followers
+    and the gate's window together, in one thread — and each of those is one attribute
+    read per answer; splitting them across objects would add a lookup to the hot path."""
 
     __slots__ = ("n", "run_id", "digest", "dims", "log", "index", "codec", "gate", "round", "abort", "taken",
                  "rejected", "window", "out", "late", "_book", "_take_lock", "_complete", "_wake", "_prefixes",
