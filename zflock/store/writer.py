@@ -78,7 +78,14 @@ class RunLogWriter:
     docstring), chunk by chunk; ``close`` writes the last chunk, the final record and marks
     the store complete.  ``log_every`` = m keeps rounds k ≡ 0 (mod m) only (and the final
     record; by default ``meta["log_every"]``, else 1).  Any OSError while writing becomes a ``StoreError`` (one line); after one the
-    writer writes nothing more, and what was flushed before stays readable."""
+    writer writes nothing more, and what was flushed before stays readable.
+
+    Its state is one store's progress: ≈ 380 lines and more than twenty attributes because the
+    crash-safety promise rests on them moving together: the rows received, buffered
+    (``_fill``), in the tail file, in chunk files (``_stored_rows``, what the metadata
+    names) and flushed (``_flushed_rows``, what a reader gets back) change in one step in
+    ``_flush``; a class per count would make that step span objects.  (The tail file — its
+    descriptor, length and frame appends — is the part that could stand alone.)"""
 
     def __init__(self, run_dir: Path, meta: dict, *, log_every: int | None = None, flush_s: float = FLUSH_S,
                  chunk_rows: int | None = None):
