@@ -67,7 +67,8 @@ class FaultsView:
             hits = run_starts(b.saturated, self.last_saturated)
             for hit in hits[:EVENTS_PER_BATCH]:
                 r = int(b.s_rows[hit[0]])
-                ev.append((int(b.k[r]), float(b.t[r]), f"F{hit[1] + 1}'s input saturated (‖u‖ > plant.u_max_N)", "WARN"))
+                ev.append((int(b.k[r]), float(b.t[r]), f"F{hit[1] + 1}'s input saturated (‖u‖ > plant.u_max_N)",
+                           "WARN"))
             if len(hits) > EVENTS_PER_BATCH:
                 r = int(b.s_rows[hits[-1][0]])
                 ev.append((int(b.k[r]), float(b.t[r]), f"… and {len(hits) - EVENTS_PER_BATCH} more saturations",

@@ -96,7 +96,8 @@ class AgentsView:
         if self.theta0 is None:
             self.theta0 = th[0].copy()
             if b.ka[0] != 0:
-                ev.append((int(ka[0]), float(ta[0]), f"θ̂_i(0) taken at round {ka[0]} (the monitor joined late)", "INFO"))
+                ev.append((int(ka[0]), float(ta[0]), f"θ̂_i(0) taken at round {ka[0]} (the monitor joined late)",
+                           "INFO"))
         if m.theta_true is not None and m.theta_true.shape == th.shape[1:]:
             err, _ = theta_errors(th, m.theta_true)
             out.per_follower("theta_error", ka, ta, err)

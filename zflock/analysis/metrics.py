@@ -409,8 +409,9 @@ def _assumptions(sc: Scenario, chk: dict, leader_accel: float) -> dict:
           f"{'is' if len(unreached) == 1 else 'are'} out of range of every agent the leader reaches "
           f"(graph.sensing_radius_m = {sc.sensing_radius_m:g} m)")
     close = chk["pairs_within_collision_distance"]
+    pairs = [f"{_agent(a)} and {_agent(b)} start {dist:.3g} m apart" for a, b, dist in close]
     check("no_collision_at_t0", not close,
-          f"no collision at t = 0, but {_some([f'{_agent(a)} and {_agent(b)} start {dist:.3g} m apart' for a, b, dist in close], 3)} "
+          f"no collision at t = 0, but {_some(pairs, 3)} "
           f"(graph.collision_distance_m = {sc.collision_distance_m:g} m)")
     check("model_satisfies_P2", sc.model.satisfies_p2,
           f"property P2 (Ṁ − 2C skew-symmetric), which model '{sc.model.name}' does not have")

@@ -436,7 +436,8 @@ class Responder:
         self._token = None
         # shared by the two threads
         self.k = 0  # requests answered
-        self.stop: tuple[wire.Event, float] | None = None  # a stop from the plant, and until when to wait for its leaving
+        # a stop from the plant, and until when to wait for its leaving
+        self.stop: tuple[wire.Event, float] | None = None
         self.done: tuple[int, str] | None = None  # (exit status, error line) posted by the answering thread
         self.started = False  # the liveliness token is declared: requests may come
         self.joining = rejoin  # a rejoiner that has answered nothing yet: its first round is not known

@@ -32,7 +32,8 @@ class _Array:
         self.buf = np.zeros((chunk_rows,) + self.shape, dtype=self.dtype)
         dims = _DIMS.get(name)
         if dims is None or len(dims) != len(self.shape):
-            dims = tuple("follower" if (ax == 0 and size == n) else f"{name}_{ax}" for ax, size in enumerate(self.shape))
+            dims = tuple("follower" if (ax == 0 and size == n) else f"{name}_{ax}"
+                         for ax, size in enumerate(self.shape))
         self.attrs = {"_ARRAY_DIMENSIONS": ["round", *dims]}
         if name in _UNITS:
             self.attrs["units"] = _UNITS[name]
@@ -77,8 +78,9 @@ class RunLogWriter:
     """Writes every record handed to ``write`` into ``RUN_DIR/store.zarr`` (see the module
     docstring), chunk by chunk; ``close`` writes the last chunk, the final record and marks
     the store complete.  ``log_every`` = m keeps rounds k ≡ 0 (mod m) only (and the final
-    record; by default ``meta["log_every"]``, else 1).  Any OSError while writing becomes a ``StoreError`` (one line); after one the
-    writer writes nothing more, and what was flushed before stays readable.
+    record; by default ``meta["log_every"]``, else 1).  Any OSError while writing becomes a
+    ``StoreError`` (one line); after one the writer writes nothing more, and what was flushed
+    before stays readable.
 
     Its state is one store's progress: ≈ 380 lines and more than twenty attributes because the
     crash-safety promise rests on them moving together: the rows received, buffered
@@ -223,7 +225,8 @@ class RunLogWriter:
                 continue
             v = as_value(value)
             if v is None:
-                raise self._fail_value(f"record key {key!r} holds a {type(value).__name__}: only arrays and numbers are stored")
+                raise self._fail_value(f"record key {key!r} holds a {type(value).__name__}: "
+                                       "only arrays and numbers are stored")
             specs[key] = (v.dtype, v.shape)
         row_bytes = max(dt.itemsize * int(np.prod(sh, dtype=np.int64)) for dt, sh in specs.values())
         rows = self._chunk_rows_fixed or chunk_rows_for(row_bytes)
@@ -289,7 +292,8 @@ class RunLogWriter:
                     arr.buf[start:i + j] = self._adj_row
                 start = i + j
                 self._adj_row = neighbours_to_adjacency(nb, self.n)
-                self._adj_neighbours = [list(ids) for ids in nb] if type(nb) is list else None  # a copy: a caller may reuse its lists
+                # a copy: a caller may reuse its lists
+                self._adj_neighbours = [list(ids) for ids in nb] if type(nb) is list else None
         arr.buf[start:i + len(records)] = self._adj_row
 
     def _value(self, record: dict, name: str, arr: _Array):
