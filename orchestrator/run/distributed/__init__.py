@@ -78,7 +78,15 @@ class DistributedRun:
     """One distributed run.  ``external`` names processes started by hand elsewhere (the
     run waits for their liveliness tokens); ``plant_listen`` / ``opts.listen`` fix the
     plant's and the orchestrator's endpoints (default: free loopback ports);
-    ``on_round(run, rounds_logged)`` is called after every telemetry batch."""
+    ``on_round(run, rounds_logged)`` is called after every telemetry batch.
+
+    Its jobs are its collaborators' (RunNetwork, Children, TelemetryIntake, EventIntake and
+    EventLog, EndClaims, PlantSteering, HealthReporter, MonitorFeed, the cluster's
+    PlacedProcesses); what is left here is the run's phases in order (``run``: files,
+    session, processes, start-up, rounds, end) and the verdict, which read one another's
+    outcome — the first error, the end event, who vanished and when, the round times —
+    more than twenty attributes and some 600 lines for that reason: a class per phase
+    would pass all of that state from one to the next."""
 
     def __init__(self, sc, run_dir: Path, run_id: str, meta: dict, *, monitor=None, progress: bool = True,
                  opts: ZenohOptions | None = None, plant_listen: Iterable[str] = (),
@@ -154,37 +162,14 @@ class DistributedRun:
         self.health: HealthReporter | None = None  # logs/health.jsonl and the live view's health, once the run begins
 
     def _place(self, address: str, place, opts, plant_listen, external, security: bool):
-        """Connect to the cluster, check it, plan where each process runs: (the Zenoh
-        options with the orchestrator's listener on this host's address toward the cluster,
-        the plant's listener on its worker's address, the names placed)."""
-        import dataclasses
+        """Connect to the cluster and plan where each process runs (cluster.py
+        ``connect_and_plan``): (the Zenoh options, the plant's listeners, the names placed)."""
+        from orchestrator.run.distributed.cluster import connect_and_plan
 
-        from orchestrator.run.distributed.cluster import Cluster, parse_place, plan_placement
-        from zflock.errors import UsageError
-        from zflock.net.transport import free_port
-
-        sc = self.sc
-        if list(external):
-            raise UsageError.about("cluster", "places every process on the cluster: no external=/--external with it",
-                                   value=address)
-        place = list(place)
-        parse_place(place, sc.n_followers)  # bad --place input fails before any connection
-        names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
-        self.cluster = Cluster(address, security=security)
-        try:
-            plan = plan_placement(names, self.cluster.workers, place, sc.n_followers)
-            scheme = "tls" if security else "tcp"
-            opts = opts or ZenohOptions()
-            if not opts.listen:
-                opts = dataclasses.replace(opts, listen=(f"{scheme}/{self.cluster.my_address()}:{free_port()}",))
-            plant_listen = list(plant_listen) or [
-                f"{scheme}/{plan['plant'].host}:{self.cluster.free_port(plan['plant'])}"]
-        except BaseException:
-            self.cluster.close()
-            raise
-        self.plan = plan
+        self.cluster, self.plan, opts, plant_listen, names = connect_and_plan(
+            address, place, self.sc, opts, plant_listen, external, security)
         self.meta["placement"] = {"cluster": self.cluster.address,
-                                  "processes": {n: {"host": s.host, "worker": s.worker} for n, s in plan.items()}}
+                                  "processes": {n: {"host": s.host, "worker": s.worker} for n, s in self.plan.items()}}
         return opts, plant_listen, names
 
     # ------------------------------------------------------------------ callbacks (other threads)
@@ -434,41 +419,17 @@ class DistributedRun:
                            f"(plant at {', '.join(plant_eps) or '?'}, orchestrator at {', '.join(my_eps)})")
 
     def _launch_placed(self, specs: list[tuple]) -> None:
-        """Start every process on its worker (cluster.py): the same command as by hand, with
-        the scenario, its bundle and a --zenoh-config file sent along (never over a
-        connection that is not TLS, unless the run is not secured)."""
-        import dataclasses
-
-        from orchestrator.run.distributed.cluster import PLACEHOLDER, PlacedProcesses, placement_text
-        from zflock.net.security import CA_FILE, cert_file, key_file
+        """Start every process on its worker (cluster.py ``start_placed``)."""
+        from orchestrator.run.distributed.cluster import placement_text, start_placed
 
         text = f"placed on the cluster {self.cluster.address}: {placement_text(self.plan)}"
         self._log_line("orchestrator", "info", text)
         print(f"zflock: {text}", file=sys.stderr, flush=True)
-        self.placed = PlacedProcesses(self.cluster, self.plan, self.run_id, self.run_dir / "logs",
-                                      log_line=self._log_line)
-        scenario = self.scenario_path.read_bytes()
-        cfg = self.net.opts.config_file
-        config = Path(cfg).read_bytes() if cfg is not None else None
-        tasks = []
-        for name, module, extra, endpoints in specs:
-            files = {"scenario.toml": (scenario, 0o644)}
-            endpoints = dataclasses.replace(
-                endpoints, tls_dir=Path(PLACEHOLDER) if endpoints.tls_dir else None,
-                config_file=Path(PLACEHOLDER) / "zenoh.json5" if config is not None else None)
-            if config is not None:
-                files["zenoh.json5"] = (config, 0o644)
-            if self.net.security:
-                bundle = self.net.credentials.bundle_dirs[name]
-                files[CA_FILE] = ((bundle / CA_FILE).read_bytes(), 0o644)
-                files[cert_file(name)] = ((bundle / cert_file(name)).read_bytes(), 0o644)
-                files[key_file(name)] = ((bundle / key_file(name)).read_bytes(), 0o600)
-            argv = [module, "--run", self.run_id, "--scenario", f"{PLACEHOLDER}/scenario.toml", *extra,
-                    *endpoints.cli_args()]
-            tasks.append((name, argv, files, endpoints.tuned))
-        self.placed.launch(tasks, timeout_s=float(self.sc.runtime.startup_timeout_s))
+        self.placed = start_placed(self.cluster, self.plan, self.run_id, self.run_dir / "logs", self.net, specs,
+                                   scenario=self.scenario_path.read_bytes(),
+                                   timeout_s=float(self.sc.runtime.startup_timeout_s), log_line=self._log_line)
         plant_eps, my_eps = self.net.children()[2:]
-        self._log_line("orchestrator", "info", f"{len(tasks)} processes started on the cluster's workers "
+        self._log_line("orchestrator", "info", f"{len(specs)} processes started on the cluster's workers "
                        f"(plant at {', '.join(plant_eps)}, orchestrator at {', '.join(my_eps)})")
 
     def _startup(self, ready: Readiness) -> tuple[wire.Event | None, str | None]:

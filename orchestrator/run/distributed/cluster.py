@@ -536,3 +536,64 @@ class PlacedProcesses:
 def _last_error_line(stderr: bytes) -> str:
     lines = [ln.strip() for ln in stderr.decode(errors="replace").splitlines() if ln.strip()]
     return lines[-1][:300] if lines else ""
+
+
+def connect_and_plan(address: str, place, sc, opts, plant_listen, external, security: bool):
+    """Connect to the cluster, check it and plan where each process runs: (the cluster, the
+    plan, the Zenoh options with the orchestrator's listener on this host's address toward
+    the cluster, the plant's listeners on its worker's address, the names placed).  Bad
+    ``place`` input fails before any connection."""
+    import dataclasses
+
+    from zflock.net.transport import ZenohOptions, free_port
+
+    if list(external):
+        raise UsageError.about("cluster", "places every process on the cluster: no external=/--external with it",
+                               value=address)
+    place = list(place)
+    parse_place(place, sc.n_followers)
+    names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
+    cluster = Cluster(address, security=security)
+    try:
+        plan = plan_placement(names, cluster.workers, place, sc.n_followers)
+        scheme = "tls" if security else "tcp"
+        opts = opts or ZenohOptions()
+        if not opts.listen:
+            opts = dataclasses.replace(opts, listen=(f"{scheme}/{cluster.my_address()}:{free_port()}",))
+        plant_listen = list(plant_listen) or [f"{scheme}/{plan['plant'].host}:{cluster.free_port(plan['plant'])}"]
+    except BaseException:
+        cluster.close()
+        raise
+    return cluster, plan, opts, plant_listen, names
+
+
+def start_placed(cluster: Cluster, plan: dict[str, Slot], run_id: str, logs: Path, net, specs: list[tuple], *,
+                 scenario: bytes, timeout_s: float, log_line: Callable[[str, str, str], None]) -> "PlacedProcesses":
+    """Start every process of ``specs`` ((name, module, extra flags, its endpoints)) on its
+    worker: the same command as by hand, with the scenario, its bundle (``net``: the run's
+    RunNetwork) and a --zenoh-config file sent along — never over a connection that is not
+    TLS, unless the run is not secured (``check_address``)."""
+    import dataclasses
+
+    from zflock.net.security import CA_FILE, cert_file, key_file
+
+    placed = PlacedProcesses(cluster, plan, run_id, logs, log_line=log_line)
+    cfg = net.opts.config_file
+    config = Path(cfg).read_bytes() if cfg is not None else None
+    tasks = []
+    for name, module, extra, endpoints in specs:
+        files = {"scenario.toml": (scenario, 0o644)}
+        endpoints = dataclasses.replace(
+            endpoints, tls_dir=Path(PLACEHOLDER) if endpoints.tls_dir else None,
+            config_file=Path(PLACEHOLDER) / "zenoh.json5" if config is not None else None)
+        if config is not None:
+            files["zenoh.json5"] = (config, 0o644)
+        if net.security:
+            bundle = net.credentials.bundle_dirs[name]
+            files[CA_FILE] = ((bundle / CA_FILE).read_bytes(), 0o644)
+            files[cert_file(name)] = ((bundle / cert_file(name)).read_bytes(), 0o644)
+            files[key_file(name)] = ((bundle / key_file(name)).read_bytes(), 0o600)
+        argv = [module, "--run", run_id, "--scenario", f"{PLACEHOLDER}/scenario.toml", *extra, *endpoints.cli_args()]
+        tasks.append((name, argv, files, endpoints.tuned))
+    placed.launch(tasks, timeout_s=timeout_s)
+    return placed
