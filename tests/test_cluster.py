@@ -231,44 +231,9 @@ SCHED_PORT = 8791
 
 
 def _netns(host_a, host_b):
-    import secrets
+    from netns_helpers import two_namespaces
 
-    from test_multihost import _ip, _unavailable
-
-    why = _unavailable()
-    if why:
-        if os.environ.get("ZFLOCK_REQUIRE_NETNS") == "1":
-            pytest.fail(f"ZFLOCK_REQUIRE_NETNS=1 but {why}")
-        pytest.skip(why)
-    tag = f"zc{os.getpid() % 10000}{secrets.token_hex(2)}"
-    a, b = f"{tag}A", f"{tag}B"
-    made = []
-    try:
-        for ns in (a, b):
-            r = _ip("netns", "add", ns)
-            if r.returncode != 0:
-                msg = f"cannot create a network namespace: {r.stderr.strip()}"
-                if os.environ.get("ZFLOCK_REQUIRE_NETNS") == "1":
-                    pytest.fail(msg)
-                pytest.skip(msg)
-            made.append(ns)
-        for step in [("link", "add", f"{tag}a", "type", "veth", "peer", "name", f"{tag}b"),
-                     ("link", "set", f"{tag}a", "netns", a), ("link", "set", f"{tag}b", "netns", b),
-                     ("-n", a, "addr", "add", f"{host_a}/24", "dev", f"{tag}a"),
-                     ("-n", b, "addr", "add", f"{host_b}/24", "dev", f"{tag}b"),
-                     ("-n", a, "link", "set", f"{tag}a", "up"), ("-n", b, "link", "set", f"{tag}b", "up"),
-                     ("-n", a, "link", "set", "lo", "up"), ("-n", b, "link", "set", "lo", "up")]:
-            r = _ip(*step)
-            assert r.returncode == 0, (step, r.stderr)
-        yield a, b
-    finally:
-        for ns in made:
-            for pid in _ip("netns", "pids", ns).stdout.split():
-                try:
-                    os.kill(int(pid), 9)
-                except (ProcessLookupError, ValueError):
-                    pass
-            _ip("netns", "del", ns)
+    yield from two_namespaces(host_a, host_b, "zc")
 
 
 def _wait_for(path_or_fn, timeout_s: float, what: str):

@@ -9,8 +9,6 @@ Needs root and ``ip`` (iproute2), as on the development machine and in CI (.ci/r
 ZFLOCK_REQUIRE_NETNS=1 there, so the test fails instead of skipping); elsewhere it skips
 with the reason."""
 import os
-import secrets
-import shutil
 import subprocess
 import sys
 import time
@@ -19,6 +17,7 @@ import pytest
 
 from conftest import ROOT
 from distributed_helpers import StartedByHand, inproc_run
+from netns_helpers import two_namespaces
 from zflock.analysis.compare import compare_runs
 from zflock.core.scenario import load_scenario
 from zflock.net.security import RunCredentials
@@ -29,56 +28,9 @@ HOST_A, HOST_B = "10.231.0.1", "10.231.0.2"
 P_PORT, O_PORT = 7451, 7450
 
 
-def _ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=20)
-
-
-def _unavailable() -> str | None:
-    if shutil.which("ip") is None:
-        return "no `ip` command (install iproute2)"
-    if os.geteuid() != 0:
-        return "network namespaces need root"
-    return None
-
-
 @pytest.fixture
 def two_hosts():
-    why = _unavailable()
-    if why:
-        if os.environ.get("ZFLOCK_REQUIRE_NETNS") == "1":
-            pytest.fail(f"ZFLOCK_REQUIRE_NETNS=1 but {why}")
-        pytest.skip(why)
-    tag = f"zf{os.getpid() % 10000}{secrets.token_hex(2)}"  # interface names: at most 15 characters
-    a, b = f"{tag}A", f"{tag}B"
-    made = []
-    try:
-        for ns in (a, b):
-            r = _ip("netns", "add", ns)
-            if r.returncode != 0:
-                msg = f"cannot create a network namespace: {r.stderr.strip()}"
-                if os.environ.get("ZFLOCK_REQUIRE_NETNS") == "1":
-                    pytest.fail(msg)
-                pytest.skip(msg)
-            made.append(ns)
-        steps = [("link", "add", f"{tag}a", "type", "veth", "peer", "name", f"{tag}b"),
-                 ("link", "set", f"{tag}a", "netns", a), ("link", "set", f"{tag}b", "netns", b),
-                 ("-n", a, "addr", "add", f"{HOST_A}/24", "dev", f"{tag}a"),
-                 ("-n", b, "addr", "add", f"{HOST_B}/24", "dev", f"{tag}b"),
-                 ("-n", a, "link", "set", f"{tag}a", "up"), ("-n", b, "link", "set", f"{tag}b", "up"),
-                 ("-n", a, "link", "set", "lo", "up"), ("-n", b, "link", "set", "lo", "up")]
-        for step in steps:
-            r = _ip(*step)
-            assert r.returncode == 0, (step, r.stderr)
-        yield a, b
-    finally:
-        for ns in made:
-            pids = _ip("netns", "pids", ns).stdout.split()
-            for pid in pids:
-                try:
-                    os.kill(int(pid), 9)
-                except (ProcessLookupError, ValueError):
-                    pass
-            _ip("netns", "del", ns)
+    yield from two_namespaces(HOST_A, HOST_B, "zf")
 
 
 def _in(ns: str, *cmd: str) -> list[str]:
