@@ -13,13 +13,23 @@ PURE = ["zflock.core.types", "zflock.core.models", "zflock.core.potentials", "zf
         "plant.dynamics", "leader.trajectories", "orchestrator.run.inproc"]
 
 
-def test_pure_core_imports_no_network_shell():
-    code = ("import sys\n" + "".join(f"import {m}\n" for m in PURE)
-            + "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'rerun')"
-              " or m.startswith('zflock.net'))\nprint(','.join(bad))\n")
+def _loaded_after(modules: list[str], bad: str) -> str:
+    """In a fresh interpreter: the modules loaded, after importing ``modules``, that the
+    expression ``bad`` (over a module's name ``m``) flags, as one comma-separated line."""
+    code = ("import importlib, sys\n" + "".join(f"importlib.import_module({m!r})\n" for m in modules)
+            + f"print(','.join(sorted(m for m in sys.modules if {bad})))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "", f"the pure core pulled in: {out.stdout.strip()}"
+    return out.stdout.strip()
+
+
+NO_SHELL = "m.split('.')[0] in ('zenoh', 'msgpack', 'rerun') or m.startswith('zflock.net')"
+"""A module of the network shell, or Zenoh, msgpack or Rerun."""
+
+
+def test_pure_core_imports_no_network_shell():
+    loaded = _loaded_after(PURE, NO_SHELL)
+    assert loaded == "", f"the pure core pulled in: {loaded}"
 
 
 def test_importing_zflock_and_its_core_loads_no_orchestrator():
@@ -76,12 +86,8 @@ def test_no_module_of_the_core_imports_msgpack_or_the_network_shell():
 
     mods = sorted(f"zflock.core.{m.name}" for m in pkgutil.iter_modules(zflock.core.__path__))
     assert "zflock.core.kernels" in mods and "zflock.core.record" in mods
-    code = ("import importlib, sys\n" + "".join(f"importlib.import_module({m!r})\n" for m in mods)
-            + "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'msgpack', 'rerun')"
-              " or m.startswith('zflock.net'))\nprint(','.join(bad))\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "", f"zflock.core pulled in: {out.stdout.strip()}"
+    loaded = _loaded_after(mods, NO_SHELL)
+    assert loaded == "", f"zflock.core pulled in: {loaded}"
 
 
 def test_the_core_s_sources_frame_no_message():
