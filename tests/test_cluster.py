@@ -121,6 +121,21 @@ def test_keys_are_not_sent_over_tcp(tmp_path, tcp_cluster):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_tls_scheduler_without_dask_s_tls_settings_is_one_line(tmp_path):
+    """tls:// with no TLS settings of Dask's for its clients: one line naming --cluster, at
+    once — not Dask's TypeError as an internal error, nor its client's 40 s close at exit."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DASK_")}
+    t0 = time.monotonic()
+    r = _zflock("run", "paper-case-1", "--quiet", "--rerun", "off", "--out", str(tmp_path / "run"),
+                "--cluster", "tls://127.0.0.1:9", env=env)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("zflock: --cluster tls://127.0.0.1:9: "), lines
+    assert "Dask's TLS settings" in lines[0] and "distributed.comm.tls" in lines[0]
+    assert time.monotonic() - t0 < 30
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("place, says", [
     ("agent-9=127.0.0.1", "--place agent-9=127.0.0.1: 'agent-9' is not a process of this run"),
     ("agent-2..7=127.0.0.1", "--place agent-2..7=127.0.0.1: followers 2..7: the run has followers 1..4"),

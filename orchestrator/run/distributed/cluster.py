@@ -190,9 +190,17 @@ class Cluster:
             from distributed import Client
         except ImportError:  # pragma: no cover - a dependency of zflock
             raise RunError.about("cluster", "needs the 'distributed' package (pip install distributed)") from None
+        if self.address.startswith("tls://"):
+            from distributed.security import Security
+
+            if Security().get_connection_args("client").get("ssl_context") is None:
+                raise UsageError.about(
+                    "cluster", "a tls:// scheduler needs Dask's TLS settings for its clients "
+                    "(distributed.comm.tls.ca-file, .client.cert and .client.key, in Dask's configuration files "
+                    "or DASK_DISTRIBUTED__COMM__TLS__* variables), and none is set", value=self.address)
         try:
             self.client = Client(self.address, timeout=f"{timeout_s:g}s", set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as exc:
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
             raise RunError.about("cluster", f"cannot connect: {' '.join(str(exc).split())}",
                                  value=self.address) from None
         try:
