@@ -24,11 +24,12 @@ class TelemetryIntake:
     run's loss policy keeps lost followers).  ``writer`` (the store's) and ``feed`` (the live
     view's) are set by the run; ``store_error`` is the first failed write (a full disk).
     ``note_reject(key, why, payload)`` counts a rejected message; ``log_line(sender, level,
-    text)`` writes to events.log; ``on_batch()`` is called after every batch taken."""
+    text)`` writes to events.log; ``on_batch(took)`` is called after every batch released
+    (``took``: whether it held a record to store)."""
 
     def __init__(self, run_id: str, key: str, dims: wire.Dims, rounds: int, limits: wire.Limits, *,
                  tolerant: bool, policy: str, note_reject: Callable, log_line: Callable,
-                 on_batch: Callable[[], None] = lambda: None):
+                 on_batch: Callable[[bool], None] = lambda took: None):
         self.run_id, self.key, self.dims, self.rounds = run_id, key, dims, rounds
         self.assembler = wire.TelemetryAssembler(max_parts=limits.telemetry_parts, max_records=limits.telemetry_records)
         self.tolerant, self.policy = tolerant, policy
