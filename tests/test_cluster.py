@@ -307,3 +307,44 @@ def test_a_run_placed_on_a_worker_on_another_host(tmp_path, run_ids):
                 pass
             p.wait()
         gen.close()
+
+
+# ----------------------------------------------------------------------------- sweeps placed on a cluster
+
+
+def test_a_sweep_placed_on_the_cluster_equals_its_single_runs(tmp_path, tcp_cluster):
+    """``zflock sweep --mode distributed --cluster``: every point a run placed on the
+    cluster's workers (--place as ``zflock run``'s), its orchestrator here; each point's store
+    equals its single ``zflock.run`` bit for bit, and no process of a point outlives it."""
+    import numpy as np
+
+    import zflock
+    from zflock.sweeps import read_table
+
+    addr = tcp_cluster.scheduler_address
+    second = sorted(w.worker_address for w in tcp_cluster.workers.values())[1]
+    out = tmp_path / "sweep"
+    r = _zflock("sweep", "paper-case-3", "--duration", "0.2", "--grid", "law.gamma1=0.003,0.01", "--mode",
+                "distributed", "--cluster", addr, "--security", "off", "--place", f"agent-1..4={second}",
+                "--workers", "2", "--keep-runs", "--out", str(out), timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "2 points in" in r.stdout and "ran 2" in r.stdout and f"placed on the cluster at {addr}" in r.stdout
+    rows = read_table(out / "results.parquet")
+    assert sorted(x["law.gamma1"] for x in rows) == [0.003, 0.01] and all(x["status"] == "ok" for x in rows)
+    spec = json.loads((out / "sweep.json").read_text())
+    assert spec["cluster"] == addr and spec["place"] == [f"agent-1..4={second}"]
+    run_ids = set()
+    for row in rows:
+        point = zflock.open_run(row["run_dir"])
+        assert point.mode == "distributed" and point.meta["placement"]["cluster"] == addr
+        procs = json.loads((point.run_dir / "logs" / "processes.json").read_text())
+        assert {procs[f"agent-{i}"]["worker"] for i in range(1, 5)} == {second}  # --place, as zflock run's
+        run_ids.add(point.meta["run_id"])
+        with zflock.run(zflock.load("paper-case-3", overrides=row["overrides"])) as ref:
+            assert sorted(point.arrays) == sorted(ref.arrays)
+            for key in ref.arrays:
+                assert np.array_equal(np.asarray(point.arrays[key]), np.asarray(ref.arrays[key])), key
+            assert point.scenario.digest == ref.scenario.digest == row["digest"]
+            assert row["final_velocity_error"] == ref.summary["final_velocity_error"]  # exactly
+    assert len(run_ids) == 2  # each point its own run (run id, key prefix)
+    assert not any(processes_of(rid) for rid in run_ids)

@@ -287,3 +287,35 @@ def test_the_sweep_figure_names_its_y_axis_with_its_unit(tmp_path, monkeypatch):
                                {"scenario": {"name": "x"}}, [], [])
     assert out is not None and out.exists()
     assert labels[-1] == "max_i ‖q̇_i − q̇_0‖ at the end [m/s]"
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("--cluster", "tcp://127.0.0.1:9"),
+     "--cluster tcp://127.0.0.1:9: places each point's processes on the cluster's workers"),
+    (("--cluster", "tcp://127.0.0.1:9", "--mode", "inproc"),
+     "use the distributed mode (--mode distributed), not inproc"),
+    (("--cluster", "tcp://127.0.0.1:9", "--mode", "distributed", "--scheduler", "tcp://127.0.0.1:8"),
+     "--cluster tcp://127.0.0.1:9: places each point's processes on that cluster's workers, the points' "
+     "orchestrators running here; not together with the scheduler tcp://127.0.0.1:8"),
+    (("--cluster", "tcp://127.0.0.1:9", "--mode", "distributed"), "--cluster tcp://127.0.0.1:9: the connection to "
+                                                                  "the scheduler is tcp://, not TLS"),
+    (("--place", "plant=127.0.0.1", "--mode", "distributed"), "--place plant=127.0.0.1: places a point's processes "
+                                                              "on a cluster's workers: give the cluster too"),
+    (("--security", "off"), "security off (--security off): the Zenoh of distributed points"),
+])
+def test_a_sweep_on_a_cluster_is_refused_in_one_line_where_it_does_not_fit(tmp_path, args, needle):
+    r = zflock_cli("sweep", "paper-case-3", "--grid", "law.gamma1=0.003,0.01", *args, "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_the_api_refuses_a_cluster_with_another_mode_or_a_scheduler(tmp_path):
+    from zflock.errors import UsageError
+
+    for kw in ({}, {"mode": "distributed", "scheduler": "tcp://127.0.0.1:8"}):
+        with pytest.raises(UsageError) as exc:
+            zflock.sweep("paper-case-3", {"law.gamma1": [0.01]}, out=tmp_path / "x", cluster="tcp://127.0.0.1:9",
+                         security=False, **kw)
+        assert exc.value.param == "cluster" and str(exc.value).startswith("cluster = 'tcp://127.0.0.1:9': ")
+    assert not (tmp_path / "x").exists()

@@ -134,6 +134,7 @@ class Point:
     overrides: list[str]
     digest: str
     random: bool
+    n_followers: int = 0
 
     def label(self) -> str:
         return " ".join(f"{k}={json.dumps(v)}" for k, v in self.values.items())
@@ -177,7 +178,8 @@ def make_points(raw: dict, axes: list[Axis], base_set: list[str], tail: list[str
                 raise UsageError(f"grid point {label}: {exc}", param="grid") from exc  # .__cause__: the field
         if not sc.network.random:  # e.g. drop_probability = 0: every seed is the same run
             n_fixed += 1
-            points.append(Point({**values, SEED_FIELD: 0} if seeded else values, texts, sc.digest, False))
+            points.append(Point({**values, SEED_FIELD: 0} if seeded else values, texts, sc.digest, False,
+                                sc.n_followers))
             continue
         s0 = 0 if seeded else sc.network.seed
         for seed in range(s0, s0 + seeds):
@@ -186,7 +188,7 @@ def make_points(raw: dict, axes: list[Axis], base_set: list[str], tail: list[str
                 sc = _load_point(raw, texts_r)
             except ScenarioError as exc:
                 raise UsageError(f"grid point {label} {SEED_FIELD}={seed}: {exc}", param="grid") from exc
-            points.append(Point({**values, SEED_FIELD: seed}, texts_r, sc.digest, True))
+            points.append(Point({**values, SEED_FIELD: seed}, texts_r, sc.digest, True, sc.n_followers))
     if seeds > 1 and n_fixed:
         total = n_fixed + (len(points) - n_fixed) // seeds
         if n_fixed == total:
@@ -289,7 +291,8 @@ def run_point(task: dict) -> dict:
         if sc.digest != task["digest"]:
             raise RunError(f"this worker resolves the point to scenario {sc.digest}, the client to {task['digest']} "
                            "(another zflock version on the worker?)")
-        with api.run(sc, task["mode"], task["out"], overwrite=True, figures=task["figures"]) as res:
+        with api.run(sc, task["mode"], task["out"], overwrite=True, figures=task["figures"],
+                     **task.get("options", {})) as res:
             summary = res.summary
     except api.RunInterrupted as exc:
         summary = exc.result.summary
@@ -390,6 +393,7 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
           seeds: int = 1, workers: int | None = None, duration_s: float | None = None, dt_s: float | None = None,
           overrides: Mapping[str, Any] | Iterable[str] = (), scheduler: str | None = None, mode: Mode = "inproc",
           keep_runs: bool = False, plot: str = DEFAULT_PLOT, progress: bool = False,
+          cluster: str | None = None, place: Iterable[str] = (), security: bool = True,
           echo=None) -> SweepResult:
     """Run the grid's points (× ``seeds``) on Dask into ``out`` and return the sweep.
 
@@ -399,13 +403,20 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
     ``scheduler`` names an existing cluster; ``keep_runs``: keep each point's run directory
     (with its figures) under ``out/runs/``; ``plot``: the summary field drawn against the
     first grid field; ``progress``: Dask's progress bar on a terminal, else a line per
-    point; ``echo(text)``: where those lines go (default: stdout)."""
+    point; ``echo(text)``: where those lines go (default: stdout).
+
+    ``cluster`` (with ``mode="distributed"``, not with ``scheduler``): each point is a run
+    placed on that Dask cluster's workers (its plant, leader and followers, as ``zflock run
+    --cluster``; ``place`` as ``--place``), the point's orchestrator a subprocess of this
+    one, ``workers`` points at a time; ``security=False``: the points' Zenoh without TLS
+    (``--security off``; needed for a tcp:// scheduler)."""
     from zflock.api import _override_list
 
     _refuse_while_a_worker_starts()
     echo = echo or (lambda text: print(text, flush=True))
     if mode not in MODES:
         raise UsageError.about("mode", "expected 'inproc' or 'distributed'", value=mode)
+    cluster, place, options = _placed_options(cluster, place, security, mode, scheduler)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise UsageError.about("seeds", "need a whole number >= 1", value=seeds)
     workers = (os.cpu_count() or 1) if workers is None else workers
@@ -424,6 +435,8 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
         if ax.field == SEED_FIELD and seeds > 1:
             raise UsageError(f"grid {SEED_FIELD} with seeds={seeds}: choose one way of varying the seed", param="grid")
     points, notes = make_points(raw, axes, base_set, tail, seeds)
+    if cluster is not None:
+        _probe_cluster(cluster, place, points, security)
     out = Path(out)
     identity = {"scenario": str(scenario), "name": raw.get("scenario", {}).get("name"),
                 "base_digest": _base_identity(raw, base_set, tail), "base_overrides": base_set + tail}
@@ -432,7 +445,8 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
         out.mkdir(parents=True, exist_ok=True)
         (out / SWEEP_NAME).write_text(json.dumps({
             **identity, "grid": {ax.field: list(ax.values) for ax in axes}, "seeds": seeds, "mode": mode,
-            "points": len(points), "keep_runs": keep_runs}, indent=2))
+            "points": len(points), "keep_runs": keep_runs,
+            **({"cluster": cluster, "place": place} if cluster is not None else {})}, indent=2))
     except OSError as exc:
         raise UsageError.about("out", f"cannot write the sweep: {exc.strerror or exc}", value=str(out)) from None
     for note in notes:
@@ -448,7 +462,7 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
     failed = 0
     if todo:
         failed = _run_points(todo, raw, out, mode, keep_runs, seed_column, table, workers, scheduler, progress, echo,
-                             plot)
+                             plot, options=options, cluster=cluster)
     rows_by_digest = table.by_digest()
     rows = [rows_by_digest[p.digest] for p in points if p.digest in rows_by_digest]
     figure = None
@@ -466,14 +480,18 @@ def sweep(scenario: str | os.PathLike, grid: Mapping[str, Sequence] | Iterable[s
 
 def _run_points(todo: list[Point], raw: dict, out: Path, mode: str, keep_runs: bool, seed_column: bool,
                 table: SweepTable, workers: int, scheduler: str | None, progress: bool, echo,
-                plot: str = DEFAULT_PLOT) -> int:
-    """Submit the points to Dask, write each row as it comes; returns how many failed."""
-    from distributed import as_completed
-
+                plot: str = DEFAULT_PLOT, options: dict | None = None, cluster: str | None = None) -> int:
+    """Submit the points to Dask (or, placed on ``cluster``, run their orchestrators here),
+    write each row as it comes; returns how many failed."""
     tasks = [{"raw": raw, "overrides": p.overrides, "digest": p.digest, "mode": mode, "head": p.row_head(seed_column),
-              "out": str((out / RUNS_DIR / p.digest).resolve()) if keep_runs else None, "figures": keep_runs}
+              "out": str((out / RUNS_DIR / p.digest).resolve()) if keep_runs else None, "figures": keep_runs,
+              "options": dict(options or {})}
              for p in todo]
     labels = {p.digest: p.label() for p in todo}
+    if cluster is not None:
+        return _run_points_here(tasks, labels, table, workers, cluster, echo, plot)
+    from distributed import as_completed
+
     where = scheduler or f"a local cluster of {workers} worker process{'es' if workers > 1 else ''}"
     echo(f"running {len(todo)} point{'s' if len(todo) > 1 else ''} ({mode}) on {where}")
     client, cluster = _make_client(workers, scheduler)
@@ -540,6 +558,208 @@ def _run_points(todo: list[Point], raw: dict, out: Path, mode: str, keep_runs: b
         client.close()
         if cluster is not None:
             cluster.close()
+    return counts["failed"]
+
+
+# ----------------------------------------------------------------------------- points placed on a cluster
+
+
+def _placed_options(cluster, place, security, mode, scheduler) -> tuple[str | None, list[str], dict]:
+    """Check ``cluster``, ``place`` and ``security`` against the mode and ``scheduler``:
+    (the scheduler's address, the --place texts, the options of each point's run)."""
+    place = [place] if isinstance(place, str) else list(place or ())
+    if not isinstance(security, bool):
+        raise UsageError.about("security", "need True (on) or False (off)", value=security)
+    options: dict = {} if security else {"security": False}
+    if cluster is None:
+        if place:
+            raise UsageError.about("place", "places a point's processes on a cluster's workers: give the cluster "
+                                   "too (--cluster ADDRESS)", value=place[0])
+        if not security and mode != "distributed":
+            raise UsageError("security off (--security off): the Zenoh of distributed points; an in-process "
+                             "point has none (--mode distributed)", param="security")
+        return None, place, options
+    if scheduler is not None:
+        raise UsageError.about("cluster", "places each point's processes on that cluster's workers, the points' "
+                               f"orchestrators running here; not together with the scheduler {scheduler} (whose "
+                               "workers run whole points): choose one", value=cluster)
+    if mode != "distributed":
+        raise UsageError.about("cluster", "places each point's processes on the cluster's workers, so every point "
+                               f"is a distributed run: use the distributed mode (--mode distributed), not {mode}",
+                               value=cluster)
+    from orchestrator.run.distributed.cluster import check_address
+
+    cluster = check_address(cluster, security)  # keys over tcp:// refused here, before anything runs
+    return cluster, place, {**options, "cluster": cluster, "place": place}
+
+
+def _probe_cluster(cluster: str, place: list[str], points: list[Point], security: bool) -> None:
+    """Connect once before any point runs: an unreachable scheduler, a zflock version the
+    workers do not run, or ``place`` that names no process or worker is one error, not
+    every point's row."""
+    from orchestrator.run.distributed.cluster import Cluster, parse_place, plan_placement
+
+    for n in sorted({p.n_followers for p in points}):
+        parse_place(place, n)
+    client = Cluster(cluster, security=security)
+    try:
+        for n in sorted({p.n_followers for p in points}):
+            names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, n + 1)]
+            plan_placement(names, client.workers, place, n)
+    finally:
+        client.close()
+
+
+def _dask_config() -> dict | None:
+    """Dask's configuration in this process (its TLS files, set by ``dask.config.set`` or
+    read from files and variables), for a point's orchestrator subprocess."""
+    try:
+        import dask
+
+        return dict(dask.config.config)
+    except ImportError:  # pragma: no cover - a dependency of zflock
+        return None
+
+
+def _point_main() -> None:
+    """A point's orchestrator, in a subprocess of the sweep: reads its task (a length and a
+    pickle) from stdin, runs it (``run_point``), writes its row (a pickle) to the task's
+    ``row_path``.  stdin closed (the sweep gone) is SIGTERM: the run stops and cleans up."""
+    import pickle
+    import signal
+
+    stdin = sys.stdin.buffer
+    head = stdin.read(8)
+    n = int.from_bytes(head, "big") if len(head) == 8 else 0
+    data = b""
+    while len(data) < n:
+        chunk = stdin.read(n - len(data))
+        if not chunk:
+            sys.exit(1)  # the sweep went before it sent the task
+        data += chunk
+    msg = pickle.loads(data)
+    if msg.get("dask_config") is not None:
+        import dask
+
+        dask.config.update(dask.config.config, msg["dask_config"], priority="new")
+
+    def watch() -> None:
+        while stdin.read(65536):
+            pass
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="zflock-point-stdin", daemon=True).start()
+    row = run_point(msg["task"])
+    tmp = msg["row_path"] + ".tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(row, f)
+    os.replace(tmp, msg["row_path"])
+
+
+def _point_subprocess(task: dict, cfg: dict | None, procs: dict, lock: threading.Lock,
+                      stopping: threading.Event) -> dict | None:
+    """Run one point's orchestrator as a subprocess (``_point_main``) and return its row
+    (None: the sweep was interrupted before it started)."""
+    import pickle
+    import subprocess
+    import tempfile
+
+    fd, row_path = tempfile.mkstemp(prefix="zflock-point-", suffix=".row")
+    os.close(fd)
+    os.unlink(row_path)
+    payload = pickle.dumps({"task": task, "dask_config": cfg, "row_path": row_path})
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    key = task["digest"]
+    err = b""
+    try:
+        with lock:
+            if stopping.is_set():
+                return None
+            p = subprocess.Popen([sys.executable, "-c", "from zflock.sweeps import _point_main; _point_main()"],
+                                 stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                 start_new_session=True, env=env)  # Ctrl-C reaches it from the sweep, as SIGTERM
+            procs[key] = p
+        try:
+            p.stdin.write(len(payload).to_bytes(8, "big") + payload)
+            p.stdin.flush()
+        except (BrokenPipeError, OSError):
+            pass
+        err = p.stderr.read()
+        p.wait()
+        try:
+            p.stdin.close()
+        except OSError:
+            pass
+        try:
+            with open(row_path, "rb") as f:
+                return pickle.load(f)
+        except (OSError, EOFError, pickle.UnpicklingError):
+            lines = [ln for ln in err.decode(errors="replace").splitlines() if ln.strip()]
+            why = lines[-1].strip() if lines else "no output"
+            return {**task["head"], "status": "error",
+                    "error": f"the point's orchestrator ended with status {p.returncode} and no row: {why}",
+                    "digest": task["digest"], "overrides": task["overrides"], "run_dir": task["out"]}
+    finally:
+        with lock:
+            procs.pop(key, None)
+        for path in (row_path, row_path + ".tmp"):
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
+
+
+def _run_points_here(tasks: list[dict], labels: dict, table: SweepTable, workers: int, cluster: str, echo,
+                     plot: str) -> int:
+    """Each point a run placed on ``cluster``, its orchestrator a subprocess of this one
+    (its own run id, Dask client and Zenoh session), ``workers`` at a time; returns how
+    many failed.  Ctrl-C stops the running points (SIGTERM: each cleans up its placed
+    processes) and writes none of them."""
+    import concurrent.futures as cf
+    import signal
+
+    n = min(workers, len(tasks))
+    echo(f"running {len(tasks)} point{'s' if len(tasks) > 1 else ''} (distributed) placed on the cluster at "
+         f"{cluster}, {n} at a time from this host")
+    cfg = _dask_config()
+    lock = threading.Lock()
+    stopping = threading.Event()
+    procs: dict = {}
+    counts = {"done": 0, "failed": 0}
+    t0 = time.monotonic()
+    pool = cf.ThreadPoolExecutor(max_workers=n, thread_name_prefix="zflock-sweep-point")
+    futures = [pool.submit(_point_subprocess, t, cfg, procs, lock, stopping) for t in tasks]
+    try:
+        for fut in cf.as_completed(futures):
+            row = fut.result()
+            if row is None or stopping.is_set():
+                continue
+            table.add(row)
+            counts["done"] += 1
+            ok = row.get("status") == "ok"
+            counts["failed"] += not ok
+            what = (f"{plot} {row[plot]:.4g}" if ok and _is_number(row.get(plot))
+                    else f"{row.get('status')}: {row.get('error')}")
+            echo(f"point {counts['done']}/{len(tasks)} ({labels[row['digest']]}): {what}  "
+                 f"[{time.monotonic() - t0:.0f} s]")
+    except KeyboardInterrupt:
+        with lock:
+            stopping.set()
+            for p in procs.values():
+                try:
+                    p.send_signal(signal.SIGTERM)
+                except (ProcessLookupError, OSError):
+                    pass
+        for fut in futures:
+            fut.cancel()
+        pool.shutdown(wait=True)  # each running point ends its run and its placed processes
+        echo(f"interrupted: {counts['done']} of {len(tasks)} points were written to {table.path}; "
+             "the same command resumes the sweep")
+        raise
+    finally:
+        pool.shutdown(wait=True)
     return counts["failed"]
 
 

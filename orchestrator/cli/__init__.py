@@ -6,6 +6,7 @@
                       second, + and - double and halve the pace: orchestrator/run/console.py)
     zflock scenarios                  list the shipped scenarios
     zflock sweep SCENARIO --grid F=V1,V2 [--grid ...] [--seeds K] [--workers W] --out DIR
+                 [--mode distributed --cluster ADDRESS [--place ROLE=HOST ...]]
                                       a grid of runs on Dask into one table (results.parquet)
     zflock check SCENARIO [--strict]  validate; graph at t = 0, λmin(H(0)), the theorem's assumptions
     zflock view RUN_DIR               replay a finished run into Rerun
@@ -155,6 +156,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an existing Dask scheduler, e.g. tcp://HOST:8786, instead of a local cluster")
     p.add_argument("--mode", choices=("inproc", "distributed"), default="inproc",
                    help="run each point in-process (default) or as a distributed run")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="with --mode distributed: place each point's plant, leader and followers on the workers of "
+                        "this Dask scheduler, as `zflock run --cluster` (tls://HOST:8786; tcp:// only with "
+                        "--security off); the points' orchestrators run here, --workers at a time (docs/cluster.md)")
+    p.add_argument("--place", action="append", default=[], metavar="ROLE=WORKER_OR_HOST",
+                   help="with --cluster: where a point's process runs, as `zflock run --place` (repeatable)")
+    from zflock.net.cliargs import add_security_argument
+
+    add_security_argument(p)
     p.add_argument("--keep-runs", action="store_true",
                    help="keep each point's run directory (DIR/runs/<digest>/, with figures)")
     p.add_argument("--plot", default="final_velocity_error", metavar="FIELD",
@@ -264,6 +274,7 @@ def cmd_sweep(args) -> int:
     res = sweep(args.scenario, args.grid, out=args.out, seeds=args.seeds, workers=args.workers,
                 duration_s=args.duration, dt_s=args.dt, overrides=args.overrides, scheduler=args.scheduler,
                 mode=args.mode, keep_runs=args.keep_runs, plot=args.plot, progress=not args.quiet,
+                cluster=args.cluster, place=args.place, security=args.security == "on",
                 echo=(lambda text: None) if args.quiet else None)
     if res.rows and not args.quiet:
         _print_sweep_rows(res.rows, [_grid_field(g) for g in args.grid], args.plot)
