@@ -348,3 +348,49 @@ def test_a_sweep_placed_on_the_cluster_equals_its_single_runs(tmp_path, tcp_clus
             assert row["final_velocity_error"] == ref.summary["final_velocity_error"]  # exactly
     assert len(run_ids) == 2  # each point its own run (run id, key prefix)
     assert not any(processes_of(rid) for rid in run_ids)
+
+
+def test_a_secured_sweep_placed_over_tls_takes_dask_s_settings_of_the_caller(tmp_path, tls_cluster, monkeypatch):
+    """The API's sweep under ``dask.config.set`` (the client's TLS files, nothing in the
+    environment): each point's orchestrator, a subprocess, gets the caller's Dask settings."""
+    import dask
+
+    import zflock
+
+    cl, files = tls_cluster
+    for k in [k for k in os.environ if k.startswith("DASK_")]:
+        monkeypatch.delenv(k)  # the settings come from dask.config.set alone
+    with dask.config.set(dask_client_config(files)):
+        res = zflock.sweep("paper-case-3", {"law.gamma1": [0.01]}, mode="distributed", cluster=cl.scheduler_address,
+                           keep_runs=True, out=tmp_path / "s", duration_s=0.2, workers=1, echo=lambda _t: None)
+    assert res.ok and res.ran == 1, res.rows
+    point = zflock.open_run(res.rows[0]["run_dir"])
+    procs = json.loads((point.run_dir / "logs" / "processes.json").read_text())
+    assert "--tls-dir" in procs["plant"]["cmd"]
+    assert not _key_dirs(point.meta["run_id"])
+    cmp = compare_runs(point.run_dir, inproc_run(point.scenario, tmp_path / "ref"))
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+
+
+def test_an_interrupted_placed_sweep_stops_its_points_and_writes_none(tmp_path, tcp_cluster):
+    out = tmp_path / "sweep"
+    p = subprocess.Popen([sys.executable, "-m", "orchestrator", "sweep", "paper-case-3", "--duration", "60", "--grid",
+                          "law.gamma1=0.003,0.01,0.02", "--mode", "distributed", "--cluster",
+                          tcp_cluster.scheduler_address, "--security", "off", "--workers", "2", "--keep-runs",
+                          "--out", str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: len(glob.glob(f"{out}/runs/*/logs/events.log")) == 2 and all(
+            "starting" in Path(e).read_text() for e in glob.glob(f"{out}/runs/*/logs/events.log")), 120,
+            "two points to start their rounds")
+        rids = [json.loads(Path(m).read_text())["run_id"] for m in glob.glob(f"{out}/runs/*/meta.json")]
+        assert len(rids) == 2 and all(processes_of(r) for r in rids)
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130, stderr
+    assert "interrupted: 0 of 3 points were written" in stdout
+    assert not (out / "results.parquet").exists() and len(glob.glob(f"{out}/runs/*")) == 2  # the third never began
+    _wait_for(lambda: not any(processes_of(r) for r in rids), 20, "the points' processes to end")
