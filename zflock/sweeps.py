@@ -11,8 +11,10 @@ run directory.  A point is the run ``zflock run`` with the same --set texts woul
 bit for bit; points are named by their resolved scenario's digest, so the same command
 after an interruption runs only what is missing.  Points run on a loopback
 ``distributed.LocalCluster`` with Dask's temporary TLS credentials, or on the cluster at
-``scheduler``.  Seeds, resuming, the table's columns and clusters: docs/api.md,
-"zflock.sweep".
+``scheduler``; or, with ``mode="distributed"`` and ``cluster``, each point is a run placed
+on that cluster's workers (as ``zflock run --cluster``) whose orchestrator is a subprocess
+here (docs/cluster.md, "Sweeps placed on a cluster").  Seeds, resuming, the table's
+columns and clusters: docs/api.md, "zflock.sweep".
 """
 from __future__ import annotations
 
