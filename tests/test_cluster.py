@@ -5,7 +5,8 @@ On one host: a ``distributed.LocalCluster`` of worker processes on loopback, pla
 with ``--security off`` and tls:// (a test CA of our own for Dask, the run's own CA for
 Zenoh); the placed run equals the in-process run bit for bit.  Refusals: keys over tcp://,
 bad --place input, a zflock version the workers do not run.  Failures: a worker killed
-mid-run loses its follower (drift goes on, abort names the host); the orchestrator killed
+mid-run loses its follower (drift goes on, abort names the host, restart starts it again
+on the other worker and it rejoins); the orchestrator killed
 leaves no process and no key behind.  Across hosts: a scheduler and a worker in one network
 namespace, the orchestrator in another (as tests/test_multihost.py; skipped without root).
 """
@@ -21,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cluster_helpers import dask_client_config, dask_client_env, dask_security, dask_tls_files
@@ -203,6 +205,53 @@ def test_a_worker_lost_mid_run_loses_its_follower(tmp_path, run_ids, policy):
             # the end is not held up by the worker that is gone (waiting on its task would take
             # Dask's own timeouts, minutes); a bound far above a loaded machine's few seconds
             assert time.monotonic() - t_killed[0] < 60
+    finally:
+        cl.close()
+
+
+def test_a_worker_lost_mid_run_under_restart_starts_its_follower_again_on_a_live_worker(tmp_path, run_ids):
+    """runtime.on_follower_loss = "restart": agent-3's worker killed mid-run; agent-3 is
+    started again on the other worker (its bundle sent again, --rejoin), rejoins with a
+    fresh controller and answers to the end; the run finishes "ok_with_faults" with the
+    outage closed, as a local restart (tests/test_outages.py)."""
+    from orchestrator.run.runner import summarise_run
+    from zflock.store import open_run, read_records
+
+    cl = _cluster()
+    try:
+        w1, w2 = sorted(w.worker_address for w in cl.workers.values())
+        # 1500 rounds at 2 × real time: the restart (back-off, a fresh interpreter on the
+        # worker, the rejoin) comes well before the end
+        sc = load("paper-case-1", duration_s=30.0, dt_s=0.02,
+                  overrides=["runtime.on_follower_loss=restart", "runtime.restart_backoff_s=0.2"])
+        on_round, done = _kill_worker_at(cl, w2, 40)
+        rid = run_ids("clrestart")
+        run_dir = tmp_path / "run"
+        res = distributed_run(sc, run_dir, rid, cluster=cl.scheduler_address, security=False,
+                              place=[f"plant={w1}", f"leader={w1}", f"agent-1..2={w1}", f"agent-4={w1}",
+                                     f"agent-3={w2}"], on_round=on_round, pace=2.0)
+        assert done, "the worker was never killed"
+        assert res.error is None and res.rounds == sc.rounds, res.error
+        (outage,) = res.outages
+        k, k2 = outage["from_round"], outage["to_round"]
+        assert outage["follower"] == 3 and k2 is not None and k < k2 < sc.rounds, outage
+        assert res.restarts == {"agent-3": 1} and res.exit_codes["agent-3"] == 0  # the new process ran to the end
+        summary = summarise_run(open_run(run_dir), sc, "distributed", res.wall_s, res.error,
+                                run_faults={"outages": res.outages, "restarts": res.restarts})
+        assert summary["status"] == "ok_with_faults", summary["status"]
+        recs = read_records(run_dir)
+        ans = np.stack([np.asarray(r["answered"]) for r in recs if not r["final"]])
+        assert not ans[k:k2, 2].any() and ans[k2:].all() and ans[:k].all()
+        procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+        assert procs["agent-3"]["worker"] == w1 and procs["agent-3"]["pid"], procs["agent-3"]  # where it runs now
+        (before,) = procs["agent-3"]["before"]
+        assert before["worker"] == w2 and "left the cluster" in before["lost"], before
+        events = (run_dir / "logs" / "events.log").read_text()
+        assert "agent-3 lost: its worker" in events, events[-3000:]
+        assert f"started agent-3 again on host 127.0.0.1 (worker {w1})" in events, events[-3000:]
+        assert f"agent-3 rejoined: it answers from round {k2}" in events, events[-3000:]
+        assert "not started again" not in events
+        assert (run_dir / "logs" / "agent-3.err").is_file()  # the new process's stderr came back
     finally:
         cl.close()
 

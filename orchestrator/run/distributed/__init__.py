@@ -19,6 +19,7 @@ session and the run itself touches Zenoh.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import queue
 import signal
@@ -244,10 +245,7 @@ class DistributedRun:
             self.last_error[sender] = ev.text
         st = ev.stats or {}
         if sender == "plant" and ev.kind == "log" and "outage" in st:
-            self.procs.on_outage(st["outage"])
-            if self.placed is not None and self.sc.runtime.on_follower_loss == "restart":
-                self._log_line("orchestrator", "warning", "a follower placed on a cluster is not started again "
-                               "(restart of placed processes is not built yet): it drifts with u = 0")
+            self.procs.on_outage(st["outage"])  # (a placed follower: started again on a live worker)
         if sender == "plant" and ev.kind == "log" and ("paused" in st or "pace" in st):
             self.steer.on_plant(st)
             if "paused" in st:
@@ -428,6 +426,9 @@ class DistributedRun:
         self.placed = start_placed(self.cluster, self.plan, self.run_id, self.run_dir / "logs", self.net, specs,
                                    scenario=self.scenario_path.read_bytes(),
                                    timeout_s=float(self.sc.runtime.startup_timeout_s), log_line=self._log_line)
+        for name in self.placed.procs:
+            if name.startswith("agent-"):
+                self.procs.elsewhere[name] = functools.partial(self.placed.restart, name)
         plant_eps, my_eps = self.net.children()[2:]
         self._log_line("orchestrator", "info", f"{len(specs)} processes started on the cluster's workers "
                        f"(plant at {', '.join(plant_eps)}, orchestrator at {', '.join(my_eps)})")

@@ -80,6 +80,9 @@ class Children:
         self._due: dict[int, float] = {}  # follower -> when to start it again
         self._done: dict[int, int] = {}  # follower -> restarts so far
         self._private: list[Path] = []  # key files the fork server removes if the orchestrator dies
+        # follower name -> starts it again elsewhere (a follower placed on a cluster: cluster.py
+        # PlacedProcesses.restart), given the restart's number; returns where it runs now
+        self.elsewhere: dict[str, Callable[[int], str]] = {}
 
     @property
     def logs(self) -> Path:
@@ -152,7 +155,7 @@ class Children:
             return
         i = outage.get("follower")
         name = f"agent-{i}"
-        if type(i) is not int or name not in self._launch_args or i in self._due:
+        if type(i) is not int or (name not in self._launch_args and name not in self.elsewhere) or i in self._due:
             return
         done = self._done.get(i, 0)
         rt = self.runtime
@@ -178,6 +181,9 @@ class Children:
         for i in [i for i, t in self._due.items() if t <= now]:
             del self._due[i]
             name = f"agent-{i}"
+            if name in self.elsewhere:
+                self._restart_elsewhere(i, name)
+                continue
             old = self.procs.get(name)
             if old is not None:
                 signal_groups([old.popen], signal.SIGKILL, 2.0)
@@ -198,6 +204,17 @@ class Children:
             self.write_processes_json()
             self.log_line("orchestrator", "info", f"started {name} again (pid {self.procs[name].pid}, "
                           f"--rejoin; restart {n} of {self.runtime.restart_attempts})")
+
+    def _restart_elsewhere(self, i: int, name: str) -> None:
+        n = self._done[i] = self._done.get(i, 0) + 1
+        try:
+            where = self.elsewhere[name](n)
+        except Exception as exc:  # noqa: BLE001 - the cluster's error (no live worker, its scheduler gone): it drifts
+            self.log_line("orchestrator", "error", f"cannot start {name} again: {exc}; it drifts")
+            return
+        self.restarts[name] = n
+        self.log_line("orchestrator", "info", f"started {name} again on {where}: --rejoin, restart {n} of "
+                      f"{self.runtime.restart_attempts}")
 
     # ------------------------------------------------------------------ watching
 

@@ -12,7 +12,10 @@ RUN/logs/ as a local child's.  The task's directory goes when the process ends.
     Cluster          the client: address checked (keys only over tls://), versions
                      compared, workers listed, placement planned (round-robin, --place)
     PlacedProcesses  the tasks of one run: launched, their pids, watched (a worker that
-                     leaves the cluster loses its processes), stopped, their logs written
+                     leaves the cluster loses its processes), a lost follower started
+                     again on a live worker (``restart``, under on_follower_loss =
+                     "restart": the same files sent again, ``--rejoin``), stopped, their
+                     logs written
 
 The Dask client takes its TLS settings (``distributed.comm.tls.*``) from Dask's own
 configuration, as any Dask client does.  No Zenoh here, and nothing of the math.
@@ -248,6 +251,12 @@ class Cluster:
     def live_workers(self) -> set[str]:
         return set(self.client.scheduler_info(n_workers=-1)["workers"])
 
+    def live_slots(self) -> dict[str, Slot]:
+        """The workers the scheduler lists now: address → Slot."""
+        workers = self.client.scheduler_info(n_workers=-1)["workers"]
+        return {addr: Slot(addr, info.get("host") or worker_host(addr), str(info.get("name", addr)))
+                for addr, info in sorted(workers.items())}
+
     def close(self) -> None:
         try:
             self.client.close(timeout=5)
@@ -305,6 +314,7 @@ def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[byt
     t0 = time.time()
     tmp = Path(tempfile.mkdtemp(prefix=f"zflock-{run_id[:40]}-{name}-", dir=_private_base()))
     ended_by = "exit"
+    entry = None
     try:
         os.chmod(tmp, 0o700)
         for fname, (data, mode) in files.items():
@@ -316,7 +326,7 @@ def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[byt
                                  env=child_env(ZenohOptions(tuned=tuned)), start_new_session=True, close_fds=True,
                                  preexec_fn=_die_with_parent)
         stop = threading.Event()
-        _LIVE[(run_id, name)] = {"pid": p.pid, "stop": stop}
+        entry = _LIVE[(run_id, name)] = {"pid": p.pid, "stop": stop}
         status = ru = None
         term_at = None
         while status is None:
@@ -339,7 +349,8 @@ def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[byt
                 "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mb": ru.ru_maxrss / 1024.0,
                 "wall_s": time.time() - t0}
     finally:
-        _LIVE.pop((run_id, name), None)
+        if _LIVE.get((run_id, name)) is entry:  # (a process of the same name started again here is not ours)
+            del _LIVE[(run_id, name)]
         shutil.rmtree(tmp, ignore_errors=True)  # the key with it
 
 
@@ -379,6 +390,10 @@ class Placed:
     lost: str | None = None  # why the process is gone without a result (its worker left)
     logged: bool = False
     extra: dict = field(default_factory=dict)
+    log_name: str = ""  # its logs' name in RUN/logs (``name``; ``name.N`` for a process started again since)
+
+    def __post_init__(self):
+        self.log_name = self.log_name or self.name
 
 
 class PlacedProcesses:
@@ -389,7 +404,10 @@ class PlacedProcesses:
                  log_line: Callable[[str, str, str], None]):
         self.cluster, self.plan, self.run_id, self.logs = cluster, plan, run_id, Path(logs)
         self.log_line = log_line
-        self.procs: dict[str, Placed] = {}
+        self.procs: dict[str, Placed] = {}  # the current process of each name
+        self.retired: list[Placed] = []  # the lost processes of followers started again
+        self._specs: dict[str, tuple] = {}  # name -> (argv, files, tuned): to start it again
+        self._rr = 0  # the round-robin over live workers of the processes started again
         self._next_watch = 0.0
 
     @property
@@ -400,14 +418,9 @@ class PlacedProcesses:
                timeout_s: float = 30.0) -> None:
         """Submit one task per ``(name, argv, files, tuned)``, then wait (up to
         ``timeout_s``) until each has its process's pid or has ended."""
-        from orchestrator.run.distributed.cluster import run_role  # (by reference: the worker imports it)
-
         for name, argv, files, tuned in specs:
-            slot = self.plan[name]
-            fut = self.client.submit(run_role, self.run_id, name, argv, files, tuned,
-                                     key=f"zflock-{self.run_id}-{name}", workers=[slot.worker],
-                                     allow_other_workers=False, pure=False, retries=0)
-            self.procs[name] = Placed(name, slot, fut, ["python", "-m", *argv])
+            self._specs[name] = (argv, files, tuned)
+            self._submit(name, self.plan[name], argv, f"zflock-{self.run_id}-{name}")
         deadline = time.monotonic() + timeout_s
         workers = sorted({p.slot.worker for p in self.procs.values()})
         while time.monotonic() < deadline:
@@ -425,6 +438,66 @@ class PlacedProcesses:
             time.sleep(0.05)
         self.write_processes_json()
 
+    def _submit(self, name: str, slot: Slot, argv: list[str], key: str) -> Placed:
+        from orchestrator.run.distributed.cluster import run_role  # (by reference: the worker imports it)
+
+        _, files, tuned = self._specs[name]
+        fut = self.client.submit(run_role, self.run_id, name, argv, files, tuned, key=key, workers=[slot.worker],
+                                 allow_other_workers=False, pure=False, retries=0)
+        p = self.procs[name] = Placed(name, slot, fut, ["python", "-m", *argv])
+        return p
+
+    def restart(self, name: str, n: int) -> str:
+        """Start follower ``name`` again (its ``n``-th restart) with ``--rejoin``, on the next
+        live worker round-robin — not the one it was lost with, while another is live —
+        with its files (scenario, bundle) sent again; the old process, if its task still
+        runs (frozen, or its worker not yet seen gone), cancelled: its task kills it.  Its
+        logs so far are kept as ``name.N-1.out|err``.  Returns where it runs now; raises
+        RunError when no worker is live."""
+        self.tick(force=True)
+        old = self.procs[name]
+        if not old.future.done():
+            old.future.cancel()
+            old.lost = old.lost or "started again elsewhere: its task cancelled"
+        try:
+            live = self.cluster.live_slots()
+        except Exception as exc:  # noqa: BLE001 - the scheduler unreachable
+            raise RunError.about("cluster", f"cannot list the workers: {type(exc).__name__}: {exc}") from None
+        candidates = [s for a, s in live.items() if a != old.slot.worker] or list(live.values())
+        if not candidates:
+            raise RunError.about("cluster", "no worker is live")
+        slot = candidates[self._rr % len(candidates)]
+        self._rr += 1
+        old.log_name = f"{name}.{n - 1}"
+        for suffix in ("out", "err"):  # what it already wrote back (a process that exited), renamed
+            path = self.logs / f"{name}.{suffix}"
+            if path.exists():
+                path.replace(self.logs / f"{old.log_name}.{suffix}")
+        self.retired.append(old)
+        argv = self._specs[name][0]
+        argv = argv if "--rejoin" in argv else [argv[0], "--rejoin", *argv[1:]]
+        self._submit(name, slot, argv, f"zflock-{self.run_id}-{name}-restart-{n}")
+        self.write_processes_json()
+        return slot.text()
+
+    def _learn_pids(self) -> None:
+        """The pids of processes started again (asked of their workers, without waiting)."""
+        waiting = [p for p in self.procs.values() if p.pid is None and not p.future.done() and p.lost is None]
+        if not waiting:
+            return
+        try:
+            live = self.client.run(live_roles, self.run_id, workers=sorted({p.slot.worker for p in waiting}),
+                                   on_error="return")
+        except Exception:  # noqa: BLE001 - a worker gone: tick() finds it
+            return
+        learnt = False
+        for p in waiting:
+            got = live.get(p.slot.worker)
+            if isinstance(got, dict) and got.get(p.name):
+                p.pid, learnt = got[p.name], True
+        if learnt:
+            self.write_processes_json()
+
     # ------------------------------------------------------------------ watching
 
     def _collect(self, p: Placed) -> None:
@@ -440,7 +513,7 @@ class PlacedProcesses:
         p.pid = p.result.get("pid", p.pid)
         for suffix, data in (("out", p.result.get("stdout", b"")), ("err", p.result.get("stderr", b""))):
             try:
-                (self.logs / f"{p.name}.{suffix}").write_bytes(data)
+                (self.logs / f"{p.log_name}.{suffix}").write_bytes(data)
             except OSError:
                 pass
 
@@ -451,8 +524,9 @@ class PlacedProcesses:
         if now < self._next_watch and not force:
             return
         self._next_watch = now + WATCH_EVERY_S
-        for p in self.procs.values():
+        for p in [*self.procs.values(), *self.retired]:
             self._collect(p)
+        self._learn_pids()
         try:
             live = self.cluster.live_workers()
         except Exception:  # noqa: BLE001 - the scheduler itself unreachable: the processes may run on
@@ -498,6 +572,11 @@ class PlacedProcesses:
                 out[n]["exit"] = p.result["returncode"]
             if p.lost:
                 out[n]["lost"] = p.lost
+        for p in self.retired:  # the processes of followers started again, oldest first
+            out[p.name].setdefault("before", []).append(
+                {"pid": p.pid, "host": p.slot.host, "worker": p.slot.worker, "logs": p.log_name,
+                 **({"exit": p.result["returncode"]} if p.result is not None else {}),
+                 **({"lost": p.lost} if p.lost else {})})
         return out
 
     def write_processes_json(self) -> None:
@@ -533,7 +612,7 @@ class PlacedProcesses:
             deadline = time.monotonic() + STOP_GRACE_S + 5.0
             while pending() and time.monotonic() < deadline:
                 time.sleep(0.05)
-        for p in self.procs.values():
+        for p in [*self.procs.values(), *self.retired]:
             if not p.future.done():
                 p.future.cancel()  # the task sees it (``_abandoned``) and kills its process
                 p.lost = p.lost or "its task did not end: cancelled"
