@@ -256,6 +256,74 @@ def test_a_worker_lost_mid_run_under_restart_starts_its_follower_again_on_a_live
         cl.close()
 
 
+class _FakeFuture:
+    def __init__(self):
+        self.cancelled = False
+
+    def done(self):
+        return self.cancelled
+
+    def cancel(self):
+        self.cancelled = True
+
+    def result(self, timeout=None):
+        raise RuntimeError("cancelled")
+
+
+class _FakeCluster:
+    """The client side PlacedProcesses uses, without Dask: workers that come and go."""
+
+    def __init__(self, workers):
+        from orchestrator.run.distributed.cluster import Slot
+
+        self.slots = {w: Slot(w, "127.0.0.1", w) for w in workers}
+        self.submitted = []
+        self.client = self
+
+    def live_slots(self):
+        return dict(sorted(self.slots.items()))
+
+    def live_workers(self):
+        return set(self.slots)
+
+    def submit(self, fn, run_id, name, argv, files, tuned, *, key, workers, **kw):
+        self.submitted.append((name, argv, files, key, workers))
+        return _FakeFuture()
+
+    def run(self, fn, *a, workers=(), **kw):
+        return {}
+
+
+def test_a_placed_restart_goes_round_robin_over_the_live_workers_and_not_the_dead_one(tmp_path):
+    """PlacedProcesses.restart: the next live worker but the one the follower was lost with
+    (round-robin), the same files again with --rejoin, a new task key, the earlier process
+    under 'before' in processes.json; no live worker: RunError (the follower drifts)."""
+    from orchestrator.run.distributed.cluster import PlacedProcesses
+    from zflock.errors import RunError
+
+    fake = _FakeCluster(["tcp://a:1", "tcp://b:1", "tcp://c:1"])
+    lines = []
+    placed = PlacedProcesses(fake, {"agent-1": fake.slots["tcp://b:1"]}, "zt-rr", tmp_path,
+                             log_line=lambda *a: lines.append(a))
+    files = {"agent-1.key": (b"k", 0o600)}
+    placed.launch([("agent-1", ["agent", "--run", "zt-rr", "--id", "1"], files, False)], timeout_s=0.1)
+    del fake.slots["tcp://b:1"]  # its worker dies
+    placed.tick(force=True)
+    assert placed.procs["agent-1"].lost and lines and "left the cluster" in lines[-1][2]
+    assert placed.restart("agent-1", 1) == "host 127.0.0.1 (worker tcp://a:1)"
+    name, argv, sent, key, workers = fake.submitted[-1]
+    assert argv == ["agent", "--rejoin", "--run", "zt-rr", "--id", "1"] and sent == files
+    assert key == "zflock-zt-rr-agent-1-restart-1" and workers == ["tcp://a:1"]
+    fake.slots["tcp://b:1"] = fake.slots["tcp://a:1"].__class__("tcp://b:1", "127.0.0.1", "tcp://b:1")  # back
+    assert placed.restart("agent-1", 2).endswith("(worker tcp://c:1)")  # round-robin, never where it runs now
+    procs = json.loads((tmp_path / "processes.json").read_text())
+    assert procs["agent-1"]["worker"] == "tcp://c:1"
+    assert [b["worker"] for b in procs["agent-1"]["before"]] == ["tcp://b:1", "tcp://a:1"]
+    fake.slots.clear()
+    with pytest.raises(RunError, match="no worker is live"):
+        placed.restart("agent-1", 3)
+
+
 def test_the_orchestrator_killed_leaves_no_process_and_no_key(tmp_path, run_ids, tls_cluster):
     cl, files = tls_cluster
     rid = run_ids("clkill")
