@@ -5,7 +5,8 @@ On one host: a ``distributed.LocalCluster`` of worker processes on loopback, pla
 with ``--security off`` and tls:// (a test CA of our own for Dask, the run's own CA for
 Zenoh); the placed run equals the in-process run bit for bit.  Refusals: keys over tcp://,
 bad --place input, a zflock version the workers do not run.  Failures: a worker killed
-mid-run loses its follower (drift goes on, abort names the host); the orchestrator killed
+mid-run loses its follower (drift goes on, abort names the host, restart starts it again
+on the other worker and it rejoins); the orchestrator killed
 leaves no process and no key behind.  Across hosts: a scheduler and a worker in one network
 namespace, the orchestrator in another (as tests/test_multihost.py; skipped without root).
 """
@@ -21,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cluster_helpers import dask_client_config, dask_client_env, dask_security, dask_tls_files
@@ -205,6 +207,121 @@ def test_a_worker_lost_mid_run_loses_its_follower(tmp_path, run_ids, policy):
             assert time.monotonic() - t_killed[0] < 60
     finally:
         cl.close()
+
+
+def test_a_worker_lost_mid_run_under_restart_starts_its_follower_again_on_a_live_worker(tmp_path, run_ids):
+    """runtime.on_follower_loss = "restart": agent-3's worker killed mid-run; agent-3 is
+    started again on the other worker (its bundle sent again, --rejoin), rejoins with a
+    fresh controller and answers to the end; the run finishes "ok_with_faults" with the
+    outage closed, as a local restart (tests/test_outages.py)."""
+    from orchestrator.run.runner import summarise_run
+    from zflock.store import open_run, read_records
+
+    cl = _cluster()
+    try:
+        w1, w2 = sorted(w.worker_address for w in cl.workers.values())
+        # 1500 rounds at 2 × real time: the restart (back-off, a fresh interpreter on the
+        # worker, the rejoin) comes well before the end
+        sc = load("paper-case-1", duration_s=30.0, dt_s=0.02,
+                  overrides=["runtime.on_follower_loss=restart", "runtime.restart_backoff_s=0.2"])
+        on_round, done = _kill_worker_at(cl, w2, 40)
+        rid = run_ids("clrestart")
+        run_dir = tmp_path / "run"
+        res = distributed_run(sc, run_dir, rid, cluster=cl.scheduler_address, security=False,
+                              place=[f"plant={w1}", f"leader={w1}", f"agent-1..2={w1}", f"agent-4={w1}",
+                                     f"agent-3={w2}"], on_round=on_round, pace=2.0)
+        assert done, "the worker was never killed"
+        assert res.error is None and res.rounds == sc.rounds, res.error
+        (outage,) = res.outages
+        k, k2 = outage["from_round"], outage["to_round"]
+        assert outage["follower"] == 3 and k2 is not None and k < k2 < sc.rounds, outage
+        assert res.restarts == {"agent-3": 1} and res.exit_codes["agent-3"] == 0  # the new process ran to the end
+        summary = summarise_run(open_run(run_dir), sc, "distributed", res.wall_s, res.error,
+                                run_faults={"outages": res.outages, "restarts": res.restarts})
+        assert summary["status"] == "ok_with_faults", summary["status"]
+        recs = read_records(run_dir)
+        ans = np.stack([np.asarray(r["answered"]) for r in recs if not r["final"]])
+        assert not ans[k:k2, 2].any() and ans[k2:].all() and ans[:k].all()
+        procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+        assert procs["agent-3"]["worker"] == w1 and procs["agent-3"]["pid"], procs["agent-3"]  # where it runs now
+        (before,) = procs["agent-3"]["before"]
+        assert before["worker"] == w2 and "left the cluster" in before["lost"], before
+        events = (run_dir / "logs" / "events.log").read_text()
+        assert "agent-3 lost: its worker" in events, events[-3000:]
+        assert f"started agent-3 again on host 127.0.0.1 (worker {w1})" in events, events[-3000:]
+        assert f"agent-3 rejoined: it answers from round {k2}" in events, events[-3000:]
+        assert "not started again" not in events
+        assert (run_dir / "logs" / "agent-3.err").is_file()  # the new process's stderr came back
+    finally:
+        cl.close()
+
+
+class _FakeFuture:
+    def __init__(self):
+        self.cancelled = False
+
+    def done(self):
+        return self.cancelled
+
+    def cancel(self):
+        self.cancelled = True
+
+    def result(self, timeout=None):
+        raise RuntimeError("cancelled")
+
+
+class _FakeCluster:
+    """The client side PlacedProcesses uses, without Dask: workers that come and go."""
+
+    def __init__(self, workers):
+        from orchestrator.run.distributed.cluster import Slot
+
+        self.slots = {w: Slot(w, "127.0.0.1", w) for w in workers}
+        self.submitted = []
+        self.client = self
+
+    def live_slots(self):
+        return dict(sorted(self.slots.items()))
+
+    def live_workers(self):
+        return set(self.slots)
+
+    def submit(self, fn, run_id, name, argv, files, tuned, *, key, workers, **kw):
+        self.submitted.append((name, argv, files, key, workers))
+        return _FakeFuture()
+
+    def run(self, fn, *a, workers=(), **kw):
+        return {}
+
+
+def test_a_placed_restart_goes_round_robin_over_the_live_workers_and_not_the_dead_one(tmp_path):
+    """PlacedProcesses.restart: the next live worker but the one the follower was lost with
+    (round-robin), the same files again with --rejoin, a new task key, the earlier process
+    under 'before' in processes.json; no live worker: RunError (the follower drifts)."""
+    from orchestrator.run.distributed.cluster import PlacedProcesses
+    from zflock.errors import RunError
+
+    fake = _FakeCluster(["tcp://a:1", "tcp://b:1", "tcp://c:1"])
+    lines = []
+    placed = PlacedProcesses(fake, {"agent-1": fake.slots["tcp://b:1"]}, "zt-rr", tmp_path,
+                             log_line=lambda *a: lines.append(a))
+    files = {"agent-1.key": (b"k", 0o600)}
+    placed.launch([("agent-1", ["agent", "--run", "zt-rr", "--id", "1"], files, False)], timeout_s=0.1)
+    del fake.slots["tcp://b:1"]  # its worker dies
+    placed.tick(force=True)
+    assert placed.procs["agent-1"].lost and lines and "left the cluster" in lines[-1][2]
+    assert placed.restart("agent-1", 1) == "host 127.0.0.1 (worker tcp://a:1)"
+    name, argv, sent, key, workers = fake.submitted[-1]
+    assert argv == ["agent", "--rejoin", "--run", "zt-rr", "--id", "1"] and sent == files
+    assert key == "zflock-zt-rr-agent-1-restart-1" and workers == ["tcp://a:1"]
+    fake.slots["tcp://b:1"] = fake.slots["tcp://a:1"].__class__("tcp://b:1", "127.0.0.1", "tcp://b:1")  # back
+    assert placed.restart("agent-1", 2).endswith("(worker tcp://c:1)")  # round-robin, never where it runs now
+    procs = json.loads((tmp_path / "processes.json").read_text())
+    assert procs["agent-1"]["worker"] == "tcp://c:1"
+    assert [b["worker"] for b in procs["agent-1"]["before"]] == ["tcp://b:1", "tcp://a:1"]
+    fake.slots.clear()
+    with pytest.raises(RunError, match="no worker is live"):
+        placed.restart("agent-1", 3)
 
 
 def test_the_orchestrator_killed_leaves_no_process_and_no_key(tmp_path, run_ids, tls_cluster):
