@@ -220,8 +220,8 @@ def test_a_worker_lost_mid_run_under_restart_starts_its_follower_again_on_a_live
     cl = _cluster()
     try:
         w1, w2 = sorted(w.worker_address for w in cl.workers.values())
-        # 1500 rounds at 2 × real time: the restart (back-off, a fresh interpreter on the
-        # worker, the rejoin) comes well before the end
+        # 1500 rounds at 4 × real time (7.5 s): the restart (back-off, a fresh interpreter on
+        # the worker, the rejoin: a second or two) comes well before the end
         sc = load("paper-case-1", duration_s=30.0, dt_s=0.02,
                   overrides=["runtime.on_follower_loss=restart", "runtime.restart_backoff_s=0.2"])
         on_round, done = _kill_worker_at(cl, w2, 40)
@@ -229,7 +229,7 @@ def test_a_worker_lost_mid_run_under_restart_starts_its_follower_again_on_a_live
         run_dir = tmp_path / "run"
         res = distributed_run(sc, run_dir, rid, cluster=cl.scheduler_address, security=False,
                               place=[f"plant={w1}", f"leader={w1}", f"agent-1..2={w1}", f"agent-4={w1}",
-                                     f"agent-3={w2}"], on_round=on_round, pace=2.0)
+                                     f"agent-3={w2}"], on_round=on_round, pace=4.0)
         assert done, "the worker was never killed"
         assert res.error is None and res.rounds == sc.rounds, res.error
         (outage,) = res.outages

@@ -86,7 +86,7 @@ class DistributedRun:
     PlacedProcesses); what is left here is the run's phases in order (``run``: files,
     session, processes, start-up, rounds, end) and the verdict, which read one another's
     outcome — the first error, the end event, who vanished and when, the round times —
-    more than twenty attributes and some 600 lines for that reason: a class per phase
+    more than twenty attributes and some 700 lines for that reason: a class per phase
     would pass all of that state from one to the next."""
 
     def __init__(self, sc, run_dir: Path, run_id: str, meta: dict, *, monitor=None, progress: bool = True,
