@@ -13,19 +13,11 @@ from conftest import make_scenario
 from orchestrator.run.distributed.telemetry import TelemetryIntake
 from orchestrator.run.inproc import iter_rounds
 from plant.telemetry import TelemetryOut
+from test_plant_parts import Sender  # the plant's telemetry sender, keeping what is sent
 from zflock.core.record import CONTROL_KEYS, STATE_KEYS
 from zflock.net import wire
 
 RUN = "r-intake"
-
-
-class Sender:
-    def __init__(self):
-        self.batches: list[list[bytes]] = []
-
-    def send(self, parts):
-        self.batches.append(parts)
-        return True
 
 
 class Writer:
