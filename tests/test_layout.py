@@ -35,12 +35,9 @@ def test_pure_core_imports_no_network_shell():
 def test_importing_zflock_and_its_core_loads_no_orchestrator():
     """``zflock/__init__.py`` re-exports the API (zflock/api.py) lazily: ``import
     zflock.core`` must not pull in the orchestrator, Zenoh, Rerun or Dask."""
-    code = ("import sys, zflock, zflock.core, zflock.core.scenario, zflock.core.lawplugin\n"
-            "print(','.join(sorted(m for m in sys.modules if m.split('.')[0] in "
-            "('orchestrator', 'zenoh', 'rerun', 'dask', 'distributed', 'msgpack'))))\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "", f"import zflock.core pulled in: {out.stdout.strip()}"
+    loaded = _loaded_after(["zflock", "zflock.core", "zflock.core.scenario", "zflock.core.lawplugin"],
+                           "m.split('.')[0] in ('orchestrator', 'zenoh', 'rerun', 'dask', 'distributed', 'msgpack')")
+    assert loaded == "", f"import zflock.core pulled in: {loaded}"
 
 
 def test_the_api_sweep_and_runner_never_load_the_command_line():
