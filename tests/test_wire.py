@@ -8,7 +8,7 @@ import pytest
 
 from zflock import store as runlog
 from zflock.net import wire
-from zflock.net.keys import KeyExprError, RunKeys, check_run_id, parse_process_name, process_name
+from zflock.net.keys import KeyExprError, RunKeys, check_run_id, parse_process_name, process_name, run_processes
 from zflock.core.types import AgentOutput, LeaderState, Measurement
 from zflock.net.wire import Dims, WireError
 
@@ -337,6 +337,9 @@ def test_keys_live_under_the_run_prefix():
     assert k.name_of_alive("zflock/run-7/alive/agent/0") is None
     assert k.alive_of("agent-12") == "zflock/run-7/alive/agent/12"
     assert parse_process_name("leader") == ("leader", 0) and process_name("agent", 5) == "agent-5"
+    assert run_processes(3) == ["plant", "leader", "agent-1", "agent-2", "agent-3"]
+    assert [parse_process_name(n) for n in run_processes(2)] == [("plant", 0), ("leader", 0), ("agent", 1),
+                                                                 ("agent", 2)]
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "a$b", "**", "x" * 200, "-lead", "a b", "a..b", 5])

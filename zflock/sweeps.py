@@ -600,14 +600,14 @@ def _probe_cluster(cluster: str, place: list[str], points: list[Point], security
     workers do not run, or ``place`` that names no process or worker is one error, not
     every point's row."""
     from orchestrator.run.distributed.cluster import Cluster, parse_place, plan_placement
+    from zflock.net.keys import run_processes
 
     for n in sorted({p.n_followers for p in points}):
         parse_place(place, n)
     client = Cluster(cluster, security=security)
     try:
         for n in sorted({p.n_followers for p in points}):
-            names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, n + 1)]
-            plan_placement(names, client.workers, place, n)
+            plan_placement(run_processes(n), client.workers, place, n)
     finally:
         client.close()
 

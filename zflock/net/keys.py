@@ -54,6 +54,12 @@ def process_name(role: str, ident: int = 0) -> str:
     return f"agent-{int(ident)}" if role == "agent" else role
 
 
+def run_processes(n_followers: int) -> list[str]:
+    """The processes of a run of ``n_followers`` followers besides the orchestrator, in
+    start order: ``plant``, ``leader``, ``agent-1`` … ``agent-N``."""
+    return ["plant", "leader"] + [process_name("agent", i) for i in range(1, int(n_followers) + 1)]
+
+
 def parse_process_name(name: str) -> tuple[str, int]:
     """Inverse of ``process_name``: ``agent-3`` → ("agent", 3), ``plant`` → ("plant", 0)."""
     if name.startswith("agent-") and name[6:].isdigit() and int(name[6:]) >= 1:

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from zflock.errors import RunError, UsageError
+from zflock.net.keys import run_processes
 
 PLACEHOLDER = "{ZFLOCK_PRIVATE_DIR}"
 """Stands for the task's private directory on the worker in a placed process's command line."""
@@ -84,7 +85,7 @@ def _names_of(target: str, names: list[str], n: int, spec: str) -> list[str]:
 
 def parse_place(values: Iterable[str], n_followers: int) -> list[tuple[list[str], str, str]]:
     """``--place ROLE=WORKER_OR_HOST`` values → [(process names, target, the value as typed)]."""
-    names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, n_followers + 1)]
+    names = run_processes(n_followers)
     out = []
     for spec in values:
         if not isinstance(spec, str) or spec.count("=") != 1:
@@ -639,7 +640,7 @@ def connect_and_plan(address: str, place, sc, opts, plant_listen, external, secu
                                value=address)
     place = list(place)
     parse_place(place, sc.n_followers)
-    names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
+    names = run_processes(sc.n_followers)
     cluster = Cluster(address, security=security)
     try:
         plan = plan_placement(names, cluster.workers, place, sc.n_followers)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from zflock.errors import RunError
+from zflock.net.keys import run_processes
 from zflock.net.security import MONITOR, Identity, RunCredentials, SecurityError, listener_sans
 from zflock.net.transport import (
     ACCEPT_MARGIN, TransportError, ZenohOptions, free_port, loopback, name_order, open_session,
@@ -57,7 +58,7 @@ class RunNetwork:
             self.opts = dataclasses.replace(self.opts, accept_pending=sc.n_followers + ACCEPT_MARGIN)
         self.plant_listen = tuple(plant_listen)
         self.also_connect = tuple(also_connect)  # more endpoints every launched child connects to (taps, tests)
-        self.names = ["plant", "leader"] + [f"agent-{i}" for i in range(1, sc.n_followers + 1)]
+        self.names = run_processes(sc.n_followers)
         self.external = set(external)
         unknown = self.external - set(self.names) - {MONITOR}
         if unknown:
