@@ -584,7 +584,10 @@ class Plant:
     def _abort_run(self, exc: Exception) -> None:
         """The run failed with ``exc``: what is held of the telemetry out, the abort event,
         "stop" to everyone."""
-        log, tel, k = self._log, self._tel, self.k
+        log, tel = self._log, self._tel
+        # the round under way, or — between rounds (the pace, a pause) — the one not yet
+        # started: never a round already logged, which would make the abort a forger's
+        k = self._waiting if self._waiting is not None else self.k
         if isinstance(exc, Stopped):
             exc = Abort(f"plant stopped by {exc} during round {k}", None, k)
         elif not isinstance(exc, Abort):
@@ -604,6 +607,7 @@ class Plant:
         # and a count taken before it let the last one (the rounds since the last flush) arrive
         # after the run was written, under load
         stats.update(tel.sender.stats(), batches=tel.seq)
+        log.k = exc.k  # the event is dated to the round the abort names
         log.event("abort", exc.text, level="error", who=exc.who, stats=stats)
         self._stop_all(exc.text, "error")
 

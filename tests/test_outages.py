@@ -192,6 +192,19 @@ def test_kill_9_under_drift_finishes_ok_with_faults_and_replays_bit_for_bit(tmp_
 
 
 @pytest.mark.slow
+def test_a_follower_killed_while_a_paced_plant_waits_between_rounds_is_the_abort_it_names(tmp_path, run_ids):
+    """At a slow pace the plant spends most of its time between rounds, the last round
+    logged and the next not started: a follower lost then is that next round's abort, and
+    the orchestrator takes it as the plant's (an abort dated to a round already logged is
+    what a forger would send, and was refuted: "plant exited unexpectedly")."""
+    sc = _scenario("abort", 20.0)
+    killer = _killer("agent-3", 10)
+    res = distributed_run(sc, tmp_path / "run", run_ids("pacedabort"), on_round=killer, pace=0.25)
+    assert killer.done
+    assert res.failed_process == "agent-3" and "agent-3 exited" in res.error, res.error
+    assert res.integrity["refuted_end_events"] == [], res.integrity
+
+
 def test_kill_9_under_restart_rejoins_and_answers_rounds(tmp_path, run_ids):
     sc = _scenario("restart", 60.0)  # 3000 rounds: the restart (≈ 0.2 s back-off + start-up) comes well before the end
     killer = _killer("agent-2", 30)
