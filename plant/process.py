@@ -607,7 +607,7 @@ class Plant:
         # and a count taken before it let the last one (the rounds since the last flush) arrive
         # after the run was written, under load
         stats.update(tel.sender.stats(), batches=tel.seq)
-        log.k = exc.k  # the event is dated to the round the abort names
+        log.k = k  # between rounds: dated to the next (the last logged one is done)
         log.event("abort", exc.text, level="error", who=exc.who, stats=stats)
         self._stop_all(exc.text, "error")
 

@@ -136,7 +136,11 @@ def junk(run_id: str, captured: list[bytes], count: int, seed: int = 3) -> list[
 
 
 def _flip(data: bytes, rnd) -> bytes:
+    """A byte of the map's head (its marker, the first key) flipped: the copy is then no
+    message at all.  A flip further on, in a float of a leader batch still held for a later
+    round, is a valid batch that differs from the leader's — a forgery, which the plant
+    rightly ends the run for (tests of forged messages); it is not junk."""
     if not data:
         return b"\x00"
-    i = rnd.randrange(len(data))
+    i = rnd.randrange(min(3, len(data)))
     return data[:i] + bytes([data[i] ^ 0x5A]) + data[i + 1:]
