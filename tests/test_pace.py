@@ -389,8 +389,10 @@ def test_a_paced_run_takes_its_simulated_time_over_the_pace_and_gives_the_same_n
     samples = _samples(tmp_path / "run")
     _check_samples(samples, sc, process="zflock" if mode == "inproc" else "plant", pace=pace)
     if mode == "distributed":
-        s = samples[0]
-        assert {"plant", "leader", "agent-1", "orchestrator"} <= set(s["processes"])
+        # each process reports once a second: the first sample may precede a child's first
+        seen = set().union(*(set(s["processes"]) for s in samples))
+        assert {"plant", "leader", "agent-1", "orchestrator"} <= seen, [sorted(s["processes"]) for s in samples]
+        s = samples[-1]
         assert s["telemetry_waiting"] is not None and s["rejected"]["plant"] == 0
         assert not any("health" in line for line in (tmp_path / "run" / "logs" / "events.log").read_text().splitlines())
 
