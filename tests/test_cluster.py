@@ -205,8 +205,17 @@ def test_a_worker_lost_mid_run_loses_its_follower(tmp_path, run_ids, policy):
             # the end is not held up by the worker that is gone (waiting on its task would take
             # Dask's own timeouts, minutes); a bound far above a loaded machine's few seconds
             assert time.monotonic() - t_killed[0] < 60
+        # no private directory (no key) of the run left, not even the killed worker's, whose
+        # own clean-up never ran (its janitor's did)
+        _wait_for(lambda: not _private_dirs(rid), 10, f"the private directories of {rid} to go: {_private_dirs(rid)}")
     finally:
         cl.close()
+
+
+def _private_dirs(run_id: str) -> list[str]:
+    from zflock.net.security import _private_base
+
+    return sorted(p.name for p in _private_base().glob(f"zflock-{run_id[:40]}-*"))
 
 
 def test_a_worker_lost_mid_run_under_restart_starts_its_follower_again_on_a_live_worker(tmp_path, run_ids):

@@ -7,7 +7,8 @@ per process (``run_role``, on the worker it is placed on) writes the process's b
 the scenario into a private 0700 directory on the worker (keys 0600), starts the same
 ``python -m plant|leader|agent ...`` command a user would type by hand, waits for it and
 returns its exit status, stdout, stderr and stats, which the orchestrator writes into
-RUN/logs/ as a local child's.  The task's directory goes when the process ends.
+RUN/logs/ as a local child's.  The task's directory goes when the process ends, or when
+its worker dies (a janitor process waits on the worker).
 
     Cluster          the client: address checked (keys only over tls://), versions
                      compared, workers listed, placement planned (round-robin, --place)
@@ -290,6 +291,44 @@ def _abandoned(worker, key) -> bool:
     return ts is None or ts.state in ("cancelled", "released", "forgotten")
 
 
+class _Janitor:
+    """A small ``sh`` that removes a placed process's private directory (its key with it)
+    once the worker that made it is gone: it reads a pipe whose one writer is the worker, so
+    a worker killed (SIGKILL, the OOM killer), whose ``finally`` never runs, still leaves no
+    key behind — the role process itself dies with its worker (``_die_with_parent``).  In
+    a session of its own, so what kills the worker's group spares it.  On a normal end the
+    worker removes the directory itself and ``release`` closes the pipe (the ``sh`` then
+    finds nothing to remove).  Without an ``sh`` on the worker, none: what a killed worker
+    leaves stays until the host's temp files are cleared."""
+
+    def __init__(self, path: Path):
+        self._w = self._p = None
+        sh = shutil.which("sh")
+        if sh is None:
+            return
+        r, w = os.pipe()  # (both ends close-on-exec: no other child of the worker holds the writer)
+        try:
+            self._p = subprocess.Popen([sh, "-c", 'cat >/dev/null; rm -rf -- "$1"', "zflock-janitor", str(path)],
+                                       stdin=r, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                       start_new_session=True, close_fds=True)
+            self._w = w
+        except OSError:
+            os.close(w)
+        finally:
+            os.close(r)
+
+    def release(self) -> None:
+        if self._w is not None:
+            os.close(self._w)
+            self._w = None
+        if self._p is not None:
+            try:
+                self._p.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                self._p.kill()
+                self._p.wait()
+
+
 def _tail(path: Path) -> bytes:
     size = path.stat().st_size
     with open(path, "rb") as f:
@@ -314,6 +353,7 @@ def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[byt
     secede()  # a long-running task: it does not hold one of the worker's threads
     t0 = time.time()
     tmp = Path(tempfile.mkdtemp(prefix=f"zflock-{run_id[:40]}-{name}-", dir=_private_base()))
+    janitor = _Janitor(tmp)  # (before the key is written: no moment when a killed worker leaves it)
     ended_by = "exit"
     entry = None
     try:
@@ -353,6 +393,7 @@ def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[byt
         if _LIVE.get((run_id, name)) is entry:  # (a process of the same name started again here is not ours)
             del _LIVE[(run_id, name)]
         shutil.rmtree(tmp, ignore_errors=True)  # the key with it
+        janitor.release()
 
 
 def _signal_group(pid: int, sig: int) -> None:
