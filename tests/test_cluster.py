@@ -333,6 +333,58 @@ def test_a_placed_restart_goes_round_robin_over_the_live_workers_and_not_the_dea
         placed.restart("agent-1", 3)
 
 
+def test_a_follower_lost_again_before_it_rejoined_is_started_again_once_more(tmp_path):
+    """The plant reports a follower it loses once; the process started again in its place,
+    lost with its own worker before it rejoined, is news to the cluster alone: the run's
+    children plan another restart (bounded as ever), not for the first process's loss
+    (the plant's report does), not for one that has rejoined (the plant reports its next
+    loss), not past runtime.restart_attempts."""
+    import dataclasses
+
+    from orchestrator.run.distributed.children import Children
+    from orchestrator.run.distributed.cluster import PlacedProcesses
+
+    fake = _FakeCluster(["tcp://a:1", "tcp://b:1", "tcp://c:1"])
+    lines = []
+    log = lambda *a: lines.append(a)  # noqa: E731
+    rt = dataclasses.replace(load("paper-case-1").runtime, on_follower_loss="restart", restart_attempts=2,
+                             restart_backoff_s=0.0)
+    (tmp_path / "logs").mkdir()
+    kids = Children(tmp_path, "zt-again", tmp_path / "scenario.toml", {}, sys.executable, rt, forkserver=False,
+                    log_line=log)
+    placed = PlacedProcesses(fake, {"agent-1": fake.slots["tcp://b:1"]}, "zt-again", tmp_path / "logs", log_line=log)
+    placed.launch([("agent-1", ["agent", "--run", "zt-again", "--id", "1"], {}, False)], timeout_s=0.1)
+    kids.elsewhere["agent-1"] = lambda n: placed.restart("agent-1", n)
+    placed.on_lost = kids.on_placed_lost
+
+    def lose(worker):
+        del fake.slots[worker]
+        placed.tick(force=True)
+
+    lose("tcp://b:1")  # the first process's worker: the plant reports it, not the cluster's news
+    assert not kids.restarts_due
+    kids.on_outage({"follower": 1, "from_round": 10, "to_round": None})
+    kids.restart_due()
+    assert placed.procs["agent-1"].restart == 1 and kids.restarts == {"agent-1": 1}
+    lose(placed.procs["agent-1"].slot.worker)  # before it rejoined
+    assert kids.restarts_due and "lost again before it rejoined" in lines[-1][2], lines[-1]
+    kids.restart_due()
+    assert placed.procs["agent-1"].restart == 2 and kids.restarts == {"agent-1": 2}
+    fake.slots.update({w: fake.slots[next(iter(fake.slots))].__class__(w, "127.0.0.1", w)
+                       for w in ("tcp://a:1", "tcp://b:1", "tcp://c:1") if w not in fake.slots})
+    lose(placed.procs["agent-1"].slot.worker)  # the attempts are used up
+    assert not kids.restarts_due and "not restarted (2 of runtime.restart_attempts = 2" in lines[-1][2], lines[-1]
+    # one that has rejoined and is lost: the plant's next report plans it, not the cluster
+    kids2 = Children(tmp_path, "zt-again", tmp_path / "scenario.toml", {}, sys.executable, rt, forkserver=False,
+                     log_line=log)
+    kids2.elsewhere["agent-1"] = kids.elsewhere["agent-1"]
+    kids2.on_outage({"follower": 1, "from_round": 10, "to_round": None})
+    kids2.restart_due()
+    kids2.on_rejoin(1)
+    kids2.on_placed_lost("agent-1", kids2.restarts["agent-1"])
+    assert not kids2.restarts_due
+
+
 def test_the_orchestrator_killed_leaves_no_process_and_no_key(tmp_path, run_ids, tls_cluster):
     cl, files = tls_cluster
     rid = run_ids("clkill")

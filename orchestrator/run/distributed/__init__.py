@@ -246,6 +246,8 @@ class DistributedRun:
         st = ev.stats or {}
         if sender == "plant" and ev.kind == "log" and "outage" in st:
             self.procs.on_outage(st["outage"])  # (a placed follower: started again on a live worker)
+        if sender == "plant" and ev.kind == "log" and isinstance(st.get("rejoin"), dict):
+            self.procs.on_rejoin(st["rejoin"].get("follower"))
         if sender == "plant" and ev.kind == "log" and ("paused" in st or "pace" in st):
             self.steer.on_plant(st)
             if "paused" in st:
@@ -429,6 +431,7 @@ class DistributedRun:
         for name in self.placed.procs:
             if name.startswith("agent-"):
                 self.procs.elsewhere[name] = functools.partial(self.placed.restart, name)
+        self.placed.on_lost = self.procs.on_placed_lost
         plant_eps, my_eps = self.net.children()[2:]
         self._log_line("orchestrator", "info", f"{len(specs)} processes started on the cluster's workers "
                        f"(plant at {', '.join(plant_eps)}, orchestrator at {', '.join(my_eps)})")

@@ -79,6 +79,7 @@ class Children:
         self._launch_args: dict[str, tuple] = {}  # name -> (module, extra, endpoints), to start it again
         self._due: dict[int, float] = {}  # follower -> when to start it again
         self._done: dict[int, int] = {}  # follower -> restarts so far
+        self._out: set[int] = set()  # followers the plant has lost and not yet seen rejoin
         self._private: list[Path] = []  # key files the fork server removes if the orchestrator dies
         # follower name -> starts it again elsewhere (a follower placed on a cluster: cluster.py
         # PlacedProcesses.restart), given the restart's number; returns where it runs now
@@ -155,7 +156,28 @@ class Children:
             return
         i = outage.get("follower")
         name = f"agent-{i}"
-        if type(i) is not int or (name not in self._launch_args and name not in self.elsewhere) or i in self._due:
+        if type(i) is not int or (name not in self._launch_args and name not in self.elsewhere):
+            return
+        self._out.add(i)
+        self._plan_restart(i, name, "lost")
+
+    def on_rejoin(self, i) -> None:
+        """The plant says follower ``i`` answers again (its ``stats.rejoin``)."""
+        self._out.discard(i)
+
+    def on_placed_lost(self, name: str, restart: int) -> None:
+        """A placed follower's worker left the cluster, taking with it the process of its
+        ``restart``-th start (0: the first).  The plant reports a follower it loses
+        (``on_outage``); one started again and lost with its new worker before it rejoined
+        is news to no one but the cluster: planned again here (the same bounded attempts)."""
+        if self.runtime.on_follower_loss != "restart" or not name.startswith("agent-") or name not in self.elsewhere:
+            return
+        i = int(name[6:])
+        if restart > 0 and restart == self._done.get(i) and i in self._out:
+            self._plan_restart(i, name, "lost again before it rejoined")
+
+    def _plan_restart(self, i: int, name: str, how: str) -> None:
+        if i in self._due:
             return
         done = self._done.get(i, 0)
         rt = self.runtime
@@ -165,7 +187,7 @@ class Children:
             return
         wait_s = rt.restart_backoff_s * 2 ** done
         self._due[i] = time.monotonic() + wait_s
-        self.log_line("orchestrator", "info", f"{name} lost: restarting it in {wait_s:g} s "
+        self.log_line("orchestrator", "info", f"{name} {how}: restarting it in {wait_s:g} s "
                       f"(restart {done + 1} of {rt.restart_attempts})")
 
     @property

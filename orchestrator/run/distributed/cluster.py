@@ -433,6 +433,7 @@ class Placed:
     logged: bool = False
     extra: dict = field(default_factory=dict)
     log_name: str = ""  # its logs' name in RUN/logs (``name``; ``name.N`` for a process started again since)
+    restart: int = 0  # 0: the first process of its name; n: its n-th start again
 
     def __post_init__(self):
         self.log_name = self.log_name or self.name
@@ -450,6 +451,8 @@ class PlacedProcesses:
         self.retired: list[Placed] = []  # the lost processes of followers started again
         self._specs: dict[str, tuple] = {}  # name -> (argv, files, tuned): to start it again
         self._rr = 0  # the round-robin over live workers of the processes started again
+        # told of each process its worker took with it: (its name, its ``restart``)
+        self.on_lost: Callable[[str, int], None] = lambda name, restart: None
         self._next_watch = 0.0
 
     @property
@@ -518,7 +521,7 @@ class PlacedProcesses:
         self.retired.append(old)
         argv = self._specs[name][0]
         argv = argv if "--rejoin" in argv else [argv[0], "--rejoin", *argv[1:]]
-        self._submit(name, slot, argv, f"zflock-{self.run_id}-{name}-restart-{n}")
+        self._submit(name, slot, argv, f"zflock-{self.run_id}-{name}-restart-{n}").restart = n
         self.write_processes_json()
         return slot.text()
 
@@ -579,6 +582,7 @@ class PlacedProcesses:
                 p.logged = True
                 p.future.cancel()
                 self.log_line("orchestrator", "warning", f"{p.name} lost: {p.lost}")
+                self.on_lost(p.name, p.restart)
 
     def first_exit(self, during: str) -> str | None:
         self.tick()
