@@ -6,9 +6,14 @@ with ``--security off`` and tls:// (a test CA of our own for Dask, the run's own
 Zenoh); the placed run equals the in-process run bit for bit.  Refusals: keys over tcp://,
 bad --place input, a zflock version the workers do not run.  Failures: a worker killed
 mid-run loses its follower (drift goes on, abort names the host, restart starts it again
-on the other worker and it rejoins); the orchestrator killed
-leaves no process and no key behind.  Across hosts: a scheduler and a worker in one network
-namespace, the orchestrator in another (as tests/test_multihost.py; skipped without root).
+on the other worker and it rejoins, and once more if it is lost again before it rejoined);
+no key left on a worker, not even a killed one's; the orchestrator killed leaves no process
+and no key behind.  Across hosts (three network namespaces on one switch: the orchestrator;
+the scheduler and a worker; a second worker — skipped without root, required in CI): a
+secured run placed across both workers equals the local run, every listener of zflock's on
+a host's own address; the second worker killed mid-run under "restart" moves its followers
+to the first and the run equals the replay of its outages; a bundle stolen from a worker
+gets no link to the next run.
 """
 from __future__ import annotations
 
@@ -419,14 +424,8 @@ def test_the_orchestrator_killed_leaves_no_process_and_no_key(tmp_path, run_ids,
 
 # ----------------------------------------------------------------------------- across network namespaces
 
-HOST_A, HOST_B = "10.232.0.1", "10.232.0.2"
+LAB = ("10.232.0.1", "10.232.0.2", "10.232.0.3")  # the orchestrator's host; the scheduler's and worker 1's; worker 2's
 SCHED_PORT = 8791
-
-
-def _netns(host_a, host_b):
-    from netns_helpers import two_namespaces
-
-    yield from two_namespaces(host_a, host_b, "zc")
 
 
 def _wait_for(path_or_fn, timeout_s: float, what: str):
@@ -438,45 +437,69 @@ def _wait_for(path_or_fn, timeout_s: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def test_a_run_placed_on_a_worker_on_another_host(tmp_path, run_ids):
-    gen = _netns(HOST_A, HOST_B)
-    a, b = next(gen)
+def _in(ns: str, *cmd: str) -> list[str]:
+    return ["ip", "netns", "exec", ns, *cmd]
+
+
+class Lab:
+    """Three hosts on one switch (netns_helpers.switched_namespaces): ``h0`` runs the
+    orchestrator, ``h1`` the Dask scheduler (TLS, a test CA of its own) and a worker, ``h2``
+    a second worker."""
+
+    def __init__(self, names, files, log: Path):
+        self.h0, self.h1, self.h2 = names
+        self.files, self.log = files, log
+        self.address = f"tls://{LAB[1]}:{SCHED_PORT}"
+        self.env = {**os.environ, **dask_client_env(files)}
+
+    def zflock_run(self, run_dir: Path, rid: str, *extra: str) -> subprocess.Popen:
+        return subprocess.Popen(_in(self.h0, sys.executable, "-m", "orchestrator", "run", "paper-case-1",
+                                    "--dt", "0.02", "--quiet", "--rerun", "off", "--no-figures", "--out",
+                                    str(run_dir), "--run-id", rid, "--cluster", self.address, *extra),
+                                cwd=ROOT, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+
+    def worker_pids(self, ns: str) -> list[int]:
+        """The Dask worker's processes (its nanny and the worker) in namespace ``ns``."""
+        from netns_helpers import ip
+
+        pids = []
+        for pid in ip("netns", "pids", ns).stdout.split():
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"dask_worker" in cmd or b"distributed.nanny" in cmd or b"multiprocessing" in cmd:
+                pids.append(int(pid))
+        return pids
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    from netns_helpers import switched_namespaces
+
+    gen = switched_namespaces(list(LAB), "zc")
+    names = next(gen)
+    tmp = tmp_path_factory.mktemp("lab")
+    files = dask_tls_files(tmp / "dask", sans=(*LAB[1:], "127.0.0.1"))
+    tls = ["--tls-ca-file", files["ca"], "--tls-cert", files["cert"], "--tls-key", files["key"]]
+    log = tmp / "dask.log"
     started = []
     try:
-        files = dask_tls_files(tmp_path / "dask", sans=(HOST_B, "127.0.0.1"))
-        tls = ["--tls-ca-file", files["ca"], "--tls-cert", files["cert"], "--tls-key", files["key"]]
-        log = tmp_path / "dask.log"
         with open(log, "wb") as out:
-            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m",
-                                             "distributed.cli.dask_scheduler",
-                                             "--host", HOST_B, "--port", str(SCHED_PORT), "--no-dashboard",
-                                             "--protocol", "tls", *tls], cwd=ROOT, stdout=out, stderr=out,
+            started.append(subprocess.Popen(_in(names[1], sys.executable, "-m", "distributed.cli.dask_scheduler",
+                                                "--host", LAB[1], "--port", str(SCHED_PORT), "--no-dashboard",
+                                                "--protocol", "tls", *tls), cwd=ROOT, stdout=out, stderr=out,
                                             start_new_session=True))
             time.sleep(1.0)
-            started.append(subprocess.Popen(["ip", "netns", "exec", b, sys.executable, "-m",
-                                             "distributed.cli.dask_worker",
-                                             f"tls://{HOST_B}:{SCHED_PORT}", "--host", HOST_B, "--nworkers", "1",
-                                             "--nthreads", "1", "--no-dashboard", *tls], cwd=ROOT, stdout=out,
-                                            stderr=out, start_new_session=True))
-        _wait_for(lambda: "Starting established connection" in log.read_text()
-                  or "Register worker" in log.read_text(), 60, "the worker to register")
-        rid = run_ids("clnetns")
-        run_dir = tmp_path / "run"
-        r = subprocess.run(["ip", "netns", "exec", a, sys.executable, "-m", "orchestrator", "run", "paper-case-1",
-                            "--dt", "0.02", "--duration", "2", "--quiet", "--rerun", "off", "--no-figures",
-                            "--out", str(run_dir), "--run-id", rid, "--cluster", f"tls://{HOST_B}:{SCHED_PORT}"],
-                           cwd=ROOT, env={**os.environ, **dask_client_env(files)}, capture_output=True, text=True,
-                           timeout=180)
-        assert r.returncode == 0, (r.stderr, log.read_text()[-3000:])
-        procs = json.loads((run_dir / "logs" / "processes.json").read_text())
-        assert {p["host"] for p in procs.values()} == {HOST_B}
-        plant = procs["plant"]["cmd"]
-        assert plant[plant.index("--listen") + 1].startswith(f"tls/{HOST_B}:")
-        assert any(f"tls/{HOST_A}:" in x for x in plant)  # the orchestrator's listener: its own address, not 0.0.0.0
-        assert "placed on the cluster" in r.stderr
-        sc = load(str(run_dir / "scenario.toml"))
-        cmp = compare_runs(run_dir, inproc_run(sc, tmp_path / "ref"))
-        assert not cmp.differs(0.0) and cmp.rounds_a == sc.rounds == 100, (cmp.max_abs, cmp.problems)
+            for ns, host in ((names[1], LAB[1]), (names[2], LAB[2])):
+                started.append(subprocess.Popen(_in(ns, sys.executable, "-m", "distributed.cli.dask_worker",
+                                                    f"tls://{LAB[1]}:{SCHED_PORT}", "--host", host, "--nworkers",
+                                                    "1", "--nthreads", "1", "--no-dashboard", "--name",
+                                                    f"w-{host}", *tls), cwd=ROOT, stdout=out, stderr=out,
+                                                start_new_session=True))
+        _wait_for(lambda: log.read_text().count("Register worker") >= 2, 60, "both workers to register")
+        yield Lab(names, files, log)
     finally:
         for p in started:
             try:
@@ -485,6 +508,148 @@ def test_a_run_placed_on_a_worker_on_another_host(tmp_path, run_ids):
                 pass
             p.wait()
         gen.close()
+
+
+def _listeners(ns: str) -> list[str]:
+    """The local addresses of the TCP sockets zflock's processes (the orchestrator, the
+    plant, the leader, the followers: not Dask's own) listen on in namespace ``ns``."""
+    import re
+
+    r = subprocess.run(_in(ns, "ss", "-ltnpH"), capture_output=True, text=True, timeout=20)
+    assert r.returncode == 0, r.stderr
+    out = []
+    for line in r.stdout.splitlines():
+        pids = [int(x) for x in re.findall(r"pid=(\d+)", line)]
+        cmds = []
+        for pid in pids:
+            try:
+                cmds.append(Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0"))
+            except OSError:
+                pass
+        if any(len(c) > 2 and c[1] == b"-m" and c[2] in (b"orchestrator", b"plant", b"leader", b"agent")
+               for c in cmds):
+            out.append(line.split()[3])
+    return out
+
+
+def _steal(rid: str, name: str, to: Path) -> bool:
+    """Copy what a worker holds of process ``name`` of run ``rid`` (its private directory:
+    the bundle, the key in it), as someone with the worker host's root would."""
+    import shutil
+
+    from zflock.net.security import _private_base
+
+    for d in _private_base().glob(f"zflock-{rid[:40]}-{name}-*"):
+        if (d / f"{name}.key").exists():
+            shutil.copytree(d, to, dirs_exist_ok=True)
+            return True
+    return False
+
+
+def test_a_run_placed_across_two_worker_hosts_equals_the_local_run(tmp_path, run_ids, lab):
+    """The orchestrator on h0, the plant, the leader and two followers on h1's worker, two
+    followers on h2's: secured over TLS, equal to the in-process run bit for bit; every
+    listener on a host's own address (none on a wildcard), each process where it was
+    placed.  And a bundle stolen from h2's worker mid-run is kept for the next test."""
+    rid = run_ids("lab")
+    run_dir = tmp_path / "run"
+    proc = lab.zflock_run(run_dir, rid, "--duration", "3", "--pace", "1", "--place", f"plant={LAB[1]}",
+                          "--place", f"leader={LAB[1]}", "--place", f"agent-1..2={LAB[1]}", "--place",
+                          f"agent-3..4={LAB[2]}")
+    try:
+        events = run_dir / "logs" / "events.log"
+        _wait_for(lambda: events.exists() and "starting 150 rounds" in events.read_text(), 90, "the rounds to start")
+        listening = {ns: _listeners(ns) for ns in (lab.h0, lab.h1, lab.h2)}
+        stolen = _steal(rid, "agent-4", STOLEN)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, (err[-3000:], lab.log.read_text()[-3000:])
+    assert stolen, "no bundle of agent-4 on its worker mid-run"
+    for ns, addrs in listening.items():
+        wild = [a for a in addrs if a.startswith(("0.0.0.0:", "*:", "[::]:"))]
+        assert not wild, (ns, addrs)
+    assert any(a.startswith(f"{LAB[0]}:") for a in listening[lab.h0])  # the orchestrator's own listener
+    procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+    assert {n: p["host"] for n, p in procs.items()} == {"plant": LAB[1], "leader": LAB[1], "agent-1": LAB[1],
+                                                      "agent-2": LAB[1], "agent-3": LAB[2], "agent-4": LAB[2]}
+    plant = procs["plant"]["cmd"]
+    assert plant[plant.index("--listen") + 1].startswith(f"tls/{LAB[1]}:")
+    assert not _private_dirs(rid)  # the keys went with the run, on both workers
+    sc = load(str(run_dir / "scenario.toml"))
+    cmp = compare_runs(run_dir, inproc_run(sc, tmp_path / "ref"))
+    assert not cmp.differs(0.0) and cmp.rounds_a == sc.rounds == 150, (cmp.max_abs, cmp.problems)
+
+
+STOLEN = Path(f"/tmp/zflock-test-stolen-{os.getpid()}")  # (between the two tests of one module, one process)
+
+
+def test_a_worker_host_killed_mid_run_under_restart_and_a_stolen_bundle_refused(tmp_path, run_ids, lab):
+    """h2's worker killed mid-run (on_follower_loss = restart): its two followers are
+    started again on h1's worker and rejoin; the run ends ok_with_faults and equals the
+    in-process replay of its outages bit for bit; no key of the run is left.  Meanwhile a
+    stranger on h0 with the bundle stolen from the last run gets no link to this one."""
+    if not (STOLEN / "agent-4.key").exists():
+        pytest.skip("needs the bundle stolen in test_a_run_placed_across_two_worker_hosts_equals_the_local_run")
+    rid = run_ids("labkill")
+    run_dir = tmp_path / "run"
+    proc = lab.zflock_run(run_dir, rid, "--duration", "12", "--pace", "2", "--place", f"plant={LAB[1]}",
+                          "--place", f"leader={LAB[1]}", "--place", f"agent-1..2={LAB[1]}", "--place",
+                          f"agent-3..4={LAB[2]}", "--set", "runtime.on_follower_loss=restart", "--set",
+                          "runtime.restart_backoff_s=0.2")
+    rogue = None
+    try:
+        events = run_dir / "logs" / "events.log"
+        _wait_for(lambda: events.exists() and "starting 600 rounds" in events.read_text(), 90, "the rounds to start")
+        procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+        agent = procs["agent-4"]["cmd"]
+        connects = [x for j, x in enumerate(agent) if j and agent[j - 1] == "--connect"]
+        rogue = subprocess.Popen(_in(lab.h0, sys.executable, "-m", "orchestrator", "agent", "--run", rid,
+                                     "--scenario", str(run_dir / "scenario.toml"), "--id", "4", "--tls-dir",
+                                     str(STOLEN), "--startup-timeout", "4",
+                                     *[a for c in connects for a in ("--connect", c)]),
+                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                 start_new_session=True)
+        time.sleep(1.0)
+        victims = lab.worker_pids(lab.h2)
+        assert victims, "no worker process in h2"
+        for pid in victims:
+            os.kill(pid, signal.SIGKILL)
+        out, err = proc.communicate(timeout=150)
+        try:
+            rogue_err = rogue.communicate(timeout=30)[1]
+        except subprocess.TimeoutExpired:
+            os.killpg(rogue.pid, signal.SIGKILL)
+            raise AssertionError(f"the stranger still runs: {rogue.communicate()[1][-3000:]}") from None
+    finally:
+        for p in (proc, rogue):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        import shutil
+
+        shutil.rmtree(STOLEN, ignore_errors=True)
+    assert proc.returncode == 0, (err[-3000:], lab.log.read_text()[-3000:])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "ok_with_faults", summary["status"]
+    assert sorted(o["follower"] for o in summary["faults"]["outages"]) == [3, 4]
+    assert all(o["to_round"] is not None for o in summary["faults"]["outages"]), summary["faults"]
+    procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+    for name in ("agent-3", "agent-4"):
+        assert procs[name]["host"] == LAB[1] and procs[name]["before"][0]["host"] == LAB[2], procs[name]
+    # the stranger: the plant's listener and the orchestrator's took no link from another run's CA
+    assert rogue.returncode == 2 and "cannot connect to" in rogue_err and "within 10 s" in rogue_err, rogue_err[-2000:]
+    assert "is the certificate bundle of this run?" in rogue_err, rogue_err[-2000:]
+    _wait_for(lambda: not _private_dirs(rid), 10, f"no private directory of {rid}: {_private_dirs(rid)}")
+    ref = tmp_path / "ref"
+    r = subprocess.run([sys.executable, "-m", "orchestrator", "run", str(run_dir / "scenario.toml"), "--inproc",
+                        "--quiet", "--rerun", "off", "--no-figures", "--outages", str(run_dir), "--out", str(ref)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    cmp = compare_runs(run_dir, ref)
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
 
 
 # ----------------------------------------------------------------------------- sweeps placed on a cluster
