@@ -118,6 +118,22 @@ def _zflock(*args, env=None, timeout=120):
                           timeout=timeout, env=env)
 
 
+def test_bench_measures_a_placed_run_beside_the_local_one(tmp_path, tcp_cluster):
+    """``zflock bench --modes distributed placed --cluster``: a row each, with its rate and
+    its start-up (placing starts fresh interpreters on the workers: never faster to start)."""
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, "-m", "orchestrator", "bench", "--followers", "2", "--rounds", "60",
+                        "--modes", "distributed", "placed", "--security", "off", "--cluster",
+                        tcp_cluster.scheduler_address, "--json", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = {row["mode"]: row for row in json.loads(out.read_text())["rows"]}
+    assert set(rows) == {"distributed", "placed"}
+    for row in rows.values():
+        assert row["security"] == "off" and row["rounds_per_s"] > 0 and row["startup_s"] > 0, row
+    assert "placed" in r.stdout and "start-up" in r.stdout
+
+
 def test_keys_are_not_sent_over_tcp(tmp_path, tcp_cluster):
     r = _zflock("run", "paper-case-1", "--quiet", "--rerun", "off", "--out", str(tmp_path / "run"),
                 "--cluster", tcp_cluster.scheduler_address)

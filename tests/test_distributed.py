@@ -245,7 +245,9 @@ def test_bench_writes_the_rows_it_prints(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert {row["mode"] for row in rows} == {"distributed", "inproc", "zenoh-floor"}
     for row in rows:
-        assert set(row) == {"followers", "mode", "security", "rounds_per_s", "peak_rss_mb"} and row["followers"] == 2
+        assert set(row) == {"followers", "mode", "security", "rounds_per_s", "peak_rss_mb", "startup_s"}
+        assert row["followers"] == 2
+        assert (row["startup_s"] > 0) if row["mode"] == "distributed" else row["startup_s"] is None, row
         assert row["security"] == (None if row["mode"] == "inproc" else "on")  # secured by default, as `zflock run`
         assert row["rounds_per_s"] > 0 and 5 < row["peak_rss_mb"] < 2000
     assert "zenoh-floor" in r.stdout and "rounds/s" in r.stdout
@@ -261,6 +263,10 @@ def test_bench_repeat_keeps_one_row_per_mode(tmp_path):
     assert len(rows) == 1 and rows[0]["mode"] == "inproc"
     bad = zflock("bench", "--repeat", "0", timeout=60)
     assert bad.returncode == 2 and "--repeat must be at least 1, got 0" in bad.stderr
+    bad = zflock("bench", "--modes", "placed", timeout=60)
+    assert bad.returncode == 2 and "--modes placed needs --cluster ADDRESS" in bad.stderr, bad.stderr
+    bad = zflock("bench", "--cluster", "tls://10.0.0.1:8786", timeout=60)
+    assert bad.returncode == 2 and "are for mode placed" in bad.stderr, bad.stderr
 
 
 @pytest.mark.slow

@@ -3,6 +3,7 @@ bare Zenoh floor (orchestrator/bench/floor.py: the same fan-out/fan-in between t
 of processes, no math) — measured in one invocation, on one machine state.
 
     zflock bench [--followers 4 16 64 256] [--rounds R] [--repeat K] [--security on|off|both] [--json FILE]
+                 [--modes ... placed --cluster ADDRESS [--place ROLE=HOST ...]]
 
 The scenario for N followers is ``scaled_scenario(N)``: swarm-16's settings (law C, the
 paper's sinusoidal leader and gains) with the followers on a square grid 110 m apart
@@ -15,7 +16,12 @@ leader above the top row.  Rates:
 * inproc: ``orchestrator.run.inproc.iter_rounds`` in a fresh process, every record packed
   as for the log (no disk);
 * zenoh-floor: the floor's hub timing of its loop, with payloads of the size of this
-  scenario's real measurement, control and leader-batch messages, and its leader batch.
+  scenario's real measurement, control and leader-batch messages, and its leader batch;
+* placed: the distributed run placed on a Dask cluster's workers (``zflock run --cluster
+  ADDRESS``, ``--place`` as there; docs/cluster.md), timed as the distributed run.
+
+The distributed and placed rows also give their start-up: from the orchestrator's start to
+the plant's "ready" (credentials, the processes started, every link made).
 
 Security: like ``zflock run``, the distributed run and the floor are secured by default
 (each with its own CA, mutual TLS on tls/ endpoints, per-role access control);
@@ -31,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -117,12 +124,14 @@ def bench_inproc(n: int, rounds: int) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, security: bool = True) -> dict:
+def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, security: bool = True,
+                      cluster: str | None = None, place=()) -> dict:
     """``zflock run`` of the scaled scenario in a fresh orchestrator process (so its memory
     is the orchestrator's own), timed by the plant's round loop over ``rounds`` rounds after
     ``plant.process.WARMUP_ROUNDS`` first ones (run too, not timed: the floor is timed after
     the same warm-up); secured (``--security on``: its own CA, mutual TLS, access control)
-    unless ``security`` is False."""
+    unless ``security`` is False; placed on the Dask cluster at ``cluster`` (``place``: its
+    ``--place`` values) when given."""
     from plant.process import WARMUP_ROUNDS
     from zflock.core.scenario import write_scenario
     from zflock.net.transport import ZenohOptions, child_env
@@ -139,10 +148,13 @@ def bench_distributed(n: int, rounds: int, opts=None, forkserver: bool = True, s
                "--security", "on" if security else "off"] + opts.tuning_args()
         if not forkserver:
             cmd.append("--no-forkserver")
-        out = subprocess.run(cmd, capture_output=True, text=True, env=child_env(ZenohOptions(tuned=False)),
-                             timeout=1800)
+        if cluster:
+            cmd += ["--cluster", cluster, *[a for p in place for a in ("--place", p)]]
+        env = {**child_env(ZenohOptions(tuned=False)), **{k: v for k, v in os.environ.items() if k.startswith("DASK_")}}
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800)
         if out.returncode != 0:
-            raise RuntimeError(f"distributed bench with {n} followers failed: {out.stderr.strip()[-400:]}")
+            what = "placed" if cluster else "distributed"
+            raise RuntimeError(f"{what} bench with {n} followers failed: {out.stderr.strip()[-400:]}")
         report = json.loads((run_dir / "logs" / "distributed.json").read_text())
     loop = report.get("warm_loop_s")
     if not loop:  # (a plant that does not report it: the whole loop, warm-up included)
@@ -165,14 +177,17 @@ def bench_floor(n: int, rounds: int, opts=None, forkserver: bool = True, securit
 
 def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("zenoh-floor", "distributed", "inproc"),
               opts=None, log=print, repeat: int = 1, forkserver: bool = True, security=("on",),
-              samples: dict | None = None) -> list[dict]:
+              samples: dict | None = None, cluster: str | None = None, place=()) -> list[dict]:
     """One row per (N, mode, security): ``security`` lists "on" (mutual TLS and access
     control, as ``zflock run`` by default) and/or "off" (plain tcp); the in-process run
     has no network, so one row (security None).  With ``repeat`` > 1 the modes are
     measured in turn that many times (floor, distributed, in-process, floor, ..., each
     secured and not in turn) and each row keeps the fastest: on a shared machine noise
     only ever slows a run down.  ``samples``, if given, receives every measurement's rate
-    under (N, mode, security), in the order measured (``security_cost`` pairs them)."""
+    under (N, mode, security), in the order measured (``security_cost`` pairs them).
+    Mode "placed" needs ``cluster`` (a Dask scheduler's address; ``place`` as ``--place``)."""
+    if "placed" in modes and not cluster:
+        raise ValueError("mode 'placed' needs a cluster (--cluster ADDRESS)")
     rows = []
     settings = [(mode, sec) for mode in modes for sec in ((None,) if mode == "inproc" else security)]
     for n in followers:
@@ -186,12 +201,14 @@ def run_bench(followers=DEFAULT_FOLLOWERS, rounds: int | None = None, modes=("ze
                     res = bench_floor(n, max(r, 200), opts, forkserver, security=sec == "on")
                 elif mode == "distributed":
                     res = bench_distributed(n, r, opts, forkserver, security=sec == "on")
+                elif mode == "placed":
+                    res = bench_distributed(n, r, opts, forkserver, security=sec == "on", cluster=cluster, place=place)
                 elif mode == "inproc":
                     res = bench_inproc(n, r)
                 else:
                     raise ValueError(f"unknown bench mode {mode!r}")
                 row = {"followers": n, "mode": mode, "security": sec, "rounds_per_s": float(res["rounds_per_s"]),
-                       "peak_rss_mb": float(res["peak_rss_mb"])}
+                       "peak_rss_mb": float(res["peak_rss_mb"]), "startup_s": res.get("startup_s")}
                 if (mode, sec) not in best or row["rounds_per_s"] > best[mode, sec]["rounds_per_s"]:
                     best[mode, sec] = row
                 if samples is not None:
@@ -224,7 +241,8 @@ def print_table(rows: list[dict], samples: dict | None = None) -> None:
     cost = security_cost(rows, samples)
     t = Table(title="zflock bench (rounds per second)")
     cols = [("followers", "right"), ("mode", "left"), ("security", "left"), ("rounds/s", "right"),
-            (r"round \[ms]", "right"), ("× floor round time", "right"), ("peak RSS [MB]", "right")]
+            (r"round \[ms]", "right"), ("× floor round time", "right"), ("peak RSS [MB]", "right"),
+            (r"start-up \[s]", "right")]
     if cost:
         cols.append(("mTLS + ACL cost per round" + (" (median of pairs)" if samples else ""), "right"))
     for col, just in cols:
@@ -235,8 +253,10 @@ def print_table(rows: list[dict], samples: dict | None = None) -> None:
         if r["mode"] != "zenoh-floor" and ref:
             x = ref / r["rounds_per_s"]
             ratio = f"{x:.2f}" + (" [red](> 1.5)" if r["mode"] == "distributed" and x > 1.5 else "")
+        up = r.get("startup_s")
         cells = [str(r["followers"]), r["mode"], r["security"] or "—", f"{r['rounds_per_s']:.0f}",
-                 f"{1000 / r['rounds_per_s']:.2f}", ratio, f"{r['peak_rss_mb']:.0f}"]
+                 f"{1000 / r['rounds_per_s']:.2f}", ratio, f"{r['peak_rss_mb']:.0f}",
+                 f"{up:.2f}" if isinstance(up, (int, float)) else ""]
         if cost:
             c = cost.get((r["followers"], r["mode"])) if r["security"] == "on" else None
             cells.append(f"{100 * c:+.1f} %" if c is not None else "")
@@ -248,7 +268,12 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--followers", type=int, nargs="+", default=list(DEFAULT_FOLLOWERS), metavar="N")
     p.add_argument("--rounds", type=int, default=None, help="rounds per measurement (default: max(200, 4000/N))")
     p.add_argument("--modes", nargs="+", default=["zenoh-floor", "distributed", "inproc"],
-                   choices=["zenoh-floor", "distributed", "inproc"])
+                   choices=["zenoh-floor", "distributed", "inproc", "placed"],
+                   help="placed: the distributed run placed on the cluster of --cluster")
+    p.add_argument("--cluster", metavar="ADDRESS", default=None,
+                   help="the Dask scheduler of mode placed (tls:// or tcp://, as `zflock run --cluster`)")
+    p.add_argument("--place", action="append", default=[], metavar="ROLE=WORKER_OR_HOST",
+                   help="with --cluster: where a process runs, as `zflock run --place` (repeatable)")
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="also write the rows as JSON")
     p.add_argument("--no-forkserver", dest="forkserver", action="store_false",
                    help="start the floor's and the run's processes as fresh interpreters (both alike)")
@@ -269,12 +294,18 @@ def main_from_args(args) -> int:
     if args.repeat < 1:
         print(f"zflock bench: --repeat must be at least 1, got {args.repeat}", file=sys.stderr)
         return 2
+    if "placed" in args.modes and not args.cluster:
+        print("zflock bench: --modes placed needs --cluster ADDRESS (a Dask scheduler)", file=sys.stderr)
+        return 2
+    if (args.cluster or args.place) and "placed" not in args.modes:
+        print("zflock bench: --cluster/--place are for mode placed: add it to --modes", file=sys.stderr)
+        return 2
     samples: dict = {}
     rows = run_bench(args.followers, args.rounds, args.modes, opts,
                      log=lambda s: print(s, file=sys.stderr, flush=True), repeat=args.repeat,
                      forkserver=args.forkserver,
                      security=("on", "off") if args.security == "both" else (args.security,),
-                     samples=samples)
+                     samples=samples, cluster=args.cluster, place=args.place)
     print_table(rows, samples)
     if args.json is not None:
         out = {"rows": rows}
