@@ -207,13 +207,16 @@ class Plant:
     def _check(self, k: int, answers, leader) -> None:
         """A lost process, or round k's deadline passed with answers (or the leader's
         state) missing: a follower lost (under "drift" / "restart"), or Abort."""
-        vanished = self._vanished
+        vanished = self._vanished  # (appended to by the liveliness thread, meanwhile too)
         if vanished and self.tolerant:
             for who in [w for w in vanished if w.startswith("agent-")]:
                 vanished.remove(who)
                 self._lose(int(who[6:]), k, "its process exited (its liveliness token vanished)")
-        if vanished:
-            who = vanished[0]
+        # a follower that vanished since the line above (two lost with one host) is a loss
+        # for the next call, not an abort
+        fatal = [w for w in vanished if not (self.tolerant and w.startswith("agent-"))]
+        if fatal:
+            who = fatal[0]
             raise Abort(f"{who} exited (its liveliness token vanished) during round {k}", who, k)
         if self.watchdog.expired():
             late = [f"agent-{i + 1}" for i, a in enumerate(answers) if a is None] if answers is not None else []

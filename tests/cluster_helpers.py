@@ -1,9 +1,15 @@
-"""Helpers of the cluster tests (tests/test_cluster.py): a test CA for Dask's own TLS (the
-scheduler, the workers and the client share one leaf, as a small lab's cluster may), and
-the Dask configuration a client takes it from."""
+"""Helpers of the cluster tests (tests/test_cluster.py) and benchmarks/cluster.py: a test CA
+for Dask's own TLS (the scheduler, the workers and the client share one leaf, as a small
+lab's cluster may), the Dask configuration a client takes it from, and a lab of three
+hosts (network namespaces on one switch) running a TLS Dask cluster."""
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 from zflock.net.security import _Authority, _key_pem, _pem
@@ -42,3 +48,89 @@ def dask_security(files: dict[str, str]):
     return Security(tls_ca_file=files["ca"], tls_scheduler_cert=files["cert"], tls_scheduler_key=files["key"],
                     tls_worker_cert=files["cert"], tls_worker_key=files["key"], tls_client_cert=files["cert"],
                     tls_client_key=files["key"], require_encryption=True)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+SCHED_PORT = 8791
+
+
+def lab_in(ns: str, *cmd: str) -> list[str]:
+    """``cmd`` run in network namespace ``ns``."""
+    return ["ip", "netns", "exec", ns, *cmd]
+
+
+class Lab:
+    """Three hosts on one switch (netns_helpers.switched_namespaces): ``h0`` runs the
+    orchestrator, ``h1`` the Dask scheduler (TLS, a test CA of its own) and a worker, ``h2``
+    a second worker.  ``hosts``: their addresses."""
+
+    def __init__(self, names, hosts, files, log: Path):
+        self.h0, self.h1, self.h2 = names
+        self.hosts = tuple(hosts)
+        self.files, self.log = files, log
+        self.address = f"tls://{hosts[1]}:{SCHED_PORT}"
+        self.env = {**os.environ, **dask_client_env(files)}
+
+    def zflock_run(self, run_dir: Path, rid: str, *extra: str) -> subprocess.Popen:
+        """``zflock run paper-case-1 ... --cluster`` (this lab's) on h0."""
+        return subprocess.Popen(lab_in(self.h0, sys.executable, "-m", "orchestrator", "run", "paper-case-1",
+                                       "--dt", "0.02", "--quiet", "--rerun", "off", "--no-figures", "--out",
+                                       str(run_dir), "--run-id", rid, "--cluster", self.address, *extra),
+                                cwd=ROOT, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+
+    def worker_pids(self, ns: str) -> list[int]:
+        """The Dask worker's processes (its nanny and the worker) in namespace ``ns``."""
+        from netns_helpers import ip
+
+        pids = []
+        for pid in ip("netns", "pids", ns).stdout.split():
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"dask_worker" in cmd or b"distributed.nanny" in cmd or b"multiprocessing" in cmd:
+                pids.append(int(pid))
+        return pids
+
+
+@contextlib.contextmanager
+def three_host_lab(hosts, tmp: Path, nthreads: int = 1):
+    """A ``Lab`` on three new namespaces addressed ``hosts`` (the scheduler's log in
+    ``tmp``/dask.log); everything in them killed and the namespaces deleted on exit.
+    Skips (or fails under ZFLOCK_REQUIRE_NETNS=1) where namespaces cannot be made."""
+    from netns_helpers import switched_namespaces
+
+    gen = switched_namespaces(list(hosts), "zc")
+    names = next(gen)
+    files = dask_tls_files(tmp / "dask", sans=(*hosts[1:], "127.0.0.1"))
+    tls = ["--tls-ca-file", files["ca"], "--tls-cert", files["cert"], "--tls-key", files["key"]]
+    log = tmp / "dask.log"
+    started = []
+    try:
+        with open(log, "wb") as out:
+            started.append(subprocess.Popen(lab_in(names[1], sys.executable, "-m", "distributed.cli.dask_scheduler",
+                                                   "--host", hosts[1], "--port", str(SCHED_PORT), "--no-dashboard",
+                                                   "--protocol", "tls", *tls), cwd=ROOT, stdout=out, stderr=out,
+                                            start_new_session=True))
+            time.sleep(1.0)
+            for ns, host in ((names[1], hosts[1]), (names[2], hosts[2])):
+                started.append(subprocess.Popen(lab_in(ns, sys.executable, "-m", "distributed.cli.dask_worker",
+                                                       f"tls://{hosts[1]}:{SCHED_PORT}", "--host", host,
+                                                       "--nworkers", "1", "--nthreads", str(nthreads),
+                                                       "--no-dashboard", "--name", f"w-{host}", *tls),
+                                                cwd=ROOT, stdout=out, stderr=out, start_new_session=True))
+        deadline = time.monotonic() + 60
+        while log.read_text().count("Register worker") < 2:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the lab's workers did not register: {log.read_text()[-3000:]}")
+            time.sleep(0.1)
+        yield Lab(names, hosts, files, log)
+    finally:
+        for p in started:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+        gen.close()

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cluster_helpers import dask_client_config, dask_client_env, dask_security, dask_tls_files
+from cluster_helpers import dask_client_config, dask_client_env, dask_security, dask_tls_files, lab_in
 from conftest import ROOT
 from distributed_helpers import distributed_run, inproc_run, processes_of
 from zflock.analysis.compare import compare_runs
@@ -441,7 +441,6 @@ def test_the_orchestrator_killed_leaves_no_process_and_no_key(tmp_path, run_ids,
 # ----------------------------------------------------------------------------- across network namespaces
 
 LAB = ("10.232.0.1", "10.232.0.2", "10.232.0.3")  # the orchestrator's host; the scheduler's and worker 1's; worker 2's
-SCHED_PORT = 8791
 
 
 def _wait_for(path_or_fn, timeout_s: float, what: str):
@@ -453,77 +452,20 @@ def _wait_for(path_or_fn, timeout_s: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def _in(ns: str, *cmd: str) -> list[str]:
-    return ["ip", "netns", "exec", ns, *cmd]
-
-
-class Lab:
-    """Three hosts on one switch (netns_helpers.switched_namespaces): ``h0`` runs the
-    orchestrator, ``h1`` the Dask scheduler (TLS, a test CA of its own) and a worker, ``h2``
-    a second worker."""
-
-    def __init__(self, names, files, log: Path):
-        self.h0, self.h1, self.h2 = names
-        self.files, self.log = files, log
-        self.address = f"tls://{LAB[1]}:{SCHED_PORT}"
-        self.env = {**os.environ, **dask_client_env(files)}
-
-    def zflock_run(self, run_dir: Path, rid: str, *extra: str) -> subprocess.Popen:
-        return subprocess.Popen(_in(self.h0, sys.executable, "-m", "orchestrator", "run", "paper-case-1",
-                                    "--dt", "0.02", "--quiet", "--rerun", "off", "--no-figures", "--out",
-                                    str(run_dir), "--run-id", rid, "--cluster", self.address, *extra),
-                                cwd=ROOT, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
-
-    def worker_pids(self, ns: str) -> list[int]:
-        """The Dask worker's processes (its nanny and the worker) in namespace ``ns``."""
-        from netns_helpers import ip
-
-        pids = []
-        for pid in ip("netns", "pids", ns).stdout.split():
-            try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
-            except OSError:
-                continue
-            if b"dask_worker" in cmd or b"distributed.nanny" in cmd or b"multiprocessing" in cmd:
-                pids.append(int(pid))
-        return pids
-
-
 @pytest.fixture(scope="module")
 def lab(tmp_path_factory):
-    from netns_helpers import switched_namespaces
+    from cluster_helpers import three_host_lab
 
-    gen = switched_namespaces(list(LAB), "zc")
-    names = next(gen)
-    tmp = tmp_path_factory.mktemp("lab")
-    files = dask_tls_files(tmp / "dask", sans=(*LAB[1:], "127.0.0.1"))
-    tls = ["--tls-ca-file", files["ca"], "--tls-cert", files["cert"], "--tls-key", files["key"]]
-    log = tmp / "dask.log"
-    started = []
-    try:
-        with open(log, "wb") as out:
-            started.append(subprocess.Popen(_in(names[1], sys.executable, "-m", "distributed.cli.dask_scheduler",
-                                                "--host", LAB[1], "--port", str(SCHED_PORT), "--no-dashboard",
-                                                "--protocol", "tls", *tls), cwd=ROOT, stdout=out, stderr=out,
-                                            start_new_session=True))
-            time.sleep(1.0)
-            for ns, host in ((names[1], LAB[1]), (names[2], LAB[2])):
-                started.append(subprocess.Popen(_in(ns, sys.executable, "-m", "distributed.cli.dask_worker",
-                                                    f"tls://{LAB[1]}:{SCHED_PORT}", "--host", host, "--nworkers",
-                                                    "1", "--nthreads", "1", "--no-dashboard", "--name",
-                                                    f"w-{host}", *tls), cwd=ROOT, stdout=out, stderr=out,
-                                                start_new_session=True))
-        _wait_for(lambda: log.read_text().count("Register worker") >= 2, 60, "both workers to register")
-        yield Lab(names, files, log)
-    finally:
-        for p in started:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
-        gen.close()
+    with three_host_lab(LAB, tmp_path_factory.mktemp("lab")) as the_lab:
+        yield the_lab
+
+
+def _why(run_dir: Path, stderr: str) -> str:
+    """What a failed ``zflock run`` said, and its run's error and events.log's tail."""
+    logs = run_dir / "logs"
+    report = json.loads((logs / "distributed.json").read_text()) if (logs / "distributed.json").exists() else {}
+    events = (logs / "events.log").read_text() if (logs / "events.log").exists() else ""
+    return f"error: {report.get('error')}\n--- stderr:\n{stderr[-2000:]}\n--- events.log:\n{events[-4000:]}"
 
 
 def _listeners(ns: str) -> list[str]:
@@ -531,7 +473,7 @@ def _listeners(ns: str) -> list[str]:
     plant, the leader, the followers: not Dask's own) listen on in namespace ``ns``."""
     import re
 
-    r = subprocess.run(_in(ns, "ss", "-ltnpH"), capture_output=True, text=True, timeout=20)
+    r = subprocess.run(lab_in(ns, "ss", "-ltnpH"), capture_output=True, text=True, timeout=20)
     assert r.returncode == 0, r.stderr
     out = []
     for line in r.stdout.splitlines():
@@ -582,7 +524,7 @@ def test_a_run_placed_across_two_worker_hosts_equals_the_local_run(tmp_path, run
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 0, (err[-3000:], lab.log.read_text()[-3000:])
+    assert proc.returncode == 0, _why(run_dir, err)
     assert stolen, "no bundle of agent-4 on its worker mid-run"
     for ns, addrs in listening.items():
         wild = [a for a in addrs if a.startswith(("0.0.0.0:", "*:", "[::]:"))]
@@ -622,7 +564,7 @@ def test_a_worker_host_killed_mid_run_under_restart_and_a_stolen_bundle_refused(
         procs = json.loads((run_dir / "logs" / "processes.json").read_text())
         agent = procs["agent-4"]["cmd"]
         connects = [x for j, x in enumerate(agent) if j and agent[j - 1] == "--connect"]
-        rogue = subprocess.Popen(_in(lab.h0, sys.executable, "-m", "orchestrator", "agent", "--run", rid,
+        rogue = subprocess.Popen(lab_in(lab.h0, sys.executable, "-m", "orchestrator", "agent", "--run", rid,
                                      "--scenario", str(run_dir / "scenario.toml"), "--id", "4", "--tls-dir",
                                      str(STOLEN), "--startup-timeout", "4",
                                      *[a for c in connects for a in ("--connect", c)]),
@@ -647,7 +589,7 @@ def test_a_worker_host_killed_mid_run_under_restart_and_a_stolen_bundle_refused(
         import shutil
 
         shutil.rmtree(STOLEN, ignore_errors=True)
-    assert proc.returncode == 0, (err[-3000:], lab.log.read_text()[-3000:])
+    assert proc.returncode == 0, _why(run_dir, err)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "ok_with_faults", summary["status"]
     assert sorted(o["follower"] for o in summary["faults"]["outages"]) == [3, 4]

@@ -328,11 +328,11 @@ def test_the_verdict_takes_the_outages_from_the_telemetry_and_rejects_a_differen
     sc = _scenario("drift", 0.2)
     shown = [{"follower": 2, "from_round": 4, "to_round": None}]
 
-    def verdict(claimed, total, final=True):
+    def verdict(claimed, total, final=True, also_3=False):
         run = DistributedRun(sc, tmp_path, "zt-verdict", {})
         run.telemetry.rounds_logged, run.telemetry.final_logged = sc.rounds, final
         for k in range(sc.rounds):
-            run.telemetry.outage_tracker.feed(k, np.array([True, k < 4, True, True]))
+            run.telemetry.outage_tracker.feed(k, np.array([True, k < 4, k < 4 or not also_3, True]))
         ended = wire.Event("finished", "info", "done", "plant", sc.rounds,
                            stats={"rounds": sc.rounds, "outages": claimed, "outages_total": total})
         return run._verdict(None, ended), run.result.outages
@@ -344,6 +344,11 @@ def test_the_verdict_takes_the_outages_from_the_telemetry_and_rejects_a_differen
     assert error is not None and "telemetry shows" in error
     error, _ = verdict(shown, 1, final=False)  # a 'finished' without the final record stays a failure
     assert error is not None and "no final record" in error
+    # two lost in one round (a host lost with both): the plant lists them as it lost them
+    both = [{"follower": 3, "from_round": 4, "to_round": None}, shown[0]]
+    assert verdict(both, 2, also_3=True)[0] is None
+    assert verdict(both[:1], 2, also_3=True)[0] is None  # (the plant's list cut short: its first ones)
+    assert verdict([both[0], {**shown[0], "from_round": 5}], 2, also_3=True)[0] is not None
 
 
 @pytest.mark.parametrize("extra,says", [(["--outages", "nowhere"], "in-process run (--inproc)"),

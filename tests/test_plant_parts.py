@@ -130,6 +130,40 @@ def test_liveliness_counts_only_while_watching_and_a_lost_followers_leaving_is_n
     assert book.vanished == ["leader"] and wakes.count == 1
 
 
+def test_two_followers_vanishing_together_under_drift_are_two_losses_not_an_abort():
+    """A host lost takes two followers: the liveliness thread appends the second to the
+    vanished list while the main thread is losing the first.  Under drift/restart that is
+    a second loss (the next check's), never an abort naming it; a watched process that is
+    not a follower still ends the run."""
+    from plant.process import Plant
+
+    class Stand:
+        tolerant = True
+
+        class watchdog:
+            @staticmethod
+            def expired():
+                return False
+
+        def __init__(self):
+            self._vanished = ["agent-4"]
+            self.lost = []
+
+        def _lose(self, i, k, why):
+            self.lost.append(i)
+            if i == 4:
+                self._vanished.append("agent-3")  # (the other thread, meanwhile)
+
+    st = Stand()
+    Plant._check(st, 100, None, None)  # would raise Abort("agent-3 exited ...") before
+    assert st.lost == [4] and st._vanished == ["agent-3"]
+    Plant._check(st, 100, None, None)
+    assert st.lost == [4, 3] and st._vanished == []
+    st._vanished.append("leader")
+    with pytest.raises(Abort, match="leader exited"):
+        Plant._check(st, 101, None, None)
+
+
 # ----------------------------------------------------------------------------- leader feed
 
 

@@ -14,6 +14,21 @@ from zflock.net import wire
 MAX_PROBLEMS = 20  # record problems kept (and written to events.log); the verdict names the first
 
 
+
+def _same_outages(claimed, shown: list[dict]) -> bool:
+    """The plant's list (in the order it lost them, perhaps cut short) against the
+    telemetry's (by round, then follower): the same outages, whatever the order of those
+    that began in one round (a host lost with two followers)."""
+    if not isinstance(claimed, list) or len(claimed) > len(shown):
+        return False
+    if len(claimed) == len(shown):
+        try:
+            key = lambda o: (o["from_round"], o["follower"])  # noqa: E731
+            return sorted(claimed, key=key) == sorted(shown, key=key)
+        except (TypeError, KeyError):
+            return False
+    return all(o in shown for o in claimed)
+
 class TelemetryIntake:
     """``handle(payload)`` takes one telemetry part; ``finish(claimed)`` releases what the
     assembler still holds once the plant's end event says how many batches it sent.
@@ -150,7 +165,7 @@ class TelemetryIntake:
         if self.tolerant and ended is not None and ended.kind == "finished":
             shown = self.outages()
             claimed, total = ended.stats.get("outages"), ended.stats.get("outages_total")
-            if total != len(shown) or (claimed != shown[:len(claimed)] if isinstance(claimed, list) else True):
+            if total != len(shown) or not _same_outages(claimed, shown):
                 problems.append(f"the plant reported {total!r} outages ({str(claimed)[:200]}), the telemetry shows "
                                 f"{len(shown)} ({str(shown)[:200]})")
         return problems
