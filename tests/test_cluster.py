@@ -118,6 +118,26 @@ def _zflock(*args, env=None, timeout=120):
                           timeout=timeout, env=env)
 
 
+def test_a_run_placed_on_an_ipv6_cluster_equals_the_inproc_run(tmp_path, run_ids):
+    """Workers on ::1: the plant's and the orchestrator's Zenoh endpoints are tcp/[::1]:PORT
+    (an IPv6 address in brackets, as Zenoh reads it), and the run is the in-process run."""
+    from distributed import LocalCluster
+
+    cl = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="[::1]", dashboard_address=":0",
+                      silence_logs=logging.ERROR)
+    try:
+        sc = load("paper-case-1", duration_s=1.0, dt_s=0.02)
+        run_dir = tmp_path / "run"
+        res = distributed_run(sc, run_dir, run_ids("clv6"), cluster=cl.scheduler_address, security=False)
+        assert res.error is None, res.error
+        plant = json.loads((run_dir / "logs" / "processes.json").read_text())["plant"]["cmd"]
+        assert plant[plant.index("--listen") + 1].startswith("tcp/[::1]:"), plant
+        cmp = compare_runs(run_dir, inproc_run(sc, tmp_path / "ref"))
+        assert not cmp.differs(0.0) and cmp.rounds_a == sc.rounds, (cmp.max_abs, cmp.problems)
+    finally:
+        cl.close()
+
+
 def test_bench_measures_a_placed_run_beside_the_local_one(tmp_path, tcp_cluster):
     """``zflock bench --modes distributed placed --cluster``: a row each, with its rate and
     its start-up (placing starts fresh interpreters on the workers: never faster to start)."""

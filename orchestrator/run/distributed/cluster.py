@@ -63,6 +63,11 @@ class Slot:
         return f"host {self.host} (worker {self.worker})"
 
 
+def endpoint(scheme: str, host: str, port: int) -> str:
+    """A Zenoh endpoint: ``tls/10.0.0.2:7447``, an IPv6 address in brackets (``tcp/[::1]:7447``)."""
+    return f"{scheme}/[{host}]:{int(port)}" if ":" in host else f"{scheme}/{host}:{int(port)}"
+
+
 def worker_host(address: str) -> str:
     """``tls://10.0.0.2:40123`` → ``10.0.0.2``; ``tcp://[::1]:1`` → ``::1``."""
     rest = address.split("://", 1)[-1]
@@ -692,8 +697,8 @@ def connect_and_plan(address: str, place, sc, opts, plant_listen, external, secu
         scheme = "tls" if security else "tcp"
         opts = opts or ZenohOptions()
         if not opts.listen:
-            opts = dataclasses.replace(opts, listen=(f"{scheme}/{cluster.my_address()}:{free_port()}",))
-        plant_listen = list(plant_listen) or [f"{scheme}/{plan['plant'].host}:{cluster.free_port(plan['plant'])}"]
+            opts = dataclasses.replace(opts, listen=(endpoint(scheme, cluster.my_address(), free_port()),))
+        plant_listen = list(plant_listen) or [endpoint(scheme, plan["plant"].host, cluster.free_port(plan["plant"]))]
     except BaseException:
         cluster.close()
         raise
