@@ -64,12 +64,28 @@ class Lab:
     orchestrator, ``h1`` the Dask scheduler (TLS, a test CA of its own) and a worker, ``h2``
     a second worker.  ``hosts``: their addresses."""
 
-    def __init__(self, names, hosts, files, log: Path):
+    def __init__(self, names, hosts, files, log: Path, started: list):
         self.h0, self.h1, self.h2 = names
         self.hosts = tuple(hosts)
         self.files, self.log = files, log
         self.address = f"tls://{hosts[1]}:{SCHED_PORT}"
         self.env = {**os.environ, **dask_client_env(files)}
+        self.started = started  # every process the lab started (killed at its end)
+
+    def start_worker(self, ns: str, host: str, nthreads: int = 1, wait_s: float = 60.0) -> None:
+        """A Dask worker in ``ns`` on ``host``, registered with the scheduler when this returns."""
+        tls = ["--tls-ca-file", self.files["ca"], "--tls-cert", self.files["cert"], "--tls-key", self.files["key"]]
+        before = self.log.read_text().count("Register worker")
+        with open(self.log, "ab") as out:
+            self.started.append(subprocess.Popen(
+                lab_in(ns, sys.executable, "-m", "distributed.cli.dask_worker", self.address, "--host", host,
+                       "--nworkers", "1", "--nthreads", str(nthreads), "--no-dashboard", "--name", f"w-{host}-"
+                       f"{len(self.started)}", *tls), cwd=ROOT, stdout=out, stderr=out, start_new_session=True))
+        deadline = time.monotonic() + wait_s
+        while self.log.read_text().count("Register worker") <= before:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the worker on {host} did not register: {self.log.read_text()[-3000:]}")
+            time.sleep(0.1)
 
     def zflock_run(self, run_dir: Path, rid: str, *extra: str) -> subprocess.Popen:
         """``zflock run paper-case-1 ... --cluster`` (this lab's) on h0."""
@@ -106,26 +122,18 @@ def three_host_lab(hosts, tmp: Path, nthreads: int = 1):
     files = dask_tls_files(tmp / "dask", sans=(*hosts[1:], "127.0.0.1"))
     tls = ["--tls-ca-file", files["ca"], "--tls-cert", files["cert"], "--tls-key", files["key"]]
     log = tmp / "dask.log"
-    started = []
+    started: list = []
     try:
         with open(log, "wb") as out:
             started.append(subprocess.Popen(lab_in(names[1], sys.executable, "-m", "distributed.cli.dask_scheduler",
                                                    "--host", hosts[1], "--port", str(SCHED_PORT), "--no-dashboard",
                                                    "--protocol", "tls", *tls), cwd=ROOT, stdout=out, stderr=out,
                                             start_new_session=True))
-            time.sleep(1.0)
-            for ns, host in ((names[1], hosts[1]), (names[2], hosts[2])):
-                started.append(subprocess.Popen(lab_in(ns, sys.executable, "-m", "distributed.cli.dask_worker",
-                                                       f"tls://{hosts[1]}:{SCHED_PORT}", "--host", host,
-                                                       "--nworkers", "1", "--nthreads", str(nthreads),
-                                                       "--no-dashboard", "--name", f"w-{host}", *tls),
-                                                cwd=ROOT, stdout=out, stderr=out, start_new_session=True))
-        deadline = time.monotonic() + 60
-        while log.read_text().count("Register worker") < 2:
-            if time.monotonic() > deadline:
-                raise AssertionError(f"the lab's workers did not register: {log.read_text()[-3000:]}")
-            time.sleep(0.1)
-        yield Lab(names, hosts, files, log)
+        time.sleep(1.0)
+        lab = Lab(names, hosts, files, log, started)
+        lab.start_worker(names[1], hosts[1], nthreads)
+        lab.start_worker(names[2], hosts[2], nthreads)
+        yield lab
     finally:
         for p in started:
             try:

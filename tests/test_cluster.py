@@ -13,7 +13,8 @@ the scheduler and a worker; a second worker — skipped without root, required i
 secured run placed across both workers equals the local run, every listener of zflock's on
 a host's own address; the second worker killed mid-run under "restart" moves its followers
 to the first and the run equals the replay of its outages; a bundle stolen from a worker
-gets no link to the next run.
+gets no link to the next run; the second worker's network cut mid-run under "drift" loses
+its followers and the run goes on.
 """
 from __future__ import annotations
 
@@ -628,6 +629,64 @@ def test_a_worker_host_killed_mid_run_under_restart_and_a_stolen_bundle_refused(
     assert r.returncode == 0, r.stderr
     cmp = compare_runs(run_dir, ref)
     assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+
+
+def _link(ns: str, state: str) -> None:
+    """Namespace ``ns``'s link to the switch ``up`` or ``down`` (its network cut)."""
+    from netns_helpers import ip
+
+    links = [ln.split(":")[1].strip().split("@")[0] for ln in ip("-n", ns, "-o", "link").stdout.splitlines()]
+    (dev,) = [d for d in links if d != "lo"]
+    r = ip("-n", ns, "link", "set", dev, state)
+    assert r.returncode == 0, r.stderr
+
+
+def test_a_worker_host_cut_off_mid_run_under_drift_loses_its_followers_and_the_run_goes_on(tmp_path, run_ids, lab):
+    """h2's network cut mid-run (its worker alive, unreachable): the plant loses agent-3 and
+    agent-4 after runtime.round_timeout_s, the run goes on to the end ok_with_faults and
+    equals the in-process replay of its outages; the end is not held up by the tasks the
+    cluster cannot reach; once h2 is back, nothing of the run is left on it."""
+    if not lab.worker_pids(lab.h2):  # (the test before killed h2's worker: a new one)
+        lab.start_worker(lab.h2, LAB[2])
+    rid = run_ids("labcut")
+    run_dir = tmp_path / "run"
+    proc = lab.zflock_run(run_dir, rid, "--duration", "8", "--pace", "2", "--place", f"plant={LAB[1]}",
+                          "--place", f"leader={LAB[1]}", "--place", f"agent-1..2={LAB[1]}", "--place",
+                          f"agent-3..4={LAB[2]}", "--set", "runtime.on_follower_loss=drift", "--set",
+                          "runtime.round_timeout_s=1.0", "--security", "off")
+    cut = False
+    try:
+        events = run_dir / "logs" / "events.log"
+        _wait_for(lambda: events.exists() and "starting 400 rounds" in events.read_text(), 90, "the rounds to start")
+        time.sleep(1.0)
+        _link(lab.h2, "down")
+        cut, t_cut = True, time.monotonic()
+        out, err = proc.communicate(timeout=150)
+        t_end = time.monotonic()
+    finally:
+        if cut:
+            _link(lab.h2, "up")
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, _why(run_dir, err)
+    assert t_end - t_cut < 60, t_end - t_cut
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "ok_with_faults", summary["status"]
+    outages = sorted(summary["faults"]["outages"], key=lambda o: o["follower"])
+    assert [o["follower"] for o in outages] == [3, 4] and all(o["to_round"] is None for o in outages), outages
+    text = events.read_text()
+    assert "agent-3 lost from round" in text and "within 1 s (runtime.round_timeout_s)" in text, text[-3000:]
+    ref = tmp_path / "ref"
+    r = subprocess.run([sys.executable, "-m", "orchestrator", "run", str(run_dir / "scenario.toml"), "--inproc",
+                        "--quiet", "--rerun", "off", "--no-figures", "--outages", str(run_dir), "--out", str(ref)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    cmp = compare_runs(run_dir, ref)
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+    # back on the network: the processes there have ended (their plant gone), and with them
+    # their directories
+    _wait_for(lambda: not _private_dirs(rid), 60, f"no private directory of {rid}: {_private_dirs(rid)}")
 
 
 # ----------------------------------------------------------------------------- sweeps placed on a cluster
