@@ -89,7 +89,9 @@ def test_a_placed_run_equals_the_inproc_run(tmp_path, run_ids, tcp_cluster):
     assert set(res.exit_codes.values()) == {0}
     procs = _placement_recorded(tmp_path / "run", ["plant", "leader"] + [f"agent-{i}" for i in range(1, 5)])
     assert len({p["worker"] for p in procs.values() if "worker" in p}) == 2  # round-robin over both workers
+    assert all(p["forked"] for p in procs.values()), procs  # by each worker's fork server of the run
     assert "stopping after 50 rounds" in (tmp_path / "run" / "logs" / "agent-3.err").read_text()
+    assert not _private_dirs(rid)  # (the fork servers' directories too)
     cmp = compare_runs(tmp_path / "run", inproc_run(sc, tmp_path / "ref"))
     assert not cmp.differs(0.0) and cmp.rounds_a == sc.rounds, (cmp.max_abs, cmp.problems)
 
@@ -121,18 +123,25 @@ def _zflock(*args, env=None, timeout=120):
 
 def test_a_run_placed_on_an_ipv6_cluster_equals_the_inproc_run(tmp_path, run_ids):
     """Workers on ::1: the plant's and the orchestrator's Zenoh endpoints are tcp/[::1]:PORT
-    (an IPv6 address in brackets, as Zenoh reads it), and the run is the in-process run."""
-    from distributed import LocalCluster
+    (an IPv6 address in brackets, as Zenoh reads it), and the run is the in-process run —
+    here with the role processes started as fresh interpreters (FORK_ON_WORKERS off)."""
+    from distributed import Client, LocalCluster
+
+    from orchestrator.run.distributed import cluster as cluster_module
 
     cl = LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="[::1]", dashboard_address=":0",
                       silence_logs=logging.ERROR)
     try:
+        with Client(cl.scheduler_address, set_as_default=False) as c:  # (and the fresh interpreters' path)
+            c.run(setattr, cluster_module, "FORK_ON_WORKERS", False)
         sc = load("paper-case-1", duration_s=1.0, dt_s=0.02)
         run_dir = tmp_path / "run"
         res = distributed_run(sc, run_dir, run_ids("clv6"), cluster=cl.scheduler_address, security=False)
         assert res.error is None, res.error
-        plant = json.loads((run_dir / "logs" / "processes.json").read_text())["plant"]["cmd"]
+        procs = json.loads((run_dir / "logs" / "processes.json").read_text())
+        plant = procs["plant"]["cmd"]
         assert plant[plant.index("--listen") + 1].startswith("tcp/[::1]:"), plant
+        assert not any(p["forked"] for p in procs.values()) and all(p["exit"] == 0 for p in procs.values()), procs
         cmp = compare_runs(run_dir, inproc_run(sc, tmp_path / "ref"))
         assert not cmp.differs(0.0) and cmp.rounds_a == sc.rounds, (cmp.max_abs, cmp.problems)
     finally:

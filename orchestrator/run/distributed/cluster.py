@@ -275,6 +275,65 @@ class Cluster:
 
 _LIVE: dict[tuple[str, str], dict] = {}
 """On a worker: (run id, name) → {"pid", "stop" (a threading.Event)} of the placed processes it runs."""
+_SERVERS: dict[tuple[str, bool], dict] = {}
+"""On a worker: (run id, tuned) → {"server": its ForkServer, "users": tasks using it, "dir": its log's
+directory, "janitor": that directory's}."""
+_SERVERS_LOCK = threading.Lock()
+FORK_ON_WORKERS = True  # the role processes forked from a fork server per worker and run (False: fresh interpreters)
+
+
+def _take_forkserver(run_id: str, tuned: bool):
+    """This worker's fork server for the run (started by the first of its tasks here, ≈ 0.3 s
+    of imports once instead of once per process), or None when none can be started.  Its
+    stdin is this worker's: when the worker dies the server kills its children and exits."""
+    from orchestrator.run.forkserver import ForkServer, ForkServerError
+    from zflock.net.security import _private_base
+    from zflock.net.transport import ZenohOptions, child_env
+
+    with _SERVERS_LOCK:
+        entry = _SERVERS.get((run_id, tuned))
+        if entry is None:
+            d = Path(tempfile.mkdtemp(prefix=f"zflock-{run_id[:40]}-forkserver-", dir=_private_base()))
+            janitor = _Janitor(d)
+            try:
+                server = ForkServer(run_id, child_env(ZenohOptions(tuned=tuned)), sys.executable,
+                                    d / "forkserver.err")
+            except (OSError, ForkServerError):
+                shutil.rmtree(d, ignore_errors=True)
+                janitor.release()
+                return None
+            entry = _SERVERS[(run_id, tuned)] = {"server": server, "users": 0, "dir": d, "janitor": janitor}
+        entry["users"] += 1
+        return entry
+
+
+def _give_back_forkserver(run_id: str, tuned: bool) -> None:
+    """The last task of the run on this worker closes its fork server."""
+    with _SERVERS_LOCK:
+        entry = _SERVERS.get((run_id, tuned))
+        if entry is None:
+            return
+        entry["users"] -= 1
+        if entry["users"] > 0:
+            return
+        del _SERVERS[(run_id, tuned)]
+    entry["server"].close()
+    shutil.rmtree(entry["dir"], ignore_errors=True)
+    entry["janitor"].release()
+
+
+def _usage(pid: int) -> tuple[float, float] | None:
+    """(CPU seconds, peak RSS in MB) of a running process, from /proc (a forked role is the
+    fork server's child: its rusage never reaches this worker)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        with open(f"/proc/{pid}/status", "rb") as f:
+            hwm = next((ln for ln in f if ln.startswith(b"VmHWM:")), b"VmHWM: 0 kB")
+        return cpu, int(hwm.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
@@ -367,20 +426,38 @@ def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[byt
             _write_new(tmp / fname, data, mode)
         cmd = [sys.executable, "-m", *[a.replace(PLACEHOLDER, str(tmp)) for a in argv]]
         out_path, err_path = tmp / "stdout", tmp / "stderr"
-        with open(out_path, "wb") as out, open(err_path, "wb") as err:
-            p = subprocess.Popen(cmd, cwd=tmp, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                                 env=child_env(ZenohOptions(tuned=tuned)), start_new_session=True, close_fds=True,
-                                 preexec_fn=_die_with_parent)
+        p = forked = None
+        if FORK_ON_WORKERS:
+            server = _take_forkserver(run_id, tuned)
+            if server is not None:
+                forked = (run_id, tuned)
+                try:
+                    p = server["server"].spawn(name, f"{cmd[2]}.process", cmd[3:], out_path, err_path)
+                except Exception:  # noqa: BLE001 - ForkServerError: a fresh interpreter instead
+                    p = None
+        if p is None:
+            with open(out_path, "wb") as out, open(err_path, "wb") as err:
+                p = subprocess.Popen(cmd, cwd=tmp, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
+                                     env=child_env(ZenohOptions(tuned=tuned)), start_new_session=True,
+                                     close_fds=True, preexec_fn=_die_with_parent)
+        is_forked = not isinstance(p, subprocess.Popen)
         stop = threading.Event()
         entry = _LIVE[(run_id, name)] = {"pid": p.pid, "stop": stop}
-        status = ru = None
+        code = ru = None
+        usage = None
         term_at = None
-        while status is None:
-            pid, st, r = os.wait4(p.pid, os.WNOHANG)
-            if pid:
-                status, ru = st, r
-                p.returncode = os.waitstatus_to_exitcode(st)  # (Popen must not wait for it again)
-                break
+        while code is None:
+            if is_forked:
+                code = p.poll()
+                if code is not None:
+                    break
+                usage = _usage(p.pid) or usage
+            else:
+                pid, st, r = os.wait4(p.pid, os.WNOHANG)
+                if pid:
+                    code, ru = os.waitstatus_to_exitcode(st), r
+                    p.returncode = code  # (Popen must not wait for it again)
+                    break
             if term_at is None and (stop.is_set() or _abandoned(worker, key)):
                 ended_by = "stop" if stop.is_set() else "abandoned"
                 term_at = time.monotonic()
@@ -389,14 +466,17 @@ def run_role(run_id: str, name: str, argv: list[str], files: dict[str, tuple[byt
                 _signal_group(p.pid, signal.SIGKILL)
             stop.wait(0.05 if term_at is not None else 0.2)
         _signal_group(p.pid, signal.SIGKILL)  # whatever it left in its group
-        return {"name": name, "returncode": os.waitstatus_to_exitcode(status), "pid": p.pid,
+        cpu_s, peak_mb = ((ru.ru_utime + ru.ru_stime, ru.ru_maxrss / 1024.0) if ru is not None
+                          else usage or (None, None))
+        return {"name": name, "returncode": code, "pid": p.pid, "forked": is_forked,
                 "worker": worker.address, "host": worker_host(worker.address), "ended_by": ended_by,
                 "stdout": _tail(out_path), "stderr": _tail(err_path), "cmd": cmd,
-                "cpu_s": ru.ru_utime + ru.ru_stime, "peak_rss_mb": ru.ru_maxrss / 1024.0,
-                "wall_s": time.time() - t0}
+                "cpu_s": cpu_s, "peak_rss_mb": peak_mb, "wall_s": time.time() - t0}
     finally:
         if _LIVE.get((run_id, name)) is entry:  # (a process of the same name started again here is not ours)
             del _LIVE[(run_id, name)]
+        if forked is not None:
+            _give_back_forkserver(*forked)
         shutil.rmtree(tmp, ignore_errors=True)  # the key with it
         janitor.release()
 
@@ -621,6 +701,7 @@ class PlacedProcesses:
                       "cmd": (p.result or {}).get("cmd", p.cmd)}
             if p.result is not None:
                 out[n]["exit"] = p.result["returncode"]
+                out[n]["forked"] = bool(p.result.get("forked"))  # from the worker's fork server, or a fresh interpreter
             if p.lost:
                 out[n]["lost"] = p.lost
         for p in self.retired:  # the processes of followers started again, oldest first
