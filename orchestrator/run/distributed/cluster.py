@@ -5,8 +5,9 @@ the run's ``external`` processes (network.py: the run waits for their liveliness
 writes each a certificate bundle), and this module starts them: one long-running Dask task
 per process (``run_role``, on the worker it is placed on) writes the process's bundle and
 the scenario into a private 0700 directory on the worker (keys 0600), starts the same
-``python -m plant|leader|agent ...`` command a user would type by hand, waits for it and
-returns its exit status, stdout, stderr and stats, which the orchestrator writes into
+``python -m plant|leader|agent ...`` command a user would type by hand — forked from the
+run's fork server on that worker (``_take_forkserver``), else a fresh interpreter — waits
+for it and returns its exit status, stdout, stderr and stats, which the orchestrator writes into
 RUN/logs/ as a local child's.  The task's directory goes when the process ends, or when
 its worker dies (a janitor process waits on the worker).
 
