@@ -14,7 +14,6 @@ from zflock.net import wire
 MAX_PROBLEMS = 20  # record problems kept (and written to events.log); the verdict names the first
 
 
-
 def _same_outages(claimed, shown: list[dict]) -> bool:
     """The plant's list (in the order it lost them, perhaps cut short) against the
     telemetry's (by round, then follower): the same outages, whatever the order of those
@@ -28,6 +27,7 @@ def _same_outages(claimed, shown: list[dict]) -> bool:
         except (TypeError, KeyError):
             return False
     return all(o in shown for o in claimed)
+
 
 class TelemetryIntake:
     """``handle(payload)`` takes one telemetry part; ``finish(claimed)`` releases what the
