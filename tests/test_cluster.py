@@ -498,6 +498,17 @@ def _why(run_dir: Path, stderr: str) -> str:
     return f"error: {report.get('error')}\n--- stderr:\n{stderr[-2000:]}\n--- events.log:\n{events[-4000:]}"
 
 
+def _assert_equals_its_replay(run_dir: Path, ref: Path) -> None:
+    """The run equals the in-process run of its scenario replaying its outages, bit for bit
+    (``zflock run SCENARIO --inproc --outages RUN``, as a user checks a faulted run)."""
+    r = subprocess.run([sys.executable, "-m", "orchestrator", "run", str(run_dir / "scenario.toml"), "--inproc",
+                        "--quiet", "--rerun", "off", "--no-figures", "--outages", str(run_dir), "--out", str(ref)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    cmp = compare_runs(run_dir, ref)
+    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+
+
 def _listeners(ns: str) -> list[str]:
     """The local addresses of the TCP sockets zflock's processes (the orchestrator, the
     plant, the leader, the followers: not Dask's own) listen on in namespace ``ns``."""
@@ -631,13 +642,7 @@ def test_a_worker_host_killed_mid_run_under_restart_and_a_stolen_bundle_refused(
     assert rogue.returncode == 2 and "cannot connect to" in rogue_err and "within 10 s" in rogue_err, rogue_err[-2000:]
     assert "is the certificate bundle of this run?" in rogue_err, rogue_err[-2000:]
     _wait_for(lambda: not _private_dirs(rid), 10, f"no private directory of {rid}: {_private_dirs(rid)}")
-    ref = tmp_path / "ref"
-    r = subprocess.run([sys.executable, "-m", "orchestrator", "run", str(run_dir / "scenario.toml"), "--inproc",
-                        "--quiet", "--rerun", "off", "--no-figures", "--outages", str(run_dir), "--out", str(ref)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    cmp = compare_runs(run_dir, ref)
-    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+    _assert_equals_its_replay(run_dir, tmp_path / "ref")
 
 
 def _link(ns: str, state: str) -> None:
@@ -686,13 +691,7 @@ def test_a_worker_host_cut_off_mid_run_under_drift_loses_its_followers_and_the_r
     assert [o["follower"] for o in outages] == [3, 4] and all(o["to_round"] is None for o in outages), outages
     text = events.read_text()
     assert "agent-3 lost from round" in text and "within 1 s (runtime.round_timeout_s)" in text, text[-3000:]
-    ref = tmp_path / "ref"
-    r = subprocess.run([sys.executable, "-m", "orchestrator", "run", str(run_dir / "scenario.toml"), "--inproc",
-                        "--quiet", "--rerun", "off", "--no-figures", "--outages", str(run_dir), "--out", str(ref)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    cmp = compare_runs(run_dir, ref)
-    assert not cmp.differs(0.0), (cmp.max_abs, cmp.problems)
+    _assert_equals_its_replay(run_dir, tmp_path / "ref")
     # back on the network: the processes there have ended (their plant gone), and with them
     # their directories
     _wait_for(lambda: not _private_dirs(rid), 60, f"no private directory of {rid}: {_private_dirs(rid)}")
