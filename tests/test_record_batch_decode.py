@@ -15,10 +15,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from agent.law import FollowerGroup, agent_params_from_scenario
-from leader.trajectories import leader_params_from_scenario, leader_state
 from orchestrator.bench import scaled_scenario
-from plant.dynamics import plant_init, plant_params_from_scenario, plant_step, sense, sensing_init
+from orchestrator.run.inproc import iter_round_states
 from zflock.core.faults import fault_key_shapes
 from zflock.core.outages import records_answered
 from zflock.core.record import make_final_record
@@ -38,28 +36,21 @@ def scenario(n: int, rounds: int = 30, extra=()):
 
 
 def packed_run(sc, rounds: int | None = None) -> list[bytes]:
-    """Every record of the in-process run of ``sc`` packed as the plant packs it
-    (plant/process.py: ``wire.pack_round`` of each round, ``pack_record`` of the final one)."""
+    """Every record of the in-process run of ``sc`` (orchestrator/run/inproc.py
+    ``iter_round_states``) packed as the plant packs it (plant/process.py: ``wire.pack_round``
+    of each round, ``pack_record`` of the final one), a follower's 'answered' flipped every
+    third round."""
     rounds = sc.rounds if rounds is None else rounds
     answered = np.ones(sc.n_followers, dtype=bool) if records_answered(sc.runtime.on_follower_loss) else None
-    plant_params = plant_params_from_scenario(sc)
-    leader_params = leader_params_from_scenario(sc)
-    followers = FollowerGroup([agent_params_from_scenario(sc, i) for i in range(1, sc.n_followers + 1)])
-    agents = followers.initial_states()
-    plant = plant_init(sc)
-    sensing = sensing_init(plant_params)
-    leader = leader_state(leader_params, 0)
     out = []
-    for k in range(rounds):
-        meas, sensing, faults = sense(plant, leader, sensing, plant_params)
-        agents, controls = followers.step(agents, meas)
+    for k, (plant, leader, meas, controls, faults) in enumerate(iter_round_states(sc, rounds)):
+        if meas is None:
+            out.append(wire.pack_record(make_final_record(plant, leader, sc.sensing_radius_m)))
+            break
         if answered is not None and k % 3 == 1:
             answered = answered.copy()
             answered[k % sc.n_followers] = not answered[k % sc.n_followers]
         out.append(wire.pack_round(plant, leader, meas, controls, faults, answered))
-        plant = plant_step(plant, controls.u, plant_params)
-        leader = leader_state(leader_params, k + 1)
-    out.append(wire.pack_record(make_final_record(plant, leader, sc.sensing_radius_m)))
     return out
 
 

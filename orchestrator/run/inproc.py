@@ -37,6 +37,21 @@ def iter_rounds(sc: Scenario, rounds: int | None = None, outages: OutageSchedule
         yield from _iter_rounds_with_outages(sc, rounds, outages)
         return
     answered = np.ones(sc.n_followers, dtype=bool) if records_answered(sc.runtime.on_follower_loss) else None
+    for plant, leader, meas, controls, faults in iter_round_states(sc, rounds):
+        if meas is None:
+            yield make_final_record(plant, leader, sc.sensing_radius_m)
+            return
+        rec = make_record(plant, leader, meas, controls, faults)
+        if answered is not None:
+            rec[ANSWERED_KEY] = answered.copy()
+        yield rec
+
+
+def iter_round_states(sc: Scenario, rounds: int) -> Iterator[tuple]:
+    """The run with no lost follower as the step functions leave it: each round's
+    ``(plant, leader, meas, controls, faults)`` before the plant steps, then
+    ``(plant, leader, None, None, None)`` after the last round (what ``iter_rounds`` makes
+    its records of, and what a test packs as the plant packs them)."""
     plant_params = plant_params_from_scenario(sc)
     leader_params = leader_params_from_scenario(sc)
     followers = FollowerGroup([agent_params_from_scenario(sc, i) for i in range(1, sc.n_followers + 1)])
@@ -44,18 +59,13 @@ def iter_rounds(sc: Scenario, rounds: int | None = None, outages: OutageSchedule
     plant = plant_init(sc)
     sensing = sensing_init(plant_params)
     leader = leader_state(leader_params, 0)
-    R = sc.sensing_radius_m
     for k in range(rounds):
         meas, sensing, faults = sense(plant, leader, sensing, plant_params)
         agents, controls = followers.step(agents, meas)  # each follower's agent_step (agent/law.py)
-        leader_next = leader_state(leader_params, k + 1)
-        rec = make_record(plant, leader, meas, controls, faults)
-        if answered is not None:
-            rec[ANSWERED_KEY] = answered.copy()
-        yield rec
+        yield plant, leader, meas, controls, faults
         plant = plant_step(plant, controls.u, plant_params)
-        leader = leader_next
-    yield make_final_record(plant, leader, R)
+        leader = leader_state(leader_params, k + 1)
+    yield plant, leader, None, None, None
 
 
 def _iter_rounds_with_outages(sc: Scenario, rounds: int, outages: OutageSchedule) -> Iterator[dict]:
