@@ -58,7 +58,7 @@ def replay_records(
             if annotate is not None:
                 try:
                     batch = annotate(batch)
-                except Exception as err:  # V is an extra; the replay goes on without it
+                except Exception as err:  # noqa: BLE001 — V is an extra; the replay goes on without it
                     notes.append(f"V not shown after round {count}: {type(err).__name__}: {err}")
                     annotate = None
             mon.log_records(batch)
@@ -135,6 +135,6 @@ def _lyapunov_tracker(run_dir: Path, notes: list[str]):
         from zflock.core.scenario import load_scenario
 
         return LyapunovTracker(load_scenario(toml))
-    except Exception as err:  # V is an extra; the replay goes on without it
+    except Exception as err:  # noqa: BLE001 — V is an extra; the replay goes on without it
         notes.append(f"V not shown: {type(err).__name__}: {err}")
         return None

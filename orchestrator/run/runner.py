@@ -293,7 +293,7 @@ def finalize(run_dir: Path, sc: Scenario, mode: str, wall_s: float, error: str |
             from zflock.analysis import figures  # matplotlib (≈ 0.4–0.8 s to import): only when figures are made
 
             summary["figures"] = figures.write_all(run, sc, run_dir)
-        except Exception as exc:  # a figure must never cost the run its summary
+        except Exception as exc:  # noqa: BLE001 — a figure must never cost the run its summary
             summary["figures_error"] = f"{type(exc).__name__}: {exc}"
     try:
         write_summary(run_dir, summary)

@@ -28,13 +28,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.lines import Line2D
 
-from zflock.analysis import metrics  # noqa: E402
-from zflock.core.graph import edge_set, lambda_min_H  # noqa: E402
-from zflock.core.scenario import Scenario  # noqa: E402
+from zflock.analysis import metrics
+from zflock.core.graph import edge_set, lambda_min_H
+from zflock.core.scenario import Scenario
 
 POINTS = 1500  # min/max pairs per drawn line at most
 LEGEND_MAX = 10  # followers named in a legend; a colour bar beyond

@@ -151,7 +151,7 @@ def _kind_of(f: dataclasses.Field, target: str) -> tuple[str, Any]:
     tp = f.type
     if isinstance(tp, str):  # from __future__ import annotations
         try:
-            tp = eval(tp, {"tuple": tuple, "float": float, "int": int, "bool": bool, "str": str,  # noqa: S307
+            tp = eval(tp, {"tuple": tuple, "float": float, "int": int, "bool": bool, "str": str,
                            "typing": typing, **vars(typing)})
         except Exception:  # noqa: BLE001
             raise LawPluginError(f"{target}.Parameters.{f.name}: annotation {f.type!r} is not float, int, bool, "

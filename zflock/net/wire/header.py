@@ -70,7 +70,7 @@ def unpack(data: bytes) -> dict:
             raise WireError("payload is not bytes") from None
     try:
         msg = msgpack.unpackb(data, raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several unrelated types
+    except Exception as exc:  # noqa: BLE001 — msgpack raises several unrelated types
         raise WireError(f"not msgpack ({type(exc).__name__})") from None
     if type(msg) is not dict:
         raise WireError(f"message is a msgpack {type(msg).__name__}, expected a map")
